@@ -1,0 +1,42 @@
+# AGRO firmware: every target runs inside .venv, created by `make setup`.
+PY      ?= python3.11
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+PYTEST_ARGS ?= -n 2
+
+.PHONY: setup test lint sim hil replay bench run check-config clean
+
+$(BIN)/agro: pyproject.toml
+	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) (Python 3.11) on PATH; set PY=..." >&2; exit 1; }
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[test]'
+	@touch $@
+
+setup: $(BIN)/agro
+
+test: setup
+	$(BIN)/pytest $(PYTEST_ARGS)
+
+lint: setup
+	$(BIN)/ruff check firmware_py drivers hil tests
+	$(BIN)/mypy
+
+sim: setup
+	$(BIN)/agro sim --controller bs
+
+hil: setup
+	$(BIN)/agro hil --scenario paper --controller bs --mode lockstep
+
+replay: setup
+	@test -n "$(LOG)" || { echo "usage: make replay LOG=path/to/flight-dir" >&2; exit 2; }
+	$(BIN)/agro replay $(LOG)
+
+bench: setup
+	$(BIN)/agro bench
+
+check-config: setup
+	$(BIN)/agro check-config --config config/agro.toml
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache build *.egg-info

@@ -1,0 +1,1 @@
+"""Subcommands of ``agro`` that run without the simulator."""

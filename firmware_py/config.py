@@ -1,0 +1,479 @@
+"""Load and validate ``config/agro.toml`` into frozen dataclasses.
+
+Every error is a :class:`ConfigError` with one line naming the key (dotted path),
+what was expected and the value found, e.g.::
+
+    config/agro.toml: robot.J_B_kgm2[1]: expected a number > 0, found -0.94
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from firmware_py.errors import ConfigError
+
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.toml"
+
+LAW_NAMES = ("pd", "fl", "bs", "abs", "mintime")
+ARITHMETICS = ("float", "fixed")
+PROTOCOLS = ("odrive", "mit")
+ROLES = ("hub", "steer")
+
+
+# ---------------------------------------------------------------- readers ---
+class _Table:
+    """A TOML table with its dotted path, so every error can name the key."""
+
+    def __init__(self, data: Mapping[str, Any], path: str, source: str) -> None:
+        self.data = data
+        self.path = path
+        self.source = source
+        self.used: set[str] = set()
+
+    def _key(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path else key
+
+    def fail(self, key: str, expected: str, found: object) -> ConfigError:
+        return ConfigError(f"{self.source}: {self._key(key)}: expected {expected}, found {found!r}")
+
+    def _raw(self, key: str, default: Any) -> Any:
+        self.used.add(key)
+        if key in self.data:
+            return self.data[key]
+        if default is _REQUIRED:
+            raise ConfigError(f"{self.source}: {self._key(key)}: missing required key")
+        return default
+
+    def table(self, key: str, required: bool = True) -> _Table:
+        raw = self._raw(key, _REQUIRED if required else {})
+        if not isinstance(raw, Mapping):
+            raise self.fail(key, "a table", raw)
+        return _Table(raw, self._key(key), self.source)
+
+    def tables(self, key: str) -> list[_Table]:
+        raw = self._raw(key, _REQUIRED)
+        if not isinstance(raw, list) or not all(isinstance(t, Mapping) for t in raw):
+            raise self.fail(key, "an array of tables ([[...]])", raw)
+        return [_Table(t, f"{self._key(key)}[{i}]", self.source) for i, t in enumerate(raw)]
+
+    def number(self, key: str, default: Any = None, lo: float | None = None, hi: float | None = None,
+               lo_open: bool = False) -> float:
+        raw = self._raw(key, _REQUIRED if default is None else default)
+        return _check_number(raw, lambda e, v: self.fail(key, e, v), lo, hi, lo_open)
+
+    def integer(self, key: str, default: Any = None, lo: int | None = None, hi: int | None = None) -> int:
+        raw = self._raw(key, _REQUIRED if default is None else default)
+        if isinstance(raw, bool) or not isinstance(raw, int):
+            raise self.fail(key, "an integer", raw)
+        if (lo is not None and raw < lo) or (hi is not None and raw > hi):
+            raise self.fail(key, f"an integer in [{lo}, {hi}]", raw)
+        return raw
+
+    def boolean(self, key: str, default: Any = None) -> bool:
+        raw = self._raw(key, _REQUIRED if default is None else default)
+        if not isinstance(raw, bool):
+            raise self.fail(key, "true or false", raw)
+        return raw
+
+    def string(self, key: str, default: Any = None, choices: Sequence[str] | None = None) -> str:
+        raw = self._raw(key, _REQUIRED if default is None else default)
+        if not isinstance(raw, str):
+            raise self.fail(key, "a string", raw)
+        if choices is not None and raw not in choices:
+            raise self.fail(key, "one of " + ", ".join(repr(c) for c in choices), raw)
+        return raw
+
+    def vector(self, key: str, n: int, default: Any = None, lo: float | None = None,
+               hi: float | None = None, lo_open: bool = False) -> tuple[float, ...]:
+        raw = self._raw(key, _REQUIRED if default is None else default)
+        if not isinstance(raw, list) or len(raw) != n:
+            raise self.fail(key, f"a list of {n} numbers", raw)
+        return tuple(
+            _check_number(v, lambda e, x, i=i: self.fail(f"{key}[{i}]", e, x), lo, hi, lo_open)
+            for i, v in enumerate(raw)
+        )
+
+    def int_list(self, key: str, default: Any = None) -> tuple[int, ...]:
+        raw = self._raw(key, _REQUIRED if default is None else default)
+        if not isinstance(raw, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in raw):
+            raise self.fail(key, "a list of integers", raw)
+        return tuple(raw)
+
+    def reject_unknown(self) -> None:
+        """A typo'd key must not silently fall back to a default."""
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise ConfigError(f"{self.source}: {self._key(unknown[0])}: unknown key "
+                              f"(known: {', '.join(sorted(self.used))})")
+
+
+_REQUIRED = object()
+
+
+def _check_number(raw: Any, fail: Any, lo: float | None, hi: float | None, lo_open: bool) -> float:
+    if isinstance(raw, bool) or not isinstance(raw, int | float):
+        raise fail("a number", raw)
+    value = float(raw)
+    if not math.isfinite(value):
+        raise fail("a finite number", raw)
+    if lo is not None and (value <= lo if lo_open else value < lo):
+        raise fail(f"a number {'>' if lo_open else '>='} {lo:g}", raw)
+    if hi is not None and value > hi:
+        raise fail(f"a number <= {hi:g}", raw)
+    return value
+
+
+# ------------------------------------------------------------ dataclasses ---
+@dataclass(frozen=True)
+class RobotParams:
+    """Rigid-body and actuator parameters (paper Sec. II and V)."""
+
+    steer_deg: tuple[float, float]
+    J_B_kgm2: tuple[float, float, float]
+    J_W_kgm2: tuple[float, float, float]
+    J_mW_kgm2: tuple[float, float, float]
+    body_torque_limit_nm: float
+    hub_torque_limit_nm: float
+    steer_torque_limit_nm: float
+    wheel_speed_limit_rad_s: float
+    steer_min_deg: float
+    steer_max_deg: float
+    steer_slew_deg_s: float
+
+
+@dataclass(frozen=True)
+class PDGains:
+    """u = J1 ⊙ (k_d ė1 + k_p e1) (+ FL terms)."""
+
+    kp: float
+    kd: float
+
+
+@dataclass(frozen=True)
+class BacksteppingGains:
+    """Gains of the (adaptive) backstepping law, scalar times identity (paper Sec. IV)."""
+
+    k1: float
+    k2: float
+    gamma: float
+    lambda_: float
+    sigma: float
+    l_hat_limit_rad_s2: float = 50.0
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    law: str
+    arithmetic: str
+    rate_hz: float
+    pd: PDGains
+    bs: BacksteppingGains
+    abs: BacksteppingGains
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    sched_priority: int
+    cpu_affinity: tuple[int, ...]
+    spin_us: int
+    overrun_fault_count: int
+    telemetry_ring: int
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    url: str
+    source_system: int
+    attitude_rate_hz: float
+    accel_rate_hz: float
+    max_age_ms: float
+    max_rate_rad_s: float
+    max_angle_deg: float
+    seq_gap_fault: int
+    seq_gap_window: int
+    signing_key_hex: str
+    serial_baud: int
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    name: str
+    uri: str
+    bitrate: int
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    load_ceiling_pct: float
+    feedback_rate_hz: float
+    heartbeat_timeout_ms: float
+    buses: tuple[BusConfig, ...]
+
+    def bus(self, name: str) -> BusConfig:
+        for b in self.buses:
+            if b.name == name:
+                return b
+        raise ConfigError(f"no CAN bus named {name!r} (have: {', '.join(b.name for b in self.buses)})")
+
+
+@dataclass(frozen=True)
+class MotorConfig:
+    """One actuator: output torque = sign · gear_ratio · motor torque."""
+
+    name: str
+    role: str
+    index: int
+    bus: str
+    protocol: str
+    node_id: int
+    sign: int
+    gear_ratio: float
+    torque_constant_nm_per_a: float
+    torque_limit_nm: float
+
+
+@dataclass(frozen=True)
+class StateMachineConfig:
+    freefall_accel_g: float
+    freefall_hold_ms: float
+    impact_accel_g: float
+    airborne_timeout_s: float
+    arm_on_start: bool
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    dir: str
+    max_flight_bytes: int
+    keep_flights: int
+
+
+@dataclass(frozen=True)
+class Config:
+    robot: RobotParams
+    control: ControlConfig
+    loop: LoopConfig
+    imu: ImuConfig
+    can: CanConfig
+    motors: tuple[MotorConfig, ...]
+    state_machine: StateMachineConfig
+    log: LogConfig
+    source: str = field(default="<defaults>", compare=False)
+
+    def motors_by_role(self, role: str) -> tuple[MotorConfig, ...]:
+        """The motors of one role, ordered by index (1..4)."""
+        return tuple(sorted((m for m in self.motors if m.role == role), key=lambda m: m.index))
+
+
+# ---------------------------------------------------------------- parsing ---
+def _robot(t: _Table) -> RobotParams:
+    r = RobotParams(
+        steer_deg=t.vector("steer_deg", 2, lo=-180.0, hi=180.0),  # type: ignore[arg-type]
+        J_B_kgm2=t.vector("J_B_kgm2", 3, lo=0.0, lo_open=True),  # type: ignore[arg-type]
+        J_W_kgm2=t.vector("J_W_kgm2", 3, lo=0.0, lo_open=True),  # type: ignore[arg-type]
+        J_mW_kgm2=t.vector("J_mW_kgm2", 3, lo=0.0),  # type: ignore[arg-type]
+        body_torque_limit_nm=t.number("body_torque_limit_nm", lo=0.0, lo_open=True),
+        hub_torque_limit_nm=t.number("hub_torque_limit_nm", lo=0.0, lo_open=True),
+        steer_torque_limit_nm=t.number("steer_torque_limit_nm", lo=0.0, lo_open=True),
+        wheel_speed_limit_rad_s=t.number("wheel_speed_limit_rad_s", lo=0.0, lo_open=True),
+        steer_min_deg=t.number("steer_min_deg", default=-90.0, lo=-180.0, hi=180.0),
+        steer_max_deg=t.number("steer_max_deg", default=90.0, lo=-180.0, hi=180.0),
+        steer_slew_deg_s=t.number("steer_slew_deg_s", default=360.0, lo=0.0, lo_open=True),
+    )
+    if r.steer_min_deg >= r.steer_max_deg:
+        raise t.fail("steer_min_deg", f"a number < steer_max_deg = {r.steer_max_deg:g}", r.steer_min_deg)
+    for i, d in enumerate(r.steer_deg):
+        if not r.steer_min_deg <= d <= r.steer_max_deg:
+            raise t.fail(f"steer_deg[{i}]", f"a number in [steer_min_deg, steer_max_deg] = "
+                         f"[{r.steer_min_deg:g}, {r.steer_max_deg:g}]", d)
+    t.reject_unknown()
+    return r
+
+
+def _bs_gains(t: _Table) -> BacksteppingGains:
+    g = BacksteppingGains(
+        k1=t.number("k1", lo=0.0, lo_open=True),
+        k2=t.number("k2", lo=0.0, lo_open=True),
+        gamma=t.number("gamma", lo=0.0, lo_open=True),
+        lambda_=t.number("lambda", lo=0.0, lo_open=True),
+        sigma=t.number("sigma", lo=0.0, lo_open=True),
+        l_hat_limit_rad_s2=t.number("l_hat_limit_rad_s2", default=50.0, lo=0.0, lo_open=True),
+    )
+    t.reject_unknown()
+    return g
+
+
+def _control(t: _Table) -> ControlConfig:
+    pd_t = t.table("pd")
+    pd = PDGains(kp=pd_t.number("kp", lo=0.0, lo_open=True), kd=pd_t.number("kd", lo=0.0))
+    pd_t.reject_unknown()
+    c = ControlConfig(
+        law=t.string("law", choices=LAW_NAMES),
+        arithmetic=t.string("arithmetic", default="float", choices=ARITHMETICS),
+        rate_hz=t.number("rate_hz", default=1000.0, lo=1.0, hi=20000.0),
+        pd=pd,
+        bs=_bs_gains(t.table("bs")),
+        abs=_bs_gains(t.table("abs")),
+    )
+    t.reject_unknown()
+    return c
+
+
+def _loop(t: _Table) -> LoopConfig:
+    c = LoopConfig(
+        sched_priority=t.integer("sched_priority", default=80, lo=0, hi=99),
+        cpu_affinity=t.int_list("cpu_affinity", default=[]),
+        spin_us=t.integer("spin_us", default=200, lo=0, hi=100000),
+        overrun_fault_count=t.integer("overrun_fault_count", default=10, lo=1),
+        telemetry_ring=t.integer("telemetry_ring", default=8192, lo=16),
+    )
+    t.reject_unknown()
+    return c
+
+
+def _imu(t: _Table) -> ImuConfig:
+    key = t.string("signing_key_hex", default="")
+    if key and (len(key) != 64 or any(ch not in "0123456789abcdefABCDEF" for ch in key)):
+        raise t.fail("signing_key_hex", "64 hex characters (32 bytes) or an empty string", key)
+    c = ImuConfig(
+        url=t.string("url"),
+        source_system=t.integer("source_system", default=255, lo=1, hi=255),
+        attitude_rate_hz=t.number("attitude_rate_hz", default=1000.0, lo=0.0, lo_open=True, hi=10000.0),
+        accel_rate_hz=t.number("accel_rate_hz", default=1000.0, lo=0.0, lo_open=True, hi=10000.0),
+        max_age_ms=t.number("max_age_ms", default=5.0, lo=0.0, lo_open=True),
+        max_rate_rad_s=t.number("max_rate_rad_s", default=35.0, lo=0.0, lo_open=True),
+        max_angle_deg=t.number("max_angle_deg", default=180.0, lo=0.0, lo_open=True, hi=360.0),
+        seq_gap_fault=t.integer("seq_gap_fault", default=20, lo=1),
+        seq_gap_window=t.integer("seq_gap_window", default=100, lo=1),
+        signing_key_hex=key,
+        serial_baud=t.integer("serial_baud", default=921600, lo=9600),
+    )
+    t.reject_unknown()
+    return c
+
+
+def _can(t: _Table) -> CanConfig:
+    buses = []
+    for bt in t.tables("bus"):
+        uri = bt.string("uri")
+        if ":" not in uri:
+            raise bt.fail("uri", "'interface:channel' (e.g. 'socketcan:can0', 'virtual:agro')", uri)
+        buses.append(BusConfig(name=bt.string("name"), uri=uri,
+                               bitrate=bt.integer("bitrate", default=1000000, lo=10000, hi=8000000)))
+        bt.reject_unknown()
+    names = [b.name for b in buses]
+    if len(set(names)) != len(names):
+        raise t.fail("bus", "unique bus names", names)
+    c = CanConfig(
+        load_ceiling_pct=t.number("load_ceiling_pct", default=70.0, lo=1.0, hi=100.0),
+        feedback_rate_hz=t.number("feedback_rate_hz", default=100.0, lo=0.0, lo_open=True, hi=1000.0),
+        heartbeat_timeout_ms=t.number("heartbeat_timeout_ms", default=50.0, lo=0.0, lo_open=True),
+        buses=tuple(buses),
+    )
+    t.reject_unknown()
+    return c
+
+
+def _motors(tables: list[_Table], can: CanConfig) -> tuple[MotorConfig, ...]:
+    motors = []
+    bus_names = {b.name for b in can.buses}
+    for mt in tables:
+        m = MotorConfig(
+            name=mt.string("name"),
+            role=mt.string("role", choices=ROLES),
+            index=mt.integer("index", lo=1, hi=4),
+            bus=mt.string("bus", choices=sorted(bus_names)),
+            protocol=mt.string("protocol", default="odrive", choices=PROTOCOLS),
+            node_id=mt.integer("node_id", lo=0, hi=63),
+            sign=mt.integer("sign", default=1, lo=-1, hi=1),
+            gear_ratio=mt.number("gear_ratio", default=1.0, lo=0.0, lo_open=True),
+            torque_constant_nm_per_a=mt.number("torque_constant_nm_per_a", default=0.083, lo=0.0,
+                                               lo_open=True),
+            torque_limit_nm=mt.number("torque_limit_nm", lo=0.0, lo_open=True),
+        )
+        if m.sign == 0:
+            raise mt.fail("sign", "1 or -1", 0)
+        mt.reject_unknown()
+        motors.append(m)
+    for role in ROLES:
+        idx = sorted(m.index for m in motors if m.role == role)
+        if idx != [1, 2, 3, 4]:
+            raise ConfigError(f"{tables[0].source if tables else ''}: motor: expected one {role!r} motor "
+                              f"for each index 1..4, found indices {idx}")
+    seen: dict[tuple[str, int], str] = {}
+    for m in motors:
+        if (m.bus, m.node_id) in seen:
+            raise ConfigError(f"motor {m.name!r}: node_id {m.node_id} on bus {m.bus!r} is already used by "
+                              f"{seen[(m.bus, m.node_id)]!r}")
+        seen[(m.bus, m.node_id)] = m.name
+    return tuple(motors)
+
+
+def _state_machine(t: _Table) -> StateMachineConfig:
+    c = StateMachineConfig(
+        freefall_accel_g=t.number("freefall_accel_g", default=0.3, lo=0.0, lo_open=True, hi=1.0),
+        freefall_hold_ms=t.number("freefall_hold_ms", default=30.0, lo=0.0),
+        impact_accel_g=t.number("impact_accel_g", default=3.0, lo=1.0, lo_open=True),
+        airborne_timeout_s=t.number("airborne_timeout_s", default=3.0, lo=0.0, lo_open=True),
+        arm_on_start=t.boolean("arm_on_start", default=False),
+    )
+    t.reject_unknown()
+    return c
+
+
+def _log(t: _Table) -> LogConfig:
+    c = LogConfig(
+        dir=t.string("dir", default="flights"),
+        max_flight_bytes=t.integer("max_flight_bytes", default=200_000_000, lo=1_000_000),
+        keep_flights=t.integer("keep_flights", default=20, lo=1),
+    )
+    t.reject_unknown()
+    return c
+
+
+def parse_config(data: Mapping[str, Any], source: str = "<config>") -> Config:
+    """Validate a parsed TOML document; raise :class:`ConfigError` naming the first bad key."""
+    root = _Table(data, "", source)
+    can = _can(root.table("can"))
+    cfg = Config(
+        robot=_robot(root.table("robot")),
+        control=_control(root.table("control")),
+        loop=_loop(root.table("loop", required=False)),
+        imu=_imu(root.table("imu")),
+        can=can,
+        motors=_motors(root.tables("motor"), can),
+        state_machine=_state_machine(root.table("state_machine", required=False)),
+        log=_log(root.table("log", required=False)),
+        source=source,
+    )
+    root.reject_unknown()
+    return cfg
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Read and validate a TOML config file (default: the repository's ``config/agro.toml``)."""
+    p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read config: {exc.strerror or exc}") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    return parse_config(data, source=str(p))
+
+
+def load_raw(path: str | Path | None = None) -> dict[str, Any]:
+    """The TOML document as a dict, for tools that derive variants (scenarios, tests)."""
+    p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    return tomllib.loads(p.read_text(encoding="utf-8"))

@@ -1,0 +1,1 @@
+"""Subcommands of ``agro`` that need the simulated robot."""

@@ -1,0 +1,109 @@
+"""Offline closed-loop simulation of one throw (``agro sim``), DESIGN §8.
+
+Loop per control period k (default 1 kHz): sample the exact plant state, run the law,
+clamp each axis to ±body_torque_limit_nm, hold the torque (ZOH) while the plant
+integrates ``substeps`` RK4 steps with the disturbance acceleration L held too.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_py.config import Config
+from firmware_py.control import AttitudeLaw, Reference, make_law
+from firmware_py.model import AxisModel, clamp_axes
+from hil.disturbance import make_disturbance
+from hil.metrics import settle_ms
+from hil.plant import RigidBodyPlant
+
+PAPER_X0_DEG = (-22.5, 22.5, 0.0)
+
+
+@dataclass
+class SimResult:
+    """Time series at the control rate (row k = state at t_k, torque held over [t_k, t_k+1))."""
+
+    controller: str
+    disturbance: str
+    period_s: float
+    t_s: np.ndarray
+    x_rad: np.ndarray
+    rates_rad_s: np.ndarray
+    u_nm: np.ndarray
+    l_rad_s2: np.ndarray
+    l_hat_rad_s2: np.ndarray
+    x0_deg: tuple[float, float, float]
+    rates0_rad_s: tuple[float, float, float]
+    extra: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def err_deg(self) -> np.ndarray:
+        return -np.degrees(self.x_rad)  # target is level: e1 = 0 − x
+
+    def summary(self, adaptive: bool) -> dict[str, object]:
+        """The DESIGN §8 JSON object."""
+        err = self.err_deg
+        out: dict[str, object] = {
+            "controller": self.controller,
+            "disturbance": self.disturbance,
+            "duration_s": round(float(self.t_s[-1]), 6),
+            "x0_deg": list(self.x0_deg),
+            "rates0_rad_s": list(self.rates0_rad_s),
+            "settle_ms": settle_ms(self.t_s, err),
+            "final_error_deg": float(np.max(np.abs(err[-1]))),
+            "final_attitude_deg": [float(v) for v in np.degrees(self.x_rad[-1])],
+            "peak_torque_nm": [float(v) for v in np.max(np.abs(self.u_nm), axis=0)],
+        }
+        if adaptive:
+            after = self.t_s[:-1] >= 0.7
+            diff = np.abs(self.l_rad_s2 - self.l_hat_rad_s2)[after[: len(self.l_rad_s2)]]
+            out["disturbance_estimate_error"] = float(np.mean(diff)) if diff.size else None
+            out["disturbance_estimate_error_axes"] = [float(v) for v in np.mean(diff, axis=0)] \
+                if diff.size else None
+            lmag = np.abs(self.l_rad_s2)[after[: len(self.l_rad_s2)]]
+            out["disturbance_mean_abs"] = float(np.mean(lmag)) if lmag.size else None
+        out.update(self.extra)
+        return out
+
+
+def simulate(cfg: Config, controller: str, *, law: AttitudeLaw | None = None,
+             x0_deg: Sequence[float] = PAPER_X0_DEG, rates0_rad_s: Sequence[float] = (0.0, 0.0, 0.0),
+             duration_s: float = 1.0, disturbance: str = "none", seed: int = 0, substeps: int = 10,
+             plant_model: AxisModel | None = None) -> SimResult:
+    """Fly one throw. ``plant_model`` lets the true inertia differ from the firmware's model."""
+    if not (duration_s > 0 and math.isfinite(duration_s)):
+        raise ValueError(f"duration: expected a number > 0 s, found {duration_s!r}")
+    period_s = cfg.control.period_s
+    model = AxisModel.nominal(cfg.robot)
+    law = law if law is not None else make_law(controller, cfg)
+    st = law.new_state()
+    ref = Reference()
+    plant = RigidBodyPlant(plant_model or model, period_s, substeps,
+                           [math.radians(v) for v in x0_deg], rates0_rad_s)
+    dist = make_disturbance(disturbance, cfg.robot.body_torque_limit_nm, (plant_model or model).j1, seed)
+    n = int(round(duration_s / period_s))
+    t = np.arange(n + 1) * period_s
+    xs = np.empty((n + 1, 3))
+    ws = np.empty((n + 1, 3))
+    us = np.empty((n, 3))
+    ls = np.empty((n, 3))
+    lhs = np.empty((n, 3))
+    u = [0.0, 0.0, 0.0]
+    acc = [0.0, 0.0, 0.0]
+    limit = cfg.robot.body_torque_limit_nm
+    for k in range(n):
+        x, w = plant.attitude_rad, plant.rates_rad_s
+        xs[k], ws[k] = x, w
+        law.step(x, w, ref, model, st, u)
+        clamp_axes(u, limit)
+        dist.sample(k * period_s, acc)
+        us[k], ls[k], lhs[k] = u, acc, st.l_hat
+        plant.advance(u, acc)
+    xs[n], ws[n] = plant.attitude_rad, plant.rates_rad_s
+    return SimResult(controller, disturbance, period_s, t, xs, ws, us, ls, lhs,
+                     tuple(float(v) for v in x0_deg),  # type: ignore[arg-type]
+                     tuple(float(v) for v in rates0_rad_s))  # type: ignore[arg-type]
