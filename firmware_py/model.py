@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import MutableSequence, Sequence
-from dataclasses import dataclass
 
 from firmware_py.config import RobotParams
 
@@ -33,12 +32,8 @@ AXES = ("roll", "pitch", "yaw")
 
 def j1_kgm2(p: RobotParams, delta1_rad: float, delta2_rad: float) -> tuple[float, float, float]:
     """Effective inertia J1 about each body axis at steering angles δ1, δ2 (kg·m²)."""
-    jb, jw, jmw = p.J_B_kgm2, p.J_W_kgm2, p.J_mW_kgm2
-    return (
-        jb[0] + jmw[0] + 2.0 * jw[0] * (math.cos(delta1_rad) + math.cos(delta2_rad)),
-        jb[1] + jmw[1] + 2.0 * jw[0] * (math.sin(delta1_rad) + math.sin(delta2_rad)),
-        jb[2],
-    )
+    j1 = AxisModel(p, delta1_rad, delta2_rad).j1
+    return (j1[0], j1[1], j1[2])
 
 
 def j2_kgm2(p: RobotParams) -> tuple[float, float, float]:
@@ -47,33 +42,54 @@ def j2_kgm2(p: RobotParams) -> tuple[float, float, float]:
     return (jb[1] - jb[2] - jmw[0], -jb[0] + jb[2] - jmw[1], jb[0] - jb[1])
 
 
-@dataclass(frozen=True)
 class AxisModel:
     """Per-axis constants the control laws need, precomputed so the step never divides.
 
     ``coriolis[i] = J2_i / J1_i`` so that f = coriolis ⊙ [Ωy Ωz, Ωx Ωz, Ωx Ωy].
+    Mutable in place (:meth:`update`) so the loop can follow the measured steering
+    angles every cycle without allocating a new object.
     """
 
-    j1: tuple[float, float, float]
-    inv_j1: tuple[float, float, float]
-    coriolis: tuple[float, float, float]
-    delta_rad: tuple[float, float]
+    __slots__ = ("_j2", "coriolis", "delta_rad", "inv_j1", "j1")
+
+    def __init__(self, p: RobotParams, delta1_rad: float, delta2_rad: float) -> None:
+        self._j2 = j2_kgm2(p)
+        self.j1 = [0.0, 0.0, 0.0]
+        self.inv_j1 = [0.0, 0.0, 0.0]
+        self.coriolis = [0.0, 0.0, 0.0]
+        self.delta_rad = [0.0, 0.0]
+        self.update(p, delta1_rad, delta2_rad)
+
+    def update(self, p: RobotParams, delta1_rad: float, delta2_rad: float) -> None:
+        """Recompute J1, 1/J1 and J2/J1 at steering angles δ1, δ2 (in place)."""
+        jb, jw, jmw = p.J_B_kgm2, p.J_W_kgm2, p.J_mW_kgm2
+        self.j1[0] = jb[0] + jmw[0] + 2.0 * jw[0] * (math.cos(delta1_rad) + math.cos(delta2_rad))
+        self.j1[1] = jb[1] + jmw[1] + 2.0 * jw[0] * (math.sin(delta1_rad) + math.sin(delta2_rad))
+        self.j1[2] = jb[2]
+        for i in range(3):
+            self.inv_j1[i] = 1.0 / self.j1[i]
+            self.coriolis[i] = self._j2[i] * self.inv_j1[i]
+        self.delta_rad[0] = delta1_rad
+        self.delta_rad[1] = delta2_rad
 
     @classmethod
     def at(cls, p: RobotParams, delta1_rad: float, delta2_rad: float) -> AxisModel:
-        j1 = j1_kgm2(p, delta1_rad, delta2_rad)
-        j2 = j2_kgm2(p)
-        return cls(
-            j1=j1,
-            inv_j1=(1.0 / j1[0], 1.0 / j1[1], 1.0 / j1[2]),
-            coriolis=(j2[0] / j1[0], j2[1] / j1[1], j2[2] / j1[2]),
-            delta_rad=(delta1_rad, delta2_rad),
-        )
+        return cls(p, delta1_rad, delta2_rad)
 
     @classmethod
     def nominal(cls, p: RobotParams) -> AxisModel:
         """The model at the configured steering angles."""
-        return cls.at(p, math.radians(p.steer_deg[0]), math.radians(p.steer_deg[1]))
+        return cls(p, math.radians(p.steer_deg[0]), math.radians(p.steer_deg[1]))
+
+    @classmethod
+    def scaled(cls, p: RobotParams, inertia_scale: float) -> AxisModel:
+        """The nominal model with every inertia scaled (an inertia-mismatch plant)."""
+        from dataclasses import replace
+
+        q = replace(p, J_B_kgm2=tuple(v * inertia_scale for v in p.J_B_kgm2),
+                    J_W_kgm2=tuple(v * inertia_scale for v in p.J_W_kgm2),
+                    J_mW_kgm2=tuple(v * inertia_scale for v in p.J_mW_kgm2))
+        return cls.nominal(q)
 
 
 def coriolis_accel(c: Sequence[float], rates: Sequence[float], out: MutableSequence[float]) -> None:

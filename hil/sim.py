@@ -85,7 +85,7 @@ def simulate(cfg: Config, controller: str, *, law: AttitudeLaw | None = None,
     plant = RigidBodyPlant(plant_model or model, period_s, substeps,
                            [math.radians(v) for v in x0_deg], rates0_rad_s)
     dist = make_disturbance(disturbance, cfg.robot.body_torque_limit_nm, (plant_model or model).j1, seed)
-    n = int(round(duration_s / period_s))
+    n = round(duration_s / period_s)
     t = np.arange(n + 1) * period_s
     xs = np.empty((n + 1, 3))
     ws = np.empty((n + 1, 3))

@@ -29,7 +29,8 @@ def make_law(name: str, cfg: Config) -> AttitudeLaw:
     try:
         factory = LAW_FACTORIES[name]
     except KeyError:
-        raise ConfigError(f"control law: expected one of {', '.join(LAW_FACTORIES)}, found {name!r}") from None
+        known = ", ".join(LAW_FACTORIES)
+        raise ConfigError(f"control law: expected one of {known}, found {name!r}") from None
     return factory(cfg)
 
 

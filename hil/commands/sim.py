@@ -66,7 +66,7 @@ def format_summary(s: dict[str, object], res: SimResult) -> str:
     peak = s["peak_torque_nm"]
     assert isinstance(peak, list)
     lines += ["", f"  final error  {s['final_error_deg']:.4f} deg",
-              "  peak torque  " + "  ".join(f"{a} {v:.2f}" for a, v in zip(("x", "y", "z"), peak, strict=True))
+              "  peak torque  " + "  ".join(f"{a} {v:.2f}" for a, v in zip("xyz", peak, strict=True))
               + " N·m"]
     if "disturbance_estimate_error" in s:
         lines.append(f"  mean |L - L_hat| after 0.7 s  {s['disturbance_estimate_error']:.4f} rad/s^2 "
