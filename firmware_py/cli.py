@@ -15,6 +15,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from types import ModuleType
 from typing import NoReturn
 
 from firmware_py import __version__
@@ -37,8 +38,8 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def _available_modules() -> list[object]:
-    mods = []
+def _available_modules() -> list[ModuleType]:
+    mods: list[ModuleType] = []
     for name in COMMAND_MODULES:
         try:
             mods.append(importlib.import_module(name))
@@ -57,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.required = True
     for mod in _available_modules():
-        mod.register(sub)  # type: ignore[attr-defined]
+        mod.register(sub)
     return parser
 
 

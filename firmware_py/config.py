@@ -133,10 +133,10 @@ def _check_number(raw: Any, fail: Any, lo: float | None, hi: float | None, lo_op
 class RobotParams:
     """Rigid-body and actuator parameters (paper Sec. II and V)."""
 
-    steer_deg: tuple[float, float]
-    J_B_kgm2: tuple[float, float, float]
-    J_W_kgm2: tuple[float, float, float]
-    J_mW_kgm2: tuple[float, float, float]
+    steer_deg: tuple[float, ...]      # (δ1, δ2)
+    J_B_kgm2: tuple[float, ...]       # body inertia about x, y, z
+    J_W_kgm2: tuple[float, ...]       # one wheel's inertia about its x, y (spin), z
+    J_mW_kgm2: tuple[float, ...]      # inertia reflected by the wheel masses
     body_torque_limit_nm: float
     hub_torque_limit_nm: float
     steer_torque_limit_nm: float
@@ -277,10 +277,10 @@ class Config:
 # ---------------------------------------------------------------- parsing ---
 def _robot(t: _Table) -> RobotParams:
     r = RobotParams(
-        steer_deg=t.vector("steer_deg", 2, lo=-180.0, hi=180.0),  # type: ignore[arg-type]
-        J_B_kgm2=t.vector("J_B_kgm2", 3, lo=0.0, lo_open=True),  # type: ignore[arg-type]
-        J_W_kgm2=t.vector("J_W_kgm2", 3, lo=0.0, lo_open=True),  # type: ignore[arg-type]
-        J_mW_kgm2=t.vector("J_mW_kgm2", 3, lo=0.0),  # type: ignore[arg-type]
+        steer_deg=t.vector("steer_deg", 2, lo=-180.0, hi=180.0),
+        J_B_kgm2=t.vector("J_B_kgm2", 3, lo=0.0, lo_open=True),
+        J_W_kgm2=t.vector("J_W_kgm2", 3, lo=0.0, lo_open=True),
+        J_mW_kgm2=t.vector("J_mW_kgm2", 3, lo=0.0),
         body_torque_limit_nm=t.number("body_torque_limit_nm", lo=0.0, lo_open=True),
         hub_torque_limit_nm=t.number("hub_torque_limit_nm", lo=0.0, lo_open=True),
         steer_torque_limit_nm=t.number("steer_torque_limit_nm", lo=0.0, lo_open=True),

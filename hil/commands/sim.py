@@ -9,7 +9,7 @@ from firmware_py.control import LAW_FACTORIES, make_law
 from hil.sim import PAPER_X0_DEG, SimResult, simulate
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("sim", help="simulate one throw offline (paper model)",
                        description="Fly one throw of the paper's rigid-body model under a control law: "
                                    "1 kHz control with zero-order hold, per-axis torque clamp, RK4 plant.")
