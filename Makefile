@@ -1,5 +1,5 @@
 # AGRO firmware: every target runs inside .venv, created by `make setup`.
-PY      ?= python3.11
+PY      ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 VENV    ?= .venv
 BIN     := $(VENV)/bin
 PYTEST_ARGS ?= -n 2
@@ -7,7 +7,8 @@ PYTEST_ARGS ?= -n 2
 .PHONY: setup test lint sim hil replay bench run check-config clean
 
 $(BIN)/agro: pyproject.toml
-	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) (Python 3.11) on PATH; set PY=..." >&2; exit 1; }
+	@$(PY) -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null || \
+		{ echo "need Python >= 3.11 (found '$(PY)'); run: make setup PY=/path/to/python3.11" >&2; exit 1; }
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test]'
