@@ -167,6 +167,24 @@ class BacksteppingGains:
 
 
 @dataclass(frozen=True)
+class MintimeConfig:
+    """Minimum-time feedforward + backstepping feedback ([control.mintime], firmware_py/control/mintime.py).
+
+    The plan accelerates at ``accel_fraction`` of the body-torque limit so the feedback keeps the rest;
+    it is replanned when |x − x_d| > ``replan_deg`` or |ẋ − ẋ_d| > ``replan_rad_s`` on any axis.
+    ``limit_wheel_speed`` caps the planned body rates so the hub wheels stay below
+    ``robot.wheel_speed_limit_rad_s`` (bang-coast-bang instead of bang-bang).
+    """
+
+    gains: BacksteppingGains
+    adaptive: bool = False
+    accel_fraction: float = 0.85
+    replan_deg: float = 2.0
+    replan_rad_s: float = 0.5
+    limit_wheel_speed: bool = False
+
+
+@dataclass(frozen=True)
 class ControlConfig:
     law: str
     arithmetic: str
@@ -174,6 +192,8 @@ class ControlConfig:
     pd: PDGains
     bs: BacksteppingGains
     abs: BacksteppingGains
+    mintime: MintimeConfig = field(default_factory=lambda: MintimeConfig(BacksteppingGains(
+        k1=20.0, k2=1800.0, gamma=1.0, lambda_=1.0, sigma=1.0)))
 
     @property
     def period_s(self) -> float:
@@ -239,6 +259,10 @@ class MotorConfig:
     gear_ratio: float
     torque_constant_nm_per_a: float
     torque_limit_nm: float
+    # protocol = "mit" only (CubeMars AK): the motor's own encoding ranges (AK80-9 defaults)
+    mit_p_max_rad: float = 12.5
+    mit_v_max_rad_s: float = 50.0
+    mit_t_max_nm: float = 18.0
 
 
 @dataclass(frozen=True)
@@ -312,6 +336,27 @@ def _bs_gains(t: _Table) -> BacksteppingGains:
     return g
 
 
+def _mintime(t: _Table) -> MintimeConfig:
+    """[control.mintime]: optional table; every key has a default (the backstepping gains of Sec. V.A)."""
+    m = MintimeConfig(
+        gains=BacksteppingGains(
+            k1=t.number("k1", default=20.0, lo=0.0, lo_open=True),
+            k2=t.number("k2", default=1800.0, lo=0.0, lo_open=True),
+            gamma=t.number("gamma", default=1.0, lo=0.0, lo_open=True),
+            lambda_=t.number("lambda", default=1.0, lo=0.0, lo_open=True),
+            sigma=t.number("sigma", default=1.0, lo=0.0, lo_open=True),
+            l_hat_limit_rad_s2=t.number("l_hat_limit_rad_s2", default=50.0, lo=0.0, lo_open=True),
+        ),
+        adaptive=t.boolean("adaptive", default=False),
+        accel_fraction=t.number("accel_fraction", default=0.85, lo=0.0, lo_open=True, hi=1.0),
+        replan_deg=t.number("replan_deg", default=2.0, lo=0.0, lo_open=True),
+        replan_rad_s=t.number("replan_rad_s", default=0.5, lo=0.0, lo_open=True),
+        limit_wheel_speed=t.boolean("limit_wheel_speed", default=False),
+    )
+    t.reject_unknown()
+    return m
+
+
 def _control(t: _Table) -> ControlConfig:
     pd_t = t.table("pd")
     pd = PDGains(kp=pd_t.number("kp", lo=0.0, lo_open=True), kd=pd_t.number("kd", lo=0.0))
@@ -323,6 +368,7 @@ def _control(t: _Table) -> ControlConfig:
         pd=pd,
         bs=_bs_gains(t.table("bs")),
         abs=_bs_gains(t.table("abs")),
+        mintime=_mintime(t.table("mintime", required=False)),
     )
     t.reject_unknown()
     return c
@@ -399,6 +445,9 @@ def _motors(tables: list[_Table], can: CanConfig) -> tuple[MotorConfig, ...]:
             torque_constant_nm_per_a=mt.number("torque_constant_nm_per_a", default=0.083, lo=0.0,
                                                lo_open=True),
             torque_limit_nm=mt.number("torque_limit_nm", lo=0.0, lo_open=True),
+            mit_p_max_rad=mt.number("mit_p_max_rad", default=12.5, lo=0.0, lo_open=True),
+            mit_v_max_rad_s=mt.number("mit_v_max_rad_s", default=50.0, lo=0.0, lo_open=True),
+            mit_t_max_nm=mt.number("mit_t_max_nm", default=18.0, lo=0.0, lo_open=True),
         )
         if m.sign == 0:
             raise mt.fail("sign", "1 or -1", 0)

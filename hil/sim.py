@@ -15,6 +15,7 @@ import numpy as np
 
 from firmware_py.config import Config
 from firmware_py.control import AttitudeLaw, Reference, make_law
+from firmware_py.control.mintime import min_time_s, time_optimal_bound_s
 from firmware_py.model import AxisModel, clamp_axes
 from hil.disturbance import make_disturbance
 from hil.metrics import settle_ms
@@ -39,6 +40,10 @@ class SimResult:
     x0_deg: tuple[float, float, float]
     rates0_rad_s: tuple[float, float, float]
     extra: dict[str, object] = field(default_factory=dict)
+    # The law's planned trajectory x_d, ẋ_d per step when the law state exposes ``plan_ref``
+    # (firmware_py.control.mintime); None otherwise.
+    plan_x_rad: np.ndarray | None = None
+    plan_xdot_rad_s: np.ndarray | None = None
 
     @property
     def err_deg(self) -> np.ndarray:
@@ -95,15 +100,44 @@ def simulate(cfg: Config, controller: str, *, law: AttitudeLaw | None = None,
     u = [0.0, 0.0, 0.0]
     acc = [0.0, 0.0, 0.0]
     limit = cfg.robot.body_torque_limit_nm
+    plan_ref = getattr(st, "plan_ref", None)
+    pxs = np.full((n + 1, 3), np.nan) if plan_ref is not None else None
+    pws = np.full((n + 1, 3), np.nan) if plan_ref is not None else None
     for k in range(n):
         x, w = plant.attitude_rad, plant.rates_rad_s
         xs[k], ws[k] = x, w
         law.step(x, w, ref, model, st, u)
+        if plan_ref is not None and pxs is not None and pws is not None:
+            pxs[k], pws[k] = plan_ref.x, plan_ref.xdot
         clamp_axes(u, limit)
         dist.sample(k * period_s, acc)
         us[k], ls[k], lhs[k] = u, acc, st.l_hat
         plant.advance(u, acc)
     xs[n], ws[n] = plant.attitude_rad, plant.rates_rad_s
-    return SimResult(controller, disturbance, period_s, t, xs, ws, us, ls, lhs,
-                     tuple(float(v) for v in x0_deg),  # type: ignore[arg-type]
-                     tuple(float(v) for v in rates0_rad_s))  # type: ignore[arg-type]
+    res = SimResult(controller, disturbance, period_s, t, xs, ws, us, ls, lhs,
+                    tuple(float(v) for v in x0_deg),  # type: ignore[arg-type]
+                    tuple(float(v) for v in rates0_rad_s),  # type: ignore[arg-type]
+                    plan_x_rad=pxs, plan_xdot_rad_s=pws)
+    res.extra.update(bound_summary(res, (plant_model or model).j1, limit))
+    replans = getattr(st, "replans", None)
+    if isinstance(replans, int):
+        res.extra["plan_replans"] = replans
+    return res
+
+
+def bound_summary(res: SimResult, j1_kgm2: Sequence[float], torque_limit_nm: float) -> dict[str, object]:
+    """``time_optimal_bound_ms`` (max over axes of 2 sqrt(|θ0| J1 / τmax), the plant's true J1),
+    its per-axis values, and ``settle_bound_ratio`` = 1° settle / bound (null if either is missing).
+    ``time_optimal_from_rates_ms``: the per-axis time-optimal time from the initial attitude *and
+    rates* (one-switch bang-bang, Coriolis ignored); equals the bound when the throw starts at rest."""
+    axes_ms = [b * 1e3 for b in time_optimal_bound_s([math.radians(v) for v in res.x0_deg], j1_kgm2,
+                                                     torque_limit_nm)]
+    bound_ms = max(axes_ms)
+    settle_1 = settle_ms(res.t_s, res.err_deg)["1"]
+    ratio = None if settle_1 is None or bound_ms <= 0.0 else round(settle_1 / bound_ms, 4)
+    from_rates_ms = max(min_time_s(math.radians(res.x0_deg[i]), res.rates0_rad_s[i],
+                                   torque_limit_nm / j1_kgm2[i]) for i in range(3)) * 1e3
+    return {"time_optimal_bound_ms": round(bound_ms, 3),
+            "time_optimal_bound_axes_ms": [round(v, 3) for v in axes_ms],
+            "time_optimal_from_rates_ms": round(from_rates_ms, 3),
+            "settle_bound_ratio": ratio}

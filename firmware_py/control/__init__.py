@@ -11,6 +11,8 @@ from collections.abc import Callable
 from firmware_py.config import Config
 from firmware_py.control.backstepping import AdaptiveBacksteppingLaw, BacksteppingLaw
 from firmware_py.control.base import AttitudeLaw, LawState, Reference
+from firmware_py.control.fixed import make_fixed_law
+from firmware_py.control.mintime import MintimeLaw
 from firmware_py.control.pd import FeedbackLinearizedPDLaw, PDLaw
 from firmware_py.errors import ConfigError
 
@@ -21,6 +23,7 @@ LAW_FACTORIES: dict[str, LawFactory] = {
     "fl": lambda cfg: FeedbackLinearizedPDLaw(cfg.control.pd),
     "bs": lambda cfg: BacksteppingLaw(cfg.control.bs, cfg.control.period_s),
     "abs": lambda cfg: AdaptiveBacksteppingLaw(cfg.control.abs, cfg.control.period_s),
+    "mintime": lambda cfg: MintimeLaw(cfg.control.mintime, cfg.robot, cfg.control.period_s),
 }
 
 
@@ -31,6 +34,8 @@ def make_law(name: str, cfg: Config) -> AttitudeLaw:
     except KeyError:
         known = ", ".join(LAW_FACTORIES)
         raise ConfigError(f"control law: expected one of {known}, found {name!r}") from None
+    if cfg.control.arithmetic == "fixed":
+        return make_fixed_law(name, cfg)
     return factory(cfg)
 
 

@@ -1,0 +1,226 @@
+"""Worst-case CAN bus load and MAVLink link load of a configuration (``agro check-config``).
+
+CAN (classic CAN 2.0, Davis, Burns, Bril, Lukkien 2007, "Controller Area Network (CAN)
+schedulability analysis: refuted, revisited and revised", eq. 2): a data frame with ``n``
+data bytes is on the wire for at most
+
+    C(n) = g + 8n + 13 + ⌊(g + 8n − 1) / 4⌋   bits,
+
+g = 34 for an 11-bit id (SOF 1, id 11, RTR 1, IDE 1, r0 1, DLC 4, CRC 15: the bits subject
+to stuffing, data bytes excluded), 54 for a 29-bit id; 13 = CRC delimiter 1 + ACK 2 + EOF 7 +
+interframe space 3; the floor term is the worst-case number of stuff bits. An 8-byte standard
+frame: 111 bits without stuffing (the 3-bit IFS included), 135 worst case. (DESIGN §5 says
+"111 bits plus ~24 stuff bits plus 3 bits IFS": the 111 already counts the IFS.)
+
+Periodic traffic per motor:
+
+- ODrive CANSimple: Set_Input_Torque (DLC 8) at control.rate_hz, Heartbeat and
+  Get_Encoder_Estimates (DLC 8 each) at can.feedback_rate_hz.
+- CubeMars MIT mode: a command (DLC 8) at control.rate_hz, and the motor answers every
+  command with a reply (DLC 8), so two frames per motor and period.
+
+Start-up requests, Get_Error replies and Clear_Errors are one-off and not counted.
+
+MAVLink (pymavlink, MAVLink 2): worst-case wire size of each stream (all payload bytes
+non-zero, so no MAVLink-2 trailing-zero truncation; +13 bytes when signing), at the rates
+the IMU driver requests: ATTITUDE at imu.attitude_rate_hz and HIGHRES_IMU at
+imu.accel_rate_hz (ATTITUDE 40 B, ATTITUDE_QUATERNION 60 B, HIGHRES_IMU 75 B).
+A UART (a serial device other than USB CDC ``ttyACM``) carries 10 bits per byte (8N1) at
+imu.serial_baud and is held to can.load_ceiling_pct like a CAN bus; UDP, TCP and USB CDC
+are reported in bytes/s with no ceiling.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+from firmware_py.config import Config, ImuConfig, MotorConfig
+
+STD_STUFFED_OVERHEAD_BITS = 34
+EXT_STUFFED_OVERHEAD_BITS = 54
+UNSTUFFED_TAIL_BITS = 13          # CRC delimiter, ACK slot + delimiter, EOF, IFS
+UART_BITS_PER_BYTE = 10           # start + 8 data + stop
+MAVLINK_SIGNATURE_BYTES = 13
+
+
+def frame_bits_worst(dlc: int, extended: bool = False) -> int:
+    """C(n): worst-case bits on the wire of one classic data frame with ``dlc`` data bytes."""
+    if not 0 <= dlc <= 8:
+        raise ValueError(f"classic CAN dlc must be in [0, 8], found {dlc}")
+    g = EXT_STUFFED_OVERHEAD_BITS if extended else STD_STUFFED_OVERHEAD_BITS
+    return g + 8 * dlc + UNSTUFFED_TAIL_BITS + (g + 8 * dlc - 1) // 4
+
+
+def frame_bits_unstuffed(dlc: int, extended: bool = False) -> int:
+    """Bits of one classic data frame with no stuff bits (the 3-bit interframe space included)."""
+    g = EXT_STUFFED_OVERHEAD_BITS if extended else STD_STUFFED_OVERHEAD_BITS
+    return g + 8 * dlc + UNSTUFFED_TAIL_BITS
+
+
+@dataclass(frozen=True)
+class FrameStream:
+    """One periodic frame: who sends it, what, how often, how long."""
+
+    motor: str
+    message: str
+    rate_hz: float
+    dlc: int
+
+    @property
+    def bits_per_frame(self) -> int:
+        return frame_bits_worst(self.dlc)
+
+    @property
+    def bits_per_s(self) -> float:
+        return self.rate_hz * self.bits_per_frame
+
+
+@dataclass(frozen=True)
+class BusLoad:
+    bus: str
+    uri: str
+    bitrate: int
+    streams: tuple[FrameStream, ...]
+
+    @property
+    def bits_per_s(self) -> float:
+        return sum(s.bits_per_s for s in self.streams)
+
+    @property
+    def load_pct(self) -> float:
+        return 100.0 * self.bits_per_s / self.bitrate
+
+    @property
+    def frames_per_s(self) -> float:
+        return sum(s.rate_hz for s in self.streams)
+
+
+def motor_streams(m: MotorConfig, control_rate_hz: float, feedback_rate_hz: float) -> tuple[FrameStream, ...]:
+    """The periodic frames one motor puts on its bus."""
+    if m.protocol == "mit":
+        return (FrameStream(m.name, "MIT command", control_rate_hz, 8),
+                FrameStream(m.name, "MIT reply", control_rate_hz, 8))
+    return (FrameStream(m.name, "Set_Input_Torque", control_rate_hz, 8),
+            FrameStream(m.name, "Heartbeat", feedback_rate_hz, 8),
+            FrameStream(m.name, "Get_Encoder_Estimates", feedback_rate_hz, 8))
+
+
+def can_loads(cfg: Config) -> tuple[BusLoad, ...]:
+    """Worst-case load of every configured CAN bus (in config order)."""
+    out = []
+    for b in cfg.can.buses:
+        streams: list[FrameStream] = []
+        for m in cfg.motors:
+            if m.bus == b.name:
+                streams.extend(motor_streams(m, cfg.control.rate_hz, cfg.can.feedback_rate_hz))
+        out.append(BusLoad(b.name, b.uri, b.bitrate, tuple(streams)))
+    return tuple(out)
+
+
+# ----------------------------------------------------------------- MAVLink ---
+@functools.cache
+def mavlink_wire_bytes(message: str, signed: bool = False) -> int:
+    """Worst-case MAVLink 2 wire size of ATTITUDE, ATTITUDE_QUATERNION or HIGHRES_IMU (pymavlink)."""
+    from pymavlink.dialects.v20 import common as m2
+
+    mav = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+    msg: m2.MAVLink_message
+    if message == "ATTITUDE":
+        msg = m2.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+    elif message == "ATTITUDE_QUATERNION":
+        msg = m2.MAVLink_attitude_quaternion_message(1, 1.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6,
+                                                     [0.1, 0.2, 0.3, 0.4])
+    elif message == "HIGHRES_IMU":
+        msg = m2.MAVLink_highres_imu_message(1, *([0.5] * 13), 0xFFFF, 1)
+    else:
+        raise ValueError(f"no wire size known for MAVLink message {message!r}")
+    return len(msg.pack(mav)) + (MAVLINK_SIGNATURE_BYTES if signed else 0)
+
+
+def link_kind(url: str) -> str:
+    """'udp', 'tcp', 'usb' (CDC ACM: baud rate meaningless) or 'serial' (a UART) for a pymavlink url."""
+    scheme = url.split(":", 1)[0].lower()
+    if scheme in ("udp", "udpin", "udpout", "udpbcast", "mcast"):
+        return "udp"
+    if scheme in ("tcp", "tcpin"):
+        return "tcp"
+    device = url.split(",", 1)[0]
+    if "ttyACM" in device or "usbmodem" in device:
+        return "usb"
+    return "serial"
+
+
+@dataclass(frozen=True)
+class MavStream:
+    message: str
+    rate_hz: float
+    wire_bytes: int
+
+    @property
+    def bytes_per_s(self) -> float:
+        return self.rate_hz * self.wire_bytes
+
+
+@dataclass(frozen=True)
+class LinkLoad:
+    url: str
+    kind: str
+    streams: tuple[MavStream, ...]
+    baud: int           # only meaningful for kind == 'serial'
+
+    @property
+    def bytes_per_s(self) -> float:
+        return sum(s.bytes_per_s for s in self.streams)
+
+    @property
+    def load_pct(self) -> float | None:
+        """Share of a UART's capacity; None for links without a fixed bit rate."""
+        if self.kind != "serial":
+            return None
+        return 100.0 * self.bytes_per_s * UART_BITS_PER_BYTE / self.baud
+
+
+def mavlink_load(imu: ImuConfig) -> LinkLoad:
+    """The streams drivers.mavlink_imu requests: ATTITUDE and HIGHRES_IMU (set ``attitude_message``
+    to 'ATTITUDE_QUATERNION' for an IMU that sends quaternions instead)."""
+    return mavlink_load_for(imu, "ATTITUDE")
+
+
+def mavlink_load_for(imu: ImuConfig, attitude_message: str) -> LinkLoad:
+    signed = bool(imu.signing_key_hex)
+    att_bytes = mavlink_wire_bytes(attitude_message, signed)
+    streams = (MavStream(attitude_message, imu.attitude_rate_hz, att_bytes),
+               MavStream("HIGHRES_IMU", imu.accel_rate_hz, mavlink_wire_bytes("HIGHRES_IMU", signed)))
+    return LinkLoad(imu.url, link_kind(imu.url), streams, imu.serial_baud)
+
+
+# ------------------------------------------------------------------ checks ---
+def check(cfg: Config) -> list[str]:
+    """One line per problem: a bus or UART above the ceiling, limits the drivers cannot honour."""
+    errors = []
+    ceiling = cfg.can.load_ceiling_pct
+    for bl in can_loads(cfg):
+        if bl.load_pct > ceiling:
+            errors.append(f"CAN bus {bl.bus!r} ({bl.uri}): worst-case load {bl.load_pct:.1f} % "
+                          f"({bl.bits_per_s / 1000:.1f} kbit/s of {bl.bitrate / 1000:g}) exceeds "
+                          f"can.load_ceiling_pct = {ceiling:g} %")
+    link = mavlink_load(cfg.imu)
+    if link.load_pct is not None and link.load_pct > ceiling:
+        errors.append(f"MAVLink serial link {link.url!r}: load {link.load_pct:.1f} % of {link.baud} baud "
+                      f"({link.bytes_per_s:.0f} B/s) exceeds can.load_ceiling_pct = {ceiling:g} %")
+    period_ms = 1000.0 / cfg.can.feedback_rate_hz
+    if cfg.can.heartbeat_timeout_ms < 2.0 * period_ms:
+        errors.append(f"can.heartbeat_timeout_ms = {cfg.can.heartbeat_timeout_ms:g} is shorter than two "
+                      f"heartbeat periods (2 x {period_ms:g} ms at can.feedback_rate_hz = "
+                      f"{cfg.can.feedback_rate_hz:g})")
+    role_limit = {"hub": cfg.robot.hub_torque_limit_nm, "steer": cfg.robot.steer_torque_limit_nm}
+    for m in cfg.motors:
+        if m.torque_limit_nm < role_limit[m.role]:
+            errors.append(f"motor {m.name!r}: torque_limit_nm = {m.torque_limit_nm:g} is below "
+                          f"robot.{m.role}_torque_limit_nm = {role_limit[m.role]:g} (the allocator would "
+                          f"ask for torque the driver clamps)")
+        if m.protocol == "mit" and m.torque_limit_nm / m.gear_ratio > m.mit_t_max_nm:
+            errors.append(f"motor {m.name!r}: torque_limit_nm / gear_ratio = "
+                          f"{m.torque_limit_nm / m.gear_ratio:g} exceeds mit_t_max_nm = {m.mit_t_max_nm:g}")
+    return errors

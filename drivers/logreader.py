@@ -1,0 +1,471 @@
+"""Readers for the flight-log files written by :mod:`drivers.flightlog`.
+
+Every reader is tolerant: a truncated file, a corrupt line, a garbage MAVLink record
+is reported as a :class:`LogIssue` naming the file and the line (text files) or byte
+offset (``.tlog``), and everything else in the file is still returned. Only a file
+that cannot be opened at all raises :class:`~firmware_py.errors.LogFormatError`.
+
+Times: the files carry wall-clock stamps (firmware clock + ``clock_offset_ns`` from
+``meta.json``); readers return ``t_ns`` on the *firmware* clock, exact to the µs.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivers.flightlog import (
+    CAN_LOG_NAME,
+    FORMAT_NAME,
+    META_NAME,
+    STANDARD_ID_MAX,
+    TELEMETRY_NAME,
+    TLOG_NAME,
+    TLOG_STAMP,
+    list_flights,
+)
+from drivers.tap import CAN_ERR_FLAG, CAN_ERR_MASK
+from firmware_py.errors import LogFormatError
+
+MAVLINK1_STX = 0xFE
+MAVLINK2_STX = 0xFD
+MAVLINK1_OVERHEAD = 8         # stx len seq sys comp msgid + crc16
+MAVLINK2_OVERHEAD = 12        # stx len incompat compat seq sys comp msgid(3) + crc16
+MAVLINK2_SIGNATURE = 13
+MAVLINK_IFLAG_SIGNED = 0x01
+# Stamps more than this far from their neighbours are not a record boundary (resync).
+RESYNC_MAX_JUMP_US = 3600 * 1_000_000
+
+_CANDUMP = re.compile(
+    r"^\((?P<sec>\d+)\.(?P<frac>\d{1,9})\)\s+(?P<chan>\S+)\s+(?P<id>[0-9A-Fa-f]{1,8})"
+    r"#(?P<fd>#[0-9A-Fa-f])?(?P<data>[0-9A-Fa-f]*|R\d?)(?:\s+(?P<dir>[RT]))?\s*$")
+
+
+@dataclass(frozen=True)
+class LogIssue:
+    """One problem found in a log: file, where (``line N`` / ``offset N``) and what."""
+
+    file: str
+    where: str
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.file}: {self.where}: {self.message}" if self.where else f"{self.file}: {self.message}"
+
+
+@dataclass(frozen=True)
+class CanFrame:
+    """A recorded CAN frame; ``t_ns`` on the firmware clock, ``line`` in its file (1-based)."""
+
+    t_ns: int
+    bus: str
+    arbitration_id: int
+    data: bytes
+    is_rx: bool
+    line: int = 0
+    is_remote: bool = False
+    is_error: bool = False      # SocketCAN error frame: arbitration_id holds the error class bits
+
+
+@dataclass(frozen=True)
+class MavRecord:
+    """A recorded MAVLink message: its raw bytes, the decoded message (None if undecodable)."""
+
+    t_ns: int
+    raw: bytes
+    msg: Any
+    offset: int
+
+
+@dataclass
+class Telemetry:
+    """The loop telemetry: column names and rows of values (int, float or str per cell)."""
+
+    columns: list[str]
+    rows: list[dict[str, Any]]
+
+    def column(self, name: str) -> list[Any]:
+        return [r.get(name) for r in self.rows]
+
+    def has(self, name: str) -> bool:
+        return name in self.columns
+
+
+def _open_text(path: Path) -> str:
+    try:
+        return path.read_bytes().decode("utf-8", errors="replace")
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+
+
+# ------------------------------------------------------------------ CAN ---
+def parse_candump_line(line: str) -> tuple[int, str, int, bytes, bool, bool] | str:
+    """Parse one candump log line → (wall_ns, channel, id, data, is_rx, is_remote) or an error text.
+
+    An error frame keeps ``CAN_ERR_FLAG`` in the returned id (as SocketCAN's can_id does).
+    """
+    m = _CANDUMP.match(line)
+    if m is None:
+        return "not a candump log line '(SECONDS.FRACTION) CHANNEL ID#DATA R|T'"
+    wall_ns = int(m["sec"]) * 1_000_000_000 + int(m["frac"].ljust(9, "0"))
+    ident = int(m["id"], 16)
+    if len(m["id"]) > 3 and ident > CAN_ERR_MASK and ident & ~(CAN_ERR_FLAG | CAN_ERR_MASK):
+        return f"frame id 0x{ident:X} exceeds 29 bits"
+    if len(m["id"]) <= 3 and ident > STANDARD_ID_MAX:
+        return f"frame id 0x{ident:X} exceeds 11 bits"
+    text = m["data"]
+    remote = text.startswith("R")
+    if remote:
+        data = b""
+    else:
+        if len(text) % 2:
+            return f"odd number of hex digits in payload {text!r}"
+        data = bytes.fromhex(text)
+        if m["fd"] is None and len(data) > 8:
+            return f"payload of {len(data)} bytes in a classic CAN frame (max 8)"
+        if len(data) > 64:
+            return f"payload of {len(data)} bytes (max 64)"
+    return wall_ns, m["chan"], ident, data, m["dir"] != "T", remote
+
+
+def read_can_log(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[CanFrame], list[LogIssue]]:
+    """All frames of a candump ``.log`` (or python-can ``.blf``/``.asc``) file, plus its issues."""
+    p = Path(path)
+    if p.suffix.lower() in (".blf", ".asc"):
+        return _read_can_other(p, clock_offset_ns)
+    text = _open_text(p)
+    frames: list[CanFrame] = []
+    issues: list[LogIssue] = []
+    lines = text.split("\n")
+    unterminated = bool(lines) and lines[-1] != ""
+    if not unterminated:
+        lines.pop()
+    for no, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        parsed = parse_candump_line(line)
+        last = no == len(lines)
+        if isinstance(parsed, str):
+            what = "truncated last line (file cut short?)" if last and unterminated else parsed
+            issues.append(LogIssue(p.name, f"line {no}", f"{what}: {line[:80]!r}"))
+            continue
+        if last and unterminated:
+            issues.append(LogIssue(p.name, f"line {no}", "last line has no newline (file cut short?); "
+                                   "kept because it parses"))
+        wall_ns, chan, ident, data, is_rx, remote = parsed
+        err = bool(ident & CAN_ERR_FLAG)
+        frames.append(CanFrame(wall_ns - clock_offset_ns, chan, ident & CAN_ERR_MASK if err else ident, data,
+                               is_rx, no, remote, err))
+    return frames, issues
+
+
+def _read_can_other(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list[LogIssue]]:
+    import can
+
+    frames: list[CanFrame] = []
+    issues: list[LogIssue] = []
+    try:
+        reader = can.LogReader(str(p))
+        for n, msg in enumerate(reader, start=1):
+            wall_ns = round(msg.timestamp * 1e6) * 1000
+            frames.append(CanFrame(wall_ns - clock_offset_ns, str(msg.channel), msg.arbitration_id,
+                                   bytes(msg.data), bool(msg.is_rx), n, bool(msg.is_remote_frame),
+                                   bool(msg.is_error_frame)))
+    except Exception as exc:  # python-can raises assorted errors on corrupt binary files
+        issues.append(LogIssue(p.name, f"message {len(frames) + 1}",
+                               f"unreadable from here on ({type(exc).__name__}: {exc})"))
+    return frames, issues
+
+
+# -------------------------------------------------------------- MAVLink ---
+def _mav_parser() -> Any:
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    return mavlink2.MAVLink(None)
+
+
+def _frame_len(buf: bytes | bytearray, o: int) -> int | None:
+    """Length of the MAVLink frame starting at ``buf[o]``, or None if there is no start byte."""
+    stx = buf[o]
+    if stx == MAVLINK2_STX:
+        if o + 2 >= len(buf):
+            return MAVLINK2_OVERHEAD
+        n = MAVLINK2_OVERHEAD + buf[o + 1]
+        return n + MAVLINK2_SIGNATURE if buf[o + 2] & MAVLINK_IFLAG_SIGNED else n
+    if stx == MAVLINK1_STX:
+        return MAVLINK1_OVERHEAD + (buf[o + 1] if o + 1 < len(buf) else 0)
+    return None
+
+
+def _decode(parser: Any, raw: bytes) -> tuple[Any, str]:
+    try:
+        return parser.decode(bytearray(raw)), ""
+    except Exception as exc:  # pymavlink raises MAVError (and others) on bad CRC / unknown id
+        return None, str(exc) or type(exc).__name__
+
+
+def read_tlog(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[MavRecord], list[LogIssue]]:
+    """Records of a ``.tlog`` (8-byte BE µs stamp + MAVLink frame); corrupt spans are skipped.
+
+    After a corrupt record the reader resynchronises on the next offset that holds a
+    plausible stamp (within an hour of the last good one) followed by a frame whose CRC
+    checks; the skipped span is one :class:`LogIssue` with its byte offset.
+    """
+    p = Path(path)
+    try:
+        buf = p.read_bytes()
+    except OSError as exc:
+        raise LogFormatError(f"{p}: cannot read: {exc.strerror or exc}") from exc
+    parser = _mav_parser()
+    out: list[MavRecord] = []
+    issues: list[LogIssue] = []
+    o = 0
+    last_us: int | None = None
+    while o < len(buf):
+        rec, why = _record_at(buf, o, parser)
+        if rec is not None:
+            us, raw, msg = rec
+            out.append(MavRecord(us * 1000 - clock_offset_ns, raw, msg, o))
+            last_us = us
+            o += TLOG_STAMP.size + len(raw)
+            continue
+        bad = _bad_frame_at(buf, o)
+        if bad is not None and _boundary_ok(buf, o + TLOG_STAMP.size + len(bad[1]), parser):
+            # A whole frame that does not decode (bad CRC, unknown id) where the next record is
+            # sound: it was received like this, so keep it (the re-run feeds it to the IMU too).
+            us, raw = bad
+            out.append(MavRecord(us * 1000 - clock_offset_ns, raw, None, o))
+            issues.append(LogIssue(p.name, f"offset {o}", f"{why} (kept: recorded as received)"))
+            last_us = us
+            o += TLOG_STAMP.size + len(raw)
+            continue
+        if why == "truncated":
+            issues.append(LogIssue(p.name, f"offset {o}", f"truncated record ({len(buf) - o} bytes left; "
+                                   "file cut short?)"))
+            break
+        nxt = _resync(buf, o + 1, parser, last_us)
+        skipped = (nxt if nxt is not None else len(buf)) - o
+        issues.append(LogIssue(p.name, f"offset {o}", f"{why}; skipped {skipped} bytes"))
+        if nxt is None:
+            break
+        o = nxt
+    return out, issues
+
+
+def _record_at(buf: bytes, o: int, parser: Any) -> tuple[tuple[int, bytes, Any] | None, str]:
+    if o + TLOG_STAMP.size >= len(buf):
+        return None, "truncated"
+    (us,) = TLOG_STAMP.unpack_from(buf, o)
+    start = o + TLOG_STAMP.size
+    n = _frame_len(buf, start)
+    if n is None:
+        return None, f"no MAVLink start byte (0x{buf[start]:02X})"
+    if start + n > len(buf):
+        return None, "truncated"
+    raw = bytes(buf[start:start + n])
+    msg, err = _decode(parser, raw)
+    if msg is None:
+        return None, f"undecodable MAVLink frame ({err})"
+    return (us, raw, msg), ""
+
+
+def _bad_frame_at(buf: bytes, o: int) -> tuple[int, bytes] | None:
+    """(stamp, frame) when a complete MAVLink frame (by its header length) starts after the stamp."""
+    if o + TLOG_STAMP.size + 3 > len(buf):
+        return None
+    start = o + TLOG_STAMP.size
+    n = _frame_len(buf, start)
+    if n is None or start + n > len(buf):
+        return None
+    return TLOG_STAMP.unpack_from(buf, o)[0], bytes(buf[start:start + n])
+
+
+def _boundary_ok(buf: bytes, o: int, parser: Any) -> bool:
+    return o == len(buf) or _record_at(buf, o, parser)[0] is not None
+
+
+def _resync(buf: bytes, o: int, parser: Any, last_us: int | None) -> int | None:
+    end = len(buf) - TLOG_STAMP.size
+    while o < end:
+        if buf[o + TLOG_STAMP.size] in (MAVLINK1_STX, MAVLINK2_STX):
+            (us,) = TLOG_STAMP.unpack_from(buf, o)
+            if last_us is None or abs(us - last_us) <= RESYNC_MAX_JUMP_US:
+                rec, _ = _record_at(buf, o, parser)
+                if rec is not None:
+                    return o
+        o += 1
+    return None
+
+
+# ------------------------------------------------------------ telemetry ---
+def _cell(text: str) -> Any:
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def read_telemetry(path: str | Path) -> tuple[Telemetry, list[LogIssue]]:
+    """The telemetry CSV; rows with the wrong number of cells (or a cut-off last row) are issues."""
+    p = Path(path)
+    text = _open_text(p)
+    issues: list[LogIssue] = []
+    terminated = text.endswith("\n")
+    lines = text.split("\n")
+    if terminated:
+        lines.pop()
+    if not lines or not lines[0]:
+        return Telemetry([], []), ([LogIssue(p.name, "line 1", "empty telemetry file (no header)")]
+                                   if text else [])
+    columns = next(csv.reader([lines[0]]))
+    rows: list[dict[str, Any]] = []
+    for no, line in enumerate(lines[1:], start=2):
+        if not line:
+            continue
+        try:
+            cells = next(csv.reader([line]))
+        except csv.Error as exc:
+            issues.append(LogIssue(p.name, f"line {no}", f"unparsable CSV row: {exc}"))
+            continue
+        last = no == len(lines)
+        if len(cells) != len(columns):
+            what = "truncated last row (file cut short?)" if last and not terminated else \
+                f"expected {len(columns)} cells, found {len(cells)}"
+            issues.append(LogIssue(p.name, f"line {no}", f"{what}: {line[:80]!r}"))
+            continue
+        row = {c: _cell(v) for c, v in zip(columns, cells, strict=True)}
+        bad = [c for c in ("t_ns", "cycle") if c in row and not isinstance(row[c], int)]
+        if bad:
+            issues.append(LogIssue(p.name, f"line {no}", f"column {bad[0]!r}: expected an integer, "
+                                   f"found {row[bad[0]]!r}"))
+            continue
+        if last and not terminated:
+            issues.append(LogIssue(p.name, f"line {no}", "last row has no newline (file cut short?); "
+                                   "kept because it is complete"))
+        rows.append(row)
+    return Telemetry(columns, rows), issues
+
+
+# ---------------------------------------------------------------- meta ---
+def read_meta(path: str | Path) -> tuple[dict[str, Any], list[LogIssue]]:
+    """``meta.json`` as a dict ({} with an issue when missing or corrupt)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        return {}, [LogIssue(p.name, "", f"cannot read: {exc.strerror or exc}")]
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError as exc:
+        return {}, [LogIssue(p.name, f"line {exc.lineno}", f"not valid JSON: {exc.msg}")]
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+        return (meta if isinstance(meta, dict) else {}), [
+            LogIssue(p.name, "", f"not an {FORMAT_NAME} metadata file (format = "
+                     f"{meta.get('format') if isinstance(meta, dict) else None!r})")]
+    return meta, []
+
+
+# ---------------------------------------------------------------- flight ---
+@dataclass
+class FlightLog:
+    """Everything in one flight directory (or one file of it)."""
+
+    path: Path
+    meta: dict[str, Any] = field(default_factory=dict)
+    frames: list[CanFrame] = field(default_factory=list)
+    mavlink: list[MavRecord] = field(default_factory=list)
+    telemetry: Telemetry = field(default_factory=lambda: Telemetry([], []))
+    issues: list[LogIssue] = field(default_factory=list)
+    files: list[str] = field(default_factory=list)
+
+    @property
+    def clock_offset_ns(self) -> int:
+        v = self.meta.get("clock_offset_ns", 0)
+        return v if isinstance(v, int) else 0
+
+    def tx_frames(self) -> list[CanFrame]:
+        return [f for f in self.frames if not f.is_rx]
+
+    def rx_frames(self) -> list[CanFrame]:
+        return [f for f in self.frames if f.is_rx]
+
+
+def resolve_flight(path: str | Path) -> Path:
+    """A flight directory, a flight root (→ its newest flight) or a single log file."""
+    p = Path(path)
+    if not p.exists():
+        raise LogFormatError(f"{p}: no such file or directory")
+    if p.is_dir() and not (p / META_NAME).exists() and not (p / CAN_LOG_NAME).exists():
+        flights = list_flights(p)
+        if not flights:
+            raise LogFormatError(f"{p}: neither a flight directory (no {META_NAME}, no {CAN_LOG_NAME}) "
+                                 "nor a directory of flights")
+        return flights[-1]
+    return p
+
+
+def load_flight(path: str | Path) -> FlightLog:
+    """Read a flight directory or one of its files; problems are collected in ``issues``."""
+    p = resolve_flight(path)
+    if p.is_file():
+        return _load_file(p)
+    log = FlightLog(p)
+    if (p / META_NAME).exists():
+        log.meta, iss = read_meta(p / META_NAME)
+        log.issues += iss
+    else:
+        log.issues.append(LogIssue(META_NAME, "", "missing: times are taken as recorded, no config/DBC "
+                                   "check"))
+    off = log.clock_offset_ns
+    if (p / CAN_LOG_NAME).exists():
+        log.frames, iss = read_can_log(p / CAN_LOG_NAME, off)
+        log.issues += iss
+        log.files.append(CAN_LOG_NAME)
+    else:
+        log.issues.append(LogIssue(CAN_LOG_NAME, "", "missing"))
+    if (p / TLOG_NAME).exists():
+        log.mavlink, iss = read_tlog(p / TLOG_NAME, off)
+        log.issues += iss
+        log.files.append(TLOG_NAME)
+    if (p / TELEMETRY_NAME).exists():
+        log.telemetry, iss = read_telemetry(p / TELEMETRY_NAME)
+        log.issues += iss
+        log.files.append(TELEMETRY_NAME)
+    return log
+
+
+def _load_file(p: Path) -> FlightLog:
+    log = FlightLog(p.parent)
+    meta_path = p.parent / META_NAME
+    if meta_path.exists():
+        meta, _ = read_meta(meta_path)
+        log.meta = meta
+    off = log.clock_offset_ns
+    suffix = p.suffix.lower()
+    if suffix in (".log", ".blf", ".asc"):
+        log.frames, log.issues = read_can_log(p, off)
+    elif suffix == ".tlog":
+        log.mavlink, log.issues = read_tlog(p, off)
+    elif suffix == ".csv":
+        log.telemetry, log.issues = read_telemetry(p)
+    elif suffix == ".json":
+        log.meta, log.issues = read_meta(p)
+    else:
+        raise LogFormatError(f"{p}: unknown log file type {p.suffix!r} (expected .log, .blf, .asc, .tlog, "
+                             ".csv or meta.json)")
+    log.files.append(p.name)
+    return log
+
+
+def iter_issues(logs: Iterable[FlightLog]) -> Iterator[LogIssue]:
+    for log in logs:
+        yield from log.issues

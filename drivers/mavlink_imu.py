@@ -1,0 +1,450 @@
+"""MAVLink IMU input: attitude, body rates and specific force from an autopilot.
+
+``MavlinkImu.poll(now_ns, sample)`` drains every pending chunk from its transport
+without blocking, parses it with pymavlink's MAVLink2 parser and updates the
+preallocated :class:`~drivers.imu.ImuSample` in place:
+
+* ATTITUDE (id 30): roll, pitch, yaw [rad] and body rates rollspeed/pitchspeed/yawspeed [rad/s];
+* ATTITUDE_QUATERNION (id 31): q = (w, x, y, z) → ZYX Euler angles
+  φ = atan2(2(wx + yz), 1 − 2(x² + y²)), θ = asin(2(wy − zx)), ψ = atan2(2(wz + xy), 1 − 2(y² + z²)),
+  plus the same body rates;
+* HIGHRES_IMU (id 105): xacc/yacc/zacc [m/s²] (when ``fields_updated`` has bits 0–2 or is 0);
+* SCALED_IMU (id 26): xacc/yacc/zacc [mG] → a = mG · 9.80665e-3 m/s².
+
+Validity. A frame with a bad CRC, a bad signature (signing on), a NaN/inf field or a
+value outside the envelope (|angle| > imu.max_angle_deg, |rate| > imu.max_rate_rad_s,
+|a| > max_accel_m_s2, |q| not ≈ 1) is counted in :class:`MavlinkImuStats` and never
+touches the sample. Sequence numbers are tracked per (system, component):
+lost = (seq − last − 1) mod 256. Over the last ``imu.seq_gap_window`` frames a sliding
+window sums lost messages, bad CRCs, invalid samples and signature failures;
+:meth:`MavlinkImu.fault_reason` names the first sum at its limit (not latched: the
+loop's state machine latches). Staleness is the loop's check
+(``sample.attitude_age_ns(now)`` against imu.max_age_ms); :meth:`MavlinkImu.check`
+combines both.
+
+Start-up: :meth:`open` sends COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL (511; param1 = message
+id, param2 = interval µs) for ATTITUDE at imu.attitude_rate_hz and HIGHRES_IMU at
+imu.accel_rate_hz. Until every request is acknowledged (COMMAND_ACK accepted) the
+requests are re-sent once a second after traffic has been heard (``udpin`` cannot
+send before that), at most ``REQUEST_TRIES`` times.
+
+A GCS's COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (400, param1 = 1 arm / 0 disarm)
+addressed to us (target system 0 or imu.source_system, component 0 or ours) is acknowledged
+and leaves a pending request in :attr:`MavlinkImu.arm_request` (+1 arm, −1 disarm) that
+:meth:`take_arm_request` returns and clears.
+
+``tap(t_ns, raw)`` gets the raw wire bytes of every complete frame received (good, bad
+CRC, bad signature; not line garbage) with the poll time, e.g. for a .tlog recorder.
+
+Limits: a gap of a multiple of 256 frames looks like no gap (the staleness check catches such
+a dropout); pymavlink stores a stream's signing timestamp before it checks the signature, so a
+forged frame with a future timestamp can make later genuine frames look replayed (they are
+then rejected and counted: a fault, never a torque).
+
+Hot path: bad data is recognised by pymavlink's robust parser returning a bad-data
+record (no exceptions); validity checks are arithmetic (x − x == 0 is false only for
+NaN/inf); per-frame state lives in preallocated lists. pymavlink builds one message
+object per frame (≈ 7–10 µs a frame here) — that allocation is pymavlink's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from drivers.imu import ImuSample, ImuSource, ImuStats
+from drivers.mavlink_link import (
+    BadFrame,
+    MavlinkCodec,
+    MavlinkTransport,
+    classify_bad,
+    open_transport,
+    parse_signing_key,
+)
+from firmware_py.config import ImuConfig
+
+MSG_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+MSG_ATTITUDE_QUATERNION = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+MSG_HIGHRES_IMU = mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU
+MSG_SCALED_IMU = mavlink2.MAVLINK_MSG_ID_SCALED_IMU
+MSG_COMMAND_LONG = mavlink2.MAVLINK_MSG_ID_COMMAND_LONG
+MSG_COMMAND_ACK = mavlink2.MAVLINK_MSG_ID_COMMAND_ACK
+MSG_BAD_DATA = mavlink2.MAVLINK_MSG_ID_BAD_DATA
+MSG_UNKNOWN = mavlink2.MAVLINK_MSG_ID_UNKNOWN
+CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+CMD_ARM_DISARM = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
+
+G0_M_S2 = 9.80665
+MG_TO_M_S2 = G0_M_S2 * 1e-3
+# Above any MEMS accelerometer's range (±16 g / ±24 g parts clip well below this).
+DEFAULT_MAX_ACCEL_M_S2 = 30.0 * G0_M_S2
+QUAT_NORM2_TOL = 0.02           # |q|² must be within 1 ± this (float32 quaternions are ≈ 1e-7 off)
+REQUEST_PERIOD_NS = 1_000_000_000
+REQUEST_TRIES = 10
+HIGHRES_ACCEL_BITS = 0b111      # fields_updated bits of xacc, yacc, zacc
+
+# fault_reason() strings (constants: the loop may call it every cycle)
+FAULT_SEQ_GAP = "imu seq gap burst"
+FAULT_BAD_CRC = "imu bad crc burst"
+FAULT_INVALID = "imu invalid data"
+FAULT_SIGNATURE = "imu signature failures"
+FAULT_STALE = "imu stale"
+
+
+class MavlinkImuStats(ImuStats):
+    """:class:`ImuStats` plus what only a MAVLink link has."""
+
+    __slots__ = ("acks", "arm_commands", "garbage", "malformed", "parser_errors", "requests_sent",
+                 "stream_acks", "stream_nacks")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.garbage = 0          # runs of bytes before a start marker
+        self.malformed = 0        # bad flags / length
+        self.parser_errors = 0    # unexpected exceptions inside pymavlink (parser reset)
+        self.acks = 0             # COMMAND_ACKs received
+        self.stream_acks = 0      # accepted SET_MESSAGE_INTERVAL
+        self.stream_nacks = 0     # refused SET_MESSAGE_INTERVAL
+        self.requests_sent = 0    # SET_MESSAGE_INTERVAL commands sent
+        self.arm_commands = 0     # ARM_DISARM commands accepted from a GCS
+
+    def as_dict(self) -> dict[str, int]:
+        d = {k: getattr(self, k) for k in ImuStats.__slots__}
+        d.update({k: getattr(self, k) for k in MavlinkImuStats.__slots__})
+        return d
+
+
+class _Window:
+    """Sliding sums over the last ``n`` frames, one slot per frame (preallocated)."""
+
+    __slots__ = ("bad_crc", "i", "invalid", "lost", "n", "r_bad", "r_inv", "r_lost", "r_sig", "sig")
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.i = 0
+        self.r_lost = [0] * n
+        self.r_bad = [0] * n
+        self.r_inv = [0] * n
+        self.r_sig = [0] * n
+        self.lost = self.bad_crc = self.invalid = self.sig = 0
+
+    def push(self, lost: int, bad_crc: int, invalid: int, sig: int) -> None:
+        i = self.i
+        self.lost += lost - self.r_lost[i]
+        self.bad_crc += bad_crc - self.r_bad[i]
+        self.invalid += invalid - self.r_inv[i]
+        self.sig += sig - self.r_sig[i]
+        self.r_lost[i] = lost
+        self.r_bad[i] = bad_crc
+        self.r_inv[i] = invalid
+        self.r_sig[i] = sig
+        i += 1
+        self.i = 0 if i == self.n else i
+
+
+def quaternion_to_euler(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """ZYX (yaw-pitch-roll, aerospace) Euler angles [rad] of a unit quaternion (w, x, y, z)."""
+    s = 2.0 * (w * y - z * x)
+    s = 1.0 if s > 1.0 else (-1.0 if s < -1.0 else s)
+    return (math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
+            math.asin(s),
+            math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
+class MavlinkImu(ImuSource):
+    """ImuSource over MAVLink (see the module docstring for the protocol and checks).
+
+    ``transport`` None → a real :class:`~drivers.mavlink_link.PymavlinkTransport` from
+    ``imu_cfg.url``/``imu_cfg.serial_baud``. ``streams``: (message id, rate Hz) pairs to
+    request at open; default ATTITUDE at attitude_rate_hz, HIGHRES_IMU at accel_rate_hz.
+    ``invalid_fault``/``bad_crc_fault``/``signature_fault``: how many such frames in the
+    window make a fault (default 1: a NaN or out-of-envelope sample faults at once).
+    """
+
+    stats: MavlinkImuStats
+
+    def __init__(self, imu_cfg: ImuConfig, transport: MavlinkTransport | None = None,
+                 tap: Callable[[int, bytes], None] | None = None, *,
+                 component_id: int = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER,
+                 streams: Sequence[tuple[int, float]] | None = None,
+                 max_accel_m_s2: float = DEFAULT_MAX_ACCEL_M_S2,
+                 invalid_fault: int = 1, bad_crc_fault: int = 3, signature_fault: int = 3,
+                 max_chunks_per_poll: int = 256, signing_timestamp: int = 0) -> None:
+        self.cfg = imu_cfg
+        self.system_id = imu_cfg.source_system
+        self.component_id = component_id
+        self.transport: MavlinkTransport = transport if transport is not None else open_transport(
+            imu_cfg.url, imu_cfg.serial_baud, imu_cfg.source_system, component_id)
+        self.tap = tap
+        self.codec = MavlinkCodec(self.system_id, component_id, parse_signing_key(imu_cfg.signing_key_hex),
+                                  signing_timestamp)
+        self.stats = MavlinkImuStats()
+        self.streams: tuple[tuple[int, float], ...] = tuple(streams) if streams is not None else (
+            (MSG_ATTITUDE, imu_cfg.attitude_rate_hz), (MSG_HIGHRES_IMU, imu_cfg.accel_rate_hz))
+        self.max_angle_rad = math.radians(imu_cfg.max_angle_deg)
+        self.max_rate_rad_s = imu_cfg.max_rate_rad_s
+        self.max_accel2 = max_accel_m_s2 * max_accel_m_s2
+        self.max_age_ns = int(imu_cfg.max_age_ms * 1e6)
+        self.seq_gap_fault = imu_cfg.seq_gap_fault
+        self.invalid_fault = invalid_fault
+        self.bad_crc_fault = bad_crc_fault
+        self.signature_fault = signature_fault
+        self.max_chunks_per_poll = max_chunks_per_poll
+        self._window = _Window(imu_cfg.seq_gap_window)
+        self._last_seq = [-1] * 65536          # per (sys << 8 | comp)
+        self.autopilot_system = 1             # learned from the first sensor frame
+        self.autopilot_component = 1
+        self._heard = False
+        self._next_request_ns = 0
+        self._request_tries = 0
+        self.arm_request = 0                  # +1 arm, -1 disarm, 0 none pending
+        self._open = False
+
+    # ---- start-up ---------------------------------------------------------------------------
+    def open(self) -> None:
+        """Open the transport and request the stream rates (may block in the transport's open)."""
+        self.transport.open()
+        self._open = True
+        self.request_streams()
+
+    def request_streams(self) -> None:
+        """Send one SET_MESSAGE_INTERVAL per configured stream (interval µs = 1e6 / rate)."""
+        mav = self.codec.mav
+        for msg_id, rate_hz in self.streams:
+            interval_us = -1.0 if rate_hz <= 0.0 else 1e6 / rate_hz
+            msg = mav.command_long_encode(self.autopilot_system, self.autopilot_component,
+                                          CMD_SET_MESSAGE_INTERVAL, 0, float(msg_id), interval_us,
+                                          0.0, 0.0, 0.0, 0.0, 0.0)
+            self.transport.write(self.codec.encode(msg))
+            self.stats.requests_sent += 1
+        self._request_tries += 1
+
+    @property
+    def streams_acked(self) -> bool:
+        """Every stream request acknowledged (accepted or refused)."""
+        return self.stats.stream_acks + self.stats.stream_nacks >= len(self.streams)
+
+    def close(self) -> None:
+        self.transport.close()
+        self._open = False
+
+    # ---- the hot path -----------------------------------------------------------------------
+    def poll(self, now_ns: int, sample: ImuSample) -> int:
+        """Drain pending input (non-blocking), update ``sample`` in place; return accepted frames."""
+        accepted = 0
+        codec = self.codec
+        read = self.transport.read
+        try:
+            for _ in range(self.max_chunks_per_poll):
+                data = read()
+                if not data:
+                    break
+                msg = codec.feed(data)
+                while msg is not None:
+                    accepted += self._handle(now_ns, msg, sample)
+                    msg = codec.next()
+        except Exception:       # a pymavlink bug must never take the loop down: drop the partial input
+            self.stats.parser_errors += 1
+            codec.reset()
+        if (self._heard and now_ns >= self._next_request_ns and not self.streams_acked
+                and self._request_tries < REQUEST_TRIES and self._open):
+            self._next_request_ns = now_ns + REQUEST_PERIOD_NS
+            self.request_streams()
+        return accepted
+
+    def _handle(self, now_ns: int, msg: Any, sample: ImuSample) -> int:
+        mid = msg._header.msgId      # not msg.id: HIGHRES_IMU has a payload field called "id"
+        st = self.stats
+        win = self._window
+        if mid == MSG_BAD_DATA:
+            kind = classify_bad(msg.reason)
+            if kind == BadFrame.GARBAGE:
+                st.garbage += 1
+                return 0
+            if self.tap is not None:
+                self.tap(now_ns, bytes(msg._msgbuf))
+            if kind == BadFrame.BAD_CRC:
+                st.bad_crc += 1
+                win.push(0, 1, 0, 0)
+            elif kind == BadFrame.SIGNATURE:
+                st.signature_fail += 1
+                win.push(0, 0, 0, 1)
+            else:
+                st.malformed += 1
+                win.push(0, 1, 0, 0)
+            return 0
+        buf = msg._msgbuf
+        if self.tap is not None:
+            self.tap(now_ns, bytes(buf))
+        # sequence tracking per source (8-bit wrap)
+        if buf[0] == mavlink2.PROTOCOL_MARKER_V2:
+            seq = buf[4]
+            src = (buf[5] << 8) | buf[6]
+        else:
+            seq = buf[2]
+            src = (buf[3] << 8) | buf[4]
+        last = self._last_seq[src]
+        lost = 0 if last < 0 else (seq - last - 1) & 0xFF
+        self._last_seq[src] = seq
+        st.seq_lost += lost
+        self._heard = True
+        if mid == MSG_ATTITUDE:
+            ok = self._on_attitude(now_ns, msg, sample)
+        elif mid == MSG_HIGHRES_IMU:
+            ok = self._on_accel(now_ns, msg.xacc, msg.yacc, msg.zacc, sample,
+                                msg.fields_updated == 0 or (msg.fields_updated & HIGHRES_ACCEL_BITS)
+                                == HIGHRES_ACCEL_BITS)
+        elif mid == MSG_ATTITUDE_QUATERNION:
+            ok = self._on_quaternion(now_ns, msg, sample)
+        elif mid == MSG_SCALED_IMU:
+            ok = self._on_accel(now_ns, msg.xacc * MG_TO_M_S2, msg.yacc * MG_TO_M_S2,
+                                msg.zacc * MG_TO_M_S2, sample, True)
+        elif mid == MSG_COMMAND_LONG:
+            ok = self._on_command(msg)
+        elif mid == MSG_COMMAND_ACK:
+            ok = self._on_ack(msg)
+        else:
+            st.unknown += 1
+            ok = 0
+        win.push(lost, 0, 1 if ok < 0 else 0, 0)
+        if ok > 0:
+            st.received += 1
+            return 1
+        return 0
+
+    def _learn_source(self, msg: Any) -> None:
+        if self.stats.received == 0:
+            h = msg._header
+            self.autopilot_system = h.srcSystem
+            self.autopilot_component = h.srcComponent
+
+    def _on_attitude(self, now_ns: int, msg: Any, sample: ImuSample) -> int:
+        """ATTITUDE → sample; +1 accepted, −1 invalid/out of range."""
+        r, p, y = msg.roll, msg.pitch, msg.yaw
+        wx, wy, wz = msg.rollspeed, msg.pitchspeed, msg.yawspeed
+        return self._set_attitude(now_ns, msg, sample, r, p, y, wx, wy, wz)
+
+    def _on_quaternion(self, now_ns: int, msg: Any, sample: ImuSample) -> int:
+        w, x, y, z = msg.q1, msg.q2, msg.q3, msg.q4
+        n2 = w * w + x * x + y * y + z * z
+        if n2 - n2 != 0.0:
+            self.stats.invalid += 1
+            return -1
+        if abs(n2 - 1.0) > QUAT_NORM2_TOL:
+            self.stats.out_of_range += 1
+            return -1
+        inv = 1.0 / math.sqrt(n2)
+        r, p, yw = quaternion_to_euler(w * inv, x * inv, y * inv, z * inv)
+        return self._set_attitude(now_ns, msg, sample, r, p, yw, msg.rollspeed, msg.pitchspeed,
+                                  msg.yawspeed)
+
+    def _set_attitude(self, now_ns: int, msg: Any, sample: ImuSample, r: float, p: float, y: float,
+                      wx: float, wy: float, wz: float) -> int:
+        s = r + p + y + wx + wy + wz
+        if s - s != 0.0:                       # NaN or ±inf somewhere
+            self.stats.invalid += 1
+            return -1
+        a = self.max_angle_rad
+        w = self.max_rate_rad_s
+        if (abs(r) > a or abs(p) > a or abs(y) > a or abs(wx) > w or abs(wy) > w or abs(wz) > w):
+            self.stats.out_of_range += 1
+            return -1
+        self._learn_source(msg)
+        att = sample.attitude_rad
+        att[0] = r
+        att[1] = p
+        att[2] = y
+        rates = sample.rates_rad_s
+        rates[0] = wx
+        rates[1] = wy
+        rates[2] = wz
+        sample.attitude_rx_ns = now_ns
+        sample.attitude_boot_ms = msg.time_boot_ms
+        sample.updates += 1
+        return 1
+
+    def _on_accel(self, now_ns: int, ax: float, ay: float, az: float, sample: ImuSample,
+                  has_accel: bool) -> int:
+        if not has_accel:
+            return 0
+        n2 = ax * ax + ay * ay + az * az
+        if n2 - n2 != 0.0:
+            self.stats.invalid += 1
+            return -1
+        if n2 > self.max_accel2:
+            self.stats.out_of_range += 1
+            return -1
+        acc = sample.accel_m_s2
+        acc[0] = ax
+        acc[1] = ay
+        acc[2] = az
+        sample.accel_rx_ns = now_ns
+        return 1
+
+    def _on_command(self, msg: Any) -> int:
+        """COMMAND_LONG from a GCS: only ARM_DISARM is handled (acknowledged, left pending)."""
+        if msg.command != CMD_ARM_DISARM:
+            return 0
+        if msg.target_system not in (0, self.system_id) or msg.target_component not in (0, self.component_id):
+            return 0
+        p1 = msg.param1
+        if p1 == 1.0:
+            self.arm_request = 1
+        elif p1 == 0.0:
+            self.arm_request = -1
+        else:
+            return 0            # not a valid request; a GCS's mistake is no IMU fault
+        self.stats.arm_commands += 1
+        h = msg._header
+        ack = self.codec.mav.command_ack_encode(CMD_ARM_DISARM, mavlink2.MAV_RESULT_ACCEPTED, 0, 0,
+                                                h.srcSystem, h.srcComponent)
+        self.transport.write(self.codec.encode(ack))
+        return 0
+
+    def _on_ack(self, msg: Any) -> int:
+        self.stats.acks += 1
+        if msg.command == CMD_SET_MESSAGE_INTERVAL:
+            if msg.result == mavlink2.MAV_RESULT_ACCEPTED:
+                self.stats.stream_acks += 1
+            else:
+                self.stats.stream_nacks += 1
+        return 0
+
+    # ---- faults -----------------------------------------------------------------------------
+    def take_arm_request(self) -> int:
+        """The pending GCS arm (+1) / disarm (−1) request, 0 if none; clears it."""
+        r = self.arm_request
+        self.arm_request = 0
+        return r
+
+    def fault_reason(self) -> str:
+        """'' while healthy, else the first burst over its limit within the last seq_gap_window frames."""
+        win = self._window
+        if win.invalid >= self.invalid_fault:
+            return FAULT_INVALID
+        if win.lost >= self.seq_gap_fault:
+            return FAULT_SEQ_GAP
+        if win.bad_crc >= self.bad_crc_fault:
+            return FAULT_BAD_CRC
+        if win.sig >= self.signature_fault:
+            return FAULT_SIGNATURE
+        return ""
+
+    def stale_reason(self, now_ns: int, sample: ImuSample) -> str:
+        """FAULT_STALE when the attitude is older than imu.max_age_ms (or never arrived), else ''."""
+        return FAULT_STALE if sample.attitude_age_ns(now_ns) > self.max_age_ns else ""
+
+    def check(self, now_ns: int, sample: ImuSample) -> str:
+        """fault_reason() or stale_reason(): '' when the IMU may be used for control."""
+        r = self.fault_reason()
+        return r if r else self.stale_reason(now_ns, sample)
+
+    def fault_detail(self) -> str:
+        """Human-readable window sums and limits (allocates: for logs and status lines only)."""
+        w = self._window
+        return (f"last {w.n} frames: lost {w.lost} (limit {self.seq_gap_fault}), bad crc {w.bad_crc} "
+                f"(limit {self.bad_crc_fault}), invalid {w.invalid} (limit {self.invalid_fault}), "
+                f"bad signature {w.sig} (limit {self.signature_fault})")

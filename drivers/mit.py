@@ -1,0 +1,381 @@
+"""CubeMars / T-Motor AK "MIT mode" frames as pure functions (servo firmware, MIT protocol).
+
+Command (host → motor, 11-bit id = motor id, 8 bytes, big-endian bit fields)::
+
+    p16 | v12 | kp12 | kd12 | τ12
+    byte 0..1: p[15:0]      byte 2: v[11:4]      byte 3: v[3:0] << 4 | kp[11:8]
+    byte 4: kp[7:0]         byte 5: kd[11:4]     byte 6: kd[3:0] << 4 | τ[11:8]   byte 7: τ[7:0]
+
+Each quantity x in [lo, hi] is quantised as in the reference code
+``float_to_uint(x) = (int)((x - lo) * (2^bits - 1) / (hi - lo))`` (truncation, after clamping
+to [lo, hi]) and decoded as ``uint_to_float(u) = u * (hi - lo) / (2^bits - 1) + lo``.
+Ranges: p ∈ ±p_max (rad), v ∈ ±v_max (rad/s), kp ∈ [0, 500], kd ∈ [0, 5], τ ∈ ±t_max (N·m).
+
+Special frames: ``FF FF FF FF FF FF FF FC`` enter motor mode, ``... FD`` exit motor mode,
+``... FE`` set the current position as zero.
+
+Reply (motor → host, id = master id (0 by default), 6 bytes, 8 on newer firmware)::
+
+    byte 0: motor id   byte 1..2: p16   byte 3: v[11:4]   byte 4: v[3:0] << 4 | τ[11:8]
+    byte 5: τ[7:0]     [byte 6: temperature °C + 40]     [byte 7: error code]
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import NamedTuple
+
+import can
+
+from drivers.motor import AxisFeedback, MotorDriver
+from drivers.odrive import DriverStats
+from firmware_py.config import CanConfig, MotorConfig
+from firmware_py.errors import ConfigError, ProtocolError
+
+KP_MAX = 500.0
+KD_MAX = 5.0
+ENTER_MOTOR_MODE = bytes.fromhex("fffffffffffffffc")
+EXIT_MOTOR_MODE = bytes.fromhex("fffffffffffffffd")
+ZERO_POSITION = bytes.fromhex("fffffffffffffffe")
+
+
+class MitError(IntEnum):
+    """Error code in byte 7 of the reply (CubeMars servo manual)."""
+
+    NONE = 0
+    MOTOR_OVER_TEMPERATURE = 1
+    OVER_CURRENT = 2
+    OVER_VOLTAGE = 3
+    UNDER_VOLTAGE = 4
+    ENCODER_FAULT = 5
+    MOSFET_OVER_TEMPERATURE = 6
+    MOTOR_LOCKED = 7
+
+
+@dataclass(frozen=True)
+class MitRanges:
+    """Encoding ranges of one motor model (AK80-9 defaults)."""
+
+    p_max_rad: float = 12.5
+    v_max_rad_s: float = 50.0
+    t_max_nm: float = 18.0
+
+    @property
+    def t_lsb_nm(self) -> float:
+        """One step of the 12-bit torque field."""
+        return 2.0 * self.t_max_nm / 4095.0
+
+
+def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
+    """Clamp to [lo, hi] and quantise by truncation (reference ``float_to_uint``); NaN → lo."""
+    if not x >= lo:       # also NaN
+        x = lo
+    elif x > hi:
+        x = hi
+    return int((x - lo) * ((1 << bits) - 1) / (hi - lo))
+
+
+def uint_to_float(u: int, lo: float, hi: float, bits: int) -> float:
+    return u * (hi - lo) / ((1 << bits) - 1) + lo
+
+
+def pack_command_into(buf: bytearray, rng: MitRanges, p_rad: float, v_rad_s: float, kp: float, kd: float,
+                      t_nm: float) -> None:
+    """Hot path: write the 8-byte command into ``buf`` (no allocation)."""
+    p = float_to_uint(p_rad, -rng.p_max_rad, rng.p_max_rad, 16)
+    v = float_to_uint(v_rad_s, -rng.v_max_rad_s, rng.v_max_rad_s, 12)
+    kp_u = float_to_uint(kp, 0.0, KP_MAX, 12)
+    kd_u = float_to_uint(kd, 0.0, KD_MAX, 12)
+    t = float_to_uint(t_nm, -rng.t_max_nm, rng.t_max_nm, 12)
+    buf[0] = p >> 8
+    buf[1] = p & 0xFF
+    buf[2] = v >> 4
+    buf[3] = ((v & 0xF) << 4) | (kp_u >> 8)
+    buf[4] = kp_u & 0xFF
+    buf[5] = kd_u >> 4
+    buf[6] = ((kd_u & 0xF) << 4) | (t >> 8)
+    buf[7] = t & 0xFF
+
+
+def encode_command(rng: MitRanges, p_rad: float, v_rad_s: float, kp: float, kd: float, t_nm: float) -> bytes:
+    buf = bytearray(8)
+    pack_command_into(buf, rng, p_rad, v_rad_s, kp, kd, t_nm)
+    return bytes(buf)
+
+
+class Command(NamedTuple):
+    p_rad: float
+    v_rad_s: float
+    kp: float
+    kd: float
+    t_nm: float
+
+
+def parse_command(arb_id: int, data: bytes | bytearray, rng: MitRanges) -> Command:
+    """Decode a command frame (the simulated motor's side)."""
+    if len(data) != 8:
+        raise ProtocolError(f"MIT command frame 0x{arb_id:03X}: expected 8 data bytes, found {len(data)}")
+    p = (data[0] << 8) | data[1]
+    v = (data[2] << 4) | (data[3] >> 4)
+    kp = ((data[3] & 0xF) << 8) | data[4]
+    kd = (data[5] << 4) | (data[6] >> 4)
+    t = ((data[6] & 0xF) << 8) | data[7]
+    return Command(uint_to_float(p, -rng.p_max_rad, rng.p_max_rad, 16),
+                   uint_to_float(v, -rng.v_max_rad_s, rng.v_max_rad_s, 12),
+                   uint_to_float(kp, 0.0, KP_MAX, 12), uint_to_float(kd, 0.0, KD_MAX, 12),
+                   uint_to_float(t, -rng.t_max_nm, rng.t_max_nm, 12))
+
+
+class Reply(NamedTuple):
+    motor_id: int
+    p_rad: float
+    v_rad_s: float
+    t_nm: float
+    temperature_c: int      # -40 when the reply has no temperature byte
+    error: int              # MitError code, 0 when absent
+
+
+def parse_reply(arb_id: int, data: bytes | bytearray, rng: MitRanges) -> Reply:
+    """Decode a motor reply; ProtocolError on a wrong length or an unknown error code."""
+    n = len(data)
+    if not 6 <= n <= 8:
+        raise ProtocolError(f"MIT reply frame 0x{arb_id:03X}: expected 6..8 data bytes, found {n}")
+    p = (data[1] << 8) | data[2]
+    v = (data[3] << 4) | (data[4] >> 4)
+    t = ((data[4] & 0xF) << 8) | data[5]
+    temp = data[6] - 40 if n >= 7 else -40
+    err = data[7] if n >= 8 else 0
+    if err > max(MitError):
+        raise ProtocolError(f"MIT reply frame 0x{arb_id:03X} (motor {data[0]}): unknown error code {err}")
+    return Reply(data[0], uint_to_float(p, -rng.p_max_rad, rng.p_max_rad, 16),
+                 uint_to_float(v, -rng.v_max_rad_s, rng.v_max_rad_s, 12),
+                 uint_to_float(t, -rng.t_max_nm, rng.t_max_nm, 12), temp, err)
+
+
+def encode_reply(motor_id: int, rng: MitRanges, p_rad: float, v_rad_s: float, t_nm: float,
+                 temperature_c: int = 25, error: int = 0) -> bytes:
+    """An 8-byte reply (the simulated motor's side)."""
+    for name, x in (("p_rad", p_rad), ("v_rad_s", v_rad_s), ("t_nm", t_nm)):
+        if not math.isfinite(x):
+            raise ProtocolError(f"MIT reply {name}: expected a finite number, found {x!r}")
+    p = float_to_uint(p_rad, -rng.p_max_rad, rng.p_max_rad, 16)
+    v = float_to_uint(v_rad_s, -rng.v_max_rad_s, rng.v_max_rad_s, 12)
+    t = float_to_uint(t_nm, -rng.t_max_nm, rng.t_max_nm, 12)
+    return bytes((motor_id, p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8), t & 0xFF,
+                  max(0, min(255, temperature_c + 40)), error))
+
+
+# ------------------------------------------------------------------ driver ---
+class MitDriver(MotorDriver):
+    """CubeMars AK motors in MIT mode on one bus, torque only (kp = kd = 0, p = v = 0).
+
+    τ_motor = clamp(sign · τ_out / gear_ratio, [−lim + 1 LSB, lim]) with
+    lim = min(torque_limit_nm / gear_ratio, mit_t_max_nm): the reference truncation rounds
+    down, so the decoded torque stays within ±lim (to float rounding). NaN → 0. (The 12-bit field has no
+    exact zero: 0 N·m is sent as −½ LSB ≈ −4.4 mN·m at t_max 18; safe_stop therefore also
+    exits motor mode.) Output angle = sign · p / gear_ratio.
+
+    There is no heartbeat in MIT mode: the motor answers every frame, so the age of the last
+    reply plays that role (fault after can.heartbeat_timeout_ms). A reply with a non-zero
+    error code is an axis error.
+    """
+
+    def __init__(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig, *,
+                 master_id: int = 0, startup_timeout_ms: float = 2000.0,
+                 startup_retry_ms: float = 200.0) -> None:
+        if not motors:
+            raise ConfigError("MitDriver: no motors given")
+        for m in motors:
+            if m.protocol != "mit":
+                raise ConfigError(f"motor {m.name!r}: protocol {m.protocol!r} is not 'mit'")
+            if m.bus != motors[0].bus:
+                raise ConfigError(f"motor {m.name!r}: on bus {m.bus!r}, the driver's other motors are on "
+                                  f"{motors[0].bus!r}")
+            if m.node_id == master_id:
+                raise ConfigError(f"motor {m.name!r}: node_id {m.node_id} equals the master id {master_id}")
+        nodes = [m.node_id for m in motors]
+        if len(set(nodes)) != len(nodes):
+            raise ConfigError(f"MitDriver on bus {motors[0].bus!r}: duplicate node ids {nodes}")
+        self.bus = bus
+        self.bus_name = motors[0].bus
+        self.motors = tuple(motors)
+        self.names = tuple(m.name for m in motors)
+        self.feedback = tuple(AxisFeedback() for _ in motors)
+        self.master_id = master_id
+        n = len(motors)
+        self._n = n
+        self.ranges = tuple(MitRanges(m.mit_p_max_rad, m.mit_v_max_rad_s, m.mit_t_max_nm) for m in motors)
+        self.limit_motor_nm = tuple(min(m.torque_limit_nm / m.gear_ratio, r.t_max_nm)
+                                    for m, r in zip(motors, self.ranges, strict=True))
+        self._hi = list(self.limit_motor_nm)
+        self._lo = [min(-lim + r.t_lsb_nm, lim)
+                    for lim, r in zip(self.limit_motor_nm, self.ranges, strict=True)]
+        self._out_to_motor = [m.sign / m.gear_ratio for m in motors]
+        self._motor_to_out = [m.sign / m.gear_ratio for m in motors]
+        self._axis_of_node = [-1] * 256
+        for i, m in enumerate(motors):
+            self._axis_of_node[m.node_id] = i
+        self._msgs = [can.Message(arbitration_id=m.node_id, is_extended_id=False, dlc=8, data=bytearray(8))
+                      for m in motors]
+        self._bufs = [msg.data for msg in self._msgs]
+        self.torque_cmd_nm = [0.0] * n
+        self.temperature_c = [-40] * n
+        self._heartbeat_timeout_ns = int(can_cfg.heartbeat_timeout_ms * 1e6)
+        self._startup_timeout_ns = int(startup_timeout_ms * 1e6)
+        self._startup_retry_ns = int(startup_retry_ms * 1e6)
+        self._confirmed = [False] * n
+        self._started = False
+        self._running = False
+        self._stopped = False
+        self._start_ns = 0
+        self._last_request_ns = 0
+        self._send_error = ""
+        self._latched = ""
+        self.stats = DriverStats()
+
+    def _send(self, node_id: int, data: bytes) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=node_id, is_extended_id=False, data=data))
+        except (can.CanError, OSError) as exc:
+            self.stats.send_failures += 1
+            if not self._send_error:
+                self._send_error = f"CAN send on bus {self.bus_name!r} failed (motor id {node_id}): {exc}"
+
+    def start(self, now_ns: int) -> None:
+        """Enter motor mode on every motor (non-blocking); ready when each has replied."""
+        self._started = True
+        self._running = False
+        self._stopped = False
+        self._latched = ""
+        self._send_error = ""
+        self._start_ns = now_ns
+        self._last_request_ns = now_ns
+        for i, m in enumerate(self.motors):
+            self._confirmed[i] = False
+            self.feedback[i].heartbeat_rx_ns = -1
+            self.feedback[i].axis_state = 1
+            self._send(m.node_id, ENTER_MOTOR_MODE)
+
+    @property
+    def ready(self) -> bool:
+        if not self._running or self._latched:
+            return False
+        return all(not fb.axis_error for fb in self.feedback)
+
+    def poll(self, now_ns: int) -> int:
+        count = 0
+        while count < 512:
+            msg = self.bus.recv(timeout=0)
+            if msg is None:
+                break
+            count += 1
+            self._handle(msg, now_ns)
+        self.stats.frames_rx += count
+        if self._started and not self._running and not self._stopped:
+            if all(self._confirmed):
+                self._running = True
+            elif now_ns - self._last_request_ns >= self._startup_retry_ns:
+                self._last_request_ns = now_ns
+                for i, m in enumerate(self.motors):
+                    if not self._confirmed[i]:
+                        self._send(m.node_id, ENTER_MOTOR_MODE)
+        return count
+
+    def _handle(self, msg: can.Message, now_ns: int) -> None:
+        if (msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame
+                or msg.arbitration_id != self.master_id or not msg.data):
+            self.stats.unknown_frames += 1
+            return
+        i = self._axis_of_node[msg.data[0]]
+        if i < 0:
+            self.stats.unknown_frames += 1
+            return
+        try:
+            r = parse_reply(msg.arbitration_id, msg.data, self.ranges[i])
+        except ProtocolError as exc:
+            self.stats.garbage_frames += 1
+            self.stats.last_protocol_error = str(exc)
+            return
+        fb = self.feedback[i]
+        k = self._motor_to_out[i]
+        fb.pos_rad = r.p_rad * k
+        fb.vel_rad_s = r.v_rad_s * k
+        fb.vel_rx_ns = now_ns
+        fb.heartbeat_rx_ns = now_ns
+        fb.axis_error = r.error
+        self.temperature_c[i] = r.temperature_c
+        if self._started and not self._stopped:
+            fb.axis_state = 8
+            self._confirmed[i] = True
+
+    def send_torques(self, torques_nm: Sequence[float], now_ns: int) -> None:
+        stopped = self._stopped
+        for i in range(self._n):
+            t = torques_nm[i] * self._out_to_motor[i]
+            if t != t or stopped:
+                t = 0.0
+            elif t > self._hi[i]:
+                t = self._hi[i]
+            elif t < self._lo[i]:
+                t = self._lo[i]
+            pack_command_into(self._bufs[i], self.ranges[i], 0.0, 0.0, 0.0, 0.0, t)
+            self.torque_cmd_nm[i] = t
+            try:
+                self.bus.send(self._msgs[i])
+            except (can.CanError, OSError) as exc:
+                self.stats.send_failures += 1
+                if not self._send_error:
+                    self._send_error = (f"{self.names[i]}: CAN send on bus {self.bus_name!r} failed: "
+                                        f"{type(exc).__name__}: {exc}")
+
+    def fault_reason(self, now_ns: int) -> str:
+        if self._latched:
+            return self._latched
+        reason = self._find_fault(now_ns)
+        if reason:
+            self._latched = reason
+        return reason
+
+    def _find_fault(self, now_ns: int) -> str:
+        if self._send_error:
+            return self._send_error
+        if not self._started or self._stopped:
+            return ""
+        timeout = self._heartbeat_timeout_ns
+        for i in range(self._n):
+            fb = self.feedback[i]
+            name = f"{self.names[i]} (MIT id {self.motors[i].node_id})"
+            if fb.heartbeat_rx_ns < 0:
+                if now_ns - self._start_ns > timeout:
+                    return f"{name}: no reply within {timeout / 1e6:g} ms of start-up"
+            elif now_ns - fb.heartbeat_rx_ns > timeout:
+                return (f"{name}: replies lost, last one {(now_ns - fb.heartbeat_rx_ns) / 1e6:.1f} ms ago "
+                        f"(timeout {timeout / 1e6:g} ms)")
+            if fb.axis_error:
+                return f"{name}: motor error {fb.axis_error} ({MitError(fb.axis_error).name})"
+        if not self._running and now_ns - self._start_ns > self._startup_timeout_ns:
+            for i in range(self._n):
+                if not self._confirmed[i]:
+                    return (f"{self.names[i]} (MIT id {self.motors[i].node_id}): start-up: no reply to "
+                            f"enter-motor-mode after {self._startup_timeout_ns / 1e6:g} ms")
+        return ""
+
+    def safe_stop(self) -> None:
+        """Zero-torque command then exit motor mode on every motor; never raises."""
+        self._stopped = True
+        for i, m in enumerate(self.motors):
+            try:
+                self.torque_cmd_nm[i] = 0.0
+                pack_command_into(self._bufs[i], self.ranges[i], 0.0, 0.0, 0.0, 0.0, 0.0)
+                self.bus.send(self._msgs[i])
+            except Exception:  # safe_stop must reach every motor, whatever failed
+                self.stats.send_failures += 1
+            try:
+                self.bus.send(can.Message(arbitration_id=m.node_id, is_extended_id=False,
+                                          data=EXIT_MOTOR_MODE))
+            except Exception:
+                self.stats.send_failures += 1
+            self.feedback[i].axis_state = 1

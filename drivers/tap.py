@@ -1,0 +1,140 @@
+"""A CAN bus wrapper that records every frame sent and received.
+
+:class:`RecordingBus` wraps any :class:`can.BusABC` and behaves exactly like it, but
+every successful ``send`` and every ``recv`` that returns a frame is also handed to a
+:class:`Recorder` as ``can_frame(t_ns, bus_name, arbitration_id, data, is_rx)``.
+
+The time stamp is the *firmware clock* (``now_ns()``, the loop's injected clock:
+CLOCK_MONOTONIC on the robot, the simulated clock in lockstep HIL and replay) at the
+moment the frame was handed over, i.e. the moment the firmware consumed a received
+frame or emitted a transmitted one. That is what a deterministic re-run needs: a frame
+recorded at ``t`` was seen by the cycle that was running at ``t``.
+
+The recorder call must be non-blocking (it copies into a preallocated ring); this
+wrapper allocates nothing itself on the normal path.
+
+Error frames and failed sends are inputs a re-run must see too, so they are recorded
+the SocketCAN way, as error frames (``can_id`` with ``CAN_ERR_FLAG``, 29-bit, written by
+candump as ``2000xxxx#...``):
+
+* a received error frame (``msg.is_error_frame``): ``CAN_ERR_FLAG | class bits`` and its data;
+* a ``send`` that raises: a *transmitted* error frame ``CAN_ERR_FLAG | CAN_ERR_TX_TIMEOUT``
+  whose payload is the attempted frame id (u32 little-endian) and its first 4 data bytes;
+  the exception is re-raised unchanged.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+import can
+
+CAN_ERR_FLAG = 0x20000000        # linux/can.h: this can_id is an error frame
+CAN_ERR_TX_TIMEOUT = 0x00000001  # linux/can/error.h error class: TX failed
+CAN_ERR_MASK = 0x1FFFFFFF
+_FAILED = struct.Struct("<I4s")
+
+
+def failed_send_payload(arbitration_id: int, data: bytes | bytearray) -> bytes:
+    """Payload of the error frame that records a failed send: id (u32 LE) + first 4 data bytes."""
+    return _FAILED.pack(arbitration_id, bytes(data[:4]).ljust(4, b"\0"))
+
+
+def parse_failed_send(payload: bytes) -> int:
+    """The attempted frame id from a failed-send error frame's payload."""
+    return int(_FAILED.unpack_from(payload.ljust(_FAILED.size, b"\0"))[0])
+
+
+class FrameRecorder(Protocol):
+    """The part of the firmware's Recorder protocol a bus tap needs."""
+
+    def can_frame(self, t_ns: int, bus: str, arbitration_id: int, data: bytes, is_rx: bool) -> None:
+        ...
+
+
+class RecordingBus(can.BusABC):
+    """``bus`` with every sent and received frame recorded under the name ``name``."""
+
+    def __init__(self, bus: can.BusABC, name: str, now_ns: Callable[[], int],
+                 recorder: FrameRecorder) -> None:
+        self._bus = bus
+        self._name = name
+        self._now_ns = now_ns
+        self._record = recorder.can_frame
+        self.channel_info = f"recording({getattr(bus, 'channel_info', name)})"
+        # BusABC.__init__ installs filters; we forward filtering to the wrapped bus instead.
+        self._periodic_tasks = []
+        self._filters = None
+        self._is_shutdown = False
+
+    @property
+    def wrapped(self) -> can.BusABC:
+        """The bus being recorded."""
+        return self._bus
+
+    @property
+    def name(self) -> str:
+        return self._name
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        try:
+            self._bus.send(msg, timeout)
+        except BaseException:
+            self._record(self._now_ns(), self._name, CAN_ERR_FLAG | CAN_ERR_TX_TIMEOUT,
+                         failed_send_payload(msg.arbitration_id, msg.data), False)
+            raise
+        # msg.data is a bytearray; the recorder copies it, so no bytes() copy here.
+        self._record(self._now_ns(), self._name, msg.arbitration_id, msg.data, False)  # type: ignore[arg-type]
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = self._bus.recv(timeout)
+        if msg is not None:
+            ident = msg.arbitration_id | CAN_ERR_FLAG if msg.is_error_frame else msg.arbitration_id
+            self._record(self._now_ns(), self._name, ident, msg.data, True)  # type: ignore[arg-type]
+        return msg
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.recv(timeout), True
+
+    # ------------------------------------------------------------ forwarding ---
+    def set_filters(self, filters: Sequence[Any] | None = None) -> None:
+        inner = getattr(self, "_bus", None)
+        if inner is not None:
+            inner.set_filters(filters)
+
+    @property
+    def state(self) -> can.BusState:
+        return self._bus.state
+
+    @state.setter
+    def state(self, new_state: can.BusState) -> None:
+        self._bus.state = new_state
+
+    @property
+    def protocol(self) -> can.CanProtocol:
+        return self._bus.protocol
+
+    def flush_tx_buffer(self) -> None:
+        self._bus.flush_tx_buffer()
+
+    def fileno(self) -> int:
+        return self._bus.fileno()
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        self._is_shutdown = True
+        self._bus.shutdown()
+
+    def __del__(self) -> None:
+        # The wrapper owns nothing: whoever opened the wrapped bus shuts it down (and
+        # python-can warns about *that* bus if it leaks), so no "not shut down" warning here.
+        return None
+
+    def __getattr__(self, item: str) -> Any:
+        # Anything backend-specific (e.g. a simulator's helper) is the wrapped bus's.
+        if item == "_bus":
+            raise AttributeError(item)
+        return getattr(self._bus, item)

@@ -1,0 +1,128 @@
+"""``agro replay PATH``: decode a recorded flight, plot it, or re-run it on the firmware.
+
+PATH is a flight directory (``flights/flight-…``), a directory of flights (the newest
+is used) or one file of a flight (``can.log``, ``mavlink.tlog``, ``telemetry.csv``).
+
+Exit status: 0 decoded (problems in the log are warnings on stderr, one line each, with
+file and line/offset); with ``--rerun`` 0 when the re-run reproduces every recorded torque
+frame and 1 when it does not; 2 when nothing could be read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from drivers.flightlog import DEFAULT_DBC_PATH
+from drivers.logreader import LogIssue, load_flight
+from firmware_py.commands.common import add_config_arg, finite_float, print_json
+from firmware_py.config import load_config
+from firmware_py.errors import ConfigError, LogFormatError
+from firmware_py.replay import (
+    FORMATS,
+    config_to_toml,
+    decode_flight,
+    filter_events,
+    format_events,
+    plot_flight,
+)
+
+MAX_ISSUE_LINES = 20
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("replay", help="decode, plot or re-run a recorded flight",
+                       description="Decode a recorded flight (CAN frames -> signals with config/agro.dbc, "
+                                   "MAVLink messages, state changes) as a timeline, plot it, or re-run it on "
+                                   "the firmware and compare the torque frames.")
+    p.add_argument("path", metavar="PATH", help="flight directory, directory of flights, or one log file")
+    p.add_argument("--format", choices=FORMATS, default="table", help="timeline format (default: table)")
+    p.add_argument("--node", action="append", default=[], metavar="N",
+                   help="only frames of this node id or motor name (repeatable)")
+    p.add_argument("--message", action="append", default=[], metavar="NAME",
+                   help="only this CAN message / MAVLink type / STATE (repeatable, case-insensitive)")
+    p.add_argument("--since", type=finite_float, default=None, metavar="S",
+                   help="only events at or after S seconds from the start of the flight")
+    p.add_argument("--until", type=finite_float, default=None, metavar="S",
+                   help="only events at or before S seconds from the start of the flight")
+    p.add_argument("--plot", metavar="FILE.png", default=None,
+                   help="also draw torques (commanded vs on the wire), attitude and state")
+    p.add_argument("--rerun", action="store_true",
+                   help="re-run the firmware on the recorded inputs and compare its torque frames")
+    p.add_argument("--json", action="store_true",
+                   help="with --rerun: one JSON object (frames, mismatches, first_mismatch, ...); "
+                        "otherwise the same as --format json")
+    p.add_argument("--export-config", metavar="FILE", default=None,
+                   help="write the config recorded with the flight as TOML "
+                        "(edit a gain, then --rerun --config FILE)")
+    p.add_argument("--law", default=None, metavar="NAME", help="with --rerun: override the recorded law")
+    p.add_argument("--dbc", default=str(DEFAULT_DBC_PATH), metavar="FILE",
+                   help="CAN database (default: %(default)s)")
+    add_config_arg(p)
+    p.set_defaults(func=run)
+
+
+def _warn(issues: Sequence[LogIssue]) -> None:
+    for i in issues[:MAX_ISSUE_LINES]:
+        print(f"agro replay: warning: {i}", file=sys.stderr)
+    if len(issues) > MAX_ISSUE_LINES:
+        print(f"agro replay: warning: ... and {len(issues) - MAX_ISSUE_LINES} more problems", file=sys.stderr)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        return _run(args)
+    except BrokenPipeError:
+        # `agro replay ... | head`: the reader went away; that is not an error.
+        with contextlib.suppress(OSError):
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - replaces the closed stdout
+        return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    log = load_flight(args.path)
+    if args.export_config:
+        snap = log.meta.get("config")
+        if not isinstance(snap, dict):
+            raise LogFormatError(f"{log.path}: no config snapshot in meta.json to export")
+        Path(args.export_config).write_text(config_to_toml(snap), encoding="utf-8")
+        print(f"agro replay: recorded config written to {args.export_config}", file=sys.stderr)
+        return 0
+    override = load_config(args.config) if args.config else None
+    if args.since is not None and args.until is not None and args.until < args.since:
+        raise ConfigError(f"--until {args.until:g} is before --since {args.since:g}")
+    if args.rerun:
+        from firmware_py.rerun import format_result, rerun_flight
+
+        _warn(log.issues)
+        fallback = None
+        if override is None and not isinstance(log.meta.get("config"), dict):
+            fallback = load_config(None)
+        res = rerun_flight(log, config=override, law=args.law, fallback_config=fallback)
+        if args.json:
+            print_json(res.as_dict())
+        else:
+            print(format_result(res))
+        return 0 if res.mismatches == 0 else 1
+    fallback = None
+    if override is None and not isinstance(log.meta.get("config"), dict):
+        try:
+            fallback = load_config(None)
+        except ConfigError:
+            fallback = None
+    dec = decode_flight(log, args.dbc, config=override, fallback_config=fallback)
+    if not dec.events and not log.telemetry.rows:
+        _warn(dec.issues)
+        raise LogFormatError(f"{log.path}: nothing could be decoded")
+    events = filter_events(dec.events, args.node, args.message, args.since, args.until)
+    fmt = "json" if args.json else args.format
+    _warn(dec.issues)
+    print(format_events(events, fmt, dec.issues, str(log.path)))
+    if args.plot:
+        out = plot_flight(dec, args.plot)
+        print(f"agro replay: plot written to {out}", file=sys.stderr)
+    return 0

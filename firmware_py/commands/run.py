@@ -1,0 +1,173 @@
+"""``agro run``: the firmware on the robot — buses, drivers, IMU, 1 kHz loop, flight log.
+
+    agro run --config config/agro.toml [--arm] [--duration S] [--law NAME] [--no-rt] [--no-log]
+
+Start-up order: config → CAN buses (one clear error line if one cannot be opened, e.g.
+no SocketCAN here) → flight recorder (``log.dir``) → drivers + MAVLink IMU + law →
+status thread → real-time setup of the main thread (SCHED_FIFO/mlockall/affinity, one
+warning for what is not permitted) → loop. The loop runs in the main thread; the status
+line (once a second) comes from a normal-priority thread started before the RT setup.
+
+Signals: SIGINT/SIGTERM end the loop; on the way out every driver gets zero torque and
+its axes go idle (``Firmware.shutdown``), then the counters are printed.
+SIGUSR1 = arm (as ``--arm``: waits until IMU and drivers are up), SIGUSR2 = clear a
+latched fault (honoured only when no fault cause remains). A GCS's MAVLink
+COMPONENT_ARM_DISARM is honoured too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import signal
+import sys
+import threading
+import time
+from types import FrameType
+from typing import Any
+
+from firmware_py.assembly import build_firmware, open_buses
+from firmware_py.clock import MonotonicClock
+from firmware_py.commands.common import add_config_arg, config_from, positive_float
+from firmware_py.control import LAW_FACTORIES, make_law
+from firmware_py.firmware import Firmware
+from firmware_py.rt import apply_realtime
+from firmware_py.state_machine import FaultCode, State
+
+GIL_SWITCH_S = 0.0005
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("run", help="run the firmware (1 kHz loop) on the robot",
+                       description="Run the flight firmware: CAN motor drivers, MAVLink IMU, 1 kHz loop. "
+                                   "SIGUSR1 arms, SIGUSR2 clears a latched fault, SIGINT/SIGTERM stop "
+                                   "(zero torque, axes idle).")
+    add_config_arg(p)
+    p.add_argument("--arm", action="store_true", help="arm as soon as IMU and drivers are up")
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S",
+                   help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--law", choices=sorted(LAW_FACTORIES), default=None,
+                   help="control law (default: control.law of the config)")
+    p.add_argument("--no-rt", action="store_true", help="skip SCHED_FIFO / mlockall / CPU affinity")
+    p.add_argument("--no-log", action="store_true", help="do not record the flight (log.dir)")
+    p.add_argument("--log-dir", default=None, metavar="DIR", help="flight log root (default: log.dir)")
+    p.set_defaults(func=run)
+
+
+def status_line(fw: Firmware, prev_updates: int, dt_s: float) -> str:
+    """One line: state (+ fault), IMU rate and age, overruns, max |actuator torque| since last line."""
+    s = fw.state
+    imu_hz = (fw.sample.updates - prev_updates) / dt_s if dt_s > 0 else 0.0
+    age = fw.imu_age_ns
+    age_txt = f"{age / 1e6:.2f} ms" if age < (1 << 61) else "none"
+    fault = ""
+    if s is State.FAULT:
+        fault = f"  fault {FaultCode(fw.sm.fault_code).name}: {fw.sm.fault_reason}"
+    elif fw.sm.arm_pending:
+        fault = "  (arm pending: waiting for IMU and drivers)"
+    torque = fw.max_abs_torque_nm
+    fw.max_abs_torque_nm = 0.0
+    return (f"state {State(s).name:<8} imu {imu_hz:6.0f} Hz age {age_txt}  overruns {fw.stats.overruns}"
+            f"  max torque {torque:6.2f} N·m{fault}")
+
+
+class StatusPrinter:
+    """Prints :func:`status_line` once a second from a normal-priority daemon thread."""
+
+    def __init__(self, fw: Firmware, interval_s: float = 1.0) -> None:
+        self.fw = fw
+        self.interval_s = interval_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="agro-status", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        prev = self.fw.sample.updates
+        t_prev = time.monotonic()
+        while not self._stop.wait(self.interval_s):
+            now = time.monotonic()
+            line = status_line(self.fw, prev, now - t_prev)
+            prev, t_prev = self.fw.sample.updates, now
+            print(line, flush=True)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+
+def _install_signals(fw: Firmware, stop: threading.Event) -> dict[int, Any]:
+    def on_stop(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    def on_arm(signum: int, frame: FrameType | None) -> None:
+        fw.arm()
+
+    def on_clear(signum: int, frame: FrameType | None) -> None:
+        fw.clear_fault()
+
+    old: dict[int, Any] = {}
+    for sig, handler in ((signal.SIGINT, on_stop), (signal.SIGTERM, on_stop), (signal.SIGUSR1, on_arm),
+                         (signal.SIGUSR2, on_clear)):
+        old[sig] = signal.signal(sig, handler)
+    return old
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from(args)
+    law = make_law(args.law or cfg.control.law, cfg)
+    clock = MonotonicClock(cfg.loop.spin_us)
+    buses = open_buses(cfg)                       # BusError: one line from the CLI, exit 2
+    recorder = None
+    try:
+        if not args.no_log:
+            from drivers.flightlog import open_recorder
+
+            recorder = open_recorder(cfg, args.log_dir, law=law.name, clock_now_ns=clock.now_ns)
+        fw = build_firmware(cfg, clock, buses=buses, recorder=recorder, law=law, manage_gc=True)
+    except BaseException:
+        for b in buses.values():
+            b.shutdown()
+        if recorder is not None:
+            recorder.close()
+        raise
+    fw.on_shutdown.extend(b.shutdown for b in buses.values())
+    stop = threading.Event()
+    old = _install_signals(fw, stop)
+    status = StatusPrinter(fw)
+    report = None
+    switch_prev = sys.getswitchinterval()
+    try:
+        fw.start()
+        if args.arm:
+            fw.arm()
+        status.start()                              # before RT: the thread keeps SCHED_OTHER
+        # A busy helper thread (flight-log writer) can hold the GIL for a whole switch
+        # interval (5 ms default) before the woken loop thread gets it: ask for a handover
+        # after at most GIL_SWITCH_S instead.
+        sys.setswitchinterval(GIL_SWITCH_S)
+        if not args.no_rt:
+            report = apply_realtime(cfg.loop)
+            report.gc_frozen = gc.get_freeze_count()
+            print(report.summary(), flush=True)
+        n = None if args.duration is None else max(1, round(args.duration * cfg.control.rate_hz))
+        print(f"agro run: law {law.name}, {cfg.control.rate_hz:g} Hz, {len(fw.drivers)} drivers; "
+              f"SIGUSR1 arm, SIGUSR2 clear fault, Ctrl-C stop", flush=True)
+        fw.run(max_cycles=n, stop=stop)
+    finally:
+        fw.shutdown()                               # zero torque + idle on every axis, never raises
+        status.stop()
+        sys.setswitchinterval(switch_prev)
+        if report is not None:
+            report.restore()
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    st = fw.stats
+    print(f"agro run: stopped in state {State(fw.state).name}"
+          + (f" (fault {FaultCode(fw.sm.fault_code).name}: {fw.sm.fault_reason})"
+             if fw.state is State.FAULT else ""), flush=True)
+    print(st.one_line(), flush=True)
+    if fw.exceptions:
+        print(f"exceptions in the step: {fw.exceptions} (last: {fw.last_exception})", file=sys.stderr)
+    return 0

@@ -1,0 +1,407 @@
+"""Minimum-time feedforward + backstepping feedback (the paper's "future work", Sec. VI).
+
+Plan
+----
+Per axis the model is a double integrator ẍ = u / J1 (+ f(ẋ), cancelled by the feedback law)
+with |u| ≤ τmax. The time-optimal control from (x0, v0) to rest at the target is bang-bang
+with at most one switch (Pontryagin; e.g. Bryson & Ho §3.9). With a = accel_fraction · τmax / J1
+and the switching function ``s = x0 + v0 |v0| / (2a)`` (x0 measured from the target):
+
+    σ = −sign(s)       (σ = −sign(v0) when s = 0)   first arc u = σ a, second arc −σ a
+    v_sw² = v0²/2 − σ a x0,   v_sw = σ |v_sw|       rate at the switch
+    t1 = (|v_sw| − σ v0) / a,   t2 = |v_sw| / a     arc durations
+
+Rest to rest this is t1 = t2 = sqrt(|x0| / a), total ``2 sqrt(|x0| J1 / τmax)`` at the full limit
+(:func:`rest_to_rest_time_s`, reported as ``time_optimal_bound_ms`` by ``agro sim``).
+With a body-rate cap v_max (wheel-speed limit, ``limit_wheel_speed``) and |v_sw| > v_c =
+max(v_max, |v0|) the plan coasts at σ v_c in between (bang-coast-bang, trapezoidal rate):
+
+    t1 = (v_c − σ v0) / a,   t_c = −(σ x0 + (2 v_c² − v0²) / (2a)) / v_c,   t3 = v_c / a
+
+Each axis is planned independently at its own limit (the minimum time of the manoeuvre is
+the slowest axis; the others arrive earlier and keep their full margin afterwards).
+The plan is three segments per axis — (end time, start x, start v, u) — stored in the
+law state; evaluating it is a comparison and a quadratic, replanning is the closed form above.
+
+Tracking
+--------
+The plan gives x_d(t), ẋ_d(t), ẍ_d(t); the feedback is the paper's backstepping on it
+(:func:`firmware_py.control.backstepping.bs_accel`), so ẍ_d is the feedforward and
+disturbances and model error are still rejected::
+
+    u = J1 ⊙ (Γ/Λ e1 − f(ẋ) − L̂ + ẍ_d + K1 ė1 + K2 e2),   e1 = x_d − x,  e2 = ė1 + K1 e1
+
+Margin: the plan uses ``accel_fraction`` (default 0.85) of the limit. The remaining 15 % of
+τmax covers the Coriolis cancellation J1 f(ẋ) (≈ 3 N·m on yaw, < 1 N·m on roll/pitch on the
+paper's manoeuvre), the ZOH error at the switch and model error; it costs 1/sqrt(0.85) − 1
+≈ 8.5 % in planned time, which the 1° settle band more than recovers (the plan reaches the band
+≈ 40 ms before it ends). When the state leaves the plan by more than ``replan_deg`` /
+``replan_rad_s`` on any axis (saturation under a large disturbance, a modelling error, a knock),
+all axes are replanned from the measured state at the current time. The plan starts at the
+first step after :meth:`MintimeLaw.new_state` or :meth:`MintimeState.reset`.
+
+The target is ``ref.x`` at rest (``ref.xdot``/``ref.xddot`` of the caller's reference are not
+used: the plan supplies them).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import MutableSequence, Sequence
+
+from firmware_py.config import MintimeConfig, RobotParams
+from firmware_py.control.backstepping import bs_accel
+from firmware_py.control.base import AttitudeLaw, LawState, Reference
+from firmware_py.model import AxisModel
+from firmware_py.steering import authority_rad_s2
+
+SEGMENTS = 3  # per axis: accelerate, coast (zero length for pure bang-bang), decelerate
+# Share of the wheel-speed limit the plan may use: the firmware's wheel-speed guard
+# (firmware_py/limits.py) tapers hub torque over the last 10 % below the limit.
+WHEEL_SPEED_USABLE = 0.9
+
+
+def rest_to_rest_time_s(angle_rad: float, j1_kgm2: float, torque_limit_nm: float) -> float:
+    """Rest-to-rest time-optimal time about one axis: t = 2 sqrt(|θ| J1 / τmax) (s)."""
+    return 2.0 * math.sqrt(abs(angle_rad) * j1_kgm2 / torque_limit_nm)
+
+
+def time_optimal_bound_s(x0_rad: Sequence[float], j1_kgm2: Sequence[float],
+                         torque_limit_nm: float) -> list[float]:
+    """Per-axis rest-to-rest bounds [roll, pitch, yaw] (s); the manoeuvre's bound is the max."""
+    return [rest_to_rest_time_s(x0_rad[i], j1_kgm2[i], torque_limit_nm) for i in range(3)]
+
+
+def min_time_s(x0: float, v0: float, accel: float, vmax: float = math.inf) -> float:
+    """Time-optimal time from (x0, v0) to rest at 0 with |ẍ| ≤ accel and |ẋ| ≤ max(vmax, |v0|)."""
+    t1, tc, t3 = arc_durations(x0, v0, accel, vmax)
+    return t1 + tc + t3
+
+
+def arc_durations(x0: float, v0: float, accel: float, vmax: float = math.inf) -> tuple[float, float, float]:
+    """(t1, t_coast, t3) of the time-optimal plan; the first arc has u = :func:`first_sign` · accel."""
+    sigma = first_sign(x0, v0, accel)
+    vsw2 = 0.5 * v0 * v0 - sigma * accel * x0
+    vsw = math.sqrt(vsw2) if vsw2 > 0.0 else 0.0
+    vc = vmax if vmax > abs(v0) else abs(v0)
+    if vsw <= vc:
+        t1 = (vsw - sigma * v0) / accel
+        return (t1 if t1 > 0.0 else 0.0), 0.0, vsw / accel
+    t1 = (vc - sigma * v0) / accel
+    tc = -(sigma * x0 + (2.0 * vc * vc - v0 * v0) / (2.0 * accel)) / vc
+    return (t1 if t1 > 0.0 else 0.0), (tc if tc > 0.0 else 0.0), vc / accel
+
+
+def first_sign(x0: float, v0: float, accel: float) -> float:
+    """σ: sign of the first arc, −sign of the switching function s = x0 + v0|v0|/(2a)."""
+    s = x0 + v0 * abs(v0) / (2.0 * accel)
+    if s > 0.0:
+        return -1.0
+    if s < 0.0:
+        return 1.0
+    return -1.0 if v0 > 0.0 else 1.0
+
+
+def peak_rate_rad_s(x0: float, v0: float, accel: float) -> float:
+    """Largest |ẋ| along the unconstrained time-optimal plan: max(|v0|, |v_sw|)."""
+    sigma = first_sign(x0, v0, accel)
+    vsw2 = 0.5 * v0 * v0 - sigma * accel * x0
+    vsw = math.sqrt(vsw2) if vsw2 > 0.0 else 0.0
+    return vsw if vsw > abs(v0) else abs(v0)
+
+
+def wheel_rate_limits_rad_s(p: RobotParams, model: AxisModel, peak_x_rad_s: float = math.inf,
+                            peak_y_rad_s: float = math.inf) -> tuple[float, float, float]:
+    """Body-rate caps that keep every hub wheel below the usable wheel speed (rest to rest).
+
+    A hub torque τ_k spins its wheel (spin inertia J_W[1]) as J_W ω̇_k = τ_k, and the body
+    gets the reaction, so the wheel speed is the allocated share of the body's angular impulse
+    h = J1 Δω: ω_1 = (a0 hx + a1 hy) / J_W, ω_2 = (a2 hx + a3 hy) / J_W with the Allocator
+    inverse a = [[a0, a1], [a2, a3]] at the model's steering angles. With the budget
+    B = J_W ω_max · WHEEL_SPEED_USABLE, every wheel is safe when |a0||hx| + |a1||hy| ≤ B and
+    |a2||hx| + |a3||hy| ≤ B. Given the plan's unconstrained peak rates, both are scaled by one
+    λ = min(1, B / (|a0| px + |a1| py), B / (|a2| px + |a3| py)), p = J1 ⊙ peak (proportional
+    split: the axis that needs more momentum gets more); λ = 1 → no cap (inf). Without peaks the
+    budget is split equally (|hx|, |hy| ≤ B / (2 max |a|)). Yaw uses the steering joints: no cap.
+    Assumes the wheels are at rest relative to the body when the plan starts.
+    """
+    d1, d2 = model.delta_rad[0], model.delta_rad[1]
+    sd = math.sin(d1 - d2)
+    sd = sd if abs(sd) > 1e-3 else math.copysign(1e-3, sd if sd != 0.0 else 1.0)
+    k = 1.0 / (4.0 * sd)
+    a0, a1 = abs(2.0 * math.cos(d2) * k), abs(2.0 * math.sin(d2) * k)
+    a2, a3 = abs(2.0 * math.cos(d1) * k), abs(2.0 * math.sin(d1) * k)
+    budget = p.J_W_kgm2[1] * p.wheel_speed_limit_rad_s * WHEEL_SPEED_USABLE
+    if peak_x_rad_s < math.inf and peak_y_rad_s < math.inf:
+        px, py = model.j1[0] * peak_x_rad_s, model.j1[1] * peak_y_rad_s
+        n1, n2 = a0 * px + a1 * py, a2 * px + a3 * py
+        lam = 1.0
+        if n1 > 0.0 and budget / n1 < lam:
+            lam = budget / n1
+        if n2 > 0.0 and budget / n2 < lam:
+            lam = budget / n2
+        if lam >= 1.0:
+            return (math.inf, math.inf, math.inf)
+        return (lam * peak_x_rad_s, lam * peak_y_rad_s, math.inf)
+    ax = a0 if a0 > a2 else a2
+    ay = a1 if a1 > a3 else a3
+    vx = budget / (2.0 * model.j1[0] * ax) if ax > 0.0 else math.inf
+    vy = budget / (2.0 * model.j1[1] * ay) if ay > 0.0 else math.inf
+    return (vx, vy, math.inf)
+
+
+class MintimeState(LawState):
+    """L̂ plus the plan: per axis 3 segments (end time from plan start, start x, start v, u).
+
+    Flat preallocated lists indexed ``axis * 3 + segment``; ``target`` is the planned-to
+    attitude, ``plan_ref`` the plan evaluated at the current step (the reference the feedback
+    tracks; its ``xddot`` is the period-mean feedforward), exposed for logging and plots.
+    Everything is plain floats, so :meth:`copy` gives an exact restartable snapshot.
+    """
+
+    __slots__ = ("accel", "authority", "k", "next_ref", "plan_ref", "planned", "replans", "seg_t", "seg_u",
+                 "seg_v", "seg_x", "t0_s", "target", "vmax")
+
+    def __init__(self) -> None:
+        super().__init__()
+        n = 3 * SEGMENTS
+        self.seg_t = [0.0] * n
+        self.seg_x = [0.0] * n
+        self.seg_v = [0.0] * n
+        self.seg_u = [0.0] * n
+        self.target = [0.0, 0.0, 0.0]
+        self.accel = [0.0, 0.0, 0.0]           # planned |ẍ_d| per axis (rad/s²)
+        self.vmax = [math.inf, math.inf, math.inf]  # planned rate caps (rad/s), inf = none
+        self.authority = 0.0                   # coordinated plan: authority it was planned with
+        self.plan_ref = Reference()
+        self.next_ref = Reference()  # scratch: the plan one period ahead
+        self.k = 0
+        self.t0_s = 0.0
+        self.planned = False
+        self.replans = 0
+
+    def copy(self) -> MintimeState:
+        c = MintimeState()
+        c.l_hat[:] = self.l_hat
+        c.seg_t[:] = self.seg_t
+        c.seg_x[:] = self.seg_x
+        c.seg_v[:] = self.seg_v
+        c.seg_u[:] = self.seg_u
+        c.target[:] = self.target
+        c.accel[:] = self.accel
+        c.vmax[:] = self.vmax
+        c.authority = self.authority
+        c.plan_ref.x[:] = self.plan_ref.x
+        c.plan_ref.xdot[:] = self.plan_ref.xdot
+        c.plan_ref.xddot[:] = self.plan_ref.xddot
+        c.k, c.t0_s, c.planned, c.replans = self.k, self.t0_s, self.planned, self.replans
+        return c
+
+    def reset(self) -> None:
+        super().reset()
+        self.k = 0
+        self.t0_s = 0.0
+        self.planned = False
+        self.replans = 0
+        self.plan_ref.set_level()
+
+    def plan_end_s(self) -> float:
+        """Time from plan start at which the slowest axis arrives."""
+        return max(self.seg_t[SEGMENTS - 1], self.seg_t[2 * SEGMENTS - 1], self.seg_t[3 * SEGMENTS - 1])
+
+
+def plan_axis(st: MintimeState, axis: int, x0: float, v0: float, accel: float, vmax: float) -> None:
+    """Write the time-optimal segments of one axis (x0 relative to the target) into ``st``."""
+    b = axis * SEGMENTS
+    sigma = first_sign(x0, v0, accel)
+    t1, tc, t3 = arc_durations(x0, v0, accel, vmax)
+    u1 = sigma * accel
+    x1 = x0 + v0 * t1 + 0.5 * u1 * t1 * t1
+    v1 = v0 + u1 * t1
+    x2 = x1 + v1 * tc
+    st.seg_t[b] = t1
+    st.seg_x[b] = x0
+    st.seg_v[b] = v0
+    st.seg_u[b] = u1
+    st.seg_t[b + 1] = t1 + tc
+    st.seg_x[b + 1] = x1
+    st.seg_v[b + 1] = v1
+    st.seg_u[b + 1] = 0.0
+    st.seg_t[b + 2] = t1 + tc + t3
+    st.seg_x[b + 2] = x2
+    st.seg_v[b + 2] = v1
+    st.seg_u[b + 2] = -u1
+
+
+def eval_axis(st: MintimeState, axis: int, tau_s: float, out: Reference) -> None:
+    """Plan of one axis at τ seconds after plan start → out.x/xdot/xddot[axis] (absolute attitude)."""
+    b = axis * SEGMENTS
+    seg_t = st.seg_t
+    if tau_s >= seg_t[b + 2]:
+        out.x[axis] = st.target[axis]
+        out.xdot[axis] = 0.0
+        out.xddot[axis] = 0.0
+        return
+    j = b if tau_s < seg_t[b] else (b + 1 if tau_s < seg_t[b + 1] else b + 2)
+    t_start = seg_t[j - 1] if j > b else 0.0
+    dt = tau_s - t_start
+    if dt < 0.0:
+        dt = 0.0
+    u = st.seg_u[j]
+    v = st.seg_v[j]
+    out.x[axis] = st.target[axis] + st.seg_x[j] + v * dt + 0.5 * u * dt * dt
+    out.xdot[axis] = v + u * dt
+    out.xddot[axis] = u
+
+
+class MintimeLaw(AttitudeLaw):
+    """Time-optimal bang-bang (or bang-coast-bang) feedforward tracked by backstepping."""
+
+    name = "mintime"
+    coordinated = False
+
+    def __init__(self, cfg: MintimeConfig, robot: RobotParams, period_s: float) -> None:
+        g = cfg.gains
+        self.k1 = g.k1
+        self.k2 = g.k2
+        self.gamma_over_lambda = g.gamma / g.lambda_
+        self.adaptive = cfg.adaptive
+        self.adapt_gain = -period_s * g.lambda_ / g.sigma if cfg.adaptive else 0.0
+        self.l_hat_limit = g.l_hat_limit_rad_s2
+        self.period_s = period_s
+        self.inv_period = 1.0 / period_s
+        self.torque_limit_nm = robot.body_torque_limit_nm
+        self.accel_fraction = cfg.accel_fraction
+        self.replan_rad = math.radians(cfg.replan_deg)
+        self.replan_rad_s = cfg.replan_rad_s
+        self.robot = robot
+        self.limit_wheel_speed = cfg.limit_wheel_speed
+
+    def new_state(self) -> MintimeState:
+        return MintimeState()
+
+    def plan_accel(self, model: AxisModel, axis: int) -> float:
+        """Planned |ẍ_d| on one axis: accel_fraction · τmax / J1 (rad/s²)."""
+        return self.accel_fraction * self.torque_limit_nm * model.inv_j1[axis]
+
+    def plan_accels(self, x: Sequence[float], target: Sequence[float], model: AxisModel,
+                    st: MintimeState) -> None:
+        """Write the planned |ẍ_d| per axis into ``st.accel`` (per-axis box: :meth:`plan_accel`)."""
+        for i in range(3):
+            st.accel[i] = self.plan_accel(model, i)
+
+    def needs_replan(self, model: AxisModel, st: MintimeState) -> bool:
+        """Extra replan trigger besides the tracking thresholds (none for the per-axis plan)."""
+        return False
+
+    def replan(self, x: Sequence[float], xdot: Sequence[float], target: Sequence[float], model: AxisModel,
+               st: MintimeState, t_s: float) -> None:
+        """New plan from the measured state, starting at ``t_s`` (closed form, no allocation)."""
+        self.plan_accels(x, target, model, st)
+        acc, vmax = st.accel, st.vmax
+        vmax[0] = vmax[1] = vmax[2] = math.inf
+        if self.limit_wheel_speed:
+            px = peak_rate_rad_s(x[0] - target[0], xdot[0], acc[0])
+            py = peak_rate_rad_s(x[1] - target[1], xdot[1], acc[1])
+            vmax[0], vmax[1], vmax[2] = wheel_rate_limits_rad_s(self.robot, model, px, py)
+        for i in range(3):
+            st.target[i] = target[i]
+            plan_axis(st, i, x[i] - target[i], xdot[i], acc[i], vmax[i])
+        st.t0_s = t_s
+        if st.planned:
+            st.replans += 1
+        st.planned = True
+
+    def step(self, x: Sequence[float], xdot: Sequence[float], ref: Reference, model: AxisModel,
+             st: LawState, out: MutableSequence[float]) -> None:
+        assert isinstance(st, MintimeState)
+        t_s = st.k * self.period_s
+        st.k += 1
+        if not st.planned or st.target[0] != ref.x[0] or st.target[1] != ref.x[1] \
+                or st.target[2] != ref.x[2]:
+            self.replan(x, xdot, ref.x, model, st, t_s)
+        p = st.plan_ref
+        tau = t_s - st.t0_s
+        for i in range(3):
+            eval_axis(st, i, tau, p)
+        thr, thr_v = self.replan_rad, self.replan_rad_s
+        for i in range(3):
+            if abs(x[i] - p.x[i]) > thr or abs(xdot[i] - p.xdot[i]) > thr_v or (
+                    i == 0 and self.coordinated and self.needs_replan(model, st)):
+                self.replan(x, xdot, ref.x, model, st, t_s)
+                tau = 0.0
+                for j in range(3):
+                    eval_axis(st, j, 0.0, p)
+                break
+        # ZOH-exact feedforward: the torque is held for one period, so use the plan's mean
+        # acceleration over [t, t + T] (= ẍ_d except in the period holding a switch).
+        nxt = st.next_ref
+        for i in range(3):
+            eval_axis(st, i, tau + self.period_s, nxt)
+            p.xddot[i] = (nxt.xdot[i] - p.xdot[i]) * self.inv_period
+        k1, k2, gl = self.k1, self.k2, self.gamma_over_lambda
+        c, j1, lh = model.coriolis, model.j1, st.l_hat
+        wx, wy, wz = xdot[0], xdot[1], xdot[2]
+        f0, f1, f2 = c[0] * wy * wz, c[1] * wx * wz, c[2] * wx * wy
+        for i, fi in ((0, f0), (1, f1), (2, f2)):
+            e1 = p.x[i] - x[i]
+            e1dot = p.xdot[i] - xdot[i]
+            e2 = e1dot + k1 * e1
+            out[i] = j1[i] * bs_accel(e1, e1dot, e2, p.xddot[i], fi, lh[i], k1, k2, gl)
+            if self.adaptive:
+                v = lh[i] + self.adapt_gain * e2
+                lim = self.l_hat_limit
+                lh[i] = lim if v > lim else (-lim if v < -lim else v)
+
+
+class CoordinatedMintimeLaw(MintimeLaw):
+    """Eigenaxis variant for steering reconfiguration: roll and pitch planned together.
+
+    From rest, per-axis bang-bang with accelerations a_i = accel_fraction · k · |e_i| (e the unit
+    roll/pitch error, k = :func:`firmware_py.steering.authority_rad_s2` at the measured steering
+    angles) makes both axes switch and arrive at the same time, 2 sqrt(|x0| / (accel_fraction k)):
+    the demanded torque stays on ±J1 ⊙ e, the one direction the authority is computed for, so a
+    steering configuration that puts more authority on the error axis shortens the plan. Yaw keeps
+    its per-axis plan. Each axis' acceleration is floored at ``floor_fraction`` of its per-axis
+    value (an axis without error still needs some authority to cancel its rate). While the joints
+    move, the law replans when the authority along the planned axis has grown by ``replan_gain``.
+    ``box_nm``: the per-axis body-torque limit included in k (inf: hub limits only).
+    Not registered in LAW_FACTORIES: used by the offline study hil/reconfig.py.
+    """
+
+    name = "mintime_sync"
+    coordinated = True
+
+    def __init__(self, cfg: MintimeConfig, robot: RobotParams, period_s: float, box_nm: float | None = None,
+                 replan_gain: float = 0.05, floor_fraction: float = 0.25) -> None:
+        super().__init__(cfg, robot, period_s)
+        self.box_nm = robot.body_torque_limit_nm if box_nm is None else box_nm
+        self.replan_gain = replan_gain
+        self.floor_fraction = floor_fraction
+
+    def plan_accels(self, x: Sequence[float], target: Sequence[float], model: AxisModel,
+                    st: MintimeState) -> None:
+        ex, ey = x[0] - target[0], x[1] - target[1]
+        n = math.hypot(ex, ey)
+        for i in range(3):
+            st.accel[i] = self.plan_accel(model, i)
+        if not n > 1e-9:
+            st.authority = 0.0
+            return
+        d = model.delta_rad
+        k = authority_rad_s2(self.robot, d[0], d[1], ex / n, ey / n, self.box_nm)
+        st.authority = k
+        f = self.floor_fraction
+        for i, e in ((0, ex), (1, ey)):
+            a = self.accel_fraction * k * abs(e) / n
+            lo = f * st.accel[i]
+            st.accel[i] = a if a > lo else lo
+
+    def needs_replan(self, model: AxisModel, st: MintimeState) -> bool:
+        ex, ey = st.seg_x[0], st.seg_x[SEGMENTS]
+        n = math.hypot(ex, ey)
+        if not (n > 1e-9 and st.authority > 0.0):
+            return False
+        d = model.delta_rad
+        k = authority_rad_s2(self.robot, d[0], d[1], ex / n, ey / n, self.box_nm)
+        return k > st.authority * (1.0 + self.replan_gain)

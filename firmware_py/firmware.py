@@ -1,0 +1,493 @@
+"""The firmware: one deterministic control cycle (:meth:`Firmware.step`) and the loop (:meth:`run`).
+
+One cycle at t = clock.now_ns() (DESIGN §4)::
+
+    imu.poll → validity (age ≤ imu.max_age_ms, imu.fault_reason, finite)
+      → driver health (fault_reason, ready) → estimate (x, ẋ from the IMU;
+        δ1 = mean(steer1, steer3), δ2 = mean(steer2, steer4) from the steering joints'
+        measured positions; AxisModel/Allocator updated in place only when δ moved by
+        more than STEER_EPS_RAD) → state machine
+      → law (AIRBORNE only; zero otherwise) → clamp_axes(±body_torque_limit_nm)
+      → Allocator → Limits → send_torques per driver (mapped by motor name)
+      → drivers.poll → telemetry record
+
+Fail-safe: every fault found in a cycle (stale/invalid IMU, driver fault_reason such as
+heartbeat loss or bus-off, a failed send, an overrun burst, an exception anywhere in
+the step) puts the state machine in FAULT *before* the torque of that cycle is chosen,
+or — when found after sending (send failure, exception) — sends zero torque to every
+driver again in the same cycle. FAULT is latched until :meth:`clear_fault` in a cycle
+whose fault evaluation is clean.
+
+Timing: :meth:`run` uses absolute deadlines t_k = start + k·period (period =
+1/control.rate_hz, integer ns) through the injected :class:`~firmware_py.clock.Clock`,
+never a relative sleep. A step that ends after t_{k+1} is an overrun; the missed grid
+points are skipped (counted) so the loop stays phase-locked to the grid.
+``loop.overrun_fault_count`` consecutive overrunning cycles are a fault.
+
+The step allocates no containers: every list is preallocated here and written in place.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import math
+import threading
+from collections.abc import Callable, Sequence
+
+from drivers.imu import ImuSample, ImuSource
+from drivers.motor import AxisFeedback, MotorDriver
+from firmware_py.clock import Clock
+from firmware_py.config import Config
+from firmware_py.control.base import AttitudeLaw, Reference
+from firmware_py.errors import ConfigError
+from firmware_py.limits import Limits, actuator_names, guard_body_rates
+from firmware_py.model import Allocator, AxisModel, clamp_axes
+from firmware_py.state_machine import FaultCode, State, StateMachine
+from firmware_py.stats import LoopStats
+from firmware_py.telemetry import Recorder, TelemetryRing, TelemetryWriter
+
+_INF = float("inf")
+STEER_EPS_RAD = 1e-4      # re-solve model/allocator when a measured δ moved more than this (~0.006°)
+_AIRBORNE = State.AIRBORNE
+_ARMED = State.ARMED
+_FAULT = State.FAULT
+
+
+class _Route:
+    """One driver and which allocator outputs go to its axes (in the driver's axis order)."""
+
+    __slots__ = ("buf", "driver", "idx", "zeros")
+
+    def __init__(self, driver: MotorDriver, idx: tuple[int, ...]) -> None:
+        self.driver = driver
+        self.idx = idx
+        self.buf = [0.0] * len(idx)
+        self.zeros = (0.0,) * len(idx)
+
+
+class Firmware:
+    """The airborne-attitude controller wired to its IMU, motor drivers and clock.
+
+    ``telemetry_thread``: drain telemetry into ``recorder`` from a writer thread
+    (default: only when the clock is not a lockstep clock, i.e. has no ``advance``);
+    otherwise each step drains synchronously, which keeps lockstep runs deterministic.
+    ``rate_guard_rad_s``: optional body-rate guard (see :func:`limits.guard_body_rates`).
+    ``manage_gc``: ``agro run`` sets it — :meth:`start` collects and ``gc.freeze()``s the
+    start-up objects, and the cyclic collector is disabled while ARMED/AIRBORNE (a
+    collection walks every tracked object: milliseconds at this heap size, i.e. a missed
+    deadline in flight; the step creates no cyclic garbage, so nothing accumulates from
+    it) and re-enabled in IDLE/LANDED/FAULT and at shutdown.
+    """
+
+    def __init__(self, cfg: Config, imu: ImuSource, drivers: Sequence[MotorDriver], clock: Clock,
+                 law: AttitudeLaw, recorder: Recorder | None = None, *,
+                 telemetry_thread: bool | None = None, rate_guard_rad_s: float | None = None,
+                 manage_gc: bool = False, stats_capacity: int = 65536) -> None:
+        self.cfg = cfg
+        self.imu = imu
+        self.drivers = tuple(drivers)
+        self.clock = clock
+        self.law = law
+        self.recorder = recorder
+        p = cfg.robot
+        self.params = p
+        self.period_ns = round(1e9 / cfg.control.rate_hz)
+        self.max_age_ns = round(cfg.imu.max_age_ms * 1e6)
+        self.body_limit_nm = p.body_torque_limit_nm
+        self.rate_guard_rad_s = rate_guard_rad_s
+        self.overrun_fault_count = cfg.loop.overrun_fault_count
+        self.manage_gc = manage_gc
+
+        self.sample = ImuSample()
+        self.model = AxisModel.nominal(p)
+        self.allocator = Allocator.from_params(p)
+        self.delta_rad = [math.radians(p.steer_deg[0]), math.radians(p.steer_deg[1])]
+        self.law_state = law.new_state()
+        self.ref = Reference()
+        self.sm = StateMachine(cfg.state_machine)
+        self.limits = Limits.from_config(cfg)
+        self.body_nm = [0.0, 0.0, 0.0]
+        self.actuator_nm = [0.0] * 8
+        self.wheel_speed_rad_s = [0.0, 0.0, 0.0, 0.0]
+        self.sat_scale = 1.0
+        self.limit_flags = 0
+
+        self.names = actuator_names(cfg)
+        self._routes, self._fb = self._map_axes(self.names, self.drivers)
+        self.stats = LoopStats(stats_capacity)
+        self.ring = TelemetryRing(cfg.loop.telemetry_ring)
+        if telemetry_thread is None:
+            telemetry_thread = not hasattr(clock, "advance")
+        self._writer: TelemetryWriter | None = (
+            TelemetryWriter(self.ring, recorder) if (telemetry_thread and recorder is not None) else None)
+
+        # What the status line and tests read (written by the loop only).
+        self.cycle = 0
+        self.state = State.IDLE
+        self.fault_now = 0              # this cycle's fault evaluation (0 = clean)
+        self.imu_age_ns = 1 << 62
+        self.max_abs_torque_nm = 0.0    # max |actuator torque| since the status thread last reset it
+        self.exceptions = 0
+        self.last_exception = ""
+        self.send_failures = 0
+        self.last_send_error = ""
+        self._overrun_burst = False
+        self._started = False
+        self._shut = False
+        self._clear_req = False
+        # Called last by shutdown() (e.g. closing buses the assembly opened); must not raise.
+        self.on_shutdown: list[Callable[[], object]] = []
+        # Optional arm (+1) / disarm (-1) request from the IMU link (MAVLink COMPONENT_ARM_DISARM
+        # from a GCS: MavlinkImu.take_arm_request); polled each cycle.
+        take = getattr(imu, "take_arm_request", None)
+        self._take_arm: Callable[[], int] | None = take if callable(take) else None
+
+    # ----------------------------------------------------------- wiring ---
+    @staticmethod
+    def _map_axes(names: tuple[str, ...], drivers: tuple[MotorDriver, ...]
+                  ) -> tuple[tuple[_Route, ...], tuple[AxisFeedback, ...]]:
+        pos = {n: i for i, n in enumerate(names)}
+        fb: list[AxisFeedback | None] = [None] * len(names)
+        routes = []
+        for d in drivers:
+            idx = []
+            if len(d.names) != len(d.feedback):
+                raise ConfigError(f"driver {type(d).__name__}: {len(d.names)} names but "
+                                  f"{len(d.feedback)} feedback objects")
+            for name, f in zip(d.names, d.feedback, strict=True):
+                if name not in pos:
+                    raise ConfigError(f"driver axis {name!r}: not a configured motor "
+                                      f"(have: {', '.join(names)})")
+                i = pos[name]
+                if fb[i] is not None:
+                    raise ConfigError(f"motor {name!r}: driven by more than one driver axis")
+                fb[i] = f
+                idx.append(i)
+            routes.append(_Route(d, tuple(idx)))
+        missing = [n for n, f in zip(names, fb, strict=True) if f is None]
+        if missing:
+            raise ConfigError(f"motor {missing[0]!r}: no driver axis drives it "
+                              f"(missing: {', '.join(missing)})")
+        return tuple(routes), tuple(f for f in fb if f is not None)
+
+    # --------------------------------------------------------- commands ---
+    def arm(self) -> None:
+        """Request ARMED (waits until the IMU is fresh and all drivers are ready)."""
+        self.sm.request_arm()
+
+    def disarm(self) -> None:
+        self.sm.request_disarm()
+
+    def launch(self) -> None:
+        """Explicit 'airborne now' (from ARMED)."""
+        self.sm.request_launch()
+
+    def clear_fault(self) -> None:
+        """Clear a latched FAULT; honoured in the next cycle if no fault cause remains.
+
+        Drivers latch their own faults until restarted, so the clearing cycle first restarts
+        the start-up sequence of every driver that reports a fault (a dead bus or motor then
+        faults again when its heartbeat timeout runs out); arming waits until all are ready.
+        """
+        self._clear_req = True
+
+    # --------------------------------------------------------- lifecycle ---
+    def start(self) -> None:
+        """Open the IMU and begin every driver's start-up sequence (may block; not in the loop)."""
+        if self._started:
+            return
+        self.imu.open()
+        now = self.clock.now_ns()
+        for d in self.drivers:
+            d.start(now)
+        if self._writer is not None:
+            self._writer.start()
+        if self.manage_gc:
+            gc.collect()
+            gc.freeze()
+        self._started = True
+
+    def shutdown(self) -> None:
+        """Zero torque and idle on every driver, close IMU and recorder. Never raises."""
+        if self._shut:
+            return
+        self._shut = True
+        for r in self._routes:
+            with contextlib.suppress(Exception):
+                r.driver.send_torques(r.zeros, self.clock.now_ns())
+            with contextlib.suppress(Exception):
+                r.driver.safe_stop()
+        with contextlib.suppress(Exception):
+            self.imu.close()
+        if self._writer is not None:
+            with contextlib.suppress(Exception):
+                self._writer.stop()
+        if self.recorder is not None:
+            with contextlib.suppress(Exception):
+                self.ring.drain(self.recorder)
+            with contextlib.suppress(Exception):
+                self.recorder.close()
+        for fn in self.on_shutdown:
+            with contextlib.suppress(Exception):
+                fn()
+        if self.manage_gc:
+            gc.enable()
+            gc.unfreeze()
+
+    # ------------------------------------------------------------ cycle ---
+    def step(self) -> State:
+        """One control cycle at ``clock.now_ns()``; never raises (an exception is a FAULT)."""
+        now = self.clock.now_ns()
+        try:
+            return self._step(now)
+        except Exception as exc:
+            self._on_exception(now, exc)
+            return self.state
+
+    def _step(self, now: int) -> State:
+        s = self.sample
+        imu = self.imu
+        sm = self.sm
+        imu.poll(now, s)
+
+        if self._clear_req:
+            self._clear_req = False
+            if sm.state is _FAULT:
+                for rt in self._routes:
+                    if rt.driver.fault_reason(now):
+                        rt.driver.start(now)
+                sm.request_clear()
+
+        # ---- validity: IMU
+        fault = 0
+        reason = ""
+        prev = sm.state
+        active = prev is _ARMED or prev is _AIRBORNE
+        age = s.attitude_age_ns(now)
+        self.imu_age_ns = age
+        r = imu.fault_reason()
+        if r:
+            fault, reason = FaultCode.IMU_INVALID, r
+        elif (s.updates > 0 or active) and age > self.max_age_ns:
+            # Before the first sample ever arrived (start-up, IDLE) a missing IMU only blocks arming.
+            fault, reason = FaultCode.IMU_STALE, "imu attitude stale"
+        x, xdot, acc = s.attitude_rad, s.rates_rad_s, s.accel_m_s2
+        if not fault and not (-_INF < x[0] < _INF and -_INF < x[1] < _INF and -_INF < x[2] < _INF
+                              and -_INF < xdot[0] < _INF and -_INF < xdot[1] < _INF
+                              and -_INF < xdot[2] < _INF and -_INF < acc[0] < _INF
+                              and -_INF < acc[1] < _INF and -_INF < acc[2] < _INF):
+            fault, reason = FaultCode.IMU_INVALID, "imu sample not finite"
+        accel_fresh = s.accel_age_ns(now) <= self.max_age_ns
+        if not fault and active and not accel_fresh:
+            fault, reason = FaultCode.ACCEL_STALE, "imu accel stale"
+
+        # ---- validity: drivers (feedback from the previous poll)
+        all_ready = True
+        for rt in self._routes:
+            d = rt.driver
+            r = d.fault_reason(now)
+            if r and not fault:
+                fault, reason = FaultCode.DRIVER, r
+            if not d.ready:
+                all_ready = False
+        if not fault and active and not all_ready:
+            fault, reason = FaultCode.DRIVER_NOT_READY, "driver not ready"
+        if not fault and self._overrun_burst:
+            fault, reason = FaultCode.OVERRUN, "overrun burst"
+
+        # ---- estimate: steering angles and wheel speeds from the motor feedback
+        fb = self._fb
+        w = self.wheel_speed_rad_s
+        for i in range(4):
+            w[i] = fb[i].vel_rad_s
+        f1, f2, f3, f4 = fb[4], fb[5], fb[6], fb[7]
+        if f1.vel_rx_ns >= 0 and f3.vel_rx_ns >= 0 and f2.vel_rx_ns >= 0 and f4.vel_rx_ns >= 0:
+            d1 = 0.5 * (f1.pos_rad + f3.pos_rad)
+            d2 = 0.5 * (f2.pos_rad + f4.pos_rad)
+        else:
+            d1, d2 = self.delta_rad[0], self.delta_rad[1]
+        if not (-_INF < d1 < _INF and -_INF < d2 < _INF and -_INF < w[0] < _INF and -_INF < w[1] < _INF
+                and -_INF < w[2] < _INF and -_INF < w[3] < _INF):
+            if not fault:
+                fault, reason = FaultCode.FEEDBACK_INVALID, "motor feedback not finite"
+        else:
+            dl = self.delta_rad
+            if abs(d1 - dl[0]) > STEER_EPS_RAD or abs(d2 - dl[1]) > STEER_EPS_RAD:
+                dl[0] = d1
+                dl[1] = d2
+                self.model.update(self.params, d1, d2)
+                self.allocator.set_steering(d1, d2)
+
+        # ---- state machine
+        self.fault_now = fault
+        take = self._take_arm
+        if take is not None:
+            req = take()
+            if req > 0:
+                sm.request_arm()
+            elif req < 0:
+                sm.request_disarm()
+        can_arm = all_ready and not fault and age <= self.max_age_ns and accel_fresh
+        acc_norm = math.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]) if accel_fresh else 0.0
+        state = sm.update(now, fault, reason, acc_norm, accel_fresh, can_arm)
+        self.state = state
+        if state is not prev:
+            self._on_transition(prev, state)
+
+        # ---- law → body clamp → allocation → limits (torque only when AIRBORNE)
+        body = self.body_nm
+        act = self.actuator_nm
+        if state is _AIRBORNE:
+            self.law.step(x, xdot, self.ref, self.model, self.law_state, body)
+            clamp_axes(body, self.body_limit_nm)
+            if self.rate_guard_rad_s is not None:
+                guard_body_rates(body, xdot, self.rate_guard_rad_s)
+            self.sat_scale = self.allocator.allocate(body, act)
+            self.limit_flags = self.limits.apply(act, w)
+            m = self.max_abs_torque_nm
+            for i in range(8):
+                a = act[i] if act[i] >= 0.0 else -act[i]
+                if a > m:
+                    m = a
+            self.max_abs_torque_nm = m
+        else:
+            for i in range(3):
+                body[i] = 0.0
+            for i in range(8):
+                act[i] = 0.0
+            self.sat_scale = 1.0
+            self.limit_flags = 0
+
+        # ---- send (a failure is a fault; zero torque goes out again this cycle)
+        for rt in self._routes:
+            buf, idx = rt.buf, rt.idx
+            for j in range(len(idx)):
+                buf[j] = act[idx[j]]
+            try:
+                rt.driver.send_torques(buf, now)
+            except Exception as exc:
+                self._send_failed(now, exc)
+        if sm.state is not _FAULT:
+            for rt in self._routes:
+                r = rt.driver.fault_reason(now)
+                if r:  # e.g. the send just failed inside the driver (bus-off)
+                    sm.force_fault(now, FaultCode.CAN_SEND, r)
+                    self._zero_all(now)
+                    break
+        state = self.state = sm.state
+
+        # ---- receive feedback for the next cycle
+        for rt in self._routes:
+            rt.driver.poll(now)
+
+        self._record(now)
+        self.cycle += 1
+        return state
+
+    # ---------------------------------------------------------- helpers ---
+    def _on_transition(self, prev: State, state: State) -> None:
+        if state is _AIRBORNE:
+            self.law_state.reset()          # a new flight starts with L̂ = 0
+            self.ref.set_level()
+        if self.manage_gc:
+            if state is _ARMED or state is _AIRBORNE:
+                gc.disable()
+            else:
+                gc.enable()
+
+    def _zero_all(self, now: int) -> None:
+        """Zero torque to every driver, ignoring failures (fault path)."""
+        for i in range(8):
+            self.actuator_nm[i] = 0.0
+        for i in range(3):
+            self.body_nm[i] = 0.0
+        for rt in self._routes:
+            with contextlib.suppress(Exception):
+                rt.driver.send_torques(rt.zeros, now)
+
+    def _send_failed(self, now: int, exc: Exception) -> None:
+        self.send_failures += 1
+        self.last_send_error = f"{type(exc).__name__}: {exc}"
+        self.sm.force_fault(now, FaultCode.CAN_SEND, self.last_send_error)
+        self.state = _FAULT
+        self._zero_all(now)
+
+    def _on_exception(self, now: int, exc: Exception) -> None:
+        """Last resort: any exception in the step → FAULT and zero torque, no crash."""
+        self.exceptions += 1
+        self.last_exception = f"{type(exc).__name__}: {exc}"
+        try:
+            self.sm.force_fault(now, FaultCode.EXCEPTION, self.last_exception)
+        except Exception:  # pragma: no cover - force_fault only assigns attributes
+            self.sm.state = _FAULT
+        self.state = _FAULT
+        self.fault_now = FaultCode.EXCEPTION
+        self._zero_all(now)
+        with contextlib.suppress(Exception):
+            self._record(now)
+        self.cycle += 1
+
+    def _record(self, now: int) -> None:
+        ring = self.ring
+        rec = ring.slot()
+        if rec is not None:
+            s = self.sample
+            rec.t_ns = now
+            rec.cycle = self.cycle
+            rec.state = self.state
+            rec.fault_code = self.sm.fault_code
+            rec.attitude_rad[:] = s.attitude_rad
+            rec.rates_rad_s[:] = s.rates_rad_s
+            rec.body_cmd_nm[:] = self.body_nm
+            rec.actuator_nm[:] = self.actuator_nm
+            rec.steer_rad[:] = self.delta_rad
+            rec.sat_scale = self.sat_scale
+            rec.limit_flags = self.limit_flags
+            rec.overruns = self.stats.overruns
+            age = self.imu_age_ns
+            rec.imu_age_ns = age if age < (1 << 62) else -1
+            ring.commit()
+        if self._writer is None:
+            ring.drain(self.recorder)
+
+    # ------------------------------------------------------------- loop ---
+    def run(self, max_cycles: int | None = None, stop: threading.Event | None = None) -> LoopStats:
+        """Run cycles on absolute deadlines start + k·period until ``max_cycles`` or ``stop``.
+
+        Calls :meth:`start` first if needed; does not call :meth:`shutdown` (the caller
+        decides when the axes go idle). Returns the loop statistics.
+        """
+        self.start()
+        clock = self.clock
+        period = self.period_ns
+        stats = self.stats
+        limit = self.overrun_fault_count
+        start = clock.now_ns()
+        k = 0
+        n = 0
+        while max_cycles is None or n < max_cycles:
+            if stop is not None and stop.is_set():
+                break
+            deadline = start + k * period
+            clock.sleep_until(deadline)
+            t0 = clock.now_ns()
+            self.step()
+            t1 = clock.now_ns()
+            n += 1
+            k += 1
+            nxt = start + k * period
+            if t1 > nxt:
+                missed = (t1 - nxt - 1) // period + 1   # grid points in [nxt, t1)
+                k += missed
+                stats.overrun(missed)
+                if stats.consecutive_overruns >= limit and not self._overrun_burst:
+                    self._overrun_burst = True
+                    self.sm.force_fault(t1, FaultCode.OVERRUN, "overrun burst")
+                    self.state = _FAULT
+                    self._zero_all(t1)
+            else:
+                stats.on_time()
+                self._overrun_burst = False
+            stats.record(t0 - deadline, t1 - t0, self.imu_age_ns)
+        return stats

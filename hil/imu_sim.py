@@ -1,0 +1,320 @@
+"""Simulated autopilot IMU: MAVLink2 ATTITUDE, ATTITUDE_QUATERNION and HIGHRES_IMU from a truth state.
+
+Lockstep API: ``tick(now_ns, attitude_rad, rates_rad_s, specific_force_m_s2)`` first
+handles what the firmware sent (SET_MESSAGE_INTERVAL → new stream period + COMMAND_ACK),
+then, for every stream whose next sample time t_k = t_0 + k·period is ≤ now_ns, samples
+the truth given to this tick, adds noise and bias, encodes the frame and queues it to
+become visible at t_k + latency_s (+ a latency spike); finally writes every queued frame
+whose visible time is ≤ now_ns to the transport, in order. ``time_boot_ms`` /
+``time_usec`` are (t_k − boot_ns) on the sim clock. A tick that falls more than one period
+behind skips the missed samples (no burst after a pause).
+
+Measurement model (per message, seeded ``numpy`` generator, fixed draw order):
+angle = truth + N(0, attitude_noise_rad), rate = truth + rate_bias + N(0, rate_noise_rad_s),
+accel = specific_force + accel_bias + N(0, accel_noise_m_s2). Specific force is what an
+accelerometer reads: f = Rᵀ(a − g) in the body frame (FRD, NED world, g = +9.80665 ẑ):
+|f| ≈ 9.81 at rest, ≈ 0 in free fall — :func:`specific_force_body` computes it.
+
+Faults (:class:`ImuFault`, active for start_s ≤ now < end_s on the tick clock, seconds =
+now_ns / 1e9): DROPOUT (frames generated, sequence numbers used, never delivered → the
+firmware sees silence, then a sequence gap), NAN (attitude fields NaN), LATENCY_SPIKE
+(value = extra seconds), BAD_CRC (CRC bytes flipped), SEQ_GAP (each frame dropped with
+probability value, from a separate RNG so the noise sequence does not change), GARBAGE
+(value bytes of random junk each tick).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from drivers.mavlink_link import MavlinkCodec, MavlinkTransport, PymavlinkTransport, parse_signing_key
+
+G0_M_S2 = 9.80665
+MSG_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+MSG_ATTITUDE_QUATERNION = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+MSG_HIGHRES_IMU = mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU
+HIGHRES_FIELDS_ACC_GYRO = 0b111111   # xacc..zacc, xgyro..zgyro updated
+STREAM_IDS = (MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_HIGHRES_IMU)
+
+
+class ImuFaultKind(StrEnum):
+    DROPOUT = "dropout"
+    NAN = "nan"
+    LATENCY_SPIKE = "latency_spike"
+    BAD_CRC = "bad_crc"
+    SEQ_GAP = "seq_gap"
+    GARBAGE = "garbage"
+
+
+@dataclass(frozen=True)
+class ImuFault:
+    """A fault active for start_s ≤ t < end_s (tick clock); ``value`` as the kind needs it."""
+
+    kind: ImuFaultKind
+    start_s: float
+    end_s: float = math.inf
+    value: float = 0.0
+
+    def active(self, t_s: float) -> bool:
+        return self.start_s <= t_s < self.end_s
+
+
+@dataclass(frozen=True)
+class ImuSimConfig:
+    """Stream rates (Hz, 0 = off) before the firmware asks for others, noise, bias, latency."""
+
+    attitude_rate_hz: float = 100.0
+    quaternion_rate_hz: float = 0.0
+    highres_rate_hz: float = 100.0
+    attitude_noise_rad: float = 0.0
+    rate_noise_rad_s: float = 0.0
+    accel_noise_m_s2: float = 0.0
+    rate_bias_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    accel_bias_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    latency_s: float = 0.0
+    seed: int = 0
+    system_id: int = 1
+    component_id: int = 1            # MAV_COMP_ID_AUTOPILOT1
+    signing_key_hex: str = ""
+    signing_timestamp: int = 0       # 10 µs units; outgoing signatures start here (+ sim time)
+    boot_ns: int = 0                 # sim time of the autopilot's boot (time_boot_ms = 0)
+    faults: tuple[ImuFault, ...] = field(default_factory=tuple)
+
+
+def specific_force_body(attitude_rad: Sequence[float], accel_world_m_s2: Sequence[float],
+                        g_m_s2: float = G0_M_S2) -> tuple[float, float, float]:
+    """f = Rᵀ(a − g): accelerometer reading (body FRD) for inertial acceleration a (NED, g = +z)."""
+    r, p, y = attitude_rad
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    vx, vy, vz = accel_world_m_s2[0], accel_world_m_s2[1], accel_world_m_s2[2] - g_m_s2
+    # R = Rz(y) Ry(p) Rx(r); body = Rᵀ world
+    bx = cp * cy * vx + cp * sy * vy - sp * vz
+    by = (sr * sp * cy - cr * sy) * vx + (sr * sp * sy + cr * cy) * vy + sr * cp * vz
+    bz = (cr * sp * cy + sr * sy) * vx + (cr * sp * sy - sr * cy) * vy + cr * cp * vz
+    return bx, by, bz
+
+
+def euler_to_quaternion(r: float, p: float, y: float) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of the ZYX Euler angles (roll r, pitch p, yaw y) [rad]."""
+    cr, sr = math.cos(r * 0.5), math.sin(r * 0.5)
+    cp, sp = math.cos(p * 0.5), math.sin(p * 0.5)
+    cy, sy = math.cos(y * 0.5), math.sin(y * 0.5)
+    return (cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy)
+
+
+class ImuSimStats:
+    __slots__ = ("acks_sent", "bytes_sent", "commands", "corrupted", "dropped", "generated", "sent")
+
+    def __init__(self) -> None:
+        self.generated = 0     # frames sampled
+        self.sent = 0          # frames written to the transport
+        self.dropped = 0       # dropout / seq-gap faults
+        self.corrupted = 0     # bad-CRC fault
+        self.bytes_sent = 0
+        self.commands = 0      # COMMAND_LONGs handled
+        self.acks_sent = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {k: getattr(self, k) for k in self.__slots__}
+
+
+class ImuSimulator:
+    """A MAVLink autopilot streaming attitude/IMU from a given truth (see module docstring)."""
+
+    def __init__(self, transport: MavlinkTransport, cfg: ImuSimConfig | None = None) -> None:
+        self.cfg = cfg = cfg if cfg is not None else ImuSimConfig()
+        self.transport = transport
+        key = parse_signing_key(cfg.signing_key_hex)
+        self.codec = MavlinkCodec(cfg.system_id, cfg.component_id, key, cfg.signing_timestamp)
+        self.signed = key is not None
+        seeds = np.random.SeedSequence(cfg.seed).spawn(2)
+        self.rng = np.random.default_rng(seeds[0])
+        self.fault_rng = np.random.default_rng(seeds[1])
+        self.faults: list[ImuFault] = list(cfg.faults)
+        self.default_rates_hz = {MSG_ATTITUDE: cfg.attitude_rate_hz,
+                                 MSG_ATTITUDE_QUATERNION: cfg.quaternion_rate_hz,
+                                 MSG_HIGHRES_IMU: cfg.highres_rate_hz}
+        self.rates_hz: dict[int, float] = dict(self.default_rates_hz)
+        self._next_due_ns: dict[int, int | None] = dict.fromkeys(STREAM_IDS)
+        self._queue: deque[tuple[int, bytes]] = deque()
+        self.stats = ImuSimStats()
+        self.latency_ns = round(cfg.latency_s * 1e9)
+        self.now_ns = cfg.boot_ns
+
+    @classmethod
+    def over_udp(cls, url: str, cfg: ImuSimConfig | None = None) -> ImuSimulator:
+        """Real-time mode: a simulator sending to ``url`` (e.g. ``udpout:127.0.0.1:14550``), opened."""
+        sim_cfg = cfg if cfg is not None else ImuSimConfig()
+        transport = PymavlinkTransport(url, source_system=sim_cfg.system_id,
+                                       source_component=sim_cfg.component_id)
+        transport.open()
+        return cls(transport, sim_cfg)
+
+    # ---- configuration ----------------------------------------------------------------------
+    def add_fault(self, fault: ImuFault) -> None:
+        self.faults.append(fault)
+
+    def set_rate(self, msg_id: int, rate_hz: float) -> None:
+        """Change a stream's rate (0 = off); the next sample is due one new period from now."""
+        if msg_id not in self.rates_hz:
+            raise ValueError(f"imu sim: no stream for message id {msg_id} (have {sorted(self.rates_hz)})")
+        if not (rate_hz >= 0.0 and math.isfinite(rate_hz)):
+            raise ValueError(f"imu sim: rate_hz must be finite and >= 0, got {rate_hz}")
+        self.rates_hz[msg_id] = rate_hz
+        self._next_due_ns[msg_id] = None
+
+    def _fault(self, kind: ImuFaultKind, t_s: float) -> ImuFault | None:
+        for f in self.faults:
+            if f.kind == kind and f.active(t_s):
+                return f
+        return None
+
+    # ---- lockstep ---------------------------------------------------------------------------
+    def tick(self, now_ns: int, attitude_rad: Sequence[float], rates_rad_s: Sequence[float],
+             specific_force_m_s2: Sequence[float]) -> int:
+        """Handle commands, sample due streams, deliver visible frames; return frames written."""
+        self.now_ns = now_ns
+        self._handle_input(now_ns)
+        t_s = now_ns * 1e-9
+        if self.signed:
+            cfg = self.cfg
+            self.codec.advance_signing_time(cfg.signing_timestamp + (now_ns - cfg.boot_ns) // 10_000)
+        for msg_id in STREAM_IDS:
+            rate = self.rates_hz[msg_id]
+            if rate <= 0.0:
+                continue
+            period_ns = round(1e9 / rate)
+            due = self._next_due_ns[msg_id]
+            if due is None or due < now_ns - period_ns:
+                due = now_ns                      # (re)start, or skip samples missed in a pause
+            while due <= now_ns:
+                self._sample(msg_id, due, t_s, attitude_rad, rates_rad_s, specific_force_m_s2)
+                due += period_ns
+            self._next_due_ns[msg_id] = due
+        garbage = self._fault(ImuFaultKind.GARBAGE, t_s)
+        if garbage is not None and garbage.value >= 1.0:
+            junk = self.fault_rng.integers(0, 256, int(garbage.value), dtype=np.uint8).tobytes()
+            self.transport.write(junk)
+            self.stats.bytes_sent += len(junk)
+        return self._deliver(now_ns)
+
+    def _deliver(self, now_ns: int) -> int:
+        n = 0
+        q = self._queue
+        while q and q[0][0] <= now_ns:
+            data = q.popleft()[1]
+            self.transport.write(data)
+            self.stats.sent += 1                  # includes COMMAND_ACKs
+            self.stats.bytes_sent += len(data)
+            n += 1
+        return n
+
+    def pending(self) -> int:
+        """Frames sampled but not yet visible (latency)."""
+        return len(self._queue)
+
+    def _sample(self, msg_id: int, t_ns: int, t_s: float, att: Sequence[float], rates: Sequence[float],
+                sf: Sequence[float]) -> None:
+        cfg = self.cfg
+        rng = self.rng
+        boot_ns = t_ns - cfg.boot_ns
+        if boot_ns < 0:
+            boot_ns = 0
+        mav = self.codec.mav
+        rb = cfg.rate_bias_rad_s
+        nr = rng.normal(0.0, 1.0, 3) * cfg.rate_noise_rad_s if cfg.rate_noise_rad_s > 0.0 else (0.0, 0.0, 0.0)
+        wx, wy, wz = (float(rates[0] + rb[0] + nr[0]), float(rates[1] + rb[1] + nr[1]),
+                      float(rates[2] + rb[2] + nr[2]))
+        nan = self._fault(ImuFaultKind.NAN, t_s) is not None
+        msg: Any
+        if msg_id == MSG_HIGHRES_IMU:
+            ab = cfg.accel_bias_m_s2
+            na = (rng.normal(0.0, 1.0, 3) * cfg.accel_noise_m_s2 if cfg.accel_noise_m_s2 > 0.0
+                  else (0.0, 0.0, 0.0))
+            msg = mav.highres_imu_encode(boot_ns // 1000, float(sf[0] + ab[0] + na[0]),
+                                         float(sf[1] + ab[1] + na[1]), float(sf[2] + ab[2] + na[2]),
+                                         wx, wy, wz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 20.0,
+                                         HIGHRES_FIELDS_ACC_GYRO, 0)
+        else:
+            na = (rng.normal(0.0, 1.0, 3) * cfg.attitude_noise_rad if cfg.attitude_noise_rad > 0.0
+                  else (0.0, 0.0, 0.0))
+            r, p, y = float(att[0] + na[0]), float(att[1] + na[1]), float(att[2] + na[2])
+            tb = (boot_ns // 1_000_000) & 0xFFFFFFFF
+            if msg_id == MSG_ATTITUDE:
+                if nan:
+                    r = p = y = math.nan
+                msg = mav.attitude_encode(tb, r, p, y, wx, wy, wz)
+            else:
+                qw, qx, qy, qz = euler_to_quaternion(r, p, y)
+                if nan:
+                    qw = qx = qy = qz = math.nan
+                msg = mav.attitude_quaternion_encode(tb, qw, qx, qy, qz, wx, wy, wz)
+        data = self.codec.encode(msg)
+        self.stats.generated += 1
+        if self._fault(ImuFaultKind.DROPOUT, t_s) is not None:
+            self.stats.dropped += 1
+            return
+        gap = self._fault(ImuFaultKind.SEQ_GAP, t_s)
+        if gap is not None and self.fault_rng.random() < gap.value:
+            self.stats.dropped += 1
+            return
+        if self._fault(ImuFaultKind.BAD_CRC, t_s) is not None:
+            buf = bytearray(data)
+            i = len(buf) - 2 - (13 if buf[2] & mavlink2.MAVLINK_IFLAG_SIGNED else 0)
+            buf[i] ^= 0xFF
+            buf[i + 1] ^= 0x5A
+            data = bytes(buf)
+            self.stats.corrupted += 1
+        spike = self._fault(ImuFaultKind.LATENCY_SPIKE, t_s)
+        visible = t_ns + self.latency_ns + (round(spike.value * 1e9) if spike is not None else 0)
+        self._queue.append((visible, data))
+
+    # ---- commands from the firmware ---------------------------------------------------------
+    def _handle_input(self, now_ns: int) -> None:
+        codec = self.codec
+        while True:
+            data = self.transport.read()
+            if not data:
+                return
+            msg = codec.feed(data)
+            while msg is not None:
+                if msg._header.msgId == mavlink2.MAVLINK_MSG_ID_COMMAND_LONG:
+                    self._on_command(msg)
+                msg = codec.next()
+
+    def _on_command(self, msg: Any) -> None:
+        cfg = self.cfg
+        if msg.target_system not in (0, cfg.system_id) or msg.target_component not in (0, cfg.component_id):
+            return
+        self.stats.commands += 1
+        result = mavlink2.MAV_RESULT_UNSUPPORTED
+        if msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id = int(msg.param1)
+            interval_us = msg.param2
+            if msg_id in self.rates_hz and math.isfinite(interval_us):
+                if interval_us == 0.0:
+                    rate = self.default_rates_hz[msg_id]
+                elif interval_us < 0.0:
+                    rate = 0.0
+                else:
+                    rate = 1e6 / interval_us
+                self.set_rate(msg_id, rate)
+                result = mavlink2.MAV_RESULT_ACCEPTED
+            else:
+                result = mavlink2.MAV_RESULT_DENIED
+        h = msg._header
+        ack = self.codec.mav.command_ack_encode(msg.command, result, 0, 0, h.srcSystem, h.srcComponent)
+        # queued behind the frames already sampled: the link stays in sequence-number order
+        self._queue.append((self.now_ns, self.codec.encode(ack)))
+        self.stats.acks_sent += 1

@@ -1,0 +1,367 @@
+"""Lockstep HIL: the unchanged firmware flies the simulated robot in one process, on a simulated clock.
+
+Wiring (DESIGN §7): python-can ``virtual`` buses (channel names unique per run), one
+:class:`~hil.odrive_sim.SimOdrive` per bus, :class:`~hil.imu_sim.ImuSimulator` over a
+:class:`~drivers.mavlink_link.MemoryLink`, and the firmware (:class:`firmware_py.firmware.Firmware`
+with :class:`~drivers.odrive.OdriveDriver` and :class:`~drivers.mavlink_imu.MavlinkImu`, as
+``agro run`` builds them) on a :class:`~firmware_py.clock.SimClock`. The firmware's
+``run`` loop calls ``clock.sleep_until(t_{k+1})`` after step k; the clock's ``on_advance(t_k,
+t_{k+1})`` is where the world moves:
+
+    SimOdrives consume the step's setpoints → robot integrates [t_k, t_{k+1}) (ZOH) →
+    encoder feedback at t_{k+1} → IMU samples the truth at t_{k+1} → CAN sniffers log frames
+
+so step k+1 reads x(t_{k+1}) with zero latency, exactly the sampling of ``agro sim``.
+Nothing depends on wall time: the same seed gives byte-identical CAN traffic
+(:attr:`LockstepResult.frame_log`).
+
+Metrics: t = 0 is the first AIRBORNE cycle (control start), as in ``agro sim``; the window
+ends at ground impact. settle_ms etc. are computed from the robot's *true* attitude.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+
+from drivers import cansimple as cs
+from drivers.mavlink_imu import MavlinkImu
+from drivers.mavlink_link import MemoryLink
+from drivers.odrive import OdriveDriver
+from firmware_py.assembly import build_firmware
+from firmware_py.clock import SimClock
+from firmware_py.config import Config
+from firmware_py.control import make_law
+from firmware_py.firmware import Firmware
+from firmware_py.state_machine import State
+from firmware_py.telemetry import Recorder
+from hil.metrics import settle_ms
+from hil.rig import FaultyBus, ImuRig, MotorRig, fault_window_ns, first_fault_ns
+from hil.scenario import Scenario
+
+_RUN_IDS = itertools.count()
+
+
+def unique_channel(prefix: str) -> str:
+    """A virtual-bus channel name no other run in this process (or another) shares."""
+    return f"{prefix}-{os.getpid()}-{next(_RUN_IDS)}-{time.monotonic_ns()}"
+
+
+@dataclass
+class FlightSeries:
+    """Per control period k (t_k on the run clock): truth, firmware state and commands."""
+
+    t_ns: list[int] = field(default_factory=list)
+    attitude_rad: list[tuple[float, float, float]] = field(default_factory=list)
+    rates_rad_s: list[tuple[float, float, float]] = field(default_factory=list)
+    state: list[int] = field(default_factory=list)
+    body_cmd_nm: list[tuple[float, float, float]] = field(default_factory=list)
+    applied_nm: list[tuple[float, ...]] = field(default_factory=list)
+    wheel_speed_rad_s: list[tuple[float, ...]] = field(default_factory=list)
+    delta_rad: list[tuple[float, ...]] = field(default_factory=list)
+    l_hat: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+@dataclass
+class HilResult:
+    """One HIL run: series, counters and the evaluation against the scenario's expectation."""
+
+    scenario: Scenario
+    controller: str
+    mode: str
+    adaptive: bool
+    period_s: float
+    series: FlightSeries
+    frame_log: list[tuple[int, str, int, bytes]]
+    frames_sent: int
+    frames_received: int
+    frames_lost: int
+    overruns: int
+    wall_s: float
+    sim_s: float
+    fault_reason: str
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    # ------------------------------------------------------------ evaluation ---
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else math.inf
+
+    def _first(self, state: State) -> int | None:
+        for k, s in enumerate(self.series.state):
+            if s == state:
+                return k
+        return None
+
+    @property
+    def impact_ns(self) -> int:
+        return round(self.scenario.throw.impact_time_s * 1e9)
+
+    def flight_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, int | None]:
+        """(t_s since control start, truth attitude (rad), body torque cmd, control start index),
+        over [control start, impact]; the attitude at impact is the last row."""
+        k0 = self._first(State.AIRBORNE)
+        ser = self.series
+        t = np.asarray(ser.t_ns, dtype=np.int64)
+        if k0 is None:
+            return np.empty(0), np.empty((0, 3)), np.empty((0, 3)), None
+        k1 = int(np.searchsorted(t, self.impact_ns, side="left"))
+        k1 = min(max(k1, k0 + 1), len(t))
+        att = np.asarray(ser.attitude_rad[k0:k1])
+        body = np.asarray(ser.body_cmd_nm[k0:k1])
+        ts = (t[k0:k1] - t[k0]) * 1e-9
+        return ts, att, body, k0
+
+    def summary(self) -> dict[str, Any]:
+        """The DESIGN §8 keys plus mode, scenario, outcome, frames_sent, frames_lost, overruns,
+        realtime_factor (simulated seconds per wall second) and the evaluation."""
+        sc = self.scenario
+        ts, att, body, k0 = self.flight_arrays()
+        at_imp = self.extra.get("attitude_at_impact_rad")
+        if at_imp is not None and ts.size:
+            ts = np.append(ts, (self.impact_ns - self.series.t_ns[k0 or 0]) * 1e-9)
+            att = np.vstack([att, np.asarray(at_imp)[None, :]])
+        err = -np.degrees(att) if att.size else np.empty((0, 3))
+        settle: dict[str, float | None] = (settle_ms(ts, err) if ts.size
+                                           else {"5": None, "2": None, "1": None, "0.5": None})
+        release_ns = round(sc.throw.release_s * 1e9)
+        ctrl_ms = (self.series.t_ns[k0] - release_ns) / 1e6 if k0 is not None else None
+        out: dict[str, Any] = {
+            "controller": self.controller,
+            "scenario": sc.name,
+            "mode": self.mode,
+            "settle_ms": settle,
+            "final_error_deg": float(np.max(np.abs(err[-1]))) if err.size else None,
+            "impact_attitude_deg": [float(v) for v in np.degrees(at_imp)] if at_imp is not None else None,
+            "peak_torque_nm": [float(v) for v in np.max(np.abs(body), axis=0)] if body.size else [0.0] * 3,
+            "control_start_ms": ctrl_ms,
+            "flight_ms": round(sc.throw.flight_s * 1e3, 3),
+        }
+        if self.adaptive:
+            # No external disturbance is injected in HIL (L = 0), so this is mean |L̂| after 0.7 s.
+            n = len(ts) - (1 if at_imp is not None and ts.size else 0)
+            lh = np.asarray(self.series.l_hat[k0:k0 + n]) if k0 is not None else np.empty((0, 3))
+            after = lh[ts[:n] >= 0.7] if lh.size else lh
+            out["disturbance_estimate_error"] = float(np.mean(np.abs(after))) if after.size else None
+        out.update(self.evaluate(settle, ctrl_ms))
+        out.update({
+            "frames_sent": self.frames_sent,
+            "frames_received": self.frames_received,
+            "frames_lost": self.frames_lost,
+            "overruns": self.overruns,
+            "realtime_factor": round(self.realtime_factor, 3),
+            "sim_s": round(self.sim_s, 6),
+            "wall_s": round(self.wall_s, 3),
+        })
+        out.update({k: v for k, v in self.extra.items() if k != "attitude_at_impact_rad"})
+        return out
+
+    def evaluate(self, settle: dict[str, float | None], ctrl_ms: float | None) -> dict[str, Any]:
+        """Compare the run with the scenario's expectation (DESIGN: lands upright / faults to zero)."""
+        sc, ex = self.scenario, self.scenario.expect
+        period_ns = round(self.period_s * 1e9)
+        k_fault = self._first(State.FAULT)
+        t_fault = self.series.t_ns[k_fault] if k_fault is not None else None
+        at_imp = self.extra.get("attitude_at_impact_rad")
+        why: list[str] = []
+        res: dict[str, Any] = {"expected": ex.outcome, "expected_text": ex.describe()}
+        if ex.outcome == "fault_zero_torque":
+            t_inj = first_fault_ns(sc)
+            assert t_inj is not None
+            if t_fault is None:
+                why.append("never entered FAULT")
+            else:
+                detect_ms = (t_fault - t_inj) / 1e6
+                res["fault_detect_ms"] = round(detect_ms, 3)
+                if detect_ms > ex.detect_ms:
+                    why.append(f"FAULT {detect_ms:.1f} ms after injection (limit {ex.detect_ms:g} ms)")
+                if detect_ms < 0:
+                    why.append(f"FAULT {-detect_ms:.1f} ms before the injection ({self.fault_reason})")
+                last = self.last_nonzero_torque_frame_ns()
+                res["last_nonzero_torque_after_fault_ms"] = (
+                    round((last - t_fault) / 1e6, 3) if last is not None and last >= t_fault else None)
+                if last is not None and last > t_fault + period_ns:
+                    why.append(f"non-zero torque frame {(last - t_fault) / 1e6:.1f} ms after FAULT")
+                zero = self.applied_zero_ns(k_fault)
+                res["applied_torque_zero_after_fault_ms"] = (
+                    round((zero - t_fault) / 1e6, 3) if zero is not None else None)
+            achieved = "fault_zero_torque" if not why else "failed"
+        else:
+            if t_fault is not None:
+                why.append(f"FAULT at {t_fault / 1e6:.1f} ms: {self.fault_reason}")
+            if ctrl_ms is None:
+                why.append("never AIRBORNE")
+            if at_imp is None:
+                why.append("no impact within the run")
+            else:
+                tilt = max(abs(math.degrees(at_imp[0])), abs(math.degrees(at_imp[1])))
+                res["impact_tilt_deg"] = round(tilt, 4)
+                if tilt > ex.upright_deg:
+                    why.append(f"|roll|,|pitch| {tilt:.2f} deg at impact (limit {ex.upright_deg:g})")
+            s = settle.get(ex.settle_deg)
+            if s is None:
+                why.append(f"never inside {ex.settle_deg} deg")
+            elif ctrl_ms is not None and s + ctrl_ms > ex.within_ms:
+                why.append(f"inside {ex.settle_deg} deg {s + ctrl_ms:.0f} ms after release "
+                           f"(limit {ex.within_ms:g})")
+            achieved = ex.outcome if not why else "failed"
+        res["outcome"] = achieved
+        res["passed"] = not why
+        res["why"] = "; ".join(why)
+        res["fault_reason"] = self.fault_reason
+        return res
+
+    def last_nonzero_torque_frame_ns(self) -> int | None:
+        """Time of the last Set_Input_Torque frame with a non-zero value seen on any bus."""
+        last = None
+        for t, _bus, arb, data in self.frame_log:
+            if arb & cs.CMD_MASK == cs.Cmd.SET_INPUT_TORQUE and len(data) >= 4:
+                try:
+                    v = cs.parse_input_torque(arb, data)
+                except ValueError:
+                    continue
+                if v != 0.0:
+                    last = t
+        return last
+
+    def applied_zero_ns(self, k_from: int | None) -> int | None:
+        """First t ≥ series[k_from] from which the torque reaching the robot stays zero."""
+        if k_from is None:
+            return None
+        ser = self.series
+        zero_from = None
+        for k in range(k_from, len(ser.t_ns)):
+            if any(v != 0.0 for v in ser.applied_nm[k]):
+                zero_from = None
+            elif zero_from is None:
+                zero_from = ser.t_ns[k]
+        return zero_from
+
+
+class Sniffer:
+    """One more node on each virtual channel: logs every frame with the simulated time."""
+
+    def __init__(self, buses: dict[str, can.BusABC]) -> None:
+        self.buses = buses
+        self.log: list[tuple[int, str, int, bytes]] = []
+
+    def drain(self, t_ns: int) -> None:
+        for name, bus in self.buses.items():
+            while True:
+                msg = bus.recv(timeout=0)
+                if msg is None:
+                    break
+                self.log.append((t_ns, name, msg.arbitration_id, bytes(msg.data)))
+
+
+RecorderFactory = Callable[[Callable[[], int], Config, str], Recorder]
+
+
+def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
+                 recorder_factory: RecorderFactory | None = None,
+                 progress: Callable[[float], None] | None = None) -> HilResult:
+    """Fly one scenario in lockstep.
+
+    ``recorder_factory(clock.now_ns, cfg, law)`` builds the flight recorder (``--record``);
+    ``progress(sim_seconds)`` is called every 50 ms of simulated time.
+    """
+    fw_cfg = sc.firmware_config(cfg)
+    law = make_law(controller, fw_cfg)
+    tag = unique_channel("agro-hil")
+    channels = {b.name: f"{tag}-{b.name}" for b in cfg.can.buses}
+
+    def vbus(name: str) -> can.BusABC:
+        return can.Bus(interface="virtual", channel=channels[name], receive_own_messages=False)
+
+    fw_raw = {n: vbus(n) for n in channels}
+    sim_buses = {n: vbus(n) for n in channels}
+    sniff = Sniffer({n: vbus(n) for n in channels})
+    flood = {n: vbus(n) for n in channels} if any(f.kind == "can_flood" for f in sc.faults) else {}
+    fw_buses = {n: FaultyBus(b, n, seed * 1009 + i) for i, (n, b) in enumerate(fw_raw.items())}
+    rig = MotorRig(cfg, sc, sim_buses, flood, seed=seed)
+    link = MemoryLink()
+    imu_rig = ImuRig(link.sim_end(), sc, rig.robot, seed)
+
+    ser = FlightSeries()
+    period_ns = round(1e9 / cfg.control.rate_hz)
+    clock = SimClock(0)
+    fw_box: list[Firmware] = []
+    bus_faults = [(f, *fault_window_ns(sc, f)) for f in sc.faults if f.kind in ("can_drop", "bus_off")]
+    next_progress = [0]
+
+    def on_advance(t0: int, t1: int) -> None:
+        fw = fw_box[0]
+        r = rig.robot
+        ser.t_ns.append(t0)
+        ser.attitude_rad.append((r.state[0], r.state[1], r.state[2]))
+        ser.rates_rad_s.append((r.state[3], r.state[4], r.state[5]))
+        ser.state.append(int(fw.state))
+        ser.body_cmd_nm.append((fw.body_nm[0], fw.body_nm[1], fw.body_nm[2]))
+        ser.l_hat.append((fw.law_state.l_hat[0], fw.law_state.l_hat[1], fw.law_state.l_hat[2]))
+        for f, start, end in bus_faults:
+            for name, b in fw_buses.items():
+                if f.bus not in ("all", name):
+                    continue
+                if f.kind == "bus_off" and t0 >= start:
+                    b.go_bus_off()
+                elif f.kind == "can_drop":
+                    b.drop_probability = f.probability if start <= t0 < end else 0.0
+        rig.advance(t0, t1)
+        ser.applied_nm.append(tuple(rig.applied_nm))
+        ser.wheel_speed_rad_s.append(tuple(r.wheel_speed_rad_s()))
+        ser.delta_rad.append(tuple(r.delta_rad))
+        imu_rig.tick(t1)
+        sniff.drain(t0)
+        if progress is not None and t1 >= next_progress[0]:
+            next_progress[0] = t1 + 50_000_000
+            progress(t1 * 1e-9)
+
+    clock.on_advance = on_advance
+    recorder = recorder_factory(clock.now_ns, fw_cfg, controller) if recorder_factory is not None else None
+    imu = MavlinkImu(fw_cfg.imu, transport=link.firmware_end(),
+                     tap=recorder.mavlink if recorder is not None else None)
+    # The firmware exactly as `agro run` wires it, with our buses and IMU link.
+    fw = build_firmware(fw_cfg, clock, buses=fw_buses, imu=imu, recorder=recorder, law=law,
+                        telemetry_thread=False)
+    drivers = [d for d in fw.drivers if isinstance(d, OdriveDriver)]
+    fw_box.append(fw)
+    fw.arm()
+    n_cycles = math.ceil(sc.run_s * 1e9 / period_ns)
+    wall0 = time.perf_counter()
+    try:
+        fw.run(max_cycles=n_cycles)
+    finally:
+        fw.shutdown()
+    wall = time.perf_counter() - wall0
+    sniff.drain(clock.now_ns())
+    reason = fw.sm.fault_reason if hasattr(fw.sm, "fault_reason") else ""
+    lost = sum(b.dropped_tx + b.dropped_rx + b.refused_tx for b in fw_buses.values())
+    sent = len(sniff.log) + sum(b.dropped_tx for b in fw_buses.values())
+    received_fw = sum(d.stats.frames_rx for d in drivers)
+    extra: dict[str, Any] = {
+        "attitude_at_impact_rad": rig.robot.attitude_at_impact_rad,
+        "firmware_rx_frames": received_fw,
+        "flood_frames": rig.flood_sent,
+        "driver_garbage_frames": sum(d.stats.garbage_frames for d in drivers),
+        "driver_unknown_frames": sum(d.stats.unknown_frames for d in drivers),
+        "imu": {"sent": imu_rig.sim.stats.sent, "dropped": imu_rig.sim.stats.dropped,
+                "accepted": imu.stats.received, "invalid": imu.stats.invalid},
+        "peak_wheel_speed_rad_s": float(np.max(np.abs(np.asarray(ser.wheel_speed_rad_s))))
+        if ser.wheel_speed_rad_s else 0.0,
+        "seed": seed,
+    }
+    for group in (fw_buses, sim_buses, sniff.buses, flood):
+        for b in group.values():
+            b.shutdown()
+    return HilResult(scenario=sc, controller=controller, mode="lockstep", adaptive=law.adaptive,
+                     period_s=period_ns * 1e-9, series=ser, frame_log=sniff.log, frames_sent=sent,
+                     frames_received=len(sniff.log), frames_lost=lost, overruns=fw.stats.overruns,
+                     wall_s=wall, sim_s=clock.now_ns() * 1e-9, fault_reason=reason, extra=extra)

@@ -1,0 +1,268 @@
+"""The simulated robot's side of the wire, shared by lockstep and real-time HIL.
+
+:class:`MotorRig` owns the :class:`~hil.robot.SimRobot`, one :class:`~hil.odrive_sim.SimOdrive`
+per CAN bus (the configured motors of that bus, in config order), the mapping between the
+firmware's actuator order [hub1..4, steer1..4] and the simulated axes, the motor faults
+(heartbeat loss, driver error) and the CAN flood injector. :meth:`MotorRig.advance` runs
+one interval [t0, t1):
+
+1. every SimOdrive ``process(t0)``: consumes the setpoints the firmware sent at t0 (and
+   emits heartbeats / encoder estimates due by t0);
+2. the robot integrates over [t0, t1) with the motor torques held
+   (output torque = sign · gear_ratio · motor torque);
+3. encoder feedback from the robot at t1 (hubs: wheel angle/speed relative to the body;
+   steering joints: the module angle δ_m and its rate), motor-side turns =
+   output rad · gear_ratio / (sign · 2π).
+
+:class:`ImuRig` wraps :class:`~hil.imu_sim.ImuSimulator` and feeds it the robot's truth at t1.
+:class:`FaultyBus` wraps the firmware's end of a bus to drop frames or go bus-off.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from typing import Any
+
+import can
+
+from drivers import cansimple as cs
+from drivers.mavlink_link import MavlinkTransport
+from drivers.odrive import CAN_ERR_BUSOFF
+from firmware_py.config import Config
+from firmware_py.limits import actuator_names
+from hil.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
+from hil.odrive_sim import SimOdrive
+from hil.robot import SimRobot
+from hil.scenario import Fault, Scenario
+
+TWO_PI = 2.0 * math.pi
+FLOOD_UNKNOWN_NODE = 40          # no configured motor uses this node id
+
+
+class FaultyBus(can.BusABC):
+    """A bus that loses frames (``drop_probability``, both directions) or is bus-off.
+
+    Bus-off: ``send`` raises :class:`can.CanOperationError` and one SocketCAN-style error
+    frame (class CAN_ERR_BUSOFF) is delivered to ``recv``, as a real controller reports it.
+    Dropping uses its own seeded generator, so a run is reproducible.
+    """
+
+    def __init__(self, bus: can.BusABC, name: str, seed: int) -> None:
+        self._bus = bus
+        self.name = name
+        self.channel_info = f"faulty({getattr(bus, 'channel_info', name)})"
+        self._periodic_tasks = []
+        self._filters = None
+        self._is_shutdown = False
+        self._rng = random.Random(seed)
+        self.drop_probability = 0.0
+        self.bus_off = False
+        self._error_frame_due = False
+        self.sent = 0
+        self.dropped_tx = 0
+        self.dropped_rx = 0
+        self.refused_tx = 0
+
+    def go_bus_off(self) -> None:
+        if not self.bus_off:
+            self.bus_off = True
+            self._error_frame_due = True
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.bus_off:
+            self.refused_tx += 1
+            raise can.CanOperationError(f"{self.name}: controller is bus-off")
+        if self.drop_probability > 0.0 and self._rng.random() < self.drop_probability:
+            self.dropped_tx += 1
+            return
+        self._bus.send(msg, timeout)
+        self.sent += 1
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self._error_frame_due:
+            self._error_frame_due = False
+            return can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, dlc=8,
+                               data=bytes(8))
+        while True:
+            msg = self._bus.recv(timeout)
+            if msg is None or self.bus_off:
+                return None if self.bus_off else msg
+            if self.drop_probability > 0.0 and self._rng.random() < self.drop_probability:
+                self.dropped_rx += 1
+                continue
+            return msg
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.recv(timeout), True
+
+    @property
+    def state(self) -> can.BusState:
+        return can.BusState.ERROR if self.bus_off else self._bus.state
+
+    @state.setter
+    def state(self, new_state: can.BusState) -> None:
+        self._bus.state = new_state
+
+    def shutdown(self) -> None:
+        if not self._is_shutdown:
+            self._is_shutdown = True
+            self._bus.shutdown()
+
+    def __getattr__(self, item: str) -> Any:
+        if item == "_bus":
+            raise AttributeError(item)
+        return getattr(self._bus, item)
+
+
+def fault_window_ns(sc: Scenario, f: Fault) -> tuple[int, int]:
+    """[start, end) of a fault on the run clock (ns); end = a very large number when open."""
+    start = round((sc.throw.release_s + f.at_ms / 1e3) * 1e9)
+    end = start + round(f.duration_ms * 1e6) if f.duration_ms > 0 else 1 << 62
+    return start, end
+
+
+def first_fault_ns(sc: Scenario) -> int | None:
+    return min((fault_window_ns(sc, f)[0] for f in sc.faults), default=None)
+
+
+class MotorRig:
+    """Robot + simulated ODrives + motor/bus fault injection (see the module docstring)."""
+
+    def __init__(self, cfg: Config, sc: Scenario, sim_buses: dict[str, can.BusABC],
+                 flood_buses: dict[str, can.BusABC] | None = None, seed: int = 0,
+                 watchdog_ms: float = 100.0) -> None:
+        self.cfg = cfg
+        self.sc = sc
+        self.robot = SimRobot(cfg.robot, sc.robot, sc.throw, [math.radians(v) for v in sc.x0_deg],
+                              sc.rates0_rad_s)
+        motors = {m.name: m for m in cfg.motors}
+        self.names = actuator_names(cfg)
+        self.sims: dict[str, SimOdrive] = {}
+        for b in cfg.can.buses:
+            nodes = [m.node_id for m in cfg.motors if m.bus == b.name]
+            if nodes:
+                self.sims[b.name] = SimOdrive(sim_buses[b.name], nodes,
+                                              heartbeat_rate_hz=cfg.can.feedback_rate_hz,
+                                              encoder_rate_hz=cfg.can.feedback_rate_hz,
+                                              watchdog_ms=watchdog_ms)
+        # actuator k -> (sim, axis index, motor→output factor sign·gear)
+        self.route: list[tuple[SimOdrive, int, float]] = []
+        for name in self.names:
+            m = motors[name]
+            sim = self.sims[m.bus]
+            self.route.append((sim, sim.node_ids.index(m.node_id), m.sign * m.gear_ratio))
+        self.flood_buses = flood_buses or {}
+        self._flood_rng = random.Random(seed ^ 0x5EED)
+        self.flood_sent = 0
+        self._motor_faults_done: set[int] = set()
+        self.applied_nm = [0.0] * 8
+
+    def axis_of(self, motor: str) -> tuple[SimOdrive, int]:
+        sim, i, _ = self.route[self.names.index(motor)]
+        return sim, i
+
+    def _inject(self, t0: int) -> None:
+        for k, f in enumerate(self.sc.faults):
+            start, end = fault_window_ns(self.sc, f)
+            motor_fault = f.kind in ("heartbeat_loss", "driver_error")
+            if motor_fault and k not in self._motor_faults_done and t0 >= start:
+                sim, i = self.axis_of(f.motor)
+                if f.kind == "heartbeat_loss":
+                    sim.stop_heartbeat(i)
+                else:
+                    sim.inject_error(i, f.error)
+                self._motor_faults_done.add(k)
+            elif f.kind == "can_flood" and start <= t0 < end:
+                self._flood(f, t0)
+
+    def _flood(self, f: Fault, t0: int) -> None:
+        """frames_per_ms frames per ms: garbage on known ids (bad heartbeat state, NaN encoder
+        estimates, short torque frames) and frames with unknown / extended ids."""
+        rng = self._flood_rng
+        buses = [b for name, b in self.flood_buses.items() if f.bus in ("all", name)]
+        nodes = [m.node_id for m in self.cfg.motors]
+        for _ in range(f.frames_per_ms):
+            bus = buses[rng.randrange(len(buses))]
+            kind = rng.randrange(5)
+            node = nodes[rng.randrange(len(nodes))]
+            if kind == 0:
+                msg = can.Message(arbitration_id=cs.arbitration_id(node, cs.Cmd.HEARTBEAT),
+                                  is_extended_id=False, data=bytes((0, 0, 0, 0, 0xEE, 0, 0, 0)))
+            elif kind == 1:
+                msg = can.Message(arbitration_id=cs.arbitration_id(node, cs.Cmd.GET_ENCODER_ESTIMATES),
+                                  is_extended_id=False, data=bytes((0, 0, 0xC0, 0x7F, 0, 0, 0xC0, 0x7F)))
+            elif kind == 2:
+                msg = can.Message(arbitration_id=cs.arbitration_id(node, cs.Cmd.SET_INPUT_TORQUE),
+                                  is_extended_id=False, data=bytes((1, 2)))
+            elif kind == 3:
+                msg = can.Message(arbitration_id=cs.arbitration_id(FLOOD_UNKNOWN_NODE, rng.randrange(32)),
+                                  is_extended_id=False, data=bytes(rng.randrange(256) for _ in range(8)))
+            else:
+                msg = can.Message(arbitration_id=rng.randrange(1 << 29), is_extended_id=True,
+                                  data=bytes(rng.randrange(256) for _ in range(8)))
+            bus.send(msg)
+            self.flood_sent += 1
+
+    def take_setpoints(self, t_ns: int) -> None:
+        """Faults due at t, SimOdrives ``process(t)``, their torques become the robot's command."""
+        self._inject(t_ns)
+        for sim in self.sims.values():
+            sim.process(t_ns)
+        cmd = self.robot.tau_cmd_nm
+        for k, (sim, i, k_out) in enumerate(self.route):
+            cmd[k] = k_out * sim.torque_cmd_nm[i]
+        self.applied_nm[:] = cmd
+
+    def advance(self, t0: int, t1: int) -> None:
+        """Lockstep interval [t0, t1): setpoints of t0, integrate, feedback at t1."""
+        self.take_setpoints(t0)
+        self.robot.advance((t1 - t0) * 1e-9)
+        self.set_feedback()
+
+    def set_feedback(self) -> None:
+        r = self.robot
+        ws = r.wheel_speed_rad_s()
+        delta = r.delta_rad
+        ddelta = r.steer_rate_rad_s
+        for k, (sim, i, k_out) in enumerate(self.route):
+            if k < 4:
+                pos, vel = r.wheel_angle_rad[k], ws[k]
+            else:
+                pos, vel = delta[k - 4], ddelta[k - 4]
+            sim.set_feedback(i, pos / (TWO_PI * k_out), vel / (TWO_PI * k_out))
+
+
+def imu_sim_config(sc: Scenario, seed: int) -> ImuSimConfig:
+    """ImuSimulator settings from the scenario: noise, bias, latency and the IMU faults."""
+    faults: list[ImuFault] = []
+    for f in sc.faults:
+        start_s = sc.throw.release_s + f.at_ms / 1e3
+        end_s = start_s + f.duration_ms / 1e3 if f.duration_ms > 0 else math.inf
+        if f.kind == "imu_dropout":
+            faults.append(ImuFault(ImuFaultKind.DROPOUT, start_s, end_s))
+        elif f.kind == "imu_nan":
+            faults.append(ImuFault(ImuFaultKind.NAN, start_s, end_s))
+        elif f.kind == "imu_latency":
+            faults.append(ImuFault(ImuFaultKind.LATENCY_SPIKE, start_s, end_s, f.latency_ms / 1e3))
+    m = sc.imu
+    b = m.bias_rate_rad_s
+    return ImuSimConfig(attitude_rate_hz=m.rate_hz, highres_rate_hz=m.rate_hz,
+                        attitude_noise_rad=math.radians(m.noise_attitude_deg),
+                        rate_noise_rad_s=m.noise_rate_rad_s,
+                        accel_noise_m_s2=m.noise_accel_m_s2, rate_bias_rad_s=(b[0], b[1], b[2]),
+                        latency_s=m.latency_ms / 1e3, seed=seed, faults=tuple(faults))
+
+
+class ImuRig:
+    """The IMU simulator fed with the robot's truth: ``tick(t_ns)`` after the robot moved to t."""
+
+    def __init__(self, transport: MavlinkTransport, sc: Scenario, robot: SimRobot, seed: int) -> None:
+        self.sim = ImuSimulator(transport, imu_sim_config(sc, seed))
+        self.robot = robot
+
+    def tick(self, t_ns: int) -> int:
+        """Run the IMU simulator at t (run clock, ns) on the robot's truth."""
+        r = self.robot
+        return self.sim.tick(t_ns, r.attitude_rad, r.rates_rad_s, r.specific_force_frd_m_s2(t_ns * 1e-9))
+

@@ -1,0 +1,443 @@
+"""The simulated AGRO: the paper's rigid-body model plus what a real robot adds.
+
+Every addition is a switch in :class:`RobotFeatures`; with all of them off
+(``dynamics="paper"``) the body obeys exactly the paper's model used by ``agro sim``
+(DESIGN §2, :mod:`hil.plant`)::
+
+    ẋ = Ω,   J1_i Ω̇_i = J2_i (product of the other two rates) + u_i,   u = J_τ(δ) [τ1, τ2, τδ]
+
+Actuators (index 0..3 hub motors 1..4, 4..7 steering joints 1..4). ``tau_cmd_nm`` is the
+torque each driver is commanded (output side). Conventions: hub *i* pushes the body with
+τ_i a_i and its wheel with τ_i s_i, s_i = −a_i, where the a_i are the Jacobian columns of
+DESIGN §2 per wheel: a1 = (sin δ1, −cos δ1, 0), a2 = (−sin δ2, cos δ2, 0), a3 = −a1, a4 = −a2
+(modules 3, 4 sit cross-symmetric to 1, 2 with δ3 = δ1, δ4 = δ2). Each steering joint pushes
+the body with +τδ_m ẑ and its wheel module with −τδ_m ẑ.
+
+Additions (all internal torques come in action/reaction pairs, so the total angular
+momentum H = I(δ) Ω + h_w + J_m Σ δ̇_m ẑ is conserved without external torque):
+
+- ``wheel_momentum``: wheel spin states ω_abs,i (inertial spin rate about s_i, spin inertia
+  J_s = J_W[1]); J_s ω̇_abs,i = τ_i; h_w = Σ J_s ω_abs,i s_i. The body feels −Ω × h_w and, when
+  the modules steer, −Σ J_s ω_abs,i ṡ_i. The motor sees the relative speed ω_i = ω_abs,i − s_i·Ω.
+- ``dynamics = "rigid"``: Euler's equations for the body, −Ω × (I Ω) with I = diag(J1(δ)),
+  and Euler-angle kinematics (φ̇ = p + (q sin φ + r cos φ) tan θ, …) instead of the paper's
+  J2 coupling and ẋ = Ω.
+- ``speed_limit``: hub torque–speed curve, linear to zero at ``wheel_speed_limit_rad_s``
+  while motoring (τ_i ω_i > 0): |τ| ≤ τ_max (1 − |ω_i|/ω_lim)⁺; braking keeps τ_max.
+- ``lag_s`` > 0: first-order current/torque lag per actuator, τ̇_a = (τ_cmd − τ_a)/T, in the
+  integrated state (step response τ_a = τ_cmd (1 − e^{−t/T})).
+- ``steering_dynamics``: module angles δ_m are states; J_m (Ω̇z + δ̈_m) = −τδ_m + τ_stop,m,
+  the body yaw equation loses the 4 J_m the modules carry, joint limits are stiff
+  spring–dampers at [steer_min_deg, steer_max_deg]. J1 and the a_i follow δ (ẋ of J1 → the
+  İΩ term). The firmware sees δ through the steering encoders. With steering dynamics off
+  (δ fixed, the paper's assumption) the 4 τδ yaw torque acts on the body with no reacting
+  module, exactly as in the paper, so only then is H not conserved.
+- Throw: held (1 g) until ``release_s``, free fall from ``height_m`` with upward speed
+  ``vz0_m_s`` (specific force 0), ground impact when the height reaches 0: a constant
+  deceleration pulse of ``impact_s`` (specific force g + v_impact/impact_s), then at rest.
+  On impact the body rotation stops (inelastic contact); "upright" is judged at impact.
+
+Specific force (what an accelerometer reads) is given in the body FRD frame (x forward,
+y right, z down) like MAVLink's HIGHRES_IMU: at rest level it is (0, 0, −g).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from firmware_py.config import RobotParams
+from firmware_py.model import AxisModel, body_torque, j2_kgm2
+from hil.plant import rk4_period
+
+G_M_S2 = 9.80665
+N_ACT = 8
+
+
+@dataclass(frozen=True)
+class RobotFeatures:
+    """Which real-robot effects the simulated robot has (all off = the paper's model)."""
+
+    dynamics: str = "paper"            # "paper" (J2 coupling, ẋ = Ω) | "rigid" (Euler equations)
+    wheel_momentum: bool = False
+    speed_limit: bool = False
+    wheel_speed_limit_rad_s: float = 0.0   # 0: take robot.wheel_speed_limit_rad_s
+    lag_s: float = 0.0
+    steering_dynamics: bool = False
+    module_inertia_kgm2: float = 0.02      # one wheel module about its steering axis
+    stop_stiffness_nm_rad: float = 2000.0
+    stop_damping_nm_s_rad: float = 10.0
+    inertia_scale: float = 1.0             # true inertia / the firmware's configured inertia
+    substeps: int = 10
+
+    @property
+    def is_paper(self) -> bool:
+        return (self.dynamics == "paper" and not self.wheel_momentum and not self.speed_limit
+                and self.lag_s == 0.0 and not self.steering_dynamics)
+
+
+@dataclass(frozen=True)
+class Throw:
+    """Vertical motion of the throw (independent of the attitude)."""
+
+    release_s: float = 0.05
+    height_m: float = 0.85
+    vz0_m_s: float = 0.0
+    impact_s: float = 0.03
+
+    @property
+    def flight_s(self) -> float:
+        """Time from release to ground contact: h + v t − g t²/2 = 0."""
+        v, h = self.vz0_m_s, self.height_m
+        return (v + math.sqrt(v * v + 2.0 * G_M_S2 * h)) / G_M_S2
+
+    @property
+    def impact_time_s(self) -> float:
+        return self.release_s + self.flight_s
+
+    @property
+    def impact_speed_m_s(self) -> float:
+        return math.sqrt(self.vz0_m_s ** 2 + 2.0 * G_M_S2 * self.height_m)
+
+    def vertical_specific_force(self, t_s: float) -> float:
+        """Upward specific force (m/s²) at time t: g held, 0 in flight, the impact pulse, g at rest."""
+        if t_s < self.release_s:
+            return G_M_S2
+        t_imp = self.impact_time_s
+        if t_s < t_imp:
+            return 0.0
+        if t_s < t_imp + self.impact_s:
+            return G_M_S2 + self.impact_speed_m_s / self.impact_s
+        return G_M_S2
+
+
+def hub_torque_available(tau_nm: float, speed_rad_s: float, tau_max_nm: float, limit_rad_s: float) -> float:
+    """Torque–speed limit: while motoring (τ ω > 0) |τ| ≤ τ_max · max(0, 1 − |ω|/ω_lim)."""
+    if tau_nm * speed_rad_s <= 0.0:
+        return tau_nm
+    cap = tau_max_nm * (1.0 - abs(speed_rad_s) / limit_rad_s)
+    if cap <= 0.0:
+        return 0.0
+    if tau_nm > cap:
+        return cap
+    if tau_nm < -cap:
+        return -cap
+    return tau_nm
+
+
+# State layout of the general model.
+IX_ATT, IX_RATE, IX_WHEEL, IX_DELTA, IX_DDELTA, IX_TAU = 0, 3, 6, 10, 14, 18
+N_STATE = 26
+
+
+class SimRobot:
+    """One simulated robot: integrate with :meth:`advance`, read sensor truth from properties."""
+
+    def __init__(self, p: RobotParams, features: RobotFeatures, throw: Throw,
+                 x0_rad: Sequence[float], rates0_rad_s: Sequence[float], *, fast_path: bool = True) -> None:
+        """``fast_path``: with every effect off, integrate with :func:`hil.plant.rk4_period` (the
+        exact code of ``agro sim``); False forces the general model (tests compare the two)."""
+        f = features
+        if f.dynamics not in ("paper", "rigid"):
+            raise ValueError(f"dynamics: expected 'paper' or 'rigid', found {f.dynamics!r}")
+        if f.substeps < 1:
+            raise ValueError(f"substeps: expected an integer >= 1, found {f.substeps}")
+        self.p = p
+        self.f = features
+        self.fast = fast_path and features.is_paper
+        self.throw = throw
+        scale = f.inertia_scale
+        true_p = p
+        if scale != 1.0:
+            from dataclasses import replace
+
+            true_p = replace(p, J_B_kgm2=tuple(v * scale for v in p.J_B_kgm2),
+                             J_W_kgm2=tuple(v * scale for v in p.J_W_kgm2),
+                             J_mW_kgm2=tuple(v * scale for v in p.J_mW_kgm2))
+        self.true_p = true_p
+        self.model = AxisModel.nominal(true_p)        # used by the paper fast path
+        self._j2 = j2_kgm2(true_p)
+        self.j_spin = true_p.J_W_kgm2[1]
+        self.j_module = f.module_inertia_kgm2 * scale
+        if f.steering_dynamics and true_p.J_B_kgm2[2] - 4.0 * self.j_module <= 0.0:
+            raise ValueError(f"module_inertia_kgm2: expected < J_Bzz/4 = {true_p.J_B_kgm2[2] / 4:g}, "
+                             f"found {f.module_inertia_kgm2}")
+        self.tau_max_hub = p.hub_torque_limit_nm
+        self.omega_lim = f.wheel_speed_limit_rad_s or p.wheel_speed_limit_rad_s
+        self.steer_lo = math.radians(p.steer_min_deg)
+        self.steer_hi = math.radians(p.steer_max_deg)
+        d1, d2 = math.radians(p.steer_deg[0]), math.radians(p.steer_deg[1])
+        s = [0.0] * N_STATE
+        s[0:3] = [float(v) for v in x0_rad]
+        s[3:6] = [float(v) for v in rates0_rad_s]
+        s[IX_DELTA:IX_DELTA + 4] = [d1, d2, d1, d2]
+        self.state = s
+        self.tau_cmd_nm = [0.0] * N_ACT
+        self.wheel_angle_rad = [0.0] * 4      # relative wheel angle (encoder position of the hubs)
+        self.t_s = 0.0
+        self.steps = 0
+        self.landed = False
+        self.attitude_at_impact_rad: tuple[float, float, float] | None = None
+
+    # ------------------------------------------------------------ sensor truth ---
+    @property
+    def attitude_rad(self) -> list[float]:
+        return self.state[0:3]
+
+    @property
+    def rates_rad_s(self) -> list[float]:
+        return self.state[3:6]
+
+    @property
+    def delta_rad(self) -> list[float]:
+        """Steering angles of modules 1..4."""
+        return self.state[IX_DELTA:IX_DELTA + 4]
+
+    @property
+    def steer_rate_rad_s(self) -> list[float]:
+        return self.state[IX_DDELTA:IX_DDELTA + 4]
+
+    def wheel_speed_rad_s(self) -> list[float]:
+        """Wheel speed relative to the body (what the hub encoder measures), ω_abs,i − s_i·Ω."""
+        s = self.state
+        wx, wy = s[3], s[4]
+        out = []
+        for i in range(4):
+            ax, ay = _axle(i, s[IX_DELTA + i])
+            # s_i = −a_i
+            out.append(s[IX_WHEEL + i] + (ax * wx + ay * wy))
+        return out
+
+    def delivered_torque_nm(self) -> list[float]:
+        """Torque the actuators deliver now (after lag and the torque–speed limit)."""
+        s = self.state
+        tau = list(s[IX_TAU:IX_TAU + N_ACT]) if self.f.lag_s > 0.0 else list(self.tau_cmd_nm)
+        if self.f.speed_limit:
+            ws = self.wheel_speed_rad_s()
+            for i in range(4):
+                tau[i] = hub_torque_available(tau[i], ws[i], self.tau_max_hub, self.omega_lim)
+        return tau
+
+    def body_torque_nm(self) -> list[float]:
+        """Body torque the actuators produce now (forward Jacobian at the current δ)."""
+        tau = self.delivered_torque_nm()
+        d = self.delta_rad
+        return body_torque(0.5 * (d[0] + d[2]), 0.5 * (d[1] + d[3]), tau)
+
+    def specific_force_frd_m_s2(self, t_s: float) -> tuple[float, float, float]:
+        """Accelerometer truth in body FRD: F (sin θ, −sin φ cos θ, −cos φ cos θ), F upward."""
+        big_f = self.throw.vertical_specific_force(t_s)
+        phi, theta = self.state[0], self.state[1]
+        ct = math.cos(theta)
+        return (big_f * math.sin(theta), -big_f * math.sin(phi) * ct, -big_f * math.cos(phi) * ct)
+
+    def angular_momentum(self) -> list[float]:
+        """Total angular momentum in body axes: I(δ) Ω + h_w + J_m Σ δ̇_m ẑ."""
+        s = self.state
+        j1 = self._j1(s)
+        h = [j1[0] * s[3], j1[1] * s[4], j1[2] * s[5]]
+        if self.f.wheel_momentum:
+            for i in range(4):
+                ax, ay = _axle(i, s[IX_DELTA + i])
+                h[0] -= self.j_spin * s[IX_WHEEL + i] * ax
+                h[1] -= self.j_spin * s[IX_WHEEL + i] * ay
+        if self.f.steering_dynamics:
+            h[2] += self.j_module * (s[14] + s[15] + s[16] + s[17])
+        return h
+
+    # -------------------------------------------------------------- integration ---
+    def set_wheel_speed(self, i: int, rel_rad_s: float) -> None:
+        """Set hub i's relative wheel speed (test set-up)."""
+        s = self.state
+        ax, ay = _axle(i, s[IX_DELTA + i])
+        s[IX_WHEEL + i] = rel_rad_s - (ax * s[3] + ay * s[4])
+
+    def advance(self, dt_s: float) -> None:
+        """Integrate over dt with the commanded torques held (RK4, ``substeps`` per 1 ms)."""
+        t_imp = self.throw.impact_time_s
+        if not self.landed and self.t_s + dt_s >= t_imp - 1e-12:
+            # Integrate up to the impact, then stop the body (inelastic ground contact).
+            head = max(0.0, t_imp - self.t_s)
+            if head > 0.0:
+                self._integrate(head)
+            self.landed = True
+            self.attitude_at_impact_rad = (self.state[0], self.state[1], self.state[2])
+            self._integrate(dt_s - head)
+        else:
+            self._integrate(dt_s)
+        self.steps += 1
+        self.t_s += dt_s
+
+    def _integrate(self, dt_s: float) -> None:
+        if dt_s <= 0.0:
+            return
+        n = max(1, round(self.f.substeps * dt_s / 1e-3))
+        if self.landed:
+            # On the ground: the body does not turn (inelastic contact); wheels and lags go on.
+            for i in range(3, 6):
+                self.state[i] = 0.0
+            att = self.state[0:3]
+        if self.fast and not self.landed:
+            u = self.body_torque_nm()
+            m = self.model
+            s = self.state
+            s[0:6] = rk4_period(s[0:6], u, (0.0, 0.0, 0.0), m.coriolis, m.inv_j1, dt_s, n)
+            # The paper has no wheel dynamics; track the spin the torques would give (J_s ω̇ = τ).
+            tau = self.tau_cmd_nm
+            for i in range(4):
+                s[IX_WHEEL + i] += tau[i] / self.j_spin * dt_s
+            ws = self.wheel_speed_rad_s()
+            for i in range(4):
+                self.wheel_angle_rad[i] += ws[i] * dt_s
+            return
+        h = dt_s / n
+        for _ in range(n):
+            self._rk4(h)
+        if self.landed:
+            self.state[0:3] = att
+            for i in range(3, 6):
+                self.state[i] = 0.0
+        ws = self.wheel_speed_rad_s()
+        for i in range(4):
+            self.wheel_angle_rad[i] += ws[i] * dt_s
+
+    def _rk4(self, h: float) -> None:
+        y = self.state
+        d = self._deriv
+        k1 = d(y)
+        y2 = [y[i] + 0.5 * h * k1[i] for i in range(N_STATE)]
+        k2 = d(y2)
+        y3 = [y[i] + 0.5 * h * k2[i] for i in range(N_STATE)]
+        k3 = d(y3)
+        y4 = [y[i] + h * k3[i] for i in range(N_STATE)]
+        k4 = d(y4)
+        sixth = h / 6.0
+        self.state = [y[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) for i in range(N_STATE)]
+
+    def _j1(self, s: Sequence[float]) -> tuple[float, float, float]:
+        jb, jw, jmw = self.true_p.J_B_kgm2, self.true_p.J_W_kgm2, self.true_p.J_mW_kgm2
+        # Paper J1 with δ1 → modules 1 and 3, δ2 → 2 and 4: 2 J_Wxx (cos δ1 + cos δ2) = J_Wxx Σ cos δ_m.
+        d = s[IX_DELTA:IX_DELTA + 4]
+        return (jb[0] + jmw[0] + jw[0] * (math.cos(d[0]) + math.cos(d[1]) + math.cos(d[2]) + math.cos(d[3])),
+                jb[1] + jmw[1] + jw[0] * (math.sin(d[0]) + math.sin(d[1]) + math.sin(d[2]) + math.sin(d[3])),
+                jb[2])
+
+    def _deriv(self, s: list[float]) -> list[float]:
+        f = self.f
+        out = [0.0] * N_STATE
+        phi, theta = s[0], s[1]
+        wx, wy, wz = s[3], s[4], s[5]
+        delta = s[IX_DELTA:IX_DELTA + 4]
+        ddelta = s[IX_DDELTA:IX_DDELTA + 4]
+        # Actuator torques: lagged state or the command; then the torque–speed limit.
+        if f.lag_s > 0.0:
+            inv_t = 1.0 / f.lag_s
+            tau = s[IX_TAU:IX_TAU + N_ACT]
+            cmd = self.tau_cmd_nm
+            for i in range(N_ACT):
+                out[IX_TAU + i] = (cmd[i] - tau[i]) * inv_t
+        else:
+            tau = list(self.tau_cmd_nm)
+        axles = [_axle(i, delta[i]) for i in range(4)]
+        if f.speed_limit:
+            for i in range(4):
+                ax, ay = axles[i]
+                rel = s[IX_WHEEL + i] + ax * wx + ay * wy
+                tau[i] = hub_torque_available(tau[i], rel, self.tau_max_hub, self.omega_lim)
+        # Body torque from the hubs: τ_i a_i (x, y); steering joints on the body: Σ τδ_m ẑ.
+        tx = ty = 0.0
+        for i in range(4):
+            ax, ay = axles[i]
+            tx += tau[i] * ax
+            ty += tau[i] * ay
+        tz_steer = tau[4] + tau[5] + tau[6] + tau[7]
+        j1 = self._j1(s)
+        # Total momentum (for Ω × H): I Ω + h_w + J_m Σ δ̇ ẑ.
+        hx = hy = hz = 0.0
+        js = self.j_spin
+        for i in range(4):
+            out[IX_WHEEL + i] = tau[i] / js   # wheel speeds always evolve (speed limit, encoders)
+        if f.wheel_momentum:
+            for i in range(4):
+                ax, ay = axles[i]
+                w = s[IX_WHEEL + i]
+                hx -= js * w * ax
+                hy -= js * w * ay
+                if f.steering_dynamics:
+                    # −J_s ω ṡ_i = +J_s ω ȧ_i (s_i = −a_i), ȧ_i = δ̇_i ∂a_i/∂δ
+                    cx, cy = _axle_rate(i, delta[i])
+                    tx += js * w * ddelta[i] * cx
+                    ty += js * w * ddelta[i] * cy
+        if f.steering_dynamics:
+            hz += self.j_module * (ddelta[0] + ddelta[1] + ddelta[2] + ddelta[3])
+            # İ Ω for the x, y inertias that follow δ.
+            jw = self.true_p.J_W_kgm2[0]
+            dj1x = -jw * sum(math.sin(delta[m]) * ddelta[m] for m in range(4))
+            dj1y = jw * sum(math.cos(delta[m]) * ddelta[m] for m in range(4))
+            tx -= dj1x * wx
+            ty -= dj1y * wy
+        if f.dynamics == "paper":
+            j2 = self._j2
+            gx, gy, gz = j2[0] * wy * wz, j2[1] * wx * wz, j2[2] * wx * wy
+            # plus −Ω × (h_w + h_m ẑ)
+            gx -= wy * hz - wz * hy
+            gy -= wz * hx - wx * hz
+            gz -= wx * hy - wy * hx
+        else:
+            Hx, Hy, Hz = j1[0] * wx + hx, j1[1] * wy + hy, j1[2] * wz + hz
+            gx = -(wy * Hz - wz * Hy)
+            gy = -(wz * Hx - wx * Hz)
+            gz = -(wx * Hy - wy * Hx)
+        out[3] = (gx + tx) / j1[0]
+        out[4] = (gy + ty) / j1[1]
+        if f.steering_dynamics:
+            jm = self.j_module
+            stop = [0.0, 0.0, 0.0, 0.0]
+            k, c = f.stop_stiffness_nm_rad, f.stop_damping_nm_s_rad
+            for m in range(4):
+                dm = delta[m]
+                if dm > self.steer_hi:
+                    stop[m] = -k * (dm - self.steer_hi) - c * ddelta[m]
+                elif dm < self.steer_lo:
+                    stop[m] = -k * (dm - self.steer_lo) - c * ddelta[m]
+            # Body (without modules): (I_z − 4 J_m) Ω̇z = g_z + Σ (τδ_m − τstop_m)
+            wz_dot = (gz + tz_steer - (stop[0] + stop[1] + stop[2] + stop[3])) / (j1[2] - 4.0 * jm)
+            out[5] = wz_dot
+            for m in range(4):
+                out[IX_DELTA + m] = ddelta[m]
+                out[IX_DDELTA + m] = (-tau[4 + m] + stop[m]) / jm - wz_dot
+        else:
+            out[5] = (gz + tz_steer) / j1[2]
+        # Kinematics.
+        if f.dynamics == "paper":
+            out[0], out[1], out[2] = wx, wy, wz
+        else:
+            sp, cp = math.sin(phi), math.cos(phi)
+            ct = math.cos(theta)
+            ct = ct if abs(ct) > 1e-6 else math.copysign(1e-6, ct)
+            a = wy * sp + wz * cp
+            out[0] = wx + a * math.sin(theta) / ct
+            out[1] = wy * cp - wz * sp
+            out[2] = a / ct
+        return out
+
+
+def _axle(i: int, delta_rad: float) -> tuple[float, float]:
+    """x, y of the Jacobian column a_i of hub i (0-based): body torque per N·m of hub torque."""
+    sd, cd = math.sin(delta_rad), math.cos(delta_rad)
+    if i == 0:
+        return (sd, -cd)
+    if i == 1:
+        return (-sd, cd)
+    if i == 2:
+        return (-sd, cd)
+    return (sd, -cd)
+
+
+def _axle_rate(i: int, delta_rad: float) -> tuple[float, float]:
+    """∂a_i/∂δ (multiply by δ̇ for ȧ_i)."""
+    sd, cd = math.sin(delta_rad), math.cos(delta_rad)
+    if i in (0, 3):
+        return (cd, sd)
+    return (-cd, -sd)

@@ -1,0 +1,258 @@
+"""HIL scenarios: data files ``hil/scenarios/*.toml`` → validated :class:`Scenario` objects.
+
+A scenario is one throw of the simulated robot: the initial attitude and rates, the throw
+(release, height, upward speed), which real-robot effects the plant has
+(:class:`hil.robot.RobotFeatures`), IMU imperfections, fault injections, and the outcome the
+firmware must achieve. Every error names the file, the key, what was expected and the value::
+
+    hil/scenarios/paper.toml: expect.outcome: expected one of 'lands_upright', ..., found 'land'
+
+File layout (all keys except ``description`` and ``[expect] outcome`` have defaults)::
+
+    description = "..."
+    duration_s = 1.2            # run length; default: impact + 0.05 s
+    [throw]   x0_deg, rates0_rad_s, release_s, height_m, vz0_m_s, impact_s
+    [robot]   dynamics ("paper"|"rigid"), wheel_momentum, speed_limit, lag_ms, steering_dynamics,
+              module_inertia_kgm2, inertia_scale, substeps
+    [imu]     noise_attitude_deg, noise_rate_rad_s, noise_accel_m_s2, bias_rate_rad_s (3),
+              latency_ms, rate_hz
+    [firmware] wheel_speed_limit_rad_s (overrides robot.wheel_speed_limit_rad_s of the config)
+    [expect]  outcome = "lands_upright" | "rides_through" | "fault_zero_torque"
+              settle_deg ("5"|"2"|"1"|"0.5"), within_ms (settle deadline after release),
+              upright_deg (|roll|, |pitch| at impact), detect_ms (fault → FAULT deadline)
+    [[fault]] kind = imu_dropout | imu_nan | imu_latency | heartbeat_loss | driver_error |
+              can_drop | can_flood | bus_off; at_ms (after release), duration_ms, motor, bus,
+              probability, latency_ms, frames_per_ms, error
+
+Outcomes:
+- ``lands_upright``: no FAULT; at impact |roll|, |pitch| ≤ upright_deg; the attitude error settles
+  inside ``settle_deg`` within ``within_ms`` of release.
+- ``rides_through``: the same, with faults injected that the firmware must tolerate.
+- ``fault_zero_torque``: FAULT within ``detect_ms`` of the first injection, and no non-zero torque
+  frame from the firmware later than one control period after entering FAULT.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from firmware_py.config import Config, _Table
+from firmware_py.errors import ConfigError
+from hil.metrics import SETTLE_THRESHOLDS_DEG
+from hil.robot import RobotFeatures, Throw
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+OUTCOMES = ("lands_upright", "rides_through", "fault_zero_torque")
+FAULT_KINDS = ("imu_dropout", "imu_nan", "imu_latency", "heartbeat_loss", "driver_error", "can_drop",
+               "can_flood", "bus_off")
+_MOTOR_FAULTS = ("heartbeat_loss", "driver_error")
+_BUS_FAULTS = ("can_drop", "can_flood", "bus_off")
+
+
+@dataclass(frozen=True)
+class ImuEffects:
+    """Sensor imperfections the IMU simulator applies (0 = ideal)."""
+
+    noise_attitude_deg: float = 0.0
+    noise_rate_rad_s: float = 0.0
+    noise_accel_m_s2: float = 0.0
+    bias_rate_rad_s: tuple[float, ...] = (0.0, 0.0, 0.0)
+    latency_ms: float = 0.0
+    rate_hz: float = 1000.0
+
+    @property
+    def ideal(self) -> bool:
+        return (self.noise_attitude_deg == 0.0 and self.noise_rate_rad_s == 0.0
+                and self.noise_accel_m_s2 == 0.0 and not any(self.bias_rate_rad_s)
+                and self.latency_ms == 0.0)
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected fault; times in ms after release (``duration_ms`` 0 = until the end)."""
+
+    kind: str
+    at_ms: float
+    duration_ms: float = 0.0
+    motor: str = ""
+    bus: str = ""
+    probability: float = 0.0
+    latency_ms: float = 0.0
+    frames_per_ms: int = 0
+    error: int = 0
+
+    def active(self, t_after_release_ms: float) -> bool:
+        if t_after_release_ms < self.at_ms:
+            return False
+        return self.duration_ms == 0.0 or t_after_release_ms < self.at_ms + self.duration_ms
+
+
+@dataclass(frozen=True)
+class Expectation:
+    outcome: str
+    settle_deg: str = "1"
+    within_ms: float = 400.0
+    upright_deg: float = 5.0
+    detect_ms: float = 60.0
+
+    def describe(self) -> str:
+        if self.outcome == "fault_zero_torque":
+            return f"FAULT within {self.detect_ms:g} ms, zero torque within one period"
+        verb = "rides through, lands" if self.outcome == "rides_through" else "lands"
+        return (f"{verb} upright (|roll|,|pitch| <= {self.upright_deg:g} deg at impact), "
+                f"inside {self.settle_deg} deg within {self.within_ms:g} ms")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    x0_deg: tuple[float, ...]
+    rates0_rad_s: tuple[float, ...]
+    throw: Throw
+    robot: RobotFeatures
+    imu: ImuEffects
+    expect: Expectation
+    faults: tuple[Fault, ...] = field(default=())
+    duration_s: float = 0.0
+    source: str = ""
+    firmware_wheel_speed_limit_rad_s: float = 0.0   # [firmware] override, 0 = the config's
+
+    def firmware_config(self, cfg: Config) -> Config:
+        """The firmware's config for this scenario (the ``[firmware]`` overrides applied)."""
+        if self.firmware_wheel_speed_limit_rad_s > 0.0:
+            return replace(cfg, robot=replace(cfg.robot,
+                                              wheel_speed_limit_rad_s=self.firmware_wheel_speed_limit_rad_s))
+        return cfg
+
+    @property
+    def run_s(self) -> float:
+        """Run length: ``duration_s`` or impact + 50 ms."""
+        return self.duration_s if self.duration_s > 0 else self.throw.impact_time_s + 0.05
+
+
+def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>",
+                   motor_names: tuple[str, ...] = (), bus_names: tuple[str, ...] = ()) -> Scenario:
+    """Validate one scenario document; ``motor_names``/``bus_names`` (from the config) check references."""
+    root = _Table(data, "", source)
+    description = root.string("description")
+    duration_s = root.number("duration_s", default=0.0, lo=0.0, hi=60.0)
+
+    t = root.table("throw", required=False)
+    throw = Throw(release_s=t.number("release_s", default=0.05, lo=0.0, hi=10.0),
+                  height_m=t.number("height_m", default=0.85, lo=0.0, lo_open=True, hi=100.0),
+                  vz0_m_s=t.number("vz0_m_s", default=0.0, lo=-20.0, hi=20.0),
+                  impact_s=t.number("impact_s", default=0.03, lo=0.001, hi=1.0))
+    x0 = t.vector("x0_deg", 3, default=[-22.5, 22.5, 0.0], lo=-180.0, hi=180.0)
+    rates0 = t.vector("rates0_rad_s", 3, default=[0.0, 0.0, 0.0], lo=-30.0, hi=30.0)
+    t.reject_unknown()
+
+    r = root.table("robot", required=False)
+    robot = RobotFeatures(
+        dynamics=r.string("dynamics", default="paper", choices=("paper", "rigid")),
+        wheel_momentum=r.boolean("wheel_momentum", default=False),
+        speed_limit=r.boolean("speed_limit", default=False),
+        wheel_speed_limit_rad_s=r.number("wheel_speed_limit_rad_s", default=0.0, lo=0.0),
+        lag_s=r.number("lag_ms", default=0.0, lo=0.0, hi=100.0) / 1e3,
+        steering_dynamics=r.boolean("steering_dynamics", default=False),
+        module_inertia_kgm2=r.number("module_inertia_kgm2", default=0.02, lo=0.0, lo_open=True, hi=1.0),
+        inertia_scale=r.number("inertia_scale", default=1.0, lo=0.1, hi=10.0),
+        substeps=r.integer("substeps", default=10, lo=1, hi=100),
+    )
+    r.reject_unknown()
+
+    m = root.table("imu", required=False)
+    imu = ImuEffects(
+        noise_attitude_deg=m.number("noise_attitude_deg", default=0.0, lo=0.0, hi=10.0),
+        noise_rate_rad_s=m.number("noise_rate_rad_s", default=0.0, lo=0.0, hi=10.0),
+        noise_accel_m_s2=m.number("noise_accel_m_s2", default=0.0, lo=0.0, hi=50.0),
+        bias_rate_rad_s=m.vector("bias_rate_rad_s", 3, default=[0.0, 0.0, 0.0], lo=-1.0, hi=1.0),
+        latency_ms=m.number("latency_ms", default=0.0, lo=0.0, hi=100.0),
+        rate_hz=m.number("rate_hz", default=1000.0, lo=10.0, hi=10000.0),
+    )
+    m.reject_unknown()
+
+    fw = root.table("firmware", required=False)
+    fw_speed = fw.number("wheel_speed_limit_rad_s", default=0.0, lo=0.0)
+    fw.reject_unknown()
+
+    e = root.table("expect")
+    expect = Expectation(
+        outcome=e.string("outcome", choices=OUTCOMES),
+        settle_deg=e.string("settle_deg", default="1", choices=SETTLE_THRESHOLDS_DEG),
+        within_ms=e.number("within_ms", default=400.0, lo=0.0, lo_open=True),
+        upright_deg=e.number("upright_deg", default=5.0, lo=0.0, lo_open=True, hi=90.0),
+        detect_ms=e.number("detect_ms", default=60.0, lo=0.0, lo_open=True),
+    )
+    e.reject_unknown()
+
+    faults = []
+    if "fault" in data:
+        for ft in root.tables("fault"):
+            kind = ft.string("kind", choices=FAULT_KINDS)
+            f = Fault(
+                kind=kind,
+                at_ms=ft.number("at_ms", lo=0.0),
+                duration_ms=ft.number("duration_ms", default=0.0, lo=0.0),
+                motor=ft.string("motor", default="") if kind in _MOTOR_FAULTS else "",
+                bus=ft.string("bus", default="") if kind in _BUS_FAULTS else "",
+                probability=ft.number("probability", default=0.0, lo=0.0, hi=1.0) if kind == "can_drop"
+                else 0.0,
+                latency_ms=ft.number("latency_ms", default=0.0, lo=0.0, hi=1000.0) if kind == "imu_latency"
+                else 0.0,
+                frames_per_ms=ft.integer("frames_per_ms", default=0, lo=0, hi=1000) if kind == "can_flood"
+                else 0,
+                error=ft.integer("error", default=0x20, lo=1, hi=0xFFFFFFFF) if kind == "driver_error" else 0,
+            )
+            if kind in _MOTOR_FAULTS:
+                if not f.motor:
+                    raise ft.fail("motor", "the name of a configured motor", f.motor)
+                if motor_names and f.motor not in motor_names:
+                    raise ft.fail("motor", "one of " + ", ".join(repr(n) for n in motor_names), f.motor)
+            if kind in _BUS_FAULTS and bus_names and f.bus not in (*bus_names, "all"):
+                raise ft.fail("bus", "one of " + ", ".join(repr(n) for n in (*bus_names, "all")), f.bus)
+            if kind == "can_drop" and f.probability <= 0.0:
+                raise ft.fail("probability", "a number in (0, 1]", f.probability)
+            if kind == "can_flood" and f.frames_per_ms <= 0:
+                raise ft.fail("frames_per_ms", "an integer in [1, 1000]", f.frames_per_ms)
+            if kind == "imu_latency" and f.latency_ms <= 0.0:
+                raise ft.fail("latency_ms", "a number in (0, 1000]", f.latency_ms)
+            ft.reject_unknown()
+            faults.append(f)
+    root.reject_unknown()
+    if expect.outcome == "fault_zero_torque" and not faults:
+        raise e.fail("outcome", "a [[fault]] to detect for 'fault_zero_torque'", expect.outcome)
+    return Scenario(name=name, description=description, x0_deg=x0, rates0_rad_s=rates0, throw=throw,
+                    robot=robot, imu=imu, expect=expect, faults=tuple(faults), duration_s=duration_s,
+                    source=source, firmware_wheel_speed_limit_rad_s=fw_speed)
+
+
+def scenario_path(name: str, directory: Path = SCENARIO_DIR) -> Path:
+    return directory / f"{name}.toml"
+
+
+def list_scenarios(directory: Path = SCENARIO_DIR) -> list[str]:
+    """Scenario names (file stems), sorted."""
+    return sorted(p.stem for p in directory.glob("*.toml"))
+
+
+def load_scenario(name_or_path: str, directory: Path = SCENARIO_DIR, motor_names: tuple[str, ...] = (),
+                  bus_names: tuple[str, ...] = ()) -> Scenario:
+    """Load a scenario by name (``hil/scenarios/NAME.toml``) or by a path to a ``.toml`` file."""
+    p = Path(name_or_path)
+    if p.suffix != ".toml":
+        p = scenario_path(name_or_path, directory)
+        if not p.exists():
+            known = ", ".join(list_scenarios(directory))
+            raise ConfigError(f"scenario: expected one of {known}, found {name_or_path!r}")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read scenario: {exc.strerror or exc}") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    return parse_scenario(data, p.stem, str(p), motor_names, bus_names)

@@ -1,0 +1,121 @@
+"""``agro bench``: the JSON contract of a quick run, and the measurement helpers (never timings)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_py.config import Config
+from firmware_py.control import LAW_FACTORIES
+from hil.commands.bench import LatencyProbe, flight_states, percentiles_us
+from tests.conftest import REPO
+
+AGRO = [sys.executable, "-m", "firmware_py.cli"]
+KEYS = ("control_step_us", "loop_period_error_us_p99", "loop_overruns", "imu_to_can_latency_us_p99",
+        "lockstep_realtime_factor", "monte_carlo_10k_s", "monte_carlo_success")
+
+
+def _ordered(d: dict[str, float | None]) -> None:
+    assert d["p50"] is not None and d["p99"] is not None and d["max"] is not None
+    assert 0.0 <= d["p50"] <= d["p99"] <= d["max"]
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, object], Path]:
+    out = tmp_path_factory.mktemp("bench")
+    p = subprocess.run([*AGRO, "bench", "--quick", "--json", "--plot-dir", str(out), "--loop-seconds", "1"],
+                       capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert p.stderr == ""  # progress only on a terminal
+    return json.loads(p.stdout), out  # exactly one JSON document
+
+
+def test_quick_json_keys_and_sanity(quick: tuple[dict[str, object], Path]) -> None:
+    r, out = quick
+    for k in KEYS:
+        assert r[k] is not None, k
+    cs = r["control_step_us"]
+    assert isinstance(cs, dict) and set(LAW_FACTORIES) <= set(cs)
+    for per in cs.values():
+        _ordered(per["float"])
+        if per["fixed"] is not None:
+            _ordered(per["fixed"])
+    for law in ("pd", "fl", "bs", "abs"):
+        assert cs[law]["fixed"] is not None, f"{law} has a fixed-point law"
+    assert isinstance(r["loop_overruns"], int) and r["loop_overruns"] >= 0
+    _ordered(r["loop_period_error_us"])  # type: ignore[arg-type]
+    _ordered(r["imu_to_can_latency_us"])  # type: ignore[arg-type]
+    assert isinstance(r["loop_setup"], str) and r["loop_setup"]
+    lockstep = r["lockstep_realtime_factor"]
+    assert isinstance(lockstep, float) and lockstep > 0
+    mc = r["monte_carlo_success"]
+    assert isinstance(mc, dict) and {"pd", "fl", "bs", "abs"} <= set(mc)
+    assert all(0.0 <= v <= 1.0 for v in mc.values())
+    assert isinstance(r["monte_carlo_10k_s"], float) and r["monte_carlo_10k_s"] > 0
+    assert r["monte_carlo_throws"] == 500
+    png = Path(str(r["monte_carlo_map_png"]))
+    assert png.parent == out and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_only_runs_the_named_sections() -> None:
+    p = subprocess.run([*AGRO, "bench", "--quick", "--json", "--only", "montecarlo"], capture_output=True,
+                       text=True, cwd=REPO, timeout=300)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert r["sections"] == ["montecarlo"]
+    for k in ("control_step_us", "loop_overruns", "lockstep_realtime_factor"):
+        assert r[k] is None
+    assert r["monte_carlo_map_png"] is None  # --quick without --plot-dir writes no file
+    assert set(r["monte_carlo_success"]) >= {"pd", "bs"}
+
+
+def test_bad_arguments_are_one_line_errors() -> None:
+    p = subprocess.run([*AGRO, "bench", "--only", "nope"], capture_output=True, text=True, cwd=REPO,
+                       timeout=60)
+    assert p.returncode == 2 and "invalid choice" in p.stderr and p.stderr.count("\n") <= 2
+    p = subprocess.run([*AGRO, "bench", "--workers", "0"], capture_output=True, text=True, cwd=REPO,
+                       timeout=60)
+    assert p.returncode == 2 and "--workers" in p.stderr and p.stdout == ""
+
+
+def test_percentiles_nearest_rank() -> None:
+    ns = np.arange(1, 101) * 1000  # 1..100 µs
+    assert percentiles_us(ns) == {"p50": 50.0, "p99": 99.0, "max": 100.0, "n": 100}
+    assert percentiles_us([7000]) == {"p50": 7.0, "p99": 7.0, "max": 7.0, "n": 1}
+    assert percentiles_us([]) == {"p50": None, "p99": None, "max": None, "n": 0}
+
+
+def test_latency_probe_pairs_samples_with_the_step_that_used_them() -> None:
+    p = LatencyProbe(8)
+    # step 0 runs with no sample: its frames answer nothing
+    p.torque_sent(50)
+    p.imu_written(100)          # world writes a sample, then the step boundary
+    p.step_boundary()
+    p.torque_sent(1000)         # step 1 answers the sample written at 100
+    p.torque_sent(1100)
+    p.imu_written(1900)
+    p.imu_written(1950)         # two samples before a step: the older one is the one measured
+    p.step_boundary()
+    p.torque_sent(2300)
+    p.step_boundary()           # no new sample: the next step answers nothing
+    p.torque_sent(3300)
+    p.step_boundary()
+    assert p.n == 2
+    assert list(p.first_ns[:2]) == [900, 400]
+    assert list(p.last_ns[:2]) == [1000, 400]
+
+
+def test_flight_states_are_closed_loop_trajectories(cfg: Config) -> None:
+    xs, ws = flight_states(cfg, "bs", throws=2)
+    assert len(xs) == len(ws) == 2 * 1001
+    # each throw starts inside the envelope and ends near level (bs lands these)
+    assert all(abs(v) <= math.radians(45.0) for v in xs[0])
+    assert all(abs(v) <= 3.0 for v in ws[0])
+    assert max(abs(v) for v in xs[1000][:2]) < math.radians(1.0)
+    assert isinstance(xs[0], list) and isinstance(xs[0][0], float)

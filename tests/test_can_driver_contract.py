@@ -1,0 +1,149 @@
+"""The MotorDriver contract, run against both protocols with their simulated peers:
+OdriveDriver + SimOdrive (CANSimple) and MitDriver + SimMit (CubeMars MIT mode)."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from drivers.mit import MitDriver
+from drivers.motor import MotorDriver
+from drivers.odrive import OdriveDriver
+from firmware_py.config import load_config
+from hil.mit_sim import SimMit
+from hil.odrive_sim import SimOdrive
+
+CFG = load_config()
+MS = 1_000_000
+_ch = itertools.count()
+
+
+class Harness:
+    def __init__(self, protocol: str) -> None:
+        ch = f"test_can_contract_{next(_ch)}"
+        self.buses = [can.Bus(interface="virtual", channel=ch) for _ in range(2)]
+        motors = [m for m in CFG.motors if m.bus == "can0"]
+        motors[0] = dataclasses.replace(motors[0], sign=-1, gear_ratio=2.0, torque_limit_nm=12.0)
+        self.protocol = protocol
+        self.driver: MotorDriver
+        if protocol == "odrive":
+            self.driver = OdriveDriver(self.buses[0], motors, CFG.can)
+            self.sim_o = SimOdrive(self.buses[1], [m.node_id for m in motors])
+        else:
+            motors = [dataclasses.replace(m, protocol="mit") for m in motors]
+            self.driver = MitDriver(self.buses[0], motors, CFG.can)
+            self.sim_m = SimMit(self.buses[1], [m.node_id for m in motors])
+        self.now_ns = 0
+
+    # simulator-side views, same meaning for both protocols
+    def process(self) -> None:
+        (self.sim_o if self.protocol == "odrive" else self.sim_m).process(self.now_ns)
+
+    def torque(self) -> list[float]:
+        return list((self.sim_o if self.protocol == "odrive" else self.sim_m).torque_cmd_nm)
+
+    def silence(self, i: int) -> None:
+        if self.protocol == "odrive":
+            self.sim_o.stop_heartbeat(i)
+        else:
+            self.sim_m.stop_replies(i)
+
+    def inject_error(self, i: int) -> None:
+        (self.sim_o if self.protocol == "odrive" else self.sim_m).inject_error(i)
+
+    def all_idle(self) -> bool:
+        if self.protocol == "odrive":
+            return all(ax.axis_state == 1 for ax in self.sim_o.axes)
+        return not any(self.sim_m.motor_mode)
+
+    def set_feedback_turns(self, i: int, turns: float) -> None:
+        if self.protocol == "odrive":
+            self.sim_o.set_feedback(i, turns, 0.0)
+        else:
+            self.sim_m.set_feedback(i, turns * 2 * math.pi, 0.0)
+
+    def step(self, torques: list[float], n: int = 1) -> None:
+        for _ in range(n):
+            self.driver.poll(self.now_ns)
+            self.driver.send_torques(torques, self.now_ns)
+            self.process()
+            self.now_ns += MS
+
+    def start(self) -> None:
+        self.driver.start(self.now_ns)
+        for _ in range(100):
+            self.step([0.0] * 4)
+            if self.driver.ready:
+                return
+        raise AssertionError(self.driver.fault_reason(self.now_ns))
+
+
+@pytest.fixture(params=["odrive", "mit"])
+def h(request: pytest.FixtureRequest) -> Iterator[Harness]:
+    harness = Harness(request.param)
+    yield harness
+    for b in harness.buses:
+        b.shutdown()
+
+
+def _tol(h: Harness) -> float:
+    return 1e-5 if h.protocol == "odrive" else 36 / 4095     # f32 rounding; MIT: one 12-bit LSB
+
+
+def test_ready_after_start(h: Harness) -> None:
+    assert not h.driver.ready
+    h.start()
+    assert h.driver.ready
+    assert h.driver.fault_reason(h.now_ns) == ""
+
+
+def test_torque_reaches_motor_with_sign_gear_and_clamp(h: Harness) -> None:
+    h.start()
+    h.step([3.0, 2.0, -50.0, math.nan], 3)
+    # motor 0: sign -1, gear 2 → -1.5; limit 12/2 = 6 ; others clamp at their limit (capped at t_max for MIT)
+    lim = 22.735 if h.protocol == "odrive" else 18.0
+    want = [-1.5, 2.0, -lim, 0.0]
+    for got, w in zip(h.torque(), want, strict=True):
+        assert abs(got - w) <= _tol(h)
+        assert abs(got) <= lim
+    h.step([1e6, 0.0, 0.0, 0.0], 2)
+    assert abs(h.torque()[0] + 6.0) <= _tol(h)
+
+
+def test_feedback_position_at_output(h: Harness) -> None:
+    h.start()
+    h.set_feedback_turns(0, 1.0)
+    h.step([0.0] * 4, 15)
+    assert h.driver.feedback[0].pos_rad == pytest.approx(-math.pi, abs=1e-3)   # sign -1, gear 2
+
+
+def test_silent_axis_is_a_fault(h: Harness) -> None:
+    h.start()
+    h.silence(2)
+    h.step([0.0] * 4, 70)
+    assert h.driver.fault_reason(h.now_ns).startswith("hub3 ")
+    assert not h.driver.ready
+
+
+def test_axis_error_is_a_fault(h: Harness) -> None:
+    h.start()
+    h.inject_error(1)
+    h.step([1.0] * 4, 20)
+    assert h.driver.fault_reason(h.now_ns).startswith("hub2 ")
+    assert h.torque()[1] == 0.0
+
+
+def test_safe_stop(h: Harness) -> None:
+    h.start()
+    h.step([4.0] * 4, 3)
+    h.driver.safe_stop()
+    h.process()
+    assert h.all_idle()
+    assert all(abs(t) <= _tol(h) / 2 for t in h.torque())
+    h.step([4.0] * 4, 3)
+    assert all(abs(t) <= _tol(h) / 2 for t in h.torque())

@@ -1,0 +1,98 @@
+"""Lockstep HIL: agreement with agro sim, determinism, the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from firmware_py.config import Config
+from hil.lockstep import run_lockstep
+from hil.scenario import load_scenario
+from hil.sim import simulate
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.parametrize("law", ["bs", "fl", "abs"])
+def test_paper_scenario_agrees_with_agro_sim(cfg: Config, law: str) -> None:
+    """Same law, same window: HIL (CAN, MAVLink float32, the firmware's state machine, allocator,
+    limits) and the offline sim settle within 1 % of each other."""
+    sc = load_scenario("paper")
+    res = run_lockstep(cfg, sc, law)
+    s = res.summary()
+    assert s["passed"], s["why"]
+    window_s = (round(sc.throw.impact_time_s * 1e9) - res.series.t_ns[res.series.state.index(2)]) * 1e-9
+    ref = simulate(cfg, law, x0_deg=sc.x0_deg, duration_s=round(window_s, 3)).summary(adaptive=law == "abs")
+    for key, v in ref["settle_ms"].items():
+        assert v is not None and s["settle_ms"][key] is not None
+        assert abs(s["settle_ms"][key] - v) <= 0.01 * v, (key, s["settle_ms"], ref["settle_ms"])
+    for a, b in zip(s["peak_torque_nm"], ref["peak_torque_nm"], strict=True):
+        assert a == pytest.approx(b, rel=0.01, abs=0.05)
+
+
+def test_same_seed_gives_byte_identical_can_traffic(cfg: Config) -> None:
+    """Two runs with IMU noise, CAN drops and a flood: identical frame logs; another seed differs."""
+    sc = load_scenario("can-drop")
+    a = run_lockstep(cfg, sc, "bs", seed=7)
+    b = run_lockstep(cfg, sc, "bs", seed=7)
+    c = run_lockstep(cfg, sc, "bs", seed=8)
+    assert len(a.frame_log) > 4000
+    assert a.frame_log == b.frame_log
+    assert a.frame_log != c.frame_log
+    sc2 = load_scenario("paper-realistic")
+    x = run_lockstep(cfg, sc2, "abs", seed=3)
+    y = run_lockstep(cfg, sc2, "abs", seed=3)
+    assert x.frame_log == y.frame_log
+    assert x.series.attitude_rad == y.series.attitude_rad
+
+
+def test_paper_realistic_costs_are_reported(cfg: Config) -> None:
+    """The realistic robot flies differently from the ideal one on the same throw."""
+    real = run_lockstep(cfg, load_scenario("paper-realistic"), "bs").summary()
+    assert real["passed"], real["why"]
+    assert real["impact_tilt_deg"] > 0.01          # noise, bias, lag: not the ideal ~0
+    assert real["peak_wheel_speed_rad_s"] <= cfg.robot.wheel_speed_limit_rad_s + 1e-6
+
+
+def _agro(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "firmware_py.cli", "hil", *args], capture_output=True,
+                          text=True, cwd=REPO, timeout=120, check=False)
+
+
+def test_cli_json_has_the_contract_keys(tmp_path: Path) -> None:
+    p = _agro("--scenario", "imu-nan", "--controller", "abs", "--json", "--plot", str(tmp_path / "f.png"))
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.strip().splitlines()
+    assert len(lines) == 1
+    s = json.loads(lines[0])
+    for key in ("controller", "settle_ms", "final_error_deg", "peak_torque_nm", "disturbance_estimate_error",
+                "mode", "scenario", "outcome", "frames_sent", "frames_lost", "overruns", "realtime_factor"):
+        assert key in s
+    assert set(s["settle_ms"]) == {"5", "2", "1", "0.5"}
+    assert s["outcome"] == "fault_zero_torque" and s["mode"] == "lockstep"
+    assert (tmp_path / "f.png").stat().st_size > 10_000
+    assert "\x1b" not in p.stderr and "it/s" not in p.stderr     # no progress bar without a TTY
+
+
+def test_cli_list_and_errors() -> None:
+    p = _agro("--list")
+    assert p.returncode == 0
+    assert "paper-realistic" in p.stdout and "FAULT within" in p.stdout
+    bad = _agro("--scenario", "nope")
+    assert bad.returncode == 2
+    assert bad.stderr.count("\n") == 1 and "found 'nope'" in bad.stderr
+
+
+def test_cli_record_writes_a_flight(tmp_path: Path) -> None:
+    p = _agro("--scenario", "driver-error", "--record", str(tmp_path))
+    assert p.returncode == 0, p.stderr
+    assert "fault_zero_torque" in p.stdout
+    flights = list(tmp_path.glob("flight-*"))
+    assert len(flights) == 1
+    can_log = (flights[0] / "can.log").read_text()
+    assert can_log.count("\n") > 1000
+    assert (flights[0] / "telemetry.csv").stat().st_size > 0

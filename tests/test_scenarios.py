@@ -1,0 +1,113 @@
+"""HIL scenarios: files load and validate; every scenario, flown in lockstep, meets its expectation."""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from typing import Any
+
+import pytest
+
+from drivers import cansimple as cs
+from firmware_py.config import Config
+from firmware_py.errors import ConfigError
+from firmware_py.state_machine import State
+from hil.lockstep import HilResult, run_lockstep
+from hil.scenario import SCENARIO_DIR, list_scenarios, load_scenario, parse_scenario
+
+REQUIRED = ("paper", "paper-realistic", "tumbling", "inertia-plus20", "inertia-minus20", "imu-dropout",
+            "imu-nan", "imu-latency", "heartbeat-lost", "driver-error", "can-drop", "can-flood", "bus-off")
+
+
+def _names(cfg: Config) -> dict[str, tuple[str, ...]]:
+    return {"motor_names": tuple(m.name for m in cfg.motors),
+            "bus_names": tuple(b.name for b in cfg.can.buses)}
+
+
+def test_required_scenarios_exist() -> None:
+    assert set(REQUIRED) <= set(list_scenarios())
+
+
+@pytest.mark.parametrize("name", list_scenarios())
+def test_scenario_files_validate(cfg: Config, name: str) -> None:
+    sc = load_scenario(name, **_names(cfg))
+    assert sc.description and sc.expect.describe()
+    if sc.expect.outcome == "fault_zero_torque":
+        assert sc.faults
+
+
+def _doc(name: str) -> dict[str, Any]:
+    return copy.deepcopy(tomllib.loads((SCENARIO_DIR / f"{name}.toml").read_text()))
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda d: d["expect"].update(outcome="land"), "expect.outcome: expected one of 'lands_upright'"),
+    (lambda d: d["throw"].update(height_m=-1.0), "throw.height_m: expected a number > 0, found -1.0"),
+    (lambda d: d["robot"].update(lag_ms=500.0), "robot.lag_ms: expected a number <= 100, found 500.0"),
+    (lambda d: d["robot"].update(lagms=1.0), "robot.lagms: unknown key"),
+    (lambda d: d.update(fault=[{"kind": "heartbeat_loss", "at_ms": 10.0, "motor": "hub9"}]),
+     "fault[0].motor: expected one of 'hub1'"),
+    (lambda d: d.update(fault=[{"kind": "can_drop", "at_ms": 10.0, "bus": "can0"}]),
+     "fault[0].probability: expected a number in (0, 1], found 0.0"),
+    (lambda d: d.update(fault=[{"kind": "meteor", "at_ms": 10.0}]), "fault[0].kind: expected one of"),
+    (lambda d: d["expect"].update(outcome="fault_zero_torque"),
+     "expect.outcome: expected a [[fault]] to detect"),
+])
+def test_scenario_errors_name_key_limit_value(cfg: Config, edit: Any, message: str) -> None:
+    d = _doc("paper-realistic")
+    edit(d)
+    with pytest.raises(ConfigError) as ei:
+        parse_scenario(d, "x", "x.toml", **_names(cfg))
+    assert message in str(ei.value)
+    assert str(ei.value).startswith("x.toml: ")
+
+
+def test_unknown_scenario_lists_the_known_ones() -> None:
+    with pytest.raises(ConfigError, match=r"expected one of .*paper.*found 'nope'"):
+        load_scenario("nope")
+
+
+# ------------------------------------------------------------ every scenario, lockstep ---
+_RESULTS: dict[str, HilResult] = {}
+
+
+def _flown(cfg: Config, name: str) -> HilResult:
+    if name not in _RESULTS:
+        _RESULTS[name] = run_lockstep(cfg, load_scenario(name, **_names(cfg)), "bs", seed=1)
+    return _RESULTS[name]
+
+
+@pytest.mark.parametrize("name", list_scenarios())
+def test_scenario_meets_its_expected_outcome(cfg: Config, name: str) -> None:
+    res = _flown(cfg, name)
+    s = res.summary()
+    assert s["passed"], f"{name}: {s['why']}"
+    assert s["outcome"] == res.scenario.expect.outcome
+
+
+@pytest.mark.parametrize("name", [n for n in list_scenarios()
+                                  if load_scenario(n).expect.outcome == "fault_zero_torque"])
+def test_fault_scenarios_zero_torque_on_the_wire(cfg: Config, name: str) -> None:
+    """Independent of HilResult.evaluate: decode every Set_Input_Torque frame on the buses."""
+    res = _flown(cfg, name)
+    k = res.series.state.index(State.FAULT)
+    t_fault = res.series.t_ns[k]
+    period = round(res.period_s * 1e9)
+    late = [(t, arb) for t, _b, arb, data in res.frame_log
+            if arb & cs.CMD_MASK == cs.Cmd.SET_INPUT_TORQUE and t > t_fault + period
+            and cs.parse_input_torque(arb, data) != 0.0]
+    assert late == []
+    # the firmware commands zero body torque from the FAULT cycle on, and was flying before
+    assert all(b == (0.0, 0.0, 0.0) for b in res.series.body_cmd_nm[k + 1:])
+    assert State.AIRBORNE in res.series.state[:k]
+    # and every simulated ODrive stops applying torque (its watchdog at the latest: 100 ms)
+    assert res.applied_zero_ns(k) is not None
+    assert res.applied_zero_ns(k) - t_fault <= 101_000_000  # type: ignore[operator]
+
+
+def test_rides_through_scenarios_really_had_the_fault(cfg: Config) -> None:
+    drop = _flown(cfg, "can-drop").summary()
+    assert drop["frames_lost"] > 50
+    flood = _flown(cfg, "can-flood").summary()
+    assert flood["flood_frames"] > 500
+    assert flood["driver_garbage_frames"] > 100 and flood["driver_unknown_frames"] > 100
