@@ -21,8 +21,9 @@ Periodic traffic per motor:
 
 Start-up requests, Get_Error replies and Clear_Errors are one-off and not counted.
 
-MAVLink (pymavlink, MAVLink 2): worst-case wire size of each stream (all payload bytes
-non-zero, so no MAVLink-2 trailing-zero truncation; +13 bytes when signing), at the rates
+MAVLink (pymavlink, MAVLink 2): worst-case wire size of each stream
+(:func:`drivers.mavlink_link.frame_bytes`: header + full payload + CRC, no MAVLink-2
+trailing-zero truncation; +13 bytes when signing), at the rates
 the IMU driver requests: ATTITUDE at imu.attitude_rate_hz and HIGHRES_IMU at
 imu.accel_rate_hz (ATTITUDE 40 B, ATTITUDE_QUATERNION 60 B, HIGHRES_IMU 75 B).
 A UART (a serial device other than USB CDC ``ttyACM``) carries 10 bits per byte (8N1) at
@@ -32,16 +33,19 @@ are reported in bytes/s with no ceiling.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
+from pymavlink.dialects.v20 import common as mavlink2
+
+from drivers.can_bus import parse_multicast_channel, parse_uri
+from drivers.mavlink_link import SERIAL_BITS_PER_BYTE, frame_bytes, link_kind
 from firmware_py.config import Config, ImuConfig, MotorConfig
+from firmware_py.errors import BusError
 
 STD_STUFFED_OVERHEAD_BITS = 34
 EXT_STUFFED_OVERHEAD_BITS = 54
 UNSTUFFED_TAIL_BITS = 13          # CRC delimiter, ACK slot + delimiter, EOF, IFS
-UART_BITS_PER_BYTE = 10           # start + 8 data + stop
-MAVLINK_SIGNATURE_BYTES = 13
+UART_BITS_PER_BYTE = SERIAL_BITS_PER_BYTE    # start + 8 data + stop
 
 
 def frame_bits_worst(dlc: int, extended: bool = False) -> int:
@@ -119,36 +123,12 @@ def can_loads(cfg: Config) -> tuple[BusLoad, ...]:
 
 
 # ----------------------------------------------------------------- MAVLink ---
-@functools.cache
 def mavlink_wire_bytes(message: str, signed: bool = False) -> int:
-    """Worst-case MAVLink 2 wire size of ATTITUDE, ATTITUDE_QUATERNION or HIGHRES_IMU (pymavlink)."""
-    from pymavlink.dialects.v20 import common as m2
-
-    mav = m2.MAVLink(None, srcSystem=1, srcComponent=1)
-    msg: m2.MAVLink_message
-    if message == "ATTITUDE":
-        msg = m2.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
-    elif message == "ATTITUDE_QUATERNION":
-        msg = m2.MAVLink_attitude_quaternion_message(1, 1.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6,
-                                                     [0.1, 0.2, 0.3, 0.4])
-    elif message == "HIGHRES_IMU":
-        msg = m2.MAVLink_highres_imu_message(1, *([0.5] * 13), 0xFFFF, 1)
-    else:
+    """Worst-case MAVLink 2 wire size of a common-dialect message by name (ATTITUDE 40 B, ...)."""
+    msg_id = getattr(mavlink2, f"MAVLINK_MSG_ID_{message}", None)
+    if not isinstance(msg_id, int):
         raise ValueError(f"no wire size known for MAVLink message {message!r}")
-    return len(msg.pack(mav)) + (MAVLINK_SIGNATURE_BYTES if signed else 0)
-
-
-def link_kind(url: str) -> str:
-    """'udp', 'tcp', 'usb' (CDC ACM: baud rate meaningless) or 'serial' (a UART) for a pymavlink url."""
-    scheme = url.split(":", 1)[0].lower()
-    if scheme in ("udp", "udpin", "udpout", "udpbcast", "mcast"):
-        return "udp"
-    if scheme in ("tcp", "tcpin"):
-        return "tcp"
-    device = url.split(",", 1)[0]
-    if "ttyACM" in device or "usbmodem" in device:
-        return "usb"
-    return "serial"
+    return frame_bytes(msg_id, signed)
 
 
 @dataclass(frozen=True)
@@ -196,9 +176,39 @@ def mavlink_load_for(imu: ImuConfig, attitude_message: str) -> LinkLoad:
 
 
 # ------------------------------------------------------------------ checks ---
-def check(cfg: Config) -> list[str]:
-    """One line per problem: a bus or UART above the ceiling, limits the drivers cannot honour."""
+def _shared_multicast_ports(cfg: Config) -> list[str]:
+    """udp_multicast buses that share a UDP port (they would receive each other's frames)."""
+    seen: dict[int, str] = {}
     errors = []
+    for b in cfg.can.buses:
+        interface, _sep, channel = b.uri.partition(":")
+        if interface != "udp_multicast":
+            continue
+        try:
+            _group, port = parse_multicast_channel(b.uri, channel)
+        except BusError:
+            continue                    # reported by the uri check
+        if port in seen:
+            errors.append(f"can.bus {b.name!r} ({b.uri}): udp_multicast port {port} is also used by bus "
+                          f"{seen[port]!r}; python-can binds every bus to (\"\", port), so the two would "
+                          f"receive each other's frames: give each bus its own port (GROUP:PORT)")
+        else:
+            seen[port] = b.name
+    return errors
+
+
+def check(cfg: Config) -> list[str]:
+    """One line per problem: a bad bus uri, two udp_multicast buses on one port, a bus or UART above
+    the ceiling, limits the drivers cannot honour."""
+    errors = []
+    for b in cfg.can.buses:
+        try:
+            interface, channel = parse_uri(b.uri)
+            if interface == "udp_multicast":
+                parse_multicast_channel(b.uri, channel)
+        except BusError as exc:
+            errors.append(f"can.bus {b.name!r}: {exc}")
+    errors.extend(_shared_multicast_ports(cfg))
     ceiling = cfg.can.load_ceiling_pct
     for bl in can_loads(cfg):
         if bl.load_pct > ceiling:

@@ -28,13 +28,20 @@ One flight = one directory (``<log.dir>/flight-YYYYmmddTHHMMSS_ffffffZ/``) holdi
 
 Real-time contract: :meth:`FlightRecorder.can_frame`, :meth:`~FlightRecorder.mavlink`
 and :meth:`~FlightRecorder.cycle` copy into preallocated rings (fixed-size arrays and
-one ``bytearray``; no container is allocated, nothing blocks, nothing raises). A writer
-thread drains the rings every ``flush_interval_s`` in small batches (it yields the GIL
-between batches) and does all formatting and file I/O. A full ring drops the record
-and counts it. A failure to create or write the flight (full disk, unwritable
-directory) logs ONE warning and stops recording; the loop never notices. The flight
-stops recording (one warning) when its files reach ``log.max_flight_bytes``; at most
-``log.keep_flights`` flight directories are kept (oldest deleted first).
+one ``bytearray``; no container is allocated, nothing blocks, nothing raises; ≈0.3 µs a
+frame). A shipping thread, blocked most of the time, copies the pending ring slices every
+``flush_interval_s`` into a pipe to an *encoder process* (``python -m drivers.flightlog
+encode``, SCHED_OTHER, nice 10) that formats and writes the files. Formatting in a thread
+of the firmware process would cost ~25 µs of GIL time per cycle, and a thread preempted
+while it holds the GIL stalls the loop for milliseconds (measured: p99.9 wake-up error 1–3 ms
+with a formatting thread vs µs without). ``encoder="thread"`` keeps everything in-process
+(small batches with sleeps in between) where a second process is unwanted.
+
+Failure handling: a full ring drops the record and counts it (``meta.json`` ``dropped``). A
+failure to create or write the flight (full disk, unwritable directory, the encoder dying)
+logs ONE warning and stops recording; the loop never notices. The flight stops recording
+(one warning) at ``log.max_flight_bytes`` (whole records only, never past the cap); at
+most ``log.keep_flights`` flight directories are kept (oldest deleted first).
 """
 
 from __future__ import annotations
@@ -49,7 +56,10 @@ import os
 import platform
 import re
 import shutil
+import signal
 import struct
+import subprocess
+import sys
 import threading
 import time
 from array import array
@@ -202,7 +212,7 @@ class _FrameRing:
         self.n = n
         self.t_ns = array("q", bytes(8 * n))
         self.bus = array("H", bytes(2 * n))
-        self.ident = array("L", bytes(array("L").itemsize * n))
+        self.ident = array("I", bytes(4 * n))
         self.length = array("B", bytes(n))
         self.rx = array("B", bytes(n))
         self.data = bytearray(MAX_CAN_DATA * n)
@@ -228,6 +238,7 @@ class _CycleRing:
     def __init__(self, n: int) -> None:
         self.n = n
         self.columns: list[str] = []
+        self.enums: list[dict[str, str] | None] = []
         self.cols: list[list[Any]] = []
         self.copy: Callable[[Any, list[list[Any]], int], None] | None = None
         self.head = 0
@@ -238,7 +249,12 @@ class _CycleRing:
         """Derive the columns from a record and compile a copier (once, at the first cycle)."""
         spec = cycle_columns(rec)
         self.columns = [name for name, _, _ in spec]
-        self.cols = [[None] * self.n for _ in spec]
+        self.enums = []
+        for _, attr, idx in spec:
+            v = getattr(rec, attr) if idx is None else getattr(rec, attr)[idx]
+            self.enums.append({str(int(m.value)): m.name for m in type(v)}
+                              if isinstance(v, enum.IntEnum) else None)
+        self.cols = [[0] * self.n for _ in spec]
         lines = ["def _copy(rec, cols, i):"]
         for j, (_, attr, idx) in enumerate(spec):
             lines.append(f"    cols[{j}][i] = rec.{attr}" + (f"[{idx}]" if idx is not None else ""))
@@ -252,15 +268,15 @@ class _CycleRing:
 def _record_fields(rec: Any) -> list[str]:
     if dataclasses.is_dataclass(rec):
         return [f.name for f in dataclasses.fields(rec)]
+    fields = getattr(type(rec), "FIELDS", None)
+    if isinstance(fields, tuple | list) and all(isinstance(f, str) for f in fields):
+        return list(fields)
     names: list[str] = []
     for klass in type(rec).__mro__:
         slots = klass.__dict__.get("__slots__", ())
         names.extend([slots] if isinstance(slots, str) else list(slots))
     if not names:
         names = [k for k in vars(rec) if not k.startswith("_")]
-    fields = getattr(type(rec), "FIELDS", None)
-    if isinstance(fields, tuple | list) and all(isinstance(f, str) for f in fields):
-        return list(fields)
     return [n for n in names if not n.startswith("_") and n != "__weakref__"]
 
 
@@ -289,12 +305,309 @@ def _csv_value(v: Any) -> str:
         return str(v.name)
     if isinstance(v, bool):
         return "1" if v else "0"
-    if isinstance(v, float):
+    if isinstance(v, int | float):
         return repr(v)
     if v is None:
         return ""
     s = str(v)
     return '"' + s.replace('"', '""') + '"' if any(ch in s for ch in ',"\n') else s
+
+
+# --------------------------------------------------------- wire messages ---
+# The recorder ships ring contents as binary messages to the encoder (a child process by
+# default, or a thread): header <payload bytes u32, kind u8>, then the payload.
+MSG_HEADER = struct.Struct("<IB")
+MSG_SCHEMA, MSG_FRAMES, MSG_MAV, MSG_CYCLES, MSG_CLOSE = 1, 2, 3, 4, 9
+_COUNT = struct.Struct("<I")
+_COL_FLOAT, _COL_INT, _COL_JSON = b"d", b"q", b"j"
+
+
+def _segments(tail: int, head: int, n: int, limit: int) -> list[tuple[int, int]]:
+    """Slot ranges [a, b) covering records tail..min(head, tail+limit) of a ring of n slots."""
+    end = min(head, tail + limit)
+    out = []
+    k = tail
+    while k < end:
+        a = k % n
+        b = min(n, a + (end - k))
+        out.append((a, b))
+        k += b - a
+    return out
+
+
+def _pack_frames(r: _FrameRing, a: int, b: int) -> bytes:
+    m = b - a
+    return b"".join((_COUNT.pack(m), r.t_ns[a:b].tobytes(), r.bus[a:b].tobytes(), r.ident[a:b].tobytes(),
+                     r.length[a:b].tobytes(), r.rx[a:b].tobytes(),
+                     bytes(r.data[a * MAX_CAN_DATA:b * MAX_CAN_DATA])))
+
+
+def _pack_mav(r: _MavRing, a: int, b: int) -> bytes:
+    m = b - a
+    return b"".join((_COUNT.pack(m), r.t_ns[a:b].tobytes(), r.length[a:b].tobytes(),
+                     bytes(r.data[a * MAX_MAVLINK_BYTES:b * MAX_MAVLINK_BYTES])))
+
+
+def _pack_cycles(r: _CycleRing, a: int, b: int) -> bytes:
+    parts = [_COUNT.pack(b - a)]
+    for col in r.cols:
+        vals = col[a:b]
+        for tag, code in ((_COL_FLOAT, "d"), (_COL_INT, "q")):
+            try:
+                if code == "d" and not all(type(v) is float for v in vals):
+                    continue
+                raw = array(code, vals).tobytes()
+            except (TypeError, OverflowError):
+                continue
+            parts += [tag, raw]
+            break
+        else:
+            plain = [v if isinstance(v, int | float | str | None) else str(v) for v in vals]
+            text = json.dumps(plain).encode()
+            parts += [_COL_JSON, _COUNT.pack(len(text)), text]
+    return b"".join(parts)
+
+
+# ------------------------------------------------------------- file sink ---
+class _CapReachedError(Exception):
+    """Internal: the size cap stopped recording."""
+
+
+class _Sink:
+    """Decodes shipped messages and writes the flight files (in the encoder process or thread).
+
+    Raises OSError (disk full, I/O error) or :class:`_CapReachedError` (``max_bytes``); the
+    caller turns either into one warning and stops.
+    """
+
+    def __init__(self, path: Path, max_bytes: int, clock_offset_ns: int, formats: Iterable[str] = ()) -> None:
+        self.path = path
+        self.max_bytes = max_bytes
+        self.off = clock_offset_ns
+        self.bytes_written = 0
+        self.counts = {"can_rx": 0, "can_tx": 0, "mavlink": 0, "cycles": 0}
+        self.first_t_ns: int | None = None
+        self.last_t_ns: int | None = None
+        self.buses: list[str] = []
+        self.columns: list[str] = []
+        self.enums: list[dict[str, str] | None] = []
+        self._header_done = False
+        self._can = open(path / CAN_LOG_NAME, "w", encoding="ascii", buffering=1 << 16)  # noqa: SIM115
+        self._tlog = open(path / TLOG_NAME, "wb", buffering=1 << 16)  # noqa: SIM115
+        self._csv = open(path / TELEMETRY_NAME, "w", encoding="utf-8", buffering=1 << 16)  # noqa: SIM115
+        self._extra: list[Any] = []
+        if formats:
+            import can
+
+            for fmt in formats:
+                self._extra.append(can.Logger(path / f"can.{fmt}"))
+
+    def _emit(self, f: IO[Any], records: list[Any], joiner: str | bytes) -> None:
+        """Write whole records, but none that would take the flight past ``max_bytes``."""
+        size = sum(len(r) for r in records)
+        if self.bytes_written + size <= self.max_bytes:
+            f.write(joiner.join(records))
+            self.bytes_written += size
+            return
+        room = self.max_bytes - self.bytes_written
+        k = 0
+        while k < len(records) and len(records[k]) <= room:
+            room -= len(records[k])
+            k += 1
+        chunk = joiner.join(records[:k])
+        f.write(chunk)
+        self.bytes_written += len(chunk)
+        raise _CapReachedError(f"reached log.max_flight_bytes = {self.max_bytes} "
+                               f"({self.bytes_written} bytes written); recording stopped")
+
+    def _stamp(self, lo: int, hi: int) -> None:
+        if self.first_t_ns is None or lo < self.first_t_ns:
+            self.first_t_ns = lo
+        if self.last_t_ns is None or hi > self.last_t_ns:
+            self.last_t_ns = hi
+
+    def handle(self, kind: int, p: bytes) -> None:
+        if kind == MSG_SCHEMA:
+            s = json.loads(p)
+            self.buses = list(s["buses"])
+            if s.get("columns") is not None:
+                self.columns = list(s["columns"])
+                self.enums = list(s["enums"])
+        elif kind == MSG_FRAMES:
+            self._frames(p)
+        elif kind == MSG_MAV:
+            self._mav(p)
+        elif kind == MSG_CYCLES:
+            self._cycles(p)
+
+    def _frames(self, p: bytes) -> None:
+        (m,) = _COUNT.unpack_from(p)
+        o = _COUNT.size
+        ts = array("q", p[o:o + 8 * m])
+        o += 8 * m
+        bus = array("H", p[o:o + 2 * m])
+        o += 2 * m
+        ids = array("I", p[o:o + 4 * m])
+        o += 4 * m
+        lens = p[o:o + m]
+        o += m
+        rxs = p[o:o + m]
+        o += m
+        data = p[o:]
+        off = self.off
+        names = self.buses
+        parts = []
+        n_rx = 0
+        for i in range(m):
+            payload = data[i * MAX_CAN_DATA:i * MAX_CAN_DATA + lens[i]]
+            wall_us = (ts[i] + off) // 1000
+            rx = rxs[i]
+            ident = ids[i]
+            name = names[bus[i]]
+            if ident <= STANDARD_ID_MAX and len(payload) <= 8:   # the common case, inlined
+                parts.append(f"({wall_us // 1_000_000}.{wall_us % 1_000_000:06d}) {name} "
+                             f"{ident:03X}#{payload.hex().upper()} {'R' if rx else 'T'}\n")
+            else:
+                parts.append(candump_line(wall_us, name, ident, payload, bool(rx)))
+            for w in self._extra:
+                w.on_message_received(_message(wall_us, name, ident, payload, bool(rx)))
+            n_rx += rx
+        self._emit(self._can, parts, "")
+        self.counts["can_rx"] += n_rx
+        self.counts["can_tx"] += m - n_rx
+        if m:
+            self._stamp(min(ts), max(ts))
+
+    def _mav(self, p: bytes) -> None:
+        (m,) = _COUNT.unpack_from(p)
+        o = _COUNT.size
+        ts = array("q", p[o:o + 8 * m])
+        o += 8 * m
+        lens = array("H", p[o:o + 2 * m])
+        o += 2 * m
+        data = p[o:]
+        off = self.off
+        pack = TLOG_STAMP.pack
+        recs = [pack((ts[i] + off) // 1000) + data[i * MAX_MAVLINK_BYTES:i * MAX_MAVLINK_BYTES + lens[i]]
+                for i in range(m)]
+        self._emit(self._tlog, recs, b"")
+        self.counts["mavlink"] += m
+        if m:
+            self._stamp(min(ts), max(ts))
+
+    def _cycles(self, p: bytes) -> None:
+        if not self.columns:
+            raise ValueError("cycle records arrived before their column schema")
+        (m,) = _COUNT.unpack_from(p)
+        o = _COUNT.size
+        cols: list[list[str]] = []
+        for j in range(len(self.columns)):
+            tag = p[o:o + 1]
+            o += 1
+            if tag == _COL_JSON:
+                (ln,) = _COUNT.unpack_from(p, o)
+                o += _COUNT.size
+                cols.append([_csv_value(v) for v in json.loads(p[o:o + ln])])
+                o += ln
+                continue
+            vals = array(tag.decode(), p[o:o + 8 * m])
+            o += 8 * m
+            names = self.enums[j] if j < len(self.enums) else None
+            if tag == _COL_FLOAT:
+                cols.append([repr(v) for v in vals])       # shortest repr: reads back bit-exactly
+            elif names:
+                cols.append([names.get(str(v), str(v)) for v in vals])
+            else:
+                cols.append([str(v) for v in vals])
+        if not self._header_done:
+            self._emit(self._csv, [",".join(self.columns) + "\n"], "")
+            self._header_done = True
+        self._emit(self._csv, [",".join(row) + "\n" for row in zip(*cols, strict=True)], "")
+        self.counts["cycles"] += m
+
+    def flush(self) -> None:
+        for f in (self._can, self._tlog, self._csv):
+            f.flush()
+
+    def close(self) -> None:
+        """Close everything; the first error is raised after all files were tried."""
+        first: BaseException | None = None
+        for f in (self._can, self._tlog, self._csv):
+            try:
+                f.close()
+            except OSError as exc:
+                first = first or exc
+        for w in self._extra:
+            try:
+                w.stop()
+            except (OSError, ValueError) as exc:
+                first = first or exc
+        self._extra = []
+        if first is not None:
+            raise first
+
+    def status(self, stopped: str | None = None) -> dict[str, Any]:
+        return {"counts": dict(self.counts), "bytes": self.bytes_written, "first_t_ns": self.first_t_ns,
+                "last_t_ns": self.last_t_ns, "stopped": stopped}
+
+
+def _read_exact(f: Any, n: int) -> bytes | None:
+    buf = b""
+    while len(buf) < n:
+        chunk = f.read(n - len(buf))
+        if not chunk:
+            return None
+        buf += chunk
+    return buf
+
+
+def encoder_main(argv: list[str]) -> int:
+    """The encoder process: ``python -m drivers.flightlog encode DIR MAX_BYTES OFFSET_NS [FORMAT...]``.
+
+    Reads messages on stdin, writes the flight files, and prints one JSON status line on
+    stdout when it stops (CLOSE, end of input, a write error or the size cap).
+    """
+    # The parent decides when the flight ends (CLOSE, or end of input when it dies): a Ctrl-C
+    # or a service stop sent to the whole process group must not cut the log short.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    with contextlib.suppress(OSError, AttributeError, ValueError):     # never real time, lowest priority
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.nice(10)
+    path, max_bytes, off = Path(argv[0]), int(argv[1]), int(argv[2])
+    stopped: str | None = None
+    sink: _Sink | None = None
+    src = sys.stdin.buffer
+    try:
+        sink = _Sink(path, max_bytes, off, argv[3:])
+        while True:
+            head = _read_exact(src, MSG_HEADER.size)
+            if head is None:
+                break
+            ln, kind = MSG_HEADER.unpack(head)
+            payload = _read_exact(src, ln) if ln else b""
+            if payload is None or kind == MSG_CLOSE:
+                break
+            sink.handle(kind, payload)
+            if kind != MSG_SCHEMA:
+                sink.flush()
+    except _CapReachedError as exc:
+        stopped = f"flight log {path}: {exc}"
+    except (OSError, ValueError, struct.error) as exc:
+        stopped = f"flight log {path}: write failed, recording stopped: {exc}"
+    except Exception as exc:  # a bug here must still end in a status line, not a silent death
+        stopped = f"flight log {path}: encoder error, recording stopped: {type(exc).__name__}: {exc}"
+    if sink is not None:
+        try:
+            sink.close()
+        except OSError as exc:
+            stopped = stopped or f"flight log {path}: write failed, recording stopped: {exc}"
+        status = sink.status(stopped)
+    else:
+        status = {"counts": None, "bytes": 0, "first_t_ns": None, "last_t_ns": None, "stopped": stopped}
+    sys.stdout.write(json.dumps(status) + "\n")
+    sys.stdout.flush()
+    return 0 if stopped is None else 1
 
 
 # --------------------------------------------------------------- recorder ---
@@ -306,17 +619,34 @@ class FlightRecorder:
     case ``directory`` itself is the flight directory. ``clock_now_ns`` is the firmware
     clock (default CLOCK_MONOTONIC); it fixes ``clock_offset_ns`` so that file time
     stamps are wall-clock time while the firmware times are recovered exactly.
+
+    ``encoder="process"`` (default): formatting and file I/O run in a child process
+    (``python -m drivers.flightlog encode …``); the recorder's own shipping thread only
+    copies ring slices into a pipe every ``flush_interval_s``, so it holds the GIL for a
+    few µs per flush instead of ~25 µs of formatting per cycle — a thread that formats can
+    be preempted by other processes *while holding the GIL* and stall the loop thread for
+    milliseconds. ``encoder="thread"`` formats in the shipping thread itself (no extra
+    process), ``batch`` records per ring at a time, sleeping ``yield_s`` between batches.
     """
 
     def __init__(self, directory: str | Path, log_cfg: LogConfig, *, config: Config | None = None,
                  law: str | None = None, clock_now_ns: Callable[[], int] | None = None,
                  new_flight: bool = True, can_formats: Iterable[str] = (),
                  frame_ring: int = 32768, mavlink_ring: int = 8192, cycle_ring: int | None = None,
-                 flush_interval_s: float = 0.02, batch: int = 64, dbc_path: str | Path = DEFAULT_DBC_PATH,
+                 flush_interval_s: float = 0.02, encoder: str = "process", batch: int = 16,
+                 yield_s: float = 50e-6, dbc_path: str | Path = DEFAULT_DBC_PATH,
                  config_raw: Mapping[str, Any] | None = None,
                  extra_meta: Mapping[str, Any] | None = None) -> None:
+        if encoder not in ("process", "thread"):
+            raise ValueError(f"encoder: expected 'process' or 'thread', found {encoder!r}")
+        formats = tuple(can_formats)
+        for fmt in formats:
+            if fmt not in CAN_EXTRA_FORMATS:
+                raise ValueError(f"can_formats: expected one of {', '.join(CAN_EXTRA_FORMATS)}, "
+                                 f"found {fmt!r}")
         self.log_cfg = log_cfg
         self.max_bytes = log_cfg.max_flight_bytes
+        self.encoder = encoder
         self.path: Path | None = None
         self.warnings: list[str] = []
         self.stopped: str | None = None      # why recording stopped early (None = still recording / ok)
@@ -327,19 +657,19 @@ class FlightRecorder:
         self._cycles = _CycleRing(cycle_ring or (config.loop.telemetry_ring if config else 8192))
         self._bus_index: dict[str, int] = {}
         self._bus_names: list[str] = []
+        self._schema_sent: tuple[int, int] = (-1, -2)
         self._batch = max(1, batch)
+        self._yield_s = yield_s
         self._flush_interval_s = flush_interval_s
         self._enabled = False
         self._closed = False
         self._stop = threading.Event()
-        self._lock = threading.Lock()        # serialises drains (writer thread vs close)
-        self._can_file: IO[str] | None = None
-        self._extra_writers: list[Any] = []
-        self._tlog: IO[bytes] | None = None
-        self._csv: IO[str] | None = None
-        self._csv_header_done = False
+        self._lock = threading.Lock()        # serialises shipping (thread vs close)
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._sink: _Sink | None = None
         self._first_t_ns: int | None = None
         self._last_t_ns: int | None = None
+        self._meta_broken = False
         now = clock_now_ns or time.monotonic_ns
         # Multiple of 1 µs so that µs file stamps map back to the firmware clock exactly.
         self.clock_offset_ns = (time.time_ns() - now()) // 1000 * 1000
@@ -353,8 +683,10 @@ class FlightRecorder:
             "config_source": config.source if config else None,
             "config": (dict(config_raw) if config_raw is not None
                        else config_snapshot(config) if config is not None else None),
-            "files": {"can": [CAN_LOG_NAME], "mavlink": TLOG_NAME, "telemetry": TELEMETRY_NAME},
+            "files": {"can": [CAN_LOG_NAME] + [f"can.{f}" for f in formats], "mavlink": TLOG_NAME,
+                      "telemetry": TELEMETRY_NAME},
             "log": dataclasses.asdict(log_cfg),
+            "encoder": encoder,
             **dict(extra_meta or {}),
         }
         try:
@@ -366,11 +698,12 @@ class FlightRecorder:
                 self.path = Path(directory)
                 self.path.mkdir(parents=True, exist_ok=True)
             self._meta["flight_id"] = self.path.name
-            self._can_file = open(self.path / CAN_LOG_NAME, "w", encoding="ascii", buffering=1 << 16)  # noqa: SIM115
-            self._tlog = open(self.path / TLOG_NAME, "wb", buffering=1 << 16)  # noqa: SIM115
-            self._csv = open(self.path / TELEMETRY_NAME, "w", encoding="utf-8", buffering=1 << 16)  # noqa: SIM115
-            self._open_extra(can_formats)
             self._write_meta()
+            if encoder == "thread":
+                self._sink = _Sink(self.path, self.max_bytes, self.clock_offset_ns, formats)
+            else:
+                self._proc = _spawn_encoder(self.path.resolve(), self.max_bytes, self.clock_offset_ns,
+                                            formats)
         except (OSError, ValueError) as exc:
             self._fail(f"cannot create flight log in {directory}: {exc}")
             return
@@ -438,17 +771,17 @@ class FlightRecorder:
 
     # --------------------------------------------------------- lifecycle ---
     def close(self) -> None:
-        """Stop the writer, write what is queued, close the files, finish ``meta.json``. Idempotent."""
+        """Stop the shipper, write what is queued, stop the encoder, finish ``meta.json``. Idempotent."""
         if self._closed:
             return
         self._closed = True
         if self._enabled:
             self._stop.set()
             self._thread.join(timeout=10.0)
-            self._drain_all()
+            self._ship_all(final=True)
         self._enabled = False
-        self._close_files()
-        drops = {"can": self._frames.dropped, "mavlink": self._mav.dropped, "cycles": self._cycles.dropped}
+        self._finish_encoder()
+        drops = self.dropped
         if any(drops.values()) and self.stopped is None:
             self._warn(f"flight log {self.path}: ring full, dropped {drops}")
         if self.path is not None and not self._meta_broken:
@@ -472,135 +805,119 @@ class FlightRecorder:
     def dropped(self) -> dict[str, int]:
         return {"can": self._frames.dropped, "mavlink": self._mav.dropped, "cycles": self._cycles.dropped}
 
-    # ----------------------------------------------------- writer thread ---
-    _meta_broken = False
-
+    # ------------------------------------------------------ shipping thread ---
     def _run(self) -> None:
         while not self._stop.wait(self._flush_interval_s):
-            if not self._drain_all():
+            if not self._ship_all():
                 return
 
-    def _drain_all(self) -> bool:
-        """Write everything queued; False once recording has stopped."""
+    def _messages(self, limit: int) -> list[tuple[int, bytes]]:
+        """Pending ring contents (at most ``limit`` records per ring) as wire messages; advances tails."""
+        out: list[tuple[int, bytes]] = []
+        fr, mv, cyc = self._frames, self._mav, self._cycles
+        # Heads first: a producer registers a new bus name / the columns *before* it publishes
+        # the record that uses them, so the schema read below covers every record up to here.
+        fr_head, mv_head, cyc_head = fr.head, mv.head, cyc.head
+        ready = cyc.copy is not None          # set last by prepare(): columns and enums are complete
+        schema = (len(self._bus_names), len(cyc.columns) if ready else -1)
+        if schema != self._schema_sent:
+            body = {"buses": list(self._bus_names),
+                    "columns": list(cyc.columns) if ready else None,
+                    "enums": list(cyc.enums) if ready else []}
+            out.append((MSG_SCHEMA, json.dumps(body).encode()))
+            self._schema_sent = schema
+        for a, b in _segments(fr.tail, fr_head, fr.n, limit):
+            out.append((MSG_FRAMES, _pack_frames(fr, a, b)))
+            fr.tail += b - a
+        for a, b in _segments(mv.tail, mv_head, mv.n, limit):
+            out.append((MSG_MAV, _pack_mav(mv, a, b)))
+            mv.tail += b - a
+        if ready:
+            for a, b in _segments(cyc.tail, cyc_head, cyc.n, limit):
+                out.append((MSG_CYCLES, _pack_cycles(cyc, a, b)))
+                cyc.tail += b - a
+        return out
+
+    def _ship_all(self, final: bool = False) -> bool:
+        """Hand everything queued to the encoder; False once recording has stopped."""
         with self._lock:
             if self.stopped is not None:
                 self._discard()
                 return False
             try:
-                while self._drain_frames() | self._drain_mav() | self._drain_cycles():
-                    time.sleep(0)  # let the loop thread have the GIL between batches
-                for f in (self._can_file, self._tlog, self._csv):
-                    if f is not None:
-                        f.flush()
-            except _CapReachedError:
+                if self._sink is not None:           # thread encoder: small batches, then yield
+                    while msgs := self._messages(self._batch):
+                        for kind, payload in msgs:
+                            self._sink.handle(kind, payload)
+                        if self._yield_s > 0.0 and not final:
+                            time.sleep(self._yield_s)
+                    self._sink.flush()
+                    return True
+                proc = self._proc
+                assert proc is not None and proc.stdin is not None
+                fd = proc.stdin.fileno()
+                for kind, payload in self._messages(1 << 30):
+                    _write_all(fd, MSG_HEADER.pack(len(payload), kind) + payload)
+                return True
+            except _CapReachedError as exc:
+                self._fail(f"flight log {self.path}: {exc}")
                 return False
-            except (OSError, ValueError) as exc:
+            except OSError as exc:
+                if self._proc is not None:           # the encoder stopped (disk full, cap): ask it why
+                    self._finish_encoder()
+                    if self.stopped is not None:
+                        return False
                 self._fail(f"flight log {self.path}: write failed, recording stopped: {exc}")
                 return False
-            return True
+            except ValueError as exc:
+                self._fail(f"flight log {self.path}: write failed, recording stopped: {exc}")
+                return False
 
-    def _drain_frames(self) -> bool:
-        r = self._frames
-        t, h = r.tail, r.head
-        if t == h:
-            return False
-        end = min(h, t + self._batch)
-        off = self.clock_offset_ns
-        f = self._can_file
-        assert f is not None
-        parts = []
-        n_rx = 0
-        for k in range(t, end):
-            i = k % r.n
-            o = i * MAX_CAN_DATA
-            data = bytes(r.data[o:o + r.length[i]])
-            t_ns = r.t_ns[i]
-            wall_us = (t_ns + off) // 1000
-            rx = bool(r.rx[i])
-            bus = self._bus_names[r.bus[i]]
-            parts.append(candump_line(wall_us, bus, r.ident[i], data, rx))
-            for w in self._extra_writers:
-                w.on_message_received(_message(wall_us, bus, r.ident[i], data, rx))
-            n_rx += rx
-            self._stamp(t_ns)
-        self._emit(f, "".join(parts))
-        self.counts["can_rx"] += n_rx
-        self.counts["can_tx"] += end - t - n_rx
-        r.tail = end
-        return True
+    def _finish_encoder(self) -> None:
+        """Close the encoder (process or sink) and take over its counts and stop reason."""
+        if self._sink is not None:
+            sink, self._sink = self._sink, None
+            try:
+                sink.close()
+            except OSError as exc:
+                self._fail(f"flight log {self.path}: write failed, recording stopped: {exc}")
+            self._absorb(sink.status())
+            return
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        status: dict[str, Any] = {}
+        try:
+            if proc.stdin is not None:
+                with contextlib.suppress(OSError):
+                    _write_all(proc.stdin.fileno(), MSG_HEADER.pack(0, MSG_CLOSE))
+            out, _ = proc.communicate(timeout=30.0)        # closes stdin, waits for the status line
+            lines = out.decode("utf-8", "replace").strip().splitlines()
+            status = json.loads(lines[-1]) if lines else {}
+        except (subprocess.TimeoutExpired, json.JSONDecodeError, OSError, ValueError) as exc:
+            proc.kill()
+            with contextlib.suppress(Exception):
+                proc.wait(timeout=5.0)
+            self._fail(f"flight log {self.path}: encoder process failed: {exc}")
+        if not status and self.stopped is None:
+            self._fail(f"flight log {self.path}: encoder process exited ({proc.returncode}) without status")
+        self._absorb(status)
 
-    def _drain_mav(self) -> bool:
-        r = self._mav
-        t, h = r.tail, r.head
-        if t == h:
-            return False
-        end = min(h, t + self._batch)
-        off = self.clock_offset_ns
-        out = bytearray()
-        for k in range(t, end):
-            i = k % r.n
-            o = i * MAX_MAVLINK_BYTES
-            out += TLOG_STAMP.pack((r.t_ns[i] + off) // 1000)
-            out += r.data[o:o + r.length[i]]
-            self._stamp(r.t_ns[i])
-        assert self._tlog is not None
-        self._emit(self._tlog, out)
-        self.counts["mavlink"] += end - t
-        r.tail = end
-        return True
-
-    def _drain_cycles(self) -> bool:
-        r = self._cycles
-        t, h = r.tail, r.head
-        if t == h:
-            return False
-        f = self._csv
-        assert f is not None
-        if not self._csv_header_done:
-            self._emit(f, ",".join(r.columns) + "\n")
-            self._csv_header_done = True
-        end = min(h, t + self._batch)
-        lines = []
-        for k in range(t, end):
-            i = k % r.n
-            lines.append(",".join([_csv_value(col[i]) for col in r.cols]) + "\n")
-        self._emit(f, "".join(lines))
-        self.counts["cycles"] += end - t
-        r.tail = end
-        return True
-
-    def _stamp(self, t_ns: int) -> None:
-        if self._first_t_ns is None or t_ns < self._first_t_ns:
-            self._first_t_ns = t_ns
-        if self._last_t_ns is None or t_ns > self._last_t_ns:
-            self._last_t_ns = t_ns
-
-    def _emit(self, f: IO[Any], chunk: str | bytearray) -> None:
-        """Write one batch unless it would take the flight past ``log.max_flight_bytes``."""
-        if self.bytes_written + len(chunk) > self.max_bytes:
-            self._fail(f"flight log {self.path}: reached log.max_flight_bytes = {self.max_bytes} "
-                       f"({self.bytes_written} bytes written); recording stopped")
-            raise _CapReachedError
-        f.write(chunk)
-        self.bytes_written += len(chunk)
+    def _absorb(self, status: dict[str, Any]) -> None:
+        if isinstance(status.get("counts"), dict):
+            self.counts.update(status["counts"])
+        if isinstance(status.get("bytes"), int):
+            self.bytes_written = status["bytes"]
+        self._first_t_ns = status.get("first_t_ns", self._first_t_ns)
+        self._last_t_ns = status.get("last_t_ns", self._last_t_ns)
+        if status.get("stopped"):
+            self._fail(str(status["stopped"]))
 
     def _discard(self) -> None:
         for r in (self._frames, self._mav, self._cycles):
             r.tail = r.head
 
     # --------------------------------------------------------- helpers ---
-    def _open_extra(self, formats: Iterable[str]) -> None:
-        import can
-
-        assert self.path is not None
-        for fmt in formats:
-            if fmt not in CAN_EXTRA_FORMATS:
-                raise ValueError(f"can_formats: expected one of {', '.join(CAN_EXTRA_FORMATS)}, "
-                                 f"found {fmt!r}")
-            name = f"can.{fmt}"
-            self._extra_writers.append(can.Logger(self.path / name))
-            self._meta["files"]["can"].append(name)
-
     def _write_meta(self) -> None:
         assert self.path is not None
         tmp = self.path / (META_NAME + ".tmp")
@@ -611,23 +928,6 @@ class FlightRecorder:
         except (OSError, ValueError):
             self._meta_broken = True
             raise
-
-    def _close_files(self) -> None:
-        for f in (self._can_file, self._tlog, self._csv):
-            if f is not None:
-                try:
-                    f.close()
-                except (OSError, ValueError) as exc:
-                    if self.stopped is None:
-                        self._fail(f"flight log {self.path}: cannot close: {exc}")
-        for w in self._extra_writers:
-            try:
-                w.stop()
-            except (OSError, ValueError) as exc:
-                if self.stopped is None:
-                    self._fail(f"flight log {self.path}: cannot close: {exc}")
-        self._can_file = self._tlog = self._csv = None
-        self._extra_writers = []
 
     def _fail(self, reason: str) -> None:
         """Stop recording with one warning; never raises."""
@@ -642,8 +942,21 @@ class FlightRecorder:
         LOG.warning("%s", text)
 
 
-class _CapReachedError(Exception):
-    """Internal: the size cap stopped recording (already warned)."""
+def _spawn_encoder(path: Path, max_bytes: int, offset_ns: int,
+                   formats: Iterable[str]) -> subprocess.Popen[bytes]:
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent)       # the package, installed or not
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return subprocess.Popen([sys.executable, "-m", "drivers.flightlog", "encode", str(path), str(max_bytes),
+                             str(offset_ns), *formats],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, close_fds=True, env=env)
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        n = os.write(fd, view)
+        view = view[n:]
 
 
 def _message(wall_us: int, bus: str, ident: int, data: bytes, is_rx: bool) -> Any:
@@ -660,3 +973,8 @@ def open_recorder(cfg: Config, root: str | Path | None = None, **kwargs: Any) ->
     """A :class:`FlightRecorder` for ``cfg`` under ``root`` (default ``cfg.log.dir``)."""
     return FlightRecorder(root if root is not None else cfg.log.dir, cfg.log, config=cfg, **kwargs)
 
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 5 and sys.argv[1] == "encode":
+        sys.exit(encoder_main(sys.argv[2:]))
+    sys.exit("usage: python -m drivers.flightlog encode DIR MAX_BYTES CLOCK_OFFSET_NS [blf|asc ...]")

@@ -38,8 +38,6 @@ MAVLINK1_OVERHEAD = 8         # stx len seq sys comp msgid + crc16
 MAVLINK2_OVERHEAD = 12        # stx len incompat compat seq sys comp msgid(3) + crc16
 MAVLINK2_SIGNATURE = 13
 MAVLINK_IFLAG_SIGNED = 0x01
-# Stamps more than this far from their neighbours are not a record boundary (resync).
-RESYNC_MAX_JUMP_US = 3600 * 1_000_000
 
 _CANDUMP = re.compile(
     r"^\((?P<sec>\d+)\.(?P<frac>\d{1,9})\)\s+(?P<chan>\S+)\s+(?P<id>[0-9A-Fa-f]{1,8})"
@@ -212,9 +210,14 @@ def _decode(parser: Any, raw: bytes) -> tuple[Any, str]:
 def read_tlog(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[MavRecord], list[LogIssue]]:
     """Records of a ``.tlog`` (8-byte BE µs stamp + MAVLink frame); corrupt spans are skipped.
 
-    After a corrupt record the reader resynchronises on the next offset that holds a
-    plausible stamp (within an hour of the last good one) followed by a frame whose CRC
-    checks; the skipped span is one :class:`LogIssue` with its byte offset.
+    Records are read back to back. A whole frame that fails to decode (bad CRC) but is
+    followed by a sound record is kept with ``msg=None`` (it was received like that).
+    Otherwise the reader resynchronises: from just after the last *verified* record (a
+    known message whose CRC checked; frames of unknown ids cannot be verified, so a run of
+    them right before the failure is discarded as probable garbage) it looks for the next
+    offset holding a frame of a known message with a good CRC that is followed by another
+    sound record or the end of the file. Each skipped span is one :class:`LogIssue` with
+    its byte offset; a record cut off at the end of the file is reported as truncated.
     """
     p = Path(path)
     try:
@@ -224,37 +227,52 @@ def read_tlog(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[MavRecor
     parser = _mav_parser()
     out: list[MavRecord] = []
     issues: list[LogIssue] = []
+    unverified: list[int] = []       # indices in ``out`` of the current run of unknown-id frames
     o = 0
-    last_us: int | None = None
     while o < len(buf):
         rec, why = _record_at(buf, o, parser)
         if rec is not None:
             us, raw, msg = rec
+            if _verified(msg):
+                unverified.clear()
+            else:
+                unverified.append(len(out))
             out.append(MavRecord(us * 1000 - clock_offset_ns, raw, msg, o))
-            last_us = us
             o += TLOG_STAMP.size + len(raw)
             continue
         bad = _bad_frame_at(buf, o)
         if bad is not None and _boundary_ok(buf, o + TLOG_STAMP.size + len(bad[1]), parser):
-            # A whole frame that does not decode (bad CRC, unknown id) where the next record is
-            # sound: it was received like this, so keep it (the re-run feeds it to the IMU too).
+            # A whole frame that does not decode (bad CRC) where the next record is sound: it
+            # was received like this, so keep it (the re-run feeds it to the IMU too).
             us, raw = bad
             out.append(MavRecord(us * 1000 - clock_offset_ns, raw, None, o))
             issues.append(LogIssue(p.name, f"offset {o}", f"{why} (kept: recorded as received)"))
-            last_us = us
+            unverified.clear()
             o += TLOG_STAMP.size + len(raw)
             continue
-        if why == "truncated":
+        if unverified:                   # the unknown-id frames before this were probably junk too
+            o = out[unverified[0]].offset
+            del out[unverified[0]:]
+            unverified.clear()
+            why = "unverifiable frames followed by a corrupt record"
+        nxt = _resync(buf, o + 1, parser)
+        if why == "truncated" and nxt is None:
             issues.append(LogIssue(p.name, f"offset {o}", f"truncated record ({len(buf) - o} bytes left; "
                                    "file cut short?)"))
             break
-        nxt = _resync(buf, o + 1, parser, last_us)
+        if why == "truncated":
+            why = "record runs past the end of the file"
         skipped = (nxt if nxt is not None else len(buf)) - o
         issues.append(LogIssue(p.name, f"offset {o}", f"{why}; skipped {skipped} bytes"))
         if nxt is None:
             break
         o = nxt
     return out, issues
+
+
+def _verified(msg: Any) -> bool:
+    """A message of a known id (its CRC, with CRC_EXTRA, was checked by the parser)."""
+    return not type(msg).__name__.endswith("_unknown")
 
 
 def _record_at(buf: bytes, o: int, parser: Any) -> tuple[tuple[int, bytes, Any] | None, str]:
@@ -289,15 +307,15 @@ def _boundary_ok(buf: bytes, o: int, parser: Any) -> bool:
     return o == len(buf) or _record_at(buf, o, parser)[0] is not None
 
 
-def _resync(buf: bytes, o: int, parser: Any, last_us: int | None) -> int | None:
+def _resync(buf: bytes, o: int, parser: Any) -> int | None:
+    """The next offset holding a verified record followed by a sound record (or the end of the file)."""
     end = len(buf) - TLOG_STAMP.size
     while o < end:
         if buf[o + TLOG_STAMP.size] in (MAVLINK1_STX, MAVLINK2_STX):
-            (us,) = TLOG_STAMP.unpack_from(buf, o)
-            if last_us is None or abs(us - last_us) <= RESYNC_MAX_JUMP_US:
-                rec, _ = _record_at(buf, o, parser)
-                if rec is not None:
-                    return o
+            rec, _ = _record_at(buf, o, parser)
+            if rec is not None and _verified(rec[2]) and \
+                    _boundary_ok(buf, o + TLOG_STAMP.size + len(rec[1]), parser):
+                return o
         o += 1
     return None
 

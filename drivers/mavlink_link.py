@@ -13,7 +13,8 @@ Two concerns, kept apart:
   :class:`MemoryLink` is an in-process two-ended byte pipe for deterministic lockstep
   HIL and tests (``firmware_end()`` ↔ ``sim_end()``).
 
-Link budget (:func:`link_load`): a serial byte costs 10 bit times (8N1), so at 921600
+Link budget (:func:`link_load`, also behind ``agro check-config`` through
+:mod:`drivers.busload`): a UART byte costs 10 bit times (8N1), so at 921600
 baud 40-byte ATTITUDE frames fit 2304 times a second and 75-byte HIGHRES_IMU frames 1228;
 both at 1 kHz do not fit on one UART (DESIGN §6). UDP/USB links are not rate-bound here.
 """
@@ -148,15 +149,29 @@ def frame_bytes(msg_id: int, signed: bool = False) -> int:
     return payload + MAVLINK2_OVERHEAD_BYTES + (MAVLINK2_SIGNATURE_BYTES if signed else 0)
 
 
+def link_kind(url: str) -> str:
+    """'udp', 'tcp', 'usb' (USB CDC ACM: the baud rate is meaningless) or 'serial' (a UART) for a
+    pymavlink url (``udpin:127.0.0.1:14550``, ``/dev/ttyUSB0,921600``, ``/dev/ttyACM0``)."""
+    scheme = url.split(":", 1)[0].lower()
+    if scheme in ("udp", "udpin", "udpout", "udpbcast", "mcast"):
+        return "udp"
+    if scheme in ("tcp", "tcpin"):
+        return "tcp"
+    device = url.split(",", 1)[0]
+    if "ttyACM" in device or "usbmodem" in device:
+        return "usb"
+    return "serial"
+
+
 def is_serial_url(url: str) -> bool:
-    """True for a serial device string (``/dev/ttyACM0`` or ``/dev/ttyACM0,921600``)."""
-    return url.startswith(("/dev/", "COM", "serial:"))
+    """True for a UART (``/dev/ttyUSB0,921600``, ``/dev/ttyS1``), whose byte rate the baud rate bounds."""
+    return link_kind(url) == "serial"
 
 
 def link_load(url: str, baud: int, rates_hz: dict[int, float], signed: bool = False) -> float:
-    """Fraction of a serial link's capacity the streams use: Σ rate·frame_bytes·10 / baud.
+    """Fraction of a UART's capacity the streams use: Σ rate·frame_bytes·10 / baud.
 
-    0.0 for non-serial links (UDP/TCP), where the byte rate is not the bottleneck.
+    0.0 for links without a fixed bit rate (UDP, TCP, USB CDC ACM).
     """
     if not is_serial_url(url):
         return 0.0

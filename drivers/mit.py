@@ -30,8 +30,7 @@ from typing import NamedTuple
 
 import can
 
-from drivers.motor import AxisFeedback, MotorDriver
-from drivers.odrive import DriverStats
+from drivers.can_driver import CanAxesDriver, check_motors
 from firmware_py.config import CanConfig, MotorConfig
 from firmware_py.errors import ConfigError, ProtocolError
 
@@ -53,6 +52,9 @@ class MitError(IntEnum):
     ENCODER_FAULT = 5
     MOSFET_OVER_TEMPERATURE = 6
     MOTOR_LOCKED = 7
+
+
+MAX_ERROR_CODE = max(MitError)
 
 
 @dataclass(frozen=True)
@@ -79,6 +81,7 @@ def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
 
 
 def uint_to_float(u: int, lo: float, hi: float, bits: int) -> float:
+    """Reference ``uint_to_float``: x = u · (hi − lo) / (2^bits − 1) + lo."""
     return u * (hi - lo) / ((1 << bits) - 1) + lo
 
 
@@ -148,7 +151,7 @@ def parse_reply(arb_id: int, data: bytes | bytearray, rng: MitRanges) -> Reply:
     t = ((data[4] & 0xF) << 8) | data[5]
     temp = data[6] - 40 if n >= 7 else -40
     err = data[7] if n >= 8 else 0
-    if err > max(MitError):
+    if err > MAX_ERROR_CODE:
         raise ProtocolError(f"MIT reply frame 0x{arb_id:03X} (motor {data[0]}): unknown error code {err}")
     return Reply(data[0], uint_to_float(p, -rng.p_max_rad, rng.p_max_rad, 16),
                  uint_to_float(v, -rng.v_max_rad_s, rng.v_max_rad_s, 12),
@@ -169,7 +172,7 @@ def encode_reply(motor_id: int, rng: MitRanges, p_rad: float, v_rad_s: float, t_
 
 
 # ------------------------------------------------------------------ driver ---
-class MitDriver(MotorDriver):
+class MitDriver(CanAxesDriver):
     """CubeMars AK motors in MIT mode on one bus, torque only (kp = kd = 0, p = v = 0).
 
     τ_motor = clamp(sign · τ_out / gear_ratio, [−lim + 1 LSB, lim]) with
@@ -183,106 +186,53 @@ class MitDriver(MotorDriver):
     error code is an axis error.
     """
 
+    _LABEL = "MIT id"
+    _SILENT_TEXT = "no reply"
+    _LOST_TEXT = "replies lost"
+
     def __init__(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig, *,
                  master_id: int = 0, startup_timeout_ms: float = 2000.0,
                  startup_retry_ms: float = 200.0) -> None:
-        if not motors:
-            raise ConfigError("MitDriver: no motors given")
+        check_motors("MitDriver", "mit", motors)
         for m in motors:
-            if m.protocol != "mit":
-                raise ConfigError(f"motor {m.name!r}: protocol {m.protocol!r} is not 'mit'")
-            if m.bus != motors[0].bus:
-                raise ConfigError(f"motor {m.name!r}: on bus {m.bus!r}, the driver's other motors are on "
-                                  f"{motors[0].bus!r}")
             if m.node_id == master_id:
                 raise ConfigError(f"motor {m.name!r}: node_id {m.node_id} equals the master id {master_id}")
-        nodes = [m.node_id for m in motors]
-        if len(set(nodes)) != len(nodes):
-            raise ConfigError(f"MitDriver on bus {motors[0].bus!r}: duplicate node ids {nodes}")
-        self.bus = bus
-        self.bus_name = motors[0].bus
-        self.motors = tuple(motors)
-        self.names = tuple(m.name for m in motors)
-        self.feedback = tuple(AxisFeedback() for _ in motors)
         self.master_id = master_id
-        n = len(motors)
-        self._n = n
         self.ranges = tuple(MitRanges(m.mit_p_max_rad, m.mit_v_max_rad_s, m.mit_t_max_nm) for m in motors)
         self.limit_motor_nm = tuple(min(m.torque_limit_nm / m.gear_ratio, r.t_max_nm)
                                     for m, r in zip(motors, self.ranges, strict=True))
-        self._hi = list(self.limit_motor_nm)
-        self._lo = [min(-lim + r.t_lsb_nm, lim)
-                    for lim, r in zip(self.limit_motor_nm, self.ranges, strict=True)]
-        self._out_to_motor = [m.sign / m.gear_ratio for m in motors]
-        self._motor_to_out = [m.sign / m.gear_ratio for m in motors]
-        self._axis_of_node = [-1] * 256
-        for i, m in enumerate(motors):
-            self._axis_of_node[m.node_id] = i
-        self._msgs = [can.Message(arbitration_id=m.node_id, is_extended_id=False, dlc=8, data=bytearray(8))
-                      for m in motors]
-        self._bufs = [msg.data for msg in self._msgs]
-        self.torque_cmd_nm = [0.0] * n
-        self.temperature_c = [-40] * n
-        self._heartbeat_timeout_ns = int(can_cfg.heartbeat_timeout_ms * 1e6)
-        self._startup_timeout_ns = int(startup_timeout_ms * 1e6)
-        self._startup_retry_ns = int(startup_retry_ms * 1e6)
-        self._confirmed = [False] * n
-        self._started = False
-        self._running = False
-        self._stopped = False
-        self._start_ns = 0
-        self._last_request_ns = 0
-        self._send_error = ""
-        self._latched = ""
-        self.stats = DriverStats()
+        lo = [min(-lim + r.t_lsb_nm, lim) for lim, r in zip(self.limit_motor_nm, self.ranges, strict=True)]
+        msgs = [can.Message(arbitration_id=m.node_id, is_extended_id=False, dlc=8, data=bytearray(8))
+                for m in motors]
+        super().__init__(bus, motors, can_cfg, msgs, lo, self.limit_motor_nm,
+                         startup_timeout_ms=startup_timeout_ms, startup_retry_ms=startup_retry_ms,
+                         max_node_id=255)
+        self.temperature_c = [-40] * len(motors)
 
     def _send(self, node_id: int, data: bytes) -> None:
         try:
             self.bus.send(can.Message(arbitration_id=node_id, is_extended_id=False, data=data))
         except (can.CanError, OSError) as exc:
-            self.stats.send_failures += 1
-            if not self._send_error:
-                self._send_error = f"CAN send on bus {self.bus_name!r} failed (motor id {node_id}): {exc}"
+            self._note_send_error(f"CAN send on bus {self.bus_name!r} failed (motor id {node_id}): {exc}")
+
+    def _request_start(self, i: int) -> None:
+        """Enter motor mode."""
+        self._send(self.motors[i].node_id, ENTER_MOTOR_MODE)
 
     def start(self, now_ns: int) -> None:
         """Enter motor mode on every motor (non-blocking); ready when each has replied."""
-        self._started = True
-        self._running = False
-        self._stopped = False
-        self._latched = ""
-        self._send_error = ""
-        self._start_ns = now_ns
-        self._last_request_ns = now_ns
-        for i, m in enumerate(self.motors):
-            self._confirmed[i] = False
-            self.feedback[i].heartbeat_rx_ns = -1
-            self.feedback[i].axis_state = 1
-            self._send(m.node_id, ENTER_MOTOR_MODE)
+        for fb in self.feedback:
+            fb.axis_state = 1
+        super().start(now_ns)
 
     @property
     def ready(self) -> bool:
         if not self._running or self._latched:
             return False
-        return all(not fb.axis_error for fb in self.feedback)
-
-    def poll(self, now_ns: int) -> int:
-        count = 0
-        while count < 512:
-            msg = self.bus.recv(timeout=0)
-            if msg is None:
-                break
-            count += 1
-            self._handle(msg, now_ns)
-        self.stats.frames_rx += count
-        if self._started and not self._running and not self._stopped:
-            if all(self._confirmed):
-                self._running = True
-            elif now_ns - self._last_request_ns >= self._startup_retry_ns:
-                self._last_request_ns = now_ns
-                for i, m in enumerate(self.motors):
-                    if not self._confirmed[i]:
-                        self._send(m.node_id, ENTER_MOTOR_MODE)
-        return count
+        for fb in self.feedback:  # noqa: SIM110 - a loop, not a generator: no allocation per cycle
+            if fb.axis_error:
+                return False
+        return True
 
     def _handle(self, msg: can.Message, now_ns: int) -> None:
         if (msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame
@@ -300,7 +250,7 @@ class MitDriver(MotorDriver):
             self.stats.last_protocol_error = str(exc)
             return
         fb = self.feedback[i]
-        k = self._motor_to_out[i]
+        k = self._out_to_motor[i]           # sign / gear_ratio: motor → output angle too
         fb.pos_rad = r.p_rad * k
         fb.vel_rad_s = r.v_rad_s * k
         fb.vel_rx_ns = now_ns
@@ -311,71 +261,35 @@ class MitDriver(MotorDriver):
             fb.axis_state = 8
             self._confirmed[i] = True
 
-    def send_torques(self, torques_nm: Sequence[float], now_ns: int) -> None:
-        stopped = self._stopped
-        for i in range(self._n):
-            t = torques_nm[i] * self._out_to_motor[i]
-            if t != t or stopped:
-                t = 0.0
-            elif t > self._hi[i]:
-                t = self._hi[i]
-            elif t < self._lo[i]:
-                t = self._lo[i]
-            pack_command_into(self._bufs[i], self.ranges[i], 0.0, 0.0, 0.0, 0.0, t)
-            self.torque_cmd_nm[i] = t
-            try:
-                self.bus.send(self._msgs[i])
-            except (can.CanError, OSError) as exc:
-                self.stats.send_failures += 1
-                if not self._send_error:
-                    self._send_error = (f"{self.names[i]}: CAN send on bus {self.bus_name!r} failed: "
-                                        f"{type(exc).__name__}: {exc}")
-
-    def fault_reason(self, now_ns: int) -> str:
-        if self._latched:
-            return self._latched
-        reason = self._find_fault(now_ns)
-        if reason:
-            self._latched = reason
-        return reason
+    def _pack_torque(self, i: int, torque_nm: float) -> None:
+        """Command frame with kp = kd = 0, p = v = 0 and the feed-forward torque."""
+        pack_command_into(self._torque_bufs[i], self.ranges[i], 0.0, 0.0, 0.0, 0.0, torque_nm)
 
     def _find_fault(self, now_ns: int) -> str:
         if self._send_error:
             return self._send_error
         if not self._started or self._stopped:
             return ""
-        timeout = self._heartbeat_timeout_ns
         for i in range(self._n):
-            fb = self.feedback[i]
-            name = f"{self.names[i]} (MIT id {self.motors[i].node_id})"
-            if fb.heartbeat_rx_ns < 0:
-                if now_ns - self._start_ns > timeout:
-                    return f"{name}: no reply within {timeout / 1e6:g} ms of start-up"
-            elif now_ns - fb.heartbeat_rx_ns > timeout:
-                return (f"{name}: replies lost, last one {(now_ns - fb.heartbeat_rx_ns) / 1e6:.1f} ms ago "
-                        f"(timeout {timeout / 1e6:g} ms)")
-            if fb.axis_error:
-                return f"{name}: motor error {fb.axis_error} ({MitError(fb.axis_error).name})"
+            lost = self._liveness_fault(i, now_ns)
+            if lost:
+                return lost
+            err = self.feedback[i].axis_error
+            if err:
+                return f"{self._labels[i]}: motor error {err} ({MitError(err).name})"
         if not self._running and now_ns - self._start_ns > self._startup_timeout_ns:
             for i in range(self._n):
                 if not self._confirmed[i]:
-                    return (f"{self.names[i]} (MIT id {self.motors[i].node_id}): start-up: no reply to "
+                    return (f"{self._labels[i]}: start-up: no reply to "
                             f"enter-motor-mode after {self._startup_timeout_ns / 1e6:g} ms")
         return ""
 
+    def _stop_message(self, i: int) -> can.Message:
+        """Exit motor mode."""
+        return can.Message(arbitration_id=self.motors[i].node_id, is_extended_id=False, data=EXIT_MOTOR_MODE)
+
     def safe_stop(self) -> None:
         """Zero-torque command then exit motor mode on every motor; never raises."""
-        self._stopped = True
-        for i, m in enumerate(self.motors):
-            try:
-                self.torque_cmd_nm[i] = 0.0
-                pack_command_into(self._bufs[i], self.ranges[i], 0.0, 0.0, 0.0, 0.0, 0.0)
-                self.bus.send(self._msgs[i])
-            except Exception:  # safe_stop must reach every motor, whatever failed
-                self.stats.send_failures += 1
-            try:
-                self.bus.send(can.Message(arbitration_id=m.node_id, is_extended_id=False,
-                                          data=EXIT_MOTOR_MODE))
-            except Exception:
-                self.stats.send_failures += 1
-            self.feedback[i].axis_state = 1
+        super().safe_stop()
+        for fb in self.feedback:
+            fb.axis_state = 1

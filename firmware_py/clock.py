@@ -55,7 +55,7 @@ def _load_clock_nanosleep() -> Callable[..., int] | None:
         return None
     fn.argtypes = (ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.POINTER(_Timespec))
     fn.restype = ctypes.c_int
-    return fn  # type: ignore[no-any-return]
+    return fn
 
 
 class MonotonicClock:

@@ -133,6 +133,8 @@ class Firmware:
         self.send_failures = 0
         self.last_send_error = ""
         self._overrun_burst = False
+        self._grid_start_ns: int | None = None   # t of deadline 0 (first run); later runs continue the grid
+        self._grid_k = 0                         # index of the next deadline
         self._started = False
         self._shut = False
         self._clear_req = False
@@ -455,16 +457,28 @@ class Firmware:
     def run(self, max_cycles: int | None = None, stop: threading.Event | None = None) -> LoopStats:
         """Run cycles on absolute deadlines start + k·period until ``max_cycles`` or ``stop``.
 
-        Calls :meth:`start` first if needed; does not call :meth:`shutdown` (the caller
-        decides when the axes go idle). Returns the loop statistics.
+        ``start`` is the clock at the first call; a later call continues the same grid
+        (its first step is one period after the previous run's last step), so
+        ``run(n); run(m)`` is exactly ``run(n + m)``. Calls :meth:`start` first if needed;
+        does not call :meth:`shutdown` (the caller decides when the axes go idle).
+        Returns the loop statistics.
         """
         self.start()
         clock = self.clock
         period = self.period_ns
         stats = self.stats
         limit = self.overrun_fault_count
-        start = clock.now_ns()
-        k = 0
+        now = clock.now_ns()
+        if self._grid_start_ns is None:
+            start = self._grid_start_ns = now
+            k = 0
+        else:
+            # Resume the same grid: the first deadline is the one after the previous run's
+            # last step (a pause between runs is realigned to the grid, not counted as overruns).
+            start = self._grid_start_ns
+            k = self._grid_k
+            if start + k * period < now:
+                k = (now - start + period - 1) // period
         n = 0
         while max_cycles is None or n < max_cycles:
             if stop is not None and stop.is_set():
@@ -490,4 +504,5 @@ class Firmware:
                 stats.on_time()
                 self._overrun_burst = False
             stats.record(t0 - deadline, t1 - t0, self.imu_age_ns)
+            self._grid_k = k
         return stats

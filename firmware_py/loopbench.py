@@ -17,6 +17,7 @@ collector off and reports the net number of gc-tracked objects and of live memor
 from __future__ import annotations
 
 import gc
+import itertools
 import math
 import struct
 import sys
@@ -157,7 +158,7 @@ def measure_garbage(fw: Firmware, steps: int = 10_000, windows: int = 3) -> dict
         if was_enabled:
             gc.enable()
     return {"steps": steps, "gc_tracked_net": tracked_net,
-            "allocated_blocks_net": [b - a for a, b in zip(blocks, blocks[1:], strict=False)]}
+            "allocated_blocks_net": [b - a for a, b in itertools.pairwise(blocks)]}
 
 
 def run_loop_benchmark(duration_s: float, cfg: Config, *, imu: ImuSource | None = None,
@@ -183,7 +184,7 @@ def run_loop_benchmark(duration_s: float, cfg: Config, *, imu: ImuSource | None 
     else:
         io = f"{type(imu).__name__} + {', '.join(sorted({type(d).__name__ for d in drivers}))}"
     the_law = law if isinstance(law, AttitudeLaw) else make_law(law or cfg.control.law, bench_cfg)
-    n = max(1, int(round(duration_s * cfg.control.rate_hz)))
+    n = max(1, round(duration_s * cfg.control.rate_hz))
     clock = MonotonicClock(cfg.loop.spin_us)
     fw = Firmware(bench_cfg, imu, drivers, clock, the_law, None, manage_gc=True,
                   stats_capacity=max(65536, n + 16))

@@ -26,6 +26,7 @@ reported with its time, id, both payloads and the recorded and re-run cycle stat
 
 from __future__ import annotations
 
+import bisect
 import math
 import struct
 from collections.abc import Sequence
@@ -261,8 +262,13 @@ def _is_torque_frame(ident: int, motors: dict[tuple[str, int], MotorConfig], bus
     return True   # other protocols: every frame to the motor is a command frame
 
 
-def cycle_times(log: FlightLog, period_ns: int) -> tuple[list[int], list[dict[str, Any]], list[str]]:
-    """T_k per cycle from the telemetry (extended on the period grid to cover the CAN log)."""
+def cycle_times(log: FlightLog, period_ns: int, motors: dict[tuple[str, int], MotorConfig] | None = None
+                ) -> tuple[list[int], list[dict[str, Any]], list[str]]:
+    """T_k per cycle from the telemetry (extended on the period grid to cover the CAN log).
+
+    Without telemetry, the cycle grid is taken from the torque frames of one motor (every
+    cycle sends one to each motor); a start-up torque frame then counts as a cycle too.
+    """
     notes: list[str] = []
     rows = [r for r in log.telemetry.rows if isinstance(r.get("t_ns"), int)]
     rows.sort(key=lambda r: (r.get("cycle", 0), r["t_ns"]))
@@ -271,10 +277,16 @@ def cycle_times(log: FlightLog, period_ns: int) -> tuple[list[int], list[dict[st
     if not times:
         if last_frame is None:
             raise LogFormatError(f"{log.path}: nothing to re-run (no telemetry rows, no transmitted frames)")
-        first_tx = min(f.t_ns for f in log.frames if f.is_rx) if any(f.is_rx for f in log.frames) else \
-            min(f.t_ns for f in log.frames)
-        times = [first_tx]
-        notes.append("no telemetry: cycle times assumed on the control period grid from the first rx frame")
+        torque = [f for f in log.frames
+                  if not f.is_rx and _is_torque_frame(f.arbitration_id, motors or {}, f.bus)]
+        if torque:
+            first = (torque[0].bus, torque[0].arbitration_id)
+            times = sorted({f.t_ns for f in torque if (f.bus, f.arbitration_id) == first})
+            notes.append("no telemetry: one cycle per recorded torque frame of "
+                         f"{first[0]} id 0x{first[1]:03X}; operator commands cannot be replayed")
+        else:
+            times = [min(f.t_ns for f in log.frames)]
+            notes.append("no telemetry and no torque frames: cycle times assumed on the control period grid")
     if last_frame is not None and last_frame >= times[-1] + period_ns:
         n0 = len(times)
         while times[-1] + period_ns <= last_frame:
@@ -316,8 +328,16 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
     law_name = law or (recorded_law if config is None else None) or cfg.control.law
     motors = {(m.bus, m.node_id): m for m in cfg.motors}
     period_ns = round(1e9 / cfg.control.rate_hz)
-    times, rows, more_notes = cycle_times(log, period_ns)
+    times, rows, more_notes = cycle_times(log, period_ns, motors)
     notes += more_notes
+    compare_until = len(times)            # cycle windows k < compare_until are compared
+    can_end = max((f.t_ns for f in log.frames), default=None)
+    if can_end is not None and len(times) > 1 and can_end < times[-1]:
+        kend = bisect.bisect_right(times, can_end) - 1
+        times = times[:kend + 1]
+        compare_until = kend
+        notes.append(f"can.log ends in cycle {kend} (cut short?) while the telemetry goes on: re-ran cycles "
+                     f"0..{kend}, compared 0..{kend - 1}")
     t0 = _start_ns(log)
 
     rx_by_bus: dict[str, list[CanFrame]] = {}
@@ -337,8 +357,13 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
     mem = MemoryRecorder()
     # No recorder at build time (the replay buses need no tap); the re-run's cycle records
     # still go to ``mem`` because the step drains its telemetry into ``fw.recorder``.
-    fw = build_firmware(cfg, clock, buses=buses, imu=imu, recorder=None, law=law_name,
-                        telemetry_thread=False)
+    try:
+        fw = build_firmware(cfg, clock, buses=buses, imu=imu, recorder=None, law=law_name,
+                            telemetry_thread=False)
+    except BaseException:
+        for b in buses.values():
+            b.shutdown()
+        raise
     fw.recorder = mem
     commands: list[dict[str, Any]] = []
     rec_states = [r.get("state") for r in rows]
@@ -381,20 +406,15 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
 
     # ---- compare per cycle window, per (bus, id), in order
     def window(t_ns: int) -> int:
-        lo, hi = 0, len(times)
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if times[mid] <= t_ns:
-                lo = mid + 1
-            else:
-                hi = mid
-        return lo - 1   # -1: before the first cycle (start-up)
+        return bisect.bisect_right(times, t_ns) - 1   # -1: before the first cycle (start-up)
 
     recorded: dict[tuple[int, str, int], list[CanFrame]] = {}
     other = {"recorded": 0, "rerun": 0, "mismatched": 0}
     other_rec: dict[tuple[int, str, int], list[bytes]] = {}
     for f in tx_frames:
         key = (window(f.t_ns), f.bus, f.arbitration_id | (CAN_ERR_FLAG if f.is_error else 0))
+        if key[0] >= compare_until:
+            continue
         if _is_torque_frame(f.arbitration_id, motors, f.bus):
             recorded.setdefault(key, []).append(f)
         else:
@@ -405,6 +425,8 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
     for bus_name, frames in sent.items():
         for t, ident, data in frames:
             key = (window(t), bus_name, ident)
+            if key[0] >= compare_until:
+                continue
             if _is_torque_frame(ident, motors, bus_name):
                 produced.setdefault(key, []).append((t, data))
             else:

@@ -21,6 +21,7 @@ firmware additionally disables the cyclic collector while ARMED/AIRBORNE
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import gc
@@ -57,21 +58,18 @@ class RtReport:
 
     def as_dict(self) -> dict[str, object]:
         return {"sched_fifo_priority": self.sched_fifo_priority, "mlockall": self.mlocked,
-                "cpu_affinity": list(self.affinity), "gc_frozen": self.gc_frozen, "problems": list(self.problems)}
+                "cpu_affinity": list(self.affinity), "gc_frozen": self.gc_frozen,
+                "problems": list(self.problems)}
 
     def restore(self) -> None:
         """Back to the previous policy/affinity and unlock memory (never raises)."""
         if self.sched_fifo_priority and self._prev_policy >= 0:
-            try:
+            with contextlib.suppress(OSError):
                 os.sched_setscheduler(0, self._prev_policy, os.sched_param(self._prev_param))
-            except OSError:
-                pass
             self.sched_fifo_priority = 0
         if self.affinity and self._prev_affinity:
-            try:
+            with contextlib.suppress(OSError):
                 os.sched_setaffinity(0, self._prev_affinity)
-            except OSError:
-                pass
             self.affinity = ()
         if self.mlocked:
             fn = _libc_fn("munlockall")
@@ -83,7 +81,7 @@ class RtReport:
 def _libc_fn(name: str) -> ctypes._CFuncPtr | None:  # type: ignore[name-defined]
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        return getattr(libc, name)  # type: ignore[no-any-return]
+        return getattr(libc, name)
     except (OSError, AttributeError):
         return None
 
@@ -124,7 +122,8 @@ def apply_realtime(loop: LoopConfig, *, lock_memory: bool = True) -> RtReport:
             os.sched_setaffinity(0, loop.cpu_affinity)
             rep.affinity = tuple(loop.cpu_affinity)
         except (OSError, AttributeError, ValueError) as exc:
-            rep.problems.append(f"cpu affinity {list(loop.cpu_affinity)}: {getattr(exc, 'strerror', None) or exc}")
+            err = getattr(exc, "strerror", None) or exc
+            rep.problems.append(f"cpu affinity {list(loop.cpu_affinity)}: {err}")
     if rep.problems:
         log.warning("real-time setup incomplete, running without: %s", "; ".join(rep.problems))
     return rep

@@ -16,10 +16,11 @@ torque (:func:`torque_enabled`)::
 
 Per cycle :meth:`StateMachine.update` takes the cycle's fault evaluation first (a fault
 wins over every command), then pending operator commands (disarm > arm > launch), then
-the accelerometer detections; at most one transition per cycle (an arm and a launch asked
-for together take two cycles, so ARMED is always visible). Commands are requests (``request_*``) that any thread may
-set; they are consumed by the next ``update``. An arm request waits (stays pending)
-until arming is possible, so ``agro run --arm`` arms as soon as the IMU and drivers are up.
+the accelerometer detections; at most one transition per cycle (an arm and a launch
+asked for together take two cycles, so ARMED is always visible). Commands are requests
+(``request_*``) that any thread may set; they are consumed by the next ``update``. An
+arm request waits (stays pending) until arming is possible, so ``agro run --arm`` arms
+as soon as the IMU and drivers are up.
 ``update`` allocates nothing: the table is a tuple of tuples indexed by int.
 """
 

@@ -57,16 +57,22 @@ def j1_roll_pitch(p: RobotParams, delta1_rad: float, delta2_rad: float) -> tuple
 def authority_rad_s2(p: RobotParams, delta1_rad: float, delta2_rad: float, ex: float, ey: float,
                      box_nm: float = math.inf) -> float:
     """Largest acceleration k along unit (ex, ey) such that J1(δ) ⊙ (k e) is feasible (rad/s²)."""
+    j1x, j1y = j1_roll_pitch(p, delta1_rad, delta2_rad)
+    return authority_j1_rad_s2(delta1_rad, delta2_rad, j1x, j1y, p.hub_torque_limit_nm, ex, ey, box_nm)
+
+
+def authority_j1_rad_s2(delta1_rad: float, delta2_rad: float, j1x: float, j1y: float, hub_limit_nm: float,
+                        ex: float, ey: float, box_nm: float = math.inf) -> float:
+    """:func:`authority_rad_s2` with J1 given (e.g. the firmware's AxisModel at the measured δ)."""
     sd = math.sin(delta1_rad - delta2_rad)
     if abs(sd) < MIN_SIN_DELTA_DIFF:
         return 0.0
-    j1x, j1y = j1_roll_pitch(p, delta1_rad, delta2_rad)
     tx, ty = j1x * ex, j1y * ey
     k = 1.0 / (4.0 * sd)
     t1 = (2.0 * math.cos(delta2_rad) * tx + 2.0 * math.sin(delta2_rad) * ty) * k
     t2 = (2.0 * math.cos(delta1_rad) * tx + 2.0 * math.sin(delta1_rad) * ty) * k
     m = max(abs(t1), abs(t2))
-    best = p.hub_torque_limit_nm / m if m > 0.0 else math.inf
+    best = hub_limit_nm / m if m > 0.0 else math.inf
     mb = max(abs(tx), abs(ty))
     if mb > 0.0 and box_nm / mb < best:
         best = box_nm / mb

@@ -68,6 +68,7 @@ class FlightSeries:
     wheel_speed_rad_s: list[tuple[float, ...]] = field(default_factory=list)
     delta_rad: list[tuple[float, ...]] = field(default_factory=list)
     l_hat: list[tuple[float, float, float]] = field(default_factory=list)
+    fw_delta_rad: list[tuple[float, float]] = field(default_factory=list)   # δ1, δ2 the firmware uses
 
 
 @dataclass
@@ -106,8 +107,8 @@ class HilResult:
         return round(self.scenario.throw.impact_time_s * 1e9)
 
     def flight_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, int | None]:
-        """(t_s since control start, truth attitude (rad), body torque cmd, control start index),
-        over [control start, impact]; the attitude at impact is the last row."""
+        """(t_s since control start, truth attitude (rad), body torque cmd, control start index)
+        for the control periods in [control start, impact)."""
         k0 = self._first(State.AIRBORNE)
         ser = self.series
         t = np.asarray(ser.t_ns, dtype=np.int64)
@@ -170,6 +171,10 @@ class HilResult:
         period_ns = round(self.period_s * 1e9)
         k_fault = self._first(State.FAULT)
         t_fault = self.series.t_ns[k_fault] if k_fault is not None else None
+        if t_fault is not None and t_fault > round(sc.run_s * 1e9):
+            # A fault after the flight's end (impact + 50 ms; real-time runs may go on) is reported,
+            # not judged: the scenario's outcome is about the flight.
+            k_fault = t_fault = None
         at_imp = self.extra.get("attitude_at_impact_rad")
         why: list[str] = []
         res: dict[str, Any] = {"expected": ex.outcome, "expected_text": ex.describe()}
@@ -306,6 +311,7 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
         ser.state.append(int(fw.state))
         ser.body_cmd_nm.append((fw.body_nm[0], fw.body_nm[1], fw.body_nm[2]))
         ser.l_hat.append((fw.law_state.l_hat[0], fw.law_state.l_hat[1], fw.law_state.l_hat[2]))
+        ser.fw_delta_rad.append((fw.delta_rad[0], fw.delta_rad[1]))
         for f, start, end in bus_faults:
             for name, b in fw_buses.items():
                 if f.bus not in ("all", name):

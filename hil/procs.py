@@ -10,10 +10,12 @@ t_run = monotonic − t_start. They talk only over the wire:
 plus a small shared array through which the plant publishes the truth the IMU samples
 (:data:`TRUTH_FIELDS`) — the stand-in for the physics an IMU would feel.
 
-Each child sends one result dict on its queue at the end. Frame accounting: a
-udp_multicast socket receives every group on its port and its own frames (loopback), so a
-frame is counted as received only on the socket of the bus its node id belongs to, and only
-if it came from the other side (host commands at the plant, device frames at the firmware).
+Each child sends one result dict on its queue at the end. Frame accounting
+(:class:`CountingBus`): each socket is restricted to its own group (IP_MULTICAST_ALL off),
+but still receives its own frames (loopback), so per direction only frames of the other
+side's command ids for nodes of that bus count: the firmware's host commands (sent by the
+firmware, received by the plant) and the drivers' heartbeats / encoder estimates / errors
+(sent by the plant, including flood frames on those ids, received by the firmware).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import contextlib
 import math
 import os
 import socket
+import time
 import traceback
 from dataclasses import replace
 from multiprocessing.sharedctypes import SynchronizedArray
@@ -62,10 +65,11 @@ def _node_bus(cfg: Config) -> dict[int, str]:
 
 
 class CountingBus(can.BusABC):
-    """Counts frames sent, and frames received from the other side on this bus (see module doc)."""
+    """Counts the frames of one direction on this bus: sent with a command id in ``to_cmds``,
+    received with one in ``from_cmds`` — both only for node ids configured on this bus."""
 
     def __init__(self, bus: can.BusABC, name: str, node_bus: dict[int, str],
-                 from_cmds: frozenset[int]) -> None:
+                 from_cmds: frozenset[int], to_cmds: frozenset[int]) -> None:
         self._bus = bus
         self.name = name
         self.channel_info = f"counting({name})"
@@ -74,22 +78,34 @@ class CountingBus(can.BusABC):
         self._is_shutdown = False
         self._node_bus = node_bus
         self._from = from_cmds
+        self._to = to_cmds
         self.counting = True
         self.sent = 0
-        self.received = 0
+        self.own_echo = 0
+        self._received = 0
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._bus.send(msg, timeout)
         if self.counting:
-            self.sent += 1
+            if self._mine(msg, self._to):
+                self.sent += 1
+            elif self._mine(msg, self._from):
+                self.own_echo += 1    # comes back to this socket (multicast loopback): not received
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         msg = self._bus.recv(timeout)
-        if (msg is not None and self.counting and not msg.is_extended_id and not msg.is_error_frame
-                and self._node_bus.get(msg.arbitration_id >> cs.CMD_BITS) == self.name
-                and (msg.arbitration_id & cs.CMD_MASK) in self._from):
-            self.received += 1
+        if msg is not None and self.counting and self._mine(msg, self._from):
+            self._received += 1
         return msg
+
+    @property
+    def received(self) -> int:
+        return self._received - self.own_echo
+
+    def _mine(self, msg: can.Message, cmds: frozenset[int]) -> bool:
+        return (not msg.is_extended_id and not msg.is_error_frame
+                and self._node_bus.get(msg.arbitration_id >> cs.CMD_BITS) == self.name
+                and (msg.arbitration_id & cs.CMD_MASK) in cmds)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         return self.recv(timeout), True
@@ -209,7 +225,7 @@ def firmware_main(cfg: Config, sc: Scenario, law: str, t_start_ns: int, duration
     try:
         nb = _node_bus(cfg)
         raw = {b.name: _own_group_only(open_bus(b.uri, b.bitrate)) for b in cfg.can.buses}
-        counting = {n: CountingBus(b, n, nb, DEVICE_CMDS) for n, b in raw.items()}
+        counting = {n: CountingBus(b, n, nb, DEVICE_CMDS, HOST_CMDS) for n, b in raw.items()}
         faulty = {n: FaultyBus(b, n, seed * 1009 + i) for i, (n, b) in enumerate(counting.items())}
         clock = MonotonicClock(cfg.loop.spin_us)
         rec = StateRecorder(t_start_ns)
@@ -243,6 +259,7 @@ def firmware_main(cfg: Config, sc: Scenario, law: str, t_start_ns: int, duration
         rec.counting = False
         done.set()
         stats = fw.stats.summary()
+        time.sleep(0.005)     # the plant stops counting before the shutdown frames arrive
         fw.shutdown()
         for b in faulty.values():
             b.shutdown()
@@ -273,8 +290,8 @@ def plant_main(cfg: Config, sc: Scenario, t_start_ns: int, duration_s: float, se
     """Simulated ODrives on udp_multicast + the robot, at 1 kHz on absolute deadlines."""
     try:
         nb = _node_bus(cfg)
-        buses = {b.name: CountingBus(_own_group_only(open_bus(b.uri, b.bitrate)), b.name, nb, HOST_CMDS)
-                 for b in cfg.can.buses}
+        buses = {b.name: CountingBus(_own_group_only(open_bus(b.uri, b.bitrate)), b.name, nb, HOST_CMDS,
+                                     DEVICE_CMDS) for b in cfg.can.buses}
         rig = MotorRig(cfg, sc, dict(buses), dict(buses), seed=seed)
         r = rig.robot
         period = round(1e9 / cfg.control.rate_hz)
@@ -303,7 +320,7 @@ def plant_main(cfg: Config, sc: Scenario, t_start_ns: int, duration_s: float, se
             rig.set_feedback()
             rig.take_setpoints(t_k)
             _publish(truth, t_k, r.state, r.specific_force_frd_m_s2(t_k * 1e-9))
-            if fw_done.is_set():
+            if fw_done.is_set():   # after draining the last cycle's frames, before the shutdown ones
                 for b in buses.values():
                     b.counting = False
             if k <= n:

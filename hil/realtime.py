@@ -133,7 +133,7 @@ def run_realtime_cli(cfg: Config, sc: Scenario, args: argparse.Namespace) -> int
     ensure_private_netns(sys.argv[1:])        # returns only inside the namespace
     if args.plot or args.record:
         raise AgroError("--plot and --record are lockstep options (use --mode lockstep)")
-    res = run_realtime(cfg, sc, args.controller, seed=args.seed, duration_s=args.duration)
+    res = run_realtime(cfg, sc, args.controller, seed=args.seed)
     summary = res.summary()
     if args.json:
         print_json(summary)

@@ -203,7 +203,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m hil.reconfig", description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="one JSON object instead of the markdown table")
     ap.add_argument("--controller", action="append",
-                    help="law(s) to evaluate: a registered law or mintime_sync (default: bs, mintime, mintime_sync)")
+                    help="law(s) to evaluate: a registered law or mintime_sync "
+                         "(default: bs, mintime, mintime_sync)")
     ap.add_argument("--config", default=None, help="robot configuration (default config/agro.toml)")
     args = ap.parse_args(argv)
     cfg = load_config(args.config)

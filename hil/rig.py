@@ -230,7 +230,8 @@ class MotorRig:
                 pos, vel = r.wheel_angle_rad[k], ws[k]
             else:
                 pos, vel = delta[k - 4], ddelta[k - 4]
-            sim.set_feedback(i, pos / (TWO_PI * k_out), vel / (TWO_PI * k_out))
+            # motor turns = output rad · gear / (sign · 2π) = output rad · k_out / 2π  (sign = ±1)
+            sim.set_feedback(i, pos * k_out / TWO_PI, vel * k_out / TWO_PI)
 
 
 def imu_sim_config(sc: Scenario, seed: int) -> ImuSimConfig:

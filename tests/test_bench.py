@@ -32,7 +32,7 @@ def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, object], 
     p = subprocess.run([*AGRO, "bench", "--quick", "--json", "--plot-dir", str(out), "--loop-seconds", "1"],
                        capture_output=True, text=True, cwd=REPO, timeout=300)
     assert p.returncode == 0, p.stderr
-    assert p.stderr == ""  # progress only on a terminal
+    assert "agro bench:" not in p.stderr  # progress only on a terminal (a real-time warning may appear)
     return json.loads(p.stdout), out  # exactly one JSON document
 
 
@@ -91,24 +91,58 @@ def test_percentiles_nearest_rank() -> None:
     assert percentiles_us([]) == {"p50": None, "p99": None, "max": None, "n": 0}
 
 
-def test_latency_probe_pairs_samples_with_the_step_that_used_them() -> None:
+def test_latency_probe_pairs_samples_with_the_frames_that_carry_them() -> None:
     p = LatencyProbe(8)
-    # step 0 runs with no sample: its frames answer nothing
-    p.torque_sent(50)
-    p.imu_written(100)          # world writes a sample, then the step boundary
-    p.step_boundary()
-    p.torque_sent(1000)         # step 1 answers the sample written at 100
+    p.torque_sent(50)               # before any sample: answers nothing
+    p.sample_consumed(100, 400)     # sample of t=100 read by the poll at 400
+    p.torque_sent(1000)
     p.torque_sent(1100)
-    p.imu_written(1900)
-    p.imu_written(1950)         # two samples before a step: the older one is the one measured
-    p.step_boundary()
+    p.sample_consumed(2000, 2005)
     p.torque_sent(2300)
-    p.step_boundary()           # no new sample: the next step answers nothing
-    p.torque_sent(3300)
-    p.step_boundary()
+    p.torque_sent(3300)             # next step, no new sample: still carries the 2000 sample
+    p.sample_consumed(4000, 4001)   # consumed, but no frame left before finish: not counted
+    p.finish()
     assert p.n == 2
-    assert list(p.first_ns[:2]) == [900, 400]
-    assert list(p.last_ns[:2]) == [1000, 400]
+    assert list(p.first_ns[:2]) == [900, 300]
+    assert list(p.last_ns[:2]) == [1000, 1300]
+    assert list(p.wait_ns[:2]) == [300, 5]
+    s = p.summary()
+    assert s["imu_to_can_poll_to_frame_us"]["max"] == 0.6   # 1000 − 400 ns
+    assert s["imu_to_can_latency_us"]["n"] == 2
+
+
+def test_probed_imu_reports_new_samples_only() -> None:
+    from drivers.imu import ImuSample, ImuSource, ImuStats
+    from hil.commands.bench import ProbedImu
+
+    class Scripted(ImuSource):
+        def __init__(self) -> None:
+            self.stats = ImuStats()
+            self.script = [(1, 5), (0, 5), (1, 5), (2, 7)]   # (messages accepted, time_boot_ms)
+
+        def open(self) -> None: ...
+
+        def poll(self, now_ns: int, sample: ImuSample) -> int:
+            n, ms = self.script.pop(0)
+            if n:
+                sample.attitude_boot_ms = ms
+                sample.updates += 1
+            return n
+
+        def fault_reason(self) -> str:
+            return ""
+
+        def close(self) -> None: ...
+
+    probe = LatencyProbe(8)
+    imu = ProbedImu(Scripted(), probe, origin_ns=1_000_000_000)
+    s = ImuSample()
+    seen = []
+    for _ in range(4):
+        imu.poll(0, s)
+        seen.append(probe._sample)
+    # a new sample at 5 ms, nothing new, the same stamp again, then 7 ms
+    assert seen == [1_005_000_000, 1_005_000_000, 1_005_000_000, 1_007_000_000]
 
 
 def test_flight_states_are_closed_loop_trajectories(cfg: Config) -> None:

@@ -12,7 +12,13 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.can_bus import only_loopback_interfaces, open_bus, parse_uri
+from drivers.can_bus import (
+    UDP_MULTICAST_PORT,
+    only_loopback_interfaces,
+    open_bus,
+    parse_multicast_channel,
+    parse_uri,
+)
 from firmware_py.errors import BusError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -32,6 +38,40 @@ def test_parse_uri_splits_at_first_colon() -> None:
     assert parse_uri("socketcan:can0") == ("socketcan", "can0")
     assert parse_uri("udp_multicast:ff15:7079:7468:6f6e:6465:6d6f:6d63:6173") == \
         ("udp_multicast", "ff15:7079:7468:6f6e:6465:6d6f:6d63:6173")
+
+
+@pytest.mark.parametrize(("channel", "expected"), [
+    ("239.74.163.2", ("239.74.163.2", 43113)),                  # as before: python-can's default port
+    ("239.74.163.2:43114", ("239.74.163.2", 43114)),
+    ("239.74.163.2:1", ("239.74.163.2", 1)),
+    ("239.74.163.2:65535", ("239.74.163.2", 65535)),
+    ("ff15:7079:7468:6f6e:6465:6d6f:6d63:6173", ("ff15:7079:7468:6f6e:6465:6d6f:6d63:6173", 43113)),
+    ("ff15::1", ("ff15::1", 43113)),                            # bare IPv6: no port
+    ("[ff15::1]", ("ff15::1", 43113)),
+    ("[ff15::1]:43115", ("ff15::1", 43115)),
+])
+def test_parse_multicast_channel(channel: str, expected: tuple[str, int]) -> None:
+    assert UDP_MULTICAST_PORT == 43113
+    assert parse_multicast_channel(f"udp_multicast:{channel}", channel) == expected
+
+
+@pytest.mark.parametrize(("channel", "match"), [
+    ("239.74.163.2:0", r"port must be in \[1, 65535\], found 0"),
+    ("239.74.163.2:65536", r"port must be in \[1, 65535\], found 65536"),
+    ("239.74.163.2:-5", r"port must be an integer in \[1, 65535\], found '-5'"),
+    ("239.74.163.2:can1", r"port must be an integer in \[1, 65535\], found 'can1'"),
+    ("239.74.163.2:", r"empty port after '239.74.163.2'"),
+    ("[ff15::1]:", r"empty port after '\[ff15::1\]'"),
+    ("[ff15::1", r"expected '\[ipv6-group\]' or '\[ipv6-group\]:port', found '\[ff15::1'"),
+    ("[ff15::1]43114", r"expected '\[ipv6-group\]'"),
+    ("[239.74.163.2]:43114", r"brackets are for IPv6 groups, found '239.74.163.2'"),
+    ("127.0.0.1:43114", r"127\.0\.0\.1 is not a multicast address"),
+    ("agro:43114", r"group 'agro' is not an IP address"),
+])
+def test_parse_multicast_channel_errors_name_uri_and_value(channel: str, match: str) -> None:
+    with pytest.raises(BusError, match=match) as info:
+        parse_multicast_channel(f"udp_multicast:{channel}", channel)
+    assert f"'udp_multicast:{channel}'" in str(info.value)
 
 
 def test_virtual_bus_round_trip() -> None:
@@ -98,6 +138,14 @@ _NETNS_SCRIPT = textwrap.dedent("""
     m = b.recv(timeout=2.0)
     print(hex(m.arbitration_id), bytes(m.data).hex())
     a.shutdown(); b.shutdown()
+    # one port per bus: can0 and can1 in one namespace do not see each other
+    can0_tx = open_bus("udp_multicast:239.74.163.2:43114")
+    can0_rx = open_bus("udp_multicast:239.74.163.2:43114")
+    can1_rx = open_bus("udp_multicast:239.74.163.3:43115")
+    can0_tx.send(can.Message(arbitration_id=0x067, is_extended_id=False, data=bytes(8)))
+    m = can0_rx.recv(timeout=2.0)
+    print(hex(m.arbitration_id), can1_rx.recv(timeout=0.3))
+    can0_tx.shutdown(); can0_rx.shutdown(); can1_rx.shutdown()
 """)
 
 
@@ -112,4 +160,4 @@ def test_udp_multicast_round_trip_inside_private_netns() -> None:
     proc = subprocess.run(["unshare", "-n", "sh", "-c", cmd], capture_output=True, text=True, check=False,
                           cwd=ROOT, timeout=60)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split() == ["0x2e", "000020c000000000"]
+    assert proc.stdout.split() == ["0x2e", "000020c000000000", "0x67", "None"]

@@ -161,3 +161,32 @@ def test_other_checks(tmp_path: Path) -> None:
     # a MIT motor doubles its frames (reply to every command)
     loads = {b.bus: b for b in busload.can_loads(parse_config(raw))}
     assert loads["can0"].bits_per_s == (3 * 1200 + 2000) * 135
+
+
+def _with_uris(uri0: str, uri1: str) -> list[str]:
+    from firmware_py.config import load_raw
+    raw = load_raw()
+    raw["can"]["bus"][0]["uri"] = uri0
+    raw["can"]["bus"][1]["uri"] = uri1
+    return busload.check(parse_config(raw))
+
+
+def test_udp_multicast_buses_need_their_own_ports() -> None:
+    assert _with_uris("udp_multicast:239.74.163.2:43114", "udp_multicast:239.74.163.3:43115") == []
+    # the old HIL layout: two groups, one (default) port -> each bus would see the other's frames
+    errs = _with_uris("udp_multicast:239.74.163.2", "udp_multicast:239.74.163.3")
+    assert len(errs) == 1
+    assert errs[0].startswith("can.bus 'can1' (udp_multicast:239.74.163.3): udp_multicast port 43113 is "
+                              "also used by bus 'can0'")
+    assert len(_with_uris("udp_multicast:239.74.163.2:43114", "udp_multicast:[ff15::1]:43114")) == 1
+    assert _with_uris("udp_multicast:239.74.163.2:43114", "virtual:agro") == []
+
+
+def test_bad_bus_uri_is_reported_naming_bus_and_value() -> None:
+    errs = _with_uris("pcan:PCAN_USBBUS1", "udp_multicast:239.74.163.3:99999")
+    assert errs == [
+        "can.bus 'can0': CAN bus uri 'pcan:PCAN_USBBUS1': unknown interface 'pcan' "
+        "(supported: socketcan, virtual, udp_multicast)",
+        "can.bus 'can1': CAN bus uri 'udp_multicast:239.74.163.3:99999': port must be in [1, 65535], "
+        "found 99999",
+    ]

@@ -90,7 +90,8 @@ def _toml_dump_buses(raw: dict[str, Any], path: Path) -> None:
     """Write just enough TOML for the script: the [[can.bus]] tables."""
     lines = []
     for b in raw["can"]["bus"]:
-        lines += ["[[can.bus]]", f'name = "{b["name"]}"', f'uri = "{b["uri"]}"', f"bitrate = {b['bitrate']!r}", ""]
+        lines += ["[[can.bus]]", f'name = "{b["name"]}"', f'uri = "{b["uri"]}"',
+                  f"bitrate = {b['bitrate']!r}", ""]
     path.write_text("\n".join(lines))
 
 
@@ -112,7 +113,8 @@ def test_bringup_script_uses_the_configured_bitrates(tmp_path: Path, raw_cfg: di
     _toml_dump_buses(raw, cfg_p)
     r = _dry_run(cfg_p)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.splitlines() == ["ip link set can0 down", "ip link set can0 type can bitrate 500000 restart-ms 100",
+    assert r.stdout.splitlines() == ["ip link set can0 down",
+                                     "ip link set can0 type can bitrate 500000 restart-ms 100",
                                      "ip link set can0 txqueuelen 1000", "ip link set can0 up"]
 
 
@@ -155,7 +157,7 @@ def test_udev_rule_is_well_formed() -> None:
 def test_readme_documents_deployment() -> None:
     text = (REPO / "README.md").read_text()
     section = text.split("## Deploying to the robot", 1)[1].split("\n<!-- section:", 1)[0]
-    for needle in ("agro check-config", "systemctl enable", "journalctl", "agro-can-up.sh", "99-agro-mavlink.rules",
-                   "agro replay"):
+    for needle in ("agro check-config", "systemctl enable", "journalctl", "agro-can-up.sh",
+                   "99-agro-mavlink.rules", "agro replay"):
         assert needle in section, needle
 

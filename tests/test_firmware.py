@@ -17,7 +17,7 @@ from firmware_py.firmware import Firmware
 from firmware_py.model import body_torque, j1_kgm2
 from firmware_py.state_machine import FaultCode, State
 from firmware_py.telemetry import CycleRecord
-from tests.test_firmware_fakes import G, FakeDriver, FakeImu, RaisingLaw, last_torques, make_rig
+from tests.test_firmware_fakes import FakeDriver, FakeImu, G, RaisingLaw, last_torques, make_rig
 
 P_NS = 1_000_000
 
@@ -52,7 +52,7 @@ def sent_at(drv: FakeDriver, t_ns: int) -> list[tuple[float, ...]]:
 
 # ------------------------------------------------------- torque gating ---
 def test_zero_torque_in_idle_and_armed_nonzero_only_airborne(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = make_rig(cfg)
+    fw, _imu, hubs, steer, clock = make_rig(cfg)
     fw.start()
     for _ in range(5):
         fw.step()
@@ -87,7 +87,7 @@ def test_airborne_torque_matches_the_pd_law_through_the_allocation(cfg: Config) 
 
 
 def test_body_torque_is_clamped_to_the_paper_limit(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = airborne(cfg, "bs")   # paper x0 saturates roll and pitch
+    fw, _imu, hubs, steer, clock = airborne(cfg, "bs")   # paper x0 saturates roll and pitch
     tick(fw, clock)
     lim = cfg.robot.body_torque_limit_nm
     assert abs(fw.body_nm[0]) == pytest.approx(lim) and abs(fw.body_nm[1]) == pytest.approx(lim)
@@ -116,7 +116,7 @@ def test_steering_angles_come_from_the_encoders(cfg: Config) -> None:
 
 
 def test_tiny_steering_jitter_does_not_resolve_the_model(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = airborne(cfg)
+    fw, _imu, _hubs, steer, clock = airborne(cfg)
     j1_before = list(fw.model.j1)
     steer.feedback[0].pos_rad += 1e-6
     tick(fw, clock)
@@ -191,7 +191,7 @@ def test_accel_stale_while_airborne_faults(cfg: Config) -> None:
 
 
 def test_driver_fault_reason_faults_in_the_same_cycle_on_every_driver(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = airborne(cfg)
+    fw, _imu, hubs, steer, clock = airborne(cfg)
     steer.fault = "steer2 (node 6): heartbeat lost"
     tick(fw, clock)
     _expect_fault_now(fw, hubs, steer, clock.now_ns(), FaultCode.DRIVER)
@@ -200,14 +200,14 @@ def test_driver_fault_reason_faults_in_the_same_cycle_on_every_driver(cfg: Confi
 
 
 def test_driver_not_ready_while_airborne_faults(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = airborne(cfg)
+    fw, _imu, hubs, steer, clock = airborne(cfg)
     hubs.is_ready = False
     tick(fw, clock)
     _expect_fault_now(fw, hubs, steer, clock.now_ns(), FaultCode.DRIVER_NOT_READY)
 
 
 def test_send_exception_faults_and_zeroes_the_other_driver_in_the_same_cycle(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = airborne(cfg)
+    fw, _imu, hubs, steer, clock = airborne(cfg)
     steer.raise_on_send = BusError("can1: bus-off")
     tick(fw, clock)
     t = clock.now_ns()
@@ -218,7 +218,7 @@ def test_send_exception_faults_and_zeroes_the_other_driver_in_the_same_cycle(cfg
 
 
 def test_failure_reported_after_send_zeroes_in_the_same_cycle(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = airborne(cfg)
+    fw, _imu, hubs, steer, clock = airborne(cfg)
     hubs.fault_after_send = "CAN bus 'can0': bus-off"
     tick(fw, clock)
     t = clock.now_ns()
@@ -227,7 +227,7 @@ def test_failure_reported_after_send_zeroes_in_the_same_cycle(cfg: Config) -> No
 
 
 def test_nonfinite_motor_feedback_faults(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = airborne(cfg)
+    fw, _imu, hubs, steer, clock = airborne(cfg)
     hubs.feedback[2].vel_rad_s = math.nan
     tick(fw, clock)
     _expect_fault_now(fw, hubs, steer, clock.now_ns(), FaultCode.FEEDBACK_INVALID)
@@ -235,7 +235,7 @@ def test_nonfinite_motor_feedback_faults(cfg: Config) -> None:
 
 def test_exception_in_the_law_is_a_fault_not_a_crash(cfg: Config) -> None:
     law = RaisingLaw(make_law("bs", cfg))
-    fw, imu, hubs, steer, clock = make_rig(cfg, law)
+    fw, _imu, hubs, steer, clock = make_rig(cfg, law)
     fw.arm()
     fw.step()
     fw.launch()
@@ -263,7 +263,7 @@ def test_exception_in_io_is_a_fault_with_zero_frames(cfg: Config, where: str) ->
 
 
 def test_clear_is_refused_while_the_cause_remains_and_restarts_faulted_drivers(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = airborne(cfg)
+    fw, _imu, hubs, _steer, clock = airborne(cfg)
     hubs.fault = "hub1: heartbeat lost"
     tick(fw, clock)
     assert fw.state is State.FAULT
@@ -278,7 +278,7 @@ def test_clear_is_refused_while_the_cause_remains_and_restarts_faulted_drivers(c
 
 
 def test_arm_is_refused_in_fault_and_waits_for_the_imu(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = make_rig(cfg)
+    fw, imu, hubs, _steer, clock = make_rig(cfg)
     imu.deliver = False
     fw.arm()
     assert tick(fw, clock, 10) is State.IDLE     # no IMU sample yet: arm pending, no fault
@@ -319,7 +319,7 @@ def test_free_fall_then_impact_end_to_end(cfg: Config) -> None:
 def test_airborne_timeout_lands(raw_cfg: dict) -> None:  # type: ignore[type-arg]
     raw_cfg["state_machine"] = {"airborne_timeout_s": 0.02}
     cfg = parse_config(raw_cfg)
-    fw, imu, hubs, steer, clock = airborne(cfg)
+    fw, _imu, _hubs, _steer, clock = airborne(cfg)
     states = [tick(fw, clock) for _ in range(20)]
     assert states[:19] == [State.AIRBORNE] * 19 and states[19] is State.LANDED
     fw.arm()
@@ -327,7 +327,7 @@ def test_airborne_timeout_lands(raw_cfg: dict) -> None:  # type: ignore[type-arg
 
 
 def test_law_state_resets_at_each_takeoff(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = airborne(cfg, "abs")
+    fw, _imu, _hubs, _steer, clock = airborne(cfg, "abs")
     tick(fw, clock, 20)
     assert any(v != 0.0 for v in fw.law_state.l_hat)
     fw.disarm()
@@ -374,13 +374,13 @@ def test_missing_or_unknown_axes_are_config_errors(cfg: Config) -> None:
     with pytest.raises(ConfigError, match="wheel9"):
         Firmware(cfg, imu, [hubs, FakeDriver(["steer1", "steer2", "steer3", "steer4", "wheel9"])],
                  SimClock(), make_law("pd", cfg))
-    with pytest.raises(ConfigError, match="hub1.*more than one"):
+    with pytest.raises(ConfigError, match=r"hub1.*more than one"):
         Firmware(cfg, imu, [hubs, FakeDriver(["hub1", "steer1", "steer2", "steer3", "steer4"])],
                  SimClock(), make_law("pd", cfg))
 
 
 def test_shutdown_stops_every_driver_even_if_one_raises(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = airborne(cfg)
+    fw, imu, hubs, steer, _clock = airborne(cfg)
     hubs.safe_stop_raises = True
     closed: list[int] = []
     fw.on_shutdown.append(lambda: closed.append(1))
@@ -411,7 +411,7 @@ class ListRecorder:
 
 def test_telemetry_records_every_cycle_in_lockstep(cfg: Config) -> None:
     rec = ListRecorder()
-    fw, imu, hubs, steer, clock = make_rig(cfg, recorder=rec)
+    fw, _imu, hubs, _steer, clock = make_rig(cfg, recorder=rec)
     fw.arm()
     fw.step()
     fw.launch()
@@ -431,7 +431,7 @@ def test_telemetry_records_every_cycle_in_lockstep(cfg: Config) -> None:
 def test_telemetry_ring_drops_instead_of_blocking(cfg: Config) -> None:
     small = replace(cfg, loop=replace(cfg.loop, telemetry_ring=16))
     rec = ListRecorder()
-    fw, imu, hubs, steer, clock = make_rig(small, recorder=rec, telemetry_thread=True)
+    fw, _imu, _hubs, _steer, clock = make_rig(small, recorder=rec, telemetry_thread=True)
     for _ in range(40):       # writer thread never started: ring fills, loop carries on
         tick(fw, clock)
     assert fw.ring.dropped == 40 - 16 and fw.cycle == 40
@@ -440,6 +440,17 @@ def test_telemetry_ring_drops_instead_of_blocking(cfg: Config) -> None:
 
 
 def test_axis_feedback_objects_are_shared_not_copied(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = make_rig(cfg)
+    fw, _imu, hubs, steer, _clock = make_rig(cfg)
     assert all(isinstance(f, AxisFeedback) for f in fw._fb)
     assert fw._fb[0] is hubs.feedback[0] and fw._fb[7] is steer.feedback[3]
+
+
+def test_telemetry_writer_thread_delivers_every_record_in_order(cfg: Config) -> None:
+    rec = ListRecorder()
+    fw, _imu, _hubs, _steer, clock = make_rig(cfg, recorder=rec, telemetry_thread=True)
+    fw.start()                 # starts the writer thread
+    for _ in range(500):
+        tick(fw, clock)
+    fw.shutdown()              # stops it after a final drain
+    assert [r["cycle"] for r in rec.records] == list(range(500))
+    assert fw.ring.dropped == 0 and rec.closed

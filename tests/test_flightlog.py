@@ -78,6 +78,9 @@ def test_candump_line_is_byte_identical_to_python_can(ident: int, data: bytes, i
 
 
 # ------------------------------------------------------------- recording ---
+ENCODERS = ("process", "thread")
+
+
 def _record(tmp: Path, cfg: Config, n: int = 300, **kw: Any) -> FlightRecorder:
     rec = FlightRecorder(tmp, cfg.log, config=cfg, law="bs", clock_now_ns=lambda: 5_000_000_000, **kw)
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -94,8 +97,9 @@ def _record(tmp: Path, cfg: Config, n: int = 300, **kw: Any) -> FlightRecorder:
     return rec
 
 
-def test_recorded_can_log_reads_back_with_python_can(tmp_path: Path, cfg: Config) -> None:
-    rec = _record(tmp_path, cfg)
+@pytest.mark.parametrize("encoder", ENCODERS)
+def test_recorded_can_log_reads_back_with_python_can(tmp_path: Path, cfg: Config, encoder: str) -> None:
+    rec = _record(tmp_path, cfg, encoder=encoder)
     assert rec.path is not None and rec.stopped is None and rec.warnings == []
     msgs = list(can.LogReader(str(rec.path / CAN_LOG_NAME)))
     want = _frames(300)
@@ -108,8 +112,9 @@ def test_recorded_can_log_reads_back_with_python_can(tmp_path: Path, cfg: Config
     assert [(f.t_ns, f.bus, f.arbitration_id, f.data, f.is_rx) for f in frames] == want
 
 
-def test_extra_can_formats_blf_asc_read_back(tmp_path: Path, cfg: Config) -> None:
-    rec = _record(tmp_path, cfg, n=50, can_formats=("blf", "asc"))
+@pytest.mark.parametrize("encoder", ENCODERS)
+def test_extra_can_formats_blf_asc_read_back(tmp_path: Path, cfg: Config, encoder: str) -> None:
+    rec = _record(tmp_path, cfg, n=50, can_formats=("blf", "asc"), encoder=encoder)
     assert rec.path is not None and rec.warnings == []
     for name in ("can.blf", "can.asc"):
         msgs = list(can.LogReader(str(rec.path / name)))
@@ -118,8 +123,9 @@ def test_extra_can_formats_blf_asc_read_back(tmp_path: Path, cfg: Config) -> Non
         assert issues == [] and len(frames) == 100
 
 
-def test_tlog_reads_with_mavlogdump_and_mavutil(tmp_path: Path, cfg: Config) -> None:
-    rec = _record(tmp_path, cfg)
+@pytest.mark.parametrize("encoder", ENCODERS)
+def test_tlog_reads_with_mavlogdump_and_mavutil(tmp_path: Path, cfg: Config, encoder: str) -> None:
+    rec = _record(tmp_path, cfg, encoder=encoder)
     assert rec.path is not None
     tlog = rec.path / TLOG_NAME
     out = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--format", "json", str(tlog)],
@@ -144,8 +150,9 @@ def test_tlog_reads_with_mavlogdump_and_mavutil(tmp_path: Path, cfg: Config) -> 
     assert issues == [] and [r.t_ns for r in recs] == [f[0] for f in _frames(300)[::2]]
 
 
-def test_telemetry_csv_round_trips_bit_exactly(tmp_path: Path, cfg: Config) -> None:
-    rec = _record(tmp_path, cfg)
+@pytest.mark.parametrize("encoder", ENCODERS)
+def test_telemetry_csv_round_trips_bit_exactly(tmp_path: Path, cfg: Config, encoder: str) -> None:
+    rec = _record(tmp_path, cfg, encoder=encoder)
     assert rec.path is not None
     tel, issues = read_telemetry(rec.path / TELEMETRY_NAME)
     assert issues == []
@@ -204,11 +211,13 @@ def test_unwritable_directory_is_one_warning_and_never_raises(tmp_path: Path, cf
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full to simulate a full disk")
-def test_full_disk_stops_recording_with_one_warning(tmp_path: Path, cfg: Config) -> None:
+@pytest.mark.parametrize("encoder", ENCODERS)
+def test_full_disk_stops_recording_with_one_warning(tmp_path: Path, cfg: Config, encoder: str) -> None:
     flight = tmp_path / "flight"
     flight.mkdir()
     (flight / CAN_LOG_NAME).symlink_to("/dev/full")     # every write to can.log: ENOSPC
-    rec = FlightRecorder(flight, cfg.log, config=cfg, new_flight=False, flush_interval_s=0.001)
+    rec = FlightRecorder(flight, cfg.log, config=cfg, new_flight=False, flush_interval_s=0.001,
+                         encoder=encoder)
     assert rec.stopped is None
     deadline = time.monotonic() + 20.0
     k = 0
@@ -224,9 +233,10 @@ def test_full_disk_stops_recording_with_one_warning(tmp_path: Path, cfg: Config)
     assert len(rec.warnings) == 1
 
 
-def test_size_cap_stops_recording(tmp_path: Path, cfg: Config) -> None:
+@pytest.mark.parametrize("encoder", ENCODERS)
+def test_size_cap_stops_recording(tmp_path: Path, cfg: Config, encoder: str) -> None:
     cap = 20_000
-    rec = FlightRecorder(tmp_path, _log_cfg(max_bytes=cap), config=cfg, batch=16)
+    rec = FlightRecorder(tmp_path, _log_cfg(max_bytes=cap), config=cfg, batch=16, encoder=encoder)
     for f in _frames(2000):
         rec.can_frame(*f)
     rec.close()
@@ -327,3 +337,48 @@ def test_recording_bus_records_send_and_recv_with_clock_time(tmp_path: Path, cfg
     assert issues == []
     assert [(f.t_ns, f.bus, f.arbitration_id, f.data, f.is_rx) for f in frames] == [
         (1_000_000, "can0", 0x2E, b"\x01\x02\x03\x04", False), (2_000_000, "can0", 0x29, bytes(8), True)]
+
+
+class _BrokenBus(can.BusABC):
+    """Sends fail (bus-off); recv delivers one SocketCAN bus-off error frame."""
+
+    def __init__(self) -> None:
+        self._periodic_tasks = []
+        self._filters = None
+        self._is_shutdown = False
+        self.channel_info = "broken"
+        self._err = True
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("bus-off")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._err:
+            self._err = False
+            return can.Message(arbitration_id=0x40, is_error_frame=True, dlc=8, data=bytes(8)), True
+        return None, True
+
+
+def test_tap_records_error_frames_and_failed_sends(tmp_path: Path, cfg: Config) -> None:
+    from drivers.tap import CAN_ERR_TX_TIMEOUT, parse_failed_send
+
+    rec = FlightRecorder(tmp_path, cfg.log, config=cfg, clock_now_ns=lambda: 0)
+    bus = RecordingBus(_BrokenBus(), "can1", lambda: 3_000_000, rec)
+    with pytest.raises(can.CanOperationError):
+        bus.send(can.Message(arbitration_id=0x0AE, data=bytes.fromhex("1122334455667788"),
+                             is_extended_id=False))
+    got = bus.recv(0.0)
+    assert got is not None and got.is_error_frame
+    bus.shutdown()
+    rec.close()
+    assert rec.path is not None
+    text = (rec.path / CAN_LOG_NAME).read_text().splitlines()
+    assert [line.split()[2:] for line in text] == [["20000001#AE00000011223344", "T"],
+                                                   ["20000040#0000000000000000", "R"]]
+    frames, issues = read_can_log(rec.path / CAN_LOG_NAME, rec.clock_offset_ns)
+    assert issues == []
+    failed, err = frames
+    assert failed.is_error and not failed.is_rx and failed.arbitration_id == CAN_ERR_TX_TIMEOUT
+    assert parse_failed_send(failed.data) == 0x0AE
+    assert err.is_error and err.is_rx and err.arbitration_id == 0x40 and err.t_ns == 3_000_000
+    assert len(list(can.LogReader(str(rec.path / CAN_LOG_NAME)))) == 2       # python-can still reads the file

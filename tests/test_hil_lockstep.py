@@ -96,3 +96,35 @@ def test_cli_record_writes_a_flight(tmp_path: Path) -> None:
     can_log = (flights[0] / "can.log").read_text()
     assert can_log.count("\n") > 1000
     assert (flights[0] / "telemetry.csv").stat().st_size > 0
+
+
+def test_firmware_jacobian_follows_the_measured_steering_angles(cfg: Config) -> None:
+    """steering-free: the modules swing by tens of degrees; the firmware's δ1, δ2 are the plant's
+    (mean of modules 1/3 and 2/4) as the steering encoders reported them ≤ 12 ms earlier."""
+    import math
+
+    res = run_lockstep(cfg, load_scenario("steering-free"), "bs")
+    assert res.summary()["passed"]
+    plant = [(0.5 * (d[0] + d[2]), 0.5 * (d[1] + d[3])) for d in res.series.delta_rad]
+    fw = res.series.fw_delta_rad
+    assert max(abs(f[0] - fw[0][0]) for f in fw) > math.radians(20)
+    for k in range(13, len(fw)):
+        best = min(max(abs(fw[k][0] - plant[j][0]), abs(fw[k][1] - plant[j][1])) for j in range(k - 13, k))
+        assert best < math.radians(0.01), k
+
+
+def test_gear_ratio_and_sign_are_transparent_end_to_end(cfg: Config) -> None:
+    """A geared, sign-flipped steering joint and hub: the firmware commands motor torque
+    τ_out/(sign·gear) and reads motor turns back through sign·2π/gear; the simulated robot must
+    see the same output torques and the firmware the same δ, so the flight is unchanged."""
+    from dataclasses import replace
+
+    geared = replace(cfg, motors=tuple(
+        replace(m, gear_ratio=3.0, sign=-1) if m.name in ("steer1", "hub2") else m for m in cfg.motors))
+    sc = load_scenario("steering-free")
+    a = run_lockstep(cfg, sc, "bs")
+    b = run_lockstep(geared, sc, "bs")
+    assert b.summary()["passed"]
+    fa, fb = a.series.fw_delta_rad, b.series.fw_delta_rad
+    assert max(abs(x[0] - y[0]) + abs(x[1] - y[1]) for x, y in zip(fa, fb, strict=True)) < 1e-4
+    assert b.summary()["settle_ms"] == pytest.approx(a.summary()["settle_ms"], abs=1.0)

@@ -68,8 +68,13 @@ def test_realtime_driver_fault_zero_torque() -> None:
     p = _realtime("--scenario", "driver-error")
     s = json.loads(p.stdout.strip().splitlines()[-1])
     _check_wire_and_safety(s)
-    assert "steer3" in s["fault_reason"] or "imu" in s["fault_reason"]
     assert s["applied_torque_zero_after_fault_ms"] is not None
+    if "steer3" in s["fault_reason"]:       # not an earlier, load-induced IMU-stale fault
+        # detection latency is a timing (reported, not asserted); that it was detected is not
+        assert s["fault_detect_ms"] is not None and s["fault_detect_ms"] >= 0
+        assert "DRV_FAULT" in s["fault_reason"]
+    else:
+        assert "imu" in s["fault_reason"], s["fault_reason"]
 
 
 def test_realtime_refuses_without_root(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -4,6 +4,7 @@ firmware step (whatever the IMU and the motor feedback say, every frame is finit
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -72,18 +73,19 @@ def test_flags_and_clamp() -> None:
 
 
 def test_limits_reject_bad_parameters() -> None:
-    with pytest.raises(ValueError, match="torque_limit_nm\\[3\\].*-1"):
+    with pytest.raises(ValueError, match=r"torque_limit_nm\[3\].*-1"):
         Limits([1, 1, 1, -1, 1, 1, 1, 1], W_MAX)
     with pytest.raises(ValueError, match="expected 8 limits, found 7"):
         Limits([1] * 7, W_MAX)
-    with pytest.raises(ValueError, match="wheel_speed_limit_rad_s.*nan"):
+    with pytest.raises(ValueError, match=r"wheel_speed_limit_rad_s.*nan"):
         Limits(LIMS, math.nan)
 
 
 def test_limits_follow_each_motors_config(cfg: Config) -> None:
     lim = Limits.from_config(cfg)
     by = {m.name: m.torque_limit_nm for m in cfg.motors}
-    assert lim.torque_limit_nm == [by[f"hub{i}"] for i in range(1, 5)] + [by[f"steer{i}"] for i in range(1, 5)]
+    want = [by[f"hub{i}"] for i in range(1, 5)] + [by[f"steer{i}"] for i in range(1, 5)]
+    assert lim.torque_limit_nm == want
     assert lim.wheel_speed_limit_rad_s == cfg.robot.wheel_speed_limit_rad_s
 
 
@@ -106,10 +108,12 @@ def test_rate_guard_never_spins_an_axis_further(u: list[float], rates: list[floa
 @given(att=st.lists(WILD, min_size=3, max_size=3), rates=st.lists(WILD, min_size=3, max_size=3),
        acc=st.lists(WILD, min_size=3, max_size=3), wheel=st.lists(WILD, min_size=4, max_size=4),
        steer=st.lists(WILD, min_size=4, max_size=4), cycles=st.integers(1, 4))
-def test_no_frame_exceeds_its_limit_whatever_the_sensors_say(cfg: Config, att: list[float], rates: list[float],
+def test_no_frame_exceeds_its_limit_whatever_the_sensors_say(cfg: Config, att: list[float],
+                                                           rates: list[float],
                                                            acc: list[float], wheel: list[float],
                                                            steer: list[float], cycles: int) -> None:
-    fw, imu, hubs, steer_drv, clock = make_rig(cfg)
+    small = replace(cfg, loop=replace(cfg.loop, telemetry_ring=16))
+    fw, imu, hubs, steer_drv, clock = make_rig(small)
     fw.arm()
     fw.step()
     fw.launch()

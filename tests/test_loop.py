@@ -4,6 +4,7 @@ assertions: the real-time clock is only checked for ordering (never early)."""
 
 from __future__ import annotations
 
+import itertools
 import threading
 from dataclasses import replace
 
@@ -39,12 +40,33 @@ def test_exact_cycle_count_grid_deadlines_and_contiguous_advances(cfg: Config) -
 
 def test_period_follows_the_configured_rate(cfg: Config) -> None:
     c = replace(cfg, control=replace(cfg.control, rate_hz=400.0))
-    fw, imu, hubs, steer, clock = make_rig(c)
+    fw, _imu, hubs, _steer, _clock = make_rig(c)
     fw.run(max_cycles=5)
     assert [t for t, _ in hubs.sent] == [k * 2_500_000 for k in range(5)]
 
 
-def test_run_resumes_on_a_new_grid_and_stop_event_ends_it(cfg: Config) -> None:
+def test_consecutive_runs_continue_the_same_grid(cfg: Config) -> None:
+    intervals: list[tuple[int, int]] = []
+    fw, _imu, hubs, _steer, _ = make_rig(cfg)
+    fw.clock = SimClock(0, lambda t0, t1: intervals.append((t0, t1)))
+    fw.run(max_cycles=3)
+    fw.run(max_cycles=2)
+    fw.run(max_cycles=1)
+    assert [t for t, _ in hubs.sent] == [k * fw.period_ns for k in range(6)]
+    assert intervals == [(k * fw.period_ns, (k + 1) * fw.period_ns) for k in range(5)]
+    assert fw.stats.cycles == 6 and fw.stats.overruns == 0
+
+
+def test_a_pause_between_runs_realigns_without_counting_overruns(cfg: Config) -> None:
+    fw, _imu, hubs, _steer, clock = make_rig(cfg)
+    fw.run(max_cycles=2)
+    clock.advance(int(3.5 * fw.period_ns))     # time passes outside the loop
+    fw.run(max_cycles=2)
+    assert [t for t, _ in hubs.sent] == [k * fw.period_ns for k in (0, 1, 5, 6)]
+    assert fw.stats.overruns == 0
+
+
+def test_stop_event_ends_the_run(cfg: Config) -> None:
     stop = threading.Event()
     calls = []
 
@@ -53,7 +75,7 @@ def test_run_resumes_on_a_new_grid_and_stop_event_ends_it(cfg: Config) -> None:
         if len(calls) == 9:
             stop.set()
 
-    fw, imu, hubs, steer, _ = make_rig(cfg)
+    fw, _imu, hubs, _steer, _ = make_rig(cfg)
     fw.clock = SimClock(0, on_advance)
     stats = fw.run(stop=stop)
     assert stats.cycles == 10     # cycle 0 + 9 advances, the stop is seen before cycle 10
@@ -61,7 +83,7 @@ def test_run_resumes_on_a_new_grid_and_stop_event_ends_it(cfg: Config) -> None:
 
 
 def test_overruns_are_counted_and_missed_grid_points_skipped(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = make_rig(cfg)
+    fw, _imu, hubs, _steer, clock = make_rig(cfg)
     period = fw.period_ns
     burn = {3: int(1.5 * period), 7: int(2.2 * period)}   # compute time in cycles 3 and 7
 
@@ -82,7 +104,7 @@ def test_overruns_are_counted_and_missed_grid_points_skipped(cfg: Config) -> Non
 
 
 def test_overrun_burst_faults_with_zero_frames_in_the_same_cycle(cfg: Config) -> None:
-    fw, imu, hubs, steer, clock = make_rig(cfg)
+    fw, _imu, hubs, steer, clock = make_rig(cfg)
     period = fw.period_ns
     n = cfg.loop.overrun_fault_count
     fw.arm()
@@ -135,7 +157,7 @@ def test_monotonic_clock_never_returns_early(cfg: Config) -> None:
     d0 = clock.log[0][0]
     ks = [(d - d0) / fw.period_ns for d, _ in clock.log]
     # deadlines on the absolute grid d0 + k·period, k strictly increasing (overruns skip points)
-    assert all(k == int(k) for k in ks) and all(b > a for a, b in zip(ks, ks[1:], strict=False))
+    assert all(k == int(k) for k in ks) and all(b > a for a, b in itertools.pairwise(ks))
     assert all(t >= d for d, t in clock.log)       # never early
     deadline = clock.now_ns() + 300_000
     clock.sleep_until(deadline)

@@ -54,11 +54,12 @@ def test_frame_bytes_matches_a_packed_frame(msg_id: int, signed: bool) -> None:
 def test_link_load_on_a_921600_baud_uart() -> None:
     # DESIGN §6: 921600 baud carries about 2300 ATTITUDE/s — 10 bits per byte, 40-byte frames
     assert frame_bytes(30) == 40
-    assert link_load("/dev/ttyACM0", 921600, {30: 2304.0}) == pytest.approx(1.0)
-    both = link_load("/dev/ttyACM0,921600", 921600, {30: 1000.0, 105: 1000.0})
+    assert link_load("/dev/ttyUSB0", 921600, {30: 2304.0}) == pytest.approx(1.0)
+    both = link_load("/dev/ttyUSB0,921600", 921600, {30: 1000.0, 105: 1000.0})
     assert both == pytest.approx(1000 * (40 + 75) * 10 / 921600)
     assert both > 1.0                             # both streams at 1 kHz do not fit on one UART
     assert link_load("udpin:127.0.0.1:14550", 921600, {30: 1000.0, 105: 1000.0}) == 0.0
+    assert link_load("/dev/ttyACM0,921600", 921600, {30: 1000.0, 105: 1000.0}) == 0.0   # USB CDC: no baud
     with pytest.raises(ConfigError, match="id 9999"):
         frame_bytes(9999)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -20,6 +21,7 @@ from firmware_py.cli import main
 from firmware_py.config import parse_config
 from firmware_py.control import LAW_FACTORIES, Reference, make_law
 from firmware_py.control.mintime import (
+    CoordinatedMintimeLaw,
     MintimeLaw,
     MintimeState,
     arc_durations,
@@ -147,17 +149,20 @@ def test_plan_is_dynamically_consistent_and_ends_at_rest(x0: float, v0: float, a
 @given(st.lists(st.floats(-math.pi / 4, math.pi / 4), min_size=3, max_size=3),
        st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3),
        st.floats(0.8, 1.2), st.floats(-90.0, 90.0), st.floats(-90.0, 90.0),
-       st.floats(0.05, 1.0), st.booleans())
+       st.floats(0.05, 1.0), st.booleans(), st.booleans())
 def test_plan_never_exceeds_torque_limits(cfg: Any, x0: list[float], w0: list[float], j_scale: float,
-                                          d1: float, d2: float, frac: float, wheels: bool) -> None:
+                                          d1: float, d2: float, frac: float, wheels: bool,
+                                          coordinated: bool) -> None:
     """For any throw in the envelope (±45°, ±3 rad/s, inertia ±20 %, any steering angles), every
-    planned segment and every feedforward the law hands the feedback stays within accel_fraction·τmax."""
+    planned segment and every feedforward the law hands the feedback stays within accel_fraction·τmax
+    (also for the coordinated variant, whose authority includes the per-axis box)."""
     raw = {**cfg.control.mintime.__dict__}
     raw.update(accel_fraction=frac, limit_wheel_speed=wheels)
     mcfg = type(cfg.control.mintime)(**raw)
-    law = MintimeLaw(mcfg, cfg.robot, cfg.control.period_s)
-    model = AxisModel.scaled(cfg.robot, j_scale)
-    model.update(cfg.robot, math.radians(d1), math.radians(d2))
+    law = (CoordinatedMintimeLaw if coordinated else MintimeLaw)(mcfg, cfg.robot, cfg.control.period_s)
+    q = replace(cfg.robot, J_B_kgm2=tuple(j_scale * v for v in cfg.robot.J_B_kgm2),
+                J_mW_kgm2=tuple(j_scale * v for v in cfg.robot.J_mW_kgm2))
+    model = AxisModel.at(q, math.radians(d1), math.radians(d2))
     stt = law.new_state()
     out = [0.0] * 3
     law.step(x0, w0, Reference(), model, stt, out)
@@ -173,10 +178,12 @@ def test_plan_never_exceeds_torque_limits(cfg: Any, x0: list[float], w0: list[fl
             eval_axis(stt, i, float(t), r)
             assert abs(r.xddot[i]) * model.j1[i] <= lim * (1 + 1e-12)
     if wheels:  # the caps the law planned with: the proportional split for this throw's peaks
-        px = peak_rate_rad_s(x0[0], w0[0], law.plan_accel(model, 0))
-        py = peak_rate_rad_s(x0[1], w0[1], law.plan_accel(model, 1))
+        px = peak_rate_rad_s(x0[0], w0[0], stt.accel[0])
+        py = peak_rate_rad_s(x0[1], w0[1], stt.accel[1])
         vx, vy, _ = wheel_rate_limits_rad_s(cfg.robot, model, px, py)
-        assert stt.vmax[:2] == [vx, vy] and stt.accel[:2] == [law.plan_accel(model, 0), law.plan_accel(model, 1)]
+        assert stt.vmax[:2] == [vx, vy]
+        if not coordinated:
+            assert stt.accel[:2] == [law.plan_accel(model, 0), law.plan_accel(model, 1)]
         for t in np.linspace(0.0, stt.plan_end_s(), 97):
             for i, vmax in ((0, vx), (1, vy)):
                 eval_axis(stt, i, float(t), r)
@@ -261,7 +268,7 @@ def test_mintime_settles_faster_than_backstepping(cfg: Any, x0: tuple[float, ...
                                                   rates: tuple[float, ...]) -> None:
     mt = settle_1(cfg, "mintime", x0_deg=x0, rates0_rad_s=rates)
     bs = settle_1(cfg, "bs", x0_deg=x0, rates0_rad_s=rates)
-    assert mt < 0.8 * bs  # measured: 238 vs 364, 456 vs 649, 443 vs 610 ms
+    assert mt < 0.8 * bs  # measured: 238 vs 364, 456 vs 649, 171 vs 369 ms
 
 
 def test_tumbling_close_to_its_own_time_optimal_time(cfg: Any) -> None:

@@ -19,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
 from drivers import cansimple as cs
@@ -315,3 +317,36 @@ def test_cli_directory_of_flights_picks_newest(tmp_path: Path, cfg: Config,
     assert main(["replay", str(root), "--format", "json", "--message", "STATE"]) == 0
     doc: dict[str, Any] = json.loads(capsys.readouterr().out)
     assert doc["flight"] == str(newest) and len(doc["events"]) == 3
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(junk=st.lists(st.one_of(st.text(max_size=60),
+                               st.binary(max_size=60).map(lambda b: b.decode("latin-1"))), max_size=8),
+       cut=st.integers(0, 400))
+def test_can_log_reader_never_raises_and_keeps_good_lines(tmp_path: Path, junk: list[str], cut: int) -> None:
+    good = ["(1765731300.001000) can0 02E#0000803F00000000 T",
+            "(1765731300.002000) can1 0A9#0102030405060708 R"]
+    text = "\n".join(good + [j.replace("\n", " ") for j in junk] + good) + "\n"
+    p = tmp_path / "fuzz.log"
+    p.write_text(text[:len(text) - cut] if cut < len(text) else "", encoding="utf-8", errors="replace")
+    frames, issues = read_can_log(p)
+    assert all(i.where.startswith("line ") for i in issues)
+    if cut == 0:
+        assert [f.arbitration_id for f in frames[:2]] == [0x02E, 0x0A9]
+        assert [f.arbitration_id for f in frames[-2:]] == [0x02E, 0x0A9]
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(junk=st.binary(max_size=300), at=st.integers(0, 10))
+def test_tlog_reader_never_raises_and_recovers(tmp_path: Path, junk: bytes, at: int) -> None:
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    recs = [struct.pack(">Q", 1_765_731_300_000_000 + k * 1000)
+            + bytes(mavlink2.MAVLink_attitude_message(k, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(mav))
+            for k in range(10)]
+    p = tmp_path / "fuzz.tlog"
+    p.write_bytes(b"".join(recs[:at]) + junk + b"".join(recs[at:]))
+    got, issues = read_tlog(p)
+    assert all(i.where.startswith("offset ") for i in issues)
+    decoded = [r.msg.time_boot_ms for r in got if r.msg is not None and r.msg.get_type() == "ATTITUDE"]
+    assert decoded[:at] == list(range(at))
+    assert set(range(at + 1, 10)) <= set(decoded)      # at most the record right after the junk is lost

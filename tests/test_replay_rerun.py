@@ -158,7 +158,8 @@ def test_rerun_of_a_bus_off_flight_replays_error_frames_and_failed_sends(
     assert "FAULT" in {r["state"] for r in log.telemetry.rows}
     res = rerun_flight(log)
     assert res.mismatches == 0 and res.other_tx["mismatched"] == 0
-    assert res.rerun_rows[len(log.telemetry.rows) - 1]["state"].name == log.telemetry.rows[-1]["state"] == "FAULT"
+    last = len(log.telemetry.rows) - 1
+    assert res.rerun_rows[last]["state"].name == log.telemetry.rows[-1]["state"] == "FAULT"
 
 
 def _agro(*args: str) -> subprocess.CompletedProcess[str]:
@@ -187,3 +188,19 @@ def test_cli_rerun_json_and_config_file(paper_flight: Path, tmp_path: Path) -> N
     assert {"t_s", "id", "recorded", "rerun", "state"} <= set(doc["first_mismatch"])
     r = _agro("replay", str(paper_flight), "--rerun", "--config", str(exported))
     assert r.returncode == 1 and "first divergent frame: cycle" in r.stdout and "recorded state:" in r.stdout
+
+
+def test_rerun_of_a_cut_short_can_log_compares_what_was_recorded(paper_flight: Path, tmp_path: Path) -> None:
+    import shutil
+
+    cut = tmp_path / "cut"
+    shutil.copytree(paper_flight, cut)
+    lines = (cut / CAN_LOG_NAME).read_text().splitlines(keepends=True)
+    keep = len(lines) // 3
+    (cut / CAN_LOG_NAME).write_text("".join(lines[:keep]) + lines[keep][:25])    # power lost mid-line
+    log = load_flight(cut)
+    assert any("truncated" in i.message for i in log.issues)
+    res = rerun_flight(log)
+    assert res.mismatches == 0
+    assert 0 < res.frames < torque_frames_in_can_log(paper_flight)
+    assert any("can.log ends in cycle" in n for n in res.notes)

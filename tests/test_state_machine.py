@@ -53,7 +53,8 @@ def test_only_airborne_enables_torque() -> None:
 
 def run(sm: StateMachine, n: int, t0: int, accel_g: float, fault: int = 0, can_arm: bool = True,
         fresh: bool = True) -> list[State]:
-    return [sm.update(t0 + k * MS, fault, "x" if fault else "", accel_g * G, fresh, can_arm) for k in range(n)]
+    reason = "x" if fault else ""
+    return [sm.update(t0 + k * MS, fault, reason, accel_g * G, fresh, can_arm) for k in range(n)]
 
 
 def test_freefall_needs_the_hold_time_without_interruption() -> None:

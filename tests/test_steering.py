@@ -151,7 +151,8 @@ def test_coordinated_plan_arrives_on_all_roll_pitch_axes_together(cfg: Any) -> N
         x0 = (math.radians(-22.5), math.radians(10.0), 0.0)
         law.step(x0, (0.0, 0.0, 0.0), Reference(), model, st, [0.0] * 3)
         n = math.hypot(x0[0], x0[1])
-        k = authority_rad_s2(cfg.robot, *model.delta_rad, x0[0] / n, x0[1] / n, box)
+        d1, d2 = model.delta_rad
+        k = authority_rad_s2(cfg.robot, d1, d2, x0[0] / n, x0[1] / n, box)
         t = 2 * math.sqrt(n / (cfg.control.mintime.accel_fraction * k))
         assert st.seg_t[2] == pytest.approx(t) and st.seg_t[5] == pytest.approx(t)
         # the first arc accelerates straight back along −e, and its torque is feasible with the

@@ -26,7 +26,8 @@ law state; evaluating it is a comparison and a quadratic, replanning is the clos
 Tracking
 --------
 The plan gives x_d(t), ẋ_d(t), ẍ_d(t); the feedback is the paper's backstepping on it
-(:func:`firmware_py.control.backstepping.bs_accel`), so ẍ_d is the feedforward and
+(:class:`firmware_py.control.backstepping.BacksteppingLaw`, or the adaptive one with
+``adaptive = true``, stepped on the plan as its reference), so ẍ_d is the feedforward and
 disturbances and model error are still rejected::
 
     u = J1 ⊙ (Γ/Λ e1 − f(ẋ) − L̂ + ẍ_d + K1 ė1 + K2 e2),   e1 = x_d − x,  e2 = ė1 + K1 e1
@@ -50,10 +51,10 @@ import math
 from collections.abc import MutableSequence, Sequence
 
 from firmware_py.config import MintimeConfig, RobotParams
-from firmware_py.control.backstepping import bs_accel
+from firmware_py.control.backstepping import AdaptiveBacksteppingLaw, BacksteppingLaw
 from firmware_py.control.base import AttitudeLaw, LawState, Reference
 from firmware_py.model import AxisModel
-from firmware_py.steering import authority_rad_s2
+from firmware_py.steering import authority_j1_rad_s2
 
 SEGMENTS = 3  # per axis: accelerate, coast (zero length for pure bang-bang), decelerate
 # Share of the wheel-speed limit the plan may use: the firmware's wheel-speed guard
@@ -261,13 +262,14 @@ class MintimeLaw(AttitudeLaw):
     coordinated = False
 
     def __init__(self, cfg: MintimeConfig, robot: RobotParams, period_s: float) -> None:
-        g = cfg.gains
-        self.k1 = g.k1
-        self.k2 = g.k2
-        self.gamma_over_lambda = g.gamma / g.lambda_
+        law = AdaptiveBacksteppingLaw if cfg.adaptive else BacksteppingLaw
+        self.feedback: BacksteppingLaw = law(cfg.gains, period_s)
+        self.k1 = self.feedback.k1
+        self.k2 = self.feedback.k2
+        self.gamma_over_lambda = self.feedback.gamma_over_lambda
         self.adaptive = cfg.adaptive
-        self.adapt_gain = -period_s * g.lambda_ / g.sigma if cfg.adaptive else 0.0
-        self.l_hat_limit = g.l_hat_limit_rad_s2
+        self.adapt_gain = self.feedback.adapt_gain
+        self.l_hat_limit = self.feedback.l_hat_limit
         self.period_s = period_s
         self.inv_period = 1.0 / period_s
         self.torque_limit_nm = robot.body_torque_limit_nm
@@ -339,27 +341,16 @@ class MintimeLaw(AttitudeLaw):
         for i in range(3):
             eval_axis(st, i, tau + self.period_s, nxt)
             p.xddot[i] = (nxt.xdot[i] - p.xdot[i]) * self.inv_period
-        k1, k2, gl = self.k1, self.k2, self.gamma_over_lambda
-        c, j1, lh = model.coriolis, model.j1, st.l_hat
-        wx, wy, wz = xdot[0], xdot[1], xdot[2]
-        f0, f1, f2 = c[0] * wy * wz, c[1] * wx * wz, c[2] * wx * wy
-        for i, fi in ((0, f0), (1, f1), (2, f2)):
-            e1 = p.x[i] - x[i]
-            e1dot = p.xdot[i] - xdot[i]
-            e2 = e1dot + k1 * e1
-            out[i] = j1[i] * bs_accel(e1, e1dot, e2, p.xddot[i], fi, lh[i], k1, k2, gl)
-            if self.adaptive:
-                v = lh[i] + self.adapt_gain * e2
-                lim = self.l_hat_limit
-                lh[i] = lim if v > lim else (-lim if v < -lim else v)
+        # Feedback: the paper's (adaptive) backstepping law itself, tracking the plan.
+        self.feedback.step(x, xdot, p, model, st, out)
 
 
 class CoordinatedMintimeLaw(MintimeLaw):
     """Eigenaxis variant for steering reconfiguration: roll and pitch planned together.
 
     From rest, per-axis bang-bang with accelerations a_i = accel_fraction · k · |e_i| (e the unit
-    roll/pitch error, k = :func:`firmware_py.steering.authority_rad_s2` at the measured steering
-    angles) makes both axes switch and arrive at the same time, 2 sqrt(|x0| / (accel_fraction k)):
+    roll/pitch error, k = :func:`firmware_py.steering.authority_j1_rad_s2` at the measured steering
+    angles and the model's J1) makes both axes switch and arrive together, 2 sqrt(|x0| / (accel_fraction k)):
     the demanded torque stays on ±J1 ⊙ e, the one direction the authority is computed for, so a
     steering configuration that puts more authority on the error axis shortens the plan. Yaw keeps
     its per-axis plan. Each axis' acceleration is floored at ``floor_fraction`` of its per-axis
@@ -376,6 +367,7 @@ class CoordinatedMintimeLaw(MintimeLaw):
                  replan_gain: float = 0.05, floor_fraction: float = 0.25) -> None:
         super().__init__(cfg, robot, period_s)
         self.box_nm = robot.body_torque_limit_nm if box_nm is None else box_nm
+        self.hub_limit_nm = robot.hub_torque_limit_nm
         self.replan_gain = replan_gain
         self.floor_fraction = floor_fraction
 
@@ -388,8 +380,8 @@ class CoordinatedMintimeLaw(MintimeLaw):
         if not n > 1e-9:
             st.authority = 0.0
             return
-        d = model.delta_rad
-        k = authority_rad_s2(self.robot, d[0], d[1], ex / n, ey / n, self.box_nm)
+        d, j1 = model.delta_rad, model.j1
+        k = authority_j1_rad_s2(d[0], d[1], j1[0], j1[1], self.hub_limit_nm, ex / n, ey / n, self.box_nm)
         st.authority = k
         f = self.floor_fraction
         for i, e in ((0, ex), (1, ey)):
@@ -402,6 +394,6 @@ class CoordinatedMintimeLaw(MintimeLaw):
         n = math.hypot(ex, ey)
         if not (n > 1e-9 and st.authority > 0.0):
             return False
-        d = model.delta_rad
-        k = authority_rad_s2(self.robot, d[0], d[1], ex / n, ey / n, self.box_nm)
+        d, j1 = model.delta_rad, model.j1
+        k = authority_j1_rad_s2(d[0], d[1], j1[0], j1[1], self.hub_limit_nm, ex / n, ey / n, self.box_nm)
         return k > st.authority * (1.0 + self.replan_gain)

@@ -3,20 +3,27 @@
 Sections (``--only`` picks some; the JSON keeps every key, null for a skipped section):
 
 - ``control``: wall time of one ``AttitudeLaw.step`` per law and arithmetic (float, and
-  fixed where ``make_law`` builds a fixed-point law), over states drawn from the throw
-  envelope (attitude ±45°, rates ±3 rad/s), each call timed with ``perf_counter_ns``
-  with the cyclic GC off → ``control_step_us[law][arithmetic] = {p50, p99, max, n}``.
-- ``loop``: the 1 kHz loop for 60 s (``--quick``: 2 s) → ``loop_period_error_us_p99``,
-  ``loop_overruns`` and, measured in the same run, ``imu_to_can_latency_us_p99``;
-  ``loop_setup`` says which setup flew it (see :func:`bench_loop`).
-- ``lockstep``: the lockstep HIL's speed, simulated seconds per wall second →
-  ``lockstep_realtime_factor``.
-- ``montecarlo``: 10 000 throws × 1 s with :mod:`hil.montecarlo` on ``--workers`` processes
-  → ``monte_carlo_10k_s`` (wall time for all laws together), ``monte_carlo_success``
+  fixed where ``make_law`` builds a fixed-point law for ``control.arithmetic = "fixed"``),
+  fed the closed-loop states of 8 random throws in time order (so L̂ and a min-time plan
+  evolve as in flight), each call timed with ``perf_counter_ns`` with the cyclic GC off
+  → ``control_step_us[law][arithmetic] = {p50, p99, max, n}`` (timer overhead reported).
+- ``loop``: the 1 kHz firmware loop for 60 s (``--quick``: 2 s) against the real-time HIL —
+  firmware, plant + simulated ODrives, IMU simulator as three processes in a private network
+  namespace (:func:`loop_realtime`; needs root) — or, where that cannot run, against the same
+  simulators in-process (:func:`loop_inprocess`); ``loop_setup`` says which. Gives
+  ``loop_period_error_us_p99``, ``loop_overruns`` and, in the same run, IMU → CAN latency
+  (``imu_to_can_latency_us_p99``, :class:`LatencyProbe`), plus two baselines: the loop with
+  fake I/O (firmware + clock) and bare absolute-deadline sleeps (the machine's own stalls).
+- ``lockstep``: :func:`hil.lockstep.run_lockstep` speed, simulated s per wall s →
+  ``lockstep_realtime_factor`` (paper scenario, bs, median of 3 runs).
+- ``montecarlo``: 10 000 throws × 1 s per law with :mod:`hil.montecarlo` on ``--workers``
+  processes → ``monte_carlo_10k_s`` (wall time, all laws together), ``monte_carlo_success``
   (per law: fraction with |roll|, |pitch| ≤ 1° at t = 1 s) and a PNG success map.
 
-Distributions are reported as p50/p99/max (nearest rank). Targets (issue 6) are printed
-next to the figures and copied into the JSON under ``targets``; missing one is not an error.
+Distributions are p50/p99/max (nearest rank). Targets (issue 6) are printed next to the
+figures and copied into the JSON under ``targets``; missing one is never an error.
+``python -m hil.commands.bench --realtime-child S`` is the namespace-side half of the loop
+section (started by :func:`loop_realtime` under ``unshare -n``).
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ from typing import Any
 import can
 import numpy as np
 
+from drivers.imu import ImuSample, ImuSource
 from firmware_py.commands.common import add_config_arg, config_from, print_json
 from firmware_py.config import Config
 from firmware_py.control import LAW_FACTORIES, make_law
@@ -174,45 +182,99 @@ def bench_control(cfg: Config, iters: int, progress: Callable[[str], None]) -> J
 # ------------------------------------------------------------- 1 kHz loop ---
 TORQUE_CMD = 0x00E  # ODrive CANSimple Set_Input_Torque (node_id << 5 | cmd)
 
+IMU_TO_CAN_DEFINITION = (
+    "sample instant (the IMU simulator's time stamp t_k: it samples and sends at t_k on the shared "
+    "CLOCK_MONOTONIC run clock) -> the first (and, separately, the last) Set_Input_Torque frame of the "
+    "firmware step that consumed that sample returned from send(); samples superseded before any step "
+    "read them carry no effect and are not counted")
+
 
 class LatencyProbe:
-    """IMU → CAN latency: IMU message handed to the link → first/last torque frame of the step using it.
+    """IMU → CAN latency per consumed sample, into preallocated arrays (CLOCK_MONOTONIC ns).
 
-    ``imu_written(t)`` is called when the IMU simulator has just written a sample into the
-    firmware's link; ``torque_sent(t)`` for every Set_Input_Torque frame the firmware sends;
-    ``step_boundary()`` between firmware steps. For each step that consumed a new sample the
-    probe stores (first torque frame − sample written) and (last torque frame − sample written)
-    into preallocated arrays. All times are CLOCK_MONOTONIC ns.
+    ``sample_consumed(t_sample, t_poll)``: the firmware's poll at t_poll just took a new sample
+    whose instant is t_sample; every torque frame from now until the next consumed sample carries
+    its effect. ``torque_sent(t)``: a Set_Input_Torque frame left at t. Stored per sample: first
+    frame − t_sample, last frame − t_sample, and the split of the first into the wait for the poll
+    (t_poll − t_sample) and the firmware's own poll → first frame time.
     """
 
     def __init__(self, capacity: int) -> None:
         self.first_ns = array("q", bytes(8 * capacity))
         self.last_ns = array("q", bytes(8 * capacity))
+        self.wait_ns = array("q", bytes(8 * capacity))
         self.n = 0
         self.capacity = capacity
-        self._pending = -1     # write time of a sample no torque frame has answered yet
-        self._active = -1      # the sample the current step answers
+        self._sample = -1
+        self._poll = -1
         self._first = -1
         self._last = -1
 
-    def imu_written(self, t_ns: int) -> None:
-        if self._pending < 0:
-            self._pending = t_ns  # the oldest unanswered sample: the conservative choice
-
-    def step_boundary(self) -> None:
-        if self._active >= 0 and self._first >= 0 and self.n < self.capacity:
-            self.first_ns[self.n] = self._first - self._active
-            self.last_ns[self.n] = self._last - self._active
+    def _close(self) -> None:
+        if self._sample >= 0 and self._first >= 0 and self.n < self.capacity:
+            self.first_ns[self.n] = self._first - self._sample
+            self.last_ns[self.n] = self._last - self._sample
+            self.wait_ns[self.n] = self._poll - self._sample
             self.n += 1
-        self._active = self._pending
-        self._pending = -1
+
+    def sample_consumed(self, t_sample_ns: int, t_poll_ns: int) -> None:
+        self._close()
+        self._sample = t_sample_ns
+        self._poll = t_poll_ns
         self._first = self._last = -1
 
     def torque_sent(self, t_ns: int) -> None:
-        if self._active >= 0:
+        if self._sample >= 0:
             if self._first < 0:
                 self._first = t_ns
             self._last = t_ns
+
+    def finish(self) -> None:
+        self._close()
+        self._sample = -1
+
+    def summary(self) -> Json:
+        n = self.n
+        first = np.asarray(self.first_ns[:n], dtype=np.int64)
+        wait = np.asarray(self.wait_ns[:n], dtype=np.int64)
+        return {"imu_to_can_latency_us": percentiles_us(first),
+                "imu_to_can_latency_last_frame_us": percentiles_us(self.last_ns[:n]),
+                "imu_to_can_wait_for_poll_us": percentiles_us(wait),
+                "imu_to_can_poll_to_frame_us": percentiles_us(first - wait),
+                "imu_to_can_definition": IMU_TO_CAN_DEFINITION}
+
+
+class ProbedImu(ImuSource):
+    """Pass-through IMU source that tells the probe when a poll delivered a new attitude sample.
+
+    The sample instant is ``origin_ns + attitude_boot_ms · 1e6``: the HIL IMU simulator stamps
+    ``time_boot_ms`` = its sample time t_k on the run clock (boot at t = 0, t_k on whole ms at 1 kHz).
+    """
+
+    def __init__(self, inner: ImuSource, probe: LatencyProbe, origin_ns: int) -> None:
+        self.inner = inner
+        self.stats = inner.stats
+        self.probe = probe
+        self.origin_ns = origin_ns
+        self._last_ms = -1
+        self._now = time.monotonic_ns
+
+    def open(self) -> None:
+        self.inner.open()
+
+    def poll(self, now_ns: int, sample: ImuSample) -> int:
+        n = self.inner.poll(now_ns, sample)
+        ms = sample.attitude_boot_ms
+        if n and ms != self._last_ms and sample.updates > 0:
+            self._last_ms = ms
+            self.probe.sample_consumed(self.origin_ns + ms * 1_000_000, self._now())
+        return n
+
+    def fault_reason(self) -> str:
+        return self.inner.fault_reason()
+
+    def close(self) -> None:
+        self.inner.close()
 
 
 class _TxTimedBus(can.BusABC):
@@ -239,6 +301,22 @@ class _TxTimedBus(can.BusABC):
         return getattr(self._bus, item)
 
 
+def long_flight(cfg: Config, duration_s: float) -> tuple[Config, Any]:
+    """The paper scenario dropped from high enough to stay AIRBORNE (law running) for ``duration_s``,
+    and a firmware config that neither times the flight out nor faults on an overrun burst (overruns
+    are counted instead)."""
+    from hil.robot import Throw
+    from hil.scenario import load_scenario
+
+    sc = load_scenario("paper", motor_names=tuple(m.name for m in cfg.motors))
+    fall_s = duration_s + 5.0
+    sc = replace(sc, throw=Throw(release_s=0.05, height_m=0.5 * 9.80665 * fall_s ** 2, vz0_m_s=0.0))
+    fw_cfg = sc.firmware_config(cfg)
+    fw_cfg = replace(fw_cfg, state_machine=replace(fw_cfg.state_machine, airborne_timeout_s=fall_s + 5.0),
+                     loop=replace(fw_cfg.loop, overrun_fault_count=1 << 40))
+    return fw_cfg, sc
+
+
 class _PacedClock:
     """Real time for the firmware: before each absolute sleep, the in-process world moves.
 
@@ -247,7 +325,7 @@ class _PacedClock:
     The world's compute therefore eats into the firmware's slack; the deadline is still absolute.
     """
 
-    def __init__(self, spin_us: int, on_advance: Callable[[int, int], None], probe: LatencyProbe) -> None:
+    def __init__(self, spin_us: int, on_advance: Callable[[int, int], None]) -> None:
         from firmware_py.clock import MonotonicClock
 
         self._mono = MonotonicClock(spin_us)
@@ -255,14 +333,12 @@ class _PacedClock:
         self.origin_ns = time.monotonic_ns()
         self._last = 0
         self._on_advance = on_advance
-        self._probe = probe
 
     def sleep_until(self, deadline_ns: int) -> None:
         t1 = deadline_ns - self.origin_ns
         if t1 > self._last:
-            self._on_advance(self._last, t1)   # may write the next IMU sample (probe.imu_written)
+            self._on_advance(self._last, t1)
             self._last = t1
-        self._probe.step_boundary()            # the step that just ended is complete
         self._mono.sleep_until(deadline_ns)
 
 
@@ -270,30 +346,19 @@ def loop_inprocess(cfg: Config, duration_s: float, controller: str = "bs") -> Js
     """The real firmware (``build_firmware``: ODrive drivers, MavlinkImu, Firmware.run) on CLOCK_MONOTONIC
     at 1 kHz against the HIL simulators *in the same process* (virtual CAN, in-memory MAVLink).
 
-    Stand-in for the multi-process real-time HIL: the simulators' compute runs inside each period
-    before the firmware's absolute sleep, and the IMU sample is written just before that sleep, so
-    the IMU → CAN figure here is (remaining slack + one firmware step), not an asynchronous stream.
-    Scenario: the paper throw dropped from high enough that the robot stays AIRBORNE (law running)
-    for the whole run.
+    Fallback for the multi-process real-time HIL: the simulators' compute runs inside each period
+    before the firmware's absolute sleep; the IMU sample for t_{k+1} is computed ahead and read at
+    t_{k+1}, so IMU → CAN here is the firmware's own poll-to-send time, without the arrival phase.
     """
+    from drivers.mavlink_imu import MavlinkImu
     from drivers.mavlink_link import MemoryLink
     from firmware_py.assembly import build_firmware
-    from firmware_py.control import make_law as _make_law
     from firmware_py.rt import apply_realtime
     from firmware_py.state_machine import State
     from hil.lockstep import unique_channel
     from hil.rig import ImuRig, MotorRig
-    from hil.robot import Throw
-    from hil.scenario import load_scenario
 
-    motor_names = tuple(m.name for m in cfg.motors)
-    sc = load_scenario("paper", motor_names=motor_names)
-    fall_s = duration_s + 5.0
-    sc = replace(sc, throw=Throw(release_s=0.05, height_m=0.5 * 9.80665 * fall_s ** 2, vz0_m_s=0.0))
-    fw_cfg = sc.firmware_config(cfg)
-    # AIRBORNE for the whole run (law active); count overruns instead of faulting on a burst.
-    fw_cfg = replace(fw_cfg, state_machine=replace(fw_cfg.state_machine, airborne_timeout_s=fall_s + 5.0),
-                     loop=replace(fw_cfg.loop, overrun_fault_count=1 << 40))
+    fw_cfg, sc = long_flight(cfg, duration_s)
     n_cycles = math.ceil(duration_s * cfg.control.rate_hz)
     probe = LatencyProbe(n_cycles + 16)
     tag = unique_channel("agro-bench")
@@ -304,23 +369,19 @@ def loop_inprocess(cfg: Config, duration_s: float, controller: str = "bs") -> Js
 
     fw_raw = {n: vbus(n) for n in channels}
     sim_buses = {n: vbus(n) for n in channels}
-    rig = MotorRig(cfg, sc, sim_buses, {}, seed=0)
+    rig = MotorRig(fw_cfg, sc, sim_buses, {}, seed=0)
     link = MemoryLink()
     imu_rig = ImuRig(link.sim_end(), sc, rig.robot, 0)
-    now = time.monotonic_ns
 
     def on_advance(t0: int, t1: int) -> None:
         rig.advance(t0, t1)
-        if imu_rig.tick(t1) > 0:
-            probe.imu_written(now())
+        imu_rig.tick(t1)
 
-    clock = _PacedClock(cfg.loop.spin_us, on_advance, probe)
-    from drivers.mavlink_imu import MavlinkImu
-
-    imu = MavlinkImu(fw_cfg.imu, transport=link.firmware_end())
+    clock = _PacedClock(cfg.loop.spin_us, on_advance)
+    imu = ProbedImu(MavlinkImu(fw_cfg.imu, transport=link.firmware_end()), probe, clock.origin_ns)
     buses = {n: _TxTimedBus(b, probe) for n, b in fw_raw.items()}
-    fw = build_firmware(fw_cfg, clock, buses=buses, imu=imu, law=_make_law(controller, fw_cfg),
-                        telemetry_thread=False, manage_gc=True)
+    fw = build_firmware(fw_cfg, clock, buses=buses, imu=imu, law=controller, telemetry_thread=False,
+                        manage_gc=True)
     fw.arm()
     rt = apply_realtime(cfg.loop)
     rt_applied = rt.as_dict()
@@ -332,23 +393,205 @@ def loop_inprocess(cfg: Config, duration_s: float, controller: str = "bs") -> Js
         fw.shutdown()
         for b in (*fw_raw.values(), *sim_buses.values()):
             b.shutdown()
+    probe.finish()
     s = stats.summary()
     return {
-        "loop_setup": "in-process simulators (firmware, simulated ODrives on python-can virtual buses, IMU "
-                      "simulator over an in-memory MAVLink link, all in one process); the multi-process "
-                      "real-time HIL was not used",
+        "loop_setup": "in-process simulators (firmware, simulated ODrives on python-can virtual buses "
+                      "and the IMU simulator over an in-memory MAVLink link, all in one process); NOT "
+                      "the multi-process real-time HIL",
         "loop_realtime": rt_applied,
         "loop_final_state": State(state).name,
         "loop_cycles": s["cycles"],
         "loop_overruns": s["overruns"],
         "loop_period_error_us": s["period_error_us"],
         "loop_step_us": s["step_us"],
-        "imu_to_can_latency_us": percentiles_us(probe.first_ns[:probe.n]),
-        "imu_to_can_latency_last_frame_us": percentiles_us(probe.last_ns[:probe.n]),
-        "imu_to_can_definition": "IMU simulator wrote the MAVLink sample into the firmware's link -> the "
-                                 "first (and, separately, the last) Set_Input_Torque frame of the firmware "
-                                 "step that consumed it left send()",
+        **probe.summary(),
     }
+
+
+# -------------------------------------------------- real-time HIL (processes) ---
+def _own_group_only(bus: can.BusABC) -> can.BusABC:
+    """A udp_multicast socket bound to ("", port) also receives the other groups on that port
+    (Linux IP_MULTICAST_ALL); restrict it to its own group so can0 and can1 stay separate."""
+    import socket
+
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is not None:
+        sock.setsockopt(socket.IPPROTO_IP, getattr(socket, "IP_MULTICAST_ALL", 49), 0)
+    return bus
+
+
+def _probed_firmware_main(cfg: Config, controller: str, t_start_ns: int, duration_s: float, barrier: Any,
+                          done: Any, out: Any) -> None:
+    """The firmware process of the real-time HIL (as hil.procs.firmware_main builds it: build_firmware,
+    udp_multicast buses, MavlinkImu on UDP, Firmware.run on CLOCK_MONOTONIC), plus the latency probe."""
+    import traceback
+
+    try:
+        from drivers.can_bus import open_bus
+        from drivers.mavlink_imu import MavlinkImu
+        from firmware_py.assembly import build_firmware
+        from firmware_py.clock import MonotonicClock
+        from firmware_py.rt import apply_realtime
+        from firmware_py.state_machine import State
+
+        n = math.ceil(duration_s * cfg.control.rate_hz)
+        probe = LatencyProbe(n + 16)
+        buses = {b.name: _TxTimedBus(_own_group_only(open_bus(b.uri, b.bitrate)), probe)
+                 for b in cfg.can.buses}
+        clock = MonotonicClock(cfg.loop.spin_us)
+        imu = ProbedImu(MavlinkImu(cfg.imu), probe, t_start_ns)
+        fw = build_firmware(cfg, clock, buses=buses, imu=imu, law=controller, telemetry_thread=False,
+                            manage_gc=True)
+        fw.arm()
+        rt = apply_realtime(cfg.loop)
+        rt_applied = rt.as_dict()
+        barrier.wait(timeout=30)
+        MonotonicClock(200).sleep_until(t_start_ns)
+        fw.start()
+        stats = fw.run(max_cycles=n)
+        done.set()
+        probe.finish()
+        state = fw.state
+        s = stats.summary()
+        fw.shutdown()
+        out.put({"role": "firmware", "rt": rt_applied, "final_state": State(state).name,
+                 "fault_reason": fw.sm.fault_reason, "cycles": s["cycles"], "overruns": s["overruns"],
+                 "period_error_us": s["period_error_us"], "step_us": s["step_us"],
+                 "imu_age_us": s["imu_age_us"], "imu": imu.stats.as_dict(), **probe.summary()})
+    except BaseException:
+        done.set()
+        out.put({"role": "firmware", "error": traceback.format_exc()})
+
+
+def loop_realtime_child(cfg: Config, duration_s: float, controller: str = "bs") -> Json:
+    """Inside the private namespace: plant + ODrives (hil.procs.plant_main), IMU (hil.procs.imu_main) and
+    the probed firmware as three processes meeting at a common CLOCK_MONOTONIC origin."""
+    import multiprocessing as mp
+    import queue
+
+    from hil.netns import in_private_netns, setup_loopback
+    from hil.procs import IMU_PORT, TRUTH_FIELDS, imu_main, plant_main, realtime_config
+
+    if not in_private_netns():
+        raise AgroError("the real-time loop benchmark must run inside the private network namespace")
+    setup_loopback()
+    fw_cfg, sc = long_flight(cfg, duration_s)
+    fw_cfg = realtime_config(fw_cfg, IMU_PORT)
+    ctx = mp.get_context("fork")
+    truth = ctx.Array("d", TRUTH_FIELDS)
+    barrier = ctx.Barrier(3)
+    done = ctx.Event()
+    out: Any = ctx.Queue()
+    t_start = time.monotonic_ns() + 1_000_000_000
+    procs = [
+        ctx.Process(target=plant_main, name="agro-bench-plant",
+                    args=(fw_cfg, sc, t_start, duration_s, 0, truth, barrier, done, out)),
+        ctx.Process(target=imu_main, name="agro-bench-imu",
+                    args=(fw_cfg, sc, t_start, duration_s, 0, truth, IMU_PORT, barrier, done, out)),
+        ctx.Process(target=_probed_firmware_main, name="agro-bench-firmware",
+                    args=(fw_cfg, controller, t_start, duration_s, barrier, done, out)),
+    ]
+    for p in procs:
+        p.start()
+    results: dict[str, Json] = {}
+    deadline = time.monotonic() + duration_s + 60.0
+    try:
+        while len(results) < 3 and time.monotonic() < deadline:
+            try:
+                r = out.get(timeout=1.0)
+            except queue.Empty:
+                if not any(p.is_alive() for p in procs):
+                    break
+                continue
+            results[r["role"]] = r
+    finally:
+        for p in procs:
+            p.join(timeout=5.0)
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=2.0)
+    errors = [f"{k}: {v['error'].strip().splitlines()[-1]}" for k, v in results.items() if "error" in v]
+    missing = sorted({"firmware", "plant", "imu"} - set(results))
+    if errors or missing:
+        raise AgroError("real-time loop benchmark failed: " + "; ".join(errors + [f"{m}: no result"
+                                                                                   for m in missing]))
+    fw = results["firmware"]
+    return {
+        "loop_setup": "real-time HIL: firmware, plant + simulated ODrives, and IMU simulator as three "
+                      "processes (python-can udp_multicast CAN and MAVLink/UDP on lo, private network "
+                      "namespace)",
+        "loop_realtime": fw["rt"],
+        "loop_final_state": fw["final_state"],
+        "loop_fault_reason": fw["fault_reason"],
+        "loop_cycles": fw["cycles"],
+        "loop_overruns": fw["overruns"],
+        "loop_period_error_us": fw["period_error_us"],
+        "loop_step_us": fw["step_us"],
+        "loop_imu_age_us": fw["imu_age_us"],
+        "loop_imu_stats": fw["imu"],
+        "loop_plant_late_ticks": results["plant"].get("late_ticks"),
+        **{k: v for k, v in fw.items() if k.startswith("imu_to_can_")},
+    }
+
+
+def loop_realtime(cfg_path: str | None, duration_s: float) -> tuple[Json | None, str]:
+    """Run :func:`loop_realtime_child` under ``unshare -n`` (root only); (result, '') or (None, why not)."""
+    import json
+    import subprocess
+
+    from hil.netns import ENV_MARK, can_create
+
+    ok, why = can_create()
+    if not ok:
+        return None, why
+    env = dict(os.environ)
+    env[ENV_MARK] = "1"
+    cmd = ["unshare", "-n", "--", sys.executable, "-m", "hil.commands.bench", "--realtime-child",
+           str(duration_s)]
+    if cfg_path:
+        cmd += ["--config", cfg_path]
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=duration_s + 120.0,
+                           check=False)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return None, f"real-time HIL child: {exc}"
+    if p.returncode != 0:
+        tail = (p.stderr.strip().splitlines() or [f"exit status {p.returncode}"])[-1]
+        return None, f"real-time HIL child failed: {tail}"
+    try:
+        return json.loads(p.stdout), ""
+    except ValueError:
+        return None, "real-time HIL child printed no JSON"
+
+
+def loop_clock_only(cfg: Config, duration_s: float) -> Json:
+    """Baseline: the same absolute-deadline sleep (MonotonicClock, same real-time hygiene) with no work.
+
+    What the machine itself allows: stalls seen here (a VM's steal time, an interrupt storm) are
+    not the firmware's doing and bound every loop figure above.
+    """
+    from firmware_py.clock import MonotonicClock
+    from firmware_py.rt import apply_realtime
+
+    n = max(1, math.ceil(duration_s * cfg.control.rate_hz))
+    period = round(1e9 / cfg.control.rate_hz)
+    late = array("q", bytes(8 * n))
+    clock = MonotonicClock(cfg.loop.spin_us)
+    now = time.monotonic_ns
+    rt = apply_realtime(cfg.loop)
+    applied = rt.as_dict()
+    try:
+        t0 = now() + period
+        for k in range(n):
+            d = t0 + k * period
+            clock.sleep_until(d)
+            late[k] = now() - d
+    finally:
+        rt.restore()
+    a = np.asarray(late, dtype=np.int64)
+    return {"duration_s": duration_s, "rt": applied, "period_error_us": percentiles_us(a),
+            "wakeups_later_than_period": int(np.count_nonzero(a > period))}
 
 
 def loop_fakes(cfg: Config, duration_s: float) -> Json:
@@ -362,13 +605,27 @@ def loop_fakes(cfg: Config, duration_s: float) -> Json:
             "rt": r["rt"], "garbage": r["garbage"], "io": r["io"]}
 
 
-def bench_loop(cfg: Config, duration_s: float, fakes_s: float, progress: Callable[[str], None]) -> Json:
+def bench_loop(cfg: Config, cfg_path: str | None, duration_s: float, fakes_s: float, setup: str,
+               progress: Callable[[str], None]) -> Json:
     """1 kHz loop for ``duration_s``: period error, overruns, step time, IMU → CAN latency.
 
-    Also ``loop_firmware_only``: ``fakes_s`` of the same loop with fake I/O (firmware + clock only).
+    ``setup``: "realtime" (multi-process real-time HIL in a private namespace), "inprocess"
+    (:func:`loop_inprocess`), or "auto" (real time when it can run here, else in-process, and
+    ``loop_realtime_unavailable`` says why). Also ``loop_firmware_only``: ``fakes_s`` of the loop
+    with fake I/O (firmware + clock only, :func:`firmware_py.loopbench.run_loop_benchmark`), and
+    ``loop_clock_only``: ``fakes_s`` of bare absolute-deadline sleeps (the machine's own baseline).
     """
-    progress(f"1 kHz loop for {duration_s:g} s (in-process simulators)")
-    out = loop_inprocess(cfg, duration_s)
+    out: Json | None = None
+    why = "not requested (--loop-setup inprocess)"
+    if setup in ("auto", "realtime"):
+        progress(f"1 kHz loop for {duration_s:g} s against the real-time HIL (3 processes, private netns)")
+        out, why = loop_realtime(cfg_path, duration_s)
+        if out is None and setup == "realtime":
+            raise AgroError(f"--loop-setup realtime: {why}")
+    if out is None:
+        progress(f"1 kHz loop for {duration_s:g} s (in-process simulators)")
+        out = loop_inprocess(cfg, duration_s)
+        out["loop_realtime_unavailable"] = why
     out["loop_duration_s"] = duration_s
     pe = out["loop_period_error_us"]
     out["loop_period_error_us_p99"] = pe["p99"] if isinstance(pe, dict) else None
@@ -378,6 +635,8 @@ def bench_loop(cfg: Config, duration_s: float, fakes_s: float, progress: Callabl
     if fakes_s > 0:
         progress(f"1 kHz loop for {fakes_s:g} s (fake I/O: firmware + clock only)")
         out["loop_firmware_only"] = loop_fakes(cfg, fakes_s)
+        progress(f"1 kHz clock-only baseline for {fakes_s:g} s (no work: the machine's own stalls)")
+        out["loop_clock_only"] = loop_clock_only(cfg, fakes_s)
     return out
 
 
@@ -455,7 +714,8 @@ def bench_montecarlo(cfg: Config, throws: int, workers: int, plot_dir: Path | No
     return {
         "monte_carlo_10k_s": round(wall * scale, 3),
         "monte_carlo_10k_s_method": "measured" if throws == 10_000 else
-        f"extrapolated linearly from {throws} throws",
+        f"upper bound: linear extrapolation from {throws} throws (small batches are dominated by the "
+        "per-step overhead)",
         "monte_carlo_throws": throws,
         "monte_carlo_wall_s": round(wall, 3),
         "monte_carlo_s_per_law": {k: round(v, 3) for k, v in res.wall_s.items()},
@@ -489,6 +749,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="processes for the Monte Carlo (default: min(2, CPUs))")
     p.add_argument("--mc-substeps", type=int, default=2, metavar="N",
                    help="Monte Carlo RK4 substeps per control period (default 2; checked against 10)")
+    p.add_argument("--loop-setup", choices=("auto", "realtime", "inprocess"), default="auto",
+                   help="what the 1 kHz loop flies against: the multi-process real-time HIL (needs root for "
+                        "a private network namespace), in-process simulators, or auto (default)")
     p.add_argument("--loop-seconds", type=float, default=None, metavar="S",
                    help="duration of the 1 kHz loop run (default 60, --quick 2)")
     add_config_arg(p)
@@ -523,7 +786,7 @@ def run(args: argparse.Namespace) -> int:
     if "control" in sections:
         result.update(bench_control(cfg, 3000 if quick else 50_000, progress))
     if "loop" in sections:
-        result.update(bench_loop(cfg, loop_s, min(loop_s, 10.0), progress))
+        result.update(bench_loop(cfg, args.config, loop_s, min(loop_s, 10.0), args.loop_setup, progress))
     if "lockstep" in sections:
         result.update(bench_lockstep(cfg, 1 if quick else 3, progress))
     if "montecarlo" in sections:
@@ -573,3 +836,18 @@ def format_report(r: Json) -> str:
         if r.get("monte_carlo_map_png"):
             lines.append(f"  success map: {r['monte_carlo_map_png']}")
     return "\n".join(lines)
+
+
+def _realtime_child_main(argv: Sequence[str]) -> int:
+    """``python -m hil.commands.bench --realtime-child S [--config F]``: run by :func:`loop_realtime`
+    under ``unshare -n``; prints one JSON object."""
+    ap = argparse.ArgumentParser(prog="hil.commands.bench")
+    ap.add_argument("--realtime-child", type=float, required=True, metavar="S")
+    add_config_arg(ap)
+    a = ap.parse_args(argv)
+    print_json(loop_realtime_child(config_from(a), a.realtime_child))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_realtime_child_main(sys.argv[1:]))

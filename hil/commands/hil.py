@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 from firmware_py.commands.common import add_config_arg, config_from, print_json
@@ -36,7 +37,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="lockstep (one process, simulated clock) or realtime (processes, namespace)")
     p.add_argument("--seed", type=int, default=0, help="noise / fault seed (default 0)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="realtime mode: seconds to fly (default: the scenario's run length)")
+                   help="seconds to run (default: the scenario's: impact + 50 ms)")
     p.add_argument("--json", action="store_true", help="print one JSON object (DESIGN §8 keys + HIL keys)")
     p.add_argument("--plot", metavar="FILE.png", help="draw attitude, torque, wheel speeds, state (lockstep)")
     p.add_argument("--record", metavar="DIR", help="record the flight (CAN, MAVLink, telemetry) under DIR")
@@ -75,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     sc = load_scenario(args.scenario, motor_names=tuple(m.name for m in cfg.motors),
                        bus_names=tuple(b.name for b in cfg.can.buses))
+    if args.duration is not None:
+        if not (0.0 < args.duration <= 60.0):
+            raise ValueError(f"--duration: expected a number in (0, 60] s, found {args.duration}")
+        sc = replace(sc, duration_s=args.duration)
     if args.mode == "realtime":
         from hil.realtime import run_realtime_cli
 

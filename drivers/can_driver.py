@@ -1,0 +1,226 @@
+"""What the CAN motor drivers share: one bus, its axes, torque clamping, start-up, fault latching.
+
+:class:`CanAxesDriver` is the common part of :class:`drivers.odrive.OdriveDriver` (CANSimple)
+and :class:`drivers.mit.MitDriver` (CubeMars MIT mode). Per axis ``i``:
+
+- τ_motor = clamp(τ_out · sign / gear_ratio, [torque_lo_nm[i], torque_hi_nm[i]]), NaN → 0,
+  0 after :meth:`safe_stop`; the protocol packs it into a preallocated frame
+  (:meth:`_pack_torque`) and :meth:`send_torques` sends it: no allocation in the hot path.
+- :meth:`poll` drains at most :data:`MAX_FRAMES_PER_POLL` frames (non-blocking), hands each
+  to the protocol's :meth:`_handle`, and until every axis is confirmed resends the protocol's
+  start-up request (:meth:`_request_start`) every ``startup_retry_ms``.
+- :meth:`fault_reason` returns the protocol's first fault (:meth:`_find_fault`), latched until
+  :meth:`start`; a failed send is a fault naming the motor, the bus and the exception.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from collections.abc import Sequence
+
+import can
+
+from drivers.motor import AxisFeedback, MotorDriver
+from firmware_py.config import CanConfig, MotorConfig
+from firmware_py.errors import ConfigError
+
+MAX_FRAMES_PER_POLL = 512      # bound the drain so a flooded bus cannot stall the loop
+
+
+class DriverStats:
+    """Counters of one driver (updated in place; shared by OdriveDriver and MitDriver)."""
+
+    __slots__ = ("echo_frames", "frames_rx", "garbage_frames", "last_protocol_error", "send_failures",
+                 "unknown_frames")
+
+    def __init__(self) -> None:
+        self.frames_rx = 0
+        self.unknown_frames = 0       # foreign node ids, unknown cmds, extended ids, remote frames
+        self.echo_frames = 0          # host commands seen on the bus (udp_multicast loops them back)
+        self.garbage_frames = 0       # known id, payload that does not parse
+        self.send_failures = 0
+        self.last_protocol_error = ""
+
+
+def check_motors(kind: str, protocol: str, motors: Sequence[MotorConfig]) -> None:
+    """ConfigError naming the motor unless all ``motors`` speak ``protocol`` on one bus with distinct ids."""
+    if not motors:
+        raise ConfigError(f"{kind}: no motors given")
+    for m in motors:
+        if m.protocol != protocol:
+            raise ConfigError(f"motor {m.name!r}: protocol {m.protocol!r} is not {protocol!r}")
+        if m.bus != motors[0].bus:
+            raise ConfigError(f"motor {m.name!r}: on bus {m.bus!r}, the driver's other motors are on "
+                              f"{motors[0].bus!r}")
+    nodes = [m.node_id for m in motors]
+    if len(set(nodes)) != len(nodes):
+        raise ConfigError(f"{kind} on bus {motors[0].bus!r}: duplicate node ids {nodes}")
+
+
+class CanAxesDriver(MotorDriver):
+    """The axes of ``motors`` on one ``bus``; subclasses supply the protocol."""
+
+    _LABEL = "node"                 # fault messages name an axis as "<motor> (<_LABEL> <node_id>)"
+    _SILENT_TEXT = "no heartbeat"   # nothing heard from an axis since start-up
+    _LOST_TEXT = "heartbeat lost"   # the last frame heard is older than can.heartbeat_timeout_ms
+
+    def __init__(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig,
+                 torque_msgs: Sequence[can.Message], torque_lo_nm: Sequence[float],
+                 torque_hi_nm: Sequence[float], *, startup_timeout_ms: float, startup_retry_ms: float,
+                 max_node_id: int) -> None:
+        n = len(motors)
+        self.bus = bus
+        self.bus_name = motors[0].bus
+        self.motors = tuple(motors)
+        self.names = tuple(m.name for m in motors)
+        self.feedback = tuple(AxisFeedback() for _ in motors)
+        self._labels = tuple(f"{m.name} ({self._LABEL} {m.node_id})" for m in motors)
+        self.stats = DriverStats()
+        self._n = n
+        self._heartbeat_timeout_ns = int(can_cfg.heartbeat_timeout_ms * 1e6)
+        self._startup_timeout_ns = int(startup_timeout_ms * 1e6)
+        self._startup_retry_ns = int(startup_retry_ms * 1e6)
+        self._out_to_motor = [m.sign / m.gear_ratio for m in motors]   # also motor → output angle
+        self._lo = list(torque_lo_nm)
+        self._hi = list(torque_hi_nm)
+        self._axis_of_node = [-1] * (max_node_id + 1)
+        for i, m in enumerate(motors):
+            self._axis_of_node[m.node_id] = i
+        self._torque_msgs = list(torque_msgs)
+        self._torque_bufs = [msg.data for msg in self._torque_msgs]
+        self.torque_cmd_nm = [0.0] * n          # last motor-side torque put on the wire
+        self._confirmed = [False] * n
+        self._started = False
+        self._running = False                   # all axes confirmed once: faults now count
+        self._stopped = False                   # after safe_stop: torque forced to 0
+        self._start_ns = 0
+        self._last_request_ns = 0
+        self._send_error = ""
+        self._latched = ""
+
+    # ------------------------------------------------------ protocol hooks ---
+    @abstractmethod
+    def _request_start(self, i: int) -> None:
+        """Send axis i's start-up request (again)."""
+
+    @abstractmethod
+    def _handle(self, msg: can.Message, now_ns: int) -> None:
+        """One received frame; sets ``_confirmed[i]`` when axis i is running."""
+
+    @abstractmethod
+    def _pack_torque(self, i: int, torque_nm: float) -> None:
+        """Hot path: write the motor-side torque into ``_torque_bufs[i]`` (no allocation)."""
+
+    @abstractmethod
+    def _stop_message(self, i: int) -> can.Message:
+        """The frame that disables axis i (after its zero-torque frame in :meth:`safe_stop`)."""
+
+    @abstractmethod
+    def _find_fault(self, now_ns: int) -> str:
+        """'' or the first fault found now."""
+
+    # ------------------------------------------------------------ start-up ---
+    def _note_send_error(self, text: str) -> None:
+        self.stats.send_failures += 1
+        if not self._send_error:
+            self._send_error = text
+
+    def start(self, now_ns: int) -> None:
+        """Reset faults and request start-up on every axis (non-blocking; :meth:`poll` drives it)."""
+        self._started = True
+        self._running = False
+        self._stopped = False
+        self._latched = ""
+        self._send_error = ""
+        self._start_ns = now_ns
+        self._last_request_ns = now_ns
+        for i in range(self._n):
+            self._confirmed[i] = False
+            self.feedback[i].heartbeat_rx_ns = -1
+            self._request_start(i)
+
+    @property
+    def running(self) -> bool:
+        """Start-up completed (every axis confirmed at least once)."""
+        return self._running
+
+    # ---------------------------------------------------------------- poll ---
+    def poll(self, now_ns: int) -> int:
+        """Drain the receive queue (non-blocking); update feedback; drive the start-up sequence."""
+        count = 0
+        bus = self.bus
+        while count < MAX_FRAMES_PER_POLL:
+            msg = bus.recv(timeout=0)
+            if msg is None:
+                break
+            count += 1
+            self._handle(msg, now_ns)
+        self.stats.frames_rx += count
+        if self._started and not self._running and not self._stopped:
+            if all(self._confirmed):
+                self._running = True
+            elif now_ns - self._last_request_ns >= self._startup_retry_ns:
+                self._last_request_ns = now_ns
+                for i in range(self._n):
+                    if not self._confirmed[i]:
+                        self._request_start(i)
+        return count
+
+    # ---------------------------------------------------------- hot path ---
+    def send_torques(self, torques_nm: Sequence[float], now_ns: int) -> None:
+        """τ_motor = clamp(τ_out·sign/gear, [lo, hi]) (NaN → 0), packed in place, one frame per axis."""
+        stopped = self._stopped
+        for i in range(self._n):
+            t = torques_nm[i] * self._out_to_motor[i]
+            if t != t or stopped:
+                t = 0.0
+            elif t > self._hi[i]:
+                t = self._hi[i]
+            elif t < self._lo[i]:
+                t = self._lo[i]
+            self._pack_torque(i, t)
+            self.torque_cmd_nm[i] = t
+            try:
+                self.bus.send(self._torque_msgs[i])
+            except (can.CanError, OSError) as exc:
+                self._note_send_error(f"{self.names[i]}: CAN send on bus {self.bus_name!r} failed: "
+                                      f"{type(exc).__name__}: {exc}")
+
+    # -------------------------------------------------------------- faults ---
+    def fault_reason(self, now_ns: int) -> str:
+        """'' while healthy; else the first reason found, latched until :meth:`start`."""
+        if self._latched:
+            return self._latched
+        reason = self._find_fault(now_ns)
+        if reason:
+            self._latched = reason
+        return reason
+
+    def _liveness_fault(self, i: int, now_ns: int) -> str:
+        """'' or why axis i counts as lost: nothing heard since start-up, or the last frame too old."""
+        fb = self.feedback[i]
+        timeout = self._heartbeat_timeout_ns
+        if fb.heartbeat_rx_ns < 0:
+            if now_ns - self._start_ns > timeout:
+                return f"{self._labels[i]}: {self._SILENT_TEXT} within {timeout / 1e6:g} ms of start-up"
+        elif now_ns - fb.heartbeat_rx_ns > timeout:
+            age_ms = (now_ns - fb.heartbeat_rx_ns) / 1e6
+            return (f"{self._labels[i]}: {self._LOST_TEXT}, last one {age_ms:.1f} ms ago "
+                    f"(timeout {timeout / 1e6:g} ms)")
+        return ""
+
+    # ---------------------------------------------------------------- stop ---
+    def safe_stop(self) -> None:
+        """Zero torque then the protocol's stop frame to every axis; never raises."""
+        self._stopped = True
+        for i in range(self._n):
+            try:
+                self.torque_cmd_nm[i] = 0.0
+                self._pack_torque(i, 0.0)
+                self.bus.send(self._torque_msgs[i])
+            except Exception:  # safe_stop must reach every axis, whatever failed
+                self.stats.send_failures += 1
+            try:
+                self.bus.send(self._stop_message(i))
+            except Exception:
+                self.stats.send_failures += 1
