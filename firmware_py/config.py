@@ -184,6 +184,32 @@ class MintimeConfig:
     limit_wheel_speed: bool = False
 
 
+STEERING_MODES = ("fixed", "reconfig")
+STEERING_CHOICES = ("release", "continuous")
+
+
+@dataclass(frozen=True)
+class SteeringConfig:
+    """[control.steering] (firmware_py/steering.py, README "mintime"): ``mode = "reconfig"`` moves the
+    steering spread δ1 − δ2 in flight (yaw-neutral, through the steering joints) to the value with the
+    most authority about the error axis; ``"fixed"`` leaves the joints to the yaw torque alone.
+    ``choose``: "release" (once, at the first AIRBORNE cycle, only when |Ω| < ``max_rate_rad_s``)
+    or "continuous" (every cycle while the roll/pitch error exceeds ``min_error_deg``)."""
+
+    mode: str = "fixed"
+    choose: str = "release"
+    spread_min_deg: float = 20.0
+    spread_max_deg: float = 160.0
+    limit_margin_deg: float = 3.0
+    bandwidth_rad_s: float = 40.0
+    damping: float = 1.0
+    module_inertia_kgm2: float = 0.02
+    torque_share: float = 0.5
+    max_rate_rad_s: float = 0.5
+    min_error_deg: float = 2.0
+    hysteresis: float = 0.02
+
+
 @dataclass(frozen=True)
 class ControlConfig:
     law: str
@@ -194,6 +220,8 @@ class ControlConfig:
     abs: BacksteppingGains
     mintime: MintimeConfig = field(default_factory=lambda: MintimeConfig(BacksteppingGains(
         k1=20.0, k2=1800.0, gamma=1.0, lambda_=1.0, sigma=1.0)))
+    steering: SteeringConfig = field(default_factory=SteeringConfig)
+    body_box: bool = True   # per-axis clamp ±robot.body_torque_limit_nm before allocation
 
     @property
     def period_s(self) -> float:
@@ -207,6 +235,8 @@ class LoopConfig:
     spin_us: int
     overrun_fault_count: int
     telemetry_ring: int
+    imu_trigger: bool = False       # step on each new IMU sample; the period is the watchdog
+    imu_trigger_poll_us: int = 20   # IMU poll interval while waiting where it cannot block
 
 
 @dataclass(frozen=True)
@@ -369,7 +399,31 @@ def _control(t: _Table) -> ControlConfig:
         bs=_bs_gains(t.table("bs")),
         abs=_bs_gains(t.table("abs")),
         mintime=_mintime(t.table("mintime", required=False)),
+        steering=_steering(t.table("steering", required=False)),
+        body_box=t.boolean("body_box", default=True),
     )
+    t.reject_unknown()
+    return c
+
+
+def _steering(t: _Table) -> SteeringConfig:
+    """[control.steering]: optional table; every key has a default (mode "fixed")."""
+    c = SteeringConfig(
+        mode=t.string("mode", default="fixed", choices=STEERING_MODES),
+        choose=t.string("choose", default="release", choices=STEERING_CHOICES),
+        spread_min_deg=t.number("spread_min_deg", default=20.0, lo=0.0, lo_open=True, hi=180.0),
+        spread_max_deg=t.number("spread_max_deg", default=160.0, lo=0.0, lo_open=True, hi=179.0),
+        limit_margin_deg=t.number("limit_margin_deg", default=3.0, lo=0.0, hi=45.0),
+        bandwidth_rad_s=t.number("bandwidth_rad_s", default=40.0, lo=0.0, lo_open=True, hi=500.0),
+        damping=t.number("damping", default=1.0, lo=0.1, hi=5.0),
+        module_inertia_kgm2=t.number("module_inertia_kgm2", default=0.02, lo=0.0, lo_open=True, hi=1.0),
+        torque_share=t.number("torque_share", default=0.5, lo=0.0, lo_open=True, hi=1.0),
+        max_rate_rad_s=t.number("max_rate_rad_s", default=0.5, lo=0.0),
+        min_error_deg=t.number("min_error_deg", default=2.0, lo=0.0),
+        hysteresis=t.number("hysteresis", default=0.02, lo=0.0, hi=1.0),
+    )
+    if c.spread_min_deg >= c.spread_max_deg:
+        raise t.fail("spread_min_deg", f"a number < spread_max_deg = {c.spread_max_deg:g}", c.spread_min_deg)
     t.reject_unknown()
     return c
 
@@ -381,6 +435,8 @@ def _loop(t: _Table) -> LoopConfig:
         spin_us=t.integer("spin_us", default=200, lo=0, hi=100000),
         overrun_fault_count=t.integer("overrun_fault_count", default=10, lo=1),
         telemetry_ring=t.integer("telemetry_ring", default=8192, lo=16),
+        imu_trigger=t.boolean("imu_trigger", default=False),
+        imu_trigger_poll_us=t.integer("imu_trigger_poll_us", default=20, lo=1, hi=100000),
     )
     t.reject_unknown()
     return c

@@ -7,8 +7,11 @@ One cycle at t = clock.now_ns() (DESIGN §4)::
         δ1 = mean(steer1, steer3), δ2 = mean(steer2, steer4) from the steering joints'
         measured positions; AxisModel/Allocator updated in place only when δ moved by
         more than STEER_EPS_RAD) → state machine
-      → law (AIRBORNE only; zero otherwise) → clamp_axes(±body_torque_limit_nm)
-      → Allocator → Limits → send_torques per driver (mapped by motor name)
+      → law (AIRBORNE only; zero otherwise) → clamp_axes(±body_torque_limit_nm; off with
+        control.body_box = false)
+      → Allocator → Limits → [control.steering.mode = "reconfig": + yaw-neutral spread
+        torque ∓τσ on steering joints 1,3 / 2,4, firmware_py/steering.SpreadReconfig]
+      → send_torques per driver (mapped by motor name)
       → drivers.poll → telemetry record
 
 Fail-safe: every fault found in a cycle (stale/invalid IMU, driver fault_reason such as
@@ -45,9 +48,12 @@ from firmware_py.limits import Limits, actuator_names, guard_body_rates
 from firmware_py.model import Allocator, AxisModel, clamp_axes
 from firmware_py.state_machine import FaultCode, State, StateMachine
 from firmware_py.stats import LoopStats
+from firmware_py.steering import SpreadReconfig
 from firmware_py.telemetry import Recorder, TelemetryRing, TelemetryWriter
 
 _INF = float("inf")
+# IMU-triggered loop: with no new attitude sample 1.5 periods after the last step, the watchdog steps.
+IMU_WATCHDOG_PERIODS_NUM, IMU_WATCHDOG_PERIODS_DEN = 3, 2
 STEER_EPS_RAD = 1e-4      # re-solve model/allocator when a measured δ moved more than this (~0.006°)
 _AIRBORNE = State.AIRBORNE
 _ARMED = State.ARMED
@@ -94,10 +100,18 @@ class Firmware:
         self.params = p
         self.period_ns = round(1e9 / cfg.control.rate_hz)
         self.max_age_ns = round(cfg.imu.max_age_ms * 1e6)
-        self.body_limit_nm = p.body_torque_limit_nm
+        # control.body_box = false: no per-axis box, only the actuator limits (Allocator, Limits)
+        self.body_limit_nm = p.body_torque_limit_nm if cfg.control.body_box else _INF
         self.rate_guard_rad_s = rate_guard_rad_s
         self.overrun_fault_count = cfg.loop.overrun_fault_count
         self.manage_gc = manage_gc
+        # IMU-triggered loop (cfg.loop.imu_trigger, see _run_imu_triggered)
+        self.imu_trigger = cfg.loop.imu_trigger
+        self.imu_poll_ns = cfg.loop.imu_trigger_poll_us * 1000
+        self.imu_watchdog_ns = self.period_ns * IMU_WATCHDOG_PERIODS_NUM // IMU_WATCHDOG_PERIODS_DEN
+        self.watchdog_steps = 0         # IMU-triggered loop: steps the watchdog started (no new sample)
+        self._trigger_updates = -1      # sample.updates after the previous triggered step
+        self._watchdog_at_ns: int | None = None
 
         self.sample = ImuSample()
         self.model = AxisModel.nominal(p)
@@ -107,6 +121,11 @@ class Firmware:
         self.ref = Reference()
         self.sm = StateMachine(cfg.state_machine)
         self.limits = Limits.from_config(cfg)
+        # control.steering.mode = "reconfig": yaw-neutral spread torque on the steering joints
+        self.spread: SpreadReconfig | None = None
+        if cfg.control.steering.mode == "reconfig":
+            self.spread = SpreadReconfig(p, cfg.control.steering, cfg.control.period_s, self.body_limit_nm,
+                                         min(self.limits.torque_limit_nm[4:8]))
         self.body_nm = [0.0, 0.0, 0.0]
         self.actuator_nm = [0.0] * 8
         self.wheel_speed_rad_s = [0.0, 0.0, 0.0, 0.0]
@@ -115,6 +134,7 @@ class Firmware:
 
         self.names = actuator_names(cfg)
         self._routes, self._fb = self._map_axes(self.names, self.drivers)
+        self._steer_fb = self._fb[4:8]
         self.stats = LoopStats(stats_capacity)
         self.ring = TelemetryRing(cfg.loop.telemetry_ring)
         if telemetry_thread is None:
@@ -347,6 +367,11 @@ class Firmware:
                 guard_body_rates(body, xdot, self.rate_guard_rad_s)
             self.sat_scale = self.allocator.allocate(body, act)
             self.limit_flags = self.limits.apply(act, w)
+            spread = self.spread
+            if spread is not None:   # after Limits: keeps every joint within its limit itself
+                rf = self.ref.x
+                spread.step(now, rf[0] - x[0], rf[1] - x[1], xdot, self._steer_fb, self.model.j1[0],
+                            self.model.j1[1], act)
             m = self.max_abs_torque_nm
             for i in range(8):
                 a = act[i] if act[i] >= 0.0 else -act[i]
@@ -392,6 +417,8 @@ class Firmware:
         if state is _AIRBORNE:
             self.law_state.reset()          # a new flight starts with L̂ = 0
             self.ref.set_level()
+            if self.spread is not None:
+                self.spread.reset()
         if self.manage_gc:
             if state is _ARMED or state is _AIRBORNE:
                 gc.disable()
@@ -461,9 +488,12 @@ class Firmware:
         (its first step is one period after the previous run's last step), so
         ``run(n); run(m)`` is exactly ``run(n + m)``. Calls :meth:`start` first if needed;
         does not call :meth:`shutdown` (the caller decides when the axes go idle).
-        Returns the loop statistics.
+        Returns the loop statistics. With ``loop.imu_trigger`` the steps follow the IMU
+        instead (:meth:`_run_imu_triggered`).
         """
         self.start()
+        if self.imu_trigger:
+            return self._run_imu_triggered(max_cycles, stop)
         clock = self.clock
         period = self.period_ns
         stats = self.stats
@@ -506,3 +536,87 @@ class Firmware:
             stats.record(t0 - deadline, t1 - t0, self.imu_age_ns)
             self._grid_k = k
         return stats
+
+    # ------------------------------------------------- IMU-triggered loop ---
+    def _run_imu_triggered(self, max_cycles: int | None, stop: threading.Event | None) -> LoopStats:
+        """Step as soon as a new IMU attitude sample has arrived; the fixed rate is the watchdog.
+
+        DESIGN §6 "Latency": with a free-running grid a sample waits up to a whole period for the
+        next deadline; here it waits only for its own detection. Between steps the loop polls
+        the IMU (:meth:`_wait_for_sample`: ``imu.poll`` into the same sample the step reads)
+        until ``sample.updates`` moves, or until the watchdog deadline — the previous step's
+        start + 1.5 periods — when it steps anyway (stale or lost stream: the step's own checks
+        fault on age). The first step runs at once. A step that ends after its start + one
+        period is an overrun (counted like the grid loop's, same burst fault). The stats'
+        period error is the dispatch delay: step start − sample detection (triggered) or − the
+        watchdog deadline. ``run(n); run(m)`` continues the same watchdog chain.
+        """
+        clock = self.clock
+        period = self.period_ns
+        stats = self.stats
+        limit = self.overrun_fault_count
+        s = self.sample
+        # A real-time source that can block until input arrives (MavlinkImu.wait_input); under a
+        # simulated clock time only moves through sleep_until, so poll every imu_poll_ns there.
+        wait = getattr(self.imu, "wait_input", None) if not hasattr(clock, "advance") else None
+        watchdog = self._watchdog_at_ns
+        if watchdog is None:
+            watchdog = clock.now_ns()
+            self._trigger_updates = s.updates
+        n = 0
+        while max_cycles is None or n < max_cycles:
+            if stop is not None and stop.is_set():
+                break
+            detected = self._wait_for_sample(watchdog, wait)
+            t0 = clock.now_ns()
+            self.step()
+            t1 = clock.now_ns()
+            self._trigger_updates = s.updates
+            n += 1
+            if detected < 0:
+                self.watchdog_steps += 1
+                ref = watchdog
+            else:
+                ref = detected
+            nxt = t0 + period
+            if t1 > nxt:
+                stats.overrun((t1 - nxt - 1) // period + 1)
+                if stats.consecutive_overruns >= limit and not self._overrun_burst:
+                    self._overrun_burst = True
+                    self.sm.force_fault(t1, FaultCode.OVERRUN, "overrun burst")
+                    self.state = _FAULT
+                    self._zero_all(t1)
+            else:
+                stats.on_time()
+                self._overrun_burst = False
+            stats.record(t0 - ref, t1 - t0, self.imu_age_ns)
+            watchdog = t0 + self.imu_watchdog_ns
+            self._watchdog_at_ns = watchdog
+        return stats
+
+    def _wait_for_sample(self, watchdog_ns: int, wait: Callable[[int], object] | None) -> int:
+        """Poll the IMU until a new attitude sample is in (→ the time it was seen) or the
+        watchdog deadline has come (→ −1). Polls at once, so a sample that arrived during the
+        previous step is taken without waiting. ``wait(timeout_ns)`` blocks until input may be
+        readable; without it the clock sleeps ``imu_poll_ns`` between polls. An exception from
+        the IMU ends the wait (the step then meets it again and faults)."""
+        clock = self.clock
+        imu = self.imu
+        s = self.sample
+        seen = self._trigger_updates
+        poll_ns = self.imu_poll_ns
+        while True:
+            now = clock.now_ns()
+            try:
+                imu.poll(now, s)
+            except Exception:
+                return now
+            if s.updates != seen:
+                return now
+            if now >= watchdog_ns:
+                return -1
+            if wait is not None:
+                wait(watchdog_ns - now)
+            else:
+                nxt = now + poll_ns
+                clock.sleep_until(nxt if nxt < watchdog_ns else watchdog_ns)

@@ -486,7 +486,8 @@ def plot_success_map(res: MonteCarloResult, path: str, bins: int = 18) -> None:
         if np.any(fail):  # every failed throw as a dot: the map alone hides a 0.5 % failure rate
             ax.scatter(r0[fail], p0[fail], s=6, c="red", marker="x", linewidths=0.8, label="failed throw")
             ax.legend(loc="upper right", fontsize=7, framealpha=0.7)
-        ax.set_title(f"{law}: success {res.summary[law]['success']:.2%} ({int(np.count_nonzero(fail))} failed)")
+        n_fail = int(np.count_nonzero(fail))
+        ax.set_title(f"{law}: success {res.summary[law]['success']:.2%} ({n_fail} failed)")
         ax.set_xlabel("initial roll (deg)")
         ax.set_ylabel("initial pitch (deg)")
     for ax in list(axes.flat)[len(laws):]:

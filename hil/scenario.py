@@ -16,7 +16,9 @@ File layout (all keys except ``description`` and ``[expect] outcome`` have defau
               module_inertia_kgm2, inertia_scale, substeps
     [imu]     noise_attitude_deg, noise_rate_rad_s, noise_accel_m_s2, bias_rate_rad_s (3),
               latency_ms, rate_hz
-    [firmware] wheel_speed_limit_rad_s (overrides robot.wheel_speed_limit_rad_s of the config)
+    [firmware] wheel_speed_limit_rad_s (overrides robot.wheel_speed_limit_rad_s of the config),
+              steering ("fixed"|"reconfig": control.steering.mode), steering_choose ("release"|
+              "continuous": control.steering.choose), body_box (control.body_box)
     [expect]  outcome = "lands_upright" | "rides_through" | "fault_zero_torque"
               settle_deg ("5"|"2"|"1"|"0.5"), within_ms (settle deadline after release),
               upright_deg (|roll|, |pitch| at impact), detect_ms (fault → FAULT deadline)
@@ -38,7 +40,7 @@ import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from firmware_py.config import Config, _Table
+from firmware_py.config import STEERING_CHOICES, STEERING_MODES, Config, _Table
 from firmware_py.errors import ConfigError
 from hil.metrics import SETTLE_THRESHOLDS_DEG
 from hil.robot import RobotFeatures, Throw
@@ -119,12 +121,21 @@ class Scenario:
     duration_s: float = 0.0
     source: str = ""
     firmware_wheel_speed_limit_rad_s: float = 0.0   # [firmware] override, 0 = the config's
+    firmware_steering: str = ""                     # [firmware] steering override, "" = the config's
+    firmware_steering_choose: str = ""              # [firmware] steering_choose override
+    firmware_body_box: bool | None = None           # [firmware] body_box override
 
     def firmware_config(self, cfg: Config) -> Config:
         """The firmware's config for this scenario (the ``[firmware]`` overrides applied)."""
         if self.firmware_wheel_speed_limit_rad_s > 0.0:
-            return replace(cfg, robot=replace(cfg.robot,
-                                              wheel_speed_limit_rad_s=self.firmware_wheel_speed_limit_rad_s))
+            cfg = replace(cfg, robot=replace(cfg.robot,
+                                             wheel_speed_limit_rad_s=self.firmware_wheel_speed_limit_rad_s))
+        c = cfg.control
+        st = replace(c.steering, mode=self.firmware_steering or c.steering.mode,
+                     choose=self.firmware_steering_choose or c.steering.choose)
+        box = c.body_box if self.firmware_body_box is None else self.firmware_body_box
+        if st != c.steering or box != c.body_box:
+            cfg = replace(cfg, control=replace(c, steering=st, body_box=box))
         return cfg
 
     @property
@@ -176,6 +187,9 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
 
     fw = root.table("firmware", required=False)
     fw_speed = fw.number("wheel_speed_limit_rad_s", default=0.0, lo=0.0)
+    fw_steering = fw.string("steering", default="", choices=("", *STEERING_MODES))
+    fw_choose = fw.string("steering_choose", default="", choices=("", *STEERING_CHOICES))
+    fw_box = fw.boolean("body_box") if "body_box" in fw.data else None
     fw.reject_unknown()
 
     e = root.table("expect")
@@ -226,7 +240,8 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
         raise e.fail("outcome", "a [[fault]] to detect for 'fault_zero_torque'", expect.outcome)
     return Scenario(name=name, description=description, x0_deg=x0, rates0_rad_s=rates0, throw=throw,
                     robot=robot, imu=imu, expect=expect, faults=tuple(faults), duration_s=duration_s,
-                    source=source, firmware_wheel_speed_limit_rad_s=fw_speed)
+                    source=source, firmware_wheel_speed_limit_rad_s=fw_speed, firmware_steering=fw_steering,
+                    firmware_steering_choose=fw_choose, firmware_body_box=fw_box)
 
 
 def scenario_path(name: str, directory: Path = SCENARIO_DIR) -> Path:

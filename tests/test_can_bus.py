@@ -74,19 +74,23 @@ def test_parse_multicast_channel_errors_name_uri_and_value(channel: str, match: 
     assert f"'udp_multicast:{channel}'" in str(info.value)
 
 
-def test_virtual_bus_round_trip() -> None:
-    a = open_bus("virtual:test_can_bus_rt")
-    b = open_bus("virtual:test_can_bus_rt")
+def _round_trip(uri: str, arb_id: int, data: bytes) -> tuple[can.Message | None, can.Message | None]:
+    """Send one frame on a first bus of ``uri``; (what a second bus got, what the sender got back)."""
+    a = open_bus(uri)
+    b = open_bus(uri)
     try:
-        a.send(can.Message(arbitration_id=0x02E, is_extended_id=False,
-                           data=bytes.fromhex("0000803f00000000")))
-        got = b.recv(timeout=1.0)
-        assert got is not None
-        assert (got.arbitration_id, bytes(got.data)) == (0x02E, bytes.fromhex("0000803f00000000"))
-        assert a.recv(timeout=0) is None            # no own messages on the virtual bus
+        a.send(can.Message(arbitration_id=arb_id, is_extended_id=False, data=data))
+        return b.recv(timeout=1.0), a.recv(timeout=0)
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_virtual_bus_round_trip() -> None:
+    got, own = _round_trip("virtual:test_can_bus_rt", 0x02E, bytes.fromhex("0000803f00000000"))
+    assert got is not None
+    assert (got.arbitration_id, bytes(got.data)) == (0x02E, bytes.fromhex("0000803f00000000"))
+    assert own is None                              # no own messages on the virtual bus
 
 
 def test_missing_socketcan_interface_is_a_bus_error_naming_the_uri() -> None:
@@ -106,16 +110,8 @@ def _has_af_can() -> bool:
 @pytest.mark.skipif(not _has_af_can() or not Path("/sys/class/net/vcan0").exists(),
                     reason="needs SocketCAN with a vcan0 interface (absent here: the kernel has no AF_CAN)")
 def test_vcan0_round_trip() -> None:
-    a = open_bus("socketcan:vcan0")
-    b = open_bus("socketcan:vcan0")
-    try:
-        a.send(can.Message(arbitration_id=0x067, is_extended_id=False,
-                           data=bytes.fromhex("0800000000000000")))
-        got = b.recv(timeout=1.0)
-        assert got is not None and got.arbitration_id == 0x067
-    finally:
-        a.shutdown()
-        b.shutdown()
+    got, _own = _round_trip("socketcan:vcan0", 0x067, bytes.fromhex("0800000000000000"))
+    assert got is not None and got.arbitration_id == 0x067
 
 
 @pytest.mark.skipif(only_loopback_interfaces(), reason="this namespace has only lo")

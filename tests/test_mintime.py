@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 from firmware_py.cli import main
 from firmware_py.config import parse_config
-from firmware_py.control import LAW_FACTORIES, Reference, make_law
+from firmware_py.control import LAW_FACTORIES, LawState, Reference, make_law
 from firmware_py.control.mintime import (
     CoordinatedMintimeLaw,
     MintimeLaw,
@@ -303,6 +303,12 @@ def test_knock_triggers_replan_and_recovers(cfg: Any) -> None:
         plant.advance(u)
     assert stt.replans >= 1
     assert max(abs(v) for v in plant.attitude_rad) < math.radians(0.01)
+
+
+def test_wrong_state_type_is_a_type_error(cfg: Any) -> None:
+    law = MintimeLaw(cfg.control.mintime, cfg.robot, cfg.control.period_s)
+    with pytest.raises(TypeError, match=r"law mintime: expected a MintimeState .* found LawState"):
+        law.step([0.0] * 3, [0.0] * 3, Reference(), AxisModel.nominal(cfg.robot), LawState(), [0.0] * 3)
 
 
 def test_state_copy_replays_and_reset_restarts(cfg: Any) -> None:

@@ -38,6 +38,11 @@ def hand_throws() -> Throws:
 
 @pytest.mark.parametrize("law", sorted(BATCH_LAWS))
 def test_batch_matches_scalar_simulate(cfg: Config, law: str) -> None:
+    """An independent second implementation: same IC and inertia → same trajectory to 1e-9 rad.
+
+    bs (K2 = 1800 at 1 kHz, K2·T = 1.8) amplifies a 1e-16 rounding difference to ~1e-6 rad within
+    0.4 s on some throws, so BatchPlant evaluates each RK4 expression in the scalar plant's order.
+    """
     th = hand_throws()
     res = simulate_batch(cfg, law, th, duration_s=1.0, record=True)
     assert res.x_traj_rad is not None and res.u_traj_nm is not None

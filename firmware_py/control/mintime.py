@@ -316,7 +316,9 @@ class MintimeLaw(AttitudeLaw):
 
     def step(self, x: Sequence[float], xdot: Sequence[float], ref: Reference, model: AxisModel,
              st: LawState, out: MutableSequence[float]) -> None:
-        assert isinstance(st, MintimeState)
+        if not isinstance(st, MintimeState):
+            raise TypeError(f"law {self.name}: expected a MintimeState (law.new_state()), "
+                            f"found {type(st).__name__}")
         t_s = st.k * self.period_s
         st.k += 1
         if not st.planned or st.target[0] != ref.x[0] or st.target[1] != ref.x[1] \

@@ -1,0 +1,271 @@
+"""IMU-triggered loop (``[loop] imu_trigger``, DESIGN §6 "Latency") under simulated time.
+
+The step must run at the simulated instant a new attitude sample is seen (the first poll at
+or after its arrival), the watchdog must step 1.5 periods after the previous step when no
+sample comes, and with the option off the loop stays on its k·period grid. Expected step
+times are computed independently from the arrival schedule. No timing assertions.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import replace
+
+import pytest
+
+from drivers.imu import ImuSample, ImuSource, ImuStats
+from firmware_py.clock import SimClock
+from firmware_py.config import Config, parse_config
+from firmware_py.errors import ConfigError
+from firmware_py.state_machine import State
+from tests.test_firmware_fakes import make_rig
+
+G = 9.80665
+MS = 1_000_000
+
+
+class ScheduledImu(ImuSource):
+    """Attitude samples that 'arrive' at given times: poll(now) takes every one due by now."""
+
+    def __init__(self, arrivals_ns: Sequence[int]) -> None:
+        self.stats = ImuStats()
+        self.arrivals = sorted(arrivals_ns)
+        self.next = 0
+        self.polls: list[int] = []
+
+    def open(self) -> None:
+        return None
+
+    def poll(self, now_ns: int, sample: ImuSample) -> int:
+        self.polls.append(now_ns)
+        got = 0
+        while self.next < len(self.arrivals) and self.arrivals[self.next] <= now_ns:
+            self.next += 1
+            got += 1
+        if got:
+            sample.attitude_rad[:] = [math.radians(-10.0), math.radians(5.0), 0.0]
+            sample.rates_rad_s[:] = [0.0, 0.0, 0.0]
+            sample.accel_m_s2[:] = [0.0, 0.0, G]
+            sample.attitude_rx_ns = now_ns
+            sample.accel_rx_ns = now_ns
+            sample.updates += got
+            self.stats.received += got
+        return got
+
+    def fault_reason(self) -> str:
+        return ""
+
+    def close(self) -> None:
+        return None
+
+
+def trig_cfg(cfg: Config, on: bool = True, poll_us: int = 50) -> Config:
+    return replace(cfg, loop=replace(cfg.loop, imu_trigger=on, imu_trigger_poll_us=poll_us))
+
+
+def expected_steps(arrivals: Sequence[int], n: int, t_start: int, poll_ns: int, watchdog_ns: int) -> list[int]:
+    """Independent model: step 0 at t_start; then poll at t_prev, t_prev + poll, ... and step at the
+    first poll that finds an arrival later than the previous step's poll, or at t_prev + watchdog."""
+    steps = [t_start]
+    taken = sum(1 for a in arrivals if a <= t_start)
+    while len(steps) < n:
+        t_prev = steps[-1]
+        wd = t_prev + watchdog_ns
+        t = t_prev
+        while True:
+            if sum(1 for a in arrivals if a <= t) > taken:
+                break
+            if t >= wd:
+                break
+            t = min(t + poll_ns, wd)
+        taken = sum(1 for a in arrivals if a <= t)
+        steps.append(t)
+    return steps
+
+
+def rig(cfg: Config, arrivals: Sequence[int], **kw: object):  # type: ignore[no-untyped-def]
+    fw, _fake, hubs, steer, clock = make_rig(cfg, **kw)
+    imu = ScheduledImu(arrivals)
+    fw.imu = imu
+    return fw, imu, hubs, steer, clock
+
+
+def step_times(drv) -> list[int]:  # type: ignore[no-untyped-def]
+    return [t for t, _ in drv.sent if t >= 0]
+
+
+def test_step_runs_at_the_instant_a_sample_arrives(cfg: Config) -> None:
+    c = trig_cfg(cfg, poll_us=50)
+    arrivals = [300_000, 1_250_000, 2_200_000, 2_350_000, 3_100_000]   # on the 50 µs poll grid
+    fw, _imu, hubs, steer, clock = rig(c, arrivals)
+    fw.run(max_cycles=6)
+    got = step_times(hubs)
+    assert got == [0, *arrivals]
+    assert step_times(steer) == got
+    assert fw.watchdog_steps == 1          # step 0 runs at once, before any sample
+    assert clock.now_ns() == arrivals[-1]
+
+
+def test_off_grid_arrival_steps_at_the_first_poll_after_it(cfg: Config) -> None:
+    c = trig_cfg(cfg, poll_us=40)
+    arrivals = [310_000, 1_005_000, 1_999_999]
+    fw, _imu, hubs, _steer, _clock = rig(c, arrivals)
+    fw.run(max_cycles=4)
+    exp = expected_steps(arrivals, 4, 0, 40_000, fw.imu_watchdog_ns)
+    assert step_times(hubs) == exp
+    # hand check of the first: polls at 0, 40, ..., 320 µs → first at/after 310 µs is 320 µs
+    assert exp[1] == 320_000
+
+
+def test_watchdog_steps_at_one_and_a_half_periods_without_samples(cfg: Config) -> None:
+    c = trig_cfg(cfg, poll_us=50)
+    fw, imu, hubs, _steer, _clock = rig(c, [])
+    fw.run(max_cycles=5)
+    wd = fw.imu_watchdog_ns
+    assert wd == 3 * fw.period_ns // 2
+    assert step_times(hubs) == [k * wd for k in range(5)]
+    assert fw.watchdog_steps == 5
+    # each wait between steps polled at 0, 50, ..., 1500 µs (31 polls); + the first wait's one
+    # poll at t = 0 and the 5 steps' own polls
+    assert len(imu.polls) == 4 * (wd // 50_000 + 1) + 1 + 5
+    assert imu.polls[:5] == [0, 0, 0, 50_000, 100_000]
+
+
+def test_samples_then_silence_then_samples(cfg: Config) -> None:
+    c = trig_cfg(cfg, poll_us=50)
+    arrivals = [1_000_000, 2_000_000, 6_000_000, 7_000_000]
+    fw, _imu, hubs, _steer, _clock = rig(c, arrivals)
+    fw.run(max_cycles=8)
+    exp = expected_steps(arrivals, 8, 0, 50_000, fw.imu_watchdog_ns)
+    assert step_times(hubs) == exp
+    assert exp == [0, 1_000_000, 2_000_000, 3_500_000, 5_000_000, 6_000_000, 7_000_000, 8_500_000]
+    assert fw.watchdog_steps == 4          # t = 0, 3.5, 5.0, 8.5 ms
+
+
+def test_sample_arriving_during_a_step_is_taken_right_after_it(cfg: Config) -> None:
+    c = trig_cfg(cfg, poll_us=50)
+    arrivals = [1_000_000, 1_100_000]     # the second lands while step 1 computes
+    fw, _imu, hubs, _steer, clock = rig(c, arrivals)
+
+    def burn(now_ns: int) -> None:
+        if now_ns == 1_000_000:
+            clock.advance(200_000)        # step 1 takes 200 µs of simulated time
+    hubs.on_send = burn
+    fw.run(max_cycles=3)
+    # step 1's own poll (at 1.0 ms, before the burn) did not see the 1.1 ms sample; the wait's
+    # first poll after the step (1.2 ms) does, without waiting
+    assert step_times(hubs) == [0, 1_000_000, 1_200_000]
+    assert fw.stats.overruns == 0
+
+
+def test_consecutive_triggered_runs_continue_the_watchdog_chain(cfg: Config) -> None:
+    c = trig_cfg(cfg, poll_us=50)
+    arrivals = [700_000, 1_400_000]
+    a = rig(c, arrivals)
+    a[0].run(max_cycles=5)
+    b = rig(c, arrivals)
+    b[0].run(max_cycles=2)
+    b[0].run(max_cycles=3)
+    assert step_times(b[2]) == step_times(a[2]) == expected_steps(arrivals, 5, 0, 50_000, a[0].imu_watchdog_ns)
+
+
+def test_option_off_keeps_the_period_grid(cfg: Config) -> None:
+    c = trig_cfg(cfg, on=False)
+    arrivals = [300_000, 1_250_000, 2_200_000]
+    intervals: list[tuple[int, int]] = []
+    fw, _imu, hubs, _steer, _clock = rig(c, arrivals)
+    fw.clock = SimClock(0, lambda t0, t1: intervals.append((t0, t1)))
+    fw.run(max_cycles=4)
+    assert step_times(hubs) == [k * fw.period_ns for k in range(4)]
+    assert intervals == [(k * fw.period_ns, (k + 1) * fw.period_ns) for k in range(3)]
+    assert fw.watchdog_steps == 0
+
+
+def test_triggered_loop_flies_airborne_and_faults_stale_on_silence(cfg: Config) -> None:
+    """Free fall via a fresh 1 kHz stream → AIRBORNE with torque; the stream stops → watchdog
+    steps see the sample age grow → FAULT (imu stale) with zero torque."""
+    c = trig_cfg(cfg, poll_us=50)
+    arrivals = [k * MS + 250_000 for k in range(200)]   # phase 0.25 ms off the loop start
+    fw, imu, hubs, _steer, _clock = rig(c, arrivals)
+    orig = imu.poll
+
+    def poll(now_ns: int, sample: ImuSample) -> int:
+        n = orig(now_ns, sample)
+        if n:
+            sample.accel_m_s2[:] = [0.0, 0.0, 0.0]     # free fall
+        return n
+    imu.poll = poll  # type: ignore[method-assign]
+    fw.arm()
+    fw.run(max_cycles=150)
+    assert fw.state is State.AIRBORNE
+    assert step_times(hubs)[1:150] == arrivals[:149]
+    assert any(v != 0.0 for v in hubs.sent[-1][1])
+    fw.run(max_cycles=200)          # arrivals run out after 199.25 ms
+    assert fw.state is State.FAULT and "stale" in fw.sm.fault_reason
+    assert hubs.sent[-1][1] == (0.0,) * 4
+    assert fw.watchdog_steps > 0
+
+
+class ManualClock:
+    """A clock without ``advance`` (looks like a real-time clock to the loop), moved by the fake IMU."""
+
+    def __init__(self) -> None:
+        self.t = 0
+
+    def now_ns(self) -> int:
+        return self.t
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        self.t = max(self.t, deadline_ns)
+
+
+class BlockingImu(ScheduledImu):
+    """Offers ``wait_input(timeout_ns)`` like MavlinkImu: 'blocks' until the next arrival or the timeout."""
+
+    def __init__(self, arrivals_ns: Sequence[int], clock: ManualClock) -> None:
+        super().__init__(arrivals_ns)
+        self.clock = clock
+        self.waits: list[tuple[int, int]] = []
+
+    def wait_input(self, timeout_ns: int) -> bool:
+        now = self.clock.t
+        self.waits.append((now, timeout_ns))
+        nxt = self.arrivals[self.next] if self.next < len(self.arrivals) else None
+        if nxt is not None and nxt <= now + timeout_ns:
+            self.clock.t = max(now, nxt)
+            return True
+        self.clock.t = now + timeout_ns
+        return False
+
+
+def test_real_time_clock_blocks_in_the_imu_wait_instead_of_polling(cfg: Config) -> None:
+    c = trig_cfg(cfg, poll_us=50)
+    fw, _fake, hubs, _steer, _clock = make_rig(c, telemetry_thread=False)
+    clock = ManualClock()
+    imu = BlockingImu([123_456, 1_000_001, 5_000_000], clock)
+    fw.imu = imu
+    fw.clock = clock
+    fw.run(max_cycles=5)
+    wd = fw.imu_watchdog_ns
+    assert step_times(hubs) == [0, 123_456, 1_000_001, 1_000_001 + wd, 1_000_001 + 2 * wd]
+    # each wait asked for exactly the time left to the watchdog deadline
+    assert imu.waits[0] == (0, wd)
+    assert imu.waits[1] == (123_456, wd)
+    assert all(t + to <= s + wd for (t, to), s in zip(imu.waits, [0, 123_456, 1_000_001, 1_000_001 + wd],
+                                                          strict=False))
+
+
+def test_config_key_parses_and_rejects_garbage(raw_cfg: dict) -> None:  # type: ignore[type-arg]
+    assert parse_config(raw_cfg).loop.imu_trigger is False
+    raw_cfg["loop"]["imu_trigger"] = True
+    raw_cfg["loop"]["imu_trigger_poll_us"] = 25
+    c = parse_config(raw_cfg)
+    assert c.loop.imu_trigger is True and c.loop.imu_trigger_poll_us == 25
+    raw_cfg["loop"]["imu_trigger"] = "yes"
+    with pytest.raises(ConfigError, match="imu_trigger"):
+        parse_config(raw_cfg)
+    raw_cfg["loop"]["imu_trigger"] = True
+    raw_cfg["loop"]["imu_trigger_poll_us"] = 0
+    with pytest.raises(ConfigError, match="imu_trigger_poll_us"):
+        parse_config(raw_cfg)
