@@ -26,10 +26,12 @@ candump as ``2000xxxx#...``):
 from __future__ import annotations
 
 import struct
-from collections.abc import Callable, Sequence
-from typing import Any, Protocol
+from collections.abc import Callable
+from typing import Protocol
 
 import can
+
+from drivers.bus_wrapper import ForwardingBus
 
 CAN_ERR_FLAG = 0x20000000        # linux/can.h: this can_id is an error frame
 CAN_ERR_TX_TIMEOUT = 0x00000001  # linux/can/error.h error class: TX failed
@@ -54,25 +56,15 @@ class FrameRecorder(Protocol):
         ...
 
 
-class RecordingBus(can.BusABC):
+class RecordingBus(ForwardingBus):
     """``bus`` with every sent and received frame recorded under the name ``name``."""
 
     def __init__(self, bus: can.BusABC, name: str, now_ns: Callable[[], int],
                  recorder: FrameRecorder) -> None:
-        self._bus = bus
+        super().__init__(bus, f"recording({getattr(bus, 'channel_info', name)})")
         self._name = name
         self._now_ns = now_ns
         self._record = recorder.can_frame
-        self.channel_info = f"recording({getattr(bus, 'channel_info', name)})"
-        # BusABC.__init__ installs filters; we forward filtering to the wrapped bus instead.
-        self._periodic_tasks = []
-        self._filters = None
-        self._is_shutdown = False
-
-    @property
-    def wrapped(self) -> can.BusABC:
-        """The bus being recorded."""
-        return self._bus
 
     @property
     def name(self) -> str:
@@ -94,47 +86,3 @@ class RecordingBus(can.BusABC):
             ident = msg.arbitration_id | CAN_ERR_FLAG if msg.is_error_frame else msg.arbitration_id
             self._record(self._now_ns(), self._name, ident, msg.data, True)  # type: ignore[arg-type]
         return msg
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return self.recv(timeout), True
-
-    # ------------------------------------------------------------ forwarding ---
-    def set_filters(self, filters: Sequence[Any] | None = None) -> None:
-        inner = getattr(self, "_bus", None)
-        if inner is not None:
-            inner.set_filters(filters)
-
-    @property
-    def state(self) -> can.BusState:
-        return self._bus.state
-
-    @state.setter
-    def state(self, new_state: can.BusState) -> None:
-        self._bus.state = new_state
-
-    @property
-    def protocol(self) -> can.CanProtocol:
-        return self._bus.protocol
-
-    def flush_tx_buffer(self) -> None:
-        self._bus.flush_tx_buffer()
-
-    def fileno(self) -> int:
-        return self._bus.fileno()
-
-    def shutdown(self) -> None:
-        if self._is_shutdown:
-            return
-        self._is_shutdown = True
-        self._bus.shutdown()
-
-    def __del__(self) -> None:
-        # The wrapper owns nothing: whoever opened the wrapped bus shuts it down (and
-        # python-can warns about *that* bus if it leaks), so no "not shut down" warning here.
-        return None
-
-    def __getattr__(self, item: str) -> Any:
-        # Anything backend-specific (e.g. a simulator's helper) is the wrapped bus's.
-        if item == "_bus":
-            raise AttributeError(item)
-        return getattr(self._bus, item)

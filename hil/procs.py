@@ -11,8 +11,8 @@ plus a small shared array through which the plant publishes the truth the IMU sa
 (:data:`TRUTH_FIELDS`) — the stand-in for the physics an IMU would feel.
 
 Each child sends one result dict on its queue at the end. Frame accounting
-(:class:`CountingBus`): each socket is restricted to its own group (IP_MULTICAST_ALL off),
-but still receives its own frames (loopback), so per direction only frames of the other
+(:class:`CountingBus`): each bus has its own group and UDP port, so a socket hears only its
+bus, but it still receives its own frames (loopback), so per direction only frames of the other
 side's command ids for nodes of that bus count: the firmware's host commands (sent by the
 firmware, received by the plant) and the drivers' heartbeats / encoder estimates / errors
 (sent by the plant, including flood frames on those ids, received by the firmware).
@@ -33,6 +33,7 @@ from typing import Any
 import can
 
 from drivers import cansimple as cs
+from drivers.bus_wrapper import ForwardingBus
 from drivers.can_bus import open_bus
 from drivers.mavlink_imu import MavlinkImu
 from drivers.mavlink_link import MavlinkTransport
@@ -47,6 +48,9 @@ from hil.scenario import Scenario
 TRUTH_FIELDS = 10            # t_run_ns, attitude[3], rates[3], specific force FRD[3]
 IMU_PORT = 14550
 GROUPS = ("239.74.163.2", "239.74.163.3", "239.74.163.4", "239.74.163.5")
+# One UDP port per bus: python-can binds udp_multicast sockets to ("", port), so buses sharing
+# a port would hear each other's groups (Linux IP_MULTICAST_ALL); `agro check-config` rejects that.
+FIRST_PORT = 43114
 HOST_CMDS = frozenset(int(c) for c in (cs.Cmd.ESTOP, cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_CONTROLLER_MODE,
                                        cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.CLEAR_ERRORS))
 DEVICE_CMDS = frozenset(int(c) for c in (cs.Cmd.HEARTBEAT, cs.Cmd.GET_ENCODER_ESTIMATES, cs.Cmd.GET_ERROR))
@@ -54,7 +58,7 @@ DEVICE_CMDS = frozenset(int(c) for c in (cs.Cmd.HEARTBEAT, cs.Cmd.GET_ENCODER_ES
 
 def realtime_config(cfg: Config, imu_port: int = IMU_PORT) -> Config:
     """The firmware's config for real-time HIL: buses on udp_multicast groups, IMU on 127.0.0.1."""
-    buses = tuple(BusConfig(b.name, f"udp_multicast:{GROUPS[i]}", b.bitrate)
+    buses = tuple(BusConfig(b.name, f"udp_multicast:{GROUPS[i]}:{FIRST_PORT + i}", b.bitrate)
                   for i, b in enumerate(cfg.can.buses))
     return replace(cfg, can=replace(cfg.can, buses=buses),
                    imu=replace(cfg.imu, url=f"udpin:127.0.0.1:{imu_port}"))
@@ -64,18 +68,14 @@ def _node_bus(cfg: Config) -> dict[int, str]:
     return {m.node_id: m.bus for m in cfg.motors}
 
 
-class CountingBus(can.BusABC):
+class CountingBus(ForwardingBus):
     """Counts the frames of one direction on this bus: sent with a command id in ``to_cmds``,
     received with one in ``from_cmds`` — both only for node ids configured on this bus."""
 
     def __init__(self, bus: can.BusABC, name: str, node_bus: dict[int, str],
                  from_cmds: frozenset[int], to_cmds: frozenset[int]) -> None:
-        self._bus = bus
+        super().__init__(bus, f"counting({name})")
         self.name = name
-        self.channel_info = f"counting({name})"
-        self._periodic_tasks = []
-        self._filters = None
-        self._is_shutdown = False
         self._node_bus = node_bus
         self._from = from_cmds
         self._to = to_cmds
@@ -106,27 +106,6 @@ class CountingBus(can.BusABC):
         return (not msg.is_extended_id and not msg.is_error_frame
                 and self._node_bus.get(msg.arbitration_id >> cs.CMD_BITS) == self.name
                 and (msg.arbitration_id & cs.CMD_MASK) in cmds)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return self.recv(timeout), True
-
-    @property
-    def state(self) -> can.BusState:
-        return self._bus.state
-
-    @state.setter
-    def state(self, new_state: can.BusState) -> None:
-        self._bus.state = new_state
-
-    def shutdown(self) -> None:
-        if not self._is_shutdown:
-            self._is_shutdown = True
-            self._bus.shutdown()
-
-    def __getattr__(self, item: str) -> Any:
-        if item == "_bus":
-            raise AttributeError(item)
-        return getattr(self._bus, item)
 
 
 class UdpSimEnd(MavlinkTransport):
@@ -197,19 +176,6 @@ def _sleep_until(t_ns: int) -> None:
     MonotonicClock(200).sleep_until(t_ns)
 
 
-IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
-
-
-def _own_group_only(bus: can.BusABC) -> can.BusABC:
-    """python-can binds udp_multicast sockets to ("", port): on Linux such a socket also gets
-    every other group joined on that port (IP_MULTICAST_ALL). Restrict it to its own group so
-    can0 and can1 stay separate buses."""
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
-    if sock is not None:
-        sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
-    return bus
-
-
 def _rt_priority(priority: int) -> None:
     """SCHED_FIFO for the firmware process when permitted (as `agro run` asks); ignore refusal."""
     if priority <= 0 or not hasattr(os, "sched_setscheduler"):
@@ -224,7 +190,7 @@ def firmware_main(cfg: Config, sc: Scenario, law: str, t_start_ns: int, duration
     """The unchanged firmware (build_firmware + Firmware.run on CLOCK_MONOTONIC), as `agro run` flies it."""
     try:
         nb = _node_bus(cfg)
-        raw = {b.name: _own_group_only(open_bus(b.uri, b.bitrate)) for b in cfg.can.buses}
+        raw = {b.name: open_bus(b.uri, b.bitrate) for b in cfg.can.buses}
         counting = {n: CountingBus(b, n, nb, DEVICE_CMDS, HOST_CMDS) for n, b in raw.items()}
         faulty = {n: FaultyBus(b, n, seed * 1009 + i) for i, (n, b) in enumerate(counting.items())}
         clock = MonotonicClock(cfg.loop.spin_us)
@@ -290,7 +256,7 @@ def plant_main(cfg: Config, sc: Scenario, t_start_ns: int, duration_s: float, se
     """Simulated ODrives on udp_multicast + the robot, at 1 kHz on absolute deadlines."""
     try:
         nb = _node_bus(cfg)
-        buses = {b.name: CountingBus(_own_group_only(open_bus(b.uri, b.bitrate)), b.name, nb, HOST_CMDS,
+        buses = {b.name: CountingBus(open_bus(b.uri, b.bitrate), b.name, nb, HOST_CMDS,
                                      DEVICE_CMDS) for b in cfg.can.buses}
         rig = MotorRig(cfg, sc, dict(buses), dict(buses), seed=seed)
         r = rig.robot

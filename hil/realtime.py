@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import queue
 import sys
 import time
 from typing import Any
@@ -58,15 +59,24 @@ def run_realtime(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
                     args=(fw_cfg, sc, controller, t_start, duration, seed, barrier, done, out)),
     ]
     wall0 = time.perf_counter()
+    results = run_children(procs, out, duration + START_DELAY_S + 60.0, "real-time HIL")
+    wall = time.perf_counter() - wall0 - START_DELAY_S
+    return _result(fw_cfg, sc, controller, law.adaptive, results, wall, duration)
+
+
+def run_children(procs: list[Any], out: Any, timeout_s: float, what: str) -> dict[str, dict[str, Any]]:
+    """Start the firmware, plant and IMU processes, collect each one's result dict from ``out``
+    (keyed by its "role"), join them (terminating stragglers) and raise :class:`AgroError`
+    naming every child that reported an error or sent no result."""
     for p in procs:
         p.start()
     results: dict[str, dict[str, Any]] = {}
-    deadline = time.monotonic() + START_DELAY_S + duration + 60.0
+    deadline = time.monotonic() + timeout_s
     try:
-        while len(results) < 3 and time.monotonic() < deadline:
+        while len(results) < len(procs) and time.monotonic() < deadline:
             try:
                 r = out.get(timeout=1.0)
-            except Exception:  # queue.Empty
+            except queue.Empty:
                 if not any(p.is_alive() for p in procs) and out.empty():
                     break
                 continue
@@ -77,13 +87,12 @@ def run_realtime(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
             if p.is_alive():
                 p.terminate()
                 p.join(timeout=2.0)
-    wall = time.perf_counter() - wall0 - START_DELAY_S
     errors = [f"{role}: {r['error'].strip().splitlines()[-1]}" for role, r in results.items() if "error" in r]
     missing = {"firmware", "plant", "imu"} - set(results)
     if errors or missing:
         detail = "; ".join(errors + [f"{m}: no result (crashed or timed out)" for m in sorted(missing)])
-        raise AgroError(f"real-time HIL failed: {detail}")
-    return _result(fw_cfg, sc, controller, law.adaptive, results, wall, duration)
+        raise AgroError(f"{what} failed: {detail}")
+    return results
 
 
 def _result(cfg: Config, sc: Scenario, controller: str, adaptive: bool, res: dict[str, dict[str, Any]],

@@ -48,19 +48,26 @@ class BacksteppingLaw(AttitudeLaw):
 
     def step(self, x: Sequence[float], xdot: Sequence[float], ref: Reference, model: AxisModel,
              st: LawState, out: MutableSequence[float]) -> None:
-        k1, k2, gl = self.k1, self.k2, self.gamma_over_lambda
-        c, j1, lh = model.coriolis, model.j1, st.l_hat
+        c = model.coriolis
         wx, wy, wz = xdot[0], xdot[1], xdot[2]
-        f0, f1, f2 = c[0] * wy * wz, c[1] * wx * wz, c[2] * wx * wy
-        for i, fi in ((0, f0), (1, f1), (2, f2)):
-            e1 = ref.x[i] - x[i]
-            e1dot = ref.xdot[i] - xdot[i]
-            e2 = e1dot + k1 * e1
-            out[i] = j1[i] * bs_accel(e1, e1dot, e2, ref.xddot[i], fi, lh[i], k1, k2, gl)
-            if self.adaptive:
-                v = lh[i] + self.adapt_gain * e2
-                lim = self.l_hat_limit
-                lh[i] = lim if v > lim else (-lim if v < -lim else v)
+        # Unrolled over the axes: a loop over (axis, f) pairs would build tuples every cycle.
+        self._axis(0, c[0] * wy * wz, x, xdot, ref, model, st, out)
+        self._axis(1, c[1] * wx * wz, x, xdot, ref, model, st, out)
+        self._axis(2, c[2] * wx * wy, x, xdot, ref, model, st, out)
+
+    def _axis(self, i: int, f_i: float, x: Sequence[float], xdot: Sequence[float], ref: Reference,
+              model: AxisModel, st: LawState, out: MutableSequence[float]) -> None:
+        k1 = self.k1
+        e1 = ref.x[i] - x[i]
+        e1dot = ref.xdot[i] - xdot[i]
+        e2 = e1dot + k1 * e1
+        lh = st.l_hat
+        out[i] = model.j1[i] * bs_accel(e1, e1dot, e2, ref.xddot[i], f_i, lh[i], k1, self.k2,
+                                        self.gamma_over_lambda)
+        if self.adaptive:
+            v = lh[i] + self.adapt_gain * e2
+            lim = self.l_hat_limit
+            lh[i] = lim if v > lim else (-lim if v < -lim else v)
 
 
 class AdaptiveBacksteppingLaw(BacksteppingLaw):

@@ -43,6 +43,7 @@ from typing import Any
 import can
 import numpy as np
 
+from drivers.bus_wrapper import ForwardingBus
 from drivers.imu import ImuSample, ImuSource
 from firmware_py.commands.common import add_config_arg, config_from, print_json
 from firmware_py.config import Config
@@ -277,28 +278,18 @@ class ProbedImu(ImuSource):
         self.inner.close()
 
 
-class _TxTimedBus(can.BusABC):
+class _TxTimedBus(ForwardingBus):
     """Pass-through bus that tells the probe when a torque frame left (after ``send`` returned)."""
 
     def __init__(self, bus: can.BusABC, probe: LatencyProbe) -> None:
-        self._bus = bus
+        super().__init__(bus, getattr(bus, "channel_info", "timed"))
         self._probe = probe
         self._now = time.monotonic_ns
-        self.channel_info = getattr(bus, "channel_info", "timed")
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._bus.send(msg, timeout)
         if msg.arbitration_id & 0x1F == TORQUE_CMD:
             self._probe.torque_sent(self._now())
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return self._bus.recv(timeout), False
-
-    def shutdown(self) -> None:
-        self._bus.shutdown()
-
-    def __getattr__(self, item: str) -> Any:
-        return getattr(self._bus, item)
 
 
 def long_flight(cfg: Config, duration_s: float) -> tuple[Config, Any]:
@@ -410,17 +401,6 @@ def loop_inprocess(cfg: Config, duration_s: float, controller: str = "bs") -> Js
 
 
 # -------------------------------------------------- real-time HIL (processes) ---
-def _own_group_only(bus: can.BusABC) -> can.BusABC:
-    """A udp_multicast socket bound to ("", port) also receives the other groups on that port
-    (Linux IP_MULTICAST_ALL); restrict it to its own group so can0 and can1 stay separate."""
-    import socket
-
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
-    if sock is not None:
-        sock.setsockopt(socket.IPPROTO_IP, getattr(socket, "IP_MULTICAST_ALL", 49), 0)
-    return bus
-
-
 def _probed_firmware_main(cfg: Config, controller: str, t_start_ns: int, duration_s: float, barrier: Any,
                           done: Any, out: Any) -> None:
     """The firmware process of the real-time HIL (as hil.procs.firmware_main builds it: build_firmware,
@@ -437,7 +417,7 @@ def _probed_firmware_main(cfg: Config, controller: str, t_start_ns: int, duratio
 
         n = math.ceil(duration_s * cfg.control.rate_hz)
         probe = LatencyProbe(n + 16)
-        buses = {b.name: _TxTimedBus(_own_group_only(open_bus(b.uri, b.bitrate)), probe)
+        buses = {b.name: _TxTimedBus(open_bus(b.uri, b.bitrate), probe)
                  for b in cfg.can.buses}
         clock = MonotonicClock(cfg.loop.spin_us)
         imu = ProbedImu(MavlinkImu(cfg.imu), probe, t_start_ns)
@@ -468,10 +448,10 @@ def loop_realtime_child(cfg: Config, duration_s: float, controller: str = "bs") 
     """Inside the private namespace: plant + ODrives (hil.procs.plant_main), IMU (hil.procs.imu_main) and
     the probed firmware as three processes meeting at a common CLOCK_MONOTONIC origin."""
     import multiprocessing as mp
-    import queue
 
     from hil.netns import in_private_netns, setup_loopback
     from hil.procs import IMU_PORT, TRUTH_FIELDS, imu_main, plant_main, realtime_config
+    from hil.realtime import run_children
 
     if not in_private_netns():
         raise AgroError("the real-time loop benchmark must run inside the private network namespace")
@@ -492,30 +472,7 @@ def loop_realtime_child(cfg: Config, duration_s: float, controller: str = "bs") 
         ctx.Process(target=_probed_firmware_main, name="agro-bench-firmware",
                     args=(fw_cfg, controller, t_start, duration_s, barrier, done, out)),
     ]
-    for p in procs:
-        p.start()
-    results: dict[str, Json] = {}
-    deadline = time.monotonic() + duration_s + 60.0
-    try:
-        while len(results) < 3 and time.monotonic() < deadline:
-            try:
-                r = out.get(timeout=1.0)
-            except queue.Empty:
-                if not any(p.is_alive() for p in procs):
-                    break
-                continue
-            results[r["role"]] = r
-    finally:
-        for p in procs:
-            p.join(timeout=5.0)
-            if p.is_alive():
-                p.terminate()
-                p.join(timeout=2.0)
-    errors = [f"{k}: {v['error'].strip().splitlines()[-1]}" for k, v in results.items() if "error" in v]
-    missing = sorted({"firmware", "plant", "imu"} - set(results))
-    if errors or missing:
-        raise AgroError("real-time loop benchmark failed: " + "; ".join(errors + [f"{m}: no result"
-                                                                                   for m in missing]))
+    results = run_children(procs, out, duration_s + 61.0, "real-time loop benchmark")
     fw = results["firmware"]
     return {
         "loop_setup": "real-time HIL: firmware, plant + simulated ODrives, and IMU simulator as three "
