@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.plots import _pyplot, save_figure
 from hil.sim import SimResult
 
 
@@ -19,11 +20,7 @@ def plot_plan(res: SimResult, path: str | Path) -> None:
     """Attitude and rate per axis: planned (dashed) over flown (solid), and the tracking error."""
     if res.plan_x_rad is None or res.plan_xdot_rad_s is None:
         raise ValueError(f"plot: controller {res.controller!r} exposes no plan to overlay")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     t_ms = res.t_s * 1e3
     k = len(t_ms) - 1  # the plan is recorded at the control steps 0..n-1
@@ -40,11 +37,5 @@ def plot_plan(res: SimResult, path: str | Path) -> None:
     axes[0].set_ylabel("attitude (deg)")
     axes[1].set_ylabel("rate (rad/s)")
     axes[2].set_ylabel("x − x_d (deg)")
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=7, ncol=3)
-    axes[-1].set_xlabel("time (ms)")
-    fig.suptitle(f"agro sim: {res.controller} plan vs flight, disturbance {res.disturbance}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(plt, fig, axes, f"agro sim: {res.controller} plan vs flight, disturbance {res.disturbance}",
+                path)

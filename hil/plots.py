@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -38,11 +39,16 @@ def plot_sim(res: SimResult, path: str | Path, adaptive: bool) -> None:
             axes[3].plot(t_ms[:-1], res.l_hat_rad_s2[:, i], color=line.get_color(), ls="--",
                          label=f"L̂ {names[i]}")
         axes[3].set_ylabel("disturbance (rad/s²)")
+    save_figure(plt, fig, axes, f"agro sim: {res.controller}, disturbance {res.disturbance}", path)
+
+
+def save_figure(plt: Any, fig: Any, axes: Any, title: str, path: str | Path) -> None:
+    """Grid and legend on every panel, time axis label, title; write the PNG and free the figure."""
     for ax in axes:
         ax.grid(True, alpha=0.3)
         ax.legend(loc="upper right", fontsize=7, ncol=3)
     axes[-1].set_xlabel("time (ms)")
-    fig.suptitle(f"agro sim: {res.controller}, disturbance {res.disturbance}")
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
