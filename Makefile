@@ -16,8 +16,11 @@ $(BIN)/agro: pyproject.toml
 
 setup: $(BIN)/agro
 
+# Real-time HIL tests start three processes each; they run alone after the parallel pass so
+# the other workers do not starve them of the machine's two cores.
 test: setup
-	$(BIN)/pytest $(PYTEST_ARGS)
+	$(BIN)/pytest $(PYTEST_ARGS) -m "not realtime"
+	$(BIN)/pytest -m realtime
 
 lint: setup
 	$(BIN)/ruff check firmware_py drivers hil tests

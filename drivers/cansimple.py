@@ -212,6 +212,8 @@ LAYOUTS: dict[Cmd, Layout] = {
         Signal("Input_Torque", 0, 32, True),)),
     Cmd.CLEAR_ERRORS: Layout("Clear_Errors", Cmd.CLEAR_ERRORS, 1, U8, (Signal("Identify", 0, 8),)),
 }
+_MIN_LEN: dict[Cmd, int] = {cmd: lay.min_len for cmd, lay in LAYOUTS.items()}   # _check_len, per frame
+_F32 = struct.Struct("<f")
 
 
 # ------------------------------------------------------------------- ids ---
@@ -317,9 +319,9 @@ class Heartbeat(NamedTuple):
 
 
 def _check_len(arb_id: int, data: bytes | bytearray, cmd: Cmd) -> None:
-    layout = LAYOUTS[cmd]
     n = len(data)
-    if not layout.min_len <= n <= 8:
+    if not _MIN_LEN[cmd] <= n <= 8:
+        layout = LAYOUTS[cmd]
         raise ProtocolError(f"{layout.name} frame 0x{arb_id:03X}: expected {layout.min_len}..8 data bytes, "
                             f"found {n}")
 
@@ -355,7 +357,7 @@ def parse_get_error(arb_id: int, data: bytes | bytearray) -> tuple[int, int]:
 
 def parse_input_torque(arb_id: int, data: bytes | bytearray) -> float:
     _check_len(arb_id, data, Cmd.SET_INPUT_TORQUE)
-    (t,) = struct.unpack_from("<f", data)
+    (t,) = _F32.unpack_from(data)
     if not math.isfinite(t):
         raise ProtocolError(f"Set_Input_Torque frame 0x{arb_id:03X}: non-finite torque {t!r}")
     return float(t)

@@ -60,9 +60,11 @@ from drivers.mavlink_link import (
     BadFrame,
     MavlinkCodec,
     MavlinkTransport,
+    WireSpec,
     classify_bad,
     open_transport,
     parse_signing_key,
+    wire_spec,
 )
 from firmware_py.config import ImuConfig
 
@@ -145,6 +147,32 @@ class _Window:
         self.i = 0 if i == self.n else i
 
 
+class _FastHeader:
+    __slots__ = ("msgId", "srcComponent", "srcSystem")
+
+    def __init__(self, msg_id: int) -> None:
+        self.msgId = msg_id
+        self.srcSystem = 0
+        self.srcComponent = 0
+
+
+class _FastFrame:
+    """One ATTITUDE or HIGHRES_IMU frame decoded by :meth:`MavlinkImu._fast_decode`, shaped like the
+    pymavlink message :meth:`MavlinkImu._handle` reads (``_header``, ``_msgbuf``, the fields);
+    one reused object per message type."""
+
+    __slots__ = ("_header", "_msgbuf", "fields_updated", "pitch", "pitchspeed", "roll", "rollspeed",
+                 "time_boot_ms", "xacc", "yacc", "yaw", "yawspeed", "zacc")
+
+    def __init__(self, msg_id: int) -> None:
+        self._header = _FastHeader(msg_id)
+        self._msgbuf = b""
+        self.time_boot_ms = 0
+        self.roll = self.pitch = self.yaw = self.rollspeed = self.pitchspeed = self.yawspeed = 0.0
+        self.xacc = self.yacc = self.zacc = 0.0
+        self.fields_updated = 0
+
+
 def quaternion_to_euler(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
     """ZYX (yaw-pitch-roll, aerospace) Euler angles [rad] of a unit quaternion (w, x, y, z)."""
     s = 2.0 * (w * y - z * x)
@@ -202,6 +230,23 @@ class MavlinkImu(ImuSource):
         self._request_tries = 0
         self.arm_request = 0                  # +1 arm, -1 disarm, 0 none pending
         self._open = False
+        # IMU-triggered loop: block until the link may have input (PymavlinkTransport.wait_readable)
+        self._wait: Callable[[int], bool] | None = getattr(self.transport, "wait_readable", None)
+        # Fast path (unsigned links): a chunk that is exactly one valid MAVLink2 ATTITUDE or
+        # HIGHRES_IMU frame is decoded here instead of by pymavlink (same fields, same checks after)
+        self.fast_decode = imu_cfg.signing_key_hex == ""
+        att_spec, hri_spec = wire_spec(mavlink2.MAVLink_attitude_message), wire_spec(
+            mavlink2.MAVLink_highres_imu_message)
+        assert att_spec is not None and hri_spec is not None
+        self._att_spec: WireSpec = att_spec
+        self._hri_spec: WireSpec = hri_spec
+        self._att_frame = _FastFrame(MSG_ATTITUDE)
+        self._hri_frame = _FastFrame(MSG_HIGHRES_IMU)
+        fi = att_spec.field_index
+        self._att_idx = tuple(fi[n] for n in ("time_boot_ms", "roll", "pitch", "yaw", "rollspeed",
+                                              "pitchspeed", "yawspeed"))
+        fi = hri_spec.field_index
+        self._hri_idx = tuple(fi[n] for n in ("xacc", "yacc", "zacc", "fields_updated"))
 
     # ---- start-up ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -237,11 +282,17 @@ class MavlinkImu(ImuSource):
         accepted = 0
         codec = self.codec
         read = self.transport.read
+        fast = self.fast_decode
         try:
             for _ in range(self.max_chunks_per_poll):
                 data = read()
                 if not data:
                     break
+                if fast:
+                    frame = self._fast_decode(data)
+                    if frame is not None:
+                        accepted += self._handle(now_ns, frame, sample)
+                        continue
                 msg = codec.feed(data)
                 while msg is not None:
                     accepted += self._handle(now_ns, msg, sample)
@@ -254,6 +305,58 @@ class MavlinkImu(ImuSource):
             self._next_request_ns = now_ns + REQUEST_PERIOD_NS
             self.request_streams()
         return accepted
+
+    def wait_input(self, timeout_ns: int) -> bool:
+        """Block up to ``timeout_ns`` until the link may have input (the IMU-triggered loop's wait,
+        ``[loop] imu_trigger``); True when it may. A transport that cannot block returns True at once."""
+        wait = self._wait
+        return True if wait is None else bool(wait(timeout_ns))
+
+    def _fast_decode(self, data: bytes) -> _FastFrame | None:
+        """``data`` decoded when it is exactly one unsigned MAVLink2 ATTITUDE or HIGHRES_IMU frame with
+        a good CRC and the pymavlink parser holds no partial input; else None (pymavlink parses it,
+        and reports bad CRCs, garbage and the rest). Same decoding as pymavlink's ``decode``:
+        CRC-16/MCRF4XX over header[1:] ‖ payload ‖ CRC_EXTRA, a truncated payload zero-extended."""
+        n = len(data)
+        if n < 12 or data[0] != 0xFD or data[2] != 0 or n != data[1] + 12:
+            return None
+        mid = data[7] | (data[8] << 8) | (data[9] << 16)
+        if mid == MSG_ATTITUDE:
+            spec, frame, idx = self._att_spec, self._att_frame, self._att_idx
+        elif mid == MSG_HIGHRES_IMU:
+            spec, frame, idx = self._hri_spec, self._hri_frame, self._hri_idx
+        else:
+            return None
+        mav = self.codec.mav
+        if mav.buf_index != len(mav.buf):
+            return None
+        if mavlink2.x25crc(data[1:n - 2] + spec.crc_extra_byte).crc != data[n - 2] | (data[n - 1] << 8):
+            return None
+        size = spec.unpacker.size
+        payload = data[10:n - 2]
+        if len(payload) < size:
+            payload += bytes(size - len(payload))
+        t = spec.unpacker.unpack_from(payload)
+        mav.total_bytes_received += n
+        mav.total_packets_received += 1
+        h = frame._header
+        h.srcSystem = data[5]
+        h.srcComponent = data[6]
+        frame._msgbuf = data
+        if mid == MSG_ATTITUDE:
+            frame.time_boot_ms = t[idx[0]]
+            frame.roll = t[idx[1]]
+            frame.pitch = t[idx[2]]
+            frame.yaw = t[idx[3]]
+            frame.rollspeed = t[idx[4]]
+            frame.pitchspeed = t[idx[5]]
+            frame.yawspeed = t[idx[6]]
+        else:
+            frame.xacc = t[idx[0]]
+            frame.yacc = t[idx[1]]
+            frame.zacc = t[idx[2]]
+            frame.fields_updated = t[idx[3]]
+        return frame
 
     def _handle(self, now_ns: int, msg: Any, sample: ImuSample) -> int:
         mid = msg._header.msgId      # not msg.id: HIGHRES_IMU has a payload field called "id"

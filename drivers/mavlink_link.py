@@ -23,9 +23,11 @@ from __future__ import annotations
 
 import select
 import socket
+import struct
 import time
 from abc import ABC, abstractmethod
 from collections import deque
+from collections.abc import Sequence
 from enum import IntEnum
 from typing import Any
 
@@ -39,6 +41,7 @@ from firmware_py.errors import ConfigError, SensorError
 MAVLINK2_OVERHEAD_BYTES = 12
 MAVLINK2_SIGNATURE_BYTES = 13
 SERIAL_BITS_PER_BYTE = 10   # start + 8 data + stop
+_NO_FDS: list[Any] = []
 
 
 class BadFrame(IntEnum):
@@ -66,6 +69,40 @@ def frame_seq_source(buf: bytes | bytearray) -> tuple[int, int]:
     if buf[0] == mavlink2.PROTOCOL_MARKER_V2:
         return buf[4], (buf[5] << 8) | buf[6]
     return buf[2], (buf[3] << 8) | buf[4]
+
+
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+
+
+class WireSpec:
+    """What packing/unpacking one array-free MAVLink message type needs (from pymavlink's class)."""
+
+    __slots__ = ("crc_extra", "crc_extra_byte", "field_index", "msg_id", "msgtype", "unpacker", "wire_index")
+
+    def __init__(self, msgtype: Any) -> None:
+        self.msgtype = msgtype
+        self.msg_id = int(msgtype.id)
+        self.crc_extra = int(msgtype.crc_extra)
+        self.crc_extra_byte = bytes((self.crc_extra,))
+        self.unpacker: struct.Struct = msgtype.unpacker
+        names = list(msgtype.fieldnames)
+        # wire position k holds field ordered_fieldnames[k]; unpack()[orders[i]] is field i
+        self.wire_index = tuple(names.index(n) for n in msgtype.ordered_fieldnames)
+        self.field_index = {n: int(msgtype.orders[i]) for i, n in enumerate(names)}
+
+
+_WIRE_SPECS: dict[Any, WireSpec | None] = {}
+
+
+def wire_spec(msgtype: Any) -> WireSpec | None:
+    """The (cached) :class:`WireSpec` of a pymavlink message class; None when it has array fields."""
+    try:
+        return _WIRE_SPECS[msgtype]
+    except KeyError:
+        spec = WireSpec(msgtype) if all(n == 1 for n in msgtype.lengths) else None
+        _WIRE_SPECS[msgtype] = spec
+        return spec
 
 
 def parse_signing_key(key_hex: str) -> bytes | None:
@@ -123,6 +160,26 @@ class MavlinkCodec:
         buf: bytes = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) & 0xFF
         return buf
+
+    def encode_values(self, msgtype: Any, values: Sequence[Any]) -> bytes:
+        """``encode(msgtype(*values))`` without building the pymavlink message object: the same
+        bytes (MAVLink2: payload in wire order, trailing zero bytes stripped, X.25 CRC with
+        CRC_EXTRA; tests compare with pymavlink). Signing or an array field → :meth:`encode`."""
+        mav = self.mav
+        spec = wire_spec(msgtype)
+        if spec is None or mav.signing.sign_outgoing:
+            return self.encode(msgtype(*values))
+        payload = spec.unpacker.pack(*[values[i] for i in spec.wire_index])
+        plen = len(payload)
+        while plen > 1 and payload[plen - 1] == 0:
+            plen -= 1
+        msg_id = spec.msg_id
+        head = _V2_HEADER.pack(mavlink2.PROTOCOL_MARKER_V2, plen, 0, 0, mav.seq, mav.srcSystem,
+                               mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16)
+        body = head[1:] + payload[:plen]
+        crc = mavlink2.x25crc(body + spec.crc_extra_byte).crc
+        mav.seq = (mav.seq + 1) & 0xFF
+        return head[:1] + body + _CRC.pack(crc)
 
     @property
     def seq(self) -> int:
@@ -281,6 +338,7 @@ class PymavlinkTransport(MavlinkTransport):
         self._conn: Any = None
         self._sock: socket.socket | None = None     # UDP fast path (see open)
         self._poller: Any = None
+        self._wait_fds: list[Any] | None = None      # what wait_readable selects on (None: cannot)
         self._udp_server = False
         self._clients: set[tuple[str, int]] = set()
         self.read_errors = 0
@@ -307,11 +365,29 @@ class PymavlinkTransport(MavlinkTransport):
             self._poller = select.poll()
             self._poller.register(port, select.POLLIN)
             self._udp_server = bool(getattr(self._conn, "udp_server", False))
+            self._wait_fds = [port]
+        else:
+            fd = getattr(self._conn, "fd", None)     # serial: pymavlink's mavserial has the port's fd
+            self._wait_fds = [fd] if isinstance(fd, int) and fd >= 0 else None
 
     @property
     def connection(self) -> Any:
         """The underlying pymavlink mavfile (None before open)."""
         return self._conn
+
+    def wait_readable(self, timeout_ns: int) -> bool:
+        """Block until input may be pending or ``timeout_ns`` has passed (select(2): µs timeout);
+        True when readable. Without a descriptor to wait on (not open, exotic links) True at once:
+        the caller's non-blocking :meth:`read` finds out. For the IMU-triggered loop."""
+        fds = self._wait_fds
+        if fds is None:
+            return True
+        try:
+            r, _w, _x = select.select(fds, _NO_FDS, _NO_FDS, timeout_ns * 1e-9 if timeout_ns > 0 else 0.0)
+        except (OSError, ValueError):
+            self.read_errors += 1
+            return True
+        return bool(r)
 
     def read(self) -> bytes:
         sock = self._sock
@@ -358,6 +434,7 @@ class PymavlinkTransport(MavlinkTransport):
                 self._conn = None
                 self._sock = None
                 self._poller = None
+                self._wait_fds = None
                 self._clients.clear()
 
 

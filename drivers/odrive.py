@@ -166,11 +166,14 @@ class OdriveDriver(CanAxesDriver):
             return f"CAN bus {self.bus_name!r}: bus-off"
         if not self._started or self._stopped:
             return ""
+        timeout = self._heartbeat_timeout_ns
         for i in range(self._n):
-            lost = self._liveness_fault(i, now_ns)
-            if lost:
-                return lost
             fb = self.feedback[i]
+            hb = fb.heartbeat_rx_ns
+            if hb < 0 or now_ns - hb > timeout:     # cheap pre-check; the text only when it may be lost
+                lost = self._liveness_fault(i, now_ns)
+                if lost:
+                    return lost
             if self._running:
                 if fb.axis_error:
                     return (f"{self._labels[i]}: axis error "

@@ -204,7 +204,7 @@ class SteeringConfig:
     bandwidth_rad_s: float = 40.0
     damping: float = 1.0
     module_inertia_kgm2: float = 0.02
-    torque_share: float = 0.5
+    torque_share: float = 0.75
     max_rate_rad_s: float = 0.5
     min_error_deg: float = 2.0
     hysteresis: float = 0.02
@@ -417,7 +417,7 @@ def _steering(t: _Table) -> SteeringConfig:
         bandwidth_rad_s=t.number("bandwidth_rad_s", default=40.0, lo=0.0, lo_open=True, hi=500.0),
         damping=t.number("damping", default=1.0, lo=0.1, hi=5.0),
         module_inertia_kgm2=t.number("module_inertia_kgm2", default=0.02, lo=0.0, lo_open=True, hi=1.0),
-        torque_share=t.number("torque_share", default=0.5, lo=0.0, lo_open=True, hi=1.0),
+        torque_share=t.number("torque_share", default=0.75, lo=0.0, lo_open=True, hi=1.0),
         max_rate_rad_s=t.number("max_rate_rad_s", default=0.5, lo=0.0),
         min_error_deg=t.number("min_error_deg", default=2.0, lo=0.0),
         hysteresis=t.number("hysteresis", default=0.02, lo=0.0, hi=1.0),

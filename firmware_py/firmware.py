@@ -100,8 +100,11 @@ class Firmware:
         self.params = p
         self.period_ns = round(1e9 / cfg.control.rate_hz)
         self.max_age_ns = round(cfg.imu.max_age_ms * 1e6)
-        # control.body_box = false: no per-axis box, only the actuator limits (Allocator, Limits)
+        # control.body_box = false: no per-axis box, only the actuators' own limits: roll/pitch by the
+        # hubs (Allocator, direction-preserving in roll/pitch), yaw clamped at what the joints give
+        # (4 τ_steer,max); neither axis group's saturation scales the other down
         self.body_limit_nm = p.body_torque_limit_nm if cfg.control.body_box else _INF
+        self.yaw_limit_nm = _INF if cfg.control.body_box else 4.0 * p.steer_torque_limit_nm
         self.rate_guard_rad_s = rate_guard_rad_s
         self.overrun_fault_count = cfg.loop.overrun_fault_count
         self.manage_gc = manage_gc
@@ -112,6 +115,8 @@ class Firmware:
         self.watchdog_steps = 0         # IMU-triggered loop: steps the watchdog started (no new sample)
         self._trigger_updates = -1      # sample.updates after the previous triggered step
         self._watchdog_at_ns: int | None = None
+        self.imu_spin_ns = cfg.loop.spin_us * 1000   # real time: spin-poll this close to the expected sample
+        self._expect_ns = -(1 << 62)    # when the next sample is expected (last detection + period)
 
         self.sample = ImuSample()
         self.model = AxisModel.nominal(p)
@@ -219,15 +224,17 @@ class Firmware:
         """Open the IMU and begin every driver's start-up sequence (may block; not in the loop)."""
         if self._started:
             return
+        if self.manage_gc:
+            # Collect before the drivers' start-up clocks begin: a full collection takes tens of
+            # ms, enough to eat the start-up heartbeat window.
+            gc.collect()
+            gc.freeze()
         self.imu.open()
+        if self._writer is not None:
+            self._writer.start()
         now = self.clock.now_ns()
         for d in self.drivers:
             d.start(now)
-        if self._writer is not None:
-            self._writer.start()
-        if self.manage_gc:
-            gc.collect()
-            gc.freeze()
         self._started = True
 
     def shutdown(self) -> None:
@@ -363,9 +370,20 @@ class Firmware:
         if state is _AIRBORNE:
             self.law.step(x, xdot, self.ref, self.model, self.law_state, body)
             clamp_axes(body, self.body_limit_nm)
+            yl = self.yaw_limit_nm
+            if body[2] > yl:
+                body[2] = yl
+            elif body[2] < -yl:
+                body[2] = -yl
             if self.rate_guard_rad_s is not None:
                 guard_body_rates(body, xdot, self.rate_guard_rad_s)
             self.sat_scale = self.allocator.allocate(body, act)
+            if yl < _INF and self.sat_scale < 1.0:
+                # no box: hubs and joints are separate actuators, so the hub scale s (roll/pitch,
+                # direction-preserving) does not shrink the yaw torque (already within 4 τ_steer,max)
+                td = 0.25 * body[2]
+                for i in range(4, 8):
+                    act[i] = td
             self.limit_flags = self.limits.apply(act, w)
             spread = self.spread
             if spread is not None:   # after Limits: keeps every joint within its limit itself
@@ -597,14 +615,22 @@ class Firmware:
     def _wait_for_sample(self, watchdog_ns: int, wait: Callable[[int], object] | None) -> int:
         """Poll the IMU until a new attitude sample is in (→ the time it was seen) or the
         watchdog deadline has come (→ −1). Polls at once, so a sample that arrived during the
-        previous step is taken without waiting. ``wait(timeout_ns)`` blocks until input may be
-        readable; without it the clock sleeps ``imu_poll_ns`` between polls. An exception from
-        the IMU ends the wait (the step then meets it again and faults)."""
+        previous step is taken without waiting. An exception from the IMU ends the wait (the
+        step then meets it again and faults).
+
+        Real time (``wait(timeout_ns)`` blocks until the link may be readable, e.g. select(2)):
+        like the grid loop's clock_nanosleep + spin, it blocks until ``loop.spin_us`` before the
+        expected sample (previous detection + one period), then spin-polls until
+        ``spin_us`` after it, and blocks again (until the watchdog) if the sample is later —
+        a waking thread costs tens of µs here, a poll about one. Without ``wait`` (simulated
+        clock) the clock sleeps ``imu_trigger_poll_us`` between polls."""
         clock = self.clock
         imu = self.imu
         s = self.sample
         seen = self._trigger_updates
         poll_ns = self.imu_poll_ns
+        spin_from = self._expect_ns - self.imu_spin_ns
+        spin_to = self._expect_ns + self.imu_spin_ns
         while True:
             now = clock.now_ns()
             try:
@@ -612,11 +638,16 @@ class Firmware:
             except Exception:
                 return now
             if s.updates != seen:
+                self._expect_ns = now + self.period_ns
                 return now
             if now >= watchdog_ns:
                 return -1
             if wait is not None:
-                wait(watchdog_ns - now)
+                if now < spin_from:
+                    wait((spin_from if spin_from < watchdog_ns else watchdog_ns) - now)
+                elif now >= spin_to:
+                    wait(watchdog_ns - now)
+                # else: inside the spin window, poll again at once
             else:
                 nxt = now + poll_ns
                 clock.sleep_until(nxt if nxt < watchdog_ns else watchdog_ns)

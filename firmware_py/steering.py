@@ -63,10 +63,13 @@ clipped to [spread_min, spread_max]/2 and to the joint room: with δ̄_c = clip(
 δ̄_c ± σ_ref/2 are always inside the joint limits. Pure roll wants σ → 180°, pure pitch σ → 0°,
 a diagonal error (the paper's initial condition) ≈ the nominal 90°. The target is taken only when
 the exact :func:`authority_rad_s2` (with the per-axis box if the firmware applies one) gains more
-than ``hysteresis``. The reference σ_ref moves toward it at ≤ 2 · steer_slew_deg_s (each joint at
-≤ steer_slew_deg_s relative to δ̄), and is tracked with a PD on the model J_m σ̈ = 2 τσ::
+than ``hysteresis``. The reference σ_ref moves toward it at ≤ 0.85 · 2 · steer_slew_deg_s (each joint
+at ≤ steer_slew_deg_s relative to δ̄, with a margin for the tracking overshoot) and
+|σ̈_ref| ≤ a_ref = 0.8 · 2 share · τ_steer,max / J_m (80 % of what the spread torque can give),
+decelerating to arrive at rest (|σ̇_ref| ≤ sqrt(2 a_ref |σ_goal − σ_ref|)); it is tracked with a PD
+on the model J_m σ̈ = 2 τσ::
 
-    τσ = (J_m/2) (ωn² (σ_ref − σ̂) + 2ζωn (σ̇_ref − σ̂̇)),   |τσ| ≤ share · τ_steer,max,
+    τσ = (J_m/2) (σ̈_ref + ωn² (σ_ref − σ̂) + 2ζωn (σ̇_ref − σ̂̇)),   |τσ| ≤ share · τ_steer,max,
     τδ → clip(τδ, ±(τ_steer,max − |τσ|))   (each joint stays within its limit)
 
 where σ̂, σ̂̇ are the encoder values (≈100 Hz) propagated between samples with the same model.
@@ -108,9 +111,11 @@ def authority_j1_rad_s2(delta1_rad: float, delta2_rad: float, j1x: float, j1y: f
     k = 1.0 / (4.0 * sd)
     t1 = (2.0 * math.cos(delta2_rad) * tx + 2.0 * math.sin(delta2_rad) * ty) * k
     t2 = (2.0 * math.cos(delta1_rad) * tx + 2.0 * math.sin(delta1_rad) * ty) * k
-    m = max(abs(t1), abs(t2))
+    a1, a2 = abs(t1), abs(t2)
+    m = a1 if a1 > a2 else a2
     best = hub_limit_nm / m if m > 0.0 else math.inf
-    mb = max(abs(tx), abs(ty))
+    bx, by = abs(tx), abs(ty)
+    mb = bx if bx > by else by
     if mb > 0.0 and box_nm / mb < best:
         best = box_nm / mb
     return best
@@ -214,6 +219,8 @@ def _dist(a1: float, a2: float, b1: float, b2: float) -> float:
 
 # ------------------------------------------------------- yaw-neutral spread in the firmware ---
 _MAX_PREDICT_NS = 50_000_000   # encoder sample older than this: no spread torque (stale feedback)
+REF_ACCEL_FRACTION = 0.8       # of the spread torque's acceleration; the rest is the PD's margin
+REF_RATE_FRACTION = 0.85       # of 2 × steer_slew_deg_s: the tracked joints overshoot the reference rate
 
 
 def optimal_half_spread_rad(tx: float, ty: float, mean_rad: float) -> float:
@@ -229,16 +236,27 @@ def optimal_half_spread_rad(tx: float, ty: float, mean_rad: float) -> float:
     return math.atan2(math.cbrt(a), math.cbrt(b))
 
 
-def spread_room_rad(mean_rad: float, lo_rad: float, hi_rad: float, margin_rad: float) -> tuple[float, float]:
-    """(δ̄_c, σ_room): the mean clipped into [lo + m, hi − m] and the largest spread with
-    δ̄_c ± σ/2 inside [lo + m, hi − m] (0 when the margins leave no room)."""
+def clip_mean_rad(mean_rad: float, lo_rad: float, hi_rad: float, margin_rad: float) -> float:
+    """δ̄_c: the mean angle clipped into [lo + m, hi − m] (NaN → the middle)."""
     a, b = lo_rad + margin_rad, hi_rad - margin_rad
     if not a < b:
         a = b = 0.5 * (lo_rad + hi_rad)
     m = mean_rad if mean_rad == mean_rad else 0.5 * (a + b)
-    m = a if m < a else (b if m > b else m)
-    room = 2.0 * min(b - m, m - a)
-    return m, (room if room > 0.0 else 0.0)
+    return a if m < a else (b if m > b else m)
+
+
+def room_rad(mean_c_rad: float, lo_rad: float, hi_rad: float, margin_rad: float) -> float:
+    """Largest spread σ ≥ 0 with δ̄_c ± σ/2 inside [lo + m, hi − m] (δ̄_c from :func:`clip_mean_rad`)."""
+    a, b = lo_rad + margin_rad, hi_rad - margin_rad
+    u, d = b - mean_c_rad, mean_c_rad - a
+    r = 2.0 * (u if u < d else d)
+    return r if r > 0.0 else 0.0
+
+
+def spread_room_rad(mean_rad: float, lo_rad: float, hi_rad: float, margin_rad: float) -> tuple[float, float]:
+    """(δ̄_c, σ_room) = (:func:`clip_mean_rad`, :func:`room_rad`) (for tests and tools)."""
+    m = clip_mean_rad(mean_rad, lo_rad, hi_rad, margin_rad)
+    return m, room_rad(m, lo_rad, hi_rad, margin_rad)
 
 
 def split_spread_torque(act: MutableSequence[float], tau_spread_nm: float, limit_nm: float) -> None:
@@ -263,10 +281,10 @@ class SpreadReconfig:
     commanded angles (δ̄_c ± σ_ref/2), always inside the joint limits.
     """
 
-    __slots__ = ("box_nm", "choose_mode", "cmd_rad", "fresh", "hi", "hub_nm", "hyst", "jm", "kd", "kp", "lo",
-                 "margin", "max_rate", "min_err", "p", "period_s", "ref", "ref_rate", "rx_ns", "sig_dot_hat",
-                 "sig_hat", "sig_hi", "sig_lo", "sigma0", "slew_step", "target", "tau_max", "tau_nm",
-                 "tau_share_nm", "valid")
+    __slots__ = ("accel_ref", "box_nm", "choose_mode", "cmd_rad", "fresh", "hi", "hub_nm", "hyst", "jm", "kd",
+                 "kp", "lo", "margin", "max_rate", "min_err", "p", "period_s", "rate_max", "ref", "ref_rate",
+                 "rx_ns", "sig_dot_hat", "sig_hat", "sig_hi", "sig_lo", "sigma0", "target", "tau_max",
+                 "tau_nm", "tau_share_nm", "valid")
 
     def __init__(self, p: RobotParams, sc: SteeringConfig, period_s: float, box_nm: float = math.inf,
                  steer_limit_nm: float | None = None) -> None:
@@ -283,7 +301,10 @@ class SpreadReconfig:
         self.lo, self.hi = math.radians(p.steer_min_deg), math.radians(p.steer_max_deg)
         self.margin = math.radians(sc.limit_margin_deg)
         self.sig_lo, self.sig_hi = math.radians(sc.spread_min_deg), math.radians(sc.spread_max_deg)
-        self.slew_step = 2.0 * math.radians(p.steer_slew_deg_s) * period_s
+        # σ̇ = 2 × each joint's rate about δ̄; the reference keeps a margin for the tracking overshoot
+        self.rate_max = REF_RATE_FRACTION * 2.0 * math.radians(p.steer_slew_deg_s)
+        # reference acceleration: REF_ACCEL_FRACTION of what the spread torque share gives (J_m σ̈ = 2 τσ)
+        self.accel_ref = REF_ACCEL_FRACTION * 2.0 * self.tau_share_nm / self.jm
         self.sigma0 = math.radians(p.steer_deg[0] - p.steer_deg[1])
         self.choose_mode = sc.choose
         self.max_rate = sc.max_rate_rad_s
@@ -316,15 +337,17 @@ class SpreadReconfig:
         n = math.hypot(tx, ty)
         if not 0.0 < n < math.inf or mean_rad != mean_rad or current != current:
             return current
-        m, room = spread_room_rad(mean_rad, self.lo, self.hi, self.margin)
+        m = clip_mean_rad(mean_rad, self.lo, self.hi, self.margin)
+        room = room_rad(m, self.lo, self.hi, self.margin)
         s = optimal_half_spread_rad(tx / n, ty / n, m)
-        hi = min(0.5 * self.sig_hi, 0.5 * room)
-        lo = min(0.5 * self.sig_lo, hi)
+        hi = 0.5 * (self.sig_hi if self.sig_hi < room else room)
+        lo = 0.5 * self.sig_lo
+        lo = hi if lo > hi else lo
         s = lo if s < lo else (hi if s > hi else s)
         en = math.hypot(ex, ey)
         ux, uy = ex / en, ey / en
         k_new = authority_rad_s2(self.p, m + s, m - s, ux, uy, self.box_nm)
-        c = min(max(current, 0.0), room)
+        c = 0.0 if current < 0.0 else (room if current > room else current)
         k_cur = authority_rad_s2(self.p, m + 0.5 * c, m - 0.5 * c, ux, uy, self.box_nm)
         return 2.0 * s if k_new > k_cur * (1.0 + self.hyst) else current
 
@@ -334,7 +357,13 @@ class SpreadReconfig:
         compute τσ and add it to act[4..7] (:func:`split_spread_torque`). Stale, missing or non-finite
         encoder feedback → no spread torque this cycle (act untouched)."""
         f1, f2, f3, f4 = steer_fb[0], steer_fb[1], steer_fb[2], steer_fb[3]
-        rx = min(f1.vel_rx_ns, f2.vel_rx_ns, f3.vel_rx_ns, f4.vel_rx_ns)
+        rx = f1.vel_rx_ns           # the oldest of the four samples
+        if f2.vel_rx_ns < rx:
+            rx = f2.vel_rx_ns
+        if f3.vel_rx_ns < rx:
+            rx = f3.vel_rx_ns
+        if f4.vel_rx_ns < rx:
+            rx = f4.vel_rx_ns
         p1, p2, p3, p4 = f1.pos_rad, f2.pos_rad, f3.pos_rad, f4.pos_rad
         sig_m = 0.5 * (p1 + p3 - p2 - p4)
         sigd_m = 0.5 * (f1.vel_rad_s + f3.vel_rad_s - f2.vel_rad_s - f4.vel_rad_s)
@@ -355,7 +384,8 @@ class SpreadReconfig:
             self.sig_hat += self.sig_dot_hat * T + 0.5 * acc * T * T
             self.sig_dot_hat += acc * T
         self.valid = True
-        m, room = spread_room_rad(mean, self.lo, self.hi, self.margin)
+        m = clip_mean_rad(mean, self.lo, self.hi, self.margin)
+        room = room_rad(m, self.lo, self.hi, self.margin)
         if self.fresh:
             self.fresh = False
             r = self.sig_hat
@@ -369,18 +399,31 @@ class SpreadReconfig:
         if self.choose_mode == "continuous" and math.hypot(ex, ey) > self.min_err:
             self.target = self.choose(ex, ey, mean, j1x, j1y, self.target)
         goal = self.target if self.target < room else room
-        ref = self.ref
+        ref, v = self.ref, self.ref_rate
+        a, vmax = self.accel_ref, self.rate_max
         d = goal - ref
-        st = self.slew_step
-        d = st if d > st else (-st if d < -st else d)
-        new = ref + d
+        if -a * T * T <= d <= a * T * T and -a * T <= v <= a * T:
+            acc_ref = -v / T                # |acc_ref| ≤ a
+            new, v = goal, 0.0
+        else:
+            # decelerate to arrive at rest: |v| ≤ sqrt(2 a |d|), |v| ≤ vmax, |v̇| ≤ a
+            vd = math.sqrt(2.0 * a * (d if d >= 0.0 else -d))
+            vd = vmax if vd > vmax else vd
+            vd = vd if d >= 0.0 else -vd
+            dv = vd - v
+            dv = a * T if dv > a * T else (-a * T if dv < -a * T else dv)
+            acc_ref = dv / T
+            v += dv
+            new = ref + v * T
         if new > room:          # the mean moved (yaw): the joint limits come before the slew rate
-            new = room
-        self.ref_rate = (new - ref) / T
+            new, v, acc_ref = room, 0.0, 0.0
+        elif new < 0.0:
+            new, v, acc_ref = 0.0, 0.0, 0.0
+        self.ref_rate = v
         self.ref = new
         self.cmd_rad[0] = m + 0.5 * new
         self.cmd_rad[1] = m - 0.5 * new
-        tau = 0.5 * self.jm * (self.kp * (new - self.sig_hat) + self.kd * (self.ref_rate - self.sig_dot_hat))
+        tau = 0.5 * self.jm * (acc_ref + self.kp * (new - self.sig_hat) + self.kd * (v - self.sig_dot_hat))
         lim = self.tau_share_nm
         tau = lim if tau > lim else (-lim if tau < -lim else (tau if tau == tau else 0.0))
         self.tau_nm = tau

@@ -42,6 +42,8 @@ MSG_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
 MSG_ATTITUDE_QUATERNION = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
 MSG_HIGHRES_IMU = mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU
 HIGHRES_FIELDS_ACC_GYRO = 0b111111   # xacc..zacc, xgyro..zgyro updated
+_ATTITUDE = mavlink2.MAVLink_attitude_message
+_HIGHRES = mavlink2.MAVLink_highres_imu_message
 STREAM_IDS = (MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_HIGHRES_IMU)
 
 
@@ -237,15 +239,15 @@ class ImuSimulator:
         wx, wy, wz = (float(rates[0] + rb[0] + nr[0]), float(rates[1] + rb[1] + nr[1]),
                       float(rates[2] + rb[2] + nr[2]))
         nan = self._fault(ImuFaultKind.NAN, t_s) is not None
-        msg: Any
         if msg_id == MSG_HIGHRES_IMU:
             ab = cfg.accel_bias_m_s2
             na = (rng.normal(0.0, 1.0, 3) * cfg.accel_noise_m_s2 if cfg.accel_noise_m_s2 > 0.0
                   else (0.0, 0.0, 0.0))
-            msg = mav.highres_imu_encode(boot_ns // 1000, float(sf[0] + ab[0] + na[0]),
-                                         float(sf[1] + ab[1] + na[1]), float(sf[2] + ab[2] + na[2]),
-                                         wx, wy, wz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 20.0,
-                                         HIGHRES_FIELDS_ACC_GYRO, 0)
+            # encode_values: pymavlink's bytes without its message object (lockstep runs this at 1 kHz)
+            data = self.codec.encode_values(_HIGHRES, (
+                boot_ns // 1000, float(sf[0] + ab[0] + na[0]), float(sf[1] + ab[1] + na[1]),
+                float(sf[2] + ab[2] + na[2]), wx, wy, wz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 20.0,
+                HIGHRES_FIELDS_ACC_GYRO, 0))
         else:
             na = (rng.normal(0.0, 1.0, 3) * cfg.attitude_noise_rad if cfg.attitude_noise_rad > 0.0
                   else (0.0, 0.0, 0.0))
@@ -254,13 +256,12 @@ class ImuSimulator:
             if msg_id == MSG_ATTITUDE:
                 if nan:
                     r = p = y = math.nan
-                msg = mav.attitude_encode(tb, r, p, y, wx, wy, wz)
+                data = self.codec.encode_values(_ATTITUDE, (tb, r, p, y, wx, wy, wz))
             else:
                 qw, qx, qy, qz = euler_to_quaternion(r, p, y)
                 if nan:
                     qw = qx = qy = qz = math.nan
-                msg = mav.attitude_quaternion_encode(tb, qw, qx, qy, qz, wx, wy, wz)
-        data = self.codec.encode(msg)
+                data = self.codec.encode(mav.attitude_quaternion_encode(tb, qw, qx, qy, qz, wx, wy, wz))
         self.stats.generated += 1
         if self._fault(ImuFaultKind.DROPOUT, t_s) is not None:
             self.stats.dropped += 1

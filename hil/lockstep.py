@@ -44,7 +44,7 @@ from firmware_py.firmware import Firmware
 from firmware_py.state_machine import State
 from firmware_py.telemetry import Recorder
 from hil.metrics import settle_ms
-from hil.rig import FaultyBus, ImuRig, MotorRig, fault_window_ns, first_fault_ns
+from hil.rig import FaultyBus, ImuRig, MotorRig, SimPort, fault_window_ns, first_fault_ns
 from hil.scenario import Scenario
 
 _RUN_IDS = itertools.count()
@@ -252,19 +252,25 @@ class HilResult:
 
 
 class Sniffer:
-    """One more node on each virtual channel: logs every frame with the simulated time."""
+    """Logs every frame on each virtual channel with the simulated time of the drain.
 
-    def __init__(self, buses: dict[str, can.BusABC]) -> None:
-        self.buses = buses
+    It reads the simulator's :class:`~hil.rig.SimPort` of each channel, which sees every frame
+    there in order (the firmware's, the simulated drivers', a flood's) — what one more
+    ``VirtualBus`` listening on the channel would receive, without the per-frame copy into it.
+    """
+
+    def __init__(self, ports: dict[str, SimPort]) -> None:
+        self.ports = ports
         self.log: list[tuple[int, str, int, bytes]] = []
 
     def drain(self, t_ns: int) -> None:
-        for name, bus in self.buses.items():
-            while True:
-                msg = bus.recv(timeout=0)
-                if msg is None:
-                    break
-                self.log.append((t_ns, name, msg.arbitration_id, bytes(msg.data)))
+        log = self.log
+        for name, port in self.ports.items():
+            traffic = port.traffic
+            if traffic:
+                for arb, data in traffic:
+                    log.append((t_ns, name, arb, data))
+                traffic.clear()
 
 
 RecorderFactory = Callable[[Callable[[], int], Config, str], Recorder]
@@ -287,8 +293,10 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
         return can.Bus(interface="virtual", channel=channels[name], receive_own_messages=False)
 
     fw_raw = {n: vbus(n) for n in channels}
-    sim_buses = {n: vbus(n) for n in channels}
-    sniff = Sniffer({n: vbus(n) for n in channels})
+    # The simulator's side of each channel (drivers + sniffer in one light node, see SimPort);
+    # the firmware keeps real python-can virtual buses.
+    sim_buses = {n: SimPort(channels[n], n) for n in channels}
+    sniff = Sniffer(sim_buses)
     flood = {n: vbus(n) for n in channels} if any(f.kind == "can_flood" for f in sc.faults) else {}
     fw_buses = {n: FaultyBus(b, n, seed * 1009 + i) for i, (n, b) in enumerate(fw_raw.items())}
     rig = MotorRig(cfg, sc, sim_buses, flood, seed=seed)
@@ -364,7 +372,7 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
         if ser.wheel_speed_rad_s else 0.0,
         "seed": seed,
     }
-    for group in (fw_buses, sim_buses, sniff.buses, flood):
+    for group in (fw_buses, sim_buses, flood):
         for b in group.values():
             b.shutdown()
     return HilResult(scenario=sc, controller=controller, mode="lockstep", adaptive=law.adaptive,

@@ -21,6 +21,7 @@ firmware, received by the plant) and the drivers' heartbeats / encoder estimates
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import os
 import socket
@@ -176,6 +177,16 @@ def _sleep_until(t_ns: int) -> None:
     MonotonicClock(200).sleep_until(t_ns)
 
 
+def _quiet_gc() -> None:
+    """No collector pauses in a simulator process during the flight: a generation-2 collection
+    of this process's start-up objects stalled the IMU stream by ~13 ms (> imu.max_age_ms) at a
+    repeatable ~1.66 s into every run, which the firmware rightly reported as a stale IMU. The
+    children run for seconds, so what cyclic garbage they make simply waits for the exit."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+
+
 def _rt_priority(priority: int) -> None:
     """SCHED_FIFO for the firmware process when permitted (as `agro run` asks); ignore refusal."""
     if priority <= 0 or not hasattr(os, "sched_setscheduler"):
@@ -266,6 +277,7 @@ def plant_main(cfg: Config, sc: Scenario, t_start_ns: int, duration_s: float, se
         clock = MonotonicClock(0)
         _rt_priority(max(1, cfg.loop.sched_priority - 10))   # the ODrives are real-time hardware
         _publish(truth, 0, r.state, r.specific_force_frd_m_s2(0.0))
+        _quiet_gc()
         barrier.wait(timeout=30)
         n = math.ceil(duration_s * 1e9 / period)
         late = 0
@@ -318,6 +330,7 @@ def imu_main(cfg: Config, sc: Scenario, t_start_ns: int, duration_s: float, seed
         sim = ImuSimulator(link, imu_sim_config(sc, seed))
         clock = MonotonicClock(0)
         _rt_priority(max(1, cfg.loop.sched_priority - 5))    # so is the autopilot
+        _quiet_gc()
         barrier.wait(timeout=30)
         period = round(1e9 / cfg.imu.attitude_rate_hz)
         att = [0.0, 0.0, 0.0]

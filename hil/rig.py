@@ -22,9 +22,13 @@ from __future__ import annotations
 
 import math
 import random
+import time
+from collections import deque
+from collections.abc import Mapping
 from typing import Any
 
 import can
+from can.interfaces import virtual as _virtual
 
 from drivers import cansimple as cs
 from drivers.mavlink_link import MavlinkTransport
@@ -115,6 +119,82 @@ class FaultyBus(can.BusABC):
         return getattr(self._bus, item)
 
 
+class _Inbox:
+    """Stands in for a receive queue in python-can's virtual channel: ``put`` lands in the port."""
+
+    __slots__ = ("port",)
+
+    def __init__(self, port: SimPort) -> None:
+        self.port = port
+
+    def put(self, msg: can.Message, block: bool = True, timeout: float | None = None) -> None:
+        port = self.port
+        port._rx.append(msg)
+        port.traffic.append((msg.arbitration_id, bytes(msg.data)))
+
+
+class SimPort(can.BusABC):
+    """The simulator's node on a python-can ``virtual`` channel, without the per-frame costs of a
+    second and third :class:`can.interfaces.virtual.VirtualBus` (lockstep HIL).
+
+    The firmware keeps a real ``VirtualBus`` on ``channel``. This port joins the same channel
+    (python-can's channel registry, ``can.interfaces.virtual.channels``) with an inbox whose
+    ``put`` appends to a deque, so a firmware ``send`` makes one copy for the simulator instead
+    of one per listening bus, and ``recv`` is a ``popleft`` instead of a locked ``queue.Queue``.
+    ``send`` delivers what ``VirtualBus.send`` would: a fresh copy per other listener with
+    ``timestamp = time.time()``, ``channel`` and ``is_rx = True``.
+
+    ``traffic`` is every frame on the channel, in order — received ones and the port's own
+    sends — which is what a sniffing ``VirtualBus`` on the channel would have received; the
+    lockstep :class:`~hil.lockstep.Sniffer` drains it (one port replaces sim bus + sniffer).
+    """
+
+    def __init__(self, channel: str, name: str = "") -> None:
+        self.channel_id = channel
+        self.name = name or channel
+        self.channel_info = f"sim port on virtual channel {channel}"
+        self._periodic_tasks = []
+        self._filters = None
+        self._is_shutdown = False
+        self._rx: deque[can.Message] = deque()
+        self.traffic: list[tuple[int, bytes]] = []   # (arbitration id, data) of every frame, in order
+        self._inbox = _Inbox(self)
+        with _virtual.channels_lock:
+            self._peers = _virtual.channels.setdefault(channel, [])
+            self._peers.append(self._inbox)  # type: ignore[arg-type]
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        now = time.time()
+        inbox = self._inbox
+        for q in self._peers:
+            if q is not inbox:
+                q.put(can.Message(timestamp=now, arbitration_id=msg.arbitration_id,
+                                  is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                                  is_error_frame=msg.is_error_frame, channel=self.channel_id, dlc=msg.dlc,
+                                  data=bytearray(msg.data), is_fd=msg.is_fd, is_rx=True,
+                                  bitrate_switch=msg.bitrate_switch,
+                                  error_state_indicator=msg.error_state_indicator),
+                      block=True, timeout=timeout)
+        self.traffic.append((msg.arbitration_id, bytes(msg.data)))
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """Next received frame or None (never blocks: the lockstep world does not wait)."""
+        rx = self._rx
+        return rx.popleft() if rx else None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.recv(timeout), True
+
+    def shutdown(self) -> None:
+        if not self._is_shutdown:
+            self._is_shutdown = True
+            with _virtual.channels_lock:
+                if self._inbox in self._peers:
+                    self._peers.remove(self._inbox)  # type: ignore[arg-type]
+                if not self._peers and _virtual.channels.get(self.channel_id) is self._peers:
+                    del _virtual.channels[self.channel_id]
+
+
 def fault_window_ns(sc: Scenario, f: Fault) -> tuple[int, int]:
     """[start, end) of a fault on the run clock (ns); end = a very large number when open."""
     start = round((sc.throw.release_s + f.at_ms / 1e3) * 1e9)
@@ -129,8 +209,8 @@ def first_fault_ns(sc: Scenario) -> int | None:
 class MotorRig:
     """Robot + simulated ODrives + motor/bus fault injection (see the module docstring)."""
 
-    def __init__(self, cfg: Config, sc: Scenario, sim_buses: dict[str, can.BusABC],
-                 flood_buses: dict[str, can.BusABC] | None = None, seed: int = 0,
+    def __init__(self, cfg: Config, sc: Scenario, sim_buses: Mapping[str, can.BusABC],
+                 flood_buses: Mapping[str, can.BusABC] | None = None, seed: int = 0,
                  watchdog_ms: float = 100.0) -> None:
         self.cfg = cfg
         self.sc = sc

@@ -49,10 +49,10 @@ from dataclasses import dataclass
 
 from firmware_py.config import RobotParams
 from firmware_py.model import AxisModel, body_torque, j2_kgm2
-from hil.plant import rk4_period
 
 G_M_S2 = 9.80665
 N_ACT = 8
+_NO_ACC = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -136,8 +136,9 @@ class SimRobot:
 
     def __init__(self, p: RobotParams, features: RobotFeatures, throw: Throw,
                  x0_rad: Sequence[float], rates0_rad_s: Sequence[float], *, fast_path: bool = True) -> None:
-        """``fast_path``: with every effect off, integrate with :func:`hil.plant.rk4_period` (the
-        exact code of ``agro sim``); False forces the general model (tests compare the two)."""
+        """``fast_path``: with every effect off, integrate with :func:`rk4_period_scalar` (bit-identical
+        to :func:`hil.plant.rk4_period`, the code of ``agro sim``); False forces the general model
+        (tests compare the two)."""
         f = features
         if f.dynamics not in ("paper", "rigid"):
             raise ValueError(f"dynamics: expected 'paper' or 'rigid', found {f.dynamics!r}")
@@ -179,6 +180,12 @@ class SimRobot:
         self.steps = 0
         self.landed = False
         self.attitude_at_impact_rad: tuple[float, float, float] | None = None
+        self._geo_delta: list[float] | None = None    # _geometry cache key
+        # _rk4_fixed: entries with a non-zero derivative (attitude, rates, wheels, lagged torques)
+        dyn = list(range(IX_DELTA)) + (list(range(IX_TAU, N_STATE)) if f.lag_s > 0.0 else [])
+        self._dyn_idx = tuple(dyn)
+        self._const_idx = tuple(i for i in range(N_STATE) if i not in dyn)
+        self._geo: tuple[list[tuple[float, float]], tuple[float, float, float]] = ([], (0.0, 0.0, 0.0))
 
     # ------------------------------------------------------------ sensor truth ---
     @property
@@ -202,9 +209,10 @@ class SimRobot:
         """Wheel speed relative to the body (what the hub encoder measures), ω_abs,i − s_i·Ω."""
         s = self.state
         wx, wy = s[3], s[4]
+        axles = self._geometry(s[IX_DELTA:IX_DELTA + 4])[0]
         out = []
         for i in range(4):
-            ax, ay = _axle(i, s[IX_DELTA + i])
+            ax, ay = axles[i]
             # s_i = −a_i
             out.append(s[IX_WHEEL + i] + (ax * wx + ay * wy))
         return out
@@ -282,7 +290,7 @@ class SimRobot:
             u = self.body_torque_nm()
             m = self.model
             s = self.state
-            s[0:6] = rk4_period(s[0:6], u, (0.0, 0.0, 0.0), m.coriolis, m.inv_j1, dt_s, n)
+            s[0:6] = rk4_period_scalar(s, u, _NO_ACC, m.coriolis, m.inv_j1, dt_s, n)
             # The paper has no wheel dynamics; track the spin the torques would give (J_s ω̇ = τ).
             tau = self.tau_cmd_nm
             for i in range(4):
@@ -292,8 +300,12 @@ class SimRobot:
                 self.wheel_angle_rad[i] += ws[i] * dt_s
             return
         h = dt_s / n
-        for _ in range(n):
-            self._rk4(h)
+        if not self.f.steering_dynamics and self._constants_unsigned():
+            for _ in range(n):
+                self._rk4_fixed(h)
+        else:
+            for _ in range(n):
+                self._rk4(h)
         if self.landed:
             self.state[0:3] = att
             for i in range(3, 6):
@@ -304,24 +316,139 @@ class SimRobot:
 
     def _rk4(self, h: float) -> None:
         y = self.state
-        d = self._deriv
+        d = self._deriv if self.f.steering_dynamics else self._deriv_fixed
+        half = 0.5 * h              # (0.5 · h) · k: the same product as 0.5 * h * k
         k1 = d(y)
-        y2 = [y[i] + 0.5 * h * k1[i] for i in range(N_STATE)]
+        k2 = d([a + half * b for a, b in zip(y, k1, strict=True)])
+        k3 = d([a + half * b for a, b in zip(y, k2, strict=True)])
+        k4 = d([a + h * b for a, b in zip(y, k3, strict=True)])
+        sixth = h / 6.0
+        self.state = [a + sixth * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+                      for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4, strict=True)]
+
+    def _constants_unsigned(self) -> bool:
+        """No state entry :meth:`_rk4_fixed` holds constant is −0.0 (where the full update y + h·0
+        would turn it into +0.0, so skipping it would not be bit-identical)."""
+        s = self.state
+        for i in self._const_idx:
+            v = s[i]
+            if v == 0.0 and math.copysign(1.0, v) < 0.0:
+                return False
+        return True
+
+    def _rk4_fixed(self, h: float) -> None:
+        """:meth:`_rk4` with steering dynamics off: the entries whose derivative is identically 0
+        (δ, δ̇, and the actuator states without lag) are carried over instead of being updated by
+        y + h·0; every other entry gets the same arithmetic as in :meth:`_rk4`."""
+        y = self.state
+        d = self._deriv_fixed
+        dyn = self._dyn_idx
+        half = 0.5 * h
+        k1 = d(y)
+        y2 = y.copy()
+        for i in dyn:
+            y2[i] = y[i] + half * k1[i]
         k2 = d(y2)
-        y3 = [y[i] + 0.5 * h * k2[i] for i in range(N_STATE)]
+        y3 = y.copy()
+        for i in dyn:
+            y3[i] = y[i] + half * k2[i]
         k3 = d(y3)
-        y4 = [y[i] + h * k3[i] for i in range(N_STATE)]
+        y4 = y.copy()
+        for i in dyn:
+            y4[i] = y[i] + h * k3[i]
         k4 = d(y4)
         sixth = h / 6.0
-        self.state = [y[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) for i in range(N_STATE)]
+        out = y.copy()
+        for i in dyn:
+            out[i] = y[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        self.state = out
+
+    def _geometry(self, delta: list[float]) -> tuple[list[tuple[float, float]], tuple[float, float, float]]:
+        """(hub axles a_i, J1) at the steering angles δ — cached while δ is unchanged (always, with
+        steering dynamics off: then δ is a constant of the run and each RK4 stage reuses it)."""
+        if delta != self._geo_delta:
+            self._geo_delta = delta
+            self._geo = ([_axle(i, delta[i]) for i in range(4)], self._j1_of(delta))
+        return self._geo
 
     def _j1(self, s: Sequence[float]) -> tuple[float, float, float]:
-        jb, jw, jmw = self.true_p.J_B_kgm2, self.true_p.J_W_kgm2, self.true_p.J_mW_kgm2
+        return self._j1_of(s[IX_DELTA:IX_DELTA + 4])
+
+    def _j1_of(self, d: Sequence[float]) -> tuple[float, float, float]:
         # Paper J1 with δ1 → modules 1 and 3, δ2 → 2 and 4: 2 J_Wxx (cos δ1 + cos δ2) = J_Wxx Σ cos δ_m.
-        d = s[IX_DELTA:IX_DELTA + 4]
+        jb, jw, jmw = self.true_p.J_B_kgm2, self.true_p.J_W_kgm2, self.true_p.J_mW_kgm2
         return (jb[0] + jmw[0] + jw[0] * (math.cos(d[0]) + math.cos(d[1]) + math.cos(d[2]) + math.cos(d[3])),
                 jb[1] + jmw[1] + jw[0] * (math.sin(d[0]) + math.sin(d[1]) + math.sin(d[2]) + math.sin(d[3])),
                 jb[2])
+
+    def _deriv_fixed(self, s: list[float]) -> list[float]:
+        """:meth:`_deriv` with steering dynamics off (δ a constant of the run): the same operations in
+        the same order (sums accumulate from 0.0 left to right, as the loops there do), unrolled over
+        the four wheels, with the geometry from :meth:`_geometry`. The tests check it bit for bit."""
+        f = self.f
+        out = [0.0] * N_STATE
+        wx, wy, wz = s[3], s[4], s[5]
+        axles, j1 = self._geometry(s[IX_DELTA:IX_DELTA + 4])
+        (ax0, ay0), (ax1, ay1), (ax2, ay2), (ax3, ay3) = axles
+        cmd = self.tau_cmd_nm
+        if f.lag_s > 0.0:
+            inv_t = 1.0 / f.lag_s
+            t0, t1, t2, t3, t4, t5, t6, t7 = s[IX_TAU:IX_TAU + N_ACT]
+            out[IX_TAU] = (cmd[0] - t0) * inv_t
+            out[IX_TAU + 1] = (cmd[1] - t1) * inv_t
+            out[IX_TAU + 2] = (cmd[2] - t2) * inv_t
+            out[IX_TAU + 3] = (cmd[3] - t3) * inv_t
+            out[IX_TAU + 4] = (cmd[4] - t4) * inv_t
+            out[IX_TAU + 5] = (cmd[5] - t5) * inv_t
+            out[IX_TAU + 6] = (cmd[6] - t6) * inv_t
+            out[IX_TAU + 7] = (cmd[7] - t7) * inv_t
+        else:
+            t0, t1, t2, t3, t4, t5, t6, t7 = cmd
+        w0, w1, w2, w3 = s[IX_WHEEL], s[IX_WHEEL + 1], s[IX_WHEEL + 2], s[IX_WHEEL + 3]
+        if f.speed_limit:
+            tm, wl = self.tau_max_hub, self.omega_lim
+            t0 = hub_torque_available(t0, w0 + ax0 * wx + ay0 * wy, tm, wl)
+            t1 = hub_torque_available(t1, w1 + ax1 * wx + ay1 * wy, tm, wl)
+            t2 = hub_torque_available(t2, w2 + ax2 * wx + ay2 * wy, tm, wl)
+            t3 = hub_torque_available(t3, w3 + ax3 * wx + ay3 * wy, tm, wl)
+        tx = 0.0 + t0 * ax0 + t1 * ax1 + t2 * ax2 + t3 * ax3
+        ty = 0.0 + t0 * ay0 + t1 * ay1 + t2 * ay2 + t3 * ay3
+        tz_steer = t4 + t5 + t6 + t7
+        js = self.j_spin
+        out[IX_WHEEL] = t0 / js
+        out[IX_WHEEL + 1] = t1 / js
+        out[IX_WHEEL + 2] = t2 / js
+        out[IX_WHEEL + 3] = t3 / js
+        if f.wheel_momentum:
+            hx = 0.0 - js * w0 * ax0 - js * w1 * ax1 - js * w2 * ax2 - js * w3 * ax3
+            hy = 0.0 - js * w0 * ay0 - js * w1 * ay1 - js * w2 * ay2 - js * w3 * ay3
+        else:
+            hx = hy = 0.0
+        hz = 0.0
+        if f.dynamics == "paper":
+            j2 = self._j2
+            gx, gy, gz = j2[0] * wy * wz, j2[1] * wx * wz, j2[2] * wx * wy
+            gx -= wy * hz - wz * hy
+            gy -= wz * hx - wx * hz
+            gz -= wx * hy - wy * hx
+            out[0], out[1], out[2] = wx, wy, wz
+        else:
+            big_hx, big_hy, big_hz = j1[0] * wx + hx, j1[1] * wy + hy, j1[2] * wz + hz
+            gx = -(wy * big_hz - wz * big_hy)
+            gy = -(wz * big_hx - wx * big_hz)
+            gz = -(wx * big_hy - wy * big_hx)
+            phi, theta = s[0], s[1]
+            sp, cp = math.sin(phi), math.cos(phi)
+            ct = math.cos(theta)
+            ct = ct if abs(ct) > 1e-6 else math.copysign(1e-6, ct)
+            a = wy * sp + wz * cp
+            out[0] = wx + a * math.sin(theta) / ct
+            out[1] = wy * cp - wz * sp
+            out[2] = a / ct
+        out[3] = (gx + tx) / j1[0]
+        out[4] = (gy + ty) / j1[1]
+        out[5] = (gz + tz_steer) / j1[2]
+        return out
 
     def _deriv(self, s: list[float]) -> list[float]:
         f = self.f
@@ -339,7 +466,11 @@ class SimRobot:
                 out[IX_TAU + i] = (cmd[i] - tau[i]) * inv_t
         else:
             tau = list(self.tau_cmd_nm)
-        axles = [_axle(i, delta[i]) for i in range(4)]
+        if f.steering_dynamics:
+            axles = [_axle(i, delta[i]) for i in range(4)]
+            j1 = self._j1_of(delta)
+        else:
+            axles, j1 = self._geometry(delta)
         if f.speed_limit:
             for i in range(4):
                 ax, ay = axles[i]
@@ -352,7 +483,6 @@ class SimRobot:
             tx += tau[i] * ax
             ty += tau[i] * ay
         tz_steer = tau[4] + tau[5] + tau[6] + tau[7]
-        j1 = self._j1(s)
         # Total momentum (for Ω × H): I Ω + h_w + J_m Σ δ̇ ẑ.
         hx = hy = hz = 0.0
         js = self.j_spin
@@ -421,6 +551,50 @@ class SimRobot:
             out[1] = wy * cp - wz * sp
             out[2] = a / ct
         return out
+
+
+def rk4_period_scalar(s: Sequence[float], u: Sequence[float], acc: Sequence[float], c: Sequence[float],
+                      inv_j1: Sequence[float], period_s: float, substeps: int) -> tuple[float, ...]:
+    """:func:`hil.plant.rk4_period` for one body (plain floats), unrolled: the same operations in the
+    same order (so bit-identical results, checked by the tests) without the per-stage tuples,
+    generators and calls — the lockstep HIL's paper fast path runs it 10 times a millisecond.
+
+    Per stage the paper model is Ω̇_i = c_i · (product of the other two rates) + u_i / J1_i + L_i
+    (u_i · (1/J1_i) is the same product in every stage, so it is taken once).
+    """
+    h = period_s / substeps
+    half = 0.5 * h
+    sixth = h / 6.0
+    c0, c1, c2 = c[0], c[1], c[2]
+    b0, b1, b2 = u[0] * inv_j1[0], u[1] * inv_j1[1], u[2] * inv_j1[2]
+    a0, a1, a2 = acc[0], acc[1], acc[2]
+    x0, x1, x2, w0, w1, w2 = s[0], s[1], s[2], s[3], s[4], s[5]
+    for _ in range(substeps):
+        # k1 = f(y): (w0, w1, w2, d0, d1, d2)
+        d0 = c0 * w1 * w2 + b0 + a0
+        d1 = c1 * w0 * w2 + b1 + a1
+        d2 = c2 * w0 * w1 + b2 + a2
+        # y2 = y + h/2 k1 (only the rates feed f)
+        p0, p1, p2 = w0 + half * d0, w1 + half * d1, w2 + half * d2
+        e0 = c0 * p1 * p2 + b0 + a0
+        e1 = c1 * p0 * p2 + b1 + a1
+        e2 = c2 * p0 * p1 + b2 + a2
+        q0, q1, q2 = w0 + half * e0, w1 + half * e1, w2 + half * e2
+        f0 = c0 * q1 * q2 + b0 + a0
+        f1 = c1 * q0 * q2 + b1 + a1
+        f2 = c2 * q0 * q1 + b2 + a2
+        r0, r1, r2 = w0 + h * f0, w1 + h * f1, w2 + h * f2
+        g0 = c0 * r1 * r2 + b0 + a0
+        g1 = c1 * r0 * r2 + b1 + a1
+        g2 = c2 * r0 * r1 + b2 + a2
+        # attitude: k_i[0..2] are the stage rates (w, p, q, r)
+        x0 = x0 + sixth * (w0 + 2.0 * p0 + 2.0 * q0 + r0)
+        x1 = x1 + sixth * (w1 + 2.0 * p1 + 2.0 * q1 + r1)
+        x2 = x2 + sixth * (w2 + 2.0 * p2 + 2.0 * q2 + r2)
+        w0 = w0 + sixth * (d0 + 2.0 * e0 + 2.0 * f0 + g0)
+        w1 = w1 + sixth * (d1 + 2.0 * e1 + 2.0 * f1 + g1)
+        w2 = w2 + sixth * (d2 + 2.0 * e2 + 2.0 * f2 + g2)
+    return (x0, x1, x2, w0, w1, w2)
 
 
 def _axle(i: int, delta_rad: float) -> tuple[float, float]:

@@ -64,7 +64,8 @@ def trig_cfg(cfg: Config, on: bool = True, poll_us: int = 50) -> Config:
     return replace(cfg, loop=replace(cfg.loop, imu_trigger=on, imu_trigger_poll_us=poll_us))
 
 
-def expected_steps(arrivals: Sequence[int], n: int, t_start: int, poll_ns: int, watchdog_ns: int) -> list[int]:
+def expected_steps(arrivals: Sequence[int], n: int, t_start: int, poll_ns: int,
+                   watchdog_ns: int) -> list[int]:
     """Independent model: step 0 at t_start; then poll at t_prev, t_prev + poll, ... and step at the
     first poll that finds an arrival later than the previous step's poll, or at t_prev + watchdog."""
     steps = [t_start]
@@ -167,7 +168,8 @@ def test_consecutive_triggered_runs_continue_the_watchdog_chain(cfg: Config) -> 
     b = rig(c, arrivals)
     b[0].run(max_cycles=2)
     b[0].run(max_cycles=3)
-    assert step_times(b[2]) == step_times(a[2]) == expected_steps(arrivals, 5, 0, 50_000, a[0].imu_watchdog_ns)
+    exp = expected_steps(arrivals, 5, 0, 50_000, a[0].imu_watchdog_ns)
+    assert step_times(b[2]) == step_times(a[2]) == exp
 
 
 def test_option_off_keeps_the_period_grid(cfg: Config) -> None:
@@ -240,20 +242,64 @@ class BlockingImu(ScheduledImu):
 
 
 def test_real_time_clock_blocks_in_the_imu_wait_instead_of_polling(cfg: Config) -> None:
-    c = trig_cfg(cfg, poll_us=50)
+    """spin_us = 0: block until the expected sample (previous one + a period), then until the watchdog."""
+    c = replace(trig_cfg(cfg, poll_us=50), loop=replace(trig_cfg(cfg).loop, spin_us=0))
     fw, _fake, hubs, _steer, _clock = make_rig(c, telemetry_thread=False)
     clock = ManualClock()
     imu = BlockingImu([123_456, 1_000_001, 5_000_000], clock)
     fw.imu = imu
     fw.clock = clock
     fw.run(max_cycles=5)
-    wd = fw.imu_watchdog_ns
+    wd, period = fw.imu_watchdog_ns, fw.period_ns
     assert step_times(hubs) == [0, 123_456, 1_000_001, 1_000_001 + wd, 1_000_001 + 2 * wd]
-    # each wait asked for exactly the time left to the watchdog deadline
-    assert imu.waits[0] == (0, wd)
-    assert imu.waits[1] == (123_456, wd)
-    assert all(t + to <= s + wd for (t, to), s in zip(imu.waits, [0, 123_456, 1_000_001, 1_000_001 + wd],
-                                                          strict=False))
+    assert imu.waits == [
+        (0, wd),                                         # nothing expected yet: up to the watchdog
+        (123_456, period),                               # up to the expected next sample ...
+        (1_000_001, period),
+        (2_000_001, 1_000_001 + wd - 2_000_001),         # ... which is late: on to the watchdog
+        (1_000_001 + wd, wd),                            # no expectation after a watchdog step
+    ]
+    assert fw.watchdog_steps == 3
+
+
+class CostlyPollImu(BlockingImu):
+    """Each poll takes 1 µs of the (manual) clock, as a real poll takes real time."""
+
+    def poll(self, now_ns: int, sample: ImuSample) -> int:
+        n = super().poll(now_ns, sample)
+        self.clock.t += 1_000
+        return n
+
+
+def test_real_time_wait_spins_only_around_the_expected_sample(cfg: Config) -> None:
+    c = replace(trig_cfg(cfg), loop=replace(trig_cfg(cfg).loop, spin_us=200))
+    fw, _fake, hubs, _steer, _clock = make_rig(c, telemetry_thread=False)
+    clock = ManualClock()
+    # sample 2 is 50 µs late (inside the ±200 µs spin window), sample 3 is 400 µs late (outside)
+    arrivals = [100_000, 1_150_000, 2_550_000]
+    imu = CostlyPollImu(arrivals, clock)
+    fw.imu = imu
+    fw.clock = clock
+    fw.run(max_cycles=4)
+    steps = step_times(hubs)
+    period, spin = fw.period_ns, 200_000
+    assert len(steps) == 4 and fw.watchdog_steps == 1          # only step 0 (nothing yet)
+    for a, t in zip(arrivals, steps[1:], strict=True):
+        assert 0 <= t - a <= 2_000          # found within a poll or two of its arrival
+    # each wait is asked for at the clock reading of the poll before it (which then took 1 µs)
+    d1 = steps[1] - 1_000                   # detection = that poll's clock reading
+    # after step 1: one wait, exactly up to spin_us before the expected sample, then spinning
+    waits_after_1 = [(t - 1_000, to) for t, to in imu.waits if steps[1] <= t < steps[2]]
+    assert len(waits_after_1) == 1 and sum(waits_after_1[0]) == d1 + period - spin
+    # sample 3: a wait up to the spin window, spinning through it, then a wait up to the watchdog
+    d2 = steps[2] - 1_000
+    waits_after_2 = [(t - 1_000, to) for t, to in imu.waits if steps[2] <= t < steps[3]]
+    assert len(waits_after_2) == 2
+    assert sum(waits_after_2[0]) == d2 + period - spin
+    assert waits_after_2[1][0] >= d2 + period + spin
+    assert sum(waits_after_2[1]) == steps[2] + fw.imu_watchdog_ns
+    polls_in_window = [t for t in imu.polls if d2 + period - spin <= t < d2 + period + spin]
+    assert len(polls_in_window) > 300      # it spun (1 µs a poll) through the ±200 µs window
 
 
 def test_config_key_parses_and_rejects_garbage(raw_cfg: dict) -> None:  # type: ignore[type-arg]

@@ -594,7 +594,22 @@ def bench_loop(cfg: Config, cfg_path: str | None, duration_s: float, fakes_s: fl
         out["loop_firmware_only"] = loop_fakes(cfg, fakes_s)
         progress(f"1 kHz clock-only baseline for {fakes_s:g} s (no work: the machine's own stalls)")
         out["loop_clock_only"] = loop_clock_only(cfg, fakes_s)
+        out.update(bench_imu_trigger(cfg, fakes_s, progress))
     return out
+
+
+def bench_imu_trigger(cfg: Config, seconds: float, progress: Callable[[str], None]) -> Json:
+    """IMU → CAN latency with the loop phase-locked to the IMU (``[loop] imu_trigger = true``)
+    against the fixed 1 kHz grid (the shipped default), both in one process with a real-time
+    MAVLink/UDP IMU at 1000.7 Hz so its phase sweeps the period (:mod:`hil.imu_latency`)."""
+    from hil.imu_latency import measure_imu_to_can
+
+    progress(f"IMU -> CAN for {seconds:g} s each: loop on the 1 kHz grid, then triggered by IMU arrival")
+    grid = measure_imu_to_can(cfg, imu_trigger=False, seconds=seconds)
+    trig = measure_imu_to_can(cfg, imu_trigger=True, seconds=seconds)
+    return {"imu_to_can_grid_us": grid["first_frame_us"], "imu_to_can_imu_trigger_us": trig["first_frame_us"],
+            "imu_to_can_imu_trigger_last_frame_us": trig["last_frame_us"],
+            "imu_to_can_latency_us_p99_imu_trigger": trig["first_frame_us"]["p99"]}
 
 
 # --------------------------------------------------------------- lockstep ---
@@ -779,6 +794,11 @@ def format_report(r: Json) -> str:
         lines.append(f"  overruns      {r.get('loop_overruns')}   (target 0)")
         lines.append(f"  step time     {_fmt(r.get('loop_step_us'))}")
         lines.append(f"  IMU->CAN      {_fmt(r.get('imu_to_can_latency_us'))}   (target p99 < 300 us)")
+        if r.get("imu_to_can_imu_trigger_us") is not None:
+            lines.append(f"  IMU->CAN, in-process, loop on the 1 kHz grid:           "
+                         f"{_fmt(r.get('imu_to_can_grid_us'))}")
+            lines.append(f"  IMU->CAN, in-process, [loop] imu_trigger = true:        "
+                         f"{_fmt(r.get('imu_to_can_imu_trigger_us'))}")
     if r.get("lockstep_realtime_factor") is not None:
         lines.append(f"lockstep HIL   {r['lockstep_realtime_factor']:.2f} x real time   (target >= 5)  "
                      f"[{r.get('lockstep_setup')}]")
