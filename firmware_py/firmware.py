@@ -539,21 +539,26 @@ class Firmware:
             n += 1
             k += 1
             nxt = start + k * period
-            if t1 > nxt:
-                missed = (t1 - nxt - 1) // period + 1   # grid points in [nxt, t1)
-                k += missed
-                stats.overrun(missed)
-                if stats.consecutive_overruns >= limit and not self._overrun_burst:
-                    self._overrun_burst = True
-                    self.sm.force_fault(t1, FaultCode.OVERRUN, "overrun burst")
-                    self.state = _FAULT
-                    self._zero_all(t1)
-            else:
-                stats.on_time()
-                self._overrun_burst = False
+            missed = (t1 - nxt - 1) // period + 1 if t1 > nxt else 0   # grid points in [nxt, t1)
+            k += missed
+            self._count_deadline(stats, missed, limit, t1)
             stats.record(t0 - deadline, t1 - t0, self.imu_age_ns)
             self._grid_k = k
         return stats
+
+    def _count_deadline(self, stats: LoopStats, missed: int, limit: int, t1: int) -> None:
+        """Count a step that ended at ``t1`` having missed ``missed`` deadlines (0: on time).
+        ``limit`` consecutive overruns are a FAULT with zero torque sent at once."""
+        if missed == 0:
+            stats.on_time()
+            self._overrun_burst = False
+            return
+        stats.overrun(missed)
+        if stats.consecutive_overruns >= limit and not self._overrun_burst:
+            self._overrun_burst = True
+            self.sm.force_fault(t1, FaultCode.OVERRUN, "overrun burst")
+            self.state = _FAULT
+            self._zero_all(t1)
 
     # ------------------------------------------------- IMU-triggered loop ---
     def _run_imu_triggered(self, max_cycles: int | None, stop: threading.Event | None) -> LoopStats:
@@ -597,16 +602,7 @@ class Firmware:
             else:
                 ref = detected
             nxt = t0 + period
-            if t1 > nxt:
-                stats.overrun((t1 - nxt - 1) // period + 1)
-                if stats.consecutive_overruns >= limit and not self._overrun_burst:
-                    self._overrun_burst = True
-                    self.sm.force_fault(t1, FaultCode.OVERRUN, "overrun burst")
-                    self.state = _FAULT
-                    self._zero_all(t1)
-            else:
-                stats.on_time()
-                self._overrun_burst = False
+            self._count_deadline(stats, (t1 - nxt - 1) // period + 1 if t1 > nxt else 0, limit, t1)
             stats.record(t0 - ref, t1 - t0, self.imu_age_ns)
             watchdog = t0 + self.imu_watchdog_ns
             self._watchdog_at_ns = watchdog
