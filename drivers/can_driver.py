@@ -10,7 +10,9 @@ and :class:`drivers.mit.MitDriver` (CubeMars MIT mode). Per axis ``i``:
   to the protocol's :meth:`_handle`, and until every axis is confirmed resends the protocol's
   start-up request (:meth:`_request_start`) every ``startup_retry_ms``.
 - :meth:`fault_reason` returns the protocol's first fault (:meth:`_find_fault`), latched until
-  :meth:`start`; a failed send is a fault naming the motor, the bus and the exception.
+  :meth:`start`; a failed send is a fault naming the motor (or frame id), the bus and the
+  exception, and a received SocketCAN bus-off error frame (class bit ``CAN_ERR_BUSOFF``) is a
+  fault naming the bus, for both protocols (:meth:`_common_fault`).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from firmware_py.config import CanConfig, MotorConfig
 from firmware_py.errors import ConfigError
 
 MAX_FRAMES_PER_POLL = 512      # bound the drain so a flooded bus cannot stall the loop
+CAN_ERR_BUSOFF = 0x40          # SocketCAN error-frame class bit (linux/can/error.h)
 
 
 class DriverStats:
@@ -96,6 +99,7 @@ class CanAxesDriver(MotorDriver):
         self._start_ns = 0
         self._last_request_ns = 0
         self._send_error = ""
+        self._bus_off = False                   # a SocketCAN bus-off error frame was received
         self._latched = ""
 
     # ------------------------------------------------------ protocol hooks ---
@@ -125,6 +129,29 @@ class CanAxesDriver(MotorDriver):
         if not self._send_error:
             self._send_error = text
 
+    def _send(self, arb_id: int, data: bytes, remote: bool = False) -> bool:
+        """Send one (start-up / stop / query) frame; a failure is noted as a fault naming the frame id."""
+        try:
+            self.bus.send(can.Message(arbitration_id=arb_id, is_extended_id=False, data=data,
+                                      is_remote_frame=remote, dlc=8 if remote else len(data)))
+        except (can.CanError, OSError) as exc:
+            self._note_send_error(f"CAN send on bus {self.bus_name!r} failed (frame 0x{arb_id:03X}): {exc}")
+            return False
+        return True
+
+    def _note_error_frame(self, msg: can.Message) -> None:
+        """A received SocketCAN error frame: remember bus-off (a fault until :meth:`start`)."""
+        if msg.arbitration_id & CAN_ERR_BUSOFF:
+            self._bus_off = True
+
+    def _common_fault(self) -> str:
+        """'' or the protocol-independent fault: a failed send, then bus-off."""
+        if self._send_error:
+            return self._send_error
+        if self._bus_off:
+            return f"CAN bus {self.bus_name!r}: bus-off"
+        return ""
+
     def start(self, now_ns: int) -> None:
         """Reset faults and request start-up on every axis (non-blocking; :meth:`poll` drives it)."""
         self._started = True
@@ -132,6 +159,7 @@ class CanAxesDriver(MotorDriver):
         self._stopped = False
         self._latched = ""
         self._send_error = ""
+        self._bus_off = False
         self._start_ns = now_ns
         self._last_request_ns = now_ns
         for i in range(self._n):

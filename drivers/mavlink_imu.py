@@ -173,6 +173,15 @@ class _FastFrame:
         self.fields_updated = 0
 
 
+_ATT_FIELDS = ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")
+_QUAT_FIELDS = ("q1", "q2", "q3", "q4")
+_ACC_FIELDS = ("xacc", "yacc", "zacc")
+
+
+def _msg_name(msg: Any) -> str:
+    return "ATTITUDE" if msg._header.msgId == MSG_ATTITUDE else "ATTITUDE_QUATERNION"
+
+
 def quaternion_to_euler(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
     """ZYX (yaw-pitch-roll, aerospace) Euler angles [rad] of a unit quaternion (w, x, y, z)."""
     s = 2.0 * (w * y - z * x)
@@ -229,6 +238,10 @@ class MavlinkImu(ImuSource):
         self._next_request_ns = 0
         self._request_tries = 0
         self.arm_request = 0                  # +1 arm, -1 disarm, 0 none pending
+        # the last rejected field, for fault_detail(): set on the rejection path only
+        self.rejected_field = ""              # e.g. "ATTITUDE.rollspeed"; "" none yet
+        self.rejected_value = 0.0
+        self.rejected_limit = 0.0             # |value| limit; inf when the value was NaN/inf
         self._open = False
         # IMU-triggered loop: block until the link may have input (PymavlinkTransport.wait_readable)
         self._wait: Callable[[int], bool] | None = getattr(self.transport, "wait_readable", None)
@@ -435,9 +448,10 @@ class MavlinkImu(ImuSource):
         n2 = w * w + x * x + y * y + z * z
         if n2 - n2 != 0.0:
             self.stats.invalid += 1
-            return -1
+            return self._reject("ATTITUDE_QUATERNION", _QUAT_FIELDS, (w, x, y, z), math.inf)
         if abs(n2 - 1.0) > QUAT_NORM2_TOL:
             self.stats.out_of_range += 1
+            self._reject("ATTITUDE_QUATERNION", ("|q|^2",), (n2,), 1.0 + QUAT_NORM2_TOL)
             return -1
         inv = 1.0 / math.sqrt(n2)
         r, p, yw = quaternion_to_euler(w * inv, x * inv, y * inv, z * inv)
@@ -449,12 +463,15 @@ class MavlinkImu(ImuSource):
         s = r + p + y + wx + wy + wz
         if s - s != 0.0:                       # NaN or ±inf somewhere
             self.stats.invalid += 1
-            return -1
+            return self._reject(_msg_name(msg), _ATT_FIELDS, (r, p, y, wx, wy, wz), math.inf)
         a = self.max_angle_rad
         w = self.max_rate_rad_s
-        if (abs(r) > a or abs(p) > a or abs(y) > a or abs(wx) > w or abs(wy) > w or abs(wz) > w):
+        if abs(r) > a or abs(p) > a or abs(y) > a:
             self.stats.out_of_range += 1
-            return -1
+            return self._reject(_msg_name(msg), _ATT_FIELDS[:3], (r, p, y), a)
+        if abs(wx) > w or abs(wy) > w or abs(wz) > w:
+            self.stats.out_of_range += 1
+            return self._reject(_msg_name(msg), _ATT_FIELDS[3:], (wx, wy, wz), w)
         self._learn_source(msg)
         att = sample.attitude_rad
         att[0] = r
@@ -476,9 +493,10 @@ class MavlinkImu(ImuSource):
         n2 = ax * ax + ay * ay + az * az
         if n2 - n2 != 0.0:
             self.stats.invalid += 1
-            return -1
+            return self._reject("accel", _ACC_FIELDS, (ax, ay, az), math.inf)
         if n2 > self.max_accel2:
             self.stats.out_of_range += 1
+            self._reject("accel", ("|a|",), (math.sqrt(n2),), math.sqrt(self.max_accel2))
             return -1
         acc = sample.accel_m_s2
         acc[0] = ax
@@ -486,6 +504,16 @@ class MavlinkImu(ImuSource):
         acc[2] = az
         sample.accel_rx_ns = now_ns
         return 1
+
+    def _reject(self, msg_name: str, names: tuple[str, ...], values: tuple[float, ...], limit: float) -> int:
+        """Remember the first of ``values`` that is NaN/inf or over ``limit`` (rejection path only); −1."""
+        for name, v in zip(names, values, strict=True):
+            if v - v != 0.0 or abs(v) > limit:
+                self.rejected_field = f"{msg_name}.{name}"
+                self.rejected_value = v
+                self.rejected_limit = limit
+                break
+        return -1
 
     def _on_command(self, msg: Any) -> int:
         """COMMAND_LONG from a GCS: only ARM_DISARM is handled (acknowledged, left pending)."""
@@ -548,6 +576,11 @@ class MavlinkImu(ImuSource):
     def fault_detail(self) -> str:
         """Human-readable window sums and limits (allocates: for logs and status lines only)."""
         w = self._window
-        return (f"last {w.n} frames: lost {w.lost} (limit {self.seq_gap_fault}), bad crc {w.bad_crc} "
+        text = (f"last {w.n} frames: lost {w.lost} (limit {self.seq_gap_fault}), bad crc {w.bad_crc} "
                 f"(limit {self.bad_crc_fault}), invalid {w.invalid} (limit {self.invalid_fault}), "
                 f"bad signature {w.sig} (limit {self.signature_fault})")
+        if self.rejected_field:
+            v, lim = self.rejected_value, self.rejected_limit
+            why = "not finite" if lim == math.inf else f"limit ±{lim:g}"
+            text += f"; last rejected: {self.rejected_field} = {v!r} ({why})"
+        return text

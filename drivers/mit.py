@@ -209,12 +209,6 @@ class MitDriver(CanAxesDriver):
                          max_node_id=255)
         self.temperature_c = [-40] * len(motors)
 
-    def _send(self, node_id: int, data: bytes) -> None:
-        try:
-            self.bus.send(can.Message(arbitration_id=node_id, is_extended_id=False, data=data))
-        except (can.CanError, OSError) as exc:
-            self._note_send_error(f"CAN send on bus {self.bus_name!r} failed (motor id {node_id}): {exc}")
-
     def _request_start(self, i: int) -> None:
         """Enter motor mode."""
         self._send(self.motors[i].node_id, ENTER_MOTOR_MODE)
@@ -235,7 +229,10 @@ class MitDriver(CanAxesDriver):
         return True
 
     def _handle(self, msg: can.Message, now_ns: int) -> None:
-        if (msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame
+        if msg.is_error_frame:
+            self._note_error_frame(msg)
+            return
+        if (msg.is_extended_id or msg.is_remote_frame
                 or msg.arbitration_id != self.master_id or not msg.data):
             self.stats.unknown_frames += 1
             return
@@ -266,8 +263,9 @@ class MitDriver(CanAxesDriver):
         pack_command_into(self._torque_bufs[i], self.ranges[i], 0.0, 0.0, 0.0, 0.0, torque_nm)
 
     def _find_fault(self, now_ns: int) -> str:
-        if self._send_error:
-            return self._send_error
+        common = self._common_fault()
+        if common:
+            return common
         if not self._started or self._stopped:
             return ""
         for i in range(self._n):

@@ -28,7 +28,7 @@ from collections.abc import Sequence
 import can
 
 from drivers import cansimple as cs
-from drivers.can_driver import MAX_FRAMES_PER_POLL, CanAxesDriver, DriverStats, check_motors
+from drivers.can_driver import CAN_ERR_BUSOFF, MAX_FRAMES_PER_POLL, CanAxesDriver, DriverStats, check_motors
 from firmware_py.config import CanConfig, MotorConfig
 from firmware_py.errors import ProtocolError
 
@@ -42,7 +42,6 @@ _HOST_CMDS = frozenset(int(c) for c in (
     cs.Cmd.ESTOP, cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_CONTROLLER_MODE, cs.Cmd.SET_INPUT_POS,
     cs.Cmd.SET_INPUT_VEL, cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.SET_LIMITS, cs.Cmd.CLEAR_ERRORS,
     cs.Cmd.REBOOT, cs.Cmd.RX_SDO))
-CAN_ERR_BUSOFF = 0x40          # SocketCAN error-frame class bit (linux/can/error.h)
 
 
 def float32_floor(x: float) -> float:
@@ -71,18 +70,8 @@ class OdriveDriver(CanAxesDriver):
         self.active_errors = [0] * n            # from Get_Error replies
         self.disarm_reason = [0] * n
         self.procedure_result = [0] * n
-        self._bus_off = False
 
     # ------------------------------------------------------------ start-up ---
-    def _send(self, arb_id: int, data: bytes, remote: bool = False) -> bool:
-        try:
-            self.bus.send(can.Message(arbitration_id=arb_id, is_extended_id=False, data=data,
-                                      is_remote_frame=remote, dlc=8 if remote else len(data)))
-        except (can.CanError, OSError) as exc:
-            self._note_send_error(f"CAN send on bus {self.bus_name!r} failed (frame 0x{arb_id:03X}): {exc}")
-            return False
-        return True
-
     def _request_start(self, i: int) -> None:
         """Clear_Errors, Set_Controller_Mode(TORQUE_CONTROL, PASSTHROUGH), torque 0, CLOSED_LOOP_CONTROL."""
         node = self.motors[i].node_id
@@ -92,11 +81,6 @@ class OdriveDriver(CanAxesDriver):
         self._send(cs.arbitration_id(node, cs.Cmd.SET_INPUT_TORQUE), cs.encode_input_torque(0.0))
         self._send(cs.arbitration_id(node, cs.Cmd.SET_AXIS_STATE),
                    cs.encode_axis_state(cs.AxisState.CLOSED_LOOP_CONTROL))
-
-    def start(self, now_ns: int) -> None:
-        """Clear errors, torque + passthrough mode, request closed loop on every axis (non-blocking)."""
-        self._bus_off = False
-        super().start(now_ns)
 
     @property
     def ready(self) -> bool:
@@ -110,8 +94,7 @@ class OdriveDriver(CanAxesDriver):
     # ---------------------------------------------------------------- poll ---
     def _handle(self, msg: can.Message, now_ns: int) -> None:
         if msg.is_error_frame:
-            if msg.arbitration_id & CAN_ERR_BUSOFF:
-                self._bus_off = True
+            self._note_error_frame(msg)
             return
         arb_id = msg.arbitration_id
         if msg.is_extended_id or msg.is_remote_frame or arb_id > cs.MAX_STD_ID:
@@ -160,10 +143,9 @@ class OdriveDriver(CanAxesDriver):
 
     # -------------------------------------------------------------- faults ---
     def _find_fault(self, now_ns: int) -> str:
-        if self._send_error:
-            return self._send_error
-        if self._bus_off:
-            return f"CAN bus {self.bus_name!r}: bus-off"
+        common = self._common_fault()
+        if common:
+            return common
         if not self._started or self._stopped:
             return ""
         timeout = self._heartbeat_timeout_ns

@@ -120,7 +120,7 @@ class Firmware:
 
         self.sample = ImuSample()
         self.model = AxisModel.nominal(p)
-        self.allocator = Allocator.from_params(p)
+        self.allocator = Allocator.from_params(p, coupled_yaw=cfg.control.body_box)
         self.delta_rad = [math.radians(p.steer_deg[0]), math.radians(p.steer_deg[1])]
         self.law_state = law.new_state()
         self.ref = Reference()
@@ -377,13 +377,8 @@ class Firmware:
                 body[2] = -yl
             if self.rate_guard_rad_s is not None:
                 guard_body_rates(body, xdot, self.rate_guard_rad_s)
+            # no box: the allocator's hub scale s (roll/pitch) leaves the yaw torque alone
             self.sat_scale = self.allocator.allocate(body, act)
-            if yl < _INF and self.sat_scale < 1.0:
-                # no box: hubs and joints are separate actuators, so the hub scale s (roll/pitch,
-                # direction-preserving) does not shrink the yaw torque (already within 4 τ_steer,max)
-                td = 0.25 * body[2]
-                for i in range(4, 8):
-                    act[i] = td
             self.limit_flags = self.limits.apply(act, w)
             spread = self.spread
             if spread is not None:   # after Limits: keeps every joint within its limit itself

@@ -127,24 +127,27 @@ class Allocator:
     Cross-symmetric application: hubs 1..4 get [τ1, τ2, −τ1, −τ2], steering joints all get τδ.
     When an actuator limit binds, the whole vector is scaled by one factor s ≤ 1 so the
     body torque keeps its direction. ``allocate`` writes into a preallocated list and
-    returns s (s < 1 means saturated).
+    returns s (s < 1 means saturated). With ``coupled_yaw=False`` (``control.body_box =
+    false``: hubs and joints are separate actuators) s comes from the hubs alone and scales
+    only roll/pitch; τδ is clamped to ±steer_limit on its own.
     """
 
-    __slots__ = ("_a", "delta_rad", "hub_limit_nm", "singular", "steer_limit_nm")
+    __slots__ = ("_a", "coupled_yaw", "delta_rad", "hub_limit_nm", "singular", "steer_limit_nm")
 
     def __init__(self, hub_limit_nm: float, steer_limit_nm: float, delta1_rad: float,
-                 delta2_rad: float) -> None:
+                 delta2_rad: float, *, coupled_yaw: bool = True) -> None:
         self.hub_limit_nm = hub_limit_nm
         self.steer_limit_nm = steer_limit_nm
+        self.coupled_yaw = coupled_yaw
         self._a = [0.0, 0.0, 0.0, 0.0]
         self.delta_rad = (0.0, 0.0)
         self.singular = False
         self.set_steering(delta1_rad, delta2_rad)
 
     @classmethod
-    def from_params(cls, p: RobotParams) -> Allocator:
+    def from_params(cls, p: RobotParams, *, coupled_yaw: bool = True) -> Allocator:
         return cls(p.hub_torque_limit_nm, p.steer_torque_limit_nm,
-                   math.radians(p.steer_deg[0]), math.radians(p.steer_deg[1]))
+                   math.radians(p.steer_deg[0]), math.radians(p.steer_deg[1]), coupled_yaw=coupled_yaw)
 
     def set_steering(self, delta1_rad: float, delta2_rad: float) -> None:
         """Recompute the inverse for measured steering angles (called when δ changes)."""
@@ -169,14 +172,21 @@ class Allocator:
         m = abs(t1) if abs(t1) > abs(t2) else abs(t2)
         if m > self.hub_limit_nm:
             s = self.hub_limit_nm / m
-        if abs(td) > self.steer_limit_nm and self.steer_limit_nm / abs(td) < s:
-            s = self.steer_limit_nm / abs(td)
+        sl = self.steer_limit_nm
+        coupled = self.coupled_yaw
+        if coupled and abs(td) > sl and sl / abs(td) < s:
+            s = sl / abs(td)
         if self.singular and s > 0.0:
             # No direction-preserving solution exists; still bounded, report it saturated.
             s = min(s, 1.0 - 1e-12)
         t1 *= s
         t2 *= s
-        td *= s
+        if coupled:
+            td *= s
+        elif td > sl:
+            td = sl
+        elif td < -sl:
+            td = -sl
         out[0] = t1
         out[1] = t2
         out[2] = -t1

@@ -169,11 +169,15 @@ class StateMachine:
 
     def force_fault(self, now_ns: int, fault_code: int, fault_reason: str) -> None:
         """Enter FAULT now (exception or send failure found mid-cycle); keeps the first cause."""
+        self._enter_fault(now_ns, fault_code, fault_reason)
+        self._req_arm = self._req_launch = self._req_clear = False
+
+    def _enter_fault(self, now_ns: int, fault_code: int, fault_reason: str) -> None:
+        """FAULT with this cause, unless already in FAULT (the first cause is kept)."""
         if self.state is not State.FAULT:
             self._fire(Event.FAULT, now_ns)
             self.fault_code = FaultCode(fault_code)
             self.fault_reason = fault_reason
-        self._req_arm = self._req_launch = self._req_clear = False
 
     # --------------------------------------------------------------- cycle ---
     def _fire(self, event: Event, now_ns: int) -> bool:
@@ -196,10 +200,7 @@ class StateMachine:
         ``can_arm``: the IMU is fresh and every driver is ready.
         """
         if fault_code != FaultCode.NONE:
-            if self.state is not State.FAULT:
-                self._fire(Event.FAULT, now_ns)
-                self.fault_code = FaultCode(fault_code)
-                self.fault_reason = fault_reason
+            self._enter_fault(now_ns, fault_code, fault_reason)
             if self._req_arm or self._req_launch or self._req_clear:
                 self.rejected += 1
             self._req_arm = self._req_launch = self._req_clear = False

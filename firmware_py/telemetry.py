@@ -42,21 +42,6 @@ class CycleRecord:
         self.overruns = 0                             # missed deadlines so far
         self.imu_age_ns = -1                          # attitude age at the step, -1 none yet
 
-    def copy_from(self, other: CycleRecord) -> None:
-        self.t_ns = other.t_ns
-        self.cycle = other.cycle
-        self.state = other.state
-        self.fault_code = other.fault_code
-        self.attitude_rad[:] = other.attitude_rad
-        self.rates_rad_s[:] = other.rates_rad_s
-        self.body_cmd_nm[:] = other.body_cmd_nm
-        self.actuator_nm[:] = other.actuator_nm
-        self.steer_rad[:] = other.steer_rad
-        self.sat_scale = other.sat_scale
-        self.limit_flags = other.limit_flags
-        self.overruns = other.overruns
-        self.imu_age_ns = other.imu_age_ns
-
     def as_dict(self) -> dict[str, object]:
         return {k: (list(v) if isinstance(v, list) else v) for k in self.__slots__
                 for v in (getattr(self, k),)}

@@ -164,9 +164,6 @@ class ImuSimulator:
         return cls(transport, sim_cfg)
 
     # ---- configuration ----------------------------------------------------------------------
-    def add_fault(self, fault: ImuFault) -> None:
-        self.faults.append(fault)
-
     def set_rate(self, msg_id: int, rate_hz: float) -> None:
         """Change a stream's rate (0 = off); the next sample is due one new period from now."""
         if msg_id not in self.rates_hz:

@@ -55,6 +55,17 @@ def unique_channel(prefix: str) -> str:
     return f"{prefix}-{os.getpid()}-{next(_RUN_IDS)}-{time.monotonic_ns()}"
 
 
+def unique_channels(cfg: Config, prefix: str) -> dict[str, str]:
+    """Bus name → a private virtual channel (:func:`unique_channel`) for every bus of ``cfg``."""
+    tag = unique_channel(prefix)
+    return {b.name: f"{tag}-{b.name}" for b in cfg.can.buses}
+
+
+def virtual_bus(channel: str) -> can.BusABC:
+    """One python-can ``virtual`` node on ``channel`` (it does not receive its own frames)."""
+    return can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+
+
 @dataclass
 class FlightSeries:
     """Per control period k (t_k on the run clock): truth, firmware state and commands."""
@@ -286,18 +297,14 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
     """
     fw_cfg = sc.firmware_config(cfg)
     law = make_law(controller, fw_cfg)
-    tag = unique_channel("agro-hil")
-    channels = {b.name: f"{tag}-{b.name}" for b in cfg.can.buses}
-
-    def vbus(name: str) -> can.BusABC:
-        return can.Bus(interface="virtual", channel=channels[name], receive_own_messages=False)
-
-    fw_raw = {n: vbus(n) for n in channels}
+    channels = unique_channels(cfg, "agro-hil")
+    fw_raw = {n: virtual_bus(c) for n, c in channels.items()}
     # The simulator's side of each channel (drivers + sniffer in one light node, see SimPort);
     # the firmware keeps real python-can virtual buses.
     sim_buses = {n: SimPort(channels[n], n) for n in channels}
     sniff = Sniffer(sim_buses)
-    flood = {n: vbus(n) for n in channels} if any(f.kind == "can_flood" for f in sc.faults) else {}
+    flooding = any(f.kind == "can_flood" for f in sc.faults)
+    flood = {n: virtual_bus(c) for n, c in channels.items()} if flooding else {}
     fw_buses = {n: FaultyBus(b, n, seed * 1009 + i) for i, (n, b) in enumerate(fw_raw.items())}
     rig = MotorRig(cfg, sc, sim_buses, flood, seed=seed)
     link = MemoryLink()

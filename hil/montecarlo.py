@@ -314,20 +314,14 @@ class BatchPlant:
             self._accel(w, k)                       # K1
             np.copyto(ks, k)
             np.copyto(ws, w)
-            np.multiply(k, half, out=wst)           # W2
-            wst += w
-            self._accel(wst, k)                     # K2
-            np.multiply(k, 2.0, out=tmp)
-            ks += tmp
-            np.multiply(wst, 2.0, out=tmp)
-            ws += tmp
-            np.multiply(k, half, out=wst)           # W3
-            wst += w
-            self._accel(wst, k)                     # K3
-            np.multiply(k, 2.0, out=tmp)
-            ks += tmp
-            np.multiply(wst, 2.0, out=tmp)
-            ws += tmp
+            for _stage in range(2):                 # W2, K2 then W3, K3 (both weighted 2)
+                np.multiply(k, half, out=wst)
+                wst += w
+                self._accel(wst, k)
+                np.multiply(k, 2.0, out=tmp)
+                ks += tmp
+                np.multiply(wst, 2.0, out=tmp)
+                ws += tmp
             np.multiply(k, h, out=wst)              # W4
             wst += w
             self._accel(wst, k)                     # K4

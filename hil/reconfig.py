@@ -29,8 +29,9 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -48,13 +49,18 @@ STEERING_MODES = ("fixed", "error", "torque", "once")
 # (nearly) at rest; a tumbling throw keeps the fixed ±45°.
 ONCE_MAX_RATE_RAD_S = 0.5
 
-# The documented initial-condition set: (name, attitude deg, rates rad/s).
-CASES: tuple[tuple[str, tuple[float, float, float], tuple[float, float, float]], ...] = (
+Case = tuple[str, tuple[float, float, float], tuple[float, float, float]]
+# Initial conditions at rest that both evaluations (this one and hil.reconfig_hil) fly.
+REST_CASES: tuple[Case, ...] = (
     ("paper", (-22.5, 22.5, 0.0), (0.0, 0.0, 0.0)),
     ("roll30", (30.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
     ("pitch30", (0.0, 30.0, 0.0), (0.0, 0.0, 0.0)),
     ("roll30_pitch10", (30.0, 10.0, 0.0), (0.0, 0.0, 0.0)),
     ("roll10_pitch-30", (10.0, -30.0, 0.0), (0.0, 0.0, 0.0)),
+)
+# The documented initial-condition set: (name, attitude deg, rates rad/s).
+CASES: tuple[Case, ...] = (
+    *REST_CASES,
     ("diag40", (-40.0, 40.0, 0.0), (0.0, 0.0, 0.0)),
     ("yaw30", (0.0, 0.0, 30.0), (0.0, 0.0, 0.0)),
     ("paper_tumble3", (-22.5, 22.5, 0.0), (3.0, 3.0, 3.0)),
@@ -209,12 +215,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     cfg = load_config(args.config)
     rows = evaluate(cfg, tuple(args.controller or ("bs", "mintime", "mintime_sync")))
-    if args.json:
-        json.dump({"cases": rows}, sys.stdout, allow_nan=False)
+    emit(rows, args.json, format_table)
+    return 0
+
+
+def emit(rows: Sequence[Any], as_json: bool, table: Callable[[Any], str]) -> None:
+    """Print ``rows`` as one JSON object ``{"cases": rows}`` or as ``table(rows)`` (markdown)."""
+    if as_json:
+        json.dump({"cases": list(rows)}, sys.stdout, allow_nan=False)
         sys.stdout.write("\n")
     else:
-        print(format_table(rows))
-    return 0
+        print(table(rows))
 
 
 if __name__ == "__main__":

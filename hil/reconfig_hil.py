@@ -19,9 +19,6 @@ ms after control start), change vs fixed, largest true spread and |δ_m|.
 from __future__ import annotations
 
 import argparse
-import json
-import math
-import sys
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
@@ -31,6 +28,7 @@ import numpy as np
 
 from firmware_py.config import Config, load_config
 from hil.lockstep import run_lockstep
+from hil.reconfig import REST_CASES, Case, emit
 from hil.scenario import Scenario, load_scenario
 
 BASE_SCENARIO = "steering-reconfig"
@@ -38,12 +36,8 @@ HEIGHT_M = 2.0          # 0.64 s flight: every case settles before impact
 TUMBLE_HEIGHT_M = 3.0   # 0.78 s for the tumbling throws
 
 # The documented initial-condition set: (name, attitude deg, rates rad/s).
-CASES: tuple[tuple[str, tuple[float, float, float], tuple[float, float, float]], ...] = (
-    ("paper", (-22.5, 22.5, 0.0), (0.0, 0.0, 0.0)),
-    ("roll30", (30.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
-    ("pitch30", (0.0, 30.0, 0.0), (0.0, 0.0, 0.0)),
-    ("roll30_pitch10", (30.0, 10.0, 0.0), (0.0, 0.0, 0.0)),
-    ("roll10_pitch-30", (10.0, -30.0, 0.0), (0.0, 0.0, 0.0)),
+CASES: tuple[Case, ...] = (
+    *REST_CASES,
     ("roll_tumble", (30.0, 0.0, 0.0), (3.0, 0.0, 0.0)),      # spinning away from upright
     ("pitch_tumble", (0.0, 30.0, 0.0), (0.0, -3.0, 0.0)),    # spinning toward upright
 )
@@ -145,11 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="parallel lockstep runs (default 2)")
     args = ap.parse_args(argv)
     rows = evaluate(args.config, tuple(args.controller or ("bs",)), max(1, args.workers))
-    if args.json:
-        json.dump({"cases": rows}, sys.stdout, allow_nan=False)
-        sys.stdout.write("\n")
-    else:
-        print(format_table(rows))
+    emit(rows, args.json, format_table)
     return 0
 
 
@@ -157,4 +147,4 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-__all__ = ["CASES", "VARIANTS", "case_scenario", "evaluate", "fly_case", "format_table", "math"]
+__all__ = ["CASES", "VARIANTS", "case_scenario", "evaluate", "fly_case", "format_table"]

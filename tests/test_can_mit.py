@@ -150,3 +150,21 @@ def test_sim_applies_mit_law() -> None:
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_bus_off_error_frame_is_a_fault_and_start_clears_it() -> None:
+    ch = f"test_can_mit_{next(_ch)}"
+    a, b = (can.Bus(interface="virtual", channel=ch) for _ in range(2))
+    try:
+        d = MitDriver(a, _mit_motors(), CFG.can)
+        d.start(0)
+        assert d.fault_reason(0) == ""
+        b.send(can.Message(arbitration_id=0x40, is_error_frame=True, dlc=8, data=bytes(8)))   # CAN_ERR_BUSOFF
+        d.poll(1)
+        assert d.stats.unknown_frames == 0
+        assert d.fault_reason(1) == "CAN bus 'can0': bus-off"
+        d.start(2)                          # a restart clears the latched fault and the bus-off flag
+        assert d.fault_reason(2) == ""
+    finally:
+        a.shutdown()
+        b.shutdown()

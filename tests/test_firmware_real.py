@@ -220,6 +220,21 @@ def test_imu_faults_from_the_simulator(cfg: Config, kind: ImuFaultKind, code: Fa
     _assert_zero_on_the_wire_in_the_fault_cycle(r, code)
 
 
+def test_imu_fault_text_names_the_rejected_field(cfg: Config) -> None:
+    """`agro run` prints which field of which message was rejected, not only 'imu invalid data'."""
+    from firmware_py.commands.run import fault_text
+
+    r = Rig(cfg, ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0,
+                              faults=(ImuFault(ImuFaultKind.NAN, 0.4),)))
+    r.airborne()
+    for _ in range(200):
+        if r.cycles(1) is State.FAULT:
+            break
+    text = fault_text(r.fw)
+    assert text.startswith("IMU_INVALID: imu invalid data [")
+    assert "last rejected: ATTITUDE." in text and "not finite" in text
+
+
 def test_shutdown_leaves_every_axis_idle_with_zero_torque(cfg: Config) -> None:
     r = Rig(cfg)
     r.airborne()

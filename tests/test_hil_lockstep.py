@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -87,6 +88,23 @@ def test_cli_list_and_errors() -> None:
     assert bad.stderr.count("\n") == 1 and "found 'nope'" in bad.stderr
 
 
+def test_cli_arithmetic_flag_flies_the_fixed_point_law(tmp_path: Path) -> None:
+    """--arithmetic fixed reaches the firmware: the recorded torque frames differ from the float
+    law's (integer rounding), the landing and settle times do not (issue 6: within 1 ms)."""
+    runs = {}
+    for a in ("float", "fixed"):
+        p = _agro("--scenario", "paper", "--controller", "abs", "--arithmetic", a, "--json",
+                  "--record", str(tmp_path / a))
+        assert p.returncode == 0, p.stderr
+        log = next((tmp_path / a).glob("flight-*")) / "can.log"
+        runs[a] = (json.loads(p.stdout), [ln.split(" ", 1)[1] for ln in log.read_text().splitlines()])
+    assert runs["float"][1] != runs["fixed"][1]
+    for k, v in runs["float"][0]["settle_ms"].items():
+        assert abs(runs["fixed"][0]["settle_ms"][k] - v) <= 1.0
+    bad = _agro("--arithmetic", "double")
+    assert bad.returncode == 2 and "invalid choice: 'double'" in bad.stderr
+
+
 def test_cli_record_writes_a_flight(tmp_path: Path) -> None:
     p = _agro("--scenario", "driver-error", "--record", str(tmp_path))
     assert p.returncode == 0, p.stderr
@@ -128,3 +146,26 @@ def test_gear_ratio_and_sign_are_transparent_end_to_end(cfg: Config) -> None:
     fa, fb = a.series.fw_delta_rad, b.series.fw_delta_rad
     assert max(abs(x[0] - y[0]) + abs(x[1] - y[1]) for x, y in zip(fa, fb, strict=True)) < 1e-4
     assert b.summary()["settle_ms"] == pytest.approx(a.summary()["settle_ms"], abs=1.0)
+
+
+def test_fixed_point_law_flies_the_paper_scenario_like_the_float_law(cfg: Config) -> None:
+    """control.arithmetic = "fixed" through HIL: other torques on the wire, settle within 1 ms of float."""
+    sc = load_scenario("paper")
+    flt = run_lockstep(cfg, sc, "bs")
+    fixed_cfg = replace(cfg, control=replace(cfg.control, arithmetic="fixed"))
+    fix = run_lockstep(fixed_cfg, sc, "bs")
+    assert fix.frame_log != flt.frame_log          # the integer law really flew
+    s, ref = fix.summary(), flt.summary()
+    assert s["passed"], s["why"]
+    for key, v in ref["settle_ms"].items():
+        assert v is not None and s["settle_ms"][key] is not None
+        assert abs(s["settle_ms"][key] - v) <= 1.0, (key, s["settle_ms"], ref["settle_ms"])
+
+
+def test_mintime_settles_faster_than_backstepping_in_hil(cfg: Config) -> None:
+    """The unchanged firmware with controller mintime, paper throw: 1° settle well under bs's."""
+    sc = load_scenario("paper")
+    mt = run_lockstep(cfg, sc, "mintime").summary()
+    bs = run_lockstep(cfg, sc, "bs").summary()
+    assert mt["passed"] and bs["passed"], (mt["why"], bs["why"])
+    assert mt["settle_ms"]["1"] < 0.8 * bs["settle_ms"]["1"]       # measured 238 vs 364 ms

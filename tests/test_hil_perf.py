@@ -64,7 +64,7 @@ FEATURES = [RobotFeatures(dynamics=dyn, wheel_momentum=wm, speed_limit=sl, lag_s
                          f"-sl{int(f.speed_limit)}-lag{f.lag_s}-k{f.inertia_scale}")
 def test_fixed_steering_derivative_is_bit_identical_to_the_general_one(cfg: Config,
                                                                       features: RobotFeatures) -> None:
-    rng = random.Random(hash((features.dynamics, features.lag_s)) & 0xFFFF)
+    rng = random.Random(f"{features.dynamics}-{features.lag_s}")   # str seed: stable across processes
     robot = SimRobot(cfg.robot, features, Throw(), [0.1, -0.2, 0.3], [0.5, -1.0, 2.0], fast_path=False)
     for _ in range(200):
         s = list(robot.state)

@@ -66,6 +66,7 @@ def test_realtime_paper_throw_in_namespace() -> None:
 @needs_netns
 def test_realtime_driver_fault_zero_torque() -> None:
     p = _realtime("--scenario", "driver-error")
+    assert p.returncode in (0, 1), p.stderr
     s = json.loads(p.stdout.strip().splitlines()[-1])
     _check_wire_and_safety(s)
     assert s["applied_torque_zero_after_fault_ms"] is not None

@@ -156,6 +156,7 @@ def test_nan_attitude_is_counted_and_leaves_the_sample_unchanged(rig_factory: Ca
     assert (rig.sample.attitude_rad, rig.sample.attitude_rx_ns) == good
     assert rig.imu.fault_reason() == FAULT_INVALID
     assert rig.imu.check(rig.t_ns, rig.sample) == FAULT_INVALID
+    assert "(not finite)" in rig.imu.fault_detail() and math.isnan(rig.imu.rejected_value)
 
 
 # ---- lockstep only ---------------------------------------------------------------------------
@@ -216,8 +217,10 @@ def test_out_of_envelope_rate_is_rejected(mem_rig: Callable[..., Rig]) -> None:
     assert rig.imu.stats.out_of_range == 4
     assert rig.sample.rates_rad_s == good
     assert rig.imu.fault_reason() == FAULT_INVALID
+    assert "last rejected: ATTITUDE.rollspeed = 40.0 (limit ±35)" in rig.imu.fault_detail()
     rig.run(4, sf=(0.0, 0.0, 400.0))            # > 30 g
     assert rig.imu.stats.out_of_range == 8
+    assert rig.imu.rejected_field == "accel.|a|" and rig.imu.rejected_value == pytest.approx(400.0)
     assert rig.sample.accel_m_s2 == [f32(v) for v in SF]
 
 

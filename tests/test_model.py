@@ -94,6 +94,27 @@ def test_allocation_inverts_the_jacobian_and_preserves_direction(cfg: Any, d1: f
         assert a == pytest.approx(s * want, abs=1e-9 * scale / max(abs(math.sin(d1 - d2)), 1e-3))
 
 
+@settings(max_examples=200, deadline=None)
+@given(d1=angle, d2=angle, tx=torque, ty=torque, tz=torque)
+def test_uncoupled_yaw_scales_roll_pitch_only(cfg: Any, d1: float, d2: float, tx: float, ty: float,
+                                              tz: float) -> None:
+    """coupled_yaw=False (control.body_box = false): s comes from the hubs, scales roll/pitch only;
+    yaw is τz/4 per joint, clamped on its own at the joint limit."""
+    alloc = Allocator.from_params(cfg.robot, coupled_yaw=False)
+    alloc.set_steering(d1, d2)
+    if alloc.singular:
+        return
+    out = [0.0] * 8
+    s = alloc.allocate([tx, ty, tz], out)
+    steer = cfg.robot.steer_torque_limit_nm
+    assert out[4:] == [max(-steer, min(steer, 0.25 * tz))] * 4
+    assert all(abs(v) <= cfg.robot.hub_torque_limit_nm * (1 + 1e-12) for v in out[:4])
+    achieved = body_torque(d1, d2, out)
+    scale = max(1.0, abs(tx), abs(ty))
+    for a, want in zip(achieved[:2], (tx, ty), strict=True):
+        assert a == pytest.approx(s * want, abs=1e-9 * scale / max(abs(math.sin(d1 - d2)), 1e-3))
+
+
 def test_singular_steering_is_flagged_and_bounded(cfg: Any) -> None:
     alloc = Allocator.from_params(cfg.robot)
     alloc.set_steering(0.3, 0.3)

@@ -6,9 +6,10 @@ import argparse
 import json
 import math
 import sys
+from dataclasses import replace
 from typing import Any
 
-from firmware_py.config import Config, load_config
+from firmware_py.config import ARITHMETICS, Config, load_config
 
 
 def add_config_arg(p: argparse.ArgumentParser) -> None:
@@ -18,6 +19,18 @@ def add_config_arg(p: argparse.ArgumentParser) -> None:
 
 def config_from(args: argparse.Namespace) -> Config:
     return load_config(args.config)
+
+
+def add_arithmetic_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--arithmetic", choices=ARITHMETICS, default=None,
+                   help="float or fixed-point (integer) law (default: control.arithmetic of the config)")
+
+
+def with_arithmetic(cfg: Config, args: argparse.Namespace) -> Config:
+    """The config with ``--arithmetic`` applied (unchanged when the flag is absent)."""
+    if getattr(args, "arithmetic", None) is None:
+        return cfg
+    return replace(cfg, control=replace(cfg.control, arithmetic=args.arithmetic))
 
 
 def finite_float(text: str) -> float:

@@ -54,6 +54,17 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=run)
 
 
+def fault_text(fw: Firmware) -> str:
+    """'CODE: reason', plus the IMU driver's detail (which field, value, limit) for an IMU fault."""
+    text = f"{FaultCode(fw.sm.fault_code).name}: {fw.sm.fault_reason}"
+    detail = getattr(fw.imu, "fault_detail", None)
+    if fw.sm.fault_reason.startswith("imu") and callable(detail):
+        extra = detail()
+        if extra and extra != fw.sm.fault_reason:
+            text += f" [{extra}]"
+    return text
+
+
 def status_line(fw: Firmware, prev_updates: int, dt_s: float) -> str:
     """One line: state (+ fault), IMU rate and age, overruns, max |actuator torque| since last line."""
     s = fw.state
@@ -62,7 +73,7 @@ def status_line(fw: Firmware, prev_updates: int, dt_s: float) -> str:
     age_txt = f"{age / 1e6:.2f} ms" if age < (1 << 61) else "none"
     fault = ""
     if s is State.FAULT:
-        fault = f"  fault {FaultCode(fw.sm.fault_code).name}: {fw.sm.fault_reason}"
+        fault = f"  fault {fault_text(fw)}"
     elif fw.sm.arm_pending:
         fault = "  (arm pending: waiting for IMU and drivers)"
     torque = fw.max_abs_torque_nm
@@ -165,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(sig, h)
     st = fw.stats
     print(f"agro run: stopped in state {State(fw.state).name}"
-          + (f" (fault {FaultCode(fw.sm.fault_code).name}: {fw.sm.fault_reason})"
+          + (f" (fault {fault_text(fw)})"
              if fw.state is State.FAULT else ""), flush=True)
     print(st.one_line(), flush=True)
     if fw.exceptions:

@@ -263,13 +263,8 @@ class MintimeLaw(AttitudeLaw):
 
     def __init__(self, cfg: MintimeConfig, robot: RobotParams, period_s: float) -> None:
         law = AdaptiveBacksteppingLaw if cfg.adaptive else BacksteppingLaw
-        self.feedback: BacksteppingLaw = law(cfg.gains, period_s)
-        self.k1 = self.feedback.k1
-        self.k2 = self.feedback.k2
-        self.gamma_over_lambda = self.feedback.gamma_over_lambda
+        self.feedback: BacksteppingLaw = law(cfg.gains, period_s)   # holds the gains, K1 … L̂ limit
         self.adaptive = cfg.adaptive
-        self.adapt_gain = self.feedback.adapt_gain
-        self.l_hat_limit = self.feedback.l_hat_limit
         self.period_s = period_s
         self.inv_period = 1.0 / period_s
         self.torque_limit_nm = robot.body_torque_limit_nm

@@ -346,20 +346,15 @@ def loop_inprocess(cfg: Config, duration_s: float, controller: str = "bs") -> Js
     from firmware_py.assembly import build_firmware
     from firmware_py.rt import apply_realtime
     from firmware_py.state_machine import State
-    from hil.lockstep import unique_channel
+    from hil.lockstep import unique_channels, virtual_bus
     from hil.rig import ImuRig, MotorRig
 
     fw_cfg, sc = long_flight(cfg, duration_s)
     n_cycles = math.ceil(duration_s * cfg.control.rate_hz)
     probe = LatencyProbe(n_cycles + 16)
-    tag = unique_channel("agro-bench")
-    channels = {b.name: f"{tag}-{b.name}" for b in cfg.can.buses}
-
-    def vbus(name: str) -> can.BusABC:
-        return can.Bus(interface="virtual", channel=channels[name], receive_own_messages=False)
-
-    fw_raw = {n: vbus(n) for n in channels}
-    sim_buses = {n: vbus(n) for n in channels}
+    channels = unique_channels(cfg, "agro-bench")
+    fw_raw = {n: virtual_bus(c) for n, c in channels.items()}
+    sim_buses = {n: virtual_bus(c) for n, c in channels.items()}
     rig = MotorRig(fw_cfg, sc, sim_buses, {}, seed=0)
     link = MemoryLink()
     imu_rig = ImuRig(link.sim_end(), sc, rig.robot, 0)

@@ -16,7 +16,13 @@ from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
-from firmware_py.commands.common import add_config_arg, config_from, print_json
+from firmware_py.commands.common import (
+    add_arithmetic_arg,
+    add_config_arg,
+    config_from,
+    print_json,
+    with_arithmetic,
+)
 from firmware_py.config import Config
 from firmware_py.control import LAW_FACTORIES
 from hil.scenario import list_scenarios, load_scenario
@@ -42,6 +48,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--plot", metavar="FILE.png", help="draw attitude, torque, wheel speeds, state (lockstep)")
     p.add_argument("--record", metavar="DIR", help="record the flight (CAN, MAVLink, telemetry) under DIR")
     p.add_argument("--list", action="store_true", help="list the scenarios and their expected outcomes")
+    add_arithmetic_arg(p)
     add_config_arg(p)
     p.set_defaults(func=run)
 
@@ -70,7 +77,7 @@ def list_text(cfg: Config) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = config_from(args)
+    cfg = with_arithmetic(config_from(args), args)
     if args.list:
         print(list_text(cfg))
         return 0

@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 
-from firmware_py.commands.common import add_config_arg, config_from, finite_float, positive_float, print_json
-from firmware_py.config import ARITHMETICS
+from firmware_py.commands.common import (
+    add_arithmetic_arg,
+    add_config_arg,
+    config_from,
+    finite_float,
+    positive_float,
+    print_json,
+    with_arithmetic,
+)
 from firmware_py.control import LAW_FACTORIES, make_law
 from hil.sim import PAPER_X0_DEG, SimResult, simulate
 
@@ -28,8 +34,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--seed", type=int, default=0, help="disturbance noise seed (default 0)")
     p.add_argument("--substeps", type=int, default=10,
                    help="RK4 steps per control period (default 10, i.e. 10 kHz at 1 kHz control)")
-    p.add_argument("--arithmetic", choices=ARITHMETICS, default=None,
-                   help="float or fixed-point (integer) law (default: control.arithmetic of the config)")
+    add_arithmetic_arg(p)
     p.add_argument("--json", action="store_true", help="print one JSON object (DESIGN §8 keys)")
     p.add_argument("--plot", metavar="FILE.png", help="draw attitude, rates, torque (and L vs L̂) to a PNG; "
                    "a planning law (mintime) also writes planned vs flown to FILE.plan.png")
@@ -40,9 +45,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.substeps < 1:
         raise ValueError(f"--substeps: expected an integer >= 1, found {args.substeps}")
-    cfg = config_from(args)
-    if args.arithmetic is not None:
-        cfg = replace(cfg, control=replace(cfg.control, arithmetic=args.arithmetic))
+    cfg = with_arithmetic(config_from(args), args)
     law = make_law(args.controller, cfg)
     res = simulate(cfg, args.controller, law=law, x0_deg=args.x0, rates0_rad_s=args.rates,
                    duration_s=args.duration, disturbance=args.disturbance, seed=args.seed,
