@@ -564,21 +564,26 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> Config:
     return cfg
 
 
-def load_config(path: str | Path | None = None) -> Config:
-    """Read and validate a TOML config file (default: the repository's ``config/agro.toml``)."""
-    p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
+    """The TOML document at ``path``; a :class:`ConfigError` naming the file when it can't be
+    read or isn't TOML (``what`` says which kind of file, e.g. "config", "scenario")."""
+    p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ConfigError(f"{p}: cannot read config: {exc.strerror or exc}") from exc
+        raise ConfigError(f"{p}: cannot read {what}: {exc.strerror or exc}") from exc
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
-    return parse_config(data, source=str(p))
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Read and validate a TOML config file (default: the repository's ``config/agro.toml``)."""
+    p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    return parse_config(read_toml(p), source=str(p))
 
 
 def load_raw(path: str | Path | None = None) -> dict[str, Any]:
     """The TOML document as a dict, for tools that derive variants (scenarios, tests)."""
-    p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
-    return tomllib.loads(p.read_text(encoding="utf-8"))
+    return read_toml(path if path is not None else DEFAULT_CONFIG_PATH)

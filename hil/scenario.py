@@ -36,11 +36,10 @@ Outcomes:
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from firmware_py.config import STEERING_CHOICES, STEERING_MODES, Config, _Table
+from firmware_py.config import STEERING_CHOICES, STEERING_MODES, Config, _Table, read_toml
 from firmware_py.errors import ConfigError
 from hil.metrics import SETTLE_THRESHOLDS_DEG
 from hil.robot import RobotFeatures, Throw
@@ -262,12 +261,4 @@ def load_scenario(name_or_path: str, directory: Path = SCENARIO_DIR, motor_names
         if not p.exists():
             known = ", ".join(list_scenarios(directory))
             raise ConfigError(f"scenario: expected one of {known}, found {name_or_path!r}")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read scenario: {exc.strerror or exc}") from exc
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
-    return parse_scenario(data, p.stem, str(p), motor_names, bus_names)
+    return parse_scenario(read_toml(p, "scenario"), p.stem, str(p), motor_names, bus_names)
