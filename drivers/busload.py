@@ -9,8 +9,8 @@ data bytes is on the wire for at most
 g = 34 for an 11-bit id (SOF 1, id 11, RTR 1, IDE 1, r0 1, DLC 4, CRC 15: the bits subject
 to stuffing, data bytes excluded), 54 for a 29-bit id; 13 = CRC delimiter 1 + ACK 2 + EOF 7 +
 interframe space 3; the floor term is the worst-case number of stuff bits. An 8-byte standard
-frame: 111 bits without stuffing (the 3-bit IFS included), 135 worst case. (DESIGN §5 says
-"111 bits plus ~24 stuff bits plus 3 bits IFS": the 111 already counts the IFS.)
+frame: 111 bits without stuffing (the 3-bit IFS included), 135 worst case. (Counting it as
+"111 bits plus ~24 stuff bits plus 3 bits IFS" adds the IFS twice: the 111 already has it.)
 
 Periodic traffic per motor:
 

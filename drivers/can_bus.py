@@ -14,7 +14,7 @@ Supported (``[[can.bus]] uri`` in config/agro.toml):
   Linux a socket bound that way receives every group joined on that port (IP_MULTICAST_ALL),
   so two buses on one port see each other's frames.
   Multicast must never leave this machine: the bus is opened with TTL 1 and only inside a
-  network namespace whose only interface is ``lo`` (``unshare -n``; DESIGN §7). Opening it in
+  network namespace whose only interface is ``lo`` (``unshare -n``; docs/design.md §12). Opening it in
   a namespace with any other interface raises :class:`BusError`.
 """
 

@@ -16,7 +16,7 @@ Two concerns, kept apart:
 Link budget (:func:`link_load`, also behind ``agro check-config`` through
 :mod:`drivers.busload`): a UART byte costs 10 bit times (8N1), so at 921600
 baud 40-byte ATTITUDE frames fit 2304 times a second and 75-byte HIGHRES_IMU frames 1228;
-both at 1 kHz do not fit on one UART (DESIGN §6). UDP/USB links are not rate-bound here.
+both at 1 kHz do not fit on one UART (docs/design.md §10). UDP/USB links are not rate-bound here.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The firmware: one deterministic control cycle (:meth:`Firmware.step`) and the loop (:meth:`run`).
 
-One cycle at t = clock.now_ns() (DESIGN §4)::
+One cycle at t = clock.now_ns() (docs/design.md §6)::
 
     imu.poll → validity (age ≤ imu.max_age_ms, imu.fault_reason, finite)
       → driver health (fault_reason, ready) → estimate (x, ẋ from the IMU;
@@ -559,7 +559,7 @@ class Firmware:
     def _run_imu_triggered(self, max_cycles: int | None, stop: threading.Event | None) -> LoopStats:
         """Step as soon as a new IMU attitude sample has arrived; the fixed rate is the watchdog.
 
-        DESIGN §6 "Latency": with a free-running grid a sample waits up to a whole period for the
+        docs/design.md §7 (IMU latency): with a free-running grid a sample waits up to a whole period for the
         next deadline; here it waits only for its own detection. Between steps the loop polls
         the IMU (:meth:`_wait_for_sample`: ``imu.poll`` into the same sample the step reads)
         until ``sample.updates`` moves, or until the watchdog deadline — the previous step's

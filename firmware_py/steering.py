@@ -2,7 +2,7 @@
 
 The paper (Sec. VI) proposes "changing the wheel steering configuration on-the-fly to increase
 the control authority about the instantaneous axis of rotation". Roll/pitch torque comes from
-the hub motors through the Jacobian (DESIGN §2), which depends on the steering angles δ1, δ2::
+the hub motors through the Jacobian (docs/design.md §4), which depends on the steering angles δ1, δ2::
 
     [τx, τy] = [[2 sin δ1, −2 sin δ2], [−2 cos δ1, 2 cos δ2]] · [τ1, τ2],   |τ1|, |τ2| ≤ τ_hub
 

@@ -1,4 +1,4 @@
-"""IMU → CAN latency of the real firmware loop, free-running grid vs IMU-triggered (DESIGN §6).
+"""IMU → CAN latency of the real firmware loop, free-running grid vs IMU-triggered (docs/design.md §7).
 
 :func:`measure_imu_to_can` runs, in real time on this machine:
 

@@ -1,6 +1,6 @@
 """Lockstep HIL: the unchanged firmware flies the simulated robot in one process, on a simulated clock.
 
-Wiring (DESIGN §7): python-can ``virtual`` buses (channel names unique per run), one
+Wiring (docs/design.md §12): python-can ``virtual`` buses (channel names unique per run), one
 :class:`~hil.odrive_sim.SimOdrive` per bus, :class:`~hil.imu_sim.ImuSimulator` over a
 :class:`~drivers.mavlink_link.MemoryLink`, and the firmware (:class:`firmware_py.firmware.Firmware`
 with :class:`~drivers.odrive.OdriveDriver` and :class:`~drivers.mavlink_imu.MavlinkImu`, as
@@ -133,7 +133,7 @@ class HilResult:
         return ts, att, body, k0
 
     def summary(self) -> dict[str, Any]:
-        """The DESIGN §8 keys plus mode, scenario, outcome, frames_sent, frames_lost, overruns,
+        """The docs/design.md §13 keys plus mode, scenario, outcome, frames_sent, frames_lost, overruns,
         realtime_factor (simulated seconds per wall second) and the evaluation."""
         sc = self.scenario
         ts, att, body, k0 = self.flight_arrays()
@@ -177,7 +177,7 @@ class HilResult:
         return out
 
     def evaluate(self, settle: dict[str, float | None], ctrl_ms: float | None) -> dict[str, Any]:
-        """Compare the run with the scenario's expectation (DESIGN: lands upright / faults to zero)."""
+        """Compare the run with the scenario's expectation (lands upright / faults to zero)."""
         sc, ex = self.scenario, self.scenario.expect
         period_ns = round(self.period_s * 1e9)
         k_fault = self._first(State.FAULT)

@@ -1,4 +1,4 @@
-"""Flight metrics shared by ``agro sim``, ``agro hil`` and the bench (DESIGN §8)."""
+"""Flight metrics shared by ``agro sim``, ``agro hil`` and the bench (docs/design.md §13)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Vectorized Monte Carlo of thrown-robot attitude recovery (numpy, batch over throws).
 
 Each throw is one column of a batch: N throws are flown at once with the same loop as
-:func:`hil.sim.simulate` (DESIGN §8), written over numpy arrays of length N:
+:func:`hil.sim.simulate` (docs/design.md §13), written over numpy arrays of length N:
 
 - control at ``cfg.control.rate_hz`` (1 kHz) with zero-order hold, per-axis clamp to
   ±``body_torque_limit_nm`` (NaN → 0, as :func:`firmware_py.model.clamp_axes`);

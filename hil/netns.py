@@ -1,4 +1,4 @@
-"""A private network namespace with only ``lo``, for real-time HIL over UDP multicast (DESIGN §7).
+"""A private network namespace with only ``lo``, for real-time HIL over UDP multicast (docs/design.md §12).
 
 python-can's ``udp_multicast`` bus must never put CAN frames on the host's network. Real-time
 HIL therefore runs in a namespace of its own (``unshare -n``) whose only interface is the

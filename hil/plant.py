@@ -1,4 +1,4 @@
-"""Rigid-body attitude plant of the paper (DESIGN §2), integrated with classical RK4.
+"""Rigid-body attitude plant of the paper (docs/design.md §3), integrated with classical RK4.
 
 State s = [φ, θ, ψ, Ωx, Ωy, Ωz] with ẋ = Ω and
 

@@ -1,4 +1,4 @@
-"""The three processes of real-time HIL: firmware, motor drivers + plant, IMU (DESIGN §7).
+"""The three processes of real-time HIL: firmware, motor drivers + plant, IMU (docs/design.md §12).
 
 All three share CLOCK_MONOTONIC (system wide) and a run origin ``t_start_ns``; run time
 t_run = monotonic − t_start. They talk only over the wire:

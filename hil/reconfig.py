@@ -17,7 +17,7 @@ Each control period (1 kHz, ZOH, RK4 at 10 kHz as in :mod:`hil.sim`):
    command rate-limited at ``steer_slew_deg_s`` within the joint limits.
 
 What the model leaves out (so the numbers are an upper bound on the benefit): J_mW is held at
-the configured constants (the paper gives no geometry to recompute it, DESIGN §2); wheel spin
+the configured constants (the paper gives no geometry to recompute it, docs/design.md §3); wheel spin
 momentum and gyroscopic torques of spinning wheels being steered are ignored; moving the modules
 is kinematic, its only side effect is the yaw reaction −2 J_mod (δ̈1 + δ̈2) / J1z with
 J_mod = MODULE_INERTIA_KGM2 (the HIL robot's default), applied as a disturbance.

@@ -2,14 +2,14 @@
 
 Every addition is a switch in :class:`RobotFeatures`; with all of them off
 (``dynamics="paper"``) the body obeys exactly the paper's model used by ``agro sim``
-(DESIGN §2, :mod:`hil.plant`)::
+(docs/design.md §3, :mod:`hil.plant`)::
 
     ẋ = Ω,   J1_i Ω̇_i = J2_i (product of the other two rates) + u_i,   u = J_τ(δ) [τ1, τ2, τδ]
 
 Actuators (index 0..3 hub motors 1..4, 4..7 steering joints 1..4). ``tau_cmd_nm`` is the
 torque each driver is commanded (output side). Conventions: hub *i* pushes the body with
 τ_i a_i and its wheel with τ_i s_i, s_i = −a_i, where the a_i are the Jacobian columns of
-DESIGN §2 per wheel: a1 = (sin δ1, −cos δ1, 0), a2 = (−sin δ2, cos δ2, 0), a3 = −a1, a4 = −a2
+docs/design.md §4 per wheel: a1 = (sin δ1, −cos δ1, 0), a2 = (−sin δ2, cos δ2, 0), a3 = −a1, a4 = −a2
 (modules 3, 4 sit cross-symmetric to 1, 2 with δ3 = δ1, δ4 = δ2). Each steering joint pushes
 the body with +τδ_m ẑ and its wheel module with −τδ_m ẑ.
 

@@ -1,4 +1,4 @@
-"""Offline closed-loop simulation of one throw (``agro sim``), DESIGN §8.
+"""Offline closed-loop simulation of one throw (``agro sim``), docs/design.md §13.
 
 Loop per control period k (default 1 kHz): sample the exact plant state, run the law,
 clamp each axis to ±body_torque_limit_nm, hold the torque (ZOH) while the plant
@@ -50,7 +50,7 @@ class SimResult:
         return -np.degrees(self.x_rad)  # target is level: e1 = 0 − x
 
     def summary(self, adaptive: bool) -> dict[str, object]:
-        """The DESIGN §8 JSON object."""
+        """The JSON object of docs/design.md §13."""
         err = self.err_deg
         out: dict[str, object] = {
             "controller": self.controller,

@@ -123,7 +123,7 @@ def test_ceiling_is_configurable(tmp_path: Path, capsys: pytest.CaptureFixture[s
 
 def test_mavlink_wire_sizes_match_pymavlink_and_design() -> None:
     from pymavlink.dialects.v20 import common as m2
-    assert busload.mavlink_wire_bytes("ATTITUDE") == 40             # DESIGN §6
+    assert busload.mavlink_wire_bytes("ATTITUDE") == 40             # docs/design.md §10
     assert busload.mavlink_wire_bytes("ATTITUDE_QUATERNION") == 60
     assert busload.mavlink_wire_bytes("HIGHRES_IMU") == 75          # 74 when the trailing id byte is 0
     typical = m2.MAVLink_highres_imu_message(1, *([0.5] * 13), 0xFFFF, 0)

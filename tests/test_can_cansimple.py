@@ -1,5 +1,5 @@
 """CANSimple frames: hand-computed known frames, our table == config/agro.dbc, and the same
-signals when decoded with ODrive's official odrive-cansimple-0.6.10.dbc (DESIGN §5)."""
+signals when decoded with ODrive's official odrive-cansimple-0.6.10.dbc (docs/design.md §9)."""
 
 from __future__ import annotations
 

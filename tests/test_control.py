@@ -18,7 +18,7 @@ vec = st.lists(st.floats(min_value=-3.0, max_value=3.0, allow_nan=False), min_si
 
 def paper_torque(name: str, cfg: Any, x: np.ndarray, w: np.ndarray, ref: Reference, l_hat: np.ndarray
                  ) -> np.ndarray:
-    """The paper's laws written out directly from DESIGN §3 (vector form, numpy)."""
+    """The paper's laws written out directly from docs/design.md §5 (vector form, numpy)."""
     m = AxisModel.nominal(cfg.robot)
     j1 = np.array(m.j1)
     j2 = np.array([cfg.robot.J_B_kgm2[1] - cfg.robot.J_B_kgm2[2] - cfg.robot.J_mW_kgm2[0],

@@ -18,7 +18,7 @@ from hil.metrics import settle_ms
 from hil.sim import simulate
 from tests.conftest import REPO
 
-# The DESIGN §8 bands plus wider ones: PD and PD+FL under the paper's disturbance keep a ~6° steady
+# The docs/design.md §13 bands plus wider ones: PD and PD+FL under the paper's disturbance keep a ~6° steady
 # error, so only the wide bands give them a settle time to compare.
 BANDS_DEG = ("20", "10", "8", "5", "2", "1", "0.5")
 

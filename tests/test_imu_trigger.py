@@ -1,4 +1,4 @@
-"""IMU-triggered loop (``[loop] imu_trigger``, DESIGN §6 "Latency") under simulated time.
+"""IMU-triggered loop (``[loop] imu_trigger``, docs/design.md §7) under simulated time.
 
 The step must run at the simulated instant a new attitude sample is seen (the first poll at
 or after its arrival), the watchdog must step 1.5 periods after the previous step when no

@@ -52,7 +52,7 @@ def test_frame_bytes_matches_a_packed_frame(msg_id: int, signed: bool) -> None:
 
 
 def test_link_load_on_a_921600_baud_uart() -> None:
-    # DESIGN §6: 921600 baud carries about 2300 ATTITUDE/s — 10 bits per byte, 40-byte frames
+    # docs/design.md §10: 921600 baud carries about 2300 ATTITUDE/s — 10 bits per byte, 40-byte frames
     assert frame_bytes(30) == 40
     assert link_load("/dev/ttyUSB0", 921600, {30: 2304.0}) == pytest.approx(1.0)
     both = link_load("/dev/ttyUSB0,921600", 921600, {30: 1000.0, 105: 1000.0})

@@ -18,7 +18,7 @@ def test_j1_j2_match_hand_computation(cfg: Any) -> None:
     m = AxisModel.nominal(cfg.robot)
     # J1x = 0.662 + 0.3055 + 2·0.006565·(cos45° + cos(−45°)) = 0.9675 + 0.013130·√2
     assert m.j1[0] == pytest.approx(0.9675 + 0.01313 * R2, abs=1e-12)
-    assert m.j1[0] == pytest.approx(0.98607, abs=5e-6)            # DESIGN §2
+    assert m.j1[0] == pytest.approx(0.98607, abs=5e-6)            # docs/design.md §3
     assert m.j1[1] == pytest.approx(0.940 + 0.4103, abs=1e-12)    # sin terms cancel at ±45°
     assert m.j1[2] == 1.448
     assert j2_kgm2(cfg.robot) == pytest.approx((-0.8135, 0.3757, -0.278), abs=1e-12)

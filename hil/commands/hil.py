@@ -4,7 +4,7 @@
     agro hil --list
 
 ``--mode realtime`` runs firmware, motor drivers + plant, and IMU as separate processes on
-python-can ``udp_multicast`` inside a private network namespace (DESIGN §7); as root,
+python-can ``udp_multicast`` inside a private network namespace (docs/design.md §12); as root,
 ``agro hil`` creates the namespace itself (re-exec under ``unshare -n``), otherwise it refuses.
 """
 
@@ -44,7 +44,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--seed", type=int, default=0, help="noise / fault seed (default 0)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="seconds to run (default: the scenario's: impact + 50 ms)")
-    p.add_argument("--json", action="store_true", help="print one JSON object (DESIGN §8 keys + HIL keys)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (metric keys + HIL keys)")
     p.add_argument("--plot", metavar="FILE.png", help="draw attitude, torque, wheel speeds, state (lockstep)")
     p.add_argument("--record", metavar="DIR", help="record the flight (CAN, MAVLink, telemetry) under DIR")
     p.add_argument("--list", action="store_true", help="list the scenarios and their expected outcomes")

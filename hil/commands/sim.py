@@ -1,4 +1,4 @@
-"""``agro sim``: one offline throw with the paper's model (DESIGN §8)."""
+"""``agro sim``: one offline throw with the paper's model (docs/design.md §13)."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--substeps", type=int, default=10,
                    help="RK4 steps per control period (default 10, i.e. 10 kHz at 1 kHz control)")
     add_arithmetic_arg(p)
-    p.add_argument("--json", action="store_true", help="print one JSON object (DESIGN §8 keys)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (keys: see docs/hil.md)")
     p.add_argument("--plot", metavar="FILE.png", help="draw attitude, rates, torque (and L vs L̂) to a PNG; "
                    "a planning law (mintime) also writes planned vs flown to FILE.plan.png")
     add_config_arg(p)
