@@ -154,9 +154,9 @@ def test_udev_rule_is_well_formed() -> None:
     assert any('SYMLINK+="agro-imu"' in line and 'GROUP="dialout"' in line for line in rules)
 
 
-def test_readme_documents_deployment() -> None:
-    text = (REPO / "README.md").read_text()
-    section = text.split("## Deploying to the robot", 1)[1].split("\n<!-- section:", 1)[0]
+def test_operations_doc_documents_deployment() -> None:
+    text = (REPO / "docs" / "operations.md").read_text()
+    section = text.split("Deploying to the robot", 1)[1].split("\n## ", 1)[0]
     for needle in ("agro check-config", "systemctl enable", "journalctl", "agro-can-up.sh",
                    "99-agro-mavlink.rules", "agro replay"):
         assert needle in section, needle
