@@ -190,7 +190,7 @@ STEERING_CHOICES = ("release", "continuous")
 
 @dataclass(frozen=True)
 class SteeringConfig:
-    """[control.steering] (firmware_py/steering.py, README "mintime"): ``mode = "reconfig"`` moves the
+    """[control.steering] (firmware_py/steering.py, docs/design.md §4): ``mode = "reconfig"`` moves the
     steering spread δ1 − δ2 in flight (yaw-neutral, through the steering joints) to the value with the
     most authority about the error axis; ``"fixed"`` leaves the joints to the yaw torque alone.
     ``choose``: "release" (once, at the first AIRBORNE cycle, only when |Ω| < ``max_rate_rad_s``)

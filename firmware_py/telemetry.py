@@ -3,7 +3,7 @@
 The step fills the next :class:`CycleRecord` of a :class:`TelemetryRing` in place
 (copying floats into preallocated lists; nothing is allocated) and commits it. A
 :class:`TelemetryWriter` thread — mostly blocked in ``Event.wait`` — drains committed
-records into a :class:`Recorder` (helper "logs" writes the flight log). Lockstep runs
+records into a :class:`Recorder` (:mod:`drivers.flightlog` writes the flight log). Lockstep runs
 drain synchronously (:meth:`TelemetryRing.drain`) so a run is deterministic.
 
 Single producer (the loop) / single consumer (the writer): ``head`` is written only by

@@ -20,8 +20,8 @@ both within ±1° of level at landing time t = duration (1 s). Yaw does not deci
 side the robot lands on, so it is not part of success; its rate of |yaw| ≤ 1° is reported
 separately (``yaw_within_tol``), as is the rate with all three axes inside (``all_axes``).
 
-Batch-law interface (for plug-in laws, e.g. helper "mintime")
--------------------------------------------------------------
+Batch-law interface (e.g. the mintime law of hil/mintime_batch.py)
+------------------------------------------------------------------
 A batch law is an object with::
 
     step(x: list[np.ndarray], xdot: list[np.ndarray], k: int, out: list[np.ndarray]) -> None

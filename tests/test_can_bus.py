@@ -41,7 +41,7 @@ def test_parse_uri_splits_at_first_colon() -> None:
 
 
 @pytest.mark.parametrize(("channel", "expected"), [
-    ("239.74.163.2", ("239.74.163.2", 43113)),                  # as before: python-can's default port
+    ("239.74.163.2", ("239.74.163.2", 43113)),                  # python-can's default port
     ("239.74.163.2:43114", ("239.74.163.2", 43114)),
     ("239.74.163.2:1", ("239.74.163.2", 1)),
     ("239.74.163.2:65535", ("239.74.163.2", 65535)),

@@ -19,6 +19,8 @@ TEXT_SUFFIXES = {".py", ".md", ".toml", ".sh", ".txt", ".cfg", ".ini", ".service
                  ".dbc", ".json", ".yml", ".yaml", ""}
 # Written as pieces so this file does not match itself.
 FORBIDDEN = (re.compile("DESIGN" + r"\.md"), re.compile("DESIGN" + r"\s*§"), re.compile(r"\.\./" + "shared"))
+# How the work was organised is not part of the code: no issue numbers, no named helpers.
+ORGANISATION = (re.compile(r"\b" + "issue" + r"s? ?#?\d", re.I), re.compile("helper" + r' "\w+"', re.I))
 LINK = re.compile(r"(?<!!)\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
 
 
@@ -124,6 +126,17 @@ def test_design_sections_cited_in_code_exist() -> None:
     assert have and not bad, "cited sections missing from docs/design.md:\n" + "\n".join(bad)
 
 
+def test_no_traces_of_how_the_work_was_organised() -> None:
+    found = []
+    for p in repo_text_files():
+        try:
+            text = p.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            continue
+        found += [f"{p.relative_to(REPO)}: {m.group(0)}" for pat in ORGANISATION for m in pat.finditer(text)]
+    assert not found, "\n".join(found)
+
+
 @pytest.mark.parametrize("md", doc_files(), ids=lambda p: str(p.relative_to(REPO)))
 def test_relative_links_resolve(md: Path) -> None:
     assert not broken_links(md), "\n".join(broken_links(md))
@@ -133,6 +146,8 @@ def test_checks_catch_what_they_should(tmp_path: Path) -> None:
     """The checkers flag a planted bad reference, a dead link and a dead anchor."""
     assert forbidden_references("see " + "DESIGN" + " §4") == ["DESIGN" + " §"]
     assert forbidden_references("../" + "shared/x") and not forbidden_references("docs/design.md §4")
+    assert all(any(p.search(t) for p in ORGANISATION) for t in ("(iss" + "ue 7)", "helper" + ' "logs"'))
+    assert not any(p.search("helper threads; tissue 3") for p in ORGANISATION)
     assert "2-layers-and-the-dependency-rule" in heading_slugs("## 2. Layers and the dependency rule\n")
     assert "1-offline-simulation-agro-sim" in heading_slugs("## 1. Offline simulation: `agro sim`\n")
     (tmp_path / "design.md").write_text("# D\n\n## 2. Layers\n", encoding="utf-8")

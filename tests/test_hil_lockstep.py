@@ -90,7 +90,7 @@ def test_cli_list_and_errors() -> None:
 
 def test_cli_arithmetic_flag_flies_the_fixed_point_law(tmp_path: Path) -> None:
     """--arithmetic fixed reaches the firmware: the recorded torque frames differ from the float
-    law's (integer rounding), the landing and settle times do not (issue 6: within 1 ms)."""
+    law's (integer rounding), the landing and settle times do not (within 1 ms)."""
     runs = {}
     for a in ("float", "fixed"):
         p = _agro("--scenario", "paper", "--controller", "abs", "--arithmetic", a, "--json",

@@ -1,4 +1,4 @@
-"""Minimum-time feedforward + backstepping (firmware_py/control/mintime.py, issue 7).
+"""Minimum-time feedforward + backstepping (firmware_py/control/mintime.py).
 
 Independent checks: the bound against the closed form and an open-loop bang-bang flown on the
 RK4 plant; the plan against the textbook time-optimal formula and a numerical integration of its

@@ -1,4 +1,4 @@
-"""Steering reconfiguration (firmware_py/steering.py, hil/reconfig.py), issue 7."""
+"""Steering reconfiguration (firmware_py/steering.py, hil/reconfig.py)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Steering reconfiguration in the firmware (issue 7 part 2): firmware_py/steering.SpreadReconfig,
+"""Steering reconfiguration in the firmware: firmware_py/steering.SpreadReconfig,
 control.steering / control.body_box, scenarios steering-reconfig(-fixed), hil/reconfig_hil.py."""
 
 from __future__ import annotations
@@ -232,7 +232,7 @@ def test_reconfig_flight_stays_in_joint_limits_slew_and_torque(cfg: Config) -> N
 
 
 def test_reconfig_helps_pure_roll_without_the_box(cfg: Config) -> None:
-    """Measured (README table): 238 → 215 ms at 1° (−9.7 %); asserted with margin: ≥ 5 % faster."""
+    """Measured (docs/results.md §3.1): 238 → 215 ms at 1° (−9.7 %); asserted with margin: ≥ 5 % faster."""
     fixed = _flight(cfg, (30.0, 0.0, 0.0), "fixed", False).summary()["settle_ms"]["1"]
     recon = _flight(cfg, (30.0, 0.0, 0.0), "reconfig", False).summary()["settle_ms"]["1"]
     assert fixed is not None and recon is not None

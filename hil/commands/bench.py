@@ -20,7 +20,7 @@ Sections (``--only`` picks some; the JSON keeps every key, null for a skipped se
   processes → ``monte_carlo_10k_s`` (wall time, all laws together), ``monte_carlo_success``
   (per law: fraction with |roll|, |pitch| ≤ 1° at t = 1 s) and a PNG success map.
 
-Distributions are p50/p99/max (nearest rank). Targets (issue 6) are printed next to the
+Distributions are p50/p99/max (nearest rank). Targets are printed next to the
 figures and copied into the JSON under ``targets``; missing one is never an error.
 ``python -m hil.commands.bench --realtime-child S`` is the namespace-side half of the loop
 section (started by :func:`loop_realtime` under ``unshare -n``).
