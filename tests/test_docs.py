@@ -3,6 +3,7 @@ and every relative link in README.md and docs/*.md leads to a file (and heading)
 
 from __future__ import annotations
 
+import os
 import re
 import unicodedata
 from pathlib import Path
@@ -27,12 +28,12 @@ LINK = re.compile(r"(?<!!)\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
 def repo_text_files(root: Path = REPO) -> list[Path]:
     """Every text file of the repository (tracked or about to be), without tool and cache dirs."""
     out = []
-    for p in root.rglob("*"):
-        rel = p.relative_to(root)
-        if any(part in SKIP_DIRS or part.endswith(".egg-info") for part in rel.parts[:-1]):
-            continue
-        if p.is_file() and (p.suffix in TEXT_SUFFIXES or p.name == "Makefile"):
-            out.append(p)
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = [d for d in dirnames if d not in SKIP_DIRS and not d.endswith(".egg-info")]
+        for name in filenames:
+            p = Path(dirpath) / name
+            if p.suffix in TEXT_SUFFIXES or name == "Makefile":
+                out.append(p)
     return sorted(out)
 
 
