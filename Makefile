@@ -25,6 +25,7 @@ test: setup
 lint: setup
 	$(BIN)/ruff check firmware_py drivers hil tests
 	$(BIN)/mypy
+	$(BIN)/lint-imports --no-cache --no-logo
 
 sim: setup
 	$(BIN)/agro sim --controller bs

@@ -38,9 +38,9 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from drivers.can_bus import parse_multicast_channel, parse_uri
+from drivers.errors import BusError
 from drivers.mavlink_link import SERIAL_BITS_PER_BYTE, frame_bytes, link_kind
-from firmware_py.config import Config, ImuConfig, MotorConfig
-from firmware_py.errors import BusError
+from drivers.specs import ImuConfig, LoadInputs, MotorConfig
 
 STD_STUFFED_OVERHEAD_BITS = 34
 EXT_STUFFED_OVERHEAD_BITS = 54
@@ -110,7 +110,7 @@ def motor_streams(m: MotorConfig, control_rate_hz: float, feedback_rate_hz: floa
             FrameStream(m.name, "Get_Encoder_Estimates", feedback_rate_hz, 8))
 
 
-def can_loads(cfg: Config) -> tuple[BusLoad, ...]:
+def can_loads(cfg: LoadInputs) -> tuple[BusLoad, ...]:
     """Worst-case load of every configured CAN bus (in config order)."""
     out = []
     for b in cfg.can.buses:
@@ -176,7 +176,7 @@ def mavlink_load_for(imu: ImuConfig, attitude_message: str) -> LinkLoad:
 
 
 # ------------------------------------------------------------------ checks ---
-def _shared_multicast_ports(cfg: Config) -> list[str]:
+def _shared_multicast_ports(cfg: LoadInputs) -> list[str]:
     """udp_multicast buses that share a UDP port (they would receive each other's frames)."""
     seen: dict[int, str] = {}
     errors = []
@@ -197,7 +197,7 @@ def _shared_multicast_ports(cfg: Config) -> list[str]:
     return errors
 
 
-def check(cfg: Config) -> list[str]:
+def check(cfg: LoadInputs) -> list[str]:
     """One line per problem: a bad bus uri, two udp_multicast buses on one port, a bus or UART above
     the ceiling, limits the drivers cannot honour."""
     errors = []

@@ -26,7 +26,7 @@ from typing import Any
 
 import can
 
-from firmware_py.errors import BusError
+from drivers.errors import BusError
 
 INTERFACES = ("socketcan", "virtual", "udp_multicast")
 UDP_MULTICAST_PORT = 43113

@@ -19,7 +19,7 @@ Set_Input_Torque       0x00E  0: f32 torque (N·m, motor side)
 Clear_Errors           0x018  0: u8 identify
 =====================  =====  ==============================================
 
-Parse functions raise :class:`~firmware_py.errors.ProtocolError` naming the frame id,
+Parse functions raise :class:`~drivers.errors.ProtocolError` naming the frame id,
 the length or the offending value; they accept a payload between the bytes the
 signals cover and 8 (a DLC-4 Set_Input_Torque is as valid as the DBC's DLC 8).
 """
@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 from typing import NamedTuple
 
-from firmware_py.errors import ProtocolError
+from drivers.errors import ProtocolError
 
 CMD_BITS = 5
 CMD_MASK = (1 << CMD_BITS) - 1

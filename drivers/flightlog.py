@@ -68,8 +68,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, Any
 
+from drivers.specs import LogConfig, RecordedConfig
 from drivers.tap import CAN_ERR_FLAG, CAN_ERR_MASK
-from firmware_py.config import Config, LogConfig, parse_config
 
 LOG = logging.getLogger("agro.flightlog")
 
@@ -113,43 +113,6 @@ def candump_line(wall_us: int, channel: str, arbitration_id: int, data: bytes | 
     sep = "##0" if len(data) > 8 else "#"
     return (f"({wall_us // 1_000_000}.{wall_us % 1_000_000:06d}) {channel} {ident}{sep}"
             f"{data.hex().upper()} {'R' if is_rx else 'T'}\n")
-
-
-_KEY_RENAMES = {"lambda_": "lambda", "buses": "bus", "motors": "motor"}
-
-
-def _to_toml(value: Any) -> Any:
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        out: dict[str, Any] = {}
-        for f in dataclasses.fields(value):
-            if f.name == "source":
-                continue
-            v = _to_toml(getattr(value, f.name))
-            if f.name == "gains" and isinstance(v, dict):
-                out.update(v)          # e.g. [control.mintime] keeps its gains flat
-            else:
-                out[_KEY_RENAMES.get(f.name, f.name)] = v
-        return out
-    if isinstance(value, tuple | list):
-        return [_to_toml(v) for v in value]
-    return value
-
-
-def config_snapshot(cfg: Config) -> dict[str, Any] | None:
-    """The config as a TOML-shaped dict with ``parse_config(snapshot) == cfg``, or None.
-
-    Built generically from the dataclasses (``lambda_`` -> ``lambda``, ``buses`` -> ``bus``,
-    ``motors`` -> ``motor``, nested ``gains`` flattened) and verified by parsing it back;
-    None when the round trip does not reproduce ``cfg`` (a config shape this function
-    does not know), so a wrong snapshot is never stored.
-    """
-    snap = _to_toml(cfg)
-    try:
-        if parse_config(snap, source="<snapshot>") == cfg:
-            return dict(snap)
-    except ValueError:
-        pass
-    return None
 
 
 def software_versions() -> dict[str, str]:
@@ -629,7 +592,7 @@ class FlightRecorder:
     process), ``batch`` records per ring at a time, sleeping ``yield_s`` between batches.
     """
 
-    def __init__(self, directory: str | Path, log_cfg: LogConfig, *, config: Config | None = None,
+    def __init__(self, directory: str | Path, log_cfg: LogConfig, *, config: RecordedConfig | None = None,
                  law: str | None = None, clock_now_ns: Callable[[], int] | None = None,
                  new_flight: bool = True, can_formats: Iterable[str] = (),
                  frame_ring: int = 32768, mavlink_ring: int = 8192, cycle_ring: int | None = None,
@@ -682,7 +645,7 @@ class FlightRecorder:
             "law": law if law is not None else (config.control.law if config else None),
             "config_source": config.source if config else None,
             "config": (dict(config_raw) if config_raw is not None
-                       else config_snapshot(config) if config is not None else None),
+                       else config.snapshot() if config is not None else None),
             "files": {"can": [CAN_LOG_NAME] + [f"can.{f}" for f in formats], "mavlink": TLOG_NAME,
                       "telemetry": TELEMETRY_NAME},
             "log": dataclasses.asdict(log_cfg),
@@ -969,7 +932,7 @@ def _message(wall_us: int, bus: str, ident: int, data: bytes, is_rx: bool) -> An
                        data=data, channel=bus, is_rx=is_rx, is_fd=len(data) > 8)
 
 
-def open_recorder(cfg: Config, root: str | Path | None = None, **kwargs: Any) -> FlightRecorder:
+def open_recorder(cfg: RecordedConfig, root: str | Path | None = None, **kwargs: Any) -> FlightRecorder:
     """A :class:`FlightRecorder` for ``cfg`` under ``root`` (default ``cfg.log.dir``)."""
     return FlightRecorder(root if root is not None else cfg.log.dir, cfg.log, config=cfg, **kwargs)
 

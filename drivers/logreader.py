@@ -3,7 +3,7 @@
 Every reader is tolerant: a truncated file, a corrupt line, a garbage MAVLink record
 is reported as a :class:`LogIssue` naming the file and the line (text files) or byte
 offset (``.tlog``), and everything else in the file is still returned. Only a file
-that cannot be opened at all raises :class:`~firmware_py.errors.LogFormatError`.
+that cannot be opened at all raises :class:`~drivers.errors.LogFormatError`.
 
 Times: the files carry wall-clock stamps (firmware clock + ``clock_offset_ns`` from
 ``meta.json``); readers return ``t_ns`` on the *firmware* clock, exact to the µs.
@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivers.errors import LogFormatError
 from drivers.flightlog import (
     CAN_LOG_NAME,
     FORMAT_NAME,
@@ -30,7 +31,6 @@ from drivers.flightlog import (
     list_flights,
 )
 from drivers.tap import CAN_ERR_FLAG, CAN_ERR_MASK
-from firmware_py.errors import LogFormatError
 
 MAVLINK1_STX = 0xFE
 MAVLINK2_STX = 0xFD

@@ -66,7 +66,7 @@ from drivers.mavlink_link import (
     parse_signing_key,
     wire_spec,
 )
-from firmware_py.config import ImuConfig
+from drivers.specs import ImuConfig
 
 MSG_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
 MSG_ATTITUDE_QUATERNION = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION

@@ -33,7 +33,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from firmware_py.errors import ConfigError, SensorError
+from drivers.errors import ConfigError, SensorError
 
 # Wire size of a MAVLink2 frame: 10-byte header + payload + 2-byte CRC (+13 when signed).
 # The payload size (with extensions) is the generated unpacker's; MAVLink2 may truncate

@@ -31,8 +31,8 @@ from typing import NamedTuple
 import can
 
 from drivers.can_driver import CanAxesDriver, check_motors
-from firmware_py.config import CanConfig, MotorConfig
-from firmware_py.errors import ConfigError, ProtocolError
+from drivers.errors import ConfigError, ProtocolError
+from drivers.specs import CanConfig, MotorConfig
 
 KP_MAX = 500.0
 KD_MAX = 5.0

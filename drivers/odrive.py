@@ -29,8 +29,8 @@ import can
 
 from drivers import cansimple as cs
 from drivers.can_driver import CAN_ERR_BUSOFF, MAX_FRAMES_PER_POLL, CanAxesDriver, DriverStats, check_motors
-from firmware_py.config import CanConfig, MotorConfig
-from firmware_py.errors import ProtocolError
+from drivers.errors import ProtocolError
+from drivers.specs import CanConfig, MotorConfig
 
 __all__ = ["CAN_ERR_BUSOFF", "MAX_FRAMES_PER_POLL", "DriverStats", "OdriveDriver", "float32_floor"]
 

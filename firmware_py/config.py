@@ -8,6 +8,7 @@ what was expected and the value found, e.g.::
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -15,7 +16,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivers.specs import BusConfig, CanConfig, ImuConfig, LogConfig, MotorConfig
 from firmware_py.errors import ConfigError
+
+# ImuConfig, BusConfig, CanConfig, MotorConfig and LogConfig are the drivers' own specs
+# (drivers/specs.py); this module parses the TOML into them and callers import them from here.
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.toml"
 
@@ -240,75 +245,12 @@ class LoopConfig:
 
 
 @dataclass(frozen=True)
-class ImuConfig:
-    url: str
-    source_system: int
-    attitude_rate_hz: float
-    accel_rate_hz: float
-    max_age_ms: float
-    max_rate_rad_s: float
-    max_angle_deg: float
-    seq_gap_fault: int
-    seq_gap_window: int
-    signing_key_hex: str
-    serial_baud: int
-
-
-@dataclass(frozen=True)
-class BusConfig:
-    name: str
-    uri: str
-    bitrate: int
-
-
-@dataclass(frozen=True)
-class CanConfig:
-    load_ceiling_pct: float
-    feedback_rate_hz: float
-    heartbeat_timeout_ms: float
-    buses: tuple[BusConfig, ...]
-
-    def bus(self, name: str) -> BusConfig:
-        for b in self.buses:
-            if b.name == name:
-                return b
-        raise ConfigError(f"no CAN bus named {name!r} (have: {', '.join(b.name for b in self.buses)})")
-
-
-@dataclass(frozen=True)
-class MotorConfig:
-    """One actuator: output torque = sign · gear_ratio · motor torque."""
-
-    name: str
-    role: str
-    index: int
-    bus: str
-    protocol: str
-    node_id: int
-    sign: int
-    gear_ratio: float
-    torque_constant_nm_per_a: float
-    torque_limit_nm: float
-    # protocol = "mit" only (CubeMars AK): the motor's own encoding ranges (AK80-9 defaults)
-    mit_p_max_rad: float = 12.5
-    mit_v_max_rad_s: float = 50.0
-    mit_t_max_nm: float = 18.0
-
-
-@dataclass(frozen=True)
 class StateMachineConfig:
     freefall_accel_g: float
     freefall_hold_ms: float
     impact_accel_g: float
     airborne_timeout_s: float
     arm_on_start: bool
-
-
-@dataclass(frozen=True)
-class LogConfig:
-    dir: str
-    max_flight_bytes: int
-    keep_flights: int
 
 
 @dataclass(frozen=True)
@@ -326,6 +268,10 @@ class Config:
     def motors_by_role(self, role: str) -> tuple[MotorConfig, ...]:
         """The motors of one role, ordered by index (1..4)."""
         return tuple(sorted((m for m in self.motors if m.role == role), key=lambda m: m.index))
+
+    def snapshot(self) -> dict[str, Any] | None:
+        """:func:`config_snapshot` of this config (what a flight log stores)."""
+        return config_snapshot(self)
 
 
 # ---------------------------------------------------------------- parsing ---
@@ -562,6 +508,43 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> Config:
     )
     root.reject_unknown()
     return cfg
+
+
+_KEY_RENAMES = {"lambda_": "lambda", "buses": "bus", "motors": "motor"}
+
+
+def _to_toml(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(value):
+            if f.name == "source":
+                continue
+            v = _to_toml(getattr(value, f.name))
+            if f.name == "gains" and isinstance(v, dict):
+                out.update(v)          # e.g. [control.mintime] keeps its gains flat
+            else:
+                out[_KEY_RENAMES.get(f.name, f.name)] = v
+        return out
+    if isinstance(value, tuple | list):
+        return [_to_toml(v) for v in value]
+    return value
+
+
+def config_snapshot(cfg: Config) -> dict[str, Any] | None:
+    """The config as a TOML-shaped dict with ``parse_config(snapshot) == cfg``, or None.
+
+    Built generically from the dataclasses (``lambda_`` -> ``lambda``, ``buses`` -> ``bus``,
+    ``motors`` -> ``motor``, nested ``gains`` flattened) and verified by parsing it back;
+    None when the round trip does not reproduce ``cfg`` (a config shape this function
+    does not know), so a wrong snapshot is never stored.
+    """
+    snap = _to_toml(cfg)
+    try:
+        if parse_config(snap, source="<snapshot>") == cfg:
+            return dict(snap)
+    except ValueError:
+        pass
+    return None
 
 
 def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:

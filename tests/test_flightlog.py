@@ -32,7 +32,6 @@ from drivers.flightlog import (
     TLOG_NAME,
     FlightRecorder,
     candump_line,
-    config_snapshot,
     dbc_sha256,
     list_flights,
     new_flight_dir,
@@ -40,7 +39,7 @@ from drivers.flightlog import (
 )
 from drivers.logreader import read_can_log, read_meta, read_telemetry, read_tlog
 from drivers.tap import RecordingBus
-from firmware_py.config import Config, LogConfig, parse_config
+from firmware_py.config import Config, LogConfig, config_snapshot, parse_config
 from firmware_py.telemetry import CycleRecord
 
 REPO = Path(__file__).resolve().parent.parent
