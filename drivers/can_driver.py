@@ -22,12 +22,12 @@ from collections.abc import Sequence
 
 import can
 
+from drivers.canid import CAN_ERR_BUSOFF
 from drivers.errors import ConfigError
 from drivers.motor import AxisFeedback, MotorDriver
 from drivers.specs import CanConfig, MotorConfig
 
 MAX_FRAMES_PER_POLL = 512      # bound the drain so a flooded bus cannot stall the loop
-CAN_ERR_BUSOFF = 0x40          # SocketCAN error-frame class bit (linux/can/error.h)
 
 
 class DriverStats:

@@ -32,12 +32,12 @@ from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 from typing import NamedTuple
 
+from drivers.canid import STANDARD_ID_MAX
 from drivers.errors import ProtocolError
 
 CMD_BITS = 5
 CMD_MASK = (1 << CMD_BITS) - 1
 MAX_NODE_ID = 0x3F
-MAX_STD_ID = 0x7FF
 
 
 class Cmd(IntEnum):
@@ -228,9 +228,39 @@ def arbitration_id(node_id: int, cmd: int) -> int:
 
 def split_id(arb_id: int) -> tuple[int, int]:
     """(node_id, cmd) of an 11-bit frame id."""
-    if not 0 <= arb_id <= MAX_STD_ID:
+    if not 0 <= arb_id <= STANDARD_ID_MAX:
         raise ProtocolError(f"CANSimple frame id must be an 11-bit id, found 0x{arb_id:X}")
     return arb_id >> CMD_BITS, arb_id & CMD_MASK
+
+
+def node_of(arb_id: int) -> int:
+    """The node id an 11-bit frame id addresses (``id >> 5``), without range checks (tools)."""
+    return arb_id >> CMD_BITS
+
+
+def cmd_of(arb_id: int) -> int:
+    """The command of an 11-bit frame id (``id & 0x1F``), without range checks (tools)."""
+    return arb_id & CMD_MASK
+
+
+def torque_command_id(node_id: int) -> int:
+    """Frame id of the torque command (Set_Input_Torque) to ``node_id``."""
+    return arbitration_id(node_id, Cmd.SET_INPUT_TORQUE)
+
+
+def is_torque_command(arb_id: int, data: bytes | bytearray = b"") -> bool:
+    """True for a Set_Input_Torque frame id (11-bit); the payload does not matter."""
+    return 0 <= arb_id <= STANDARD_ID_MAX and arb_id & CMD_MASK == Cmd.SET_INPUT_TORQUE
+
+
+def message_name(arb_id: int) -> str:
+    """'Set_Input_Torque' for a torque command, else 'cmd 0x..' (the command of the id)."""
+    return "Set_Input_Torque" if is_torque_command(arb_id) else f"cmd 0x{arb_id & CMD_MASK:02X}"
+
+
+def decode_torque_command(arb_id: int, data: bytes | bytearray) -> float:
+    """Motor torque (N·m) of a Set_Input_Torque frame; ProtocolError when it does not decode."""
+    return parse_input_torque(arb_id, data)
 
 
 def error_names(bits: int) -> str:

@@ -68,8 +68,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, Any
 
+from drivers.canid import CAN_ERR_FLAG, CAN_ERR_MASK, STANDARD_ID_MAX
 from drivers.specs import LogConfig, RecordedConfig
-from drivers.tap import CAN_ERR_FLAG, CAN_ERR_MASK
 
 LOG = logging.getLogger("agro.flightlog")
 
@@ -87,7 +87,6 @@ DEFAULT_DBC_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.dbc
 TLOG_STAMP = struct.Struct(">Q")          # µs since the epoch, big-endian (pymavlink tlog layout)
 MAX_CAN_DATA = 64                          # CAN FD payload; classic frames use 8
 MAX_MAVLINK_BYTES = 280                    # MAVLink2 maximum frame incl. signature
-STANDARD_ID_MAX = 0x7FF
 
 
 # ------------------------------------------------------------- pure helpers ---

@@ -19,18 +19,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivers.canid import CAN_ERR_FLAG, CAN_ERR_MASK, STANDARD_ID_MAX
 from drivers.errors import LogFormatError
 from drivers.flightlog import (
     CAN_LOG_NAME,
     FORMAT_NAME,
     META_NAME,
-    STANDARD_ID_MAX,
     TELEMETRY_NAME,
     TLOG_NAME,
     TLOG_STAMP,
     list_flights,
 )
-from drivers.tap import CAN_ERR_FLAG, CAN_ERR_MASK
 
 MAVLINK1_STX = 0xFE
 MAVLINK2_STX = 0xFD

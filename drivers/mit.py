@@ -31,9 +31,11 @@ from typing import NamedTuple
 import can
 
 from drivers.can_driver import CanAxesDriver, check_motors
+from drivers.canid import STANDARD_ID_MAX
 from drivers.errors import ConfigError, ProtocolError
 from drivers.specs import CanConfig, MotorConfig
 
+DEFAULT_MASTER_ID = 0        # the id replies are sent to (the host's id)
 KP_MAX = 500.0
 KD_MAX = 5.0
 ENTER_MOTOR_MODE = bytes.fromhex("fffffffffffffffc")
@@ -107,6 +109,42 @@ def encode_command(rng: MitRanges, p_rad: float, v_rad_s: float, kp: float, kd: 
     buf = bytearray(8)
     pack_command_into(buf, rng, p_rad, v_rad_s, kp, kd, t_nm)
     return bytes(buf)
+
+
+_SPECIAL_FRAMES = (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, ZERO_POSITION)
+
+
+def node_of(arb_id: int) -> int:
+    """The motor a host → motor frame addresses: its 11-bit id is the motor id."""
+    return arb_id
+
+
+def torque_command_id(motor_id: int) -> int:
+    """Frame id of the command frame to ``motor_id`` (the motor id itself)."""
+    return motor_id
+
+
+def is_torque_command(arb_id: int, data: bytes | bytearray) -> bool:
+    """True for a host → motor command frame: an 11-bit id, 8 bytes, not one of the special
+    frames (enter / exit motor mode, zero position). Replies go to the master id, not here."""
+    return 0 <= arb_id <= STANDARD_ID_MAX and len(data) == 8 and bytes(data) not in _SPECIAL_FRAMES
+
+
+def message_name(arb_id: int, data: bytes | bytearray) -> str:
+    """'MIT command', or the special frame's name."""
+    raw = bytes(data)
+    if raw == ENTER_MOTOR_MODE:
+        return "MIT enter motor mode"
+    if raw == EXIT_MOTOR_MODE:
+        return "MIT exit motor mode"
+    if raw == ZERO_POSITION:
+        return "MIT zero position"
+    return "MIT command"
+
+
+def decode_torque_command(arb_id: int, data: bytes | bytearray, rng: MitRanges) -> float:
+    """Feed-forward motor torque τ (N·m) of a command frame; ProtocolError when it does not decode."""
+    return parse_command(arb_id, data, rng).t_nm
 
 
 class Command(NamedTuple):
@@ -191,7 +229,7 @@ class MitDriver(CanAxesDriver):
     _LOST_TEXT = "replies lost"
 
     def __init__(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig, *,
-                 master_id: int = 0, startup_timeout_ms: float = 2000.0,
+                 master_id: int = DEFAULT_MASTER_ID, startup_timeout_ms: float = 2000.0,
                  startup_retry_ms: float = 200.0) -> None:
         check_motors("MitDriver", "mit", motors)
         for m in motors:

@@ -29,6 +29,7 @@ import can
 
 from drivers import cansimple as cs
 from drivers.can_driver import CAN_ERR_BUSOFF, MAX_FRAMES_PER_POLL, CanAxesDriver, DriverStats, check_motors
+from drivers.canid import STANDARD_ID_MAX
 from drivers.errors import ProtocolError
 from drivers.specs import CanConfig, MotorConfig
 
@@ -97,7 +98,7 @@ class OdriveDriver(CanAxesDriver):
             self._note_error_frame(msg)
             return
         arb_id = msg.arbitration_id
-        if msg.is_extended_id or msg.is_remote_frame or arb_id > cs.MAX_STD_ID:
+        if msg.is_extended_id or msg.is_remote_frame or arb_id > STANDARD_ID_MAX:
             self.stats.unknown_frames += 1
             return
         i = self._axis_of_node[arb_id >> cs.CMD_BITS]

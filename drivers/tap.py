@@ -32,10 +32,10 @@ from typing import Protocol
 import can
 
 from drivers.bus_wrapper import ForwardingBus
+from drivers.canid import CAN_ERR_FLAG, CAN_ERR_MASK, CAN_ERR_TX_TIMEOUT
 
-CAN_ERR_FLAG = 0x20000000        # linux/can.h: this can_id is an error frame
-CAN_ERR_TX_TIMEOUT = 0x00000001  # linux/can/error.h error class: TX failed
-CAN_ERR_MASK = 0x1FFFFFFF
+__all__ = ["CAN_ERR_FLAG", "CAN_ERR_MASK", "CAN_ERR_TX_TIMEOUT", "FrameRecorder", "RecordingBus",
+           "failed_send_payload", "parse_failed_send"]
 _FAILED = struct.Struct("<I4s")
 
 

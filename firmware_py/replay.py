@@ -9,9 +9,12 @@ corrupt line). :func:`filter_events` applies ``--node/--message/--since/--until`
 :func:`format_events` renders ``table``, ``csv`` or ``json``; :func:`plot_flight` draws
 commanded vs wire/measured torques, attitude and state.
 
-CAN ids are ODrive CANSimple (``node_id << 5 | cmd``); the DBC declares each message
-at node 0, so a frame is looked up by ``cmd = id & 0x1F`` and its node by ``id >> 5``,
-then named after the configured motor on that bus with that node id.
+CAN ids are ODrive CANSimple (``node_id << 5 | cmd``, :mod:`drivers.cansimple`); the DBC
+declares each message at node 0, so a frame is looked up by its command and node
+(:func:`drivers.cansimple.cmd_of` / :func:`~drivers.cansimple.node_of`), then named after the
+configured motor on that bus with that node id. On a bus with CubeMars AK motors (protocol
+"mit"), frames to a MIT motor's id and replies to the master id are decoded by
+:mod:`drivers.mit` instead.
 """
 
 from __future__ import annotations
@@ -25,16 +28,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivers import cansimple as cs
+from drivers import mit
+from drivers.canid import STANDARD_ID_MAX, error_class_names
 from drivers.flightlog import DEFAULT_DBC_PATH, dbc_sha256
 from drivers.logreader import CanFrame, FlightLog, LogIssue
+from drivers.protocols import mit_ranges
 from drivers.tap import parse_failed_send
 from firmware_py.config import Config, MotorConfig, parse_config
 from firmware_py.errors import LogFormatError
 from firmware_py.limits import actuator_names
 from firmware_py.state_machine import FaultCode, State
 
-CMD_MASK = 0x1F
-NODE_SHIFT = 5
 FORMATS = ("table", "csv", "json")
 # More undecodable than this fraction of the frames: the log is probably from another DBC.
 FOREIGN_DBC_FRACTION = 0.2
@@ -106,21 +111,50 @@ class FrameDecoder:
             raise LogFormatError(f"{dbc_path}: not a CAN database")
         self.db = db
         self.by_cmd = {m.frame_id: m for m in db.messages}
-        self.motors = {(m.bus, m.node_id): m for m in motors}
+        self.motors = {(m.bus, m.node_id): m for m in motors if m.protocol != "mit"}
+        self.mit_motors = {(m.bus, m.node_id): m for m in motors if m.protocol == "mit"}
         self.sha256 = dbc_sha256(dbc_path)
 
     def motor(self, bus: str, arbitration_id: int) -> MotorConfig | None:
-        return self.motors.get((bus, arbitration_id >> NODE_SHIFT))
+        return self.motors.get((bus, cs.node_of(arbitration_id)))
+
+    def _decode_mit(self, f: CanFrame) -> tuple[str, int | None, str, dict[str, Any], str] | None:
+        """A MIT command to a configured AK motor or its reply to the master id; None otherwise."""
+        ident = f.arbitration_id
+        m = self.mit_motors.get((f.bus, ident))
+        if m is not None and not f.is_rx and ident != mit.DEFAULT_MASTER_ID:
+            name = mit.message_name(ident, f.data)
+            if name != "MIT command":
+                return name, m.node_id, m.name, {}, ""
+            try:
+                c = mit.parse_command(ident, f.data, mit_ranges(m))
+            except ValueError as exc:
+                return name, m.node_id, m.name, {}, f"id 0x{ident:03X} {name}: {exc}"
+            return name, m.node_id, m.name, c._asdict(), ""
+        if ident == mit.DEFAULT_MASTER_ID and f.data:
+            m = self.mit_motors.get((f.bus, f.data[0]))
+            if m is None:
+                return None
+            try:
+                r = mit.parse_reply(ident, f.data, mit_ranges(m))
+            except ValueError as exc:
+                return "MIT reply", m.node_id, m.name, {}, f"id 0x{ident:03X} MIT reply: {exc}"
+            return "MIT reply", m.node_id, m.name, r._asdict(), ""
+        return None
 
     def decode(self, f: CanFrame) -> tuple[str, int | None, str, dict[str, Any], str]:
         """(message, node, motor name, signals, error); error '' when the frame decoded."""
         if f.is_error:
             return error_frame_event(f)
-        node, cmd = f.arbitration_id >> NODE_SHIFT, f.arbitration_id & CMD_MASK
+        if self.mit_motors and not f.is_remote and f.arbitration_id <= STANDARD_ID_MAX:
+            decoded = self._decode_mit(f)
+            if decoded is not None:
+                return decoded
+        node, cmd = cs.node_of(f.arbitration_id), cs.cmd_of(f.arbitration_id)
         motor = self.motor(f.bus, f.arbitration_id)
         mname = motor.name if motor is not None else ""
         msg = self.by_cmd.get(cmd)
-        if f.arbitration_id > 0x7FF:
+        if f.arbitration_id > STANDARD_ID_MAX:
             return "?", node, mname, {}, f"29-bit id 0x{f.arbitration_id:08X} is not a CANSimple frame"
         if msg is None:
             return f"cmd 0x{cmd:02X}", node, mname, {}, (f"id 0x{f.arbitration_id:03X} (node {node}, "
@@ -141,18 +175,14 @@ class FrameDecoder:
         return msg.name, node, mname, out, ""
 
 
-ERROR_CLASSES = {0x001: "TX_TIMEOUT", 0x002: "LOSTARB", 0x004: "CRTL", 0x008: "PROT", 0x010: "TRX",
-                 0x020: "ACK", 0x040: "BUSOFF", 0x080: "BUSERROR", 0x100: "RESTARTED"}
-
-
 def error_frame_event(f: CanFrame) -> tuple[str, int | None, str, dict[str, Any], str]:
     """A SocketCAN error frame (class bits in the id, linux/can/error.h); a failed send when sent."""
-    classes = "|".join(n for bit, n in ERROR_CLASSES.items() if f.arbitration_id & bit) or "0"
+    classes = error_class_names(f.arbitration_id)
     sig: dict[str, Any] = {"class": classes}
     if not f.is_rx:
         attempted = parse_failed_send(f.data)
         sig["failed_send_id"] = f"0x{attempted:03X}"
-        return "SEND_FAILED", attempted >> NODE_SHIFT, "", sig, ""
+        return "SEND_FAILED", cs.node_of(attempted), "", sig, ""
     return "ERROR_FRAME", None, "", sig, ""
 
 

@@ -18,7 +18,8 @@ they come from the command line or a test; they are replayed from the recorded s
 transitions (IDLE/LANDED→ARMED: arm, ARMED→AIRBORNE: launch, →IDLE: disarm or clear)
 and listed in the result.
 
-Comparison: the torque frames (CANSimple Set_Input_Torque) transmitted in cycle window k
+Comparison: the torque frames (each motor's torque command in its own protocol, asked of
+:class:`drivers.protocols.TorqueFrames`: ODrive Set_Input_Torque, MIT command) transmitted in cycle window k
 are compared per (bus, id) in order with those recorded in the same window. A recording
 made by the same software and config gives 0 mismatches; the first divergent frame is
 reported with its time, id, both payloads and the recorded and re-run cycle state.
@@ -27,28 +28,24 @@ reported with its time, id, both payloads and the recorded and re-run cycle stat
 from __future__ import annotations
 
 import bisect
-import math
-import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import can
 
+from drivers.canid import CAN_ERR_FLAG, CAN_ERR_TX_TIMEOUT, STANDARD_ID_MAX
 from drivers.logreader import CanFrame, FlightLog, MavRecord
 from drivers.mavlink_link import MavlinkTransport
-from drivers.tap import CAN_ERR_FLAG, CAN_ERR_TX_TIMEOUT, failed_send_payload, parse_failed_send
+from drivers.protocols import TorqueFrames
+from drivers.tap import failed_send_payload, parse_failed_send
 from firmware_py.clock import SimClock
-from firmware_py.config import Config, MotorConfig
+from firmware_py.config import Config
 from firmware_py.errors import LogFormatError
 from firmware_py.replay import _start_ns, fault_name, flight_config, state_name, state_of
 from firmware_py.state_machine import State
 from firmware_py.telemetry import CycleRecord
 
-SET_INPUT_TORQUE = 0x00E
-CMD_MASK = 0x1F
-NODE_SHIFT = 5
-_F32 = struct.Struct("<f")
 _NEVER = 1 << 62
 
 
@@ -98,7 +95,7 @@ class ReplayBus(can.BusABC):
             return can.Message(timestamp=f.t_ns * 1e-9, arbitration_id=f.arbitration_id, is_error_frame=True,
                                data=f.data, dlc=len(f.data), channel=self.name, is_rx=True)
         return can.Message(timestamp=f.t_ns * 1e-9, arbitration_id=f.arbitration_id,
-                           is_extended_id=f.arbitration_id > 0x7FF, is_remote_frame=f.is_remote,
+                           is_extended_id=f.arbitration_id > STANDARD_ID_MAX, is_remote_frame=f.is_remote,
                            data=f.data, channel=self.name, is_rx=True, dlc=len(f.data))
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
@@ -184,21 +181,21 @@ class RerunResult:
     law: str = ""
     config_source: str = ""
     notes: list[str] = field(default_factory=list)
-    motors: dict[tuple[str, int], MotorConfig] = field(default_factory=dict)
+    motors: TorqueFrames = field(default_factory=lambda: TorqueFrames(()))
 
     def first_mismatch_dict(self) -> dict[str, Any] | None:
         m = self.first
         if m is None:
             return None
-        motor = self.motors.get((m.bus, m.arbitration_id >> NODE_SHIFT))
+        motor = self.motors.addressed(m.bus, m.arbitration_id)
         out: dict[str, Any] = {
             "cycle": m.cycle, "t_s": round((m.t_ns - self.t0_ns) * 1e-9, 6), "t_ns": m.t_ns,
             "bus": m.bus, "id": f"0x{m.arbitration_id:03X}", "motor": m.motor,
-            "message": _message_name(m.arbitration_id),
+            "message": TorqueFrames.message_name(motor, m.arbitration_id, m.recorded or m.rerun),
             "recorded": m.recorded.hex() if m.recorded is not None else None,
             "rerun": m.rerun.hex() if m.rerun is not None else None,
-            "recorded_torque_nm": _output_torque(m.recorded, motor),
-            "rerun_torque_nm": _output_torque(m.rerun, motor),
+            "recorded_torque_nm": TorqueFrames.output_torque_nm(motor, m.arbitration_id, m.recorded),
+            "rerun_torque_nm": TorqueFrames.output_torque_nm(motor, m.arbitration_id, m.rerun),
             "state": _row_view(self.recorded_rows.get(m.cycle)),
             "rerun_state": _row_view(self.rerun_rows.get(m.cycle)),
         }
@@ -211,19 +208,6 @@ class RerunResult:
                 "first_mismatch": self.first_mismatch_dict(), "cycles": self.cycles, "law": self.law,
                 "config": self.config_source, "commands": self.commands, "other_tx_frames": self.other_tx,
                 "notes": self.notes}
-
-
-def _message_name(ident: int) -> str:
-    return "Set_Input_Torque" if ident & CMD_MASK == SET_INPUT_TORQUE else f"cmd 0x{ident & CMD_MASK:02X}"
-
-
-def _output_torque(data: bytes | None, motor: MotorConfig | None) -> float | None:
-    if data is None or len(data) < 4:
-        return None
-    v = _F32.unpack_from(data)[0]
-    if motor is not None:
-        v = motor.sign * motor.gear_ratio * v
-    return v if math.isfinite(v) else None
 
 
 _VIEW = (("attitude_rad", 3), ("rates_rad_s", 3), ("body_cmd_nm", 3), ("actuator_nm", 8), ("steer_rad", 2))
@@ -253,16 +237,11 @@ def _row_view(row: dict[str, Any] | None) -> dict[str, Any] | None:
 
 
 # ------------------------------------------------------------- re-run ---
-def _is_torque_frame(ident: int, motors: dict[tuple[str, int], MotorConfig], bus: str) -> bool:
-    m = motors.get((bus, ident >> NODE_SHIFT))
-    if m is None:
-        return False
-    if m.protocol == "odrive":
-        return ident & CMD_MASK == SET_INPUT_TORQUE
-    return True   # other protocols: every frame to the motor is a command frame
+def _is_torque_frame(ident: int, data: bytes, motors: TorqueFrames, bus: str) -> bool:
+    return motors.is_torque(bus, ident, data)
 
 
-def cycle_times(log: FlightLog, period_ns: int, motors: dict[tuple[str, int], MotorConfig] | None = None
+def cycle_times(log: FlightLog, period_ns: int, motors: TorqueFrames | None = None
                 ) -> tuple[list[int], list[dict[str, Any]], list[str]]:
     """T_k per cycle from the telemetry (extended on the period grid to cover the CAN log).
 
@@ -277,8 +256,10 @@ def cycle_times(log: FlightLog, period_ns: int, motors: dict[tuple[str, int], Mo
     if not times:
         if last_frame is None:
             raise LogFormatError(f"{log.path}: nothing to re-run (no telemetry rows, no transmitted frames)")
+        known = motors if motors is not None else TorqueFrames(())
         torque = [f for f in log.frames
-                  if not f.is_rx and _is_torque_frame(f.arbitration_id, motors or {}, f.bus)]
+                  if not f.is_rx and not f.is_error
+                  and _is_torque_frame(f.arbitration_id, f.data, known, f.bus)]
         if torque:
             first = (torque[0].bus, torque[0].arbitration_id)
             times = sorted({f.t_ns for f in torque if (f.bus, f.arbitration_id) == first})
@@ -326,7 +307,7 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
         notes.append(f"using config {cfg.source}")
     recorded_law = log.meta.get("law") if isinstance(log.meta.get("law"), str) else None
     law_name = law or (recorded_law if config is None else None) or cfg.control.law
-    motors = {(m.bus, m.node_id): m for m in cfg.motors}
+    motors = TorqueFrames(cfg.motors)
     period_ns = round(1e9 / cfg.control.rate_hz)
     times, rows, more_notes = cycle_times(log, period_ns, motors)
     notes += more_notes
@@ -391,9 +372,9 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
         # Frames recorded after the last cycle's own torque frames: the shutdown's zero torque.
         last = times[-1]
         rec_last = sum(1 for f in tx_frames
-                       if f.t_ns >= last and _is_torque_frame(f.arbitration_id, motors, f.bus))
-        run_last = sum(1 for b in buses.values() for (t, i, _) in b.sent
-                       if t >= last and _is_torque_frame(i, motors, b.name))
+                       if f.t_ns >= last and _is_torque_frame(f.arbitration_id, f.data, motors, f.bus))
+        run_last = sum(1 for b in buses.values() for (t, i, d) in b.sent
+                       if t >= last and _is_torque_frame(i, d, motors, b.name))
         if rec_last > run_last:
             tail = [f.t_ns for f in tx_frames if f.t_ns >= last]
             clock.sleep_until(max(tail) if tail else last)
@@ -415,7 +396,7 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
         key = (window(f.t_ns), f.bus, f.arbitration_id | (CAN_ERR_FLAG if f.is_error else 0))
         if key[0] >= compare_until:
             continue
-        if _is_torque_frame(f.arbitration_id, motors, f.bus):
+        if not f.is_error and _is_torque_frame(f.arbitration_id, f.data, motors, f.bus):
             recorded.setdefault(key, []).append(f)
         else:
             other["recorded"] += 1
@@ -427,7 +408,7 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
             key = (window(t), bus_name, ident)
             if key[0] >= compare_until:
                 continue
-            if _is_torque_frame(ident, motors, bus_name):
+            if _is_torque_frame(ident, data, motors, bus_name):
                 produced.setdefault(key, []).append((t, data))
             else:
                 other["rerun"] += 1
@@ -443,7 +424,7 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
         k, bus, ident = key
         rec_list = recorded.get(key, [])
         run_list = produced.get(key, [])
-        motor = motors.get((bus, ident >> NODE_SHIFT))
+        motor = motors.addressed(bus, ident)
         for j in range(max(len(rec_list), len(run_list))):
             r = rec_list[j] if j < len(rec_list) else None
             p = run_list[j] if j < len(run_list) else None

@@ -31,8 +31,8 @@ import can
 from can.interfaces import virtual as _virtual
 
 from drivers import cansimple as cs
+from drivers.canid import CAN_ERR_BUSOFF
 from drivers.mavlink_link import MavlinkTransport
-from drivers.odrive import CAN_ERR_BUSOFF
 from firmware_py.config import Config
 from firmware_py.limits import actuator_names
 from hil.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator

@@ -45,6 +45,7 @@ import numpy as np
 
 from drivers.bus_wrapper import ForwardingBus
 from drivers.imu import ImuSample, ImuSource
+from drivers.protocols import TorqueFrames
 from firmware_py.commands.common import add_config_arg, config_from, print_json
 from firmware_py.config import Config
 from firmware_py.control import LAW_FACTORIES, make_law
@@ -181,8 +182,6 @@ def bench_control(cfg: Config, iters: int, progress: Callable[[str], None]) -> J
 
 
 # ------------------------------------------------------------- 1 kHz loop ---
-TORQUE_CMD = 0x00E  # ODrive CANSimple Set_Input_Torque (node_id << 5 | cmd)
-
 IMU_TO_CAN_DEFINITION = (
     "sample instant (the IMU simulator's time stamp t_k: it samples and sends at t_k on the shared "
     "CLOCK_MONOTONIC run clock) -> the first (and, separately, the last) Set_Input_Torque frame of the "
@@ -279,17 +278,21 @@ class ProbedImu(ImuSource):
 
 
 class _TxTimedBus(ForwardingBus):
-    """Pass-through bus that tells the probe when a torque frame left (after ``send`` returned)."""
+    """Pass-through bus that tells the probe when a torque frame (a configured motor's torque
+    command, :class:`drivers.protocols.TorqueFrames`) left (after ``send`` returned)."""
 
-    def __init__(self, bus: can.BusABC, probe: LatencyProbe) -> None:
+    def __init__(self, bus: can.BusABC, probe: LatencyProbe, torque: TorqueFrames, name: str) -> None:
         super().__init__(bus, getattr(bus, "channel_info", "timed"))
         self._probe = probe
         self._now = time.monotonic_ns
+        self._torque = torque
+        self._name = name
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._bus.send(msg, timeout)
-        if msg.arbitration_id & 0x1F == TORQUE_CMD:
-            self._probe.torque_sent(self._now())
+        t = self._now()
+        if self._torque.is_torque(self._name, msg.arbitration_id, msg.data):
+            self._probe.torque_sent(t)
 
 
 def long_flight(cfg: Config, duration_s: float) -> tuple[Config, Any]:
@@ -365,7 +368,8 @@ def loop_inprocess(cfg: Config, duration_s: float, controller: str = "bs") -> Js
 
     clock = _PacedClock(cfg.loop.spin_us, on_advance)
     imu = ProbedImu(MavlinkImu(fw_cfg.imu, transport=link.firmware_end()), probe, clock.origin_ns)
-    buses = {n: _TxTimedBus(b, probe) for n, b in fw_raw.items()}
+    torque = TorqueFrames(fw_cfg.motors)
+    buses = {n: _TxTimedBus(b, probe, torque, n) for n, b in fw_raw.items()}
     fw = build_firmware(fw_cfg, clock, buses=buses, imu=imu, law=controller, telemetry_thread=False,
                         manage_gc=True)
     fw.arm()
@@ -412,7 +416,8 @@ def _probed_firmware_main(cfg: Config, controller: str, t_start_ns: int, duratio
 
         n = math.ceil(duration_s * cfg.control.rate_hz)
         probe = LatencyProbe(n + 16)
-        buses = {b.name: _TxTimedBus(open_bus(b.uri, b.bitrate), probe)
+        torque = TorqueFrames(cfg.motors)
+        buses = {b.name: _TxTimedBus(open_bus(b.uri, b.bitrate), probe, torque, b.name)
                  for b in cfg.can.buses}
         clock = MonotonicClock(cfg.loop.spin_us)
         imu = ProbedImu(MavlinkImu(cfg.imu), probe, t_start_ns)

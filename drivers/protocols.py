@@ -1,0 +1,95 @@
+"""What the tools (replay, re-run, bench) need to know about a motor protocol, asked in one place.
+
+Each protocol module says which frame id carries the torque command to a motor, whether a
+frame is a torque command, and how to decode it:
+
+=========  ===========================  ==============================================
+protocol   torque command id            torque command
+=========  ===========================  ==============================================
+odrive     ``node_id << 5 | 0x0E``      Set_Input_Torque, float32 N·m (drivers.cansimple)
+mit        the motor id                 8-byte MIT command, 12-bit τ (drivers.mit)
+=========  ===========================  ==============================================
+
+:class:`TorqueFrames` maps the configured motors onto those ids: a transmitted frame is a
+torque command of motor m when its (bus, id) is m's torque command id and m's protocol says
+the frame is a command; its output torque is sign · gear_ratio · motor torque.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from drivers import cansimple, mit
+from drivers.errors import ProtocolError
+from drivers.specs import MotorConfig
+
+PROTOCOL_NAMES = ("odrive", "mit")
+
+
+def torque_command_id(motor: MotorConfig) -> int:
+    """The frame id that carries ``motor``'s torque command."""
+    if motor.protocol == "mit":
+        return mit.torque_command_id(motor.node_id)
+    return cansimple.torque_command_id(motor.node_id)
+
+
+def is_torque_command(motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> bool:
+    """True when the frame (sent to ``motor``'s id) is a torque command in ``motor``'s protocol."""
+    if motor.protocol == "mit":
+        return mit.is_torque_command(arb_id, data)
+    return cansimple.is_torque_command(arb_id, data)
+
+
+def mit_ranges(motor: MotorConfig) -> mit.MitRanges:
+    return mit.MitRanges(motor.mit_p_max_rad, motor.mit_v_max_rad_s, motor.mit_t_max_nm)
+
+
+def motor_torque_nm(motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> float:
+    """Motor-side torque of a torque command frame; ProtocolError when it does not decode."""
+    if motor.protocol == "mit":
+        return mit.decode_torque_command(arb_id, data, mit_ranges(motor))
+    return cansimple.decode_torque_command(arb_id, data)
+
+
+class TorqueFrames:
+    """The torque command frames of a set of motors, looked up by (bus name, frame id)."""
+
+    def __init__(self, motors: Iterable[MotorConfig]) -> None:
+        self.by_id: dict[tuple[str, int], MotorConfig] = {(m.bus, torque_command_id(m)): m for m in motors}
+
+    def __bool__(self) -> bool:
+        return bool(self.by_id)
+
+    def addressed(self, bus: str, arb_id: int) -> MotorConfig | None:
+        """The motor whose torque command id ``arb_id`` is on ``bus`` (whatever the payload)."""
+        return self.by_id.get((bus, arb_id))
+
+    def motor(self, bus: str, arb_id: int, data: bytes | bytearray) -> MotorConfig | None:
+        """The motor this frame is a torque command of, or None."""
+        m = self.by_id.get((bus, arb_id))
+        if m is None or not is_torque_command(m, arb_id, data):
+            return None
+        return m
+
+    def is_torque(self, bus: str, arb_id: int, data: bytes | bytearray) -> bool:
+        return self.motor(bus, arb_id, data) is not None
+
+    @staticmethod
+    def output_torque_nm(motor: MotorConfig | None, arb_id: int, data: bytes | bytearray | None
+                         ) -> float | None:
+        """sign · gear_ratio · motor torque of a torque frame (motor torque without a motor);
+        None when there is no payload or it does not decode."""
+        if data is None:
+            return None
+        try:
+            if motor is None:
+                return cansimple.decode_torque_command(arb_id, data)
+            return motor.sign * motor.gear_ratio * motor_torque_nm(motor, arb_id, data)
+        except ProtocolError:
+            return None
+
+    @staticmethod
+    def message_name(motor: MotorConfig | None, arb_id: int, data: bytes | bytearray | None) -> str:
+        if motor is not None and motor.protocol == "mit":
+            return mit.message_name(arb_id, data or b"")
+        return cansimple.message_name(arb_id)
