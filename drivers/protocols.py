@@ -51,6 +51,14 @@ def motor_torque_nm(motor: MotorConfig, arb_id: int, data: bytes | bytearray) ->
     return cansimple.decode_torque_command(arb_id, data)
 
 
+def is_zero_torque(motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> bool:
+    """True for a torque command that commands no torque: 0.0 N·m (ODrive), or the command the
+    MIT driver sends for zero (τ field at its zero code, kp = kd = 0; 12 bits have no exact 0)."""
+    if motor.protocol == "mit":
+        return bytes(data) == mit.encode_command(mit_ranges(motor), 0.0, 0.0, 0.0, 0.0, 0.0)
+    return cansimple.decode_torque_command(arb_id, data) == 0.0
+
+
 class TorqueFrames:
     """The torque command frames of a set of motors, looked up by (bus name, frame id)."""
 

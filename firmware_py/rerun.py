@@ -182,6 +182,8 @@ class RerunResult:
     config_source: str = ""
     notes: list[str] = field(default_factory=list)
     motors: TorqueFrames = field(default_factory=lambda: TorqueFrames(()))
+    # motor name -> {"frames": recorded torque frames compared, "mismatches": of them differing}
+    by_motor: dict[str, dict[str, int]] = field(default_factory=dict)
 
     def first_mismatch_dict(self) -> dict[str, Any] | None:
         m = self.first
@@ -207,7 +209,7 @@ class RerunResult:
         return {"frames": self.frames, "rerun_frames": self.rerun_frames, "mismatches": self.mismatches,
                 "first_mismatch": self.first_mismatch_dict(), "cycles": self.cycles, "law": self.law,
                 "config": self.config_source, "commands": self.commands, "other_tx_frames": self.other_tx,
-                "notes": self.notes}
+                "notes": self.notes, "motors": self.by_motor}
 
 
 _VIEW = (("attitude_rad", 3), ("rates_rad_s", 3), ("body_cmd_nm", 3), ("actuator_nm", 8), ("steer_rad", 2))
@@ -420,11 +422,14 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
     mismatches = 0
     first: Mismatch | None = None
     first_key: tuple[int, int, str, int] | None = None
+    by_motor = {m.name: {"frames": 0, "mismatches": 0} for m in cfg.motors}
     for key in sorted(set(recorded) | set(produced)):
         k, bus, ident = key
         rec_list = recorded.get(key, [])
         run_list = produced.get(key, [])
         motor = motors.addressed(bus, ident)
+        counts = by_motor[motor.name] if motor is not None else {"frames": 0, "mismatches": 0}
+        counts["frames"] += len(rec_list)
         for j in range(max(len(rec_list), len(run_list))):
             r = rec_list[j] if j < len(rec_list) else None
             p = run_list[j] if j < len(run_list) else None
@@ -433,6 +438,7 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
             if rd == pd:
                 continue
             mismatches += 1
+            counts["mismatches"] += 1
             t = r.t_ns if r is not None else (p[0] if p is not None else 0)
             order = (k, t, bus, ident)
             if first_key is None or order < first_key:
@@ -445,7 +451,7 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
         rerun_frames=sum(len(v) for v in produced.values()),
         mismatches=mismatches, first=first, cycles=len(times), commands=commands,
         recorded_rows=recorded_rows, rerun_rows=rerun_rows, other_tx=other, t0_ns=t0, law=law_name,
-        config_source=cfg.source, notes=notes, motors=motors)
+        config_source=cfg.source, notes=notes, motors=motors, by_motor=by_motor)
 
 
 def _apply(fw: Any, command: str) -> None:

@@ -33,9 +33,10 @@ import can
 import numpy as np
 
 from drivers import cansimple as cs
+from drivers.can_driver import CanAxesDriver
 from drivers.mavlink_imu import MavlinkImu
 from drivers.mavlink_link import MemoryLink
-from drivers.odrive import OdriveDriver
+from drivers.protocols import TorqueFrames, is_zero_torque
 from firmware_py.assembly import build_firmware
 from firmware_py.clock import SimClock
 from firmware_py.config import Config
@@ -101,6 +102,7 @@ class HilResult:
     sim_s: float
     fault_reason: str
     extra: dict[str, Any] = field(default_factory=dict)
+    torque_frames: TorqueFrames | None = None    # which logged frames are torque commands, per protocol
 
     # ------------------------------------------------------------ evaluation ---
     @property
@@ -236,10 +238,21 @@ class HilResult:
         return res
 
     def last_nonzero_torque_frame_ns(self) -> int | None:
-        """Time of the last Set_Input_Torque frame with a non-zero value seen on any bus."""
+        """Time of the last torque command with a non-zero value seen on any bus (each motor's own
+        protocol when :attr:`torque_frames` is known, else Set_Input_Torque)."""
         last = None
-        for t, _bus, arb, data in self.frame_log:
-            if arb & cs.CMD_MASK == cs.Cmd.SET_INPUT_TORQUE and len(data) >= 4:
+        tf = self.torque_frames
+        for t, bus, arb, data in self.frame_log:
+            if tf is not None:
+                m = tf.motor(bus, arb, data)
+                if m is None:
+                    continue
+                try:
+                    if not is_zero_torque(m, arb, data):
+                        last = t
+                except ValueError:
+                    continue
+            elif arb & cs.CMD_MASK == cs.Cmd.SET_INPUT_TORQUE and len(data) >= 4:
                 try:
                     v = cs.parse_input_torque(arb, data)
                 except ValueError:
@@ -352,7 +365,7 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
     # The firmware exactly as `agro run` wires it, with our buses and IMU link.
     fw = build_firmware(fw_cfg, clock, buses=fw_buses, imu=imu, recorder=recorder, law=law,
                         telemetry_thread=False)
-    drivers = [d for d in fw.drivers if isinstance(d, OdriveDriver)]
+    drivers = [d for d in fw.drivers if isinstance(d, CanAxesDriver)]
     fw_box.append(fw)
     fw.arm()
     n_cycles = math.ceil(sc.run_s * 1e9 / period_ns)
@@ -385,4 +398,5 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
     return HilResult(scenario=sc, controller=controller, mode="lockstep", adaptive=law.adaptive,
                      period_s=period_ns * 1e-9, series=ser, frame_log=sniff.log, frames_sent=sent,
                      frames_received=len(sniff.log), frames_lost=lost, overruns=fw.stats.overruns,
-                     wall_s=wall, sim_s=clock.now_ns() * 1e-9, fault_reason=reason, extra=extra)
+                     wall_s=wall, sim_s=clock.now_ns() * 1e-9, fault_reason=reason, extra=extra,
+                     torque_frames=TorqueFrames(cfg.motors))

@@ -1,18 +1,21 @@
 """The simulated robot's side of the wire, shared by lockstep and real-time HIL.
 
 :class:`MotorRig` owns the :class:`~hil.robot.SimRobot`, one :class:`~hil.odrive_sim.SimOdrive`
-per CAN bus (the configured motors of that bus, in config order), the mapping between the
+per CAN bus for its ODrive motors (in config order) and one :class:`~hil.mit_sim.SimMit` per
+CubeMars AK motor (protocol "mit"; a bus carrying both protocols is shared through
+:class:`SharedBus`, so each simulator sees every frame), the mapping between the
 firmware's actuator order [hub1..4, steer1..4] and the simulated axes, the motor faults
 (heartbeat loss, driver error) and the CAN flood injector. :meth:`MotorRig.advance` runs
 one interval [t0, t1):
 
-1. every SimOdrive ``process(t0)``: consumes the setpoints the firmware sent at t0 (and
-   emits heartbeats / encoder estimates due by t0);
+1. every simulated driver ``process(t0)``: consumes the setpoints the firmware sent at t0 (and
+   emits heartbeats / encoder estimates due by t0; an AK motor answers every command);
 2. the robot integrates over [t0, t1) with the motor torques held
    (output torque = sign · gear_ratio · motor torque);
 3. encoder feedback from the robot at t1 (hubs: wheel angle/speed relative to the body;
    steering joints: the module angle δ_m and its rate), motor-side turns =
-   output rad · gear_ratio / (sign · 2π).
+   output rad · gear_ratio / (sign · 2π) for ODrive, motor-side rad = output rad ·
+   gear_ratio / sign for AK motors.
 
 :class:`ImuRig` wraps :class:`~hil.imu_sim.ImuSimulator` and feeds it the robot's truth at t1.
 :class:`FaultyBus` wraps the firmware's end of a bus to drop frames or go bus-off.
@@ -31,11 +34,13 @@ import can
 from can.interfaces import virtual as _virtual
 
 from drivers import cansimple as cs
+from drivers import mit
 from drivers.canid import CAN_ERR_BUSOFF
 from drivers.mavlink_link import MavlinkTransport
 from firmware_py.config import Config
 from firmware_py.limits import actuator_names
 from hil.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
+from hil.mit_sim import SimMit
 from hil.odrive_sim import SimOdrive
 from hil.robot import SimRobot
 from hil.scenario import Fault, Scenario
@@ -206,8 +211,54 @@ def first_fault_ns(sc: Scenario) -> int | None:
     return min((fault_window_ns(sc, f)[0] for f in sc.faults), default=None)
 
 
+class SharedBus:
+    """One bus read by several simulators (ODrive and AK motors on one bus): :meth:`port` gives
+    each its own view; every frame received on ``bus`` reaches every view, sends go to ``bus``."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self._views: list[_BusView] = []
+
+    def port(self) -> _BusView:
+        view = _BusView(self)
+        self._views.append(view)
+        return view
+
+    def pull(self) -> None:
+        while (msg := self.bus.recv(timeout=0)) is not None:
+            for v in self._views:
+                v.rx.append(msg)
+
+
+class _BusView(can.BusABC):
+    def __init__(self, shared: SharedBus) -> None:
+        self._shared = shared
+        self.channel_info = f"view of {getattr(shared.bus, 'channel_info', 'bus')}"
+        self._periodic_tasks = []
+        self._filters = None
+        self._is_shutdown = True    # a view owns nothing: the shared bus's owner shuts it down
+        self.rx: deque[can.Message] = deque()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._shared.bus.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if not self.rx:
+            self._shared.pull()
+        return self.rx.popleft() if self.rx else None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.recv(timeout), True
+
+    def shutdown(self) -> None:
+        return None
+
+
+SimDriver = SimOdrive | SimMit
+
+
 class MotorRig:
-    """Robot + simulated ODrives + motor/bus fault injection (see the module docstring)."""
+    """Robot + simulated ODrives and AK motors + motor/bus fault injection (see the module docstring)."""
 
     def __init__(self, cfg: Config, sc: Scenario, sim_buses: Mapping[str, can.BusABC],
                  flood_buses: Mapping[str, can.BusABC] | None = None, seed: int = 0,
@@ -218,28 +269,43 @@ class MotorRig:
                               sc.rates0_rad_s)
         motors = {m.name: m for m in cfg.motors}
         self.names = actuator_names(cfg)
-        self.sims: dict[str, SimOdrive] = {}
+        self.sims: dict[str, SimOdrive] = {}          # bus name -> its ODrive motors
+        self.mit_sims: dict[str, SimMit] = {}         # motor name -> its simulated AK motor
         for b in cfg.can.buses:
-            nodes = [m.node_id for m in cfg.motors if m.bus == b.name]
+            on_bus = [m for m in cfg.motors if m.bus == b.name]
+            nodes = [m.node_id for m in on_bus if m.protocol != "mit"]
+            aks = [m for m in on_bus if m.protocol == "mit"]
+            shared = SharedBus(sim_buses[b.name]) if len(aks) + bool(nodes) > 1 else None
+
+            def port(shared: SharedBus | None = shared, name: str = b.name) -> can.BusABC:
+                return shared.port() if shared is not None else sim_buses[name]
+
             if nodes:
-                self.sims[b.name] = SimOdrive(sim_buses[b.name], nodes,
+                self.sims[b.name] = SimOdrive(port(), nodes,
                                               heartbeat_rate_hz=cfg.can.feedback_rate_hz,
                                               encoder_rate_hz=cfg.can.feedback_rate_hz,
                                               watchdog_ms=watchdog_ms)
-        # actuator k -> (sim, axis index, motor→output factor sign·gear)
-        self.route: list[tuple[SimOdrive, int, float]] = []
+            for m in aks:
+                self.mit_sims[m.name] = SimMit(port(), [m.node_id], mit.MitRanges(
+                    m.mit_p_max_rad, m.mit_v_max_rad_s, m.mit_t_max_nm), master_id=mit.DEFAULT_MASTER_ID)
+        # actuator k -> (sim, axis index, motor→output factor sign·gear, motor rad per feedback unit)
+        self.route: list[tuple[SimDriver, int, float, float]] = []
         for name in self.names:
             m = motors[name]
-            sim = self.sims[m.bus]
-            self.route.append((sim, sim.node_ids.index(m.node_id), m.sign * m.gear_ratio))
+            k_out = m.sign * m.gear_ratio
+            if m.protocol == "mit":
+                self.route.append((self.mit_sims[m.name], 0, k_out, 1.0))
+            else:
+                sim = self.sims[m.bus]
+                self.route.append((sim, sim.node_ids.index(m.node_id), k_out, TWO_PI))
         self.flood_buses = flood_buses or {}
         self._flood_rng = random.Random(seed ^ 0x5EED)
         self.flood_sent = 0
         self._motor_faults_done: set[int] = set()
         self.applied_nm = [0.0] * 8
 
-    def axis_of(self, motor: str) -> tuple[SimOdrive, int]:
-        sim, i, _ = self.route[self.names.index(motor)]
+    def axis_of(self, motor: str) -> tuple[SimDriver, int]:
+        sim, i, _, _ = self.route[self.names.index(motor)]
         return sim, i
 
     def _inject(self, t0: int) -> None:
@@ -248,7 +314,12 @@ class MotorRig:
             motor_fault = f.kind in ("heartbeat_loss", "driver_error")
             if motor_fault and k not in self._motor_faults_done and t0 >= start:
                 sim, i = self.axis_of(f.motor)
-                if f.kind == "heartbeat_loss":
+                if isinstance(sim, SimMit):     # an AK motor: silence, or its over-temperature error
+                    if f.kind == "heartbeat_loss":
+                        sim.stop_replies(i)
+                    else:
+                        sim.inject_error(i)
+                elif f.kind == "heartbeat_loss":
                     sim.stop_heartbeat(i)
                 else:
                     sim.inject_error(i, f.error)
@@ -285,12 +356,14 @@ class MotorRig:
             self.flood_sent += 1
 
     def take_setpoints(self, t_ns: int) -> None:
-        """Faults due at t, SimOdrives ``process(t)``, their torques become the robot's command."""
+        """Faults due at t, simulated drivers ``process(t)``, their torques become the robot's command."""
         self._inject(t_ns)
-        for sim in self.sims.values():
-            sim.process(t_ns)
+        for od in self.sims.values():
+            od.process(t_ns)
+        for ak in self.mit_sims.values():
+            ak.process(t_ns)
         cmd = self.robot.tau_cmd_nm
-        for k, (sim, i, k_out) in enumerate(self.route):
+        for k, (sim, i, k_out, _) in enumerate(self.route):
             cmd[k] = k_out * sim.torque_cmd_nm[i]
         self.applied_nm[:] = cmd
 
@@ -305,13 +378,13 @@ class MotorRig:
         ws = r.wheel_speed_rad_s()
         delta = r.delta_rad
         ddelta = r.steer_rate_rad_s
-        for k, (sim, i, k_out) in enumerate(self.route):
+        for k, (sim, i, k_out, unit) in enumerate(self.route):
             if k < 4:
                 pos, vel = r.wheel_angle_rad[k], ws[k]
             else:
                 pos, vel = delta[k - 4], ddelta[k - 4]
-            # motor turns = output rad · gear / (sign · 2π) = output rad · k_out / 2π  (sign = ±1)
-            sim.set_feedback(i, pos * k_out / TWO_PI, vel * k_out / TWO_PI)
+            # motor rad = output rad · gear / sign = output rad · k_out (sign = ±1); ODrive: in turns
+            sim.set_feedback(i, pos * k_out / unit, vel * k_out / unit)
 
 
 def imu_sim_config(sc: Scenario, seed: int) -> ImuSimConfig:
