@@ -69,6 +69,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from drivers.canid import CAN_ERR_FLAG, CAN_ERR_MASK, STANDARD_ID_MAX
+from drivers.mavframe import MAVLINK_MAX_FRAME_BYTES
 from drivers.specs import LogConfig, RecordedConfig
 
 LOG = logging.getLogger("agro.flightlog")
@@ -86,7 +87,7 @@ DEFAULT_DBC_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.dbc
 
 TLOG_STAMP = struct.Struct(">Q")          # µs since the epoch, big-endian (pymavlink tlog layout)
 MAX_CAN_DATA = 64                          # CAN FD payload; classic frames use 8
-MAX_MAVLINK_BYTES = 280                    # MAVLink2 maximum frame incl. signature
+MAX_MAVLINK_BYTES = MAVLINK_MAX_FRAME_BYTES   # MAVLink2 maximum frame incl. signature
 
 
 # ------------------------------------------------------------- pure helpers ---

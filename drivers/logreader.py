@@ -30,13 +30,14 @@ from drivers.flightlog import (
     TLOG_STAMP,
     list_flights,
 )
-
-MAVLINK1_STX = 0xFE
-MAVLINK2_STX = 0xFD
-MAVLINK1_OVERHEAD = 8         # stx len seq sys comp msgid + crc16
-MAVLINK2_OVERHEAD = 12        # stx len incompat compat seq sys comp msgid(3) + crc16
-MAVLINK2_SIGNATURE = 13
-MAVLINK_IFLAG_SIGNED = 0x01
+from drivers.mavframe import (
+    MAVLINK1_OVERHEAD_BYTES,
+    MAVLINK1_STX,
+    MAVLINK2_OVERHEAD_BYTES,
+    MAVLINK2_SIGNATURE_BYTES,
+    MAVLINK2_STX,
+    MAVLINK_IFLAG_SIGNED,
+)
 
 _CANDUMP = re.compile(
     r"^\((?P<sec>\d+)\.(?P<frac>\d{1,9})\)\s+(?P<chan>\S+)\s+(?P<id>[0-9A-Fa-f]{1,8})"
@@ -191,11 +192,11 @@ def _frame_len(buf: bytes | bytearray, o: int) -> int | None:
     stx = buf[o]
     if stx == MAVLINK2_STX:
         if o + 2 >= len(buf):
-            return MAVLINK2_OVERHEAD
-        n = MAVLINK2_OVERHEAD + buf[o + 1]
-        return n + MAVLINK2_SIGNATURE if buf[o + 2] & MAVLINK_IFLAG_SIGNED else n
+            return MAVLINK2_OVERHEAD_BYTES
+        n = MAVLINK2_OVERHEAD_BYTES + buf[o + 1]
+        return n + MAVLINK2_SIGNATURE_BYTES if buf[o + 2] & MAVLINK_IFLAG_SIGNED else n
     if stx == MAVLINK1_STX:
-        return MAVLINK1_OVERHEAD + (buf[o + 1] if o + 1 < len(buf) else 0)
+        return MAVLINK1_OVERHEAD_BYTES + (buf[o + 1] if o + 1 < len(buf) else 0)
     return None
 
 

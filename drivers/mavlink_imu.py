@@ -56,6 +56,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from drivers.imu import ImuSample, ImuSource, ImuStats
+from drivers.mavframe import MAVLINK2_OVERHEAD_BYTES, MAVLINK2_STX
 from drivers.mavlink_link import (
     BadFrame,
     MavlinkCodec,
@@ -331,7 +332,8 @@ class MavlinkImu(ImuSource):
         and reports bad CRCs, garbage and the rest). Same decoding as pymavlink's ``decode``:
         CRC-16/MCRF4XX over header[1:] ‖ payload ‖ CRC_EXTRA, a truncated payload zero-extended."""
         n = len(data)
-        if n < 12 or data[0] != 0xFD or data[2] != 0 or n != data[1] + 12:
+        if (n < MAVLINK2_OVERHEAD_BYTES or data[0] != MAVLINK2_STX or data[2] != 0
+                or n != data[1] + MAVLINK2_OVERHEAD_BYTES):
             return None
         mid = data[7] | (data[8] << 8) | (data[9] << 16)
         if mid == MSG_ATTITUDE:

@@ -34,12 +34,11 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from drivers.errors import ConfigError, SensorError
+from drivers.mavframe import MAVLINK2_OVERHEAD_BYTES, MAVLINK2_SIGNATURE_BYTES
 
 # Wire size of a MAVLink2 frame: 10-byte header + payload + 2-byte CRC (+13 when signed).
 # The payload size (with extensions) is the generated unpacker's; MAVLink2 may truncate
 # trailing zero bytes, so real frames are at most this long (ATTITUDE 40, HIGHRES_IMU 75).
-MAVLINK2_OVERHEAD_BYTES = 12
-MAVLINK2_SIGNATURE_BYTES = 13
 SERIAL_BITS_PER_BYTE = 10   # start + 8 data + stop
 _NO_FDS: list[Any] = []
 

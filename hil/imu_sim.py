@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from drivers.mavframe import MAVLINK2_SIGNATURE_BYTES, MAVLINK_IFLAG_SIGNED
 from drivers.mavlink_link import MavlinkCodec, MavlinkTransport, PymavlinkTransport, parse_signing_key
 
 G0_M_S2 = 9.80665
@@ -269,7 +270,7 @@ class ImuSimulator:
             return
         if self._fault(ImuFaultKind.BAD_CRC, t_s) is not None:
             buf = bytearray(data)
-            i = len(buf) - 2 - (13 if buf[2] & mavlink2.MAVLINK_IFLAG_SIGNED else 0)
+            i = len(buf) - 2 - (MAVLINK2_SIGNATURE_BYTES if buf[2] & MAVLINK_IFLAG_SIGNED else 0)
             buf[i] ^= 0xFF
             buf[i + 1] ^= 0x5A
             data = bytes(buf)
