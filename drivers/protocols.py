@@ -23,8 +23,6 @@ from drivers import cansimple, mit
 from drivers.errors import ProtocolError
 from drivers.specs import MotorConfig
 
-PROTOCOL_NAMES = ("odrive", "mit")
-
 
 def torque_command_id(motor: MotorConfig) -> int:
     """The frame id that carries ``motor``'s torque command."""
