@@ -3,7 +3,7 @@
 Every reader is tolerant: a truncated file, a corrupt line, a garbage MAVLink record
 is reported as a :class:`LogIssue` naming the file and the line (text files) or byte
 offset (``.tlog``), and everything else in the file is still returned. Only a file
-that cannot be opened at all raises :class:`~firmware_py.errors.LogFormatError`.
+that cannot be opened at all raises :class:`~drivers.errors.LogFormatError`.
 
 Times: the files carry wall-clock stamps (firmware clock + ``clock_offset_ns`` from
 ``meta.json``); readers return ``t_ns`` on the *firmware* clock, exact to the µs.
@@ -19,25 +19,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivers.canid import CAN_ERR_FLAG, CAN_ERR_MASK, STANDARD_ID_MAX
+from drivers.errors import LogFormatError
 from drivers.flightlog import (
     CAN_LOG_NAME,
     FORMAT_NAME,
     META_NAME,
-    STANDARD_ID_MAX,
     TELEMETRY_NAME,
     TLOG_NAME,
     TLOG_STAMP,
     list_flights,
 )
-from drivers.tap import CAN_ERR_FLAG, CAN_ERR_MASK
-from firmware_py.errors import LogFormatError
-
-MAVLINK1_STX = 0xFE
-MAVLINK2_STX = 0xFD
-MAVLINK1_OVERHEAD = 8         # stx len seq sys comp msgid + crc16
-MAVLINK2_OVERHEAD = 12        # stx len incompat compat seq sys comp msgid(3) + crc16
-MAVLINK2_SIGNATURE = 13
-MAVLINK_IFLAG_SIGNED = 0x01
+from drivers.mavframe import (
+    MAVLINK1_OVERHEAD_BYTES,
+    MAVLINK1_STX,
+    MAVLINK2_OVERHEAD_BYTES,
+    MAVLINK2_SIGNATURE_BYTES,
+    MAVLINK2_STX,
+    MAVLINK_IFLAG_SIGNED,
+)
 
 _CANDUMP = re.compile(
     r"^\((?P<sec>\d+)\.(?P<frac>\d{1,9})\)\s+(?P<chan>\S+)\s+(?P<id>[0-9A-Fa-f]{1,8})"
@@ -192,11 +192,11 @@ def _frame_len(buf: bytes | bytearray, o: int) -> int | None:
     stx = buf[o]
     if stx == MAVLINK2_STX:
         if o + 2 >= len(buf):
-            return MAVLINK2_OVERHEAD
-        n = MAVLINK2_OVERHEAD + buf[o + 1]
-        return n + MAVLINK2_SIGNATURE if buf[o + 2] & MAVLINK_IFLAG_SIGNED else n
+            return MAVLINK2_OVERHEAD_BYTES
+        n = MAVLINK2_OVERHEAD_BYTES + buf[o + 1]
+        return n + MAVLINK2_SIGNATURE_BYTES if buf[o + 2] & MAVLINK_IFLAG_SIGNED else n
     if stx == MAVLINK1_STX:
-        return MAVLINK1_OVERHEAD + (buf[o + 1] if o + 1 < len(buf) else 0)
+        return MAVLINK1_OVERHEAD_BYTES + (buf[o + 1] if o + 1 < len(buf) else 0)
     return None
 
 
