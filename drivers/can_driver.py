@@ -8,7 +8,17 @@ and :class:`drivers.mit.MitDriver` (CubeMars MIT mode). Per axis ``i``:
   (:meth:`_pack_torque`) and :meth:`send_torques` sends it: no allocation in the hot path.
 - :meth:`poll` drains at most :data:`MAX_FRAMES_PER_POLL` frames (non-blocking), hands each
   to the protocol's :meth:`_handle`, and until every axis is confirmed resends the protocol's
-  start-up request (:meth:`_request_start`) every ``startup_retry_ms``.
+  start-up request (:meth:`_request_start`) every ``startup_retry_ms``. An exception while
+  receiving (the bus's ``recv``, e.g. a udp_multicast datagram that is not a python-can frame,
+  or the protocol's decode) is garbage: counted in ``stats.garbage_frames`` /
+  ``stats.receive_errors`` and the drain goes on (at most :data:`MAX_RECV_ERRORS_PER_POLL`
+  per poll, so a receive path that fails every time cannot stall the loop; a dead bus is then
+  found by the heartbeat timeout). Only send failures and health checks are faults.
+- Start-up window: :meth:`start` sends the start-up requests, but the window in which every
+  axis must be heard (``can.heartbeat_timeout_ms``) and confirmed (``startup_timeout_ms``) opens
+  at the first :meth:`poll` — the first loop cycle's receive — and silence is judged only
+  after it, so a stall between ``start`` and the first cycle (real-time set-up, page locking)
+  cannot fault axes whose heartbeats are waiting in the receive queue.
 - :meth:`fault_reason` returns the protocol's first fault (:meth:`_find_fault`), latched until
   :meth:`start`; a failed send is a fault naming the motor (or frame id), the bus and the
   exception, and a received SocketCAN bus-off error frame (class bit ``CAN_ERR_BUSOFF``) is a
@@ -27,20 +37,22 @@ from firmware_py.config import CanConfig, MotorConfig
 from firmware_py.errors import ConfigError
 
 MAX_FRAMES_PER_POLL = 512      # bound the drain so a flooded bus cannot stall the loop
+MAX_RECV_ERRORS_PER_POLL = 32  # receive exceptions per poll before the drain waits for the next cycle
 CAN_ERR_BUSOFF = 0x40          # SocketCAN error-frame class bit (linux/can/error.h)
 
 
 class DriverStats:
     """Counters of one driver (updated in place; shared by OdriveDriver and MitDriver)."""
 
-    __slots__ = ("echo_frames", "frames_rx", "garbage_frames", "last_protocol_error", "send_failures",
-                 "unknown_frames")
+    __slots__ = ("echo_frames", "frames_rx", "garbage_frames", "last_protocol_error", "receive_errors",
+                 "send_failures", "unknown_frames")
 
     def __init__(self) -> None:
         self.frames_rx = 0
         self.unknown_frames = 0       # foreign node ids, unknown cmds, extended ids, remote frames
         self.echo_frames = 0          # host commands seen on the bus (udp_multicast loops them back)
-        self.garbage_frames = 0       # known id, payload that does not parse
+        self.garbage_frames = 0       # known id, payload that does not parse; anything recv/decode raised
+        self.receive_errors = 0       # of those: exceptions raised by the bus's recv or the decode
         self.send_failures = 0
         self.last_protocol_error = ""
 
@@ -97,6 +109,7 @@ class CanAxesDriver(MotorDriver):
         self._running = False                   # all axes confirmed once: faults now count
         self._stopped = False                   # after safe_stop: torque forced to 0
         self._start_ns = 0
+        self._window_open = False               # the first poll after start() opened the start-up window
         self._last_request_ns = 0
         self._send_error = ""
         self._bus_off = False                   # a SocketCAN bus-off error frame was received
@@ -139,6 +152,13 @@ class CanAxesDriver(MotorDriver):
             return False
         return True
 
+    def _note_receive_error(self, what: str, exc: Exception) -> None:
+        """An exception while receiving: garbage, counted, never a fault."""
+        st = self.stats
+        st.garbage_frames += 1
+        st.receive_errors += 1
+        st.last_protocol_error = f"bus {self.bus_name!r}: {what}: {type(exc).__name__}: {exc}"
+
     def _note_error_frame(self, msg: can.Message) -> None:
         """A received SocketCAN error frame: remember bus-off (a fault until :meth:`start`)."""
         if msg.arbitration_id & CAN_ERR_BUSOFF:
@@ -161,6 +181,7 @@ class CanAxesDriver(MotorDriver):
         self._send_error = ""
         self._bus_off = False
         self._start_ns = now_ns
+        self._window_open = False
         self._last_request_ns = now_ns
         for i in range(self._n):
             self._confirmed[i] = False
@@ -174,15 +195,35 @@ class CanAxesDriver(MotorDriver):
 
     # ---------------------------------------------------------------- poll ---
     def poll(self, now_ns: int) -> int:
-        """Drain the receive queue (non-blocking); update feedback; drive the start-up sequence."""
+        """Drain the receive queue (non-blocking); update feedback; drive the start-up sequence.
+
+        The first poll after :meth:`start` opens the start-up window (see the module docstring).
+        Never raises for what it receives: an exception from ``recv`` or the decode is garbage."""
+        if self._started and not self._window_open:
+            self._window_open = True
+            self._start_ns = now_ns
         count = 0
+        errors = 0
         bus = self.bus
         while count < MAX_FRAMES_PER_POLL:
-            msg = bus.recv(timeout=0)
+            try:
+                msg = bus.recv(timeout=0)
+            except Exception as exc:   # noqa: BLE001 - whatever the backend raises for a bad datagram
+                errors += 1
+                self._note_receive_error("receive", exc)
+                if errors >= MAX_RECV_ERRORS_PER_POLL:
+                    break
+                continue
             if msg is None:
                 break
             count += 1
-            self._handle(msg, now_ns)
+            try:
+                self._handle(msg, now_ns)
+            except Exception as exc:   # noqa: BLE001 - a frame that breaks the decode is garbage
+                errors += 1
+                self._note_receive_error(f"frame 0x{msg.arbitration_id:X}", exc)
+                if errors >= MAX_RECV_ERRORS_PER_POLL:
+                    break
         self.stats.frames_rx += count
         if self._started and not self._running and not self._stopped:
             if all(self._confirmed):
@@ -229,7 +270,7 @@ class CanAxesDriver(MotorDriver):
         fb = self.feedback[i]
         timeout = self._heartbeat_timeout_ns
         if fb.heartbeat_rx_ns < 0:
-            if now_ns - self._start_ns > timeout:
+            if self._window_open and now_ns - self._start_ns > timeout:
                 return f"{self._labels[i]}: {self._SILENT_TEXT} within {timeout / 1e6:g} ms of start-up"
         elif now_ns - fb.heartbeat_rx_ns > timeout:
             age_ms = (now_ns - fb.heartbeat_rx_ns) / 1e6

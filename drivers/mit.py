@@ -275,7 +275,7 @@ class MitDriver(CanAxesDriver):
             err = self.feedback[i].axis_error
             if err:
                 return f"{self._labels[i]}: motor error {err} ({MitError(err).name})"
-        if not self._running and now_ns - self._start_ns > self._startup_timeout_ns:
+        if not self._running and self._window_open and now_ns - self._start_ns > self._startup_timeout_ns:
             for i in range(self._n):
                 if not self._confirmed[i]:
                     return (f"{self._labels[i]}: start-up: no reply to "

@@ -164,7 +164,7 @@ class OdriveDriver(CanAxesDriver):
                                if self.disarm_reason[i] else ""))
                 if fb.axis_state != _CLOSED_LOOP:
                     return f"{self._labels[i]}: left closed loop, axis state {_state_name(fb.axis_state)}"
-        if not self._running and now_ns - self._start_ns > self._startup_timeout_ns:
+        if not self._running and self._window_open and now_ns - self._start_ns > self._startup_timeout_ns:
             for i in range(self._n):
                 if not self._confirmed[i]:
                     fb = self.feedback[i]

@@ -157,6 +157,7 @@ class Firmware:
         self.last_exception = ""
         self.send_failures = 0
         self.last_send_error = ""
+        self.receive_errors = 0         # exceptions from a driver's poll (counted, not a fault)
         self._overrun_burst = False
         self._grid_start_ns: int | None = None   # t of deadline 0 (first run); later runs continue the grid
         self._grid_k = 0                         # index of the next deadline
@@ -417,9 +418,13 @@ class Firmware:
                     break
         state = self.state = sm.state
 
-        # ---- receive feedback for the next cycle
+        # ---- receive feedback for the next cycle (an exception while receiving is garbage, not a
+        # fault: a dead receive path is found by the drivers' heartbeat timeout)
         for rt in self._routes:
-            rt.driver.poll(now)
+            try:
+                rt.driver.poll(now)
+            except Exception:   # noqa: BLE001
+                self.receive_errors += 1
 
         self._record(now)
         self.cycle += 1

@@ -109,9 +109,11 @@ class StateMachine:
         "_req_clear",
         "_req_disarm",
         "_req_launch",
+        "armed_faults",
         "entered_ns",
         "fault_code",
         "fault_reason",
+        "first_armed_fault",
         "freefall_hold_ns",
         "freefall_m_s2",
         "freefall_since_ns",
@@ -136,6 +138,8 @@ class StateMachine:
         self.transitions = 0
         self.last_event: Event | None = None
         self.rejected = 0                    # commands dropped (e.g. arm while FAULT, launch not ARMED)
+        self.armed_faults = 0                # faults latched while ARMED or AIRBORNE (agro run's exit status)
+        self.first_armed_fault = ""          # "CODE: reason" of the first of them
         self._req_arm = cfg.arm_on_start
         self._req_disarm = False
         self._req_launch = False
@@ -175,6 +179,10 @@ class StateMachine:
     def _enter_fault(self, now_ns: int, fault_code: int, fault_reason: str) -> None:
         """FAULT with this cause, unless already in FAULT (the first cause is kept)."""
         if self.state is not State.FAULT:
+            if self.state is State.ARMED or self.state is State.AIRBORNE:
+                self.armed_faults += 1
+                if not self.first_armed_fault:
+                    self.first_armed_fault = f"{FaultCode(fault_code).name}: {fault_reason}"
             self._fire(Event.FAULT, now_ns)
             self.fault_code = FaultCode(fault_code)
             self.fault_reason = fault_reason

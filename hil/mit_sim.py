@@ -16,6 +16,8 @@ import can
 from drivers import mit
 from firmware_py.errors import ProtocolError
 
+MAX_RECV_ERRORS = 64     # undecodable datagrams handled per process() before the rest waits
+
 
 class SimMit:
     """AK motors with the given CAN ids (all with the same encoding ranges)."""
@@ -82,8 +84,21 @@ class SimMit:
         self._reply(i, now_ns)
 
     def process(self, now_ns: int) -> int:
+        """Handle what is queued; a datagram the bus cannot decode (``recv`` raises) is garbage."""
         n = 0
-        while (msg := self.bus.recv(timeout=0)) is not None:
+        errors = 0
+        while True:
+            try:
+                msg = self.bus.recv(timeout=0)
+            except Exception as exc:   # noqa: BLE001 - e.g. a non-CAN datagram on a udp_multicast port
+                self.rx_garbage += 1
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                errors += 1
+                if errors >= MAX_RECV_ERRORS:
+                    break
+                continue
+            if msg is None:
+                break
             n += 1
             try:
                 self._handle(msg, now_ns)

@@ -32,6 +32,8 @@ import can
 from drivers import cansimple as cs
 from firmware_py.errors import ProtocolError
 
+MAX_RECV_ERRORS = 64     # undecodable datagrams handled per process() before the rest waits
+
 _CL = int(cs.AxisState.CLOSED_LOOP_CONTROL)
 _IDLE = int(cs.AxisState.IDLE)
 
@@ -196,8 +198,17 @@ class SimOdrive:
     def process(self, now_ns: int) -> int:
         """Drain received frames, run the watchdog, emit periodic frames due by ``now_ns``."""
         n = 0
+        errors = 0
         while True:
-            msg = self.bus.recv(timeout=0)
+            try:
+                msg = self.bus.recv(timeout=0)
+            except Exception as exc:   # noqa: BLE001 - e.g. a non-CAN datagram on a udp_multicast port
+                self.rx_garbage += 1
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                errors += 1
+                if errors >= MAX_RECV_ERRORS:
+                    break
+                continue
             if msg is None:
                 break
             n += 1

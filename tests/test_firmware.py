@@ -251,15 +251,19 @@ def test_exception_in_the_law_is_a_fault_not_a_crash(cfg: Config) -> None:
     assert tick(fw, clock) is State.IDLE
 
 
-@pytest.mark.parametrize("where", ["imu_poll", "driver_poll"])
-def test_exception_in_io_is_a_fault_with_zero_frames(cfg: Config, where: str) -> None:
+def test_exception_in_imu_io_is_a_fault_with_zero_frames(cfg: Config) -> None:
     fw, imu, hubs, steer, clock = airborne(cfg)
-    if where == "imu_poll":
-        imu.raise_on_poll = OSError("socket closed")
-    else:
-        steer.raise_on_poll = RuntimeError("driver bug")
+    imu.raise_on_poll = OSError("socket closed")
     tick(fw, clock)
     _expect_fault_now(fw, hubs, steer, clock.now_ns(), FaultCode.EXCEPTION)
+
+
+def test_exception_while_a_driver_receives_is_counted_not_a_fault(cfg: Config) -> None:
+    fw, _imu, hubs, steer, clock = airborne(cfg)
+    steer.raise_on_poll = RuntimeError("undecodable datagram")
+    assert tick(fw, clock, 5) is State.AIRBORNE
+    assert fw.receive_errors == 5 and fw.exceptions == 0
+    assert any(t != 0.0 for t in last_torques(hubs))      # the cycle went on: torque still commanded
 
 
 def test_clear_is_refused_while_the_cause_remains_and_restarts_faulted_drivers(cfg: Config) -> None:

@@ -5,8 +5,18 @@
 Start-up order: config → CAN buses (one clear error line if one cannot be opened, e.g.
 no SocketCAN here) → flight recorder (``log.dir``) → drivers + MAVLink IMU + law →
 status thread → real-time setup of the main thread (SCHED_FIFO/mlockall/affinity, one
-warning for what is not permitted) → loop. The loop runs in the main thread; the status
-line (once a second) comes from a normal-priority thread started before the RT setup.
+warning for what is not permitted) → ``fw.start()`` (IMU open, drivers' start-up requests)
+→ loop. Everything slow or allocating happens before ``fw.start()``, and the drivers'
+start-up window opens at the first cycle's receive, so nothing is judged against a window
+that real-time set-up ate. The loop runs in the main thread; the status line (once a
+second) comes from a normal-priority thread started before the RT setup.
+
+``--duration S`` is wall-clock time from the start of the loop (a timer ends it), not a
+cycle count: overruns do not stretch it.
+
+Exit status: 0 for a clean run; :data:`EXIT_FAULT` (3) when the run stopped in FAULT or a
+fault was latched while ARMED or AIRBORNE (even if cleared later); 2 for bad input
+(config, flags, a bus that cannot be opened); 130 for Ctrl-C before the loop runs.
 
 Signals: SIGINT/SIGTERM end the loop; on the way out every driver gets zero torque and
 its axes go idle (``Firmware.shutdown``), then the counters are printed.
@@ -35,6 +45,7 @@ from firmware_py.rt import apply_realtime
 from firmware_py.state_machine import FaultCode, State
 
 GIL_SWITCH_S = 0.0005
+EXIT_FAULT = 3      # stopped in FAULT, or a fault latched while ARMED/AIRBORNE
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -149,24 +160,32 @@ def run(args: argparse.Namespace) -> int:
     status = StatusPrinter(fw)
     report = None
     switch_prev = sys.getswitchinterval()
+    timer: threading.Timer | None = None
     try:
-        fw.start()
-        if args.arm:
-            fw.arm()
         status.start()                              # before RT: the thread keeps SCHED_OTHER
         # A busy helper thread (flight-log writer) can hold the GIL for a whole switch
         # interval (5 ms default) before the woken loop thread gets it: ask for a handover
         # after at most GIL_SWITCH_S instead.
         sys.setswitchinterval(GIL_SWITCH_S)
         if not args.no_rt:
+            # before fw.start(): mlockall / SCHED_FIFO take hundreds of ms here
             report = apply_realtime(cfg.loop)
+        fw.start()
+        if report is not None:
             report.gc_frozen = gc.get_freeze_count()
             print(report.summary(), flush=True)
-        n = None if args.duration is None else max(1, round(args.duration * cfg.control.rate_hz))
+        if args.arm:
+            fw.arm()
         print(f"agro run: law {law.name}, {cfg.control.rate_hz:g} Hz, {len(fw.drivers)} drivers; "
               f"SIGUSR1 arm, SIGUSR2 clear fault, Ctrl-C stop", flush=True)
-        fw.run(max_cycles=n, stop=stop)
+        if args.duration is not None:
+            timer = threading.Timer(args.duration, stop.set)
+            timer.daemon = True
+            timer.start()
+        fw.run(stop=stop)
     finally:
+        if timer is not None:
+            timer.cancel()
         fw.shutdown()                               # zero torque + idle on every axis, never raises
         status.stop()
         sys.setswitchinterval(switch_prev)
@@ -181,4 +200,18 @@ def run(args: argparse.Namespace) -> int:
     print(st.one_line(), flush=True)
     if fw.exceptions:
         print(f"exceptions in the step: {fw.exceptions} (last: {fw.last_exception})", file=sys.stderr)
+    return exit_status(fw)
+
+
+def exit_status(fw: Firmware) -> int:
+    """0 for a clean run; :data:`EXIT_FAULT` when it stopped in FAULT or a fault latched while armed
+    (the reason on stderr)."""
+    sm = fw.sm
+    if fw.state is State.FAULT:
+        print(f"agro run: exit {EXIT_FAULT}: stopped in FAULT ({fault_text(fw)})", file=sys.stderr)
+        return EXIT_FAULT
+    if sm.armed_faults:
+        print(f"agro run: exit {EXIT_FAULT}: {sm.armed_faults} fault(s) latched while armed "
+              f"(first: {sm.first_armed_fault})", file=sys.stderr)
+        return EXIT_FAULT
     return 0
