@@ -14,11 +14,12 @@ and :class:`drivers.mit.MitDriver` (CubeMars MIT mode). Per axis ``i``:
   ``stats.receive_errors`` and the drain goes on (at most :data:`MAX_RECV_ERRORS_PER_POLL`
   per poll, so a receive path that fails every time cannot stall the loop; a dead bus is then
   found by the heartbeat timeout). Only send failures and health checks are faults.
-- Start-up window: :meth:`start` sends the start-up requests, but the window in which every
-  axis must be heard (``can.heartbeat_timeout_ms``) and confirmed (``startup_timeout_ms``) opens
-  at the first :meth:`poll` — the first loop cycle's receive — and silence is judged only
-  after it, so a stall between ``start`` and the first cycle (real-time set-up, page locking)
-  cannot fault axes whose heartbeats are waiting in the receive queue.
+- Start-up window: :meth:`start` only resets; the first :meth:`poll` — the first loop cycle's
+  receive — sends the start-up requests and opens the window in which every axis must be
+  heard (``can.heartbeat_timeout_ms``) and confirmed (``startup_timeout_ms``); silence is
+  judged only after it. A stall between ``start`` and the first cycle (real-time set-up,
+  page locking) therefore neither faults healthy axes nor leaves them in closed loop without
+  torque setpoints (an ODrive's watchdog would trip).
 - :meth:`fault_reason` returns the protocol's first fault (:meth:`_find_fault`), latched until
   :meth:`start`; a failed send is a fault naming the motor (or frame id), the bus and the
   exception, and a received SocketCAN bus-off error frame (class bit ``CAN_ERR_BUSOFF``) is a
@@ -173,7 +174,8 @@ class CanAxesDriver(MotorDriver):
         return ""
 
     def start(self, now_ns: int) -> None:
-        """Reset faults and request start-up on every axis (non-blocking; :meth:`poll` drives it)."""
+        """Reset faults and begin start-up (non-blocking): the first :meth:`poll` sends every axis's
+        start-up request and opens the start-up window; later polls drive it."""
         self._started = True
         self._running = False
         self._stopped = False
@@ -186,7 +188,6 @@ class CanAxesDriver(MotorDriver):
         for i in range(self._n):
             self._confirmed[i] = False
             self.feedback[i].heartbeat_rx_ns = -1
-            self._request_start(i)
 
     @property
     def running(self) -> bool:
@@ -202,6 +203,9 @@ class CanAxesDriver(MotorDriver):
         if self._started and not self._window_open:
             self._window_open = True
             self._start_ns = now_ns
+            self._last_request_ns = now_ns
+            for i in range(self._n):
+                self._request_start(i)
         count = 0
         errors = 0
         bus = self.bus

@@ -321,3 +321,36 @@ def test_mixed_protocols_odrive_hubs_and_mit_steering(cfg: Config, raw_cfg: dict
             b.shutdown()
         odrv.bus.shutdown()
         mit_sim.bus.shutdown()
+
+
+def test_clock_stall_between_start_and_first_cycle_still_arms(cfg: Config) -> None:
+    """300 ms pass between fw.start() (start-up requests sent) and the first cycle, as when
+    mlockall / SCHED_FIFO set-up runs late; the peers are healthy and keep sending. The
+    drivers' start-up window opens at the first cycle's receive, so the run arms."""
+    r = Rig(cfg)
+    r.fw.start()
+    for _ in range(300):                      # the peers run, the firmware does not
+        r.clock.advance(P_NS)
+    assert r.clock.now_ns() == 300 * P_NS
+    r.fw.arm()
+    for _ in range(600):
+        if r.cycles(1) is State.ARMED:
+            break
+    assert r.fw.state is State.ARMED, r.fw.sm.fault_reason
+    assert r.fw.sm.fault_code is FaultCode.NONE and r.fw.sm.transitions == 1
+
+
+def test_start_up_window_is_judged_after_the_first_receive(cfg: Config) -> None:
+    """Silent peers still fault: heartbeat_timeout_ms after the first cycle, not before it."""
+    r = Rig(cfg)
+    for sim in r.sims.values():
+        for i in range(len(sim.axes)):
+            sim.stop_heartbeat(i)
+    r.fw.start()
+    r.clock.advance(300 * P_NS)
+    assert r.cycles(1) is State.IDLE                     # first cycle: nothing judged yet
+    timeout_cycles = round(cfg.can.heartbeat_timeout_ms)
+    r.cycles(timeout_cycles)
+    assert r.fw.state is State.IDLE
+    r.cycles(2)
+    assert r.fw.state is State.FAULT and "no heartbeat within" in r.fw.sm.fault_reason
