@@ -61,7 +61,7 @@ def test_bad_values(raw_cfg: dict[str, Any], section: str, key: str, value: Any,
 
 def test_duplicate_node_id_on_a_bus(raw_cfg: dict[str, Any]) -> None:
     raw_cfg["motor"][1]["node_id"] = raw_cfg["motor"][0]["node_id"]
-    with pytest.raises(ConfigError, match="node_id 1 on bus 'can0' is already used by 'hub1'"):
+    with pytest.raises(ConfigError, match="node_id 0 on bus 'can0' is already used by 'hub1'"):
         parse_config(raw_cfg)
 
 

@@ -21,6 +21,7 @@ from drivers.tap import RecordingBus
 from firmware_py import cli
 from firmware_py.assembly import build_firmware, open_buses
 from firmware_py.clock import SimClock
+from firmware_py.commands.run import EXIT_FAULT
 from firmware_py.config import Config, parse_config
 from firmware_py.errors import BusError
 from tests.test_firmware_fakes import FakeImu
@@ -71,7 +72,7 @@ def _assert_zero_then_idle(can_log: Path) -> None:
     assert meta.get("closed_utc") and not any(meta.get("dropped", {}).values()) and not meta.get("stopped"), \
         {k: meta.get(k) for k in ("counts", "dropped", "stopped", "closed_utc")}
     frames = _frames_by_node(can_log)
-    assert sorted(frames) == list(range(1, 9))
+    assert sorted(frames) == list(range(0, 8))
     for node, seq in frames.items():
         # the last two frames to every node: Set_Input_Torque(0.0), Set_Axis_State(IDLE = 1)
         assert seq[-2] == (0x0E, "0000000000000000"), (node, seq[-3:])
@@ -88,11 +89,12 @@ def test_run_on_virtual_buses_prints_counters_and_stops_safely(tmp_path: Path) -
     p = subprocess.run(_agro("run", "--config", str(cfg_path), "--duration", "0.3", "--no-rt",
                              "--log-dir", str(tmp_path / "logs")),
                        capture_output=True, text=True, timeout=120, cwd=REPO)
-    assert p.returncode == 0, p.stderr
-    assert re.search(r"^cycles 300, overruns \d+, period error p50/p99/max ", p.stdout, re.M), p.stdout
+    # no ODrive answers on these buses: the drivers' start-up heartbeat check faults → exit 3
+    assert p.returncode == EXIT_FAULT, p.stderr
+    assert re.search(r"^cycles \d+, overruns \d+, period error p50/p99/max ", p.stdout, re.M), p.stdout
     assert "step p50/p99/max" in p.stdout and "imu age n/a (no sample)" in p.stdout
-    # no ODrive answers on these buses: the drivers' start-up heartbeat check faults
-    assert "stopped in state FAULT (fault DRIVER: hub1 (node 1): no heartbeat" in p.stdout
+    assert "stopped in state FAULT (fault DRIVER: hub1 (node 0): no heartbeat" in p.stdout
+    assert f"agro run: exit {EXIT_FAULT}: stopped in FAULT (DRIVER: hub1 (node 0)" in p.stderr
     (flight,) = (tmp_path / "logs").iterdir()
     _assert_zero_then_idle(flight / "can.log")
 
@@ -117,7 +119,8 @@ def test_signals_arm_and_terminate(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
     text = "".join(out) + rest
-    assert proc.returncode == 0, err
+    # no ODrive answers: FAULT once the start-up window has passed (exit 3), else a clean stop
+    assert proc.returncode == (EXIT_FAULT if "stopped in state FAULT" in text else 0), (text, err)
     assert "agro run: stopped in state" in text and re.search(r"^cycles \d+, overruns", text, re.M)
     (flight,) = (tmp_path / "logs").iterdir()
     _assert_zero_then_idle(flight / "can.log")
@@ -161,7 +164,7 @@ def test_build_firmware_opens_wraps_and_closes_buses(cfg: Config) -> None:
     fw.step()
     tx = [f for f in rec.frames if not f[4]]
     assert {f[1] for f in tx} == {"can0", "can1"} and all(f[0] == 5_000 for f in tx)
-    assert {f[2] for f in tx if f[1] == "can0"} >= {(n << 5) | 0x0E for n in (1, 2, 3, 4)}
+    assert {f[2] for f in tx if f[1] == "can0"} >= {(n << 5) | 0x0E for n in (0, 1, 2, 3)}
     fw.shutdown()
     assert all(b.wrapped._is_shutdown for b in buses)  # type: ignore[attr-defined]
 

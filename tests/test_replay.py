@@ -118,8 +118,8 @@ def test_filters_by_node_message_and_time(flight: Path) -> None:
     dec = decode_flight(load_flight(flight))
     hub1 = filter_events(dec.events, nodes=["hub1"])
     assert hub1 and {e.motor for e in hub1} == {"hub1"}
-    by_id = filter_events(dec.events, nodes=["1"])
-    assert [id(e) for e in by_id] == [id(e) for e in hub1]         # hub1 has node_id 1
+    by_id = filter_events(dec.events, nodes=["0"])
+    assert [id(e) for e in by_id] == [id(e) for e in hub1]         # hub1 has node_id 0
     hb = filter_events(dec.events, messages=["heartbeat"])
     assert len(hb) == 4 * 8 and {e.message for e in hb} == {"Heartbeat"}
     win = filter_events(dec.events, messages=["Set_Input_Torque"], since_s=0.010, until_s=0.0125)
@@ -135,7 +135,7 @@ def test_formats_table_csv_json(flight: Path) -> None:
     assert len(table) == len(ev) + 1 and table[0].split()[0] == "t_s"
     assert "Set_Input_Torque" in table[1] and "Input_Torque=-0.5" in table[1]
     rows = list(csv.DictReader(io.StringIO(format_events(ev, "csv"))))
-    assert [r["message"] for r in rows] == [e.message for e in ev] and rows[0]["id"] == "0x04E"
+    assert [r["message"] for r in rows] == [e.message for e in ev] and rows[0]["id"] == "0x02E"
     doc = json.loads(format_events(ev, "json", flight=str(flight)))
     assert doc["flight"] == str(flight) and len(doc["events"]) == len(ev)
     assert doc["events"][0]["signals"]["Input_Torque"] == -0.5 and doc["events"][0]["motor"] == "hub2"
