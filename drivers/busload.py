@@ -15,7 +15,7 @@ frame: 111 bits without stuffing (the 3-bit IFS included), 135 worst case. (DESI
 Periodic traffic per motor:
 
 - ODrive CANSimple: Set_Input_Torque (DLC 8) at control.rate_hz, Heartbeat and
-  Get_Encoder_Estimates (DLC 8 each) at can.feedback_rate_hz.
+  Get_Encoder_Estimates (DLC 8 each) at can.feedback_rate_hz (heartbeats at can.heartbeat_rate_hz).
 - CubeMars MIT mode: a command (DLC 8) at control.rate_hz, and the motor answers every
   command with a reply (DLC 8), so two frames per motor and period.
 
@@ -100,13 +100,16 @@ class BusLoad:
         return sum(s.rate_hz for s in self.streams)
 
 
-def motor_streams(m: MotorConfig, control_rate_hz: float, feedback_rate_hz: float) -> tuple[FrameStream, ...]:
-    """The periodic frames one motor puts on its bus."""
+def motor_streams(m: MotorConfig, control_rate_hz: float, feedback_rate_hz: float,
+                  heartbeat_rate_hz: float | None = None) -> tuple[FrameStream, ...]:
+    """The periodic frames one motor puts on its bus (heartbeats at ``heartbeat_rate_hz``,
+    default ``feedback_rate_hz``)."""
     if m.protocol == "mit":
         return (FrameStream(m.name, "MIT command", control_rate_hz, 8),
                 FrameStream(m.name, "MIT reply", control_rate_hz, 8))
+    hb = feedback_rate_hz if heartbeat_rate_hz is None else heartbeat_rate_hz
     return (FrameStream(m.name, "Set_Input_Torque", control_rate_hz, 8),
-            FrameStream(m.name, "Heartbeat", feedback_rate_hz, 8),
+            FrameStream(m.name, "Heartbeat", hb, 8),
             FrameStream(m.name, "Get_Encoder_Estimates", feedback_rate_hz, 8))
 
 
@@ -117,7 +120,8 @@ def can_loads(cfg: Config) -> tuple[BusLoad, ...]:
         streams: list[FrameStream] = []
         for m in cfg.motors:
             if m.bus == b.name:
-                streams.extend(motor_streams(m, cfg.control.rate_hz, cfg.can.feedback_rate_hz))
+                streams.extend(motor_streams(m, cfg.control.rate_hz, cfg.can.feedback_rate_hz,
+                                             cfg.can.heartbeat_rate_hz))
         out.append(BusLoad(b.name, b.uri, b.bitrate, tuple(streams)))
     return tuple(out)
 
@@ -219,11 +223,7 @@ def check(cfg: Config) -> list[str]:
     if link.load_pct is not None and link.load_pct > ceiling:
         errors.append(f"MAVLink serial link {link.url!r}: load {link.load_pct:.1f} % of {link.baud} baud "
                       f"({link.bytes_per_s:.0f} B/s) exceeds can.load_ceiling_pct = {ceiling:g} %")
-    period_ms = 1000.0 / cfg.can.feedback_rate_hz
-    if cfg.can.heartbeat_timeout_ms < 2.0 * period_ms:
-        errors.append(f"can.heartbeat_timeout_ms = {cfg.can.heartbeat_timeout_ms:g} is shorter than two "
-                      f"heartbeat periods (2 x {period_ms:g} ms at can.feedback_rate_hz = "
-                      f"{cfg.can.feedback_rate_hz:g})")
+    # can.heartbeat_timeout_ms >= 2.5 periods of can.heartbeat_rate_hz is checked when the config loads
     role_limit = {"hub": cfg.robot.hub_torque_limit_nm, "steer": cfg.robot.steer_torque_limit_nm}
     for m in cfg.motors:
         if m.torque_limit_nm < role_limit[m.role]:

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from firmware_py.errors import ConfigError
+from firmware_py.feedback import conditioning_of_spread
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.toml"
 
@@ -23,6 +24,7 @@ LAW_NAMES = ("pd", "fl", "bs", "abs", "mintime")
 ARITHMETICS = ("float", "fixed")
 PROTOCOLS = ("odrive", "mit")
 ROLES = ("hub", "steer")
+HEARTBEAT_PERIODS_MIN = 2.5    # can.heartbeat_timeout_ms >= this many periods of can.heartbeat_rate_hz
 
 
 # ---------------------------------------------------------------- readers ---
@@ -144,6 +146,9 @@ class RobotParams:
     steer_min_deg: float
     steer_max_deg: float
     steer_slew_deg_s: float
+    # measured steering angles whose allocator conditioning (firmware_py/feedback.py) is below this
+    # refuse arming / fault in flight
+    min_allocation_conditioning: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -267,6 +272,7 @@ class CanConfig:
     feedback_rate_hz: float
     heartbeat_timeout_ms: float
     buses: tuple[BusConfig, ...]
+    heartbeat_rate_hz: float = 100.0   # what the drivers are set to send (ODrive's factory default: 10)
 
     def bus(self, name: str) -> BusConfig:
         for b in self.buses:
@@ -342,6 +348,7 @@ def _robot(t: _Table) -> RobotParams:
         steer_min_deg=t.number("steer_min_deg", default=-90.0, lo=-180.0, hi=180.0),
         steer_max_deg=t.number("steer_max_deg", default=90.0, lo=-180.0, hi=180.0),
         steer_slew_deg_s=t.number("steer_slew_deg_s", default=360.0, lo=0.0, lo_open=True),
+        min_allocation_conditioning=t.number("min_allocation_conditioning", default=0.1, lo=0.0, hi=0.99),
     )
     if r.steer_min_deg >= r.steer_max_deg:
         raise t.fail("steer_min_deg", f"a number < steer_max_deg = {r.steer_max_deg:g}", r.steer_min_deg)
@@ -349,6 +356,10 @@ def _robot(t: _Table) -> RobotParams:
         if not r.steer_min_deg <= d <= r.steer_max_deg:
             raise t.fail(f"steer_deg[{i}]", f"a number in [steer_min_deg, steer_max_deg] = "
                          f"[{r.steer_min_deg:g}, {r.steer_max_deg:g}]", d)
+    k = conditioning_of_spread(r.steer_deg[0] - r.steer_deg[1])
+    if k < r.min_allocation_conditioning:
+        raise t.fail("min_allocation_conditioning", f"a floor <= {k:.4f}, the allocation conditioning of "
+                     f"steer_deg = [{r.steer_deg[0]:g}, {r.steer_deg[1]:g}]", r.min_allocation_conditioning)
     t.reject_unknown()
     return r
 
@@ -475,12 +486,20 @@ def _can(t: _Table) -> CanConfig:
     names = [b.name for b in buses]
     if len(set(names)) != len(names):
         raise t.fail("bus", "unique bus names", names)
+    feedback_hz = t.number("feedback_rate_hz", default=100.0, lo=0.0, lo_open=True, hi=1000.0)
     c = CanConfig(
         load_ceiling_pct=t.number("load_ceiling_pct", default=70.0, lo=1.0, hi=100.0),
-        feedback_rate_hz=t.number("feedback_rate_hz", default=100.0, lo=0.0, lo_open=True, hi=1000.0),
+        feedback_rate_hz=feedback_hz,
         heartbeat_timeout_ms=t.number("heartbeat_timeout_ms", default=50.0, lo=0.0, lo_open=True),
         buses=tuple(buses),
+        heartbeat_rate_hz=t.number("heartbeat_rate_hz", default=feedback_hz, lo=0.0, lo_open=True, hi=1000.0),
     )
+    # a timeout must cover at least HEARTBEAT_PERIODS_MIN periods: one late or lost heartbeat is not a fault
+    min_ms = HEARTBEAT_PERIODS_MIN * 1e3 / c.heartbeat_rate_hz
+    if c.heartbeat_timeout_ms < min_ms:
+        raise t.fail("heartbeat_timeout_ms", f"at least {HEARTBEAT_PERIODS_MIN:g} heartbeat periods = "
+                     f"{min_ms:g} ms at can.heartbeat_rate_hz = {c.heartbeat_rate_hz:g}",
+                     c.heartbeat_timeout_ms)
     t.reject_unknown()
     return c
 
@@ -561,6 +580,15 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> Config:
         source=source,
     )
     root.reject_unknown()
+    st = cfg.control.steering
+    if st.mode == "reconfig":
+        for key in ("spread_min_deg", "spread_max_deg"):
+            spread = getattr(st, key)
+            if conditioning_of_spread(spread) < cfg.robot.min_allocation_conditioning:
+                raise ConfigError(f"{source}: control.steering.{key}: expected a spread whose allocation "
+                                  f"conditioning {conditioning_of_spread(spread):.4f} is >= "
+                                  f"robot.min_allocation_conditioning = {cfg.robot.min_allocation_conditioning:g}"
+                                  f", found {spread!r}")
     return cfg
 
 

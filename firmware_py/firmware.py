@@ -44,6 +44,7 @@ from firmware_py.clock import Clock
 from firmware_py.config import Config
 from firmware_py.control.base import AttitudeLaw, Reference
 from firmware_py.errors import ConfigError
+from firmware_py.feedback import SteeringCheck
 from firmware_py.limits import Limits, actuator_names, guard_body_rates
 from firmware_py.model import Allocator, AxisModel, clamp_axes
 from firmware_py.state_machine import FaultCode, State, StateMachine
@@ -138,6 +139,8 @@ class Firmware:
         self.limit_flags = 0
 
         self.names = actuator_names(cfg)
+        self.steer_check = SteeringCheck(self.names[4:8], p.steer_min_deg, p.steer_max_deg,
+                                         p.min_allocation_conditioning)
         self._routes, self._fb = self._map_axes(self.names, self.drivers)
         self._steer_fb = self._fb[4:8]
         self.stats = LoopStats(stats_capacity)
@@ -198,6 +201,14 @@ class Firmware:
             raise ConfigError(f"motor {missing[0]!r}: no driver axis drives it "
                               f"(missing: {', '.join(missing)})")
         return tuple(routes), tuple(f for f in fb if f is not None)
+
+    def arm_blocker(self) -> str:
+        """'' or why the steering feedback currently refuses arming (joint, value and limit)."""
+        sc = self.steer_check
+        if not sc.problem:
+            return ""
+        fb = self._fb
+        return sc.message(0.5 * (fb[4].pos_rad + fb[6].pos_rad), 0.5 * (fb[5].pos_rad + fb[7].pos_rad))
 
     # --------------------------------------------------------- commands ---
     def arm(self) -> None:
@@ -332,16 +343,25 @@ class Firmware:
         for i in range(4):
             w[i] = fb[i].vel_rad_s
         f1, f2, f3, f4 = fb[4], fb[5], fb[6], fb[7]
+        # steering angles are checked before they are believed (firmware_py/feedback.py): a failing
+        # check blocks arming, is a fault while ARMED/AIRBORNE, and never reaches the allocator
+        sc = self.steer_check
         if f1.vel_rx_ns >= 0 and f3.vel_rx_ns >= 0 and f2.vel_rx_ns >= 0 and f4.vel_rx_ns >= 0:
             d1 = 0.5 * (f1.pos_rad + f3.pos_rad)
             d2 = 0.5 * (f2.pos_rad + f4.pos_rad)
+            steer_bad = sc.check(f1.pos_rad, f2.pos_rad, f3.pos_rad, f4.pos_rad, d1, d2)
         else:
+            steer_bad = sc.no_feedback(0 if f1.vel_rx_ns < 0 else 1 if f2.vel_rx_ns < 0 else
+                                       2 if f3.vel_rx_ns < 0 else 3)
+        if steer_bad:
             d1, d2 = self.delta_rad[0], self.delta_rad[1]
-        if not (-_INF < d1 < _INF and -_INF < d2 < _INF and -_INF < w[0] < _INF and -_INF < w[1] < _INF
-                and -_INF < w[2] < _INF and -_INF < w[3] < _INF):
+            if active and not fault:
+                fault, reason = FaultCode.FEEDBACK_INVALID, sc.message(
+                    0.5 * (f1.pos_rad + f3.pos_rad), 0.5 * (f2.pos_rad + f4.pos_rad))
+        if not (-_INF < w[0] < _INF and -_INF < w[1] < _INF and -_INF < w[2] < _INF and -_INF < w[3] < _INF):
             if not fault:
                 fault, reason = FaultCode.FEEDBACK_INVALID, "motor feedback not finite"
-        else:
+        elif not steer_bad:
             dl = self.delta_rad
             if abs(d1 - dl[0]) > STEER_EPS_RAD or abs(d2 - dl[1]) > STEER_EPS_RAD:
                 dl[0] = d1
@@ -358,7 +378,7 @@ class Firmware:
                 sm.request_arm()
             elif req < 0:
                 sm.request_disarm()
-        can_arm = all_ready and not fault and age <= self.max_age_ns and accel_fresh
+        can_arm = all_ready and not fault and not steer_bad and age <= self.max_age_ns and accel_fresh
         acc_norm = math.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]) if accel_fresh else 0.0
         state = sm.update(now, fault, reason, acc_norm, accel_fresh, can_arm)
         self.state = state

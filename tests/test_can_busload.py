@@ -147,9 +147,6 @@ def test_uart_link_at_1khz_is_rejected_usb_and_udp_are_not(tmp_path: Path) -> No
 
 
 def test_other_checks(tmp_path: Path) -> None:
-    cfg = load_config(_variant(tmp_path, ("heartbeat_timeout_ms = 50.0", "heartbeat_timeout_ms = 15.0")))
-    assert busload.check(cfg) == ["can.heartbeat_timeout_ms = 15 is shorter than two heartbeat periods "
-                                  "(2 x 10 ms at can.feedback_rate_hz = 100)"]
     from firmware_py.config import load_raw
     raw = load_raw()
     raw["motor"][0]["protocol"] = "mit"

@@ -86,7 +86,8 @@ def status_line(fw: Firmware, prev_updates: int, dt_s: float) -> str:
     if s is State.FAULT:
         fault = f"  fault {fault_text(fw)}"
     elif fw.sm.arm_pending:
-        fault = "  (arm pending: waiting for IMU and drivers)"
+        blocker = fw.arm_blocker()
+        fault = f"  (arm refused: {blocker})" if blocker else "  (arm pending: waiting for IMU and drivers)"
     torque = fw.max_abs_torque_nm
     fw.max_abs_torque_nm = 0.0
     return (f"state {State(s).name:<8} imu {imu_hz:6.0f} Hz age {age_txt}  overruns {fw.stats.overruns}"
@@ -198,6 +199,8 @@ def run(args: argparse.Namespace) -> int:
           + (f" (fault {fault_text(fw)})"
              if fw.state is State.FAULT else ""), flush=True)
     print(st.one_line(), flush=True)
+    if fw.sm.arm_pending and fw.arm_blocker():
+        print(f"agro run: never armed: {fw.arm_blocker()}", file=sys.stderr)
     if fw.exceptions:
         print(f"exceptions in the step: {fw.exceptions} (last: {fw.last_exception})", file=sys.stderr)
     return exit_status(fw)
