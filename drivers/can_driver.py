@@ -212,7 +212,7 @@ class CanAxesDriver(MotorDriver):
         while count < MAX_FRAMES_PER_POLL:
             try:
                 msg = bus.recv(timeout=0)
-            except Exception as exc:   # noqa: BLE001 - whatever the backend raises for a bad datagram
+            except Exception as exc:
                 errors += 1
                 self._note_receive_error("receive", exc)
                 if errors >= MAX_RECV_ERRORS_PER_POLL:
@@ -223,7 +223,7 @@ class CanAxesDriver(MotorDriver):
             count += 1
             try:
                 self._handle(msg, now_ns)
-            except Exception as exc:   # noqa: BLE001 - a frame that breaks the decode is garbage
+            except Exception as exc:
                 errors += 1
                 self._note_receive_error(f"frame 0x{msg.arbitration_id:X}", exc)
                 if errors >= MAX_RECV_ERRORS_PER_POLL:

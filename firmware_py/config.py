@@ -585,10 +585,10 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> Config:
         for key in ("spread_min_deg", "spread_max_deg"):
             spread = getattr(st, key)
             if conditioning_of_spread(spread) < cfg.robot.min_allocation_conditioning:
+                floor = cfg.robot.min_allocation_conditioning
                 raise ConfigError(f"{source}: control.steering.{key}: expected a spread whose allocation "
                                   f"conditioning {conditioning_of_spread(spread):.4f} is >= "
-                                  f"robot.min_allocation_conditioning = {cfg.robot.min_allocation_conditioning:g}"
-                                  f", found {spread!r}")
+                                  f"robot.min_allocation_conditioning = {floor:g}, found {spread!r}")
     return cfg
 
 

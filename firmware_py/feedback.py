@@ -12,9 +12,9 @@ condition number) is::
 
     κ⁻¹(δ1, δ2) = σ_min / σ_max = sqrt((1 − |cos(δ1 − δ2)|) / (1 + |cos(δ1 − δ2)|)) = |tan(Δ/2)|,
 
-Δ = |δ1 − δ2| folded into [0°, 90°] (remainder modulo 180°) — 1 at the isotropic ±45° stance, 0 when both hub pairs push
-along one body axis (δ1 = δ2, e.g. an encoder without absolute position reporting 0 rad on every
-joint: the inverse then asks for ~1/κ⁻¹ times the torque the law wanted).
+Δ = |δ1 − δ2| folded into [0°, 90°] (remainder modulo 180°) — 1 at the isotropic ±45° stance,
+0 when both hub pairs push along one body axis (δ1 = δ2, e.g. an encoder without absolute
+position reporting 0 rad on every joint: the inverse then asks for ~1/κ⁻¹ times the torque the law wanted).
 
 The rule (:class:`SteeringCheck`), evaluated every cycle once all four joints have reported:
 
@@ -122,4 +122,5 @@ class SteeringCheck:
                     f"(robot.steer_min_deg, robot.steer_max_deg)")
         return (f"steering delta1 = {math.degrees(d1):.2f} deg ({n[0]}, {n[2]}), delta2 = "
                 f"{math.degrees(d2):.2f} deg ({n[1]}, {n[3]}): allocation conditioning "
-                f"{self.conditioning:.4f} below robot.min_allocation_conditioning = {self.min_conditioning:g}")
+                f"{self.conditioning:.4f} below robot.min_allocation_conditioning = "
+                f"{self.min_conditioning:g}")

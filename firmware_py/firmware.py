@@ -443,7 +443,7 @@ class Firmware:
         for rt in self._routes:
             try:
                 rt.driver.poll(now)
-            except Exception:   # noqa: BLE001
+            except Exception:
                 self.receive_errors += 1
 
         self._record(now)

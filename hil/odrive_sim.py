@@ -202,7 +202,7 @@ class SimOdrive:
         while True:
             try:
                 msg = self.bus.recv(timeout=0)
-            except Exception as exc:   # noqa: BLE001 - e.g. a non-CAN datagram on a udp_multicast port
+            except Exception as exc:
                 self.rx_garbage += 1
                 self.last_error = f"{type(exc).__name__}: {exc}"
                 errors += 1

@@ -182,8 +182,9 @@ def test_non_can_datagram_on_a_udp_multicast_bus_is_garbage_inside_private_netns
         pytest.skip(f"cannot create a private network namespace: {probe.stderr.strip()}")
     # a well-formed msgpack map that is not a python-can message, and plain bytes
     script = _NETNS_SCRIPT.replace("SYS_PAYLOAD", repr(msgpack.packb({"hello": 1})))
-    proc = subprocess.run(["unshare", "-n", "sh", "-c", f"{setup} && exec {sys.executable} -c \"$0\"", script],
-                          capture_output=True, text=True, check=False, cwd=ROOT, timeout=120)
+    cmd = f"{setup} && exec {sys.executable} -c \"$0\""
+    proc = subprocess.run(["unshare", "-n", "sh", "-c", cmd, script], capture_output=True,
+                          text=True, check=False, cwd=ROOT, timeout=120)
     assert proc.returncode == 0, proc.stderr
     errors, reason, ready, last = proc.stdout.split(" ", 3)
     assert int(errors) == 2, proc.stdout

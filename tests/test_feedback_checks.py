@@ -173,7 +173,8 @@ def test_no_steering_feedback_yet_refuses_to_arm(cfg: Config) -> None:
 def test_conditioning_floor_is_validated() -> None:
     raw = load_raw()
     raw["robot"]["min_allocation_conditioning"] = 1.5
-    with pytest.raises(ConfigError, match=r"robot.min_allocation_conditioning: expected a number <= 0.99, found 1.5"):
+    with pytest.raises(ConfigError, match=r"robot.min_allocation_conditioning: expected a number <= 0.99, "
+                                          r"found 1.5"):
         parse_config(raw)
     raw = load_raw()
     raw["robot"]["steer_deg"] = [10.0, 5.0]
@@ -231,7 +232,8 @@ def test_heartbeat_rate_defaults_to_the_feedback_rate() -> None:
 def test_shipped_node_ids_are_0_to_7_and_decodable_by_the_official_dbc() -> None:
     cantools = pytest.importorskip("cantools")
     odrive_can = pytest.importorskip("odrive_can")
-    db = cantools.database.load_file(str(Path(odrive_can.__file__).parent / "dbc" / "odrive-cansimple-0.6.10.dbc"))
+    dbc = Path(odrive_can.__file__).parent / "dbc" / "odrive-cansimple-0.6.10.dbc"
+    db = cantools.database.load_file(str(dbc))
     cfg = load_config()
     assert sorted(m.node_id for m in cfg.motors) == list(range(8))
     for m in cfg.motors:
