@@ -189,7 +189,18 @@ class HilResult:
         at_imp = self.extra.get("attitude_at_impact_rad")
         why: list[str] = []
         res: dict[str, Any] = {"expected": ex.outcome, "expected_text": ex.describe()}
-        if ex.outcome == "fault_zero_torque":
+        if ex.outcome == "never_flies":
+            if State.AIRBORNE in self.series.state:
+                why.append("went AIRBORNE")
+            last = self.last_nonzero_torque_frame_ns()
+            if last is not None:
+                why.append(f"non-zero torque frame at {last / 1e6:.1f} ms")
+            said = self.fault_reason or str(self.extra.get("arm_refused", ""))
+            res["refusal"] = said
+            if ex.reason_contains not in said:
+                why.append(f"fault / arm refusal {said!r} does not name {ex.reason_contains!r}")
+            achieved = "never_flies" if not why else "failed"
+        elif ex.outcome == "fault_zero_torque":
             t_inj = first_fault_ns(sc)
             assert t_inj is not None
             if t_fault is None:
@@ -314,7 +325,8 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
     period_ns = round(1e9 / cfg.control.rate_hz)
     clock = SimClock(0)
     fw_box: list[Firmware] = []
-    bus_faults = [(f, *fault_window_ns(sc, f)) for f in sc.faults if f.kind in ("can_drop", "bus_off")]
+    bus_faults = [(f, *fault_window_ns(sc, f)) for f in sc.faults
+                  if f.kind in ("can_drop", "bus_off", "can_datagram")]
     next_progress = [0]
 
     def on_advance(t0: int, t1: int) -> None:
@@ -335,6 +347,8 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
                     b.go_bus_off()
                 elif f.kind == "can_drop":
                     b.drop_probability = f.probability if start <= t0 < end else 0.0
+                elif f.kind == "can_datagram" and start <= t0 < end:
+                    b.datagrams_due += f.frames_per_ms * (t1 - t0) // 1_000_000
         rig.advance(t0, t1)
         ser.applied_nm.append(tuple(rig.applied_nm))
         ser.wheel_speed_rad_s.append(tuple(r.wheel_speed_rad_s()))
@@ -373,6 +387,9 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
         "flood_frames": rig.flood_sent,
         "driver_garbage_frames": sum(d.stats.garbage_frames for d in drivers),
         "driver_unknown_frames": sum(d.stats.unknown_frames for d in drivers),
+        "driver_receive_errors": sum(d.stats.receive_errors for d in drivers),
+        "non_can_datagrams": sum(b.datagrams_raised for b in fw_buses.values()),
+        "arm_refused": fw.arm_blocker() if fw.sm.arm_pending else "",
         "imu": {"sent": imu_rig.sim.stats.sent, "dropped": imu_rig.sim.stats.dropped,
                 "accepted": imu.stats.received, "invalid": imu.stats.invalid},
         "peak_wheel_speed_rad_s": float(np.max(np.abs(np.asarray(ser.wheel_speed_rad_s))))

@@ -16,7 +16,15 @@ Behaviour modelled on a real ODrive (0.6.x firmware), per axis:
 - Watchdog: in closed loop, no Set_Input_Torque for ``watchdog_ms`` → error
   WATCHDOG_TIMER_EXPIRED, IDLE (0 disables it).
 - Clear_Errors clears active errors and the disarm reason; Estop sets ESTOP_REQUESTED.
-- Garbage frames addressed to an axis are counted (``rx_garbage``) and ignored.
+- Garbage frames addressed to an axis are counted (``rx_garbage``) and ignored, and so is a
+  datagram the bus cannot decode (``recv`` raises, e.g. a non-CAN datagram on a udp_multicast
+  port).
+
+What outside peers showed, modelled too: a factory-configured ODrive heartbeats at 10 Hz
+(:data:`ODRIVE_DEFAULT_HEARTBEAT_HZ`, ``axis.config.can.heartbeat_msg_rate_ms = 100``; pass
+``heartbeat_rate_hz``), and an encoder without absolute position (``absolute_encoder=False``,
+an incremental encoder without index search; the odrive-can mock too) reports its position
+relative to power-up, i.e. 0 rad at start whatever the joint's real angle.
 
 Deterministic: :meth:`process` consumes everything queued and emits what is due by
 ``now_ns``; nothing depends on wall time. ``torque_cmd_nm[i]`` is the motor-side torque
@@ -34,6 +42,7 @@ from firmware_py.errors import ProtocolError
 
 MAX_RECV_ERRORS = 64     # undecodable datagrams handled per process() before the rest waits
 
+ODRIVE_DEFAULT_HEARTBEAT_HZ = 10.0     # ODrive's factory heartbeat_msg_rate_ms = 100
 _CL = int(cs.AxisState.CLOSED_LOOP_CONTROL)
 _IDLE = int(cs.AxisState.IDLE)
 
@@ -42,8 +51,8 @@ class SimAxis:
     """State of one simulated axis (public for tests and the HIL)."""
 
     __slots__ = ("axis_error", "axis_state", "control_mode", "disarm_reason", "heartbeat_enabled",
-                 "input_mode", "input_torque_nm", "last_setpoint_ns", "node_id", "pos_turns",
-                 "procedure_result", "trajectory_done", "vel_turns_s")
+                 "input_mode", "input_torque_nm", "last_setpoint_ns", "node_id", "pos_offset_turns",
+                 "pos_turns", "procedure_result", "trajectory_done", "vel_turns_s")
 
     def __init__(self, node_id: int) -> None:
         self.node_id = node_id
@@ -57,6 +66,7 @@ class SimAxis:
         self.input_torque_nm = 0.0
         self.last_setpoint_ns = 0
         self.pos_turns = 0.0
+        self.pos_offset_turns: float | None = None   # relative encoder: position at power-up
         self.vel_turns_s = 0.0
         self.heartbeat_enabled = True
 
@@ -65,7 +75,8 @@ class SimOdrive:
     """ODrive axes with the given node ids on ``bus`` (a bus of its own on the same channel)."""
 
     def __init__(self, bus: can.BusABC, node_ids: Sequence[int], *, heartbeat_rate_hz: float = 100.0,
-                 encoder_rate_hz: float = 100.0, watchdog_ms: float = 100.0, start_ns: int = 0) -> None:
+                 encoder_rate_hz: float = 100.0, watchdog_ms: float = 100.0, start_ns: int = 0,
+                 absolute_encoder: Sequence[bool] | bool = True) -> None:
         if len(set(node_ids)) != len(node_ids):
             raise ValueError(f"SimOdrive: duplicate node ids {list(node_ids)}")
         for n in node_ids:
@@ -76,6 +87,13 @@ class SimOdrive:
                              f"encoder {encoder_rate_hz}")
         self.bus = bus
         self.axes = tuple(SimAxis(n) for n in node_ids)
+        absolute = [absolute_encoder] * len(node_ids) if isinstance(absolute_encoder, bool) \
+            else list(absolute_encoder)
+        if len(absolute) != len(node_ids):
+            raise ValueError(f"SimOdrive: absolute_encoder: expected {len(node_ids)} flags, found {len(absolute)}")
+        for ax, a in zip(self.axes, absolute, strict=True):
+            if not a:
+                ax.pos_offset_turns = float("nan")   # captured by the first set_feedback
         self.node_ids = tuple(node_ids)
         self._axis_of_node = {n: i for i, n in enumerate(node_ids)}
         self.heartbeat_period_ns = round(1e9 / heartbeat_rate_hz)
@@ -93,9 +111,14 @@ class SimOdrive:
 
     # ---------------------------------------------------------- HIL hooks ---
     def set_feedback(self, i: int, pos_turns: float, vel_turns_s: float) -> None:
-        """Motor-side position/velocity the next encoder frame reports."""
-        self.axes[i].pos_turns = pos_turns
-        self.axes[i].vel_turns_s = vel_turns_s
+        """Motor-side position/velocity the next encoder frame reports (relative to the first
+        position given, for an axis without absolute encoder)."""
+        ax = self.axes[i]
+        off = ax.pos_offset_turns
+        if off is not None and off != off:
+            ax.pos_offset_turns = pos_turns
+        ax.pos_turns = pos_turns
+        ax.vel_turns_s = vel_turns_s
 
     def stop_heartbeat(self, i: int, stopped: bool = True) -> None:
         """Fault injection: axis i goes silent (no heartbeat, no encoder estimates), like a lost node."""
@@ -137,8 +160,10 @@ class SimOdrive:
             ax.axis_error, ax.axis_state, ax.procedure_result, ax.trajectory_done), now_ns)
 
     def _encoder(self, ax: SimAxis, now_ns: int) -> None:
-        self._tx(ax.node_id, cs.Cmd.GET_ENCODER_ESTIMATES,
-                 cs.encode_encoder_estimates(ax.pos_turns, ax.vel_turns_s), now_ns)
+        off = ax.pos_offset_turns
+        pos = ax.pos_turns if off is None else 0.0 if off != off else ax.pos_turns - off
+        self._tx(ax.node_id, cs.Cmd.GET_ENCODER_ESTIMATES, cs.encode_encoder_estimates(pos, ax.vel_turns_s),
+                 now_ns)
 
     def _handle(self, msg: can.Message, now_ns: int) -> None:
         if msg.is_error_frame or msg.is_extended_id:

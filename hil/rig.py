@@ -45,7 +45,9 @@ FLOOD_UNKNOWN_NODE = 40          # no configured motor uses this node id
 
 
 class FaultyBus(can.BusABC):
-    """A bus that loses frames (``drop_probability``, both directions) or is bus-off.
+    """A bus that loses frames (``drop_probability``, both directions) or is bus-off, or on which
+    ``datagrams_due`` datagrams that are not CAN frames arrive (``recv`` raises
+    :class:`can.CanOperationError` for each, as python-can's udp_multicast backend does).
 
     Bus-off: ``send`` raises :class:`can.CanOperationError` and one SocketCAN-style error
     frame (class CAN_ERR_BUSOFF) is delivered to ``recv``, as a real controller reports it.
@@ -67,6 +69,8 @@ class FaultyBus(can.BusABC):
         self.dropped_tx = 0
         self.dropped_rx = 0
         self.refused_tx = 0
+        self.datagrams_due = 0
+        self.datagrams_raised = 0
 
     def go_bus_off(self) -> None:
         if not self.bus_off:
@@ -84,6 +88,10 @@ class FaultyBus(can.BusABC):
         self.sent += 1
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self.datagrams_due > 0:
+            self.datagrams_due -= 1
+            self.datagrams_raised += 1
+            raise can.CanOperationError("could not unpack received message")
         if self._error_frame_due:
             self._error_frame_due = False
             return can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, dlc=8,
@@ -222,10 +230,13 @@ class MotorRig:
         for b in cfg.can.buses:
             nodes = [m.node_id for m in cfg.motors if m.bus == b.name]
             if nodes:
+                # [can_peers] of the scenario: what the drivers really send (default: as configured)
                 self.sims[b.name] = SimOdrive(sim_buses[b.name], nodes,
-                                              heartbeat_rate_hz=cfg.can.feedback_rate_hz,
+                                              heartbeat_rate_hz=sc.peer_heartbeat_rate_hz
+                                              or cfg.can.heartbeat_rate_hz,
                                               encoder_rate_hz=cfg.can.feedback_rate_hz,
-                                              watchdog_ms=watchdog_ms)
+                                              watchdog_ms=watchdog_ms,
+                                              absolute_encoder=sc.peer_absolute_encoders)
         # actuator k -> (sim, axis index, motor→output factor sign·gear)
         self.route: list[tuple[SimOdrive, int, float]] = []
         for name in self.names:

@@ -18,13 +18,19 @@ File layout (all keys except ``description`` and ``[expect] outcome`` have defau
               latency_ms, rate_hz
     [firmware] wheel_speed_limit_rad_s (overrides robot.wheel_speed_limit_rad_s of the config),
               steering ("fixed"|"reconfig": control.steering.mode), steering_choose ("release"|
-              "continuous": control.steering.choose), body_box (control.body_box)
-    [expect]  outcome = "lands_upright" | "rides_through" | "fault_zero_torque"
+              "continuous": control.steering.choose), body_box (control.body_box),
+              heartbeat_rate_hz, heartbeat_timeout_ms (can.*)
+    [can_peers] what the simulated motor drivers do (outside peers' behaviour):
+              heartbeat_rate_hz (default: the config's can.heartbeat_rate_hz; an ODrive out of
+              the box sends 10), absolute_encoders (false: positions relative to power-up, 0 rad
+              at start, like an ODrive without absolute encoder)
+    [expect]  outcome = "lands_upright" | "rides_through" | "fault_zero_torque" | "never_flies"
               settle_deg ("5"|"2"|"1"|"0.5"), within_ms (settle deadline after release),
-              upright_deg (|roll|, |pitch| at impact), detect_ms (fault → FAULT deadline)
+              upright_deg (|roll|, |pitch| at impact), detect_ms (fault → FAULT deadline),
+              reason_contains (never_flies: text the fault or arm refusal must contain)
     [[fault]] kind = imu_dropout | imu_nan | imu_latency | heartbeat_loss | driver_error |
-              can_drop | can_flood | bus_off; at_ms (after release), duration_ms, motor, bus,
-              probability, latency_ms, frames_per_ms, error
+              can_drop | can_flood | bus_off | can_datagram; at_ms (after release), duration_ms,
+              motor, bus, probability, latency_ms, frames_per_ms, error
 
 Outcomes:
 - ``lands_upright``: no FAULT; at impact |roll|, |pitch| ≤ upright_deg; the attitude error settles
@@ -32,6 +38,11 @@ Outcomes:
 - ``rides_through``: the same, with faults injected that the firmware must tolerate.
 - ``fault_zero_torque``: FAULT within ``detect_ms`` of the first injection, and no non-zero torque
   frame from the firmware later than one control period after entering FAULT.
+- ``never_flies``: the firmware never reaches AIRBORNE and never puts a non-zero torque frame on
+  a bus; its fault (or its refusal to arm) names the cause (``reason_contains``).
+
+``can_datagram``: ``frames_per_ms`` datagrams per ms that are not CAN frames arrive at the
+firmware's bus (its ``recv`` raises, as python-can's udp_multicast backend does for them).
 """
 
 from __future__ import annotations
@@ -45,11 +56,12 @@ from hil.metrics import SETTLE_THRESHOLDS_DEG
 from hil.robot import RobotFeatures, Throw
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
-OUTCOMES = ("lands_upright", "rides_through", "fault_zero_torque")
+OUTCOMES = ("lands_upright", "rides_through", "fault_zero_torque", "never_flies")
 FAULT_KINDS = ("imu_dropout", "imu_nan", "imu_latency", "heartbeat_loss", "driver_error", "can_drop",
-               "can_flood", "bus_off")
+               "can_flood", "bus_off", "can_datagram")
 _MOTOR_FAULTS = ("heartbeat_loss", "driver_error")
-_BUS_FAULTS = ("can_drop", "can_flood", "bus_off")
+_BUS_FAULTS = ("can_drop", "can_flood", "bus_off", "can_datagram")
+_RATE_FAULTS = ("can_flood", "can_datagram")
 
 
 @dataclass(frozen=True)
@@ -97,10 +109,13 @@ class Expectation:
     within_ms: float = 400.0
     upright_deg: float = 5.0
     detect_ms: float = 60.0
+    reason_contains: str = ""
 
     def describe(self) -> str:
         if self.outcome == "fault_zero_torque":
             return f"FAULT within {self.detect_ms:g} ms, zero torque within one period"
+        if self.outcome == "never_flies":
+            return f"never airborne, no torque frame, reason names {self.reason_contains!r}"
         verb = "rides through, lands" if self.outcome == "rides_through" else "lands"
         return (f"{verb} upright (|roll|,|pitch| <= {self.upright_deg:g} deg at impact), "
                 f"inside {self.settle_deg} deg within {self.within_ms:g} ms")
@@ -123,6 +138,10 @@ class Scenario:
     firmware_steering: str = ""                     # [firmware] steering override, "" = the config's
     firmware_steering_choose: str = ""              # [firmware] steering_choose override
     firmware_body_box: bool | None = None           # [firmware] body_box override
+    firmware_heartbeat_rate_hz: float = 0.0         # [firmware] can.heartbeat_rate_hz override, 0 = config's
+    firmware_heartbeat_timeout_ms: float = 0.0      # [firmware] can.heartbeat_timeout_ms override
+    peer_heartbeat_rate_hz: float = 0.0             # [can_peers] what the sims send, 0 = firmware's config
+    peer_absolute_encoders: bool = True             # [can_peers] false: positions relative to power-up
 
     def firmware_config(self, cfg: Config) -> Config:
         """The firmware's config for this scenario (the ``[firmware]`` overrides applied)."""
@@ -135,6 +154,10 @@ class Scenario:
         box = c.body_box if self.firmware_body_box is None else self.firmware_body_box
         if st != c.steering or box != c.body_box:
             cfg = replace(cfg, control=replace(c, steering=st, body_box=box))
+        if self.firmware_heartbeat_rate_hz > 0.0 or self.firmware_heartbeat_timeout_ms > 0.0:
+            cfg = replace(cfg, can=replace(
+                cfg.can, heartbeat_rate_hz=self.firmware_heartbeat_rate_hz or cfg.can.heartbeat_rate_hz,
+                heartbeat_timeout_ms=self.firmware_heartbeat_timeout_ms or cfg.can.heartbeat_timeout_ms))
         return cfg
 
     @property
@@ -189,7 +212,14 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
     fw_steering = fw.string("steering", default="", choices=("", *STEERING_MODES))
     fw_choose = fw.string("steering_choose", default="", choices=("", *STEERING_CHOICES))
     fw_box = fw.boolean("body_box") if "body_box" in fw.data else None
+    fw_hb_hz = fw.number("heartbeat_rate_hz", default=0.0, lo=0.0, hi=1000.0)
+    fw_hb_ms = fw.number("heartbeat_timeout_ms", default=0.0, lo=0.0)
     fw.reject_unknown()
+
+    cp = root.table("can_peers", required=False)
+    peer_hb_hz = cp.number("heartbeat_rate_hz", default=0.0, lo=0.0, hi=1000.0)
+    peer_abs = cp.boolean("absolute_encoders", default=True)
+    cp.reject_unknown()
 
     e = root.table("expect")
     expect = Expectation(
@@ -198,6 +228,7 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
         within_ms=e.number("within_ms", default=400.0, lo=0.0, lo_open=True),
         upright_deg=e.number("upright_deg", default=5.0, lo=0.0, lo_open=True, hi=90.0),
         detect_ms=e.number("detect_ms", default=60.0, lo=0.0, lo_open=True),
+        reason_contains=e.string("reason_contains", default=""),
     )
     e.reject_unknown()
 
@@ -215,7 +246,7 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
                 else 0.0,
                 latency_ms=ft.number("latency_ms", default=0.0, lo=0.0, hi=1000.0) if kind == "imu_latency"
                 else 0.0,
-                frames_per_ms=ft.integer("frames_per_ms", default=0, lo=0, hi=1000) if kind == "can_flood"
+                frames_per_ms=ft.integer("frames_per_ms", default=0, lo=0, hi=1000) if kind in _RATE_FAULTS
                 else 0,
                 error=ft.integer("error", default=0x20, lo=1, hi=0xFFFFFFFF) if kind == "driver_error" else 0,
             )
@@ -228,7 +259,7 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
                 raise ft.fail("bus", "one of " + ", ".join(repr(n) for n in (*bus_names, "all")), f.bus)
             if kind == "can_drop" and f.probability <= 0.0:
                 raise ft.fail("probability", "a number in (0, 1]", f.probability)
-            if kind == "can_flood" and f.frames_per_ms <= 0:
+            if kind in _RATE_FAULTS and f.frames_per_ms <= 0:
                 raise ft.fail("frames_per_ms", "an integer in [1, 1000]", f.frames_per_ms)
             if kind == "imu_latency" and f.latency_ms <= 0.0:
                 raise ft.fail("latency_ms", "a number in (0, 1000]", f.latency_ms)
@@ -237,10 +268,14 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
     root.reject_unknown()
     if expect.outcome == "fault_zero_torque" and not faults:
         raise e.fail("outcome", "a [[fault]] to detect for 'fault_zero_torque'", expect.outcome)
+    if expect.outcome == "never_flies" and not expect.reason_contains:
+        raise e.fail("reason_contains", "the text the fault or arm refusal must name for 'never_flies'", "")
     return Scenario(name=name, description=description, x0_deg=x0, rates0_rad_s=rates0, throw=throw,
                     robot=robot, imu=imu, expect=expect, faults=tuple(faults), duration_s=duration_s,
                     source=source, firmware_wheel_speed_limit_rad_s=fw_speed, firmware_steering=fw_steering,
-                    firmware_steering_choose=fw_choose, firmware_body_box=fw_box)
+                    firmware_steering_choose=fw_choose, firmware_body_box=fw_box,
+                    firmware_heartbeat_rate_hz=fw_hb_hz, firmware_heartbeat_timeout_ms=fw_hb_ms,
+                    peer_heartbeat_rate_hz=peer_hb_hz, peer_absolute_encoders=peer_abs)
 
 
 def scenario_path(name: str, directory: Path = SCENARIO_DIR) -> Path:

@@ -35,7 +35,8 @@ class Harness:
             self.driver = OdriveDriver(self.buses[0], motors, CFG.can)
             self.sim_o = SimOdrive(self.buses[1], [m.node_id for m in motors])
         else:
-            motors = [dataclasses.replace(m, protocol="mit") for m in motors]
+            # AK motor ids 1..4: id 0 is the MIT master (reply) id
+            motors = [dataclasses.replace(m, protocol="mit", node_id=m.node_id + 1) for m in motors]
             self.driver = MitDriver(self.buses[0], motors, CFG.can)
             self.sim_m = SimMit(self.buses[1], [m.node_id for m in motors])
         self.now_ns = 0

@@ -88,7 +88,9 @@ def test_round_trip_within_one_lsb(p: float, v: float, t: float) -> None:
 
 
 def _mit_motors(limit_nm: float = 10.0, gear: float = 1.0, sign: int = 1) -> list:  # type: ignore[type-arg]
-    return [dataclasses.replace(m, protocol="mit", torque_limit_nm=limit_nm, gear_ratio=gear, sign=sign)
+    # AK motor ids 1..4: id 0 is the MIT master (reply) id
+    return [dataclasses.replace(m, protocol="mit", torque_limit_nm=limit_nm, gear_ratio=gear, sign=sign,
+                                node_id=m.node_id + 1)
             for m in CFG.motors if m.bus == "can0"]
 
 
