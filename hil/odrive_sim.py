@@ -90,7 +90,8 @@ class SimOdrive:
         absolute = [absolute_encoder] * len(node_ids) if isinstance(absolute_encoder, bool) \
             else list(absolute_encoder)
         if len(absolute) != len(node_ids):
-            raise ValueError(f"SimOdrive: absolute_encoder: expected {len(node_ids)} flags, found {len(absolute)}")
+            raise ValueError(f"SimOdrive: absolute_encoder: expected {len(node_ids)} flags, "
+                             f"found {len(absolute)}")
         for ax, a in zip(self.axes, absolute, strict=True):
             if not a:
                 ax.pos_offset_turns = float("nan")   # captured by the first set_feedback
