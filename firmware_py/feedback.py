@@ -19,7 +19,9 @@ position reporting 0 rad on every joint: the inverse then asks for ~1/κ⁻¹ ti
 The rule (:class:`SteeringCheck`), evaluated every cycle once all four joints have reported:
 
 1. every joint angle is finite;
-2. every joint angle lies in [robot.steer_min_deg, robot.steer_max_deg];
+2. every joint angle lies in [robot.steer_min_deg, robot.steer_max_deg] widened by
+   :data:`STEER_LIMIT_TOLERANCE_DEG` on each side (a joint pressed against its end stop reads a
+   little beyond it; much further out the encoder is wrong, e.g. wrapped or offset);
 3. κ⁻¹(δ1, δ2) ≥ robot.min_allocation_conditioning.
 
 Until all four joints have reported a position the check fails too ("no position feedback").
@@ -34,6 +36,7 @@ from collections.abc import Sequence
 from enum import IntEnum
 
 _INF = math.inf
+STEER_LIMIT_TOLERANCE_DEG = 5.0   # a joint at its end stop reads slightly past the configured limit
 
 
 class SteerProblem(IntEnum):
@@ -71,8 +74,8 @@ class SteeringCheck:
     def __init__(self, names: Sequence[str], steer_min_deg: float, steer_max_deg: float,
                  min_conditioning: float) -> None:
         self.names = tuple(names)
-        self.min_rad = math.radians(steer_min_deg)
-        self.max_rad = math.radians(steer_max_deg)
+        self.min_rad = math.radians(steer_min_deg - STEER_LIMIT_TOLERANCE_DEG)
+        self.max_rad = math.radians(steer_max_deg + STEER_LIMIT_TOLERANCE_DEG)
         self.min_conditioning = min_conditioning
         self.problem = SteerProblem.NO_FEEDBACK
         self.joint = 0
@@ -118,8 +121,9 @@ class SteeringCheck:
             return f"{n[self.joint]}: steering angle {self.value} is not finite"
         if p is SteerProblem.OUT_OF_LIMITS:
             return (f"{n[self.joint]}: steering angle {math.degrees(self.value):.2f} deg outside the joint "
-                    f"limits [{math.degrees(self.min_rad):g}, {math.degrees(self.max_rad):g}] deg "
-                    f"(robot.steer_min_deg, robot.steer_max_deg)")
+                    f"limits [{math.degrees(self.min_rad) + STEER_LIMIT_TOLERANCE_DEG:g}, "
+                    f"{math.degrees(self.max_rad) - STEER_LIMIT_TOLERANCE_DEG:g}] deg (robot.steer_min_deg, "
+                    f"robot.steer_max_deg) by more than {STEER_LIMIT_TOLERANCE_DEG:g} deg")
         return (f"steering delta1 = {math.degrees(d1):.2f} deg ({n[0]}, {n[2]}), delta2 = "
                 f"{math.degrees(d2):.2f} deg ({n[1]}, {n[3]}): allocation conditioning "
                 f"{self.conditioning:.4f} below robot.min_allocation_conditioning = "

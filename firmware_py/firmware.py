@@ -19,7 +19,11 @@ heartbeat loss or bus-off, a failed send, an overrun burst, an exception anywher
 the step) puts the state machine in FAULT *before* the torque of that cycle is chosen,
 or — when found after sending (send failure, exception) — sends zero torque to every
 driver again in the same cycle. FAULT is latched until :meth:`clear_fault` in a cycle
-whose fault evaluation is clean.
+whose fault evaluation is clean. Receiving is not a fault source: an exception from a
+driver's ``poll`` is counted (``receive_errors``) and the cycle goes on (a dead receive path
+is found by the drivers' heartbeat timeout). Steering angles are checked before the
+allocator sees them (firmware_py/feedback.py): a failing check blocks arming and is a
+FEEDBACK_INVALID fault while ARMED/AIRBORNE.
 
 Timing: :meth:`run` uses absolute deadlines t_k = start + k·period (period =
 1/control.rate_hz, integer ns) through the injected :class:`~firmware_py.clock.Clock`,

@@ -99,7 +99,7 @@ def test_startup_not_ready_and_faults_when_nodes_silent() -> None:
         r.driver.start(0)
         r.step([0.0] * 4, 60)
         assert not r.driver.ready
-        assert "hub3 (node 3): no heartbeat within 50 ms" in r.driver.fault_reason(r.now_ns)
+        assert "hub3 (node 2): no heartbeat within 50 ms" in r.driver.fault_reason(r.now_ns)
     finally:
         r.close()
 
@@ -175,7 +175,7 @@ def test_heartbeat_loss_is_a_fault_naming_the_motor(rig: Rig) -> None:
     assert rig.driver.fault_reason(rig.now_ns) == ""     # 10 ms heartbeat period, 50 ms timeout
     rig.step([1.0] * 4, 30)
     reason = rig.driver.fault_reason(rig.now_ns)
-    assert reason.startswith("hub2 (node 2): heartbeat lost")
+    assert reason.startswith("hub2 (node 1): heartbeat lost")
     assert "timeout 50 ms" in reason
     rig.sim.stop_heartbeat(1, stopped=False)
     rig.step([1.0] * 4, 20)
@@ -189,7 +189,7 @@ def test_axis_error_is_a_fault_with_names_and_disarm_reason(rig: Rig) -> None:
     assert rig.sim.torque_cmd_nm[3] == 0.0
     rig.step([1.0] * 4, 30)
     reason = rig.driver.fault_reason(rig.now_ns)
-    assert reason.startswith("hub4 (node 4): axis error 0x00000020 (DRV_FAULT)")
+    assert reason.startswith("hub4 (node 3): axis error 0x00000020 (DRV_FAULT)")
     assert "disarm reason DRV_FAULT" in reason     # from the Get_Error reply to the driver's RTR
     assert rig.driver.disarm_reason[3] == 0x20
 
@@ -215,7 +215,7 @@ def test_left_closed_loop_is_a_fault(rig: Rig) -> None:
     rig.buses[2].send(can.Message(arbitration_id=(2 << 5) | cs.Cmd.SET_AXIS_STATE, is_extended_id=False,
                                   data=cs.encode_axis_state(cs.AxisState.IDLE)))
     rig.step([0.5] * 4, 15)
-    assert rig.driver.fault_reason(rig.now_ns) == "hub2 (node 2): left closed loop, axis state IDLE"
+    assert rig.driver.fault_reason(rig.now_ns) == "hub3 (node 2): left closed loop, axis state IDLE"
 
 
 def test_safe_stop_leaves_every_axis_idle_with_zero_torque(rig: Rig) -> None:

@@ -104,7 +104,8 @@ def test_simulators_count_a_non_can_datagram_and_go_on(kind: str) -> None:
             assert osim.rx_garbage == 3 and osim.axis_state(0) == cs.AxisState.CLOSED_LOOP_CONTROL
         else:
             msim = SimMit(bus, [1])
-            b.send(can.Message(arbitration_id=1, is_extended_id=False, data=bytes.fromhex("fffffffffffffffc")))
+            enter = bytes.fromhex("fffffffffffffffc")        # enter motor mode
+            b.send(can.Message(arbitration_id=1, is_extended_id=False, data=enter))
             msim.process(0)
             assert msim.rx_garbage == 3 and msim.motor_mode == [True]
     finally:

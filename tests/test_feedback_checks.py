@@ -55,7 +55,7 @@ def _expected(p: list[float]) -> SteerProblem:
     for v in p:
         if not math.isfinite(v):
             return SteerProblem.NOT_FINITE
-        if not -math.pi / 2 <= v <= math.pi / 2:
+        if not -95 * D2R <= v <= 95 * D2R:           # joint limits +-90 deg, 5 deg end-stop tolerance
             return SteerProblem.OUT_OF_LIMITS
     if _svd_conditioning(0.5 * (p[0] + p[2]), 0.5 * (p[1] + p[3])) < 0.1:
         return SteerProblem.ILL_CONDITIONED
@@ -73,10 +73,11 @@ def test_check_matches_the_rule(p: list[float]) -> None:
     assert _CHECK.check(p[0], p[1], p[2], p[3], d1, d2) is exp
     msg = _CHECK.message(d1, d2)
     if exp is SteerProblem.NOT_FINITE or exp is SteerProblem.OUT_OF_LIMITS:
-        j = next(i for i, v in enumerate(p) if not math.isfinite(v) or abs(v) > math.pi / 2)
+        j = next(i for i, v in enumerate(p) if not math.isfinite(v) or abs(v) > 95 * D2R)
         assert msg.startswith(f"steer{j + 1}: steering angle ")
         if exp is SteerProblem.OUT_OF_LIMITS:
             assert f"{math.degrees(p[j]):.2f} deg" in msg and "[-90, 90] deg" in msg
+            assert "by more than 5 deg" in msg
     elif exp is SteerProblem.ILL_CONDITIONED:
         assert "below robot.min_allocation_conditioning = 0.1" in msg and "steer1, steer3" in msg
     else:
@@ -94,7 +95,7 @@ _bad_sets = st.one_of(
     # two pairs that push along one body axis (spread below the floor)
     st.tuples(st.floats(-1.4, 1.4), st.floats(-0.09, 0.09)).map(lambda t: [t[0], t[0] + t[1]] * 2),
     # one joint beyond its limit or not a number
-    st.tuples(st.integers(0, 3), st.one_of(st.floats(1.58, 10.0), st.floats(-10.0, -1.58), _bad_value))
+    st.tuples(st.integers(0, 3), st.one_of(st.floats(1.67, 10.0), st.floats(-10.0, -1.67), _bad_value))
     .map(lambda t: [[0.785, -0.785, 0.785, -0.785][i] if i != t[0] else t[1] for i in range(4)]),
 )
 
@@ -241,3 +242,18 @@ def test_shipped_node_ids_are_0_to_7_and_decodable_by_the_official_dbc() -> None
         assert hb.name == f"Axis{m.node_id}_Heartbeat"
         tq = db.get_message_by_frame_id((m.node_id << 5) | 0x0E)
         assert tq.name == f"Axis{m.node_id}_Set_Input_Torque"
+
+
+def test_a_joint_pressed_against_its_end_stop_is_still_believed(cfg: Config) -> None:
+    """steering-free flights drive a module into its ±90° stop; the encoder then reads a little past
+    it. Within the 5° end-stop tolerance that is a measurement, not a fault."""
+    fw, _imu, _hubs, steer, clock = airborne(cfg)
+    steer.feedback[0].pos_rad = math.radians(90.02)
+    steer.feedback[2].pos_rad = math.radians(91.0)
+    assert tick(fw, clock) is State.AIRBORNE
+    assert fw.delta_rad[0] == pytest.approx(math.radians(90.51))
+    steer.feedback[2].pos_rad = math.radians(95.5)
+    assert tick(fw, clock) is State.FAULT
+    assert fw.sm.fault_reason.startswith("steer3: steering angle 95.50 deg outside the joint limits "
+                                         "[-90, 90] deg (robot.steer_min_deg, robot.steer_max_deg) by "
+                                         "more than 5 deg")
