@@ -76,3 +76,31 @@ def test_duration_is_wall_clock_not_a_cycle_count(tmp_path: Path, monkeypatch: p
     wall = time.monotonic() - t0
     assert rc in (0, EXIT_FAULT)
     assert 0 < steps[0] <= 110, (steps[0], wall)           # at most 0.2 s / 2 ms (+ slack)
+
+
+def test_realtime_set_up_runs_before_the_drivers_start(tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """mlockall / SCHED_FIFO can take hundreds of ms: they run before fw.start(), so no start-up
+    window is open while they do."""
+    import firmware_py.commands.run as run_cmd
+    from firmware_py.rt import RtReport
+
+    order: list[str] = []
+
+    def fake_rt(loop: object, **kw: object) -> RtReport:
+        order.append("realtime")
+        return RtReport()
+
+    real_start = Firmware.start
+
+    def start(self: Firmware) -> None:
+        if not self._started:
+            order.append("start")
+        real_start(self)
+
+    monkeypatch.setattr(run_cmd, "apply_realtime", fake_rt)
+    monkeypatch.setattr(Firmware, "start", start)
+    cfg_path = virtual_config(tmp_path, "rtorder")
+    rc = cli.main(["run", "--config", str(cfg_path), "--duration", "0.05", "--no-log"])
+    assert rc in (0, EXIT_FAULT)
+    assert order == ["realtime", "start"]
