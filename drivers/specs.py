@@ -47,6 +47,7 @@ class CanConfig:
     feedback_rate_hz: float
     heartbeat_timeout_ms: float
     buses: tuple[BusConfig, ...]
+    heartbeat_rate_hz: float = 100.0   # what the drivers are set to send (ODrive's factory default: 10)
 
     def bus(self, name: str) -> BusConfig:
         for b in self.buses:
