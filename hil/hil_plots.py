@@ -8,7 +8,7 @@ import numpy as np
 
 from firmware_py.state_machine import State
 from hil.lockstep import HilResult
-from hil.plots import _pyplot
+from hil.plots import _pyplot, smoothness_title
 
 
 def plot_hil(res: HilResult, path: str | Path) -> None:
@@ -36,6 +36,9 @@ def plot_hil(res: HilResult, path: str | Path) -> None:
         ax.legend(loc="upper right", fontsize=7, ncol=4)
     axes[0].set_ylabel("true attitude (deg)")
     axes[1].set_ylabel("body torque cmd (N·m)")
+    s = res.summary()
+    axes[1].set_title("in flight: " + smoothness_title(s["torque_tv_nm_per_ms"], s["torque_reversals"]),
+                      fontsize=8)
     axes[2].set_ylabel("wheel speed (rad/s)")
     axes[3].set_ylabel("firmware state")
     axes[-1].set_xlabel("time (ms)   (dotted: release, dashed: impact)")

@@ -43,7 +43,7 @@ from firmware_py.control import make_law
 from firmware_py.firmware import Firmware
 from firmware_py.state_machine import State
 from firmware_py.telemetry import Recorder
-from hil.metrics import settle_ms
+from hil.metrics import settle_ms, smoothness
 from hil.rig import FaultyBus, ImuRig, MotorRig, SimPort, fault_window_ns, first_fault_ns
 from hil.scenario import Scenario
 
@@ -101,6 +101,7 @@ class HilResult:
     sim_s: float
     fault_reason: str
     extra: dict[str, Any] = field(default_factory=dict)
+    torque_limit_nm: float = 0.0    # per-axis body-torque limit: the ±25 % band of ``torque_reversals``
 
     # ------------------------------------------------------------ evaluation ---
     @property
@@ -157,6 +158,7 @@ class HilResult:
             "control_start_ms": ctrl_ms,
             "flight_ms": round(sc.throw.flight_s * 1e3, 3),
         }
+        out.update(smoothness(body, self.period_s, self.torque_limit_nm))
         if self.adaptive:
             # No external disturbance is injected in HIL (L = 0), so this is mean |L̂| after 0.7 s.
             n = len(ts) - (1 if at_imp is not None and ts.size else 0)
@@ -385,4 +387,5 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
     return HilResult(scenario=sc, controller=controller, mode="lockstep", adaptive=law.adaptive,
                      period_s=period_ns * 1e-9, series=ser, frame_log=sniff.log, frames_sent=sent,
                      frames_received=len(sniff.log), frames_lost=lost, overruns=fw.stats.overruns,
-                     wall_s=wall, sim_s=clock.now_ns() * 1e-9, fault_reason=reason, extra=extra)
+                     wall_s=wall, sim_s=clock.now_ns() * 1e-9, fault_reason=reason, extra=extra,
+                     torque_limit_nm=fw_cfg.robot.body_torque_limit_nm)

@@ -33,6 +33,9 @@ def plot_sim(res: SimResult, path: str | Path, adaptive: bool) -> None:
     axes[0].set_ylabel("attitude (deg)")
     axes[1].set_ylabel("rate (rad/s)")
     axes[2].set_ylabel("body torque (N·m)")
+    tv, rev = res.extra.get("torque_tv_nm_per_ms"), res.extra.get("torque_reversals")
+    if isinstance(tv, list) and isinstance(rev, list):
+        axes[2].set_title(smoothness_title(tv, rev), fontsize=8)
     if adaptive:
         for i in range(3):
             line = axes[3].plot(t_ms[:-1], res.l_rad_s2[:, i], lw=0.6, label=f"L {names[i]}")[0]
@@ -40,6 +43,12 @@ def plot_sim(res: SimResult, path: str | Path, adaptive: bool) -> None:
                          label=f"L̂ {names[i]}")
         axes[3].set_ylabel("disturbance (rad/s²)")
     save_figure(plt, fig, axes, f"agro sim: {res.controller}, disturbance {res.disturbance}", path)
+
+
+def smoothness_title(tv: list[float], rev: list[int]) -> str:
+    """'TV x/y/z … N·m per ms, reversals x/y/z …' for a torque panel."""
+    return ("TV " + " / ".join(f"{v:.2f}" for v in tv) + " N·m per ms   reversals "
+            + " / ".join(str(v) for v in rev))
 
 
 def save_figure(plt: Any, fig: Any, axes: Any, title: str, path: str | Path) -> None:

@@ -134,7 +134,8 @@ def _result(cfg: Config, sc: Scenario, controller: str, adaptive: bool, res: dic
                      period_s=1.0 / cfg.control.rate_hz, series=ser, frame_log=fw["torque_frames"],
                      frames_sent=fw_sent + pl_sent, frames_received=fw_rx + pl_rx,
                      frames_lost=wire_lost + fw["lost_injected"], overruns=fw["overruns"], wall_s=wall_s,
-                     sim_s=duration_s, fault_reason=fw["fault_reason"], extra=extra)
+                     sim_s=duration_s, fault_reason=fw["fault_reason"], extra=extra,
+                     torque_limit_nm=cfg.robot.body_torque_limit_nm)
 
 
 def run_realtime_cli(cfg: Config, sc: Scenario, args: argparse.Namespace) -> int:

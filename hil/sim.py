@@ -18,7 +18,7 @@ from firmware_py.control import AttitudeLaw, Reference, make_law
 from firmware_py.control.mintime import min_time_s, time_optimal_bound_s
 from firmware_py.model import AxisModel, clamp_axes
 from hil.disturbance import make_disturbance
-from hil.metrics import settle_ms
+from hil.metrics import settle_ms, smoothness
 from hil.plant import RigidBodyPlant
 
 PAPER_X0_DEG = (-22.5, 22.5, 0.0)
@@ -119,6 +119,7 @@ def simulate(cfg: Config, controller: str, *, law: AttitudeLaw | None = None,
                     tuple(float(v) for v in rates0_rad_s),  # type: ignore[arg-type]
                     plan_x_rad=pxs, plan_xdot_rad_s=pws)
     res.extra.update(bound_summary(res, (plant_model or model).j1, limit))
+    res.extra.update(smoothness(us, period_s, limit))
     replans = getattr(st, "replans", None)
     if isinstance(replans, int):
         res.extra["plan_replans"] = replans

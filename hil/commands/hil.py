@@ -25,6 +25,7 @@ from firmware_py.commands.common import (
 )
 from firmware_py.config import Config
 from firmware_py.control import LAW_FACTORIES
+from hil.metrics import smoothness_lines
 from hil.scenario import list_scenarios, load_scenario
 
 MODES = ("lockstep", "realtime")
@@ -37,8 +38,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                                    "MAVLink IMU, the rigid-body plant with the scenario's real-robot effects "
                                    "and faults. Checks the scenario's expected outcome (exit 1 if not met).")
     p.add_argument("--scenario", default="paper", help="scenario name or path to a .toml (default: paper)")
-    p.add_argument("--controller", choices=sorted(LAW_FACTORIES), default="bs",
-                   help="control law (default bs)")
+    p.add_argument("--controller", choices=sorted(LAW_FACTORIES), default=None,
+                   help="control law (default: control.law of the config)")
     p.add_argument("--mode", choices=MODES, default="lockstep",
                    help="lockstep (one process, simulated clock) or realtime (processes, namespace)")
     p.add_argument("--seed", type=int, default=0, help="noise / fault seed (default 0)")
@@ -78,6 +79,8 @@ def list_text(cfg: Config) -> str:
 
 def run(args: argparse.Namespace) -> int:
     cfg = with_arithmetic(config_from(args), args)
+    if args.controller is None:
+        args.controller = cfg.control.law
     if args.list:
         print(list_text(cfg))
         return 0
@@ -146,6 +149,7 @@ def format_summary(s: dict[str, Any]) -> str:
     peak = s["peak_torque_nm"]
     lines.append("  peak body torque  " + "  ".join(f"{a} {v:.2f}" for a, v in zip("xyz", peak, strict=True))
                  + f" N·m   peak wheel speed {s.get('peak_wheel_speed_rad_s', 0.0):.0f} rad/s")
+    lines += smoothness_lines(s)
     lines.append(f"  CAN frames sent {s['frames_sent']}  lost {s['frames_lost']}   overruns "
                  f"{s['overruns']}   realtime factor {s['realtime_factor']:.2f}x")
     return "\n".join(lines)

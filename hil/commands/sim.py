@@ -14,6 +14,7 @@ from firmware_py.commands.common import (
     with_arithmetic,
 )
 from firmware_py.control import LAW_FACTORIES, make_law
+from hil.metrics import smoothness_lines
 from hil.sim import PAPER_X0_DEG, SimResult, simulate
 
 
@@ -21,8 +22,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("sim", help="simulate one throw offline (paper model)",
                        description="Fly one throw of the paper's rigid-body model under a control law: "
                                    "1 kHz control with zero-order hold, per-axis torque clamp, RK4 plant.")
-    p.add_argument("--controller", choices=sorted(LAW_FACTORIES), default="bs",
-                   help="control law (default: bs)")
+    p.add_argument("--controller", choices=sorted(LAW_FACTORIES), default=None,
+                   help="control law (default: control.law of the config)")
     p.add_argument("--disturbance", choices=("none", "paper"), default="none",
                    help="external disturbance L: none, or the paper's offset + 2 rad/s sine + noise")
     p.add_argument("--duration", type=positive_float, default=1.0, metavar="S",
@@ -46,8 +47,9 @@ def run(args: argparse.Namespace) -> int:
     if args.substeps < 1:
         raise ValueError(f"--substeps: expected an integer >= 1, found {args.substeps}")
     cfg = with_arithmetic(config_from(args), args)
-    law = make_law(args.controller, cfg)
-    res = simulate(cfg, args.controller, law=law, x0_deg=args.x0, rates0_rad_s=args.rates,
+    controller = args.controller or cfg.control.law
+    law = make_law(controller, cfg)
+    res = simulate(cfg, controller, law=law, x0_deg=args.x0, rates0_rad_s=args.rates,
                    duration_s=args.duration, disturbance=args.disturbance, seed=args.seed,
                    substeps=args.substeps)
     summary = res.summary(law.adaptive)
@@ -82,6 +84,7 @@ def format_summary(s: dict[str, object], res: SimResult) -> str:
     lines += ["", f"  final error  {s['final_error_deg']:.4f} deg",
               "  peak torque  " + "  ".join(f"{a} {v:.2f}" for a, v in zip("xyz", peak, strict=True))
               + " N·m"]
+    lines += smoothness_lines(s)
     if "disturbance_estimate_error" in s:
         lines.append(f"  mean |L - L_hat| after 0.7 s  {s['disturbance_estimate_error']:.4f} rad/s^2 "
                      f"(mean |L| {s['disturbance_mean_abs']:.4f})")
