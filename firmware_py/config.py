@@ -19,7 +19,7 @@ from firmware_py.errors import ConfigError
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.toml"
 
-LAW_NAMES = ("pd", "fl", "bs", "abs", "mintime")
+LAW_NAMES = ("pd", "fl", "bs", "abs", "mintime", "sbs")
 ARITHMETICS = ("float", "fixed")
 PROTOCOLS = ("odrive", "mit")
 ROLES = ("hub", "steer")
@@ -211,6 +211,33 @@ class SteeringConfig:
 
 
 @dataclass(frozen=True)
+class EstimatorConfig:
+    """[control.estimator]: the filter's noise model, latency and actuator lag."""
+
+    kind: str = "none"                   # none | kalman
+    attitude_noise_deg: float = 0.05     # σ_θ of the ATTITUDE angles
+    rate_noise_rad_s: float = 0.005      # σ_ω of the body rates
+    accel_noise_rad_s2: float = 20.0     # σ_a: unmodelled acceleration (±20 % inertia of the full torque)
+    bias_walk_rad_s: float = 0.01        # σ_b: rate-bias random walk per √s
+    latency_ms: float = 2.0              # IMU sample age when the loop reads it
+    lag_ms: float = 2.0                  # actuator first-order lag
+
+
+ESTIMATOR_KINDS = ("none", "kalman")
+
+
+@dataclass(frozen=True)
+class SmoothGains:
+    """[control.sbs]: saturation-aware backstepping (firmware_py/control/smooth.py)."""
+
+    k1: float = 20.0              # slope of the virtual rate command at zero error (1/s)
+    k2: float = 100.0             # rate-error gain (1/s)
+    accel_fraction: float = 0.8   # the virtual command decelerates at this share of limit / J1
+    gamma: float = 1.0
+    lambda_: float = 1.0
+
+
+@dataclass(frozen=True)
 class ControlConfig:
     law: str
     arithmetic: str
@@ -222,6 +249,8 @@ class ControlConfig:
         k1=20.0, k2=1800.0, gamma=1.0, lambda_=1.0, sigma=1.0)))
     steering: SteeringConfig = field(default_factory=SteeringConfig)
     body_box: bool = True   # per-axis clamp ±robot.body_torque_limit_nm before allocation
+    sbs: SmoothGains = field(default_factory=SmoothGains)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
 
     @property
     def period_s(self) -> float:
@@ -401,9 +430,41 @@ def _control(t: _Table) -> ControlConfig:
         mintime=_mintime(t.table("mintime", required=False)),
         steering=_steering(t.table("steering", required=False)),
         body_box=t.boolean("body_box", default=True),
+        sbs=_sbs(t.table("sbs", required=False)),
+        estimator=_estimator(t.table("estimator", required=False)),
     )
     t.reject_unknown()
     return c
+
+
+def _sbs(t: _Table) -> SmoothGains:
+    """[control.sbs]: optional table; every key has a default."""
+    d = SmoothGains()
+    g = SmoothGains(
+        k1=t.number("k1", default=d.k1, lo=0.0, lo_open=True),
+        k2=t.number("k2", default=d.k2, lo=0.0, lo_open=True),
+        accel_fraction=t.number("accel_fraction", default=d.accel_fraction, lo=0.0, lo_open=True, hi=1.0),
+        gamma=t.number("gamma", default=d.gamma, lo=0.0, lo_open=True),
+        lambda_=t.number("lambda", default=d.lambda_, lo=0.0, lo_open=True),
+    )
+    t.reject_unknown()
+    return g
+
+
+def _estimator(t: _Table) -> EstimatorConfig:
+    """[control.estimator]: optional table; every key has a default (kind "none": raw samples)."""
+    d = EstimatorConfig()
+    e = EstimatorConfig(
+        kind=t.string("kind", default=d.kind, choices=ESTIMATOR_KINDS),
+        attitude_noise_deg=t.number("attitude_noise_deg", default=d.attitude_noise_deg, lo=0.0, lo_open=True),
+        rate_noise_rad_s=t.number("rate_noise_rad_s", default=d.rate_noise_rad_s, lo=0.0, lo_open=True),
+        accel_noise_rad_s2=t.number("accel_noise_rad_s2", default=d.accel_noise_rad_s2, lo=0.0, lo_open=True),
+        bias_walk_rad_s=t.number("bias_walk_rad_s", default=d.bias_walk_rad_s, lo=0.0),
+        latency_ms=t.number("latency_ms", default=d.latency_ms, lo=0.0, hi=50.0),
+        lag_ms=t.number("lag_ms", default=d.lag_ms, lo=0.0, hi=100.0),
+    )
+    t.reject_unknown()
+    return e
 
 
 def _steering(t: _Table) -> SteeringConfig:

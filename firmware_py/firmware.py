@@ -44,6 +44,7 @@ from firmware_py.clock import Clock
 from firmware_py.config import Config
 from firmware_py.control.base import AttitudeLaw, Reference
 from firmware_py.errors import ConfigError
+from firmware_py.estimator import AttitudeEstimator
 from firmware_py.limits import Limits, actuator_names, guard_body_rates
 from firmware_py.model import Allocator, AxisModel, clamp_axes
 from firmware_py.state_machine import FaultCode, State, StateMachine
@@ -132,6 +133,11 @@ class Firmware:
             self.spread = SpreadReconfig(p, cfg.control.steering, cfg.control.period_s, self.body_limit_nm,
                                          min(self.limits.torque_limit_nm[4:8]))
         self.body_nm = [0.0, 0.0, 0.0]
+        # control.estimator.kind = "kalman": the law sees the filtered, latency-compensated state
+        self.estimator = (AttitudeEstimator(cfg.control.estimator, cfg.control.period_s)
+                          if cfg.control.estimator.kind == "kalman" else None)
+        self._est_updates = -1
+        self._est_tau_nm = [0.0, 0.0, 0.0]
         self.actuator_nm = [0.0] * 8
         self.wheel_speed_rad_s = [0.0, 0.0, 0.0, 0.0]
         self.sat_scale = 1.0
@@ -348,6 +354,14 @@ class Firmware:
                 self.model.update(self.params, d1, d2)
                 self.allocator.set_steering(d1, d2)
 
+        # ---- estimate: attitude and rates (filter + latency model), input = last cycle's body torque
+        est = self.estimator
+        if est is not None and not fault and s.updates > 0:
+            tau = self._est_tau_nm
+            est.update(x, xdot, s.updates != self._est_updates, tau, self.model.j1, self.model.coriolis)
+            self._est_updates = s.updates
+            x, xdot = est.x, est.xdot
+
         # ---- state machine
         self.fault_now = fault
         take = self._take_arm
@@ -379,6 +393,11 @@ class Firmware:
                 guard_body_rates(body, xdot, self.rate_guard_rad_s)
             # no box: the allocator's hub scale s (roll/pitch) leaves the yaw torque alone
             self.sat_scale = self.allocator.allocate(body, act)
+            et = self._est_tau_nm
+            sc = self.sat_scale
+            et[0] = body[0] * sc
+            et[1] = body[1] * sc
+            et[2] = body[2] * sc
             self.limit_flags = self.limits.apply(act, w)
             spread = self.spread
             if spread is not None:   # after Limits: keeps every joint within its limit itself
@@ -398,6 +417,8 @@ class Firmware:
                 act[i] = 0.0
             self.sat_scale = 1.0
             self.limit_flags = 0
+            et = self._est_tau_nm
+            et[0] = et[1] = et[2] = 0.0
 
         # ---- send (a failure is a fault; zero torque goes out again this cycle)
         for rt in self._routes:

@@ -14,6 +14,7 @@ from firmware_py.control.base import AttitudeLaw, LawState, Reference
 from firmware_py.control.fixed import make_fixed_law
 from firmware_py.control.mintime import MintimeLaw
 from firmware_py.control.pd import FeedbackLinearizedPDLaw, PDLaw
+from firmware_py.control.smooth import SmoothBacksteppingLaw
 from firmware_py.errors import ConfigError
 
 LawFactory = Callable[[Config], AttitudeLaw]
@@ -24,6 +25,7 @@ LAW_FACTORIES: dict[str, LawFactory] = {
     "bs": lambda cfg: BacksteppingLaw(cfg.control.bs, cfg.control.period_s),
     "abs": lambda cfg: AdaptiveBacksteppingLaw(cfg.control.abs, cfg.control.period_s),
     "mintime": lambda cfg: MintimeLaw(cfg.control.mintime, cfg.robot, cfg.control.period_s),
+    "sbs": lambda cfg: SmoothBacksteppingLaw(cfg.control.sbs, cfg.robot),
 }
 
 
