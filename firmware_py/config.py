@@ -221,9 +221,11 @@ class EstimatorConfig:
     bias_walk_rad_s: float = 0.01        # σ_b: rate-bias random walk per √s
     latency_ms: float = 2.0              # IMU sample age when the loop reads it
     lag_ms: float = 2.0                  # actuator first-order lag
+    kinematics: str = "euler"            # euler: [φ̇, θ̇, ψ̇] = W(φ, θ) Ω | paper: ẋ = Ω (the paper's model)
 
 
 ESTIMATOR_KINDS = ("none", "kalman")
+ESTIMATOR_KINEMATICS = ("euler", "paper")
 
 
 @dataclass(frozen=True)
@@ -462,6 +464,7 @@ def _estimator(t: _Table) -> EstimatorConfig:
         bias_walk_rad_s=t.number("bias_walk_rad_s", default=d.bias_walk_rad_s, lo=0.0),
         latency_ms=t.number("latency_ms", default=d.latency_ms, lo=0.0, hi=50.0),
         lag_ms=t.number("lag_ms", default=d.lag_ms, lo=0.0, hi=100.0),
+        kinematics=t.string("kinematics", default=d.kinematics, choices=ESTIMATOR_KINEMATICS),
     )
     t.reject_unknown()
     return e

@@ -130,12 +130,22 @@ class AttitudeEstimator:
         self.x = [0.0, 0.0, 0.0]                      # present estimate θ̂(k), ω̂(k)
         self.xdot = [0.0, 0.0, 0.0]
         self.started = False
+        self.euler = cfg.kinematics == "euler"
+        self._w = [0.0] * 9                           # W(φ, θ) scratch
+        self._y = [0.0, 0.0, 0.0]                     # measured Euler-angle rates
+        self._ed = [0.0, 0.0, 0.0]                    # present Euler-angle rate estimate
 
     def reset(self, attitude_rad: Sequence[float], rates_rad_s: Sequence[float]) -> None:
         """Start from a sample (no history, zero bias and torque)."""
+        m = [0.0] * 9
+        euler_rate_matrix(attitude_rad[0], attitude_rad[1], m)
+        p, q, r = rates_rad_s[0], rates_rad_s[1], rates_rad_s[2]
+        e = ([m[0] * p + m[1] * q + m[2] * r, m[4] * q + m[5] * r, m[7] * q + m[8] * r]
+             if self.euler else [p, q, r])
         for i in range(3):
             self.th[i] = self.x[i] = attitude_rad[i]
-            self.om[i] = self.xdot[i] = rates_rad_s[i]
+            self.om[i] = e[i]
+            self.xdot[i] = rates_rad_s[i]
             self.bias[i] = 0.0
             self.tau_a[i] = 0.0
             h = self.hist[i]
@@ -153,22 +163,50 @@ class AttitudeEstimator:
         t = self.period_s
         half_t2 = 0.5 * t * t
         beta = self.beta
-        w = self.xdot
-        # input a[k−1] of every axis from the previous present estimate (Coriolis f(ω̂))
+        euler = self.euler
+        wb = self.xdot
         n = self.d + 1
         head = self.head + 1
         if head == n:
             head = 0
         self.head = head
-        fx = coriolis[0] * w[1] * w[2]
-        fy = coriolis[1] * w[0] * w[2]
-        fz = coriolis[2] * w[0] * w[1]
+        # body acceleration a[k−1] = τ_a / J1 + f(Ω̂), then in Euler-angle rates: a_e = W(x̂) a
+        b0 = beta * self.tau_a[0] + (1.0 - beta) * tau_cmd_nm[0]
+        b1 = beta * self.tau_a[1] + (1.0 - beta) * tau_cmd_nm[1]
+        b2 = beta * self.tau_a[2] + (1.0 - beta) * tau_cmd_nm[2]
+        self.tau_a[0] = b0
+        self.tau_a[1] = b1
+        self.tau_a[2] = b2
+        ax = b0 / j1[0] + coriolis[0] * wb[1] * wb[2]
+        ay = b1 / j1[1] + coriolis[1] * wb[0] * wb[2]
+        az = b2 / j1[2] + coriolis[2] * wb[0] * wb[1]
+        xe = self.x
+        m = self._w
+        if euler:
+            euler_rate_matrix(xe[0], xe[1], m)
+            self.hist[0][head] = m[0] * ax + m[1] * ay + m[2] * az
+            self.hist[1][head] = m[4] * ay + m[5] * az
+            self.hist[2][head] = m[7] * ay + m[8] * az
+        else:
+            self.hist[0][head] = ax
+            self.hist[1][head] = ay
+            self.hist[2][head] = az
+        # measured Euler-angle rates W(φ_m, θ_m) y_Ω
+        y = self._y
+        if euler:
+            euler_rate_matrix(attitude_rad[0], attitude_rad[1], m)
+            p, q, r = rates_rad_s[0], rates_rad_s[1], rates_rad_s[2]
+            y[0] = m[0] * p + m[1] * q + m[2] * r
+            y[1] = m[4] * q + m[5] * r
+            y[2] = m[7] * q + m[8] * r
+        else:
+            y[0] = rates_rad_s[0]
+            y[1] = rates_rad_s[1]
+            y[2] = rates_rad_s[2]
         k00, k01, k10, k11, k20, k21 = self.k_rows
+        ed = self._ed
         for i in range(3):
-            ta = beta * self.tau_a[i] + (1.0 - beta) * tau_cmd_nm[i]
-            self.tau_a[i] = ta
             h = self.hist[i]
-            h[head] = ta / j1[i] + (fx if i == 0 else (fy if i == 1 else fz))
             # 1. delayed filter: predict with a[k−d−1] (the slot after head, i.e. the oldest), correct
             a_old = h[head + 1 if head + 1 < n else 0] if n > 1 else h[head]
             th = self.th[i] + t * self.om[i] + half_t2 * a_old
@@ -176,7 +214,7 @@ class AttitudeEstimator:
             b = self.bias[i]
             if fresh:
                 r0 = attitude_rad[i] - th
-                r1 = rates_rad_s[i] - om - b
+                r1 = y[i] - om - b
                 th += k00 * r0 + k01 * r1
                 om += k10 * r0 + k11 * r1
                 b += k20 * r0 + k21 * r1
@@ -192,5 +230,37 @@ class AttitudeEstimator:
                 th += t * om + half_t2 * a
                 om += t * a
                 j += 1
-            self.x[i] = th
-            self.xdot[i] = om
+            xe[i] = th
+            ed[i] = om
+        # the law's rates are body rates: Ω̂ = W(x̂)⁻¹ ẋ̂
+        if euler:
+            sp, cp = math.sin(xe[0]), math.cos(xe[0])
+            st, ct = math.sin(xe[1]), math.cos(xe[1])
+            wb[0] = ed[0] - st * ed[2]
+            wb[1] = cp * ed[1] + sp * ct * ed[2]
+            wb[2] = -sp * ed[1] + cp * ct * ed[2]
+        else:
+            wb[0] = ed[0]
+            wb[1] = ed[1]
+            wb[2] = ed[2]
+
+
+def euler_rate_matrix(roll_rad: float, pitch_rad: float, out: list[float]) -> None:
+    """W (row-major 3×3) with [φ̇, θ̇, ψ̇] = W [p, q, r] for ZYX Euler angles (MAVLink ATTITUDE)::
+
+        W = [[1, sin φ tan θ, cos φ tan θ], [0, cos φ, −sin φ], [0, sin φ / cos θ, cos φ / cos θ]]
+    """
+    sp, cp = math.sin(roll_rad), math.cos(roll_rad)
+    ct = math.cos(pitch_rad)
+    if -1e-6 < ct < 1e-6:   # gimbal lock: keep W finite (the IMU's max_angle envelope stays away)
+        ct = 1e-6 if ct >= 0.0 else -1e-6
+    tt = math.sin(pitch_rad) / ct
+    out[0] = 1.0
+    out[1] = sp * tt
+    out[2] = cp * tt
+    out[3] = 0.0
+    out[4] = cp
+    out[5] = -sp
+    out[6] = 0.0
+    out[7] = sp / ct
+    out[8] = cp / ct
