@@ -47,13 +47,15 @@ def table(cfg: Config, controller: str, scenarios: Sequence[str]) -> dict[str, A
 def format_table(t: dict[str, Any]) -> str:
     lines = [f"controller {t['controller']}   agro sim paper: 1° settle {t['sim_paper_settle_1_ms']} ms, TV "
              + " / ".join(f"{v:.2f}" for v in t["sim_paper_tv"]),
-             f"{'scenario':<17} {'pass':<5} {'1° ms':>6}  {'TV x / y / z (N·m/ms)':<24} {'reversals':<12} goal"]
+             f"{'scenario':<17} {'pass':<5} {'1° ms':>6}  {'TV x / y / z (N·m/ms)':<24} "
+             f"{'reversals':<12} goal"]
     for r in t["rows"]:
         tv = " / ".join(f"{v:.2f}" for v in r["tv"])
         rev = " / ".join(str(v) for v in r["reversals"])
         s1 = "-" if r["settle_1_ms"] is None else f"{r['settle_1_ms']:.0f}"
         lines.append(f"{r['scenario']:<17} {'yes' if r['passed'] else 'NO':<5} {s1:>6}  {tv:<24} {rev:<12} "
-                     f"{'ok' if r['smooth'] and r['passed'] else 'MISS'}" + (f"  ({r['why']})" if r["why"] else ""))
+                     f"{'ok' if r['smooth'] and r['passed'] else 'MISS'}"
+                     + (f"  ({r['why']})" if r["why"] else ""))
     return "\n".join(lines)
 
 
