@@ -12,6 +12,7 @@ from firmware_py.config import Config
 from firmware_py.control.backstepping import AdaptiveBacksteppingLaw, BacksteppingLaw
 from firmware_py.control.base import AttitudeLaw, LawState, Reference
 from firmware_py.control.fixed import make_fixed_law
+from firmware_py.control.fixed_smooth import FixedSmoothBacksteppingLaw
 from firmware_py.control.mintime import MintimeLaw
 from firmware_py.control.pd import FeedbackLinearizedPDLaw, PDLaw
 from firmware_py.control.smooth import SmoothBacksteppingLaw
@@ -37,6 +38,8 @@ def make_law(name: str, cfg: Config) -> AttitudeLaw:
         known = ", ".join(LAW_FACTORIES)
         raise ConfigError(f"control law: expected one of {known}, found {name!r}") from None
     if cfg.control.arithmetic == "fixed":
+        if name == "sbs":
+            return FixedSmoothBacksteppingLaw(cfg.control.sbs, cfg.robot)
         return make_fixed_law(name, cfg)
     return factory(cfg)
 

@@ -1,0 +1,158 @@
+"""Integer (fixed-point) version of the saturation-aware backstepping law (smooth.py).
+
+Same equations as :class:`~firmware_py.control.smooth.SmoothBacksteppingLaw`, per axis i::
+
+    e1 = x_d − x,   ė1 = ẋ_d − ẋ
+    r  = √(2 A_i |e1| + c_i²),   σ = sign(e1) (r − c_i),   σ' ė1 = A_i ė1 / r
+    e2 = ė1 + σ
+    a  = Γ/Λ e1 − c_coriolis,i p_i + ẍ_d + σ' ė1 + K2 e2,    u = J1_i a
+
+in the Q formats of :mod:`firmware_py.control.fixed` (angle Q3.28, rate Q8.23, rate product
+Q11.20, acceleration Q19.12, J1 and J2/J1 Q2.29, torque Q20.11). r² is formed in Q11.20 and its
+square root taken with an integer square root (``math.isqrt``, a bit-serial loop on a
+microcontroller) into Q8.23. A_i = accel_fraction · τ_max / J1_i and c_i = A_i / k1 change with the
+steering angles: they are requantized with J1 when the model changes (off the hot path).
+
+Unlike the PD/backstepping family this law needs one integer division per axis, A ė1 / r
+(a Q35 / Q23 → Q12 quotient, rounded to nearest; r ≥ c_i > 0 so it never divides by zero).
+Everything else is saturating int32 arithmetic from :mod:`firmware_py.fixedpoint`.
+
+Error against the float law: the square root's argument is exact to ½ LSB of Q20 plus the
+gain error of 2A, so r is good to ~1e-6 rad/s; the torque error grows with the size of the
+state (the J1 · a product of the largest accelerations in the envelope): measured worst
+5.4e-3 N·m over 20 000 uniform random states of the whole envelope (|x| ≤ π, |Ω| ≤ 35 rad/s),
+~1e-4 N·m in flight. tests/test_fixed_smooth.py checks ≤ 0.01 N·m with hypothesis-generated
+states, steering angles and the envelope's corners, and that nothing saturates.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import MutableSequence, Sequence
+
+from firmware_py.config import RobotParams, SmoothGains
+from firmware_py.control.base import AttitudeLaw, LawState, Reference
+from firmware_py.control.fixed import (
+    _SHIFT_CORIOLIS,
+    _SHIFT_RATE_PRODUCT,
+    _SHIFT_TORQUE,
+    ACCEL_Q,
+    ANGLE_Q,
+    RATE_PRODUCT_Q,
+    RATE_Q,
+    TORQUE_LSB_NM,
+    FixedLawState,
+    QGain,
+)
+from firmware_py.errors import ConfigError
+from firmware_py.fixedpoint import add_sat, mul_q, sat32, sub_sat, to_q
+from firmware_py.model import AxisModel
+
+_SQRT_SHIFT = 2 * RATE_Q - RATE_PRODUCT_Q        # r² Q20 << 26 → isqrt → Q23
+
+
+class FixedSmoothState(FixedLawState):
+    """FixedLawState plus the steering-dependent constants of σ: 2A (gain), c (Q23), c² (Q20), A (Q12)."""
+
+    __slots__ = ("a_q", "c2_q", "c_q_rate", "two_a")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.two_a: list[QGain] = [QGain(0.0, 0, 0, 0)] * 3
+        self.c_q_rate = [0, 0, 0]
+        self.c2_q = [0, 0, 0]
+        self.a_q = [0, 0, 0]
+
+    def copy(self) -> FixedSmoothState:
+        c = FixedSmoothState()
+        c.j1_q[:] = self.j1_q
+        c.c_q[:] = self.c_q
+        c.j1_seen[:] = self.j1_seen
+        c.c_seen[:] = self.c_seen
+        c.two_a = list(self.two_a)
+        c.c_q_rate[:] = self.c_q_rate
+        c.c2_q[:] = self.c2_q
+        c.a_q[:] = self.a_q
+        return c
+
+
+class FixedSmoothBacksteppingLaw(AttitudeLaw):
+    """sbs in integer arithmetic (module docstring)."""
+
+    name = "sbs"
+    adaptive = False
+    arithmetic = "fixed"
+
+    def __init__(self, gains: SmoothGains, robot: RobotParams) -> None:
+        try:
+            self.g_e = QGain.make(gains.gamma / gains.lambda_, ANGLE_Q, ACCEL_Q)
+            self.k2 = QGain.make(gains.k2, RATE_Q, ACCEL_Q)
+        except ValueError as e:
+            raise ConfigError(f"fixed-point law sbs (control.sbs): {e}") from e
+        self.k1 = gains.k1
+        self.accel_torque_nm = gains.accel_fraction * robot.body_torque_limit_nm
+
+    def new_state(self) -> FixedSmoothState:
+        return FixedSmoothState()
+
+    def _requantize(self, st: FixedSmoothState, model: AxisModel) -> None:
+        st.requantize_model(model)
+        for i in range(3):
+            a = self.accel_torque_nm / model.j1[i]
+            c = a / self.k1
+            st.two_a[i] = QGain.make(2.0 * a, ANGLE_Q, RATE_PRODUCT_Q)
+            st.c_q_rate[i] = to_q(c, RATE_Q)
+            st.c2_q[i] = to_q(c * c, RATE_PRODUCT_Q)
+            st.a_q[i] = to_q(a, ACCEL_Q)
+
+    def step(self, x: Sequence[float], xdot: Sequence[float], ref: Reference, model: AxisModel,
+             st: LawState, out: MutableSequence[float]) -> None:
+        if not isinstance(st, FixedSmoothState):
+            raise TypeError(f"fixed-point law sbs: expected a FixedSmoothState (law.new_state()), "
+                            f"found {type(st).__name__}")
+        rx, rv, ra = ref.x, ref.xdot, ref.xddot
+        chk = (x[0] + x[1] + x[2] + xdot[0] + xdot[1] + xdot[2] + rx[0] + rx[1] + rx[2]
+               + rv[0] + rv[1] + rv[2] + ra[0] + ra[1] + ra[2])
+        if chk != chk:
+            out[0] = out[1] = out[2] = math.nan
+            return
+        j1, c = model.j1, model.coriolis
+        js, cs = st.j1_seen, st.c_seen
+        if (j1[0] != js[0] or j1[1] != js[1] or j1[2] != js[2]
+                or c[0] != cs[0] or c[1] != cs[1] or c[2] != cs[2]):
+            self._requantize(st, model)
+        wx = to_q(xdot[0], RATE_Q)
+        wy = to_q(xdot[1], RATE_Q)
+        wz = to_q(xdot[2], RATE_Q)
+        p0 = mul_q(wy, wz, _SHIFT_RATE_PRODUCT)
+        p1 = mul_q(wx, wz, _SHIFT_RATE_PRODUCT)
+        p2 = mul_q(wx, wy, _SHIFT_RATE_PRODUCT)
+        out[0] = self._axis(st, 0, to_q(rx[0], ANGLE_Q), to_q(x[0], ANGLE_Q), to_q(rv[0], RATE_Q), wx, p0,
+                            to_q(ra[0], ACCEL_Q)) * TORQUE_LSB_NM
+        out[1] = self._axis(st, 1, to_q(rx[1], ANGLE_Q), to_q(x[1], ANGLE_Q), to_q(rv[1], RATE_Q), wy, p1,
+                            to_q(ra[1], ACCEL_Q)) * TORQUE_LSB_NM
+        out[2] = self._axis(st, 2, to_q(rx[2], ANGLE_Q), to_q(x[2], ANGLE_Q), to_q(rv[2], RATE_Q), wz, p2,
+                            to_q(ra[2], ACCEL_Q)) * TORQUE_LSB_NM
+
+    def _axis(self, st: FixedSmoothState, i: int, xd: int, xi: int, xd_dot: int, wi: int, p: int,
+              xd_ddot: int) -> int:
+        """Torque of axis i in Q20.11 from quantized inputs (integers only)."""
+        e1 = sub_sat(xd, xi)
+        e1dot = sub_sat(xd_dot, wi)
+        ta = st.two_a[i]
+        r2 = add_sat(mul_q(ta.q, e1 if e1 >= 0 else -e1, ta.shift), st.c2_q[i])     # Q20
+        r = sat32(math.isqrt(r2 << _SQRT_SHIFT))                                       # Q23, ≥ c > 0
+        s = sub_sat(r, st.c_q_rate[i])
+        sig = s if e1 >= 0 else -s
+        num = st.a_q[i] * e1dot                                                        # Q35 (64-bit)
+        half = r >> 1
+        dsig_e1dot = sat32((num + half) // r if num >= 0 else -((-num + half) // r))   # Q12
+        e2 = add_sat(e1dot, sig)
+        ge, k2 = self.g_e, self.k2
+        a = add_sat(mul_q(ge.q, e1, ge.shift), mul_q(k2.q, e2, k2.shift))
+        a = sub_sat(a, mul_q(st.c_q[i], p, _SHIFT_CORIOLIS))
+        a = add_sat(add_sat(a, xd_ddot), dsig_e1dot)
+        return mul_q(st.j1_q[i], a, _SHIFT_TORQUE)
+
+
+__all__ = ["FixedSmoothBacksteppingLaw", "FixedSmoothState"]

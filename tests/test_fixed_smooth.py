@@ -1,0 +1,88 @@
+"""Fixed-point saturation-aware backstepping against the float law (≤ 0.01 N·m)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from firmware_py.config import load_config
+from firmware_py.control import Reference, make_law
+from firmware_py.control.fixed_smooth import FixedSmoothBacksteppingLaw
+from firmware_py.control.smooth import SmoothBacksteppingLaw
+from firmware_py.fixedpoint import SATURATION
+from firmware_py.model import AxisModel
+
+CFG = load_config(None)
+FLOAT = SmoothBacksteppingLaw(CFG.control.sbs, CFG.robot)
+FIXED = FixedSmoothBacksteppingLaw(CFG.control.sbs, CFG.robot)
+TOL_NM = 0.01
+W = CFG.imu.max_rate_rad_s
+
+angle = st.floats(-math.pi, math.pi)
+rate = st.floats(-W, W)
+steer = st.floats(-math.radians(80.0), math.radians(80.0))
+
+
+def _both(x: list[float], w: list[float], model: AxisModel, ref: Reference | None = None
+          ) -> tuple[list[float], list[float]]:
+    ref = ref or Reference()
+    uf, uq = [0.0] * 3, [0.0] * 3
+    FLOAT.step(x, w, ref, model, FLOAT.new_state(), uf)
+    FIXED.step(x, w, ref, model, FIXED.new_state(), uq)
+    return uf, uq
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(angle, min_size=3, max_size=3), st.lists(rate, min_size=3, max_size=3), steer, steer)
+def test_fixed_matches_float(x: list[float], w: list[float], d1: float, d2: float) -> None:
+    model = AxisModel.nominal(CFG.robot)
+    model.update(CFG.robot, d1, d2)
+    SATURATION.reset()
+    uf, uq = _both(x, w, model)
+    assert max(abs(a - b) for a, b in zip(uf, uq, strict=True)) <= TOL_NM
+    assert SATURATION.count == 0
+
+
+def test_envelope_corners_and_zero() -> None:
+    model = AxisModel.nominal(CFG.robot)
+    worst = 0.0
+    for sx in (-1.0, 0.0, 1.0):
+        for sw in (-1.0, 0.0, 1.0):
+            x = [sx * math.pi, -sx * math.pi, sx * 0.5]
+            w = [sw * W, sw * W, -sw * W]
+            SATURATION.reset()
+            uf, uq = _both(x, w, model)
+            worst = max(worst, max(abs(a - b) for a, b in zip(uf, uq, strict=True)))
+            assert SATURATION.count == 0
+    assert worst <= TOL_NM
+    uf, uq = _both([0.0] * 3, [0.0] * 3, model)
+    assert uq == [0.0, 0.0, 0.0] == uf
+
+
+def test_tiny_errors_keep_sign_and_slope() -> None:
+    """Near the target σ ≈ k1 e1: the integer square root must not flatten the linear zone."""
+    model = AxisModel.nominal(CFG.robot)
+    for e in (1e-6, 1e-4, 1e-2):
+        uf, uq = _both([e, -e, e], [0.0] * 3, model)
+        assert uq == pytest.approx(uf, abs=TOL_NM)
+        assert uq[0] < 0.0 < uq[1]
+
+
+def test_config_arithmetic_fixed_builds_it() -> None:
+    cfg = replace(CFG, control=replace(CFG.control, arithmetic="fixed"))
+    law = make_law("sbs", cfg)
+    assert isinstance(law, FixedSmoothBacksteppingLaw)
+
+
+def test_fixed_sim_matches_float_sim() -> None:
+    from hil.sim import simulate
+
+    cfg = replace(CFG, control=replace(CFG.control, arithmetic="fixed"))
+    a = simulate(CFG, "sbs", duration_s=0.5).summary(False)
+    b = simulate(cfg, "sbs", law=make_law("sbs", cfg), duration_s=0.5).summary(False)
+    assert b["settle_ms"] == a["settle_ms"]
+    assert abs(b["final_error_deg"] - a["final_error_deg"]) < 1e-3  # type: ignore[operator]
