@@ -36,7 +36,7 @@ A batch law is an object with::
 Subclass :class:`BatchLaw` (whose ``__init__(cfg, n)`` sets ``self.n``, ``self.period_s``,
 ``self.model`` = nominal :class:`~firmware_py.model.AxisModel`) and provide a factory
 ``(cfg: Config, n: int) -> BatchLaw``. A factory is found in :data:`BATCH_LAWS` (built-in:
-pd, fl, bs, abs) or in a plug-in module listed in :data:`PLUGIN_MODULES` that defines
+pd, fl, bs, abs, sbs) or in a plug-in module listed in :data:`PLUGIN_MODULES` that defines
 ``BATCH_LAW_FACTORIES: dict[str, BatchLawFactory]`` (imported lazily; absent → skipped).
 Every built-in batch law reuses the per-axis arithmetic of the firmware law
 (:func:`~firmware_py.control.pd.pd_accel`, :func:`~firmware_py.control.backstepping.bs_accel`),
@@ -160,6 +160,34 @@ class BatchAdaptiveBacksteppingLaw(BatchBacksteppingLaw):
     adaptive = True
 
 
+class BatchSmoothBacksteppingLaw(BatchLaw):
+    """Saturation-aware backstepping (firmware_py/control/smooth.py) over arrays:
+    u_i = J1_i (Γ/Λ e1 − f_i + σ'(e1) ė1 + K2 (ė1 + σ(e1))), σ = sign(e1)(√(2A|e1| + c²) − c)."""
+
+    name = "sbs"
+
+    def __init__(self, cfg: Config, n: int) -> None:
+        super().__init__(cfg, n)
+        g = cfg.control.sbs
+        self.k1, self.k2 = g.k1, g.k2
+        self.gamma_over_lambda = g.gamma / g.lambda_
+        self.accel_torque_nm = g.accel_fraction * cfg.robot.body_torque_limit_nm
+
+    def step(self, x: Sequence[Arr], xdot: Sequence[Arr], k: int, out: Sequence[Arr]) -> None:
+        j1, c = self.model.j1, self.model.coriolis
+        for i in range(3):
+            a, b = _others(i)
+            acc = self.accel_torque_nm / j1[i]
+            cc = acc / self.k1
+            e1 = 0.0 - x[i]
+            e1dot = 0.0 - xdot[i]
+            r = np.sqrt(2.0 * acc * np.abs(e1) + cc * cc)
+            sig = np.where(e1 >= 0.0, r - cc, cc - r)
+            f = c[i] * xdot[a] * xdot[b]
+            np.multiply(j1[i], self.gamma_over_lambda * e1 - f + (acc / r) * e1dot + self.k2 * (e1dot + sig),
+                        out=out[i])
+
+
 def _others(i: int) -> tuple[int, int]:
     """The two rate indices whose product drives axis i: x ← (y, z), y ← (x, z), z ← (x, y)."""
     return ((1, 2), (0, 2), (0, 1))[i]
@@ -170,6 +198,7 @@ BATCH_LAWS: dict[str, BatchLawFactory] = {
     "fl": BatchFLLaw,
     "bs": BatchBacksteppingLaw,
     "abs": BatchAdaptiveBacksteppingLaw,
+    "sbs": BatchSmoothBacksteppingLaw,
 }
 
 # Plug-in modules defining BATCH_LAW_FACTORIES (e.g. the min-time law's batch version).

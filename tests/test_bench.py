@@ -73,6 +73,11 @@ def test_only_runs_the_named_sections() -> None:
         assert r[k] is None
     assert r["monte_carlo_map_png"] is None  # --quick without --plot-dir writes no file
     assert set(r["monte_carlo_success"]) >= {"pd", "bs"}
+    real = r["monte_carlo_realistic"]
+    assert real["throws"] == 4 and set(real["laws"]) >= {"bs", "sbs"}
+    for v in real["laws"].values():
+        assert 0.0 <= v["success_rate"] <= 1.0
+        assert v["tv_nm_per_ms"]["p50"] <= v["tv_nm_per_ms"]["p90"] <= v["tv_nm_per_ms"]["max"]
 
 
 def test_bad_arguments_are_one_line_errors() -> None:

@@ -698,6 +698,17 @@ def bench_montecarlo(cfg: Config, throws: int, workers: int, plot_dir: Path | No
     }
 
 
+def bench_montecarlo_realistic(cfg: Config, throws: int, laws: Sequence[str], workers: int,
+                               progress: Callable[[str], None], seed: int = 0) -> Json:
+    """The same random throws flown by the firmware on the realistic robot (hil.montecarlo_real)."""
+    from hil.montecarlo_real import run_realistic
+
+    t0 = time.perf_counter()
+    res = run_realistic(cfg, laws, throws, seed=seed, workers=workers, progress=progress)
+    res["wall_s"] = round(time.perf_counter() - t0, 3)
+    return {"monte_carlo_realistic": res}
+
+
 # ------------------------------------------------------------ CLI glue ---
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("bench", help="benchmarks: control step, 1 kHz loop, IMU->CAN latency, lockstep "
@@ -759,6 +770,9 @@ def run(args: argparse.Namespace) -> int:
     if "montecarlo" in sections:
         result.update(bench_montecarlo(cfg, 500 if quick else 10_000, args.workers, plot_dir, progress,
                                        substeps=args.mc_substeps, check_throws=100 if quick else 500))
+        real_laws = tuple(dict.fromkeys(("bs", cfg.control.law) if quick
+                                        else ("pd", "bs", "abs", cfg.control.law)))
+        result.update(bench_montecarlo_realistic(cfg, 4 if quick else 40, real_laws, args.workers, progress))
     result["machine"]["loadavg_1min_end"] = round(os.getloadavg()[0], 2)
     result["targets"] = TARGETS
     if args.json:
@@ -807,6 +821,11 @@ def format_report(r: Json) -> str:
                          f"all axes {d['all_axes']:.2%}   ({r['monte_carlo_s_per_law'][law]:.2f} s)")
         if r.get("monte_carlo_map_png"):
             lines.append(f"  success map: {r['monte_carlo_map_png']}")
+    if r.get("monte_carlo_realistic") is not None:
+        from hil.montecarlo_real import format_realistic
+
+        lines.append(f"Monte Carlo, realistic robot ({r['monte_carlo_realistic']['wall_s']:.1f} s)")
+        lines += format_realistic(r["monte_carlo_realistic"])
     return "\n".join(lines)
 
 
