@@ -217,7 +217,7 @@ class EstimatorConfig:
     kind: str = "none"                   # none | kalman
     attitude_noise_deg: float = 0.05     # σ_θ of the ATTITUDE angles
     rate_noise_rad_s: float = 0.005      # σ_ω of the body rates
-    accel_noise_rad_s2: float = 20.0     # σ_a: unmodelled acceleration (±20 % inertia of the full torque)
+    accel_noise_rad_s2: float = 3.0      # σ_a: unmodelled acceleration (inertia error, disturbance)
     bias_walk_rad_s: float = 0.01        # σ_b: rate-bias random walk per √s
     latency_ms: float = 2.0              # IMU sample age when the loop reads it
     lag_ms: float = 2.0                  # actuator first-order lag
@@ -232,8 +232,8 @@ ESTIMATOR_KINEMATICS = ("euler", "paper")
 class SmoothGains:
     """[control.sbs]: saturation-aware backstepping (firmware_py/control/smooth.py)."""
 
-    k1: float = 20.0              # slope of the virtual rate command at zero error (1/s)
-    k2: float = 100.0             # rate-error gain (1/s)
+    k1: float = 25.0              # slope of the virtual rate command at zero error (1/s)
+    k2: float = 80.0              # rate-error gain (1/s)
     accel_fraction: float = 0.8   # the virtual command decelerates at this share of limit / J1
     gamma: float = 1.0
     lambda_: float = 1.0

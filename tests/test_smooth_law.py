@@ -1,0 +1,82 @@
+"""Saturation-aware backstepping (sbs): the virtual rate command, the law, and the shipped config flying."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from firmware_py.config import SmoothGains, load_config
+from firmware_py.control import Reference, make_law
+from firmware_py.control.backstepping import BacksteppingLaw
+from firmware_py.control.smooth import SmoothBacksteppingLaw, sqrt_command
+from firmware_py.model import AxisModel
+from hil.lockstep import run_lockstep
+from hil.scenario import load_scenario
+from hil.sim import simulate
+
+CFG = load_config(None)
+
+
+@given(st.floats(-3.0, 3.0), st.floats(1.0, 100.0), st.floats(1.0, 60.0))
+def test_sqrt_command_shape(e: float, accel: float, k1: float) -> None:
+    s, ds = sqrt_command(e, accel, k1)
+    c = accel / k1
+    assert s == pytest.approx(math.copysign(math.sqrt(2 * accel * abs(e) + c * c) - c, e), abs=1e-12)
+    assert sqrt_command(-e, accel, k1)[0] == pytest.approx(-s, abs=1e-12)       # odd
+    assert 0.0 < ds <= k1 + 1e-12                                              # slope ≤ k1
+    assert abs(s) <= k1 * abs(e) + 1e-12 and abs(s) <= math.sqrt(2 * accel * abs(e)) + 1e-12
+    h = 1e-7
+    if abs(e) > 1e-5:   # derivative matches a central difference
+        num = (sqrt_command(e + h, accel, k1)[0] - sqrt_command(e - h, accel, k1)[0]) / (2 * h)
+        assert ds == pytest.approx(num, rel=1e-5)
+
+
+def test_braking_curve_far_out() -> None:
+    """On σ's curve, the law's σ' ė1 term is the braking deceleration A (ė1 = −σ → −σ'σ = −A + ...)."""
+    accel, k1, e = 20.0, 25.0, 2.0
+    s, ds = sqrt_command(e, accel, k1)
+    # d/dt σ(e1) along ė1 = −σ: σ' · σ = A · (r − c) / r → A for |e| ≫ A/k1²
+    assert ds * s == pytest.approx(accel * (1 - (accel / k1) / (s + accel / k1)), rel=1e-12)
+    assert ds * s > 0.9 * accel
+
+
+def test_near_target_it_is_backstepping_with_k1() -> None:
+    g = SmoothGains(k1=25.0, k2=80.0)
+    law = SmoothBacksteppingLaw(g, CFG.robot)
+    bs = BacksteppingLaw(replace(CFG.control.bs, k1=25.0, k2=80.0), CFG.control.period_s)
+    model = AxisModel.nominal(CFG.robot)
+    x, w = [1e-6, -2e-6, 3e-6], [1e-4, 2e-4, -1e-4]
+    u1, u2 = [0.0] * 3, [0.0] * 3
+    law.step(x, w, Reference(), model, law.new_state(), u1)
+    bs.step(x, w, Reference(), model, bs.new_state(), u2)
+    assert u1 == pytest.approx(u2, rel=1e-4)
+
+
+def test_ideal_throw_settles_within_371_ms_in_sim() -> None:
+    s = simulate(CFG, "sbs").summary(False)
+    assert s["settle_ms"]["1"] is not None and s["settle_ms"]["1"] <= 371.0  # type: ignore[index,operator]
+
+
+@pytest.mark.parametrize("scenario", ["paper", "paper-realistic", "tumbling", "inertia-plus20", "inertia-minus20",
+                                      "steering-free", "imu-latency"])
+def test_shipped_law_meets_the_expected_outcome(scenario: str) -> None:
+    assert CFG.control.law == "sbs" and CFG.control.estimator.kind == "kalman"
+    sc = load_scenario(scenario, motor_names=tuple(m.name for m in CFG.motors),
+                       bus_names=tuple(b.name for b in CFG.can.buses))
+    s = run_lockstep(CFG, sc, CFG.control.law).summary()
+    assert s["passed"], s["why"]
+    if scenario == "paper":   # the ideal throw: 1° within 371 ms in lockstep HIL too
+        assert s["settle_ms"]["1"] is not None and s["settle_ms"]["1"] <= 371.0
+
+
+def test_fixed_point_law_flies_the_realistic_throw() -> None:
+    cfg = replace(CFG, control=replace(CFG.control, arithmetic="fixed"))
+    sc = load_scenario("paper-realistic", motor_names=tuple(m.name for m in cfg.motors),
+                       bus_names=tuple(b.name for b in cfg.can.buses))
+    s = run_lockstep(cfg, sc, "sbs").summary()
+    assert s["passed"], s["why"]
+    assert type(make_law("sbs", cfg)).__name__ == "FixedSmoothBacksteppingLaw"
