@@ -61,8 +61,8 @@ def test_ideal_throw_settles_within_371_ms_in_sim() -> None:
     assert s["settle_ms"]["1"] is not None and s["settle_ms"]["1"] <= 371.0  # type: ignore[index,operator]
 
 
-@pytest.mark.parametrize("scenario", ["paper", "paper-realistic", "tumbling", "inertia-plus20", "inertia-minus20",
-                                      "steering-free", "imu-latency"])
+@pytest.mark.parametrize("scenario", ["paper", "paper-realistic", "tumbling", "inertia-plus20",
+                                      "inertia-minus20", "steering-free", "imu-latency"])
 def test_shipped_law_meets_the_expected_outcome(scenario: str) -> None:
     assert CFG.control.law == "sbs" and CFG.control.estimator.kind == "kalman"
     sc = load_scenario(scenario, motor_names=tuple(m.name for m in CFG.motors),
