@@ -14,15 +14,17 @@ from firmware_py.config import Config, parse_config
 from firmware_py.control import make_law
 from firmware_py.errors import BusError, ConfigError
 from firmware_py.firmware import Firmware
-from firmware_py.model import body_torque, j1_kgm2
+from firmware_py.model import body_torque, clamp_axes, j1_kgm2
 from firmware_py.state_machine import FaultCode, State
 from firmware_py.telemetry import CycleRecord
+from tests.raw_samples import raw_samples
 from tests.test_firmware_fakes import FakeDriver, FakeImu, G, RaisingLaw, last_torques, make_rig
 
 P_NS = 1_000_000
 
 
 def airborne(cfg: Config, law_name: str = "bs", **kw: object):  # type: ignore[no-untyped-def]
+    cfg = raw_samples(cfg)
     fw, imu, hubs, steer, clock = make_rig(cfg, make_law(law_name, cfg), **kw)
     fw.start()
     fw.arm()
@@ -84,6 +86,28 @@ def test_airborne_torque_matches_the_pd_law_through_the_allocation(cfg: Config) 
     act = list(last_torques(hubs)) + list(last_torques(steer))
     assert body_torque(d1, d2, act) == pytest.approx(u, rel=1e-9, abs=1e-12)
     assert fw.body_nm == pytest.approx(u, rel=1e-12)
+
+
+def test_law_sees_the_estimate_with_the_kalman_estimator(cfg: Config) -> None:
+    """control.estimator.kind = "kalman": the law gets the filter's state, not the raw sample."""
+    assert cfg.control.estimator.kind == "kalman"
+    fw, imu, _hubs, _steer, clock = make_rig(cfg, make_law("pd", cfg))
+    fw.start()
+    fw.arm()
+    fw.step()
+    fw.launch()
+    clock.advance(P_NS)
+    fw.step()
+    assert fw.state is State.AIRBORNE and fw.estimator is not None
+    imu.attitude_rad[:] = [0.01, -0.02, 0.015]      # a step the filter smooths
+    tick(fw, clock)
+    est = fw.estimator
+    d1, d2 = (math.radians(v) for v in cfg.robot.steer_deg)
+    j1 = j1_kgm2(cfg.robot, d1, d2)
+    u = [j1[i] * (cfg.control.pd.kp * -est.x[i] + cfg.control.pd.kd * -est.xdot[i]) for i in range(3)]
+    clamp_axes(u, cfg.robot.body_torque_limit_nm)
+    assert fw.body_nm == pytest.approx(u, rel=1e-9)
+    assert abs(est.x[1] - imu.attitude_rad[1]) > 1e-4   # not the raw sample
 
 
 def test_body_torque_is_clamped_to_the_paper_limit(cfg: Config) -> None:

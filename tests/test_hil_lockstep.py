@@ -14,6 +14,7 @@ from firmware_py.config import Config
 from hil.lockstep import run_lockstep
 from hil.scenario import load_scenario
 from hil.sim import simulate
+from tests.raw_samples import raw_samples
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -21,7 +22,8 @@ REPO = Path(__file__).resolve().parent.parent
 @pytest.mark.parametrize("law", ["bs", "fl", "abs"])
 def test_paper_scenario_agrees_with_agro_sim(cfg: Config, law: str) -> None:
     """Same law, same window: HIL (CAN, MAVLink float32, the firmware's state machine, allocator,
-    limits) and the offline sim settle within 1 % of each other."""
+    limits) and the offline sim settle within 1 % of each other (the law sees the IMU samples)."""
+    cfg = raw_samples(cfg)
     sc = load_scenario("paper")
     res = run_lockstep(cfg, sc, law)
     s = res.summary()
@@ -163,7 +165,9 @@ def test_fixed_point_law_flies_the_paper_scenario_like_the_float_law(cfg: Config
 
 
 def test_mintime_settles_faster_than_backstepping_in_hil(cfg: Config) -> None:
-    """The unchanged firmware with controller mintime, paper throw: 1° settle well under bs's."""
+    """The unchanged firmware with controller mintime, paper throw: 1° settle well under bs's
+    (both laws on the IMU samples, as tuned; with the estimator: docs/control.md)."""
+    cfg = raw_samples(cfg)
     sc = load_scenario("paper")
     mt = run_lockstep(cfg, sc, "mintime").summary()
     bs = run_lockstep(cfg, sc, "bs").summary()

@@ -32,6 +32,7 @@ from firmware_py.control.base import Reference
 from firmware_py.limits import Limits, actuator_names
 from firmware_py.model import Allocator, AxisModel, clamp_axes
 from firmware_py.rerun import rerun_flight
+from tests.raw_samples import raw_samples
 
 REPO = Path(__file__).resolve().parent.parent
 _F32 = struct.Struct("<f")
@@ -63,12 +64,14 @@ def fly(root: Path, cfg: Config, scenario: str, controller: str) -> Path:
 
 @pytest.fixture(scope="module")
 def paper_flight(tmp_path_factory: pytest.TempPathFactory, cfg: Config) -> Path:
-    return fly(tmp_path_factory.mktemp("flights"), cfg, "paper", "bs")
+    # the law on the recorded samples, so predicted_first_divergence can recompute it from telemetry
+    return fly(tmp_path_factory.mktemp("flights"), raw_samples(cfg), "paper", "bs")
 
 
 def changed_gain(log: FlightLog, k2: float) -> Config:
     raw = copy.deepcopy(log.meta["config"])
     raw["control"]["bs"]["k2"] = k2
+    raw["control"]["law"] = "bs"     # a re-run with a config flies its control.law; the flight flew bs
     return parse_config(raw, source=f"k2={k2}")
 
 

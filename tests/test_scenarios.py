@@ -14,6 +14,7 @@ from firmware_py.errors import ConfigError
 from firmware_py.state_machine import State
 from hil.lockstep import HilResult, run_lockstep
 from hil.scenario import SCENARIO_DIR, list_scenarios, load_scenario, parse_scenario
+from tests.raw_samples import raw_samples
 
 REQUIRED = ("paper", "paper-realistic", "tumbling", "inertia-plus20", "inertia-minus20", "imu-dropout",
             "imu-nan", "imu-latency", "heartbeat-lost", "driver-error", "can-drop", "can-flood", "bus-off")
@@ -73,7 +74,9 @@ _RESULTS: dict[str, HilResult] = {}
 
 def _flown(cfg: Config, name: str) -> HilResult:
     if name not in _RESULTS:
-        _RESULTS[name] = run_lockstep(cfg, load_scenario(name, **_names(cfg)), "bs", seed=1)
+        # the paper's bs on the IMU samples, as the scenarios' limits were set; the shipped law with
+        # its estimator: tests/test_smooth_law.py
+        _RESULTS[name] = run_lockstep(raw_samples(cfg), load_scenario(name, **_names(cfg)), "bs", seed=1)
     return _RESULTS[name]
 
 
