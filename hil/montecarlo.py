@@ -63,6 +63,7 @@ import numpy as np
 
 from firmware_py.config import Config
 from firmware_py.control import backstepping, pd
+from firmware_py.control.smooth import available_torque_nm
 from firmware_py.model import AxisModel
 
 Arr = np.ndarray[Any, np.dtype[np.float64]]
@@ -171,13 +172,14 @@ class BatchSmoothBacksteppingLaw(BatchLaw):
         g = cfg.control.sbs
         self.k1, self.k2 = g.k1, g.k2
         self.gamma_over_lambda = g.gamma / g.lambda_
-        self.accel_torque_nm = g.accel_fraction * cfg.robot.body_torque_limit_nm
+        torque_nm = available_torque_nm(cfg.robot, cfg.control.body_box)
+        self.accel_torque = [g.accel_fraction * t for t in torque_nm]
 
     def step(self, x: Sequence[Arr], xdot: Sequence[Arr], k: int, out: Sequence[Arr]) -> None:
         j1, c = self.model.j1, self.model.coriolis
         for i in range(3):
             a, b = _others(i)
-            acc = self.accel_torque_nm / j1[i]
+            acc = self.accel_torque[i] / j1[i]
             cc = acc / self.k1
             e1 = 0.0 - x[i]
             e1dot = 0.0 - xdot[i]

@@ -80,3 +80,15 @@ def test_fixed_point_law_flies_the_realistic_throw() -> None:
     s = run_lockstep(cfg, sc, "sbs").summary()
     assert s["passed"], s["why"]
     assert type(make_law("sbs", cfg)).__name__ == "FixedSmoothBacksteppingLaw"
+
+
+def test_available_torque_box_and_actuators() -> None:
+    from firmware_py.control.smooth import available_torque_nm
+
+    p = CFG.robot
+    assert available_torque_nm(p, True) == (p.body_torque_limit_nm,) * 3
+    r, q, y = available_torque_nm(p, False)
+    # ±45°: 2 τ_hub (sin 45° + sin 45°) = 2√2 τ_hub for roll and pitch; 4 τ_steer for yaw
+    assert r == pytest.approx(2 * math.sqrt(2) * p.hub_torque_limit_nm)
+    assert q == pytest.approx(2 * math.sqrt(2) * p.hub_torque_limit_nm)
+    assert y == pytest.approx(4 * p.steer_torque_limit_nm)

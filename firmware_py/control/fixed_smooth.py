@@ -44,6 +44,7 @@ from firmware_py.control.fixed import (
     FixedLawState,
     QGain,
 )
+from firmware_py.control.smooth import available_torque_nm
 from firmware_py.errors import ConfigError
 from firmware_py.fixedpoint import add_sat, mul_q, sat32, sub_sat, to_q
 from firmware_py.model import AxisModel
@@ -83,14 +84,14 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
     adaptive = False
     arithmetic = "fixed"
 
-    def __init__(self, gains: SmoothGains, robot: RobotParams) -> None:
+    def __init__(self, gains: SmoothGains, robot: RobotParams, body_box: bool = True) -> None:
         try:
             self.g_e = QGain.make(gains.gamma / gains.lambda_, ANGLE_Q, ACCEL_Q)
             self.k2 = QGain.make(gains.k2, RATE_Q, ACCEL_Q)
         except ValueError as e:
             raise ConfigError(f"fixed-point law sbs (control.sbs): {e}") from e
         self.k1 = gains.k1
-        self.accel_torque_nm = gains.accel_fraction * robot.body_torque_limit_nm
+        self.accel_torque = [gains.accel_fraction * t for t in available_torque_nm(robot, body_box)]
 
     def new_state(self) -> FixedSmoothState:
         return FixedSmoothState()
@@ -98,7 +99,7 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
     def _requantize(self, st: FixedSmoothState, model: AxisModel) -> None:
         st.requantize_model(model)
         for i in range(3):
-            a = self.accel_torque_nm / model.j1[i]
+            a = self.accel_torque[i] / model.j1[i]
             c = a / self.k1
             st.two_a[i] = QGain.make(2.0 * a, ANGLE_Q, RATE_PRODUCT_Q)
             st.c_q_rate[i] = to_q(c, RATE_Q)

@@ -42,17 +42,31 @@ def sqrt_command(e1: float, accel: float, k1: float) -> tuple[float, float]:
     return (s if e1 >= 0.0 else -s), accel / r
 
 
+def available_torque_nm(robot: RobotParams, body_box: bool) -> tuple[float, float, float]:
+    """Torque the braking curve may count on per axis: the per-axis box ±body_torque_limit_nm, or
+    with ``control.body_box = false`` what the actuators give about one axis at the configured
+    steering: 2 τ_hub (sin δ1 − sin δ2) roll, 2 τ_hub (cos δ1 + cos δ2) pitch, 4 τ_steer yaw."""
+    if body_box:
+        t = robot.body_torque_limit_nm
+        return (t, t, t)
+    d1, d2 = (math.radians(v) for v in robot.steer_deg)
+    h = robot.hub_torque_limit_nm
+    return (2.0 * h * abs(math.sin(d1) - math.sin(d2)), 2.0 * h * abs(math.cos(d1) + math.cos(d2)),
+            4.0 * robot.steer_torque_limit_nm)
+
+
 class SmoothBacksteppingLaw(AttitudeLaw):
     """Backstepping with the saturation-aware virtual rate σ(e1) (module docstring)."""
 
     name = "sbs"
     adaptive = False
 
-    def __init__(self, gains: SmoothGains, robot: RobotParams) -> None:
+    def __init__(self, gains: SmoothGains, robot: RobotParams, body_box: bool = True) -> None:
         self.k1 = gains.k1
         self.k2 = gains.k2
         self.gamma_over_lambda = gains.gamma / gains.lambda_
-        self.accel_torque_nm = gains.accel_fraction * robot.body_torque_limit_nm
+        self.torque_nm = available_torque_nm(robot, body_box)
+        self.accel_torque = [gains.accel_fraction * t for t in self.torque_nm]
 
     def step(self, x: Sequence[float], xdot: Sequence[float], ref: Reference, model: AxisModel,
              st: LawState, out: MutableSequence[float]) -> None:
@@ -67,6 +81,6 @@ class SmoothBacksteppingLaw(AttitudeLaw):
         j1 = model.j1[i]
         e1 = ref.x[i] - x[i]
         e1dot = ref.xdot[i] - xdot[i]
-        sig, dsig = sqrt_command(e1, self.accel_torque_nm / j1, self.k1)
+        sig, dsig = sqrt_command(e1, self.accel_torque[i] / j1, self.k1)
         e2 = e1dot + sig
         out[i] = j1 * (self.gamma_over_lambda * e1 - f_i + ref.xddot[i] + dsig * e1dot + self.k2 * e2)
