@@ -1,9 +1,17 @@
-"""Load and validate ``config/agro.toml`` into frozen dataclasses.
+"""The config: ``config/agro.toml`` into frozen dataclasses, and back.
 
 Every error is a :class:`ConfigError` with one line naming the key (dotted path),
 what was expected and the value found, e.g.::
 
     config/agro.toml: robot.J_B_kgm2[1]: expected a number > 0, found -0.94
+
+All three representations and the conversions between them live here:
+
+    TOML text --read_toml / tomllib--> dict --parse_config--> Config      (load_config: both)
+    Config --config_snapshot--> dict --config_to_toml--> TOML text
+
+The dict is TOML-shaped (what ``tomllib`` returns; also what a flight log stores in
+``meta.json``), and ``parse_config(tomllib.loads(config_to_toml(config_snapshot(c)))) == c``.
 """
 
 from __future__ import annotations
@@ -545,6 +553,76 @@ def config_snapshot(cfg: Config) -> dict[str, Any] | None:
     except ValueError:
         pass
     return None
+
+
+# TOML keys that need no quotes (TOML 1.0 bare keys).
+_BARE_KEY_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-")
+# A TOML basic string escapes the quote, the backslash and every control character but tab.
+_TOML_ESCAPES = {**{c: f"\\u{c:04X}" for c in (*range(0x20), 0x7F) if c != 0x09},
+                 ord('"'): '\\"', ord("\\"): "\\\\"}
+
+
+def _toml_string(s: str) -> str:
+    try:
+        s.encode("utf-8")
+    except UnicodeEncodeError as exc:       # a lone surrogate (possible in JSON, not in TOML)
+        raise ValueError(f"cannot write {s!r} to TOML: not valid Unicode") from exc
+    return '"' + s.translate(_TOML_ESCAPES) + '"'
+
+
+def _toml_key(k: str) -> str:
+    return k if k and all(ch in _BARE_KEY_CHARS for ch in k) else _toml_string(k)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"cannot write {v!r} to TOML")
+        return repr(v)             # shortest repr: reads back bit-exactly
+    if isinstance(v, str):
+        return _toml_string(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, Mapping):     # a table inside an array that also holds other values
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise ValueError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _is_table_array(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, Mapping) for x in v)
+
+
+def config_to_toml(snapshot: Mapping[str, Any]) -> str:
+    """A TOML-shaped dict (a :func:`config_snapshot`, ``meta.json`` ``config``) as a TOML
+    document, with ``tomllib.loads(config_to_toml(d)) == d``.
+
+    Tables become ``[a.b]``, lists of tables ``[[a.b]]``; floats are written with ``repr`` so
+    the numbers read back exactly. Used by ``agro replay --export-config``: export, change a
+    gain, re-run with ``--config``. A value TOML cannot hold (NaN, infinity, None, a lone
+    surrogate) is a ValueError.
+    """
+    out: list[str] = []
+
+    def emit(prefix: str, table: Mapping[str, Any]) -> None:
+        for k, v in table.items():      # the table's own keys first, before any sub-table header
+            if not isinstance(v, Mapping) and not _is_table_array(v):
+                out.append(f"{_toml_key(k)} = {_toml_value(v)}")
+        for k, v in table.items():
+            name = f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k)
+            if isinstance(v, Mapping):
+                out.append(f"\n[{name}]")
+                emit(name, v)
+            elif _is_table_array(v):
+                for item in v:
+                    out.append(f"\n[[{name}]]")
+                    emit(name, item)
+
+    emit("", snapshot)
+    return "\n".join(out).lstrip("\n") + "\n"
 
 
 def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:

@@ -27,9 +27,8 @@ from drivers import cansimple as cs
 from drivers.flightlog import CAN_LOG_NAME, META_NAME, TELEMETRY_NAME, TLOG_NAME, FlightRecorder
 from drivers.logreader import load_flight, read_can_log, read_telemetry, read_tlog
 from firmware_py.cli import main
-from firmware_py.config import Config, parse_config
+from firmware_py.config import Config, config_to_toml, parse_config
 from firmware_py.replay import (
-    config_to_toml,
     decode_flight,
     filter_events,
     format_events,

@@ -20,11 +20,10 @@ from pathlib import Path
 from drivers.flightlog import DEFAULT_DBC_PATH
 from drivers.logreader import LogIssue, load_flight
 from firmware_py.commands.common import add_config_arg, finite_float, print_json
-from firmware_py.config import load_config
+from firmware_py.config import config_to_toml, load_config
 from firmware_py.errors import ConfigError, LogFormatError
 from firmware_py.replay import (
     FORMATS,
-    config_to_toml,
     decode_flight,
     filter_events,
     format_events,
