@@ -21,7 +21,7 @@ from typing import Any
 
 from drivers.canid import CAN_ERR_FLAG, CAN_ERR_MASK, STANDARD_ID_MAX
 from drivers.errors import LogFormatError
-from drivers.flightlog import (
+from drivers.flightlog_format import (
     CAN_LOG_NAME,
     FORMAT_NAME,
     META_NAME,

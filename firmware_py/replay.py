@@ -31,7 +31,7 @@ from typing import Any
 from drivers import cansimple as cs
 from drivers import mit
 from drivers.canid import STANDARD_ID_MAX, error_class_names
-from drivers.flightlog import DEFAULT_DBC_PATH, dbc_sha256
+from drivers.flightlog_format import DEFAULT_DBC_PATH, dbc_sha256
 from drivers.logreader import CanFrame, FlightLog, LogIssue
 from drivers.protocols import mit_ranges
 from drivers.tap import parse_failed_send

@@ -92,10 +92,10 @@ def test_socketcan_error_bits_match_linux_can_error_h() -> None:
 
 def test_one_name_for_the_constants() -> None:
     """Re-exports are the same objects; no module keeps its own copy of 0x7FF or the error bits."""
-    from drivers import can_driver, flightlog, logreader, tap
+    from drivers import can_driver, flightlog_format, logreader, tap
 
     assert tap.CAN_ERR_FLAG is canid.CAN_ERR_FLAG and can_driver.CAN_ERR_BUSOFF is canid.CAN_ERR_BUSOFF
-    assert flightlog.STANDARD_ID_MAX is canid.STANDARD_ID_MAX
+    assert flightlog_format.STANDARD_ID_MAX is canid.STANDARD_ID_MAX
     assert logreader.MAVLINK2_STX is mavframe.MAVLINK2_STX
     for path in [*(REPO / "drivers").glob("*.py"), REPO / "firmware_py" / "replay.py",
                  REPO / "firmware_py" / "rerun.py", REPO / "hil" / "commands" / "bench.py"]:

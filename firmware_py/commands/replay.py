@@ -17,7 +17,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from drivers.flightlog import DEFAULT_DBC_PATH
+from drivers.flightlog_format import DEFAULT_DBC_PATH
 from drivers.logreader import LogIssue, load_flight
 from firmware_py.commands.common import add_config_arg, finite_float, print_json
 from firmware_py.config import config_to_toml, load_config
