@@ -199,7 +199,7 @@ class FlightRecorder:
                 self._sink = Sink(self.path, self.max_bytes, self.clock_offset_ns, formats)
             else:
                 self._proc = spawn_encoder(self.path.resolve(), self.max_bytes, self.clock_offset_ns,
-                                            formats)
+                                           formats)
         except (OSError, ValueError) as exc:
             self._fail(f"cannot create flight log in {directory}: {exc}")
             return

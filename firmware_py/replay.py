@@ -36,6 +36,7 @@ from drivers.logreader import CanFrame, FlightLog, LogIssue
 from drivers.protocols import mit_ranges
 from drivers.tap import parse_failed_send
 from firmware_py.config import Config, MotorConfig, parse_config
+from firmware_py.config import config_to_toml as config_to_toml  # still importable here; lives in config
 from firmware_py.errors import LogFormatError
 from firmware_py.limits import actuator_names
 from firmware_py.state_machine import FaultCode, State

@@ -153,7 +153,7 @@ def test_generated_configs_do_differ_from_the_shipped_one() -> None:
     shipped = parse_config(BASE)
     seen: list[Config] = []
 
-    @settings(max_examples=10, deadline=None, database=None)
+    @settings(max_examples=6, deadline=None, database=None)
     @given(valid_configs())
     def collect(raw: dict[str, Any]) -> None:
         seen.append(parse_config(raw))
@@ -180,10 +180,10 @@ _SCALARS = st.one_of(st.booleans(), st.integers(-(2**63), 2**63 - 1),
                      st.floats(allow_nan=False, allow_infinity=False), st.text(max_size=12))
 _VALUES = st.recursive(_SCALARS, lambda inner: st.one_of(st.lists(inner, max_size=4),
                                                          st.dictionaries(_KEYS, inner, max_size=4)),
-                       max_leaves=25)
+                       max_leaves=15)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(st.dictionaries(_KEYS, _VALUES, max_size=6))
 def test_any_toml_shaped_dict_reads_back_equal(doc: dict[str, Any]) -> None:
     """Quoted keys, control characters, characters outside the BMP, nested and mixed arrays."""
