@@ -153,7 +153,7 @@ def test_generated_configs_do_differ_from_the_shipped_one() -> None:
     shipped = parse_config(BASE)
     seen: list[Config] = []
 
-    @settings(max_examples=6, deadline=None, database=None)
+    @settings(max_examples=8, deadline=None, database=None, derandomize=True)
     @given(valid_configs())
     def collect(raw: dict[str, Any]) -> None:
         seen.append(parse_config(raw))
