@@ -31,11 +31,12 @@ from typing import Any
 from drivers import cansimple as cs
 from drivers import mit
 from drivers.canid import STANDARD_ID_MAX, error_class_names
-from drivers.flightlog import DEFAULT_DBC_PATH, dbc_sha256
+from drivers.flightlog_format import DEFAULT_DBC_PATH, dbc_sha256
 from drivers.logreader import CanFrame, FlightLog, LogIssue
 from drivers.protocols import mit_ranges
 from drivers.tap import parse_failed_send
 from firmware_py.config import Config, MotorConfig, parse_config
+from firmware_py.config import config_to_toml as config_to_toml  # still importable here; lives in config
 from firmware_py.errors import LogFormatError
 from firmware_py.limits import actuator_names
 from firmware_py.state_machine import FaultCode, State
@@ -435,48 +436,3 @@ def plot_flight(d: Decoded, path: str | Path) -> Path:
     finally:
         plt.close(fig)
     return out
-
-
-# ------------------------------------------------------------ config export ---
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            raise ValueError(f"cannot write {v!r} to TOML")
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)      # a JSON string literal is a valid TOML basic string
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise ValueError(f"cannot write {type(v).__name__} to TOML")
-
-
-def config_to_toml(snapshot: dict[str, Any]) -> str:
-    """A config snapshot (``meta.json`` ``config``) as a TOML document ``load_config`` reads.
-
-    Tables become ``[a.b]``, lists of tables ``[[a.b]]``; floats are written with ``repr`` so
-    the numbers read back exactly. Used by ``agro replay --export-config``: export, change a
-    gain, re-run with ``--config``.
-    """
-    out: list[str] = []
-
-    def emit(prefix: str, table: dict[str, Any]) -> None:
-        scalars = {k: v for k, v in table.items() if not isinstance(v, dict)
-                   and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))}
-        for k, v in scalars.items():
-            out.append(f"{k} = {_toml_value(v)}")
-        for k, v in table.items():
-            name = f"{prefix}.{k}" if prefix else k
-            if isinstance(v, dict):
-                out.append(f"\n[{name}]")
-                emit(name, v)
-            elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
-                for item in v:
-                    out.append(f"\n[[{name}]]")
-                    emit(name, item)
-
-    emit("", snapshot)
-    return "\n".join(out).lstrip("\n") + "\n"
