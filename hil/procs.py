@@ -1,4 +1,4 @@
-"""The three processes of real-time HIL: firmware, motor drivers + plant, IMU (DESIGN §7).
+"""Real-time simulator processes (plant + motor drivers, IMU) and a firmware process, for `agro bench`.
 
 All three share CLOCK_MONOTONIC (system wide) and a run origin ``t_start_ns``; run time
 t_run = monotonic − t_start. They talk only over the wire:
@@ -24,6 +24,7 @@ import contextlib
 import gc
 import math
 import os
+import queue
 import socket
 import time
 import traceback
@@ -41,6 +42,7 @@ from drivers.mavlink_link import MavlinkTransport
 from firmware_py.assembly import build_firmware
 from firmware_py.clock import MonotonicClock
 from firmware_py.config import BusConfig, Config
+from firmware_py.errors import AgroError
 from firmware_py.telemetry import CycleRecord
 from hil.imu_sim import ImuSimulator
 from hil.rig import FaultyBus, MotorRig, fault_window_ns, imu_sim_config
@@ -55,6 +57,37 @@ FIRST_PORT = 43114
 HOST_CMDS = frozenset(int(c) for c in (cs.Cmd.ESTOP, cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_CONTROLLER_MODE,
                                        cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.CLEAR_ERRORS))
 DEVICE_CMDS = frozenset(int(c) for c in (cs.Cmd.HEARTBEAT, cs.Cmd.GET_ENCODER_ESTIMATES, cs.Cmd.GET_ERROR))
+
+
+def run_children(procs: list[Any], out: Any, timeout_s: float, what: str) -> dict[str, dict[str, Any]]:
+    """Start the firmware, plant and IMU processes, collect each one's result dict from ``out``
+    (keyed by its "role"), join them (terminating stragglers) and raise :class:`AgroError`
+    naming every child that reported an error or sent no result."""
+    for p in procs:
+        p.start()
+    results: dict[str, dict[str, Any]] = {}
+    deadline = time.monotonic() + timeout_s
+    try:
+        while len(results) < len(procs) and time.monotonic() < deadline:
+            try:
+                r = out.get(timeout=1.0)
+            except queue.Empty:
+                if not any(p.is_alive() for p in procs) and out.empty():
+                    break
+                continue
+            results[r["role"]] = r
+    finally:
+        for p in procs:
+            p.join(timeout=5.0)
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=2.0)
+    errors = [f"{role}: {r['error'].strip().splitlines()[-1]}" for role, r in results.items() if "error" in r]
+    missing = {"firmware", "plant", "imu"} - set(results)
+    if errors or missing:
+        detail = "; ".join(errors + [f"{m}: no result (crashed or timed out)" for m in sorted(missing)])
+        raise AgroError(f"{what} failed: {detail}")
+    return results
 
 
 def realtime_config(cfg: Config, imu_port: int = IMU_PORT) -> Config:

@@ -1,157 +1,176 @@
-"""Real-time HIL: firmware, motor drivers + plant, and IMU as three processes (``--mode realtime``).
+"""Real-time HIL as a thin runner: ``agro hil serve`` + the real ``agro run``, two processes.
 
 Runs only inside the private network namespace of :mod:`hil.netns` (CAN frames travel as
-python-can ``udp_multicast`` datagrams on ``lo``; MAVLink as UDP on 127.0.0.1). The
-processes (:mod:`hil.procs`) are forked from here, meet at a barrier after opening their
-sockets, and start their 1 kHz absolute-deadline loops at a common CLOCK_MONOTONIC origin.
+python-can ``udp_multicast`` datagrams on ``lo``; MAVLink as UDP on 127.0.0.1). The runner
 
-Frames sent / received / lost: over the firmware's flight window, firmware → plant and
-plant → firmware (see :mod:`hil.procs` for how multicast echoes are excluded);
-``frames_lost`` = frames sent by one side that the other never received, plus the frames a
-scenario's fault dropped on purpose (``frames_lost_injected``). The same
-:class:`~hil.lockstep.HilResult` evaluation as lockstep judges the outcome; settle times,
-overruns and losses depend on the machine's load (reported, never asserted as timings).
+1. writes the robot config the two processes share (:func:`runner_config`): the user's config with
+   its buses on udp_multicast groups, ``imu.url = udpin:127.0.0.1:PORT``, the scenario's
+   ``[firmware]`` settings, the law and arithmetic asked for;
+2. starts ``agro hil serve --config C --scenario S --json`` and ``agro run --config C --arm`` (the
+   installed CLI next to this interpreter: the command that ships to the robot, not an in-process
+   copy);
+3. waits for serve's verdict, then stops ``agro run`` with SIGINT (zero torque, axes idle) and
+   returns serve's summary with ``mode = "realtime"`` and a ``firmware`` entry (its exit code,
+   its overrun count and last status line as it printed them).
+
+The outcome is serve's (it judges from its side of the wire); nothing here formats a report.
 """
 
 from __future__ import annotations
 
-import argparse
-import multiprocessing as mp
-import queue
+import json
+import os
+import re
+import select
+import shutil
+import signal
+import subprocess
 import sys
+import tempfile
 import time
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from firmware_py.commands.common import print_json
-from firmware_py.config import Config
-from firmware_py.control import make_law
+from firmware_py.config import load_raw
 from firmware_py.errors import AgroError
-from hil.lockstep import FlightSeries, HilResult
-from hil.netns import ensure_private_netns, in_private_netns
-from hil.procs import IMU_PORT, TRUTH_FIELDS, firmware_main, imu_main, plant_main, realtime_config
+from firmware_py.replay import config_to_toml
+from hil.netns import in_private_netns
+from hil.procs import FIRST_PORT, GROUPS, IMU_PORT, run_children
 from hil.scenario import Scenario
 
-START_DELAY_S = 1.0
+SERVE_WAIT_S = 30.0
+_RUN_EXTRA: tuple[str, ...] = tuple(os.environ.get("AGRO_RUN_EXTRA", "").split())
+_OVERRUNS = re.compile(r"\boverruns (\d+)")
+
+__all__ = ["RealtimeResult", "agro_command", "run_children", "run_served", "runner_config"]
 
 
-def run_realtime(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
-                 duration_s: float | None = None, imu_port: int = IMU_PORT) -> HilResult:
-    """Fly one scenario in real time (must already be inside the private namespace)."""
+def agro_command() -> list[str]:
+    """The installed ``agro`` next to this interpreter (a venv's bin/), else the one on PATH."""
+    here = Path(sys.executable).parent / "agro"
+    if here.exists():
+        return [str(here)]
+    found = shutil.which("agro")
+    if found is None:
+        raise AgroError("the agro command is not installed (pip install -e . puts it next to python)")
+    return [found]
+
+
+def runner_config(raw: dict[str, Any], sc: Scenario, *, law: str | None = None, arithmetic: str | None = None,
+                  imu_port: int = IMU_PORT, log_dir: str | None = None) -> dict[str, Any]:
+    """The config document both processes read (see the module docstring); ``raw`` is not changed."""
+    doc = json.loads(json.dumps(raw))
+    can_t = doc.setdefault("can", {})
+    for i, b in enumerate(can_t.get("bus", [])):
+        b["uri"] = f"udp_multicast:{GROUPS[i]}:{FIRST_PORT + i}"
+    doc.setdefault("imu", {})["url"] = f"udpin:127.0.0.1:{imu_port}"
+    robot = doc.setdefault("robot", {})
+    control = doc.setdefault("control", {})
+    if sc.firmware_wheel_speed_limit_rad_s > 0.0:
+        robot["wheel_speed_limit_rad_s"] = sc.firmware_wheel_speed_limit_rad_s
+    steering = control.setdefault("steering", {})
+    if sc.firmware_steering:
+        steering["mode"] = sc.firmware_steering
+    if sc.firmware_steering_choose:
+        steering["choose"] = sc.firmware_steering_choose
+    if sc.firmware_body_box is not None:
+        control["body_box"] = sc.firmware_body_box
+    if law:
+        control["law"] = law
+    if arithmetic:
+        control["arithmetic"] = arithmetic
+    if log_dir:
+        doc.setdefault("log", {})["dir"] = log_dir
+    return doc
+
+
+@dataclass
+class RealtimeResult:
+    """serve's summary (mode "realtime", plus ``firmware``) and the two processes' outputs."""
+
+    summary: dict[str, Any]
+    serve_stderr: str
+    firmware_stdout: str
+    firmware_stderr: str
+
+
+def _await_ready(p: subprocess.Popen[str], timeout_s: float) -> str:
+    """serve's stderr up to its "waiting ... for the firmware" line (its loop is about to run)."""
+    assert p.stderr is not None
+    seen: list[str] = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        r, _w, _x = select.select([p.stderr], [], [], 0.5)
+        if r:
+            line = p.stderr.readline()
+            if not line:
+                break
+            seen.append(line)
+            if "for the firmware" in line:
+                break
+        elif p.poll() is not None:
+            break
+    return "".join(seen)
+
+
+def _stop(p: subprocess.Popen[str], timeout_s: float) -> tuple[str, str]:
+    if p.poll() is None:
+        p.send_signal(signal.SIGINT)
+    try:
+        return p.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        return p.communicate()
+
+
+def run_served(config_path: str | None, sc: Scenario, *, controller: str | None = None, seed: int = 0,
+               arithmetic: str | None = None, repeat: int = 1, wait_s: float = SERVE_WAIT_S,
+               extra_serve_args: tuple[str, ...] = ()) -> RealtimeResult:
+    """Fly ``sc`` with ``agro hil serve`` + ``agro run`` (must already be inside the namespace)."""
     if not in_private_netns():
         raise AgroError("real-time HIL must run inside the private network namespace (hil.netns)")
-    fw_cfg = realtime_config(sc.firmware_config(cfg), imu_port)
-    law = make_law(controller, fw_cfg)
-    duration = duration_s if duration_s is not None else sc.run_s
-    ctx = mp.get_context("fork")
-    truth = ctx.Array("d", TRUTH_FIELDS)
-    barrier = ctx.Barrier(3)
-    done = ctx.Event()
-    out: Any = ctx.Queue()
-    t_start = time.monotonic_ns() + round(START_DELAY_S * 1e9)
-    procs = [
-        ctx.Process(target=plant_main, name="agro-hil-plant",
-                    args=(fw_cfg, sc, t_start, duration, seed, truth, barrier, done, out)),
-        ctx.Process(target=imu_main, name="agro-hil-imu",
-                    args=(fw_cfg, sc, t_start, duration, seed, truth, imu_port, barrier, done, out)),
-        ctx.Process(target=firmware_main, name="agro-hil-firmware",
-                    args=(fw_cfg, sc, controller, t_start, duration, seed, barrier, done, out)),
-    ]
-    wall0 = time.perf_counter()
-    results = run_children(procs, out, duration + START_DELAY_S + 60.0, "real-time HIL")
-    wall = time.perf_counter() - wall0 - START_DELAY_S
-    return _result(fw_cfg, sc, controller, law.adaptive, results, wall, duration)
-
-
-def run_children(procs: list[Any], out: Any, timeout_s: float, what: str) -> dict[str, dict[str, Any]]:
-    """Start the firmware, plant and IMU processes, collect each one's result dict from ``out``
-    (keyed by its "role"), join them (terminating stragglers) and raise :class:`AgroError`
-    naming every child that reported an error or sent no result."""
-    for p in procs:
-        p.start()
-    results: dict[str, dict[str, Any]] = {}
-    deadline = time.monotonic() + timeout_s
-    try:
-        while len(results) < len(procs) and time.monotonic() < deadline:
-            try:
-                r = out.get(timeout=1.0)
-            except queue.Empty:
-                if not any(p.is_alive() for p in procs) and out.empty():
-                    break
-                continue
-            results[r["role"]] = r
-    finally:
-        for p in procs:
-            p.join(timeout=5.0)
-            if p.is_alive():
-                p.terminate()
-                p.join(timeout=2.0)
-    errors = [f"{role}: {r['error'].strip().splitlines()[-1]}" for role, r in results.items() if "error" in r]
-    missing = {"firmware", "plant", "imu"} - set(results)
-    if errors or missing:
-        detail = "; ".join(errors + [f"{m}: no result (crashed or timed out)" for m in sorted(missing)])
-        raise AgroError(f"{what} failed: {detail}")
-    return results
-
-
-def _result(cfg: Config, sc: Scenario, controller: str, adaptive: bool, res: dict[str, dict[str, Any]],
-            wall_s: float, duration_s: float) -> HilResult:
-    fw, pl, imu = res["firmware"], res["plant"], res["imu"]
-    ser = FlightSeries()
-    ser.t_ns = list(pl["t_ns"])
-    ser.attitude_rad = [tuple(a) for a in pl["att"]]
-    ser.rates_rad_s = [tuple(a) for a in pl["rates"]]
-    ser.applied_nm = [tuple(a) for a in pl["applied"]]
-    ser.wheel_speed_rad_s = [tuple(a) for a in pl["wheels"]]
-    ser.delta_rad = [tuple(a) for a in pl["delta"]]
-    # Firmware state / command at each plant tick: the last firmware cycle at or before it.
-    ft = np.asarray(fw["t_ns"], dtype=np.int64)
-    idx = np.searchsorted(ft, np.asarray(ser.t_ns, dtype=np.int64), side="right") - 1
-    for i in idx:
-        if i < 0:
-            ser.state.append(0)
-            ser.body_cmd_nm.append((0.0, 0.0, 0.0))
-        else:
-            ser.state.append(int(fw["state"][i]))
-            ser.body_cmd_nm.append(tuple(fw["body"][i]))
-    fw_sent, fw_rx = sum(fw["sent"].values()), sum(fw["received"].values())
-    pl_sent, pl_rx = sum(pl["sent"].values()), sum(pl["received"].values())
-    wire_lost = max(0, fw_sent - pl_rx) + max(0, pl_sent - fw_rx)
-    extra: dict[str, Any] = {
-        "attitude_at_impact_rad": pl["attitude_at_impact_rad"],
-        "frames": {"firmware_sent": fw_sent, "plant_received": pl_rx, "plant_sent": pl_sent,
-                   "firmware_received": fw_rx, "wire_lost": wire_lost},
-        "frames_lost_injected": fw["lost_injected"],
-        "plant_late_ticks": pl["late_ticks"],
-        "loop": fw["stats"],
-        "imu": {"sim": imu["stats"], "firmware": fw["imu"]},
-        "flood_frames": pl["flood_frames"],
-        "peak_wheel_speed_rad_s": float(np.max(np.abs(np.asarray(ser.wheel_speed_rad_s))))
-        if ser.wheel_speed_rad_s else 0.0,
-    }
-    return HilResult(scenario=sc, controller=controller, mode="realtime", adaptive=adaptive,
-                     period_s=1.0 / cfg.control.rate_hz, series=ser, frame_log=fw["torque_frames"],
-                     frames_sent=fw_sent + pl_sent, frames_received=fw_rx + pl_rx,
-                     frames_lost=wire_lost + fw["lost_injected"], overruns=fw["overruns"], wall_s=wall_s,
-                     sim_s=duration_s, fault_reason=fw["fault_reason"], extra=extra)
-
-
-def run_realtime_cli(cfg: Config, sc: Scenario, args: argparse.Namespace) -> int:
-    """``agro hil --mode realtime``: enter (or create) the namespace, fly, print."""
-    ensure_private_netns(sys.argv[1:])        # returns only inside the namespace
-    if args.plot or args.record:
-        raise AgroError("--plot and --record are lockstep options (use --mode lockstep)")
-    res = run_realtime(cfg, sc, args.controller, seed=args.seed)
-    summary = res.summary()
-    if args.json:
-        print_json(summary)
-    else:
-        from hil.commands.hil import format_summary
-
-        f = summary["frames"]
-        print(format_summary(summary))
-        print(f"  wire: firmware sent {f['firmware_sent']} (plant got {f['plant_received']}), plant sent "
-              f"{f['plant_sent']} (firmware got {f['firmware_received']}), lost {f['wire_lost']}; "
-              f"loop {summary['loop'].get('period_error_us', summary['loop'])}")
-    return 0 if summary["passed"] else 1
+    raw = load_raw(config_path)
+    agro = agro_command()
+    with tempfile.TemporaryDirectory(prefix="agro-hil-rt-") as tmp:
+        cfg_path = Path(tmp, "robot.toml")
+        cfg_path.write_text(config_to_toml(runner_config(raw, sc, law=controller, arithmetic=arithmetic,
+                                                         log_dir=str(Path(tmp, "flights")))),
+                            encoding="utf-8")
+        env = dict(os.environ)
+        scenario = sc.source or sc.name
+        serve_cmd = [*agro, "hil", "serve", "--config", str(cfg_path), "--scenario", scenario, "--seed",
+                     str(seed), "--wait", f"{wait_s:g}", "--repeat", str(repeat), "--json",
+                     *extra_serve_args]
+        run_cmd = [*agro, "run", "--config", str(cfg_path), "--arm", "--no-log", *_RUN_EXTRA]
+        serve = subprocess.Popen(serve_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 env=env, cwd=tmp)
+        early = _await_ready(serve, 30.0)      # agro run's start-up window needs serve answering
+        fw = subprocess.Popen(run_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env=env, cwd=tmp)
+        budget = wait_s + repeat * (sc.run_s + 5.0) + 30.0
+        try:
+            s_out, s_err = serve.communicate(timeout=budget)
+            s_err = early + s_err
+        except subprocess.TimeoutExpired:
+            serve.send_signal(signal.SIGINT)
+            s_out, s_err = _stop(serve, 10.0)
+        finally:
+            f_out, f_err = _stop(fw, 15.0)
+    lines = [ln for ln in s_out.strip().splitlines() if ln.startswith("{")]
+    if serve.returncode not in (0, 1) or not lines:
+        last = (s_err.strip().splitlines() or [f"exit {serve.returncode}"])[-1]
+        fw_last = (f_err.strip().splitlines() or f_out.strip().splitlines() or ["no output"])[-1]
+        raise AgroError(f"real-time HIL failed: agro hil serve: {last} (agro run: {fw_last})")
+    summary: dict[str, Any] = json.loads(lines[-1])
+    overruns = [int(m) for m in _OVERRUNS.findall(f_out)]
+    out_lines = f_out.strip().splitlines()
+    stopped = next((ln for ln in out_lines if ln.startswith("agro run: stopped")), "")
+    summary["mode"] = "realtime"
+    summary["serve_overruns"] = summary.get("overruns")
+    summary["firmware"] = {"exit_code": fw.returncode, "overruns": overruns[-1] if overruns else None,
+                           "last_line": out_lines[-1] if out_lines else "",
+                           "stopped": stopped}
+    if overruns:
+        summary["overruns"] = overruns[-1]
+    return RealtimeResult(summary, s_err, f_out, f_err)

@@ -150,9 +150,6 @@ def run(args: argparse.Namespace) -> int:
     report = None
     switch_prev = sys.getswitchinterval()
     try:
-        fw.start()
-        if args.arm:
-            fw.arm()
         status.start()                              # before RT: the thread keeps SCHED_OTHER
         # A busy helper thread (flight-log writer) can hold the GIL for a whole switch
         # interval (5 ms default) before the woken loop thread gets it: ask for a handover
@@ -162,6 +159,11 @@ def run(args: argparse.Namespace) -> int:
             report = apply_realtime(cfg.loop)
             report.gc_frozen = gc.get_freeze_count()
             print(report.summary(), flush=True)
+        # Drivers start after the RT set-up (mlockall can take longer than a heartbeat timeout):
+        # their start-up clocks run from here, next to the first cycle.
+        fw.start()
+        if args.arm:
+            fw.arm()
         n = None if args.duration is None else max(1, round(args.duration * cfg.control.rate_hz))
         print(f"agro run: law {law.name}, {cfg.control.rate_hz:g} Hz, {len(fw.drivers)} drivers; "
               f"SIGUSR1 arm, SIGUSR2 clear fault, Ctrl-C stop", flush=True)

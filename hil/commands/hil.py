@@ -2,10 +2,17 @@
 
     agro hil --scenario paper --controller bs --mode lockstep [--json] [--plot F.png] [--record DIR]
     agro hil --list
+    agro hil serve --config FILE [--scenario NAME] [--seed N] [--wait S] [--mavlink URL]
+                   [--only-nodes NAMES | --skip-nodes NAMES] [--repeat N] [--json] [--record DIR]
+                   [--plot FILE.png]
 
-``--mode realtime`` runs firmware, motor drivers + plant, and IMU as separate processes on
-python-can ``udp_multicast`` inside a private network namespace (DESIGN §7); as root,
-``agro hil`` creates the namespace itself (re-exec under ``unshare -n``), otherwise it refuses.
+``agro hil serve`` is the simulated robot as a real-time service on the config's own CAN buses
+and MAVLink link (:mod:`hil.serve`); the real ``agro run`` flies against it. ``--mode realtime``
+is a thin runner over both: inside a private network namespace (udp_multicast on ``lo``) it
+starts ``agro hil serve`` and ``agro run`` as separate processes and reports serve's result
+(:mod:`hil.realtime`); as root ``agro hil`` creates the namespace itself (re-exec under
+``unshare -n``), otherwise it refuses. Argument handling and report formatting are here; the
+runner and the service return results.
 """
 
 from __future__ import annotations
@@ -51,6 +58,134 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     add_arithmetic_arg(p)
     add_config_arg(p)
     p.set_defaults(func=run)
+    hsub = p.add_subparsers(dest="hil_command", metavar="serve", parser_class=type(p))
+    register_serve(hsub)
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, found {text!r}")
+    return v
+
+
+def _wait_s(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not (0.0 < v <= 3600.0):
+        raise argparse.ArgumentTypeError(f"expected seconds in (0, 3600], found {text!r}")
+    return v
+
+
+def register_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("serve", help="the simulated robot as a real-time service for the real agro run",
+                       description="Serve the simulated robot on the config's own [[can.bus]] URIs (ODrive "
+                                   "motor drivers) and the other end of its imu.url (a MAVLink autopilot), "
+                                   "wait for the firmware (agro run), then fly the scenario's throw(s) in "
+                                   "real time and judge each. Exit 0 if every throw met the scenario's "
+                                   "expected outcome, 1 if not, 2 on set-up errors.")
+    add_config_arg(p)
+    p.add_argument("--scenario", default="paper", help="scenario name or path to a .toml (default: paper)")
+    p.add_argument("--seed", type=int, default=0, help="noise / fault seed (default 0)")
+    p.add_argument("--wait", type=_wait_s, default=30.0, metavar="S",
+                   help="seconds to wait for the firmware to appear (default 30)")
+    p.add_argument("--mavlink", default=None, metavar="URL",
+                   help="the autopilot's end of the MAVLink link (default: derived from imu.url)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--only-nodes", type=_names, default=(), metavar="NAMES",
+                   help="serve only these motors (comma-separated names); the rest are real hardware")
+    g.add_argument("--skip-nodes", type=_names, default=(), metavar="NAMES",
+                   help="leave these motors (comma-separated names) to real hardware on the bus")
+    p.add_argument("--repeat", type=_positive_int, default=1, metavar="N",
+                   help="fly N throws back to back, each judged (default 1)")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object (agro hil --json keys + throws)")
+    p.add_argument("--record", metavar="DIR", help="write every CAN frame either side sent (candump -l "
+                                                   "format, can-<bus>.log) and summary.json under DIR")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the (first failed, else last) throw")
+    p.set_defaults(func=run_serve)
+
+
+def _override_notes(cfg: Config, sc: Any) -> list[str]:
+    """The scenario's [firmware] settings the served config does not have (the firmware runs
+    from its own file, so serve can only point them out)."""
+    want = sc.firmware_config(cfg)
+    notes = []
+    if want.robot.wheel_speed_limit_rad_s != cfg.robot.wheel_speed_limit_rad_s:
+        notes.append(f"robot.wheel_speed_limit_rad_s = {want.robot.wheel_speed_limit_rad_s:g}")
+    if want.control.steering != cfg.control.steering:
+        notes.append(f"control.steering.mode = {want.control.steering.mode!r}, "
+                     f"choose = {want.control.steering.choose!r}")
+    if want.control.body_box != cfg.control.body_box:
+        notes.append(f"control.body_box = {str(want.control.body_box).lower()}")
+    return notes
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    """``agro hil serve``: options → :class:`hil.serve.Server` → summary, exit 0/1 (2 via AgroError)."""
+    from hil.serve import ServeInterruptedError, ServeOptions, Server, combined_summary
+
+    cfg = config_from(args)
+    sc = load_scenario(args.scenario, motor_names=tuple(m.name for m in cfg.motors),
+                       bus_names=tuple(b.name for b in cfg.can.buses))
+    opts = ServeOptions(seed=args.seed, wait_s=args.wait, mavlink_url=args.mavlink,
+                        only_nodes=args.only_nodes, skip_nodes=args.skip_nodes, repeat=args.repeat,
+                        record=bool(args.record))
+
+    def on_throw(res: Any) -> None:
+        if not args.json:
+            print(format_summary(res.summary()), flush=True)
+
+    server = Server(cfg, sc, opts, on_throw=on_throw)
+    notes = _override_notes(cfg, sc)
+    if notes:
+        print(f"agro hil serve: note: scenario {sc.name} assumes the firmware runs with "
+              + "; ".join(notes), file=sys.stderr)
+    buses = ", ".join(f"{b.name} {b.uri}" for b in cfg.can.buses)
+    print(f"agro hil serve: scenario {sc.name}, {len(server.served)} motors on {buses}; MAVLink "
+          f"{server.mavlink_url}; waiting up to {args.wait:g} s for the firmware (Ctrl-C stops)",
+          file=sys.stderr, flush=True)
+    interrupted = False
+    try:
+        throws = server.run()
+    except ServeInterruptedError as exc:
+        throws, interrupted = exc.throws, True
+        print(f"agro hil serve: {exc}", file=sys.stderr)
+    finally:
+        server.close()
+    summary = combined_summary(throws)
+    if args.record:
+        from pathlib import Path
+
+        server.write_record(args.record)
+        Path(args.record, "summary.json").write_text(json_text(summary), encoding="utf-8")
+    if args.plot and throws:
+        from hil.hil_plots import plot_hil
+
+        plot_hil(next((t for t in throws if not t.summary()["passed"]), throws[-1]), args.plot)
+    if args.json:
+        print_json(summary)
+    elif len(throws) > 1:
+        ok = sum(1 for t in summary["throws"] if t["passed"])
+        print(f"agro hil serve: {ok} of {len(throws)} throws met the expected outcome")
+    if interrupted:
+        return 130
+    return 0 if summary["passed"] else 1
+
+
+def json_text(obj: Any) -> str:
+    import json
+
+    return json.dumps(obj, indent=1, default=str) + "\n"
 
 
 def _is_tty() -> bool:
@@ -88,9 +223,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--duration: expected a number in (0, 60] s, found {args.duration}")
         sc = replace(sc, duration_s=args.duration)
     if args.mode == "realtime":
-        from hil.realtime import run_realtime_cli
-
-        return run_realtime_cli(cfg, sc, args)
+        return run_realtime_mode(sc, args)
     from hil.lockstep import run_lockstep
 
     bar: Any = None
@@ -123,6 +256,30 @@ def run(args: argparse.Namespace) -> int:
     return 0 if summary["passed"] else 1
 
 
+def run_realtime_mode(sc: Any, args: argparse.Namespace) -> int:
+    """``agro hil --mode realtime``: the namespace, then serve + agro run."""
+    from hil.netns import ensure_private_netns
+    from hil.realtime import run_served
+
+    if args.plot or args.record:
+        raise ValueError("--plot and --record: lockstep options of agro hil (use --mode lockstep, or "
+                         "agro hil serve --plot/--record)")
+    if args.duration is not None:
+        raise ValueError("--duration: a lockstep option (a served flight lasts the scenario's run)")
+    ensure_private_netns(sys.argv[1:])        # returns only inside the namespace
+    res = run_served(args.config, sc, controller=args.controller, seed=args.seed,
+                     arithmetic=getattr(args, "arithmetic", None))
+    summary = res.summary
+    if args.json:
+        print_json(summary)
+    else:
+        print(format_summary(summary))
+        fw = summary["firmware"]
+        print(f"  firmware  agro run exit {fw['exit_code']}, overruns {fw['overruns']}; "
+              f"{fw['last_line']}")
+    return 0 if summary["passed"] else 1
+
+
 def format_summary(s: dict[str, Any]) -> str:
     """Readable summary of one HIL run."""
     settle = s["settle_ms"]
@@ -151,4 +308,4 @@ def format_summary(s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["MODES", "format_summary", "register", "run"]
+__all__ = ["MODES", "format_summary", "register", "run", "run_serve"]

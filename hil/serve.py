@@ -1,0 +1,531 @@
+"""``agro hil serve``: the simulated robot as a real-time service on a robot config's own endpoints.
+
+One process, one 1 kHz loop on absolute CLOCK_MONOTONIC deadlines (serve clock t, ns since start):
+
+    t_k: robot advances [t_{k-1}, t_k) with the torques taken at t_{k-1} (ZOH, only while a throw
+    runs) → encoder feedback → the simulated drivers drain the firmware's frames and answer
+    (heartbeats, encoder estimates) → the autopilot samples the robot's truth and streams
+    ATTITUDE / HIGHRES_IMU, answers COMMAND_LONG with COMMAND_ACK, sends HEARTBEAT at 1 Hz.
+
+CAN: the config's ``[[can.bus]]`` URIs (``socketcan:``, ``udp_multicast:``, ``virtual:``), each
+answered as the configured motors of that bus (:class:`~hil.rig.MotorRig`). ``--skip-nodes``
+leaves motors to real hardware on the bus: the simulated axis still reads the firmware's
+setpoints (the plant applies them, as the real motor does) but never sends a frame.
+
+Phases: WAIT (until every served axis was commanded to CLOSED_LOOP_CONTROL and the firmware
+asked for its IMU streams, at most ``wait_s``; else :class:`FirmwareNotSeenError` names what never
+appeared) → READY (:data:`READY_S`: the firmware arms; the autopilot sends the GCS's
+COMPONENT_ARM_DISARM) → THROW (the scenario's run clock tt = t − origin: held still until
+release_s, released, flown with the scenario's faults and realism until impact + 50 ms) →
+the next throw (new robot, re-armed after :data:`GAP_S`) or the end.
+
+Judging from this side of the wire only (so it does not depend on the firmware's exit code or
+its log): control start = the first tick after release at which any axis holds a non-zero
+torque setpoint (the firmware commands torque only while AIRBORNE); FAULT = from the first tick
+after control start at which every axis' setpoint is zero and stays zero until impact. The
+per-tick state series built that way feeds the same :class:`~hil.lockstep.HilResult` evaluation
+as lockstep. Frames lost: the firmware's torque frames per node should be equal in number on a
+bus (one per cycle each); lost = Σ (most − this node's) + the frames a scenario's ``can_drop``
+dropped here. ``overruns`` = serve's own ticks that started more than one period late.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import can
+
+from drivers import cansimple as cs
+from drivers.bus_wrapper import ForwardingBus
+from drivers.can_bus import open_bus
+from firmware_py.clock import MonotonicClock
+from firmware_py.config import Config
+from firmware_py.errors import AgroError
+from firmware_py.state_machine import State
+from hil.imu_sim import ImuFault
+from hil.lockstep import FlightSeries, HilResult
+from hil.rig import MotorRig, fault_window_ns, imu_sim_config
+from hil.robot import SimRobot
+from hil.scenario import Scenario
+from hil.serve_link import Autopilot, served_url
+
+READY_S = 1.0            # firmware seen → throw clock 0 (arming, drivers confirmed)
+GAP_S = 1.0              # end of one throw → the next throw's clock 0 (picked up, re-armed)
+LINGER_S = 0.2           # after the last throw: keep answering while the firmware settles
+HOST_CMDS = frozenset(int(c) for c in (cs.Cmd.ESTOP, cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_CONTROLLER_MODE,
+                                       cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.CLEAR_ERRORS, cs.Cmd.SET_INPUT_POS))
+_TORQUE = int(cs.Cmd.SET_INPUT_TORQUE)
+_CL = int(cs.AxisState.CLOSED_LOOP_CONTROL)
+
+
+class FirmwareNotSeenError(AgroError):
+    """The firmware did not appear within ``--wait`` (the message says which part)."""
+
+
+class ServeInterruptedError(AgroError):
+    """Ctrl-C / SIGTERM before the last throw was judged (``throws`` holds the judged ones)."""
+
+    def __init__(self, message: str, throws: list[HilResult]) -> None:
+        super().__init__(message)
+        self.throws = throws
+
+
+@dataclass(frozen=True)
+class ServeOptions:
+    seed: int = 0
+    wait_s: float = 30.0
+    mavlink_url: str | None = None          # the autopilot's end; None: served_url(imu.url)
+    only_nodes: tuple[str, ...] = ()
+    skip_nodes: tuple[str, ...] = ()
+    repeat: int = 1
+    record: bool = False
+
+
+def select_nodes(cfg: Config, only: Sequence[str], skip: Sequence[str]) -> tuple[str, ...]:
+    """Names of the motors serve answers as; ValueError naming the flag and the unknown name."""
+    names = [m.name for m in cfg.motors]
+    for flag, given in (("--only-nodes", only), ("--skip-nodes", skip)):
+        for n in given:
+            if n not in names:
+                raise ValueError(f"{flag}: expected motor names of the config ({', '.join(names)}), "
+                                 f"found {n!r}")
+    if only and skip:
+        raise ValueError("--only-nodes and --skip-nodes: give one of them")
+    served = tuple(n for n in names if (n in only if only else n not in skip))
+    if not served:
+        raise ValueError(f"--skip-nodes: leaves no motor to serve ({', '.join(skip)})")
+    return served
+
+
+class WireBus(ForwardingBus):
+    """Serve's end of one CAN bus: never sends for skipped nodes, drops its own multicast echoes,
+    counts the firmware's frames and (``record``) keeps every frame either side sent."""
+
+    def __init__(self, bus: can.BusABC, name: str, uri: str, silent_nodes: frozenset[int],
+                 now_ns: Callable[[], int], record: bool) -> None:
+        super().__init__(bus, f"serve({uri})")
+        self.name = name
+        self.uri = uri
+        self._silent = silent_nodes
+        self._now = now_ns
+        self._echoes = uri.startswith("udp_multicast:")      # that backend hears its own frames
+        self._pending: Counter[tuple[int, bytes]] = Counter()
+        self.record = record
+        self.log: list[tuple[int, bool, int, bool, bytes]] = []   # t_ns, is_rx, id, extended, data
+        self.rx_host = 0               # the firmware's command frames (to any node)
+        self.rx_other = 0
+        self.tx = 0
+        self.withheld = 0              # frames of skipped nodes not sent
+        self.drop_probability = 0.0
+        self.dropped = 0
+        self._rng_state = 0x9E3779B9
+        self.torque_log: list[tuple[int, int, bytes]] | None = None   # during a throw: t, id, data
+        self.torque_per_node: Counter[int] = Counter()
+
+    def _drop(self) -> bool:
+        if self.drop_probability <= 0.0:
+            return False
+        # xorshift32: reproducible, no allocation
+        x = self._rng_state
+        x ^= (x << 13) & 0xFFFFFFFF
+        x ^= x >> 17
+        x ^= (x << 5) & 0xFFFFFFFF
+        self._rng_state = x
+        if x / 4294967296.0 < self.drop_probability:
+            self.dropped += 1
+            return True
+        return False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if not msg.is_extended_id and (msg.arbitration_id >> cs.CMD_BITS) in self._silent:
+            self.withheld += 1
+            return
+        if self._drop():
+            return
+        self._bus.send(msg, timeout)
+        self.tx += 1
+        data = bytes(msg.data)
+        if self._echoes:
+            key = (msg.arbitration_id, data)
+            self._pending[key] += 1
+            if len(self._pending) > 4096:    # echoes not coming back: stop expecting them
+                self._pending.clear()
+                self._echoes = False
+        if self.record:
+            self.log.append((self._now(), False, msg.arbitration_id, msg.is_extended_id, data))
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        while True:
+            msg = self._bus.recv(timeout)
+            if msg is None:
+                return None
+            data = bytes(msg.data)
+            if self._echoes:
+                key = (msg.arbitration_id, data)
+                n = self._pending.get(key, 0)
+                if n:
+                    if n == 1:
+                        del self._pending[key]
+                    else:
+                        self._pending[key] = n - 1
+                    continue
+            if self._drop():
+                continue
+            arb = msg.arbitration_id
+            if not msg.is_extended_id and not msg.is_error_frame and (arb & cs.CMD_MASK) in HOST_CMDS:
+                self.rx_host += 1
+                if (arb & cs.CMD_MASK) == _TORQUE:
+                    self.torque_per_node[arb >> cs.CMD_BITS] += 1
+                    if self.torque_log is not None:
+                        self.torque_log.append((self._now(), arb, data))
+            else:
+                self.rx_other += 1
+            if self.record:
+                self.log.append((self._now(), True, arb, msg.is_extended_id, data))
+            return msg
+
+
+@dataclass
+class _Throw:
+    index: int
+    origin_ns: int
+    robot: SimRobot
+    series: FlightSeries = field(default_factory=FlightSeries)
+    late_ticks: int = 0
+    max_late_ns: int = 0
+    torque_frames: list[tuple[int, str, int, bytes]] = field(default_factory=list)
+    rx0: dict[str, int] = field(default_factory=dict)
+    tx0: dict[str, int] = field(default_factory=dict)
+    dropped0: int = 0
+    wall0: float = 0.0
+
+
+def _shifted(faults: Sequence[ImuFault], origin_s: float) -> list[ImuFault]:
+    return [ImuFault(f.kind, f.start_s + origin_s, f.end_s + origin_s, f.value) for f in faults]
+
+
+class Server:
+    """The service (see the module docstring). ``run()`` returns one :class:`HilResult` per throw."""
+
+    def __init__(self, cfg: Config, sc: Scenario, opts: ServeOptions,
+                 on_throw: Callable[[HilResult], None] | None = None) -> None:
+        self.cfg = cfg
+        self.sc = sc
+        self.opts = opts
+        self.on_throw = on_throw
+        if any(f.kind == "bus_off" for f in sc.faults):
+            raise AgroError(f"scenario {sc.name}: a bus_off fault acts on the firmware's own CAN "
+                            f"controller and cannot be served (use agro hil --mode lockstep)")
+        if opts.repeat > 1 and sc.expect.outcome == "fault_zero_torque":
+            raise ValueError(f"--repeat: scenario {sc.name} ends in a latched FAULT, which the firmware "
+                             f"must have cleared before another throw; expected --repeat 1, found "
+                             f"{opts.repeat}")
+        self.served = select_nodes(cfg, opts.only_nodes, opts.skip_nodes)
+        self.period_ns = round(1e9 / cfg.control.rate_hz)
+        self.clock = MonotonicClock(0)
+        self._t0 = 0
+        self.t_ns = 0                    # serve clock of the current tick
+        silent = {b.name: frozenset(m.node_id for m in cfg.motors if m.bus == b.name
+                                    and m.name not in self.served) for b in cfg.can.buses}
+        self.buses: dict[str, WireBus] = {}
+        try:
+            for b in cfg.can.buses:
+                self.buses[b.name] = WireBus(open_bus(b.uri, b.bitrate), b.name, b.uri, silent[b.name],
+                                             self._now, opts.record)
+            self.mavlink_url = opts.mavlink_url or served_url(cfg.imu.url)
+            self.imu_cfg = imu_sim_config(sc, opts.seed)
+            self.autopilot = Autopilot.open_url(self.mavlink_url, self.imu_cfg, cfg.imu.serial_baud)
+        except BaseException:
+            self.close()
+            raise
+        self.rig = MotorRig(cfg, sc, dict(self.buses), dict(self.buses), seed=opts.seed)
+        self._stop = False
+        self.throws: list[HilResult] = []
+        self.late_ticks = 0
+        self.wait_ms: float | None = None
+
+    def _now(self) -> int:
+        return self.t_ns
+
+    # ---------------------------------------------------------------- set-up ---
+    def _served_axes(self) -> list[tuple[str, str, int, int]]:
+        """(bus, motor, node id, axis state) of every served motor."""
+        out = []
+        for m in self.cfg.motors:
+            if m.name in self.served:
+                sim, i = self.rig.axis_of(m.name)
+                out.append((m.bus, m.name, m.node_id, sim.axis_state(i)))
+        return out
+
+    def firmware_seen(self) -> bool:
+        return (self.autopilot.stream_requested
+                and all(state == _CL for _b, _m, _n, state in self._served_axes()))
+
+    def missing_text(self) -> str:
+        """What never appeared, one clause per part: CAN per bus, then MAVLink."""
+        parts: list[str] = []
+        axes = self._served_axes()
+        for name, bus in self.buses.items():
+            mine = [(m, n, s) for b, m, n, s in axes if b == name]
+            if not mine:
+                continue
+            if bus.rx_host == 0:
+                parts.append(f"no CAN start-up frames on bus {name} ({bus.uri})")
+            else:
+                lagging = [f"{m} (node {n})" for m, n, s in mine if s != _CL]
+                if lagging:
+                    parts.append(f"bus {name} ({bus.uri}): {', '.join(lagging)} never commanded to "
+                                 f"closed loop")
+        ap = self.autopilot
+        if ap.bytes_received == 0:
+            parts.append(f"no MAVLink from the firmware on {self.mavlink_url} (firmware imu.url "
+                         f"{self.cfg.imu.url})")
+        elif not ap.stream_requested:
+            parts.append(f"MAVLink from the firmware on {self.mavlink_url} but no stream request "
+                         f"(SET_MESSAGE_INTERVAL)")
+        return "; ".join(parts) or "nothing missing"
+
+    # ------------------------------------------------------------------ run ---
+    def stop(self) -> None:
+        """Ask the loop to end at its next tick (signal-safe)."""
+        self._stop = True
+
+    def _new_throw(self, index: int, origin_ns: int) -> _Throw:
+        sc = self.sc
+        robot = SimRobot(self.cfg.robot, sc.robot, sc.throw, [math.radians(v) for v in sc.x0_deg],
+                         sc.rates0_rad_s)
+        self.rig.robot = robot
+        self.rig._motor_faults_done = set()
+        self.autopilot.faults = _shifted(self.imu_cfg.faults, origin_ns * 1e-9)
+        self.autopilot.send_arm(self.t_ns)
+        return _Throw(index, origin_ns, robot)
+
+    def _begin(self, th: _Throw) -> None:
+        th.rx0 = {n: b.rx_host for n, b in self.buses.items()}
+        th.tx0 = {n: b.tx for n, b in self.buses.items()}
+        th.dropped0 = sum(b.dropped for b in self.buses.values())
+        th.wall0 = time.perf_counter()
+        for b in self.buses.values():
+            b.torque_log = []
+            b.torque_per_node.clear()
+
+    def run(self) -> list[HilResult]:
+        from hil.procs import _quiet_gc, _rt_priority
+
+        sc, rig, ap = self.sc, self.rig, self.autopilot
+        period = self.period_ns
+        run_ns = round(sc.run_s * 1e9)
+        drops = [(f, *fault_window_ns(sc, f)) for f in sc.faults if f.kind == "can_drop"]
+        _rt_priority(max(1, self.cfg.loop.sched_priority - 10))
+        _quiet_gc()
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        clock = self.clock
+        self._t0 = t0 = clock.now_ns() + period
+        wait_ns = round(self.opts.wait_s * 1e9)
+        th: _Throw | None = self._new_throw(0, 1 << 62)
+        started = False
+        end_ns = 1 << 62
+        k = -1
+        try:
+            while not self._stop:
+                k += 1
+                t = self.t_ns = k * period
+                if t >= end_ns:
+                    break
+                clock.sleep_until(t0 + t)
+                lateness = clock.now_ns() - t0 - t
+                late = lateness > period
+                if th is not None and started and lateness > th.max_late_ns:
+                    th.max_late_ns = lateness
+                if late:
+                    self.late_ticks += 1
+                if th is not None and not started:
+                    if th.origin_ns == 1 << 62:             # waiting for the firmware
+                        if self.firmware_seen():
+                            self.wait_ms = t / 1e6
+                            th.origin_ns = t + round(READY_S * 1e9)
+                            ap.send_arm(t)
+                        elif t >= wait_ns:
+                            raise FirmwareNotSeenError(f"no firmware within --wait {self.opts.wait_s:g} s: "
+                                                  f"{self.missing_text()}")
+                    if t >= th.origin_ns:
+                        started = True
+                        self._begin(th)
+                tt = t - th.origin_ns if th is not None and started else -1
+                if tt > 0:
+                    rig.robot.advance(period * 1e-9)
+                rig.set_feedback()
+                for f, start, stop in drops:
+                    for name, b in self.buses.items():
+                        if f.bus in ("all", name):
+                            b.drop_probability = f.probability if tt >= 0 and start <= tt < stop else 0.0
+                if tt >= 0:
+                    rig._inject(tt)              # faults on the throw clock ...
+                for sim in rig.sims.values():
+                    sim.process(t)               # ... the drivers on the serve clock (heartbeats go on)
+                cmd = rig.robot.tau_cmd_nm
+                for i, (sim, j, k_out) in enumerate(rig.route):
+                    cmd[i] = k_out * sim.torque_cmd_nm[j]
+                rig.applied_nm[:] = cmd
+                r = rig.robot
+                ap.heartbeat_due(t)
+                ap.tick(t, r.attitude_rad, r.rates_rad_s, r.specific_force_frd_m_s2(max(tt, 0) * 1e-9))
+                if th is not None and started:
+                    self._sample(th, tt, late)
+                    if tt >= run_ns:
+                        self._finish(th, tt)
+                        started = False
+                        if len(self.throws) < self.opts.repeat:
+                            th = self._new_throw(len(self.throws), t + round(GAP_S * 1e9))
+                        else:
+                            th = None
+                            end_ns = t + round(LINGER_S * 1e9)
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+        if self._stop and len(self.throws) < self.opts.repeat:
+            raise ServeInterruptedError(f"interrupted after {len(self.throws)} of {self.opts.repeat} throws",
+                                   self.throws)
+        return self.throws
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self._stop = True
+
+    def _sample(self, th: _Throw, tt: int, late: bool) -> None:
+        r = self.rig.robot
+        ser = th.series
+        s = r.state
+        ser.t_ns.append(tt)
+        ser.attitude_rad.append((s[0], s[1], s[2]))
+        ser.rates_rad_s.append((s[3], s[4], s[5]))
+        ser.applied_nm.append(tuple(self.rig.applied_nm))
+        ser.wheel_speed_rad_s.append(tuple(r.wheel_speed_rad_s()))
+        ser.delta_rad.append(tuple(r.delta_rad))
+        bt = r.body_torque_nm()
+        ser.body_cmd_nm.append((bt[0], bt[1], bt[2]))
+        if late:
+            th.late_ticks += 1
+
+    # ------------------------------------------------------------- judging ---
+    def _finish(self, th: _Throw, tt_end: int) -> None:
+        sc = self.sc
+        ser = th.series
+        wall = time.perf_counter() - th.wall0
+        ser.state = infer_states(ser.t_ns, ser.applied_nm, round(sc.throw.release_s * 1e9),
+                                 round(sc.throw.impact_time_s * 1e9))
+        frames: list[tuple[int, str, int, bytes]] = []
+        missing = 0
+        for name, b in self.buses.items():
+            for t_ns, arb, data in b.torque_log or ():
+                frames.append((t_ns - th.origin_ns, name, arb, data))
+            counts = [b.torque_per_node.get(m.node_id, 0) for m in self.cfg.motors if m.bus == name]
+            if counts:
+                missing += sum(max(counts) - c for c in counts)
+            b.torque_log = None
+        frames.sort(key=lambda f: f[0])
+        rx = sum(b.rx_host - th.rx0[n] for n, b in self.buses.items())
+        tx = sum(b.tx - th.tx0[n] for n, b in self.buses.items())
+        injected = sum(b.dropped for b in self.buses.values()) - th.dropped0
+        k_fault = next((k for k, s in enumerate(ser.state) if s == State.FAULT), None)
+        reason = (f"torque zero on every axis from {ser.t_ns[k_fault] / 1e6:.1f} ms (seen on the wire)"
+                  if k_fault is not None else "")
+        ap = self.autopilot
+        extra: dict[str, Any] = {
+            "attitude_at_impact_rad": th.robot.attitude_at_impact_rad,
+            "throw": th.index + 1,
+            "frames": {"received_from_firmware": rx, "sent_to_firmware": tx,
+                       "torque_frames_missing": missing,
+                       "withheld_skipped_nodes": sum(b.withheld for b in self.buses.values())},
+            "frames_lost_injected": injected,
+            "serve_late_ticks": th.late_ticks,
+            "serve_max_late_ms": round(th.max_late_ns / 1e6, 3),
+            "served_nodes": list(self.served),
+            "wait_ms": self.wait_ms,
+            "imu": {"sim": ap.stats.as_dict(), "heartbeats_sent": ap.heartbeats_sent,
+                    "arm_commands_sent": ap.arm_commands_sent},
+            "flood_frames": self.rig.flood_sent,
+            "peak_wheel_speed_rad_s": max((abs(v) for w in ser.wheel_speed_rad_s for v in w), default=0.0),
+            "seed": self.opts.seed,
+        }
+        res = HilResult(scenario=sc, controller=self.cfg.control.law, mode="serve", adaptive=False,
+                        period_s=self.period_ns * 1e-9, series=ser, frame_log=frames,
+                        frames_sent=tx + rx, frames_received=rx, frames_lost=missing + injected,
+                        overruns=th.late_ticks, wall_s=wall, sim_s=tt_end * 1e-9, fault_reason=reason,
+                        extra=extra)
+        self.throws.append(res)
+        if self.on_throw is not None:
+            self.on_throw(res)
+
+    # ------------------------------------------------------------- closing ---
+    def close(self) -> None:
+        for b in self.buses.values():
+            b.shutdown()
+        ap = getattr(self, "autopilot", None)
+        if ap is not None:
+            ap.close()
+
+    def write_record(self, directory: str | Path) -> list[Path]:
+        """candump -l style logs (``can-<bus>.log``), every frame either side sent, serve clock."""
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        out = []
+        for name, b in self.buses.items():
+            p = d / f"can-{name}.log"
+            t_base = time.time() - (self.t_ns / 1e9)
+            with p.open("w", encoding="ascii") as fh:
+                for t_ns, is_rx, arb, ext, data in b.log:
+                    aid = f"{arb:08X}" if ext else f"{arb:03X}"
+                    fh.write(f"({t_base + t_ns / 1e9:.6f}) {name} {aid}#{data.hex().upper()}"
+                             f"{'' if is_rx else ' T'}\n")
+            out.append(p)
+        return out
+
+
+def infer_states(t_ns: Sequence[int], applied: Sequence[Sequence[float]], release_ns: int,
+                 impact_ns: int) -> list[int]:
+    """The firmware's state per tick as the wire shows it (see the module docstring):
+    ARMED until control start, AIRBORNE, FAULT from the first all-zero tick that stays zero
+    until impact (only after control start), LANDED from impact."""
+    n = len(t_ns)
+    nonzero = [any(v != 0.0 for v in a) for a in applied]
+    k_ctrl = next((k for k in range(n) if t_ns[k] >= release_ns and nonzero[k]), None)
+    k_imp = next((k for k in range(n) if t_ns[k] >= impact_ns), n)
+    k_fault = None
+    if k_ctrl is not None and k_ctrl < k_imp:
+        k = k_imp
+        while k > k_ctrl and not nonzero[k - 1]:
+            k -= 1
+        if k < k_imp:
+            k_fault = k
+    out = []
+    for k in range(n):
+        if k_fault is not None and k >= k_fault:
+            out.append(int(State.FAULT))
+        elif k >= k_imp:
+            out.append(int(State.LANDED))
+        elif k_ctrl is not None and k >= k_ctrl:
+            out.append(int(State.AIRBORNE))
+        else:
+            out.append(int(State.ARMED))
+    return out
+
+
+def combined_summary(throws: Sequence[HilResult]) -> dict[str, Any]:
+    """The keys of ``agro hil --json`` (from the first failed throw, else the last) with
+    ``passed`` over every throw, plus ``throws``: one summary per throw."""
+    sums = [t.summary() for t in throws]
+    if not sums:
+        return {"passed": False, "throws": []}
+    pick = next((s for s in sums if not s["passed"]), sums[-1])
+    out = dict(pick)
+    out["passed"] = all(s["passed"] for s in sums)
+    out["throws"] = sums
+    return out
