@@ -40,7 +40,6 @@ from hil.procs import FIRST_PORT, GROUPS, IMU_PORT, run_children
 from hil.scenario import Scenario
 
 SERVE_WAIT_S = 30.0
-_RUN_EXTRA: tuple[str, ...] = tuple(os.environ.get("AGRO_RUN_EXTRA", "").split())
 _OVERRUNS = re.compile(r"\boverruns (\d+)")
 
 __all__ = ["RealtimeResult", "agro_command", "run_children", "run_served", "runner_config"]
@@ -126,8 +125,11 @@ def _stop(p: subprocess.Popen[str], timeout_s: float) -> tuple[str, str]:
 
 def run_served(config_path: str | None, sc: Scenario, *, controller: str | None = None, seed: int = 0,
                arithmetic: str | None = None, repeat: int = 1, wait_s: float = SERVE_WAIT_S,
-               extra_serve_args: tuple[str, ...] = ()) -> RealtimeResult:
-    """Fly ``sc`` with ``agro hil serve`` + ``agro run`` (must already be inside the namespace)."""
+               record_dir: str | None = None, plot: str | None = None) -> RealtimeResult:
+    """Fly ``sc`` with ``agro hil serve`` + ``agro run`` (must already be inside the namespace).
+
+    ``record_dir``: serve records its CAN logs under DIR/serve, agro run its flight log under
+    DIR/firmware; ``plot``: serve draws the flight."""
     if not in_private_netns():
         raise AgroError("real-time HIL must run inside the private network namespace (hil.netns)")
     raw = load_raw(config_path)
@@ -141,8 +143,10 @@ def run_served(config_path: str | None, sc: Scenario, *, controller: str | None 
         scenario = sc.source or sc.name
         serve_cmd = [*agro, "hil", "serve", "--config", str(cfg_path), "--scenario", scenario, "--seed",
                      str(seed), "--wait", f"{wait_s:g}", "--repeat", str(repeat), "--json",
-                     *extra_serve_args]
-        run_cmd = [*agro, "run", "--config", str(cfg_path), "--arm", "--no-log", *_RUN_EXTRA]
+                     *(("--record", str(Path(record_dir, "serve").resolve())) if record_dir else ()),
+                     *(("--plot", str(Path(plot).resolve())) if plot else ())]
+        log = (("--log-dir", str(Path(record_dir, "firmware").resolve())) if record_dir else ("--no-log",))
+        run_cmd = [*agro, "run", "--config", str(cfg_path), "--arm", *log]
         serve = subprocess.Popen(serve_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                  env=env, cwd=tmp)
         early = _await_ready(serve, 30.0)      # agro run's start-up window needs serve answering

@@ -57,7 +57,7 @@ from hil.robot import SimRobot
 from hil.scenario import Scenario
 from hil.serve_link import Autopilot, served_url
 
-READY_S = 1.0            # firmware seen → throw clock 0 (arming, drivers confirmed)
+READY_S = 0.3            # arm command → throw clock 0 (short: a stall while ARMED is a FAULT)
 GAP_S = 1.0              # end of one throw → the next throw's clock 0 (picked up, re-armed)
 LINGER_S = 0.2           # after the last throw: keep answering while the firmware settles
 HOST_CMDS = frozenset(int(c) for c in (cs.Cmd.ESTOP, cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_CONTROLLER_MODE,
@@ -87,6 +87,7 @@ class ServeOptions:
     skip_nodes: tuple[str, ...] = ()
     repeat: int = 1
     record: bool = False
+    realtime: bool = True                   # SCHED_FIFO + no collector pauses (False: in-process tests)
 
 
 def select_nodes(cfg: Config, only: Sequence[str], skip: Sequence[str]) -> tuple[str, ...]:
@@ -201,6 +202,8 @@ class _Throw:
     series: FlightSeries = field(default_factory=FlightSeries)
     late_ticks: int = 0
     max_late_ns: int = 0
+    armed: bool = False
+    max_work_ns: int = 0
     torque_frames: list[tuple[int, str, int, bytes]] = field(default_factory=list)
     rx0: dict[str, int] = field(default_factory=dict)
     tx0: dict[str, int] = field(default_factory=dict)
@@ -305,7 +308,6 @@ class Server:
         self.rig.robot = robot
         self.rig._motor_faults_done = set()
         self.autopilot.faults = _shifted(self.imu_cfg.faults, origin_ns * 1e-9)
-        self.autopilot.send_arm(self.t_ns)
         return _Throw(index, origin_ns, robot)
 
     def _begin(self, th: _Throw) -> None:
@@ -324,8 +326,9 @@ class Server:
         period = self.period_ns
         run_ns = round(sc.run_s * 1e9)
         drops = [(f, *fault_window_ns(sc, f)) for f in sc.faults if f.kind == "can_drop"]
-        _rt_priority(max(1, self.cfg.loop.sched_priority - 10))
-        _quiet_gc()
+        if self.opts.realtime:
+            _rt_priority(max(1, self.cfg.loop.sched_priority - 10))
+            _quiet_gc()
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         clock = self.clock
         self._t0 = t0 = clock.now_ns() + period
@@ -352,10 +355,13 @@ class Server:
                         if self.firmware_seen():
                             self.wait_ms = t / 1e6
                             th.origin_ns = t + round(READY_S * 1e9)
-                            ap.send_arm(t)
+                            self.autopilot.faults = _shifted(self.imu_cfg.faults, th.origin_ns * 1e-9)
                         elif t >= wait_ns:
                             raise FirmwareNotSeenError(f"no firmware within --wait {self.opts.wait_s:g} s: "
                                                   f"{self.missing_text()}")
+                    if not th.armed and t >= th.origin_ns - round(READY_S * 1e9):
+                        th.armed = True
+                        ap.send_arm(t)
                     if t >= th.origin_ns:
                         started = True
                         self._begin(th)
@@ -379,6 +385,9 @@ class Server:
                 ap.heartbeat_due(t)
                 ap.tick(t, r.attitude_rad, r.rates_rad_s, r.specific_force_frd_m_s2(max(tt, 0) * 1e-9))
                 if th is not None and started:
+                    work = clock.now_ns() - t0 - t - lateness
+                    if work > th.max_work_ns:
+                        th.max_work_ns = work
                     self._sample(th, tt, late)
                     if tt >= run_ns:
                         self._finish(th, tt)
@@ -447,6 +456,7 @@ class Server:
             "frames_lost_injected": injected,
             "serve_late_ticks": th.late_ticks,
             "serve_max_late_ms": round(th.max_late_ns / 1e6, 3),
+            "serve_max_tick_ms": round(th.max_work_ns / 1e6, 3),
             "served_nodes": list(self.served),
             "wait_ms": self.wait_ms,
             "imu": {"sim": ap.stats.as_dict(), "heartbeats_sent": ap.heartbeats_sent,

@@ -1,81 +1,195 @@
-"""Real-time HIL: three processes on udp_multicast inside a private network namespace.
+"""Real-time HIL: `agro hil serve` + the real `agro run`, two processes of the installed CLI, on
+udp_multicast inside a private network namespace (the runner behind `agro hil --mode realtime`).
 
-Timings are never asserted (shared, noisy machine). What is asserted, on every run:
-- CAN frames lost on the wire ≤ 1 % of the frames sent (plus 8 frames of start/stop slack);
-- the firmware never sends a non-zero torque later than one period after entering FAULT;
-- the IMU stream and both CAN directions really carried traffic.
-and, over at most two attempts, that the paper throw lands upright (a run whose IMU
-process was descheduled past imu.max_age_ms faults to zero torque instead — correct
-firmware behaviour, reported by the summary, retried once).
+Timings are never asserted beyond the acceptance: the served flight reaches the scenario's
+expected outcome (judged by serve, from its side of the wire) and, for the throws that land,
+settles to 1 deg within 8 % of the deterministic lockstep flight of the same scenario. A shared
+machine can starve a run (an IMU process descheduled past imu.max_age_ms faults the firmware —
+correct behaviour): each flight gets at most two attempts.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
+import cantools
 import pytest
 
+from firmware_py.config import load_config
 from hil import netns
+from hil.lockstep import run_lockstep
+from hil.scenario import load_scenario
 
 REPO = Path(__file__).resolve().parent.parent
+AGRO = str(Path(sys.executable).parent / "agro")
 
 _can, _why = netns.can_create()
 needs_netns = pytest.mark.skipif(not _can, reason=f"real-time HIL {_why}")
 
 
-def _realtime(*args: str) -> subprocess.CompletedProcess[str]:
+def _realtime(*args: str) -> dict[str, Any]:
     env = {k: v for k, v in os.environ.items() if k != netns.ENV_MARK}
-    cmd = [sys.executable, "-m", "firmware_py.cli", "hil", "--mode", "realtime", "--json", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=180, env=env, check=False)
-
-
-def _check_wire_and_safety(s: dict[str, Any]) -> None:
-    f = s["frames"]
-    assert f["firmware_sent"] > 1000 and f["plant_sent"] > 100
-    assert s["frames_lost"] - s["frames_lost_injected"] <= 0.01 * s["frames_sent"] + 8, f
-    assert s["imu"]["firmware"]["received"] > 500
-    if s.get("last_nonzero_torque_after_fault_ms") is not None:
-        assert s["last_nonzero_torque_after_fault_ms"] <= 1.0
-
-
-@pytest.mark.realtime
-@needs_netns
-def test_realtime_paper_throw_in_namespace() -> None:
-    outcomes = []
-    for _attempt in range(2):
-        p = _realtime("--scenario", "paper", "--controller", "bs", "--duration", "2.0")
-        assert p.returncode in (0, 1), p.stderr
-        s = json.loads(p.stdout.strip().splitlines()[-1])
-        assert s["mode"] == "realtime" and s["scenario"] == "paper"
-        _check_wire_and_safety(s)
-        outcomes.append((s["outcome"], s["why"]))
-        if s["passed"]:
-            assert s["outcome"] == "lands_upright"
-            assert s["impact_tilt_deg"] <= 0.5
-            break
-    else:
-        pytest.fail(f"paper throw did not land upright in real time in 2 attempts: {outcomes}")
-
-
-@pytest.mark.realtime
-@needs_netns
-def test_realtime_driver_fault_zero_torque() -> None:
-    p = _realtime("--scenario", "driver-error")
+    p = subprocess.run([AGRO, "hil", "--mode", "realtime", "--json", *args], capture_output=True, text=True,
+                       cwd=REPO, timeout=240, env=env, check=False)
     assert p.returncode in (0, 1), p.stderr
-    s = json.loads(p.stdout.strip().splitlines()[-1])
-    _check_wire_and_safety(s)
-    assert s["applied_torque_zero_after_fault_ms"] is not None
-    if "steer3" in s["fault_reason"]:       # not an earlier, load-induced IMU-stale fault
-        # detection latency is a timing (reported, not asserted); that it was detected is not
-        assert s["fault_detect_ms"] is not None and s["fault_detect_ms"] >= 0
-        assert "DRV_FAULT" in s["fault_reason"]
+    s: dict[str, Any] = json.loads(p.stdout.strip().splitlines()[-1])
+    assert s["mode"] == "realtime"
+    assert s["firmware"]["exit_code"] is not None and s["firmware"]["stopped"], s["firmware"]
+    f = s["frames"]
+    assert f["received_from_firmware"] > 1000 and f["sent_to_firmware"] > 100, f
+    assert s["imu"]["sim"]["commands"] >= 2 and s["imu"]["heartbeats_sent"] >= 1
+    return s
+
+
+def _lockstep(name: str) -> dict[str, Any]:
+    cfg = load_config()
+    sc = load_scenario(name, motor_names=tuple(m.name for m in cfg.motors),
+                       bus_names=tuple(b.name for b in cfg.can.buses))
+    return run_lockstep(cfg, sc, "bs").summary()
+
+
+def _meets(s: dict[str, Any], ls: dict[str, Any]) -> str:
+    """'' when the served flight meets the acceptance against the lockstep one, else why not."""
+    if not s["passed"]:
+        return f"{s['outcome']}: {s['why']}"
+    if s["expected"] == "fault_zero_torque":
+        late = s["last_nonzero_torque_after_fault_ms"]
+        if late is not None and late > 1.0:
+            return f"torque {late} ms after FAULT"
+        return ""
+    rt1, ls1 = s["settle_ms"]["1"], ls["settle_ms"]["1"]
+    if rt1 is None or abs(rt1 - ls1) > 0.08 * ls1:
+        return f"settle to 1 deg {rt1} ms vs lockstep {ls1} ms (8 % = {0.08 * ls1:.0f} ms)"
+    return ""
+
+
+@pytest.mark.realtime
+@needs_netns
+@pytest.mark.parametrize("scenario", ["paper", "paper-realistic", "imu-dropout", "heartbeat-lost"])
+def test_served_flight_meets_expectation_and_matches_lockstep(scenario: str) -> None:
+    ls = _lockstep(scenario)
+    assert ls["passed"], ls["why"]
+    whys = []
+    for _attempt in range(2):
+        s = _realtime("--scenario", scenario, "--controller", "bs")
+        assert s["scenario"] == scenario and s["expected"] == ls["expected"]
+        why = _meets(s, ls)
+        if not why:
+            assert s["outcome"] == ls["outcome"]
+            if s["expected"] == "fault_zero_torque":
+                assert s["fault_detect_ms"] is not None and s["fault_detect_ms"] >= 0
+            break
+        whys.append(why)
     else:
-        assert "imu" in s["fault_reason"], s["fault_reason"]
+        pytest.fail(f"{scenario}: served flight missed the acceptance in 2 attempts: {whys}")
+
+
+def _official_dbc() -> Any:
+    odrive_can = pytest.importorskip("odrive_can")
+    return cantools.database.load_file(str(Path(odrive_can.__file__).parent / "dbc"
+                                           / "odrive-cansimple-0.6.10.dbc"))
+
+
+def decode_log(path: Path, dbc: Any) -> tuple[int, int, list[str]]:
+    """(frames sent by serve, frames received from the firmware, undecodable frames) of one
+    candump -l log, decoded strictly with the official DBC (Axis0 layout for every node)."""
+    tx = rx = 0
+    bad: list[str] = []
+    ids = {m.frame_id for m in dbc.messages}
+    for line in path.read_text(encoding="ascii").splitlines():
+        parts = line.split()
+        arb_txt, data_txt = parts[2].split("#")
+        arb, data = int(arb_txt, 16), bytes.fromhex(data_txt)
+        if len(parts) > 3 and parts[3] == "T":
+            tx += 1
+        else:
+            rx += 1
+        frame_id = arb if arb in ids else arb & 0x1F
+        try:
+            dbc.get_message_by_frame_id(frame_id).decode(data, decode_choices=False)
+        except Exception as exc:  # any decoding error is the finding
+            bad.append(f"{line} ({type(exc).__name__}: {exc})")
+    return tx, rx, bad
+
+
+@pytest.mark.realtime
+@needs_netns
+def test_served_frames_decode_with_odrives_dbc(tmp_path: Path) -> None:
+    dbc = _official_dbc()
+    s = _realtime("--scenario", "heartbeat-lost", "--record", str(tmp_path))
+    logs = sorted((tmp_path / "serve").glob("can-*.log"))
+    assert [p.name for p in logs] == ["can-can0.log", "can-can1.log"]
+    total_tx = total_rx = 0
+    for p in logs:
+        tx, rx, bad = decode_log(p, dbc)
+        assert not bad, bad[:5]
+        total_tx, total_rx = total_tx + tx, total_rx + rx
+    assert total_rx >= s["frames"]["received_from_firmware"] and total_tx > 100
+    assert (tmp_path / "serve" / "summary.json").exists()
+
+
+def test_decode_log_reports_an_undecodable_frame(tmp_path: Path) -> None:
+    """The DBC check can fail: a short torque frame and a 3-byte heartbeat are found."""
+    dbc = _official_dbc()
+    p = tmp_path / "can-can0.log"
+    p.write_text("(1.000000) can0 02E#0000803F00000000\n(1.001000) can0 02E#0102\n"
+                 "(1.002000) can0 021#000000 T\n", encoding="ascii")
+    tx, rx, bad = decode_log(p, dbc)
+    assert (tx, rx, len(bad)) == (1, 2, 2)
+
+
+def _socketcan_why() -> str:
+    if not hasattr(socket, "AF_CAN"):
+        return "this Python has no AF_CAN"
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except OSError as exc:
+        return f"no SocketCAN in this kernel (AF_CAN: {exc})"
+    missing = [n for n in ("vcan0", "vcan1") if not Path("/sys/class/net", n).exists()]
+    if missing:
+        return (f"no {' '.join(missing)} interface "
+                f"(sudo ip link add dev vcan0 type vcan && sudo ip link set vcan0 up)")
+    return ""
+
+
+_SOCKETCAN_WHY = _socketcan_why()
+
+
+@pytest.mark.realtime
+@pytest.mark.socketcan
+@pytest.mark.skipif(bool(_SOCKETCAN_WHY), reason=f"served flight on vcan: {_SOCKETCAN_WHY}")
+def test_served_flight_on_vcan(tmp_path: Path) -> None:
+    """The same served flight over vcan0/vcan1 (config/examples/vcan.toml), no namespace needed."""
+    cfg_path = REPO / "config" / "examples" / "vcan.toml"
+    ls = _lockstep("paper-realistic")
+    whys = []
+    for _attempt in range(2):
+        serve = subprocess.Popen([AGRO, "hil", "serve", "--config", str(cfg_path), "--scenario",
+                                  "paper-realistic", "--json", "--wait", "30"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+        time.sleep(1.0)
+        fw = subprocess.Popen([AGRO, "run", "--config", str(cfg_path), "--arm", "--no-log"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+        try:
+            out, err = serve.communicate(timeout=120)
+        finally:
+            fw.send_signal(2)
+            fw.communicate(timeout=30)
+        assert serve.returncode in (0, 1), err
+        s = json.loads(out.strip().splitlines()[-1])
+        why = _meets(s, ls)
+        if not why:
+            break
+        whys.append(why)
+    else:
+        pytest.fail(f"vcan served flight missed the acceptance in 2 attempts: {whys}")
 
 
 def test_realtime_refuses_without_root(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -157,13 +157,14 @@ def run(args: argparse.Namespace) -> int:
         sys.setswitchinterval(GIL_SWITCH_S)
         if not args.no_rt:
             report = apply_realtime(cfg.loop)
-            report.gc_frozen = gc.get_freeze_count()
-            print(report.summary(), flush=True)
         # Drivers start after the RT set-up (mlockall can take longer than a heartbeat timeout):
         # their start-up clocks run from here, next to the first cycle.
         fw.start()
         if args.arm:
             fw.arm()
+        if report is not None:
+            report.gc_frozen = gc.get_freeze_count()
+            print(report.summary(), flush=True)
         n = None if args.duration is None else max(1, round(args.duration * cfg.control.rate_hz))
         print(f"agro run: law {law.name}, {cfg.control.rate_hz:g} Hz, {len(fw.drivers)} drivers; "
               f"SIGUSR1 arm, SIGUSR2 clear fault, Ctrl-C stop", flush=True)

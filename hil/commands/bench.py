@@ -721,12 +721,35 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "a private network namespace), in-process simulators, or auto (default)")
     p.add_argument("--loop-seconds", type=float, default=None, metavar="S",
                    help="duration of the 1 kHz loop run (default 60, --quick 2)")
+    p.add_argument("--soak", type=float, default=None, metavar="MINUTES",
+                   help="only a soak: served real-time throws back to back for MINUTES (agro hil serve + "
+                        "agro run in a private network namespace, needs root)")
     add_config_arg(p)
     p.set_defaults(func=run)
 
 
+def run_soak_cli(cfg: Config, args: argparse.Namespace) -> int:
+    """``agro bench --soak MINUTES``: the namespace, then :func:`hil.soak.run_soak`."""
+    from hil.netns import ensure_private_netns
+    from hil.scenario import load_scenario
+    from hil.soak import SOAK_SCENARIO, format_soak, run_soak
+
+    if not (0.0 < args.soak <= 24 * 60):
+        raise ValueError(f"--soak: expected minutes in (0, 1440], found {args.soak:g}")
+    ensure_private_netns(sys.argv[1:])
+    sc = load_scenario(SOAK_SCENARIO, motor_names=tuple(m.name for m in cfg.motors))
+    r = run_soak(args.config, sc, args.soak, cfg.control.rate_hz, cfg.loop.sched_priority)
+    if args.json:
+        print_json(r)
+    else:
+        print(format_soak(r))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = config_from(args)
+    if args.soak is not None:
+        return run_soak_cli(cfg, args)
     if args.workers < 1:
         raise ValueError(f"--workers: expected an integer >= 1, found {args.workers}")
     if args.mc_substeps < 1:

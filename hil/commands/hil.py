@@ -261,14 +261,11 @@ def run_realtime_mode(sc: Any, args: argparse.Namespace) -> int:
     from hil.netns import ensure_private_netns
     from hil.realtime import run_served
 
-    if args.plot or args.record:
-        raise ValueError("--plot and --record: lockstep options of agro hil (use --mode lockstep, or "
-                         "agro hil serve --plot/--record)")
     if args.duration is not None:
         raise ValueError("--duration: a lockstep option (a served flight lasts the scenario's run)")
     ensure_private_netns(sys.argv[1:])        # returns only inside the namespace
     res = run_served(args.config, sc, controller=args.controller, seed=args.seed,
-                     arithmetic=getattr(args, "arithmetic", None))
+                     arithmetic=getattr(args, "arithmetic", None), record_dir=args.record, plot=args.plot)
     summary = res.summary
     if args.json:
         print_json(summary)

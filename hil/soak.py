@@ -1,0 +1,116 @@
+"""``agro bench --soak MINUTES``: served real-time throws back to back (a benchmark, not a test).
+
+Inside the private network namespace: one ``agro hil serve --repeat N`` and one ``agro run``
+(:func:`hil.realtime.run_served`), N = the throws that fit in MINUTES (each: the scenario's run
+plus the pause between throws), and, in the same run, a clock-only loop in a process of its own
+(absolute-deadline ``clock_nanosleep`` at 1 kHz, no work, SCHED_FIFO below the firmware, no CPU
+pinning and no spinning, so it takes nothing from the two processes under test): the stalls it
+counts (ticks later than one period) are the machine's own, to hold the firmware's overruns
+against.
+
+Reported: throws flown / passed, firmware overruns (agro run's own count), serve's late ticks,
+the clock-only loop's stalls and worst lateness, frames lost (Σ over the throws).
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import time
+from typing import Any
+
+from firmware_py.errors import AgroError
+from hil.scenario import Scenario
+
+SOAK_SCENARIO = "paper-realistic"
+
+
+def clock_only_stalls(duration_s: float, rate_hz: float, priority: int, out: Any) -> None:
+    """Child process: ``duration_s`` of bare 1 kHz deadlines; puts (ticks, stalls, max late ns)."""
+    import contextlib
+    import gc
+
+    from firmware_py.clock import MonotonicClock
+
+    if priority > 0:
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    gc.disable()
+    clock = MonotonicClock(0)
+    period = round(1e9 / rate_hz)
+    n = max(1, math.ceil(duration_s * rate_hz))
+    stalls = 0
+    worst = 0
+    t0 = time.monotonic_ns() + period
+    for k in range(n):
+        d = t0 + k * period
+        clock.sleep_until(d)
+        late = time.monotonic_ns() - d
+        if late > period:
+            stalls += 1
+        if late > worst:
+            worst = late
+    out.put((n, stalls, worst))
+
+
+def run_soak(config_path: str | None, sc: Scenario, minutes: float, rate_hz: float,
+             sched_priority: int) -> dict[str, Any]:
+    """The soak (must already be inside the private namespace); one JSON-able dict."""
+    from hil.realtime import run_served
+    from hil.serve import GAP_S
+
+    if not (0.0 < minutes <= 24 * 60):
+        raise ValueError(f"--soak: expected minutes in (0, 1440], found {minutes:g}")
+    throws = max(1, math.floor(minutes * 60.0 / (sc.run_s + GAP_S)))
+    ctx = mp.get_context("fork")
+    q: Any = ctx.Queue()
+    expected_s = throws * (sc.run_s + GAP_S) + 5.0
+    baseline = ctx.Process(target=clock_only_stalls, name="agro-soak-clock",
+                           args=(expected_s, rate_hz, max(1, sched_priority - 20), q))
+    wall0 = time.monotonic()
+    baseline.start()
+    try:
+        res = run_served(config_path, sc, repeat=throws)
+    finally:
+        baseline.join(timeout=expected_s + 30.0)
+        if baseline.is_alive():
+            baseline.terminate()
+    wall = time.monotonic() - wall0
+    if q.empty():
+        raise AgroError("soak: the clock-only loop sent no result")
+    ticks, stalls, worst = q.get()
+    s = res.summary
+    per = s.get("throws", [])
+    return {
+        "soak_minutes": minutes,
+        "scenario": sc.name,
+        "wall_s": round(wall, 1),
+        "throws_planned": throws,
+        "throws_flown": len(per),
+        "throws_passed": sum(1 for t in per if t["passed"]),
+        "outcomes": sorted({t["outcome"] for t in per}),
+        "firmware_overruns": s["firmware"]["overruns"],
+        "firmware_exit_code": s["firmware"]["exit_code"],
+        "serve_late_ticks": sum(t.get("serve_late_ticks", 0) for t in per),
+        "clock_only_ticks": ticks,
+        "clock_only_stalls": stalls,
+        "clock_only_max_late_ms": round(worst / 1e6, 3),
+        "frames_lost": sum(t["frames_lost"] for t in per),
+        "frames_from_firmware": sum(t["frames"]["received_from_firmware"] for t in per),
+        "loadavg_1min": round(os.getloadavg()[0], 2),
+    }
+
+
+def format_soak(r: dict[str, Any]) -> str:
+    return "\n".join([
+        f"soak {r['soak_minutes']:g} min ({r['wall_s']} s), scenario {r['scenario']}: "
+        f"{r['throws_flown']} of {r['throws_planned']} throws flown, {r['throws_passed']} passed "
+        f"(outcomes {', '.join(r['outcomes'])})",
+        f"  firmware overruns {r['firmware_overruns']}   machine stalls (clock-only loop) "
+        f"{r['clock_only_stalls']} of {r['clock_only_ticks']} ticks, "
+        f"worst {r['clock_only_max_late_ms']} ms   "
+        f"serve late ticks {r['serve_late_ticks']}",
+        f"  frames lost {r['frames_lost']} of {r['frames_from_firmware']} from the firmware   "
+        f"load average {r['loadavg_1min']}",
+    ])
