@@ -27,6 +27,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -113,6 +114,15 @@ def _await_ready(p: subprocess.Popen[str], timeout_s: float) -> str:
     return "".join(seen)
 
 
+def _clear_faults(p: subprocess.Popen[str], every_s: float, stop: threading.Event) -> None:
+    """SIGUSR2 (clear a latched fault, honoured only in FAULT with no cause left) every ``every_s``:
+    the operator who picks the robot up after a faulted throw; serve re-arms it before the next."""
+    while not stop.wait(every_s):
+        if p.poll() is not None:
+            return
+        p.send_signal(signal.SIGUSR2)
+
+
 def _stop(p: subprocess.Popen[str], timeout_s: float) -> tuple[str, str]:
     if p.poll() is None:
         p.send_signal(signal.SIGINT)
@@ -125,11 +135,13 @@ def _stop(p: subprocess.Popen[str], timeout_s: float) -> tuple[str, str]:
 
 def run_served(config_path: str | None, sc: Scenario, *, controller: str | None = None, seed: int = 0,
                arithmetic: str | None = None, repeat: int = 1, wait_s: float = SERVE_WAIT_S,
-               record_dir: str | None = None, plot: str | None = None) -> RealtimeResult:
+               record_dir: str | None = None, plot: str | None = None,
+               clear_faults_every_s: float | None = None) -> RealtimeResult:
     """Fly ``sc`` with ``agro hil serve`` + ``agro run`` (must already be inside the namespace).
 
     ``record_dir``: serve records its CAN logs under DIR/serve, agro run its flight log under
-    DIR/firmware; ``plot``: serve draws the flight."""
+    DIR/firmware; ``plot``: serve draws the flight; ``clear_faults_every_s``: send agro run SIGUSR2
+    that often (back-to-back throws after a faulted one)."""
     if not in_private_netns():
         raise AgroError("real-time HIL must run inside the private network namespace (hil.netns)")
     raw = load_raw(config_path)
@@ -150,8 +162,15 @@ def run_served(config_path: str | None, sc: Scenario, *, controller: str | None 
         serve = subprocess.Popen(serve_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                  env=env, cwd=tmp)
         early = _await_ready(serve, 30.0)      # agro run's start-up window needs serve answering
-        fw = subprocess.Popen(run_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              env=env, cwd=tmp)
+        fw_out_path, fw_err_path = Path(tmp, "run.out"), Path(tmp, "run.err")
+        with fw_out_path.open("w") as fo, fw_err_path.open("w") as fe:    # a file: never a full pipe
+            fw = subprocess.Popen(run_cmd, stdout=fo, stderr=fe, text=True, env=env, cwd=tmp)
+        stop_clearing = threading.Event()
+        clearer = None
+        if clear_faults_every_s:
+            clearer = threading.Thread(target=_clear_faults, args=(fw, clear_faults_every_s, stop_clearing),
+                                       daemon=True)
+            clearer.start()
         budget = wait_s + repeat * (sc.run_s + 5.0) + 30.0
         try:
             s_out, s_err = serve.communicate(timeout=budget)
@@ -160,7 +179,12 @@ def run_served(config_path: str | None, sc: Scenario, *, controller: str | None 
             serve.send_signal(signal.SIGINT)
             s_out, s_err = _stop(serve, 10.0)
         finally:
-            f_out, f_err = _stop(fw, 15.0)
+            stop_clearing.set()
+            if clearer is not None:
+                clearer.join(5.0)
+            _stop(fw, 15.0)
+            f_out = fw_out_path.read_text(errors="replace")
+            f_err = fw_err_path.read_text(errors="replace")
     lines = [ln for ln in s_out.strip().splitlines() if ln.startswith("{")]
     if serve.returncode not in (0, 1) or not lines:
         last = (s_err.strip().splitlines() or [f"exit {serve.returncode}"])[-1]

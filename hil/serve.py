@@ -57,7 +57,7 @@ from hil.robot import SimRobot
 from hil.scenario import Scenario
 from hil.serve_link import Autopilot, served_url
 
-READY_S = 0.3            # arm command → throw clock 0 (short: a stall while ARMED is a FAULT)
+READY_S = 0.15           # arm command → throw clock 0 (short: a stall while ARMED is a FAULT)
 GAP_S = 1.0              # end of one throw → the next throw's clock 0 (picked up, re-armed)
 LINGER_S = 0.2           # after the last throw: keep answering while the firmware settles
 HOST_CMDS = frozenset(int(c) for c in (cs.Cmd.ESTOP, cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_CONTROLLER_MODE,

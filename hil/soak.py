@@ -9,7 +9,9 @@ counts (ticks later than one period) are the machine's own, to hold the firmware
 against.
 
 Reported: throws flown / passed, firmware overruns (agro run's own count), serve's late ticks,
-the clock-only loop's stalls and worst lateness, frames lost (Σ over the throws).
+the clock-only loop's stalls and worst lateness, frames lost (Σ over the throws). After a throw
+that faulted, agro run gets SIGUSR2 (clear fault) as an operator would clear it before the
+next throw; serve re-arms it.
 """
 
 from __future__ import annotations
@@ -71,7 +73,7 @@ def run_soak(config_path: str | None, sc: Scenario, minutes: float, rate_hz: flo
     wall0 = time.monotonic()
     baseline.start()
     try:
-        res = run_served(config_path, sc, repeat=throws)
+        res = run_served(config_path, sc, repeat=throws, clear_faults_every_s=GAP_S / 2)
     finally:
         baseline.join(timeout=expected_s + 30.0)
         if baseline.is_alive():

@@ -5,7 +5,8 @@ Timings are never asserted beyond the acceptance: the served flight reaches the 
 expected outcome (judged by serve, from its side of the wire) and, for the throws that land,
 settles to 1 deg within 8 % of the deterministic lockstep flight of the same scenario. A shared
 machine can starve a run (an IMU process descheduled past imu.max_age_ms faults the firmware —
-correct behaviour): each flight gets at most two attempts.
+correct behaviour; this VM alone stalls a bare 1 kHz loop past 5 ms every few seconds): each
+flight gets at most three attempts.
 """
 
 from __future__ import annotations
@@ -77,7 +78,7 @@ def test_served_flight_meets_expectation_and_matches_lockstep(scenario: str) -> 
     ls = _lockstep(scenario)
     assert ls["passed"], ls["why"]
     whys = []
-    for _attempt in range(2):
+    for _attempt in range(3):
         s = _realtime("--scenario", scenario, "--controller", "bs")
         assert s["scenario"] == scenario and s["expected"] == ls["expected"]
         why = _meets(s, ls)
@@ -88,7 +89,7 @@ def test_served_flight_meets_expectation_and_matches_lockstep(scenario: str) -> 
             break
         whys.append(why)
     else:
-        pytest.fail(f"{scenario}: served flight missed the acceptance in 2 attempts: {whys}")
+        pytest.fail(f"{scenario}: served flight missed the acceptance in 3 attempts: {whys}")
 
 
 def _official_dbc() -> Any:
@@ -170,7 +171,7 @@ def test_served_flight_on_vcan(tmp_path: Path) -> None:
     cfg_path = REPO / "config" / "examples" / "vcan.toml"
     ls = _lockstep("paper-realistic")
     whys = []
-    for _attempt in range(2):
+    for _attempt in range(3):
         serve = subprocess.Popen([AGRO, "hil", "serve", "--config", str(cfg_path), "--scenario",
                                   "paper-realistic", "--json", "--wait", "30"],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
@@ -189,7 +190,7 @@ def test_served_flight_on_vcan(tmp_path: Path) -> None:
             break
         whys.append(why)
     else:
-        pytest.fail(f"vcan served flight missed the acceptance in 2 attempts: {whys}")
+        pytest.fail(f"vcan served flight missed the acceptance in 3 attempts: {whys}")
 
 
 def test_realtime_refuses_without_root(monkeypatch: pytest.MonkeyPatch) -> None:

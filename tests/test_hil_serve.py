@@ -194,3 +194,23 @@ def test_example_configs_serve_their_own_endpoints(name: str, channels: list[str
         return [(m.name, m.bus, m.node_id) for m in c.motors]
 
     assert motors(cfg) == motors(base)
+
+
+def test_serve_ctrl_c_stops_cleanly(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    p = subprocess.Popen([AGRO, "hil", "serve", "--config", str(path), "--wait", "60", "--json"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    assert p.stderr is not None
+    line = p.stderr.readline()
+    while line and "for the firmware" not in line:  # the "waiting ... for the firmware" line: loop runs
+        line = p.stderr.readline()
+    assert "for the firmware" in line
+    time.sleep(0.3)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 130, err
+    assert "interrupted after 0 of 1 throws" in err and "Traceback" not in err
+    assert '"throws": []' in out
