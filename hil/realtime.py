@@ -114,9 +114,13 @@ def _await_ready(p: subprocess.Popen[str], timeout_s: float) -> str:
     return "".join(seen)
 
 
-def _clear_faults(p: subprocess.Popen[str], every_s: float, stop: threading.Event) -> None:
+def _clear_faults(p: subprocess.Popen[str], every_s: float, stop: threading.Event, out: Path) -> None:
     """SIGUSR2 (clear a latched fault, honoured only in FAULT with no cause left) every ``every_s``:
-    the operator who picks the robot up after a faulted throw; serve re-arms it before the next."""
+    the operator who picks the robot up after a faulted throw; serve re-arms it before the next.
+    Only once agro run says its handlers are installed (SIGUSR2's default action ends a process)."""
+    while "SIGUSR2" not in out.read_text(errors="replace"):
+        if stop.wait(0.1) or p.poll() is not None:
+            return
     while not stop.wait(every_s):
         if p.poll() is not None:
             return
@@ -168,7 +172,8 @@ def run_served(config_path: str | None, sc: Scenario, *, controller: str | None 
         stop_clearing = threading.Event()
         clearer = None
         if clear_faults_every_s:
-            clearer = threading.Thread(target=_clear_faults, args=(fw, clear_faults_every_s, stop_clearing),
+            clearer = threading.Thread(target=_clear_faults, args=(fw, clear_faults_every_s, stop_clearing,
+                                                                        fw_out_path),
                                        daemon=True)
             clearer.start()
         budget = wait_s + repeat * (sc.run_s + 5.0) + 30.0

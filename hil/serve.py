@@ -52,6 +52,7 @@ from firmware_py.errors import AgroError
 from firmware_py.state_machine import State
 from hil.imu_sim import ImuFault
 from hil.lockstep import FlightSeries, HilResult
+from hil.odrive_sim import SimOdrive
 from hil.rig import MotorRig, fault_window_ns, imu_sim_config
 from hil.robot import SimRobot
 from hil.scenario import Scenario
@@ -250,6 +251,13 @@ class Server:
             self.close()
             raise
         self.rig = MotorRig(cfg, sc, dict(self.buses), dict(self.buses), seed=opts.seed)
+        for m in cfg.motors:
+            if m.name in self.served and m.protocol != "odrive" and isinstance(self.rig.axis_of(m.name)[0],
+                                                                               SimOdrive):
+                self.close()
+                raise AgroError(f"motor {m.name}: protocol {m.protocol!r} is not simulated by agro hil serve "
+                                f"(ODrive CANSimple only); leave it to the real drive with --skip-nodes "
+                                f"{m.name}")
         self._stop = False
         self.throws: list[HilResult] = []
         self.late_ticks = 0

@@ -52,8 +52,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="seconds to run (default: the scenario's: impact + 50 ms)")
     p.add_argument("--json", action="store_true", help="print one JSON object (DESIGN §8 keys + HIL keys)")
-    p.add_argument("--plot", metavar="FILE.png", help="draw attitude, torque, wheel speeds, state (lockstep)")
-    p.add_argument("--record", metavar="DIR", help="record the flight (CAN, MAVLink, telemetry) under DIR")
+    p.add_argument("--plot", metavar="FILE.png", help="draw attitude, torque, wheel speeds, state")
+    p.add_argument("--record", metavar="DIR", help="record the flight (CAN, MAVLink, telemetry) under DIR "
+                                                   "(realtime: serve's CAN logs in DIR/serve, agro run's "
+                                                   "flight log in DIR/firmware)")
     p.add_argument("--list", action="store_true", help="list the scenarios and their expected outcomes")
     add_arithmetic_arg(p)
     add_config_arg(p)
