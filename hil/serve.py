@@ -32,6 +32,7 @@ dropped here. ``overruns`` = serve's own ticks that started more than one period
 from __future__ import annotations
 
 import math
+import select
 import signal
 import time
 from collections import Counter
@@ -60,6 +61,9 @@ from hil.serve_link import Autopilot, served_url
 
 READY_S = 0.15           # arm command → throw clock 0 (short: a stall while ARMED is a FAULT)
 GAP_S = 1.0              # end of one throw → the next throw's clock 0 (picked up, re-armed)
+SPLIT_MARGIN_NS = 100_000  # no split this close to the next tick: the tick takes the frames
+BURST_WAIT_S = 40e-6       # after the first frame of a burst, before draining
+_NO_FDS: list[int] = []
 LINGER_S = 0.2           # after the last throw: keep answering while the firmware settles
 HOST_CMDS = frozenset(int(c) for c in (cs.Cmd.ESTOP, cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_CONTROLLER_MODE,
                                        cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.CLEAR_ERRORS, cs.Cmd.SET_INPUT_POS))
@@ -258,6 +262,13 @@ class Server:
                 raise AgroError(f"motor {m.name}: protocol {m.protocol!r} is not simulated by agro hil serve "
                                 f"(ODrive CANSimple only); leave it to the real drive with --skip-nodes "
                                 f"{m.name}")
+        self._fds: list[int] = []
+        try:
+            self._fds = [b.fileno() for b in self.buses.values()]
+        except (NotImplementedError, OSError):
+            self._fds = []                   # e.g. python-can virtual: frames taken at the ticks only
+        self._fds = [fd for fd in self._fds if fd >= 0] if all(fd >= 0 for fd in self._fds) else []
+        self.substeps = 0
         self._stop = False
         self.throws: list[HilResult] = []
         self.late_ticks = 0
@@ -351,6 +362,7 @@ class Server:
                 t = self.t_ns = k * period
                 if t >= end_ns:
                     break
+                done_ns = self._wait_tick(t0 + t, t - period, started) if k > 0 else 0
                 clock.sleep_until(t0 + t)
                 lateness = clock.now_ns() - t0 - t
                 late = lateness > period
@@ -374,8 +386,8 @@ class Server:
                         started = True
                         self._begin(th)
                 tt = t - th.origin_ns if th is not None and started else -1
-                if tt > 0:
-                    rig.robot.advance(period * 1e-9)
+                if tt > 0 and period - done_ns > 0:
+                    rig.robot.advance((period - done_ns) * 1e-9)   # the rest of [t_{k-1}, t_k)
                 rig.set_feedback()
                 for f, start, stop in drops:
                     for name, b in self.buses.items():
@@ -412,6 +424,41 @@ class Server:
             raise ServeInterruptedError(f"interrupted after {len(self.throws)} of {self.opts.repeat} throws",
                                    self.throws)
         return self.throws
+
+    def _wait_tick(self, deadline_ns: int, t_prev: int, flying: bool) -> int:
+        """Until ``deadline_ns``: wait on the CAN sockets; the firmware's torque frames of this
+        period are applied when they arrive, as a drive applies them, not at the next tick: the
+        robot is integrated up to the arrival with the old torque, then the new one holds.
+        Returns how far into the period [t_prev, t_prev + period) the robot was integrated (ns).
+        At most one such split per period (a cycle's frames arrive as one burst)."""
+        fds = self._fds
+        if not fds or not flying:
+            return 0
+        clock, rig, period = self.clock, self.rig, self.period_ns
+        t_start = deadline_ns - period
+        counted = sum(b.rx_host for b in self.buses.values())
+        while True:
+            remaining = deadline_ns - clock.now_ns() - SPLIT_MARGIN_NS
+            if remaining <= 0:
+                return 0
+            ready, _w, _x = select.select(fds, _NO_FDS, _NO_FDS, remaining * 1e-9)
+            if not ready:
+                return 0
+            time.sleep(BURST_WAIT_S)           # the rest of the cycle's frames (sent back to back)
+            into = min(clock.now_ns() - t_start, period)
+            self.t_ns = t_prev + into
+            for sim in rig.sims.values():
+                sim.process(self.t_ns)
+            n = sum(b.rx_host for b in self.buses.values())
+            if n == counted:                    # only our own echoes or feedback: keep waiting
+                continue
+            rig.robot.advance(into * 1e-9)      # old torque up to now ...
+            cmd = rig.robot.tau_cmd_nm
+            for i, (sim, j, k_out) in enumerate(rig.route):
+                cmd[i] = k_out * sim.torque_cmd_nm[j]   # ... the new one from here
+            rig.applied_nm[:] = cmd
+            self.substeps += 1
+            return into
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         self._stop = True
@@ -465,6 +512,7 @@ class Server:
             "serve_late_ticks": th.late_ticks,
             "serve_max_late_ms": round(th.max_late_ns / 1e6, 3),
             "serve_max_tick_ms": round(th.max_work_ns / 1e6, 3),
+            "torque_applied_on_arrival": self.substeps,
             "served_nodes": list(self.served),
             "wait_ms": self.wait_ms,
             "imu": {"sim": ap.stats.as_dict(), "heartbeats_sent": ap.heartbeats_sent,

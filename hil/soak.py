@@ -19,7 +19,9 @@ from __future__ import annotations
 import math
 import multiprocessing as mp
 import os
+import re
 import time
+from collections import Counter
 from typing import Any
 
 from firmware_py.errors import AgroError
@@ -92,6 +94,8 @@ def run_soak(config_path: str | None, sc: Scenario, minutes: float, rate_hz: flo
         "throws_flown": len(per),
         "throws_passed": sum(1 for t in per if t["passed"]),
         "outcomes": sorted({t["outcome"] for t in per}),
+        "why_counts": dict(Counter(re.sub(r"[0-9.]+", "N", t["why"].split(";")[0]) for t in per
+                                   if not t["passed"])),
         "firmware_overruns": s["firmware"]["overruns"],
         "firmware_exit_code": s["firmware"]["exit_code"],
         "serve_late_ticks": sum(t.get("serve_late_ticks", 0) for t in per),

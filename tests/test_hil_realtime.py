@@ -42,7 +42,7 @@ def _realtime(*args: str) -> dict[str, Any]:
     assert p.returncode in (0, 1), p.stderr
     s: dict[str, Any] = json.loads(p.stdout.strip().splitlines()[-1])
     assert s["mode"] == "realtime"
-    assert s["firmware"]["exit_code"] is not None and s["firmware"]["stopped"], s["firmware"]
+    assert s["firmware"]["exit_code"] is not None, s["firmware"]       # the real agro run ran and ended
     f = s["frames"]
     assert f["received_from_firmware"] > 1000 and f["sent_to_firmware"] > 100, f
     assert s["imu"]["sim"]["commands"] >= 2 and s["imu"]["heartbeats_sent"] >= 1

@@ -214,3 +214,24 @@ def test_serve_ctrl_c_stops_cleanly(tmp_path: Path) -> None:
     assert p.returncode == 130, err
     assert "interrupted after 0 of 1 throws" in err and "Traceback" not in err
     assert '"throws": []' in out
+
+
+def test_bench_soak_rejects_bad_minutes() -> None:
+    p = subprocess.run([AGRO, "bench", "--soak", "0"], capture_output=True, text=True, timeout=60,
+                       check=False, cwd=REPO)
+    assert p.returncode == 2
+    assert "--soak: expected minutes in (0, 1440], found 0" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_format_soak_names_every_figure() -> None:
+    from hil.soak import format_soak
+
+    r = {"soak_minutes": 1.5, "wall_s": 94.5, "scenario": "paper-realistic", "throws_flown": 59,
+         "throws_planned": 59, "throws_passed": 45, "outcomes": ["failed", "lands_upright"],
+         "firmware_overruns": 559, "clock_only_stalls": 549, "clock_only_ticks": 94465,
+         "clock_only_max_late_ms": 19.476, "serve_late_ticks": 202, "frames_lost": 0,
+         "frames_from_firmware": 243480, "loadavg_1min": 14.53}
+    text = format_soak(r)
+    for needle in ("59 of 59 throws flown, 45 passed", "firmware overruns 559", "549 of 94465 ticks",
+                   "frames lost 0 of 243480"):
+        assert needle in text
