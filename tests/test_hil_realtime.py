@@ -23,7 +23,8 @@ from typing import Any
 import cantools
 import pytest
 
-from firmware_py.config import load_config
+from firmware_py.config import load_config, load_raw
+from firmware_py.replay import config_to_toml
 from hil import netns
 from hil.lockstep import run_lockstep
 from hil.scenario import load_scenario
@@ -49,8 +50,20 @@ def _realtime(*args: str) -> dict[str, Any]:
     return s
 
 
-def _lockstep(name: str) -> dict[str, Any]:
-    cfg = load_config()
+@pytest.fixture(scope="module")
+def triggered_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """config/agro.toml with the IMU-triggered loop: the firmware steps when a sample arrives, so
+    its reaction delay in real time is the wire's (~0.3 ms), not a random phase of its 1 kHz grid
+    (up to 1 ms), which alone moves paper-realistic's time to 1 deg by ~70 ms."""
+    raw = load_raw()
+    raw["loop"]["imu_trigger"] = True
+    p = tmp_path_factory.mktemp("rt") / "robot.toml"
+    p.write_text(config_to_toml(raw), encoding="utf-8")
+    return p
+
+
+def _lockstep(name: str, config: Path | None = None) -> dict[str, Any]:
+    cfg = load_config(config)
     sc = load_scenario(name, motor_names=tuple(m.name for m in cfg.motors),
                        bus_names=tuple(b.name for b in cfg.can.buses))
     return run_lockstep(cfg, sc, "bs").summary()
@@ -74,12 +87,12 @@ def _meets(s: dict[str, Any], ls: dict[str, Any]) -> str:
 @pytest.mark.realtime
 @needs_netns
 @pytest.mark.parametrize("scenario", ["paper", "paper-realistic", "imu-dropout", "heartbeat-lost"])
-def test_served_flight_meets_expectation_and_matches_lockstep(scenario: str) -> None:
-    ls = _lockstep(scenario)
+def test_served_flight_meets_expectation_and_matches_lockstep(scenario: str, triggered_config: Path) -> None:
+    ls = _lockstep(scenario, triggered_config)
     assert ls["passed"], ls["why"]
     whys = []
     for _attempt in range(3):
-        s = _realtime("--scenario", scenario, "--controller", "bs")
+        s = _realtime("--scenario", scenario, "--controller", "bs", "--config", str(triggered_config))
         assert s["scenario"] == scenario and s["expected"] == ls["expected"]
         why = _meets(s, ls)
         if not why:
@@ -169,7 +182,7 @@ _SOCKETCAN_WHY = _socketcan_why()
 def test_served_flight_on_vcan(tmp_path: Path) -> None:
     """The same served flight over vcan0/vcan1 (config/examples/vcan.toml), no namespace needed."""
     cfg_path = REPO / "config" / "examples" / "vcan.toml"
-    ls = _lockstep("paper-realistic")
+    ls = _lockstep("paper-realistic", cfg_path)
     whys = []
     for _attempt in range(3):
         serve = subprocess.Popen([AGRO, "hil", "serve", "--config", str(cfg_path), "--scenario",
