@@ -28,6 +28,7 @@ from firmware_py.errors import AgroError
 from hil.scenario import Scenario
 
 SOAK_SCENARIO = "paper-realistic"
+CLEAR_EVERY_S = 0.1      # SIGUSR2 this often: a fault in the pause between throws is cleared before the arm
 
 
 def clock_only_stalls(duration_s: float, rate_hz: float, priority: int, out: Any) -> None:
@@ -75,7 +76,7 @@ def run_soak(config_path: str | None, sc: Scenario, minutes: float, rate_hz: flo
     wall0 = time.monotonic()
     baseline.start()
     try:
-        res = run_served(config_path, sc, repeat=throws, clear_faults_every_s=GAP_S / 2)
+        res = run_served(config_path, sc, repeat=throws, clear_faults_every_s=CLEAR_EVERY_S)
     finally:
         baseline.join(timeout=expected_s + 30.0)
         if baseline.is_alive():
