@@ -235,3 +235,64 @@ def test_format_soak_names_every_figure() -> None:
     for needle in ("59 of 59 throws flown, 45 passed", "firmware overruns 559", "549 of 94465 ticks",
                    "frames lost 0 of 243480"):
         assert needle in text
+
+
+def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """A slow RT set-up (mlockall of a large process) must not eat the drives' 50 ms start-up window:
+    with simulated ODrives answering from the start, agro run does not fault on a missing heartbeat."""
+    import threading
+    import time
+
+    from firmware_py import cli
+    from firmware_py.commands import run as run_cmd
+    from hil.odrive_sim import SimOdrive
+
+    path, chans = _virtual_config(tmp_path, _free_udp_port())
+    cfg = load_config(path)
+
+    class SlowReport:
+        gc_frozen = 0
+
+        def summary(self) -> str:
+            return "rt: (slow fake)"
+
+        def restore(self) -> None:
+            return None
+
+        def as_dict(self) -> dict[str, Any]:
+            return {}
+
+    def slow_rt(_loop: Any) -> SlowReport:
+        time.sleep(0.15)                 # three heartbeat timeouts
+        return SlowReport()
+
+    monkeypatch.setattr(run_cmd, "apply_realtime", slow_rt)
+    stop = threading.Event()
+
+    def drives() -> None:
+        buses = {n: can.Bus(interface="virtual", channel=c, receive_own_messages=False)
+                 for n, c in chans.items()}
+        sims = [SimOdrive(buses[b.name], [m.node_id for m in cfg.motors if m.bus == b.name], watchdog_ms=0)
+                for b in cfg.can.buses]
+        try:
+            while not stop.is_set():
+                for s in sims:
+                    s.process(time.monotonic_ns())
+                time.sleep(0.001)
+        finally:
+            for b in buses.values():
+                b.shutdown()
+
+    th = threading.Thread(target=drives, daemon=True)
+    th.start()
+    time.sleep(0.05)
+    try:
+        rc = cli.main(["run", "--config", str(path), "--duration", "0.2", "--no-log"])
+    finally:
+        stop.set()
+        th.join(5.0)
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "rt: (slow fake)" in out
+    assert "no heartbeat within" not in out, out
