@@ -38,8 +38,11 @@ def _free_udp_port() -> int:
     return port
 
 
-def _virtual_config(tmp_path: Path, port: int) -> tuple[Path, dict[str, str]]:
+def _virtual_config(tmp_path: Path, port: int, heartbeat_timeout_ms: float | None = None
+                    ) -> tuple[Path, dict[str, str]]:
     raw = load_raw()
+    if heartbeat_timeout_ms is not None:
+        raw["can"]["heartbeat_timeout_ms"] = heartbeat_timeout_ms
     chans = {}
     for b in raw["can"]["bus"]:
         chans[b["name"]] = unique_channel(f"serve-{b['name']}")
@@ -239,8 +242,9 @@ def test_format_soak_names_every_figure() -> None:
 
 def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
-    """A slow RT set-up (mlockall of a large process) must not eat the drives' 50 ms start-up window:
-    with simulated ODrives answering from the start, agro run does not fault on a missing heartbeat."""
+    """A slow RT set-up (mlockall of a large process) must not eat the drives' start-up window:
+    with simulated ODrives answering from the start, agro run does not fault on a missing heartbeat.
+    (Window 150 ms here so a loaded machine's scheduling jitter is no fault; the set-up takes 400.)"""
     import threading
     import time
 
@@ -248,7 +252,7 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
     from firmware_py.commands import run as run_cmd
     from hil.odrive_sim import SimOdrive
 
-    path, chans = _virtual_config(tmp_path, _free_udp_port())
+    path, chans = _virtual_config(tmp_path, _free_udp_port(), heartbeat_timeout_ms=150.0)
     cfg = load_config(path)
 
     class SlowReport:
@@ -264,7 +268,7 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
             return {}
 
     def slow_rt(_loop: Any) -> SlowReport:
-        time.sleep(0.15)                 # three heartbeat timeouts
+        time.sleep(0.4)                  # more than two heartbeat timeouts
         return SlowReport()
 
     monkeypatch.setattr(run_cmd, "apply_realtime", slow_rt)
