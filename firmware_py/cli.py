@@ -5,8 +5,10 @@ subparser and sets ``func`` to a callable ``(args) -> int``. Commands that need 
 simulator live in :mod:`hil` and are imported by name, so the firmware package never
 imports the simulator; on a robot installed without ``hil`` those commands are absent.
 
-Errors the firmware raises on purpose (:class:`~firmware_py.errors.AgroError`) and bad
-arguments are printed as one line on stderr, exit status 2; never a traceback.
+Errors the firmware raises on purpose (:class:`~firmware_py.errors.AgroError`), I/O errors
+on a file the user named (``OSError`` with a file name) and bad arguments are printed as one
+line on stderr, exit status 2. Anything else (a plain ``ValueError``, ``IndexError``, ...) is
+a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -62,6 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def user_file_error(exc: OSError) -> bool:
+    """True for an I/O error on a named file or directory (the user's config, log, output path):
+    one line is enough. An OSError without a file name is an internal fault and keeps its traceback."""
+    return exc.filename is not None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -70,7 +78,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except AgroError as exc:
         print(f"agro {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except (ValueError, OSError) as exc:
+    except OSError as exc:
+        if not user_file_error(exc):
+            raise                       # a real bug keeps its traceback
         print(f"agro {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

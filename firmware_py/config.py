@@ -9,6 +9,7 @@ what was expected and the value found, e.g.::
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -22,6 +23,18 @@ DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.
 LAW_NAMES = ("pd", "fl", "bs", "abs", "mintime")
 ARITHMETICS = ("float", "fixed")
 PROTOCOLS = ("odrive", "mit")
+
+# Magnitudes no robot has: a value outside these ranges is a typo (a missing decimal point, a unit
+# mix-up), refused with the range named.
+MAX_TORQUE_NM = 1e4                  # any torque limit, N·m
+INERTIA_RANGE_KGM2 = (1e-4, 1e3)     # body and wheel inertias, kg·m²
+MAX_ADAPT_GAIN = 1e6                 # backstepping gamma and sigma (both > 0)
+MIN_TORQUE_CONSTANT_NM_PER_A = 1e-6
+# Below 100 Hz the discretised laws diverge (the gains are continuous-time); above 10 kHz no
+# CAN bus carries the command frames.
+RATE_HZ_RANGE = (100.0, 10000.0)
+# pymavlink's mavlink_connection schemes; anything else with a ':' would be taken for a serial device.
+MAVLINK_URL_SCHEMES = ("udp", "udpin", "udpout", "udpbcast", "mcast", "tcp", "tcpin")
 ROLES = ("hub", "steer")
 
 
@@ -332,12 +345,12 @@ class Config:
 def _robot(t: _Table) -> RobotParams:
     r = RobotParams(
         steer_deg=t.vector("steer_deg", 2, lo=-180.0, hi=180.0),
-        J_B_kgm2=t.vector("J_B_kgm2", 3, lo=0.0, lo_open=True),
-        J_W_kgm2=t.vector("J_W_kgm2", 3, lo=0.0, lo_open=True),
-        J_mW_kgm2=t.vector("J_mW_kgm2", 3, lo=0.0),
-        body_torque_limit_nm=t.number("body_torque_limit_nm", lo=0.0, lo_open=True),
-        hub_torque_limit_nm=t.number("hub_torque_limit_nm", lo=0.0, lo_open=True),
-        steer_torque_limit_nm=t.number("steer_torque_limit_nm", lo=0.0, lo_open=True),
+        J_B_kgm2=t.vector("J_B_kgm2", 3, lo=INERTIA_RANGE_KGM2[0], hi=INERTIA_RANGE_KGM2[1]),
+        J_W_kgm2=t.vector("J_W_kgm2", 3, lo=INERTIA_RANGE_KGM2[0], hi=INERTIA_RANGE_KGM2[1]),
+        J_mW_kgm2=t.vector("J_mW_kgm2", 3, lo=0.0, hi=INERTIA_RANGE_KGM2[1]),
+        body_torque_limit_nm=t.number("body_torque_limit_nm", lo=0.0, lo_open=True, hi=MAX_TORQUE_NM),
+        hub_torque_limit_nm=t.number("hub_torque_limit_nm", lo=0.0, lo_open=True, hi=MAX_TORQUE_NM),
+        steer_torque_limit_nm=t.number("steer_torque_limit_nm", lo=0.0, lo_open=True, hi=MAX_TORQUE_NM),
         wheel_speed_limit_rad_s=t.number("wheel_speed_limit_rad_s", lo=0.0, lo_open=True),
         steer_min_deg=t.number("steer_min_deg", default=-90.0, lo=-180.0, hi=180.0),
         steer_max_deg=t.number("steer_max_deg", default=90.0, lo=-180.0, hi=180.0),
@@ -357,9 +370,9 @@ def _bs_gains(t: _Table) -> BacksteppingGains:
     g = BacksteppingGains(
         k1=t.number("k1", lo=0.0, lo_open=True),
         k2=t.number("k2", lo=0.0, lo_open=True),
-        gamma=t.number("gamma", lo=0.0, lo_open=True),
+        gamma=t.number("gamma", lo=0.0, lo_open=True, hi=MAX_ADAPT_GAIN),
         lambda_=t.number("lambda", lo=0.0, lo_open=True),
-        sigma=t.number("sigma", lo=0.0, lo_open=True),
+        sigma=t.number("sigma", lo=0.0, lo_open=True, hi=MAX_ADAPT_GAIN),
         l_hat_limit_rad_s2=t.number("l_hat_limit_rad_s2", default=50.0, lo=0.0, lo_open=True),
     )
     t.reject_unknown()
@@ -372,9 +385,9 @@ def _mintime(t: _Table) -> MintimeConfig:
         gains=BacksteppingGains(
             k1=t.number("k1", default=20.0, lo=0.0, lo_open=True),
             k2=t.number("k2", default=1800.0, lo=0.0, lo_open=True),
-            gamma=t.number("gamma", default=1.0, lo=0.0, lo_open=True),
+            gamma=t.number("gamma", default=1.0, lo=0.0, lo_open=True, hi=MAX_ADAPT_GAIN),
             lambda_=t.number("lambda", default=1.0, lo=0.0, lo_open=True),
-            sigma=t.number("sigma", default=1.0, lo=0.0, lo_open=True),
+            sigma=t.number("sigma", default=1.0, lo=0.0, lo_open=True, hi=MAX_ADAPT_GAIN),
             l_hat_limit_rad_s2=t.number("l_hat_limit_rad_s2", default=50.0, lo=0.0, lo_open=True),
         ),
         adaptive=t.boolean("adaptive", default=False),
@@ -394,7 +407,7 @@ def _control(t: _Table) -> ControlConfig:
     c = ControlConfig(
         law=t.string("law", choices=LAW_NAMES),
         arithmetic=t.string("arithmetic", default="float", choices=ARITHMETICS),
-        rate_hz=t.number("rate_hz", default=1000.0, lo=1.0, hi=20000.0),
+        rate_hz=t.number("rate_hz", default=1000.0, lo=RATE_HZ_RANGE[0], hi=RATE_HZ_RANGE[1]),
         pd=pd,
         bs=_bs_gains(t.table("bs")),
         abs=_bs_gains(t.table("abs")),
@@ -446,8 +459,10 @@ def _imu(t: _Table) -> ImuConfig:
     key = t.string("signing_key_hex", default="")
     if key and (len(key) != 64 or any(ch not in "0123456789abcdefABCDEF" for ch in key)):
         raise t.fail("signing_key_hex", "64 hex characters (32 bytes) or an empty string", key)
+    url = t.string("url")
+    check_mavlink_url(t, "url", url)
     c = ImuConfig(
-        url=t.string("url"),
+        url=url,
         source_system=t.integer("source_system", default=255, lo=1, hi=255),
         attitude_rate_hz=t.number("attitude_rate_hz", default=1000.0, lo=0.0, lo_open=True, hi=10000.0),
         accel_rate_hz=t.number("accel_rate_hz", default=1000.0, lo=0.0, lo_open=True, hi=10000.0),
@@ -498,12 +513,12 @@ def _motors(tables: list[_Table], can: CanConfig) -> tuple[MotorConfig, ...]:
             node_id=mt.integer("node_id", lo=0, hi=63),
             sign=mt.integer("sign", default=1, lo=-1, hi=1),
             gear_ratio=mt.number("gear_ratio", default=1.0, lo=0.0, lo_open=True),
-            torque_constant_nm_per_a=mt.number("torque_constant_nm_per_a", default=0.083, lo=0.0,
-                                               lo_open=True),
-            torque_limit_nm=mt.number("torque_limit_nm", lo=0.0, lo_open=True),
+            torque_constant_nm_per_a=mt.number("torque_constant_nm_per_a", default=0.083,
+                                               lo=MIN_TORQUE_CONSTANT_NM_PER_A),
+            torque_limit_nm=mt.number("torque_limit_nm", lo=0.0, lo_open=True, hi=MAX_TORQUE_NM),
             mit_p_max_rad=mt.number("mit_p_max_rad", default=12.5, lo=0.0, lo_open=True),
             mit_v_max_rad_s=mt.number("mit_v_max_rad_s", default=50.0, lo=0.0, lo_open=True),
-            mit_t_max_nm=mt.number("mit_t_max_nm", default=18.0, lo=0.0, lo_open=True),
+            mit_t_max_nm=mt.number("mit_t_max_nm", default=18.0, lo=0.0, lo_open=True, hi=MAX_TORQUE_NM),
         )
         if m.sign == 0:
             raise mt.fail("sign", "1 or -1", 0)
@@ -514,6 +529,7 @@ def _motors(tables: list[_Table], can: CanConfig) -> tuple[MotorConfig, ...]:
         if idx != [1, 2, 3, 4]:
             raise ConfigError(f"{tables[0].source if tables else ''}: motor: expected one {role!r} motor "
                               f"for each index 1..4, found indices {idx}")
+    _check_unique_motor_names(tables, motors)
     seen: dict[tuple[str, int], str] = {}
     for m in motors:
         if (m.bus, m.node_id) in seen:
@@ -521,6 +537,36 @@ def _motors(tables: list[_Table], can: CanConfig) -> tuple[MotorConfig, ...]:
                               f"{seen[(m.bus, m.node_id)]!r}")
         seen[(m.bus, m.node_id)] = m.name
     return tuple(motors)
+
+
+def _check_unique_motor_names(tables: list[_Table], motors: list[MotorConfig]) -> None:
+    """Two [[motor]] tables with one name: telemetry, logs and replay could not tell them apart."""
+    first: dict[str, int] = {}
+    for i, m in enumerate(motors):
+        if m.name in first:
+            raise tables[i].fail("name", f"a motor name not used before (motor[{first[m.name]}] is "
+                                 f"already named {m.name!r})", m.name)
+        first[m.name] = i
+
+
+def check_mavlink_url(t: _Table, key: str, url: str) -> None:
+    """``imu.url`` must be something pymavlink's ``mavlink_connection`` opens as meant:
+    ``udpin:HOST:PORT`` (udp, udpin, udpout, udpbcast, mcast, tcp, tcpin) or a serial device
+    path (``/dev/ttyUSB0`` or ``/dev/ttyUSB0,921600``, ``COM3``). Any other ``scheme:`` would be
+    opened as a serial port of that name."""
+    expected = ("'udpin:HOST:PORT' (schemes " + ", ".join(MAVLINK_URL_SCHEMES)
+                + ") or a serial device ('/dev/ttyUSB0[,BAUD]', 'COM3')")
+    device = url.split(",", 1)[0]
+    if url.startswith("/") or device.upper().startswith("COM") and device[3:].isdigit():
+        if "," in url and not url.split(",", 1)[1].isdigit():
+            raise t.fail(key, "a serial device with an integer baud rate after the comma", url)
+        return
+    scheme, sep, rest = url.partition(":")
+    if not sep or scheme.lower() not in MAVLINK_URL_SCHEMES or rest.startswith("//"):
+        raise t.fail(key, expected, url)
+    host, sep, port = rest.rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise t.fail(key, f"'{scheme}:HOST:PORT' with a port in [0, 65535]", url)
 
 
 def _state_machine(t: _Table) -> StateMachineConfig:
@@ -569,13 +615,46 @@ def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
     read or isn't TOML (``what`` says which kind of file, e.g. "config", "scenario")."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        raw = p.read_bytes()
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read {what}: {exc.strerror or exc}") from exc
+    text = decode_utf8(raw, str(p))
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+        raise ConfigError(f"{p}: not valid TOML: {_name_duplicate_key(exc, text)}") from exc
+
+
+def decode_utf8(raw: bytes, source: str) -> str:
+    """``raw`` as UTF-8; a :class:`ConfigError` naming the file, line, column and the byte otherwise."""
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        col = exc.start - (raw.rfind(b"\n", 0, exc.start) + 1) + 1
+        raise ConfigError(f"{source}: line {line}, column {col}: byte 0x{raw[exc.start]:02x} is not UTF-8 "
+                          f"(expected a UTF-8 text file)") from exc
+
+
+def _name_duplicate_key(exc: tomllib.TOMLDecodeError, text: str) -> str:
+    """tomllib says "Cannot overwrite a value (at line L, column C)"; add which key that is."""
+    msg = str(exc)
+    where = re.search(r"at line (\d+)", msg)
+    if "overwrite" not in msg or where is None:
+        return msg
+    lineno = int(where.group(1))
+    lines = text.splitlines()
+    if not 1 <= lineno <= len(lines):
+        return msg
+    key = lines[lineno - 1].split("=", 1)[0].strip()
+    table = ""
+    for prev in reversed(lines[:lineno - 1]):
+        head = prev.strip()
+        if head.startswith("[") and "]" in head:
+            table = head.strip("[]").split("]")[0].strip()
+            break
+    dotted = f"{table}.{key}" if table else key
+    return f"duplicate key {dotted!r}: {msg}"
 
 
 def load_config(path: str | Path | None = None) -> Config:

@@ -29,7 +29,7 @@ from drivers.flightlog import DEFAULT_DBC_PATH, dbc_sha256
 from drivers.logreader import CanFrame, FlightLog, LogIssue
 from drivers.tap import parse_failed_send
 from firmware_py.config import Config, MotorConfig, parse_config
-from firmware_py.errors import LogFormatError
+from firmware_py.errors import ConfigError, LogFormatError
 from firmware_py.limits import actuator_names
 from firmware_py.state_machine import FaultCode, State
 
@@ -314,7 +314,7 @@ def format_events(events: Sequence[Event], fmt: str, issues: Sequence[LogIssue] 
         w.writerows(rows)
         return buf.getvalue().rstrip("\n")
     if fmt != "table":
-        raise ValueError(f"--format: expected one of {', '.join(FORMATS)}, found {fmt!r}")
+        raise ConfigError(f"--format: expected one of {', '.join(FORMATS)}, found {fmt!r}")
     widths = [max([len(c)] + [len(r[i]) for r in rows]) for i, c in enumerate(cols[:-1])]
     lines = ["  ".join(c.ljust(w) for c, w in zip(cols[:-1], widths, strict=True)) + "  signals"]
     for r in rows:
@@ -415,13 +415,13 @@ def _toml_value(v: Any) -> str:
         return str(v)
     if isinstance(v, float):
         if not math.isfinite(v):
-            raise ValueError(f"cannot write {v!r} to TOML")
+            raise LogFormatError(f"meta.json config: cannot write {v!r} to TOML")
         return repr(v)
     if isinstance(v, str):
         return json.dumps(v)      # a JSON string literal is a valid TOML basic string
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise ValueError(f"cannot write {type(v).__name__} to TOML")
+    raise LogFormatError(f"meta.json config: cannot write {type(v).__name__} to TOML")
 
 
 def config_to_toml(snapshot: dict[str, Any]) -> str:

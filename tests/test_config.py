@@ -28,7 +28,7 @@ def test_negative_inertia_names_key_limit_and_value(raw_cfg: dict[str, Any]) -> 
     with pytest.raises(ConfigError) as ei:
         parse_config(raw_cfg, "agro.toml")
     msg = str(ei.value)
-    assert "robot.J_B_kgm2[1]" in msg and "> 0" in msg and "-0.94" in msg
+    assert "robot.J_B_kgm2[1]" in msg and ">= 0.0001" in msg and "-0.94" in msg
 
 
 def test_missing_key(raw_cfg: dict[str, Any]) -> None:

@@ -1,9 +1,12 @@
 """``agro check-config [--config FILE] [--json]``: validate a configuration and its bus budgets.
 
-Loads the config (every key checked by :func:`firmware_py.config.load_config`), prints the
-worst-case load of each CAN bus and of the MAVLink link (:mod:`drivers.busload`) and exits 2
-with one line naming the bus and the load when a bus is above ``can.load_ceiling_pct``
-(or another check of :func:`drivers.busload.check` fails). Exit 0 when the config is fine.
+Loads the config (every key checked by :func:`firmware_py.config.load_config`), then builds
+everything ``agro run`` builds — the law of ``control.law`` (fixed-point: its Q-format envelope
+check), the drivers on stand-in buses that are never opened, the MAVLink IMU (not opened), the
+allocator, limits and state machine — so "OK" means ``agro run`` will start with this file.
+Prints the worst-case load of each CAN bus and of the MAVLink link (:mod:`drivers.busload`) and
+exits 2 with one line per problem (a build refusal, a bus above ``can.load_ceiling_pct`` or
+another check of :func:`drivers.busload.check`). Exit 0 when the config is fine.
 """
 
 from __future__ import annotations
@@ -11,10 +14,51 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+import can
+
 from drivers import busload
 from firmware_py.commands.common import add_config_arg, config_from, print_json
 from firmware_py.config import Config
-from firmware_py.errors import ConfigError
+from firmware_py.errors import AgroError, BusError, ConfigError
+
+
+class UnopenedBus(can.BusABC):
+    """Stands in for a configured bus while the drivers are built; it is never opened and refuses
+    every frame, so building a driver on it proves the config without touching the wire."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(channel=name)
+        self.channel_info = f"unopened {name}"
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise BusError(f"bus {self.channel_info!r} is not opened (check-config)")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return None, False
+
+
+def build_errors(cfg: Config) -> list[str]:
+    """Build what ``agro run`` builds (law, drivers on :class:`UnopenedBus`, IMU, allocator,
+    limits, state machine); one line per refusal (empty: ``agro run`` accepts this config)."""
+    from firmware_py.assembly import build_firmware
+    from firmware_py.clock import MonotonicClock
+    from firmware_py.control import make_law
+
+    try:
+        law = make_law(cfg.control.law, cfg)
+    except (AgroError, ValueError) as exc:
+        return [f"control.law = {cfg.control.law!r} (arithmetic {cfg.control.arithmetic!r}): {exc}"]
+    buses = {b.name: UnopenedBus(b.name) for b in cfg.can.buses}
+    try:
+        fw = build_firmware(cfg, MonotonicClock(cfg.loop.spin_us), buses=buses, law=law,
+                            telemetry_thread=False)
+        del fw
+    except (AgroError, ValueError) as exc:
+        return [f"agro run would refuse this config: {exc}"]
+    finally:
+        for b in buses.values():
+            b.shutdown()
+    return []
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -28,7 +72,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def report(cfg: Config) -> dict[str, Any]:
     """The check-config result as a JSON-able dict."""
     link = busload.mavlink_load(cfg.imu)
-    errors = busload.check(cfg)
+    errors = build_errors(cfg) + busload.check(cfg)
     return {
         "config": cfg.source,
         "ok": not errors,

@@ -49,7 +49,7 @@ from firmware_py.commands.common import add_config_arg, config_from, print_json
 from firmware_py.config import Config
 from firmware_py.control import LAW_FACTORIES, make_law
 from firmware_py.control.base import AttitudeLaw, Reference
-from firmware_py.errors import AgroError
+from firmware_py.errors import AgroError, ConfigError
 from firmware_py.model import AxisModel
 
 SECTIONS = ("control", "loop", "lockstep", "montecarlo")
@@ -728,14 +728,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = config_from(args)
     if args.workers < 1:
-        raise ValueError(f"--workers: expected an integer >= 1, found {args.workers}")
+        raise ConfigError(f"--workers: expected an integer >= 1, found {args.workers}")
     if args.mc_substeps < 1:
-        raise ValueError(f"--mc-substeps: expected an integer >= 1, found {args.mc_substeps}")
+        raise ConfigError(f"--mc-substeps: expected an integer >= 1, found {args.mc_substeps}")
     sections = tuple(args.only) if args.only else SECTIONS
     quick = bool(args.quick)
     loop_s = args.loop_seconds if args.loop_seconds is not None else (2.0 if quick else 60.0)
     if not (loop_s > 0 and math.isfinite(loop_s)):
-        raise ValueError(f"--loop-seconds: expected a number > 0, found {loop_s}")
+        raise ConfigError(f"--loop-seconds: expected a number > 0, found {loop_s}")
     plot_dir = Path(args.plot_dir) if args.plot_dir else (None if quick else Path("bench-results"))
     progress = Progress()
     result: Json = {

@@ -25,6 +25,7 @@ from firmware_py.commands.common import (
 )
 from firmware_py.config import Config
 from firmware_py.control import LAW_FACTORIES
+from firmware_py.errors import ConfigError
 from hil.scenario import list_scenarios, load_scenario
 
 MODES = ("lockstep", "realtime")
@@ -85,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
                        bus_names=tuple(b.name for b in cfg.can.buses))
     if args.duration is not None:
         if not (0.0 < args.duration <= 60.0):
-            raise ValueError(f"--duration: expected a number in (0, 60] s, found {args.duration}")
+            raise ConfigError(f"--duration: expected a number in (0, 60] s, found {args.duration}")
         sc = replace(sc, duration_s=args.duration)
     if args.mode == "realtime":
         from hil.realtime import run_realtime_cli

@@ -14,6 +14,7 @@ from firmware_py.commands.common import (
     with_arithmetic,
 )
 from firmware_py.control import LAW_FACTORIES, make_law
+from firmware_py.errors import ConfigError
 from hil.sim import PAPER_X0_DEG, SimResult, simulate
 
 
@@ -44,7 +45,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.substeps < 1:
-        raise ValueError(f"--substeps: expected an integer >= 1, found {args.substeps}")
+        raise ConfigError(f"--substeps: expected an integer >= 1, found {args.substeps}")
     cfg = with_arithmetic(config_from(args), args)
     law = make_law(args.controller, cfg)
     res = simulate(cfg, args.controller, law=law, x0_deg=args.x0, rates0_rad_s=args.rates,

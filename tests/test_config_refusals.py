@@ -1,0 +1,177 @@
+"""Bad configs: one line naming file and key, non-zero exit, never a traceback; and check-config
+says OK exactly when ``agro run`` would build everything from the file."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import io
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from firmware_py.cli import main
+from firmware_py.commands.check_config import build_errors
+from firmware_py.config import load_config, load_raw, parse_config
+from firmware_py.control import make_law
+from firmware_py.errors import ConfigError
+from firmware_py.replay import config_to_toml
+
+REPO = Path(__file__).resolve().parent.parent
+SHIPPED = sorted((REPO / "config").glob("*.toml")) + sorted((REPO / "config" / "examples").glob("*.toml"))
+
+
+def agro(*argv: str) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main(list(argv))
+        except SystemExit as exc:
+            rc = int(exc.code or 0)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def write(tmp: Path, doc: dict[str, Any], name: str = "agro.toml") -> Path:
+    p = tmp / name
+    p.write_text(config_to_toml(doc), encoding="utf-8")
+    return p
+
+
+# ------------------------------------------------------- check-config == run ---
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
+def test_every_shipped_and_example_config_builds_as_run_does(path: Path) -> None:
+    cfg = load_config(path)
+    assert build_errors(cfg) == []
+    rc, out, err = agro("check-config", "--config", str(path))
+    assert rc == 0, err
+    assert ": OK" in out
+
+
+@pytest.mark.parametrize("mutate, needle", [
+    (lambda d: d["control"].update(law="mintime", arithmetic="fixed"), "mintime"),
+    (lambda d: (d["control"].update(law="bs", arithmetic="fixed"), d["control"]["bs"].update(k2=5000.0)),
+     "fixed-point law bs"),
+    (lambda d: (d["control"].update(law="pd", arithmetic="fixed"), d["control"]["pd"].update(kp=1e6)),
+     "fixed-point law pd"),
+    (lambda d: (d["control"].update(law="abs", arithmetic="fixed"), d["control"]["abs"].update(k2=1e5)),
+     "fixed-point law abs"),
+])
+def test_check_config_refuses_what_run_refuses(tmp_path: Path, raw_cfg: dict[str, Any], mutate: Any,
+                                               needle: str) -> None:
+    mutate(raw_cfg)
+    p = write(tmp_path, raw_cfg)
+    cfg = load_config(p)
+    with pytest.raises(ConfigError):            # what agro run / sim / hil do first
+        make_law(cfg.control.law, cfg)
+    rc, out, err = agro("check-config", "--config", str(p))
+    assert rc == 2
+    assert "REJECTED" in out
+    assert needle in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+# ------------------------------------------------------------ refusals ---
+@pytest.mark.parametrize("mutate, key, value", [
+    (lambda d: d["motor"][1].update(name=d["motor"][0]["name"]), "motor[1].name", "hub1"),
+    (lambda d: d["control"].update(rate_hz=1), "control.rate_hz", "1"),
+    (lambda d: d["control"].update(rate_hz=50.0), "control.rate_hz", "50.0"),
+    (lambda d: d["control"].update(rate_hz=20000.0), "control.rate_hz", "20000.0"),
+    (lambda d: d["robot"].update(hub_torque_limit_nm=2e4), "robot.hub_torque_limit_nm", "20000.0"),
+    (lambda d: d["robot"].update(body_torque_limit_nm=1e5), "robot.body_torque_limit_nm", "100000.0"),
+    (lambda d: d["motor"][0].update(torque_limit_nm=1e5), "motor[0].torque_limit_nm", "100000.0"),
+    (lambda d: d["robot"].update(J_B_kgm2=[0.662, 1e-6, 1.448]), "robot.J_B_kgm2[1]", "1e-06"),
+    (lambda d: d["robot"].update(J_W_kgm2=[0.006, 5e3, 0.006]), "robot.J_W_kgm2[1]", "5000.0"),
+    (lambda d: d["control"]["abs"].update(gamma=0.0), "control.abs.gamma", "0.0"),
+    (lambda d: d["control"]["abs"].update(sigma=1e7), "control.abs.sigma", "10000000.0"),
+    (lambda d: d["control"]["bs"].update(gamma=2e6), "control.bs.gamma", "2000000.0"),
+    (lambda d: d["control"].setdefault("mintime", {}).update(sigma=1e9), "control.mintime.sigma", "1e"),
+    (lambda d: d["motor"][0].update(torque_constant_nm_per_a=1e-9), "motor[0].torque_constant_nm_per_a", "1e-09"),
+    (lambda d: d["imu"].update(url="udp://127.0.0.1:14550"), "imu.url", "udp://127.0.0.1:14550"),
+    (lambda d: d["imu"].update(url="serial:ttyUSB0"), "imu.url", "serial:ttyUSB0"),
+    (lambda d: d["imu"].update(url="udpin:127.0.0.1"), "imu.url", "udpin:127.0.0.1"),
+    (lambda d: d["imu"].update(url="/dev/ttyUSB0,fast"), "imu.url", "/dev/ttyUSB0,fast"),
+])
+def test_refused_with_key_and_value(tmp_path: Path, raw_cfg: dict[str, Any], mutate: Any, key: str,
+                                    value: str) -> None:
+    mutate(raw_cfg)
+    p = write(tmp_path, raw_cfg)
+    rc, out, err = agro("check-config", "--config", str(p))
+    assert rc == 2
+    line = err.strip()
+    assert len(line.splitlines()) == 1 and "Traceback" not in line
+    assert str(p) in line and key in line and value in line, line
+
+
+@pytest.mark.parametrize("url", ["udpin:127.0.0.1:14550", "udpout:10.0.0.2:14550", "tcp:127.0.0.1:5760",
+                                 "/dev/ttyUSB0", "/dev/ttyUSB0,921600", "/dev/ttyACM0", "COM3"])
+def test_pymavlink_urls_are_accepted(raw_cfg: dict[str, Any], url: str) -> None:
+    raw_cfg["imu"]["url"] = url
+    assert parse_config(raw_cfg).imu.url == url
+
+
+def test_non_utf8_file_names_file_line_and_byte(tmp_path: Path) -> None:
+    text = (REPO / "config" / "agro.toml").read_bytes()
+    lines = text.split(b"\n")
+    lines[4] = lines[4] + b"  # caf\xe9"
+    p = tmp_path / "latin1.toml"
+    p.write_bytes(b"\n".join(lines))
+    rc, _, err = agro("check-config", "--config", str(p))
+    assert rc == 2
+    assert str(p) in err and "line 5" in err and "0xe9" in err and "Traceback" not in err
+
+
+def test_duplicate_key_is_named(tmp_path: Path) -> None:
+    text = (REPO / "config" / "agro.toml").read_text(encoding="utf-8")
+    text = text.replace("[control]\n", "[control]\nrate_hz = 500.0\n", 1)
+    p = tmp_path / "dup.toml"
+    p.write_text(text, encoding="utf-8")
+    rc, _, err = agro("check-config", "--config", str(p))
+    assert rc == 2
+    assert "control.rate_hz" in err and "duplicate" in err and str(p) in err
+
+
+# ------------------------------------------------- hypothesis: mutated configs ---
+def _leaves(doc: Any, path: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+    if isinstance(doc, dict):
+        return [q for k, v in doc.items() for q in _leaves(v, (*path, k))]
+    if isinstance(doc, list) and doc and isinstance(doc[0], dict):
+        return [q for i, v in enumerate(doc) for q in _leaves(v, (*path, i))]
+    return [path]
+
+
+BASE = load_raw(REPO / "config" / "agro.toml")
+LEAVES = _leaves(BASE)
+ODD_VALUES = st.one_of(
+    st.floats(allow_nan=False, allow_infinity=False), st.integers(-10**12, 10**12), st.booleans(),
+    st.text(max_size=12), st.lists(st.floats(-1e9, 1e9), max_size=4),
+    st.sampled_from([0, -1, 1e300, 1e-300, 1e6, "", "udp://x", "mit", "fixed", "mintime"]))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(st.sampled_from(LEAVES), ODD_VALUES), min_size=1, max_size=3))
+def test_mutated_configs_never_trace_back_and_ok_means_run_builds(tmp_path: Path,
+                                                                  edits: list[tuple[Any, Any]]) -> None:
+    doc = copy.deepcopy(BASE)
+    for path, value in edits:
+        node = doc
+        for k in path[:-1]:
+            node = node[k]
+        node[path[-1]] = value
+    p = tmp_path / "mut.toml"
+    try:
+        p.write_text(config_to_toml(doc), encoding="utf-8")
+    except Exception:
+        return                                   # not writable as TOML (e.g. nan): not a config file
+    rc, out, err = agro("check-config", "--config", str(p))
+    assert "Traceback" not in err
+    assert rc in (0, 2)
+    if rc == 0:                                  # OK: agro run builds law, drivers, limits, ...
+        cfg = load_config(p)
+        assert build_errors(cfg) == []
+        assert math.isfinite(cfg.control.period_s)
+    else:
+        assert err.startswith("agro check-config: error: ") and len(err.strip().splitlines()) == 1
