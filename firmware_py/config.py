@@ -557,14 +557,14 @@ def check_mavlink_url(t: _Table, key: str, url: str) -> None:
     expected = ("'udpin:HOST:PORT' (schemes " + ", ".join(MAVLINK_URL_SCHEMES)
                 + ") or a serial device ('/dev/ttyUSB0[,BAUD]', 'COM3')")
     device = url.split(",", 1)[0]
-    if url.startswith("/") or device.upper().startswith("COM") and device[3:].isdigit():
+    if url.startswith("/") or (device.upper().startswith("COM") and device[3:].isdigit()):
         if "," in url and not url.split(",", 1)[1].isdigit():
             raise t.fail(key, "a serial device with an integer baud rate after the comma", url)
         return
     scheme, sep, rest = url.partition(":")
     if not sep or scheme.lower() not in MAVLINK_URL_SCHEMES or rest.startswith("//"):
         raise t.fail(key, expected, url)
-    host, sep, port = rest.rpartition(":")
+    _host, sep, port = rest.rpartition(":")
     if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
         raise t.fail(key, f"'{scheme}:HOST:PORT' with a port in [0, 65535]", url)
 

@@ -65,7 +65,7 @@ def test_bad_arguments_exit_nonzero_with_one_line(args: list[str], fragment: str
 
 @pytest.mark.parametrize(("edit", "fragment"), [
     (("J_B_kgm2 = [0.662, 0.940, 1.448]", "J_B_kgm2 = [0.662, -0.940, 1.448]"),
-     "robot.J_B_kgm2[1]: expected a number > 0, found -0.94"),
+     "robot.J_B_kgm2[1]: expected a number >= 0.0001, found -0.94"),
     (("body_torque_limit_nm = 32.1521\n", ""), "robot.body_torque_limit_nm: missing required key"),
 ])
 def test_bad_config_exits_nonzero_with_one_line(tmp_path: Path, edit: tuple[str, str], fragment: str) -> None:

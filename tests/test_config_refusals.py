@@ -89,7 +89,8 @@ def test_check_config_refuses_what_run_refuses(tmp_path: Path, raw_cfg: dict[str
     (lambda d: d["control"]["abs"].update(sigma=1e7), "control.abs.sigma", "10000000.0"),
     (lambda d: d["control"]["bs"].update(gamma=2e6), "control.bs.gamma", "2000000.0"),
     (lambda d: d["control"].setdefault("mintime", {}).update(sigma=1e9), "control.mintime.sigma", "1e"),
-    (lambda d: d["motor"][0].update(torque_constant_nm_per_a=1e-9), "motor[0].torque_constant_nm_per_a", "1e-09"),
+    (lambda d: d["motor"][0].update(torque_constant_nm_per_a=1e-9), "motor[0].torque_constant_nm_per_a",
+     "1e-09"),
     (lambda d: d["imu"].update(url="udp://127.0.0.1:14550"), "imu.url", "udp://127.0.0.1:14550"),
     (lambda d: d["imu"].update(url="serial:ttyUSB0"), "imu.url", "serial:ttyUSB0"),
     (lambda d: d["imu"].update(url="udpin:127.0.0.1"), "imu.url", "udpin:127.0.0.1"),
@@ -100,7 +101,7 @@ def test_refused_with_key_and_value(tmp_path: Path, raw_cfg: dict[str, Any], mut
     mutate(raw_cfg)
     p = write(tmp_path, raw_cfg)
     rc, out, err = agro("check-config", "--config", str(p))
-    assert rc == 2
+    assert rc == 2 and "REJECTED" not in err and out == ""
     line = err.strip()
     assert len(line.splitlines()) == 1 and "Traceback" not in line
     assert str(p) in line and key in line and value in line, line
@@ -168,6 +169,7 @@ def test_mutated_configs_never_trace_back_and_ok_means_run_builds(tmp_path: Path
         return                                   # not writable as TOML (e.g. nan): not a config file
     rc, out, err = agro("check-config", "--config", str(p))
     assert "Traceback" not in err
+    assert out or rc == 2
     assert rc in (0, 2)
     if rc == 0:                                  # OK: agro run builds law, drivers, limits, ...
         cfg = load_config(p)

@@ -51,7 +51,18 @@ def positive_float(text: str) -> float:
     return v
 
 
+def json_safe(v: Any) -> Any:
+    """``v`` with every non-finite float replaced by None (JSON null): NaN is not JSON."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: json_safe(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [json_safe(x) for x in v]
+    return v
+
+
 def print_json(obj: Any) -> None:
-    """Exactly one JSON object on stdout (the acceptance checks read it)."""
-    json.dump(obj, sys.stdout, allow_nan=False)
+    """Exactly one valid JSON object on stdout (non-finite numbers as null)."""
+    json.dump(json_safe(obj), sys.stdout, allow_nan=False)
     sys.stdout.write("\n")

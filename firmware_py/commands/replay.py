@@ -24,6 +24,7 @@ from firmware_py.config import load_config
 from firmware_py.errors import ConfigError, LogFormatError
 from firmware_py.replay import (
     FORMATS,
+    Event,
     config_to_toml,
     decode_flight,
     filter_events,
@@ -71,6 +72,21 @@ def _warn(issues: Sequence[LogIssue]) -> None:
         print(f"agro replay: warning: {i}", file=sys.stderr)
     if len(issues) > MAX_ISSUE_LINES:
         print(f"agro replay: warning: ... and {len(issues) - MAX_ISSUE_LINES} more problems", file=sys.stderr)
+
+
+def unmatched_nodes(events: Sequence[Event], nodes: Sequence[str]) -> list[str]:
+    """The ``--node`` values no event of the flight matches (by node id or motor name)."""
+    return [n for n in nodes if not filter_events(events, [n])]
+
+
+def node_hint(events: Sequence[Event], node: str) -> str:
+    """Why ``--node node`` matches nothing, and what the flight has instead."""
+    ids = sorted({e.node for e in events if e.node is not None})
+    names = sorted({e.motor for e in events if e.motor})
+    what = ("no frame matches (node ids are integers 0..63 or motor names)"
+            if node.lstrip("-").isdigit() and not node.isdigit() else "no frame matches")
+    return (f"{what}; this flight has node ids {', '.join(map(str, ids)) or 'none'} and motors "
+            f"{', '.join(names) or 'none'}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -121,6 +137,11 @@ def _run(args: argparse.Namespace) -> int:
     events = filter_events(dec.events, args.node, args.message, args.since, args.until)
     fmt = "json" if args.json else args.format
     _warn(dec.issues)
+    unmatched = unmatched_nodes(dec.events, args.node)
+    for n in unmatched:
+        print(f"agro replay: warning: --node {n}: {node_hint(dec.events, n)}", file=sys.stderr)
+    if unmatched and not events:
+        return 1
     print(format_events(events, fmt, dec.issues, str(log.path)))
     if args.plot:
         out = plot_flight(dec, args.plot)

@@ -11,9 +11,11 @@ python-can ``udp_multicast`` inside a private network namespace (DESIGN §7); as
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 from firmware_py.commands.common import (
@@ -58,13 +60,30 @@ def _is_tty() -> bool:
     return sys.stdout.isatty() and sys.stderr.isatty()
 
 
-def _recorder_factory(directory: str) -> Callable[..., Any]:
+def _recorder_factory(directory: str, made: list[Any] | None = None) -> Callable[..., Any]:
     from drivers.flightlog import FlightRecorder
 
     def make(now_ns: Callable[[], int], cfg: Config, law: str) -> Any:
-        return FlightRecorder(directory, cfg.log, config=cfg, law=law, clock_now_ns=now_ns)
+        rec = FlightRecorder(directory, cfg.log, config=cfg, law=law, clock_now_ns=now_ns)
+        if made is not None:
+            made.append(rec)
+        return rec
 
     return make
+
+
+def check_record_dir(directory: str) -> None:
+    """``--record DIR`` was asked for: refuse up front (ConfigError naming DIR and the reason)
+    when DIR cannot be created or written, instead of flying without a log."""
+    p = Path(directory)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / f".agro-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"--record {directory}: cannot create the flight log directory: "
+                          f"{exc.strerror or exc}") from exc
 
 
 def list_text(cfg: Config) -> str:
@@ -88,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
         if not (0.0 < args.duration <= 60.0):
             raise ConfigError(f"--duration: expected a number in (0, 60] s, found {args.duration}")
         sc = replace(sc, duration_s=args.duration)
+    if args.record:
+        check_record_dir(args.record)
     if args.mode == "realtime":
         from hil.realtime import run_realtime_cli
 
@@ -105,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
             bar.n = min(round(t_s * 1000), bar.total)
             bar.refresh()
 
-    factory = _recorder_factory(args.record) if args.record else None
+    recorders: list[Any] = []
+    factory = _recorder_factory(args.record, recorders) if args.record else None
     try:
         res = run_lockstep(cfg, sc, args.controller, seed=args.seed, recorder_factory=factory,
                            progress=progress)
@@ -121,6 +143,9 @@ def run(args: argparse.Namespace) -> int:
         print_json(summary)
     else:
         print(format_summary(summary))
+    failed = [r.stopped for r in recorders if r.stopped]
+    if failed:
+        raise ConfigError(f"--record {args.record}: the flight was not recorded completely: {failed[0]}")
     return 0 if summary["passed"] else 1
 
 

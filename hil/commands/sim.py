@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
+
 from firmware_py.commands.common import (
     add_arithmetic_arg,
     add_config_arg,
     config_from,
     finite_float,
+    json_safe,
     positive_float,
     print_json,
     with_arithmetic,
@@ -16,6 +19,14 @@ from firmware_py.commands.common import (
 from firmware_py.control import LAW_FACTORIES, make_law
 from firmware_py.errors import ConfigError
 from hil.sim import PAPER_X0_DEG, SimResult, simulate
+
+
+def _int_arg(text: str) -> int:
+    """argparse type: an integer; '1e8' is refused with the value named (no float truncation)."""
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, found {text!r}") from None
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -33,7 +44,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--rates", type=finite_float, nargs=3, metavar=("P", "Q", "R"), default=[0.0, 0.0, 0.0],
                    help="initial body rates about x, y, z in rad/s (default 0 0 0)")
     p.add_argument("--seed", type=int, default=0, help="disturbance noise seed (default 0)")
-    p.add_argument("--substeps", type=int, default=10,
+    p.add_argument("--substeps", type=_int_arg, default=10,
                    help="RK4 steps per control period (default 10, i.e. 10 kHz at 1 kHz control)")
     add_arithmetic_arg(p)
     p.add_argument("--json", action="store_true", help="print one JSON object (DESIGN §8 keys)")
@@ -43,15 +54,55 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=run)
 
 
+MAX_DURATION_S = 60.0          # as agro hil
+MIN_PERIODS = 2                # the summary needs at least two control periods
+MAX_SUBSTEPS = 1000
+MAX_PLANT_STEPS = 5_000_000    # duration x rate x substeps: about a minute of RK4 at most
+MAX_ABS_X0_DEG = 360.0
+MAX_ABS_RATE_RAD_S = 1e4
+
+
+def check_bounds(args: argparse.Namespace, rate_hz: float) -> None:
+    """One ConfigError naming the flag, the value and the accepted range."""
+    lo_s = MIN_PERIODS / rate_hz
+    if not lo_s <= args.duration <= MAX_DURATION_S:
+        raise ConfigError(f"--duration: expected a number in [{lo_s:g}, {MAX_DURATION_S:g}] s "
+                          f"({MIN_PERIODS} control periods at {rate_hz:g} Hz .. {MAX_DURATION_S:g} s), "
+                          f"found {args.duration:g}")
+    if not 1 <= args.substeps <= MAX_SUBSTEPS:
+        raise ConfigError(f"--substeps: expected an integer in [1, {MAX_SUBSTEPS}], found {args.substeps}")
+    steps = args.duration * rate_hz * args.substeps
+    if steps > MAX_PLANT_STEPS:
+        raise ConfigError(f"--duration {args.duration:g} x {rate_hz:g} Hz x --substeps {args.substeps}: "
+                          f"{steps:.3g} plant steps, expected at most {MAX_PLANT_STEPS:.3g}")
+    for flag, values, lim, unit in (("--x0", args.x0, MAX_ABS_X0_DEG, "deg"),
+                                    ("--rates", args.rates, MAX_ABS_RATE_RAD_S, "rad/s")):
+        for v in values:
+            if abs(v) > lim:
+                raise ConfigError(f"{flag}: expected numbers in [-{lim:g}, {lim:g}] {unit}, found {v:g}")
+
+
+def diverged(res: SimResult) -> bool:
+    """True when the integration blew up: a non-finite attitude, rate or torque anywhere."""
+    return not (np.isfinite(res.x_rad).all() and np.isfinite(res.rates_rad_s).all()
+                and np.isfinite(res.u_nm).all())
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.substeps < 1:
-        raise ConfigError(f"--substeps: expected an integer >= 1, found {args.substeps}")
     cfg = with_arithmetic(config_from(args), args)
+    check_bounds(args, cfg.control.rate_hz)
     law = make_law(args.controller, cfg)
     res = simulate(cfg, args.controller, law=law, x0_deg=args.x0, rates0_rad_s=args.rates,
                    duration_s=args.duration, disturbance=args.disturbance, seed=args.seed,
                    substeps=args.substeps)
     summary = res.summary(law.adaptive)
+    summary["diverged"] = diverged(res)
+    if summary["diverged"]:
+        # NaN compares false with every band: the settle times computed from it mean nothing
+        settle = summary.get("settle_ms")
+        if isinstance(settle, dict):
+            summary["settle_ms"] = dict.fromkeys(settle)
+    summary = json_safe(summary)
     if args.plot:
         from hil.plots import plot_sim
 
@@ -67,6 +118,10 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _num(v: object, fmt: str) -> str:
+    return format(v, fmt) if isinstance(v, int | float) else "n/a"
+
+
 def format_summary(s: dict[str, object], res: SimResult) -> str:
     settle = s["settle_ms"]
     assert isinstance(settle, dict)
@@ -80,10 +135,15 @@ def format_summary(s: dict[str, object], res: SimResult) -> str:
         lines.append(f"  {k:>6} deg    " + ("never" if v is None else f"{v:.0f} ms"))
     peak = s["peak_torque_nm"]
     assert isinstance(peak, list)
-    lines += ["", f"  final error  {s['final_error_deg']:.4f} deg",
-              "  peak torque  " + "  ".join(f"{a} {v:.2f}" for a, v in zip("xyz", peak, strict=True))
+    final = s["final_error_deg"]
+    lines += ["", "  final error  " + (f"{final:.4f} deg" if isinstance(final, float) else "not finite"),
+              "  peak torque  " + "  ".join(f"{a} {_num(v, '.2f')}" for a, v in zip("xyz", peak, strict=True))
               + " N·m"]
     if "disturbance_estimate_error" in s:
-        lines.append(f"  mean |L - L_hat| after 0.7 s  {s['disturbance_estimate_error']:.4f} rad/s^2 "
-                     f"(mean |L| {s['disturbance_mean_abs']:.4f})")
+        est = _num(s["disturbance_estimate_error"], ".4f")
+        lines.append(f"  mean |L - L_hat| after 0.7 s  {est} rad/s^2 "
+                     f"(mean |L| {_num(s['disturbance_mean_abs'], '.4f')})")
+    if s.get("diverged"):
+        lines += ["", "  DIVERGED: the simulation produced non-finite attitude / rates / torque; "
+                      "no settle time, no final error"]
     return "\n".join(lines)
