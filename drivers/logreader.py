@@ -12,7 +12,9 @@ Times: the files carry wall-clock stamps (firmware clock + ``clock_offset_ns`` f
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
+import math
 import re
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -21,6 +23,7 @@ from typing import Any
 
 from drivers.flightlog import (
     CAN_LOG_NAME,
+    FLIGHT_PREFIX,
     FORMAT_NAME,
     META_NAME,
     STANDARD_ID_MAX,
@@ -86,6 +89,7 @@ class Telemetry:
 
     columns: list[str]
     rows: list[dict[str, Any]]
+    lines: list[int] = field(default_factory=list)   # each row's line in the file (1-based)
 
     def column(self, name: str) -> list[Any]:
         return [r.get(name) for r in self.rows]
@@ -344,9 +348,17 @@ def read_telemetry(path: str | Path) -> tuple[Telemetry, list[LogIssue]]:
     if not lines or not lines[0]:
         return Telemetry([], []), ([LogIssue(p.name, "line 1", "empty telemetry file (no header)")]
                                    if text else [])
-    columns = next(csv.reader([lines[0]]))
+    head = _find_header(lines)
+    if head is None:
+        return Telemetry([], []), [LogIssue(p.name, "line 1", "no header row with a 't_ns' column found: "
+                                            f"not a telemetry file? {lines[0][:60]!r}")]
+    first, columns = head
+    if first > 0:
+        issues.append(LogIssue(p.name, f"line 1..{first}", f"{first} line(s) of garbage before the header "
+                               "skipped"))
     rows: list[dict[str, Any]] = []
-    for no, line in enumerate(lines[1:], start=2):
+    line_nos: list[int] = []
+    for no, line in enumerate(lines[first + 1:], start=first + 2):
         if not line:
             continue
         try:
@@ -370,7 +382,60 @@ def read_telemetry(path: str | Path) -> tuple[Telemetry, list[LogIssue]]:
             issues.append(LogIssue(p.name, f"line {no}", "last row has no newline (file cut short?); "
                                    "kept because it is complete"))
         rows.append(row)
-    return Telemetry(columns, rows), issues
+        line_nos.append(no)
+    rows, line_nos = _flag_cells(rows, line_nos, p.name, issues)
+    return Telemetry(columns, rows, line_nos), issues
+
+
+MAX_HEADER_SEARCH = 50    # garbage lines tolerated before the header
+
+
+def _find_header(lines: list[str]) -> tuple[int, list[str]] | None:
+    """(index, columns) of the header: the first line that parses as CSV with a ``t_ns`` column."""
+    for i, line in enumerate(lines[:MAX_HEADER_SEARCH]):
+        try:
+            cols = next(csv.reader([line]))
+        except (csv.Error, StopIteration):
+            continue
+        if "t_ns" in cols:
+            return i, cols
+    return None
+
+
+def _flag_cells(rows: list[dict[str, Any]], line_nos: list[int], name: str,
+                issues: list[LogIssue]) -> tuple[list[dict[str, Any]], list[int]]:
+    """Flag NaN / inf cells; drop (with an issue each) rows out of cycle or time order."""
+    nan_first: dict[str, int] = {}
+    nan_count = 0
+    for r, no in zip(rows, line_nos, strict=True):
+        for c, v in r.items():
+            if isinstance(v, float) and not math.isfinite(v):
+                nan_count += 1
+                nan_first.setdefault(c, no)
+    if nan_count:
+        where = ", ".join(f"{c} (line {n})" for c, n in list(nan_first.items())[:4])
+        issues.append(LogIssue(name, f"line {min(nan_first.values())}", f"{nan_count} non-finite cell(s) "
+                               f"(NaN/inf), first in {where}"))
+    keep: list[dict[str, Any]] = []
+    keep_nos: list[int] = []
+    for r, no in zip(rows, line_nos, strict=True):
+        prev = keep[-1] if keep else None
+        if prev is not None and _before(r, prev):
+            issues.append(LogIssue(name, f"line {no}", f"out of order (cycle {r.get('cycle')}, t_ns "
+                                   f"{r.get('t_ns')} after cycle {prev.get('cycle')}, t_ns "
+                                   f"{prev.get('t_ns')}): dropped"))
+            continue
+        keep.append(r)
+        keep_nos.append(no)
+    return keep, keep_nos
+
+
+def _before(r: dict[str, Any], prev: dict[str, Any]) -> bool:
+    """Row ``r`` does not come after ``prev`` (by t_ns, or by cycle number)."""
+    t, tp = r.get("t_ns"), prev.get("t_ns")
+    c, cp = r.get("cycle"), prev.get("cycle")
+    return (isinstance(t, int) and isinstance(tp, int) and t < tp) or \
+        (isinstance(c, int) and isinstance(cp, int) and c <= cp)
 
 
 # ---------------------------------------------------------------- meta ---
@@ -378,18 +443,47 @@ def read_meta(path: str | Path) -> tuple[dict[str, Any], list[LogIssue]]:
     """``meta.json`` as a dict ({} with an issue when missing or corrupt)."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        raw = p.read_bytes()
     except OSError as exc:
         return {}, [LogIssue(p.name, "", f"cannot read: {exc.strerror or exc}")]
     try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        return {}, [LogIssue(p.name, f"line {line}", f"byte 0x{raw[exc.start]:02x} at offset {exc.start} is "
+                             "not UTF-8: metadata ignored (times as recorded, no config/DBC check)")]
+    if not text.strip():
+        return {}, [LogIssue(p.name, "", "empty: metadata ignored (times as recorded, no config/DBC check)")]
+    try:
         meta = json.loads(text)
     except json.JSONDecodeError as exc:
-        return {}, [LogIssue(p.name, f"line {exc.lineno}", f"not valid JSON: {exc.msg}")]
+        return {}, [LogIssue(p.name, f"line {exc.lineno}", f"not valid JSON: {exc.msg}; metadata ignored")]
+    except RecursionError:
+        return {}, [LogIssue(p.name, "", "not valid JSON: nested too deeply; metadata ignored")]
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
-        return (meta if isinstance(meta, dict) else {}), [
+        return (_checked_meta(meta, p.name, [])[0] if isinstance(meta, dict) else {}), [
             LogIssue(p.name, "", f"not an {FORMAT_NAME} metadata file (format = "
                      f"{meta.get('format') if isinstance(meta, dict) else None!r})")]
-    return meta, []
+    return _checked_meta(meta, p.name, [])
+
+
+# Keys of meta.json the readers rely on, and the type each must have.
+META_TYPES: dict[str, type | tuple[type, ...]] = {
+    "clock_offset_ns": int, "first_t_ns": int, "last_t_ns": int, "config": dict, "dbc": dict,
+    "law": str, "flight_id": str, "telemetry_columns": list, "buses": list}
+
+
+def _checked_meta(meta: dict[str, Any], name: str, issues: list[LogIssue]) -> tuple[dict[str, Any],
+                                                                                    list[LogIssue]]:
+    """``meta`` without the keys whose value has the wrong type (one issue each)."""
+    out = dict(meta)
+    for key, typ in META_TYPES.items():
+        v = out.get(key)
+        if key in out and v is not None and (not isinstance(v, typ) or isinstance(v, bool)):
+            issues.append(LogIssue(name, key, f"expected {getattr(typ, '__name__', typ)}, found {v!r:.60}; "
+                                   "ignored"))
+            del out[key]
+    return out, issues
 
 
 # ---------------------------------------------------------------- flight ---
@@ -404,6 +498,7 @@ class FlightLog:
     telemetry: Telemetry = field(default_factory=lambda: Telemetry([], []))
     issues: list[LogIssue] = field(default_factory=list)
     files: list[str] = field(default_factory=list)
+    can_file: str = CAN_LOG_NAME          # the CAN log's file name, for messages
 
     @property
     def clock_offset_ns(self) -> int:
@@ -449,16 +544,94 @@ def load_flight(path: str | Path) -> FlightLog:
         log.issues += iss
         log.files.append(CAN_LOG_NAME)
     else:
-        log.issues.append(LogIssue(CAN_LOG_NAME, "", "missing"))
+        log.issues.append(LogIssue(CAN_LOG_NAME, "", "missing: no CAN frames recorded"))
     if (p / TLOG_NAME).exists():
         log.mavlink, iss = read_tlog(p / TLOG_NAME, off)
         log.issues += iss
         log.files.append(TLOG_NAME)
+        if not log.mavlink and not iss:
+            log.issues.append(LogIssue(TLOG_NAME, "", "empty: no IMU messages recorded"))
+    else:
+        log.issues.append(LogIssue(TLOG_NAME, "", "missing: no IMU messages recorded"))
     if (p / TELEMETRY_NAME).exists():
         log.telemetry, iss = read_telemetry(p / TELEMETRY_NAME)
         log.issues += iss
         log.files.append(TELEMETRY_NAME)
+    fid = log.meta.get("flight_id")
+    if isinstance(fid, str) and fid.startswith(FLIGHT_PREFIX) and p.name.startswith(FLIGHT_PREFIX) \
+            and fid != p.name:
+        log.issues.append(LogIssue(META_NAME, "flight_id", f"from flight {fid!r}, not {p.name!r}: its "
+                                   "clock offset and config may not belong to these logs"))
+    clean_timeline(log)
     return log
+
+
+ORDER_TOLERANCE_NS = 1_000_000          # a line this much out of order is still taken as in order
+TIMELINE_MARGIN_NS = 1_000_000_000      # frames this far outside the telemetry's time span are dropped
+CLOCK_MISMATCH_NS = 10_000_000_000      # a log this far from the telemetry: its clock offset is wrong
+
+
+def _in_order(items: list[Any], t_of: Any, where_of: Any, fname: str, issues: list[LogIssue]) -> list[Any]:
+    """``items`` without the lines out of time order: one earlier than the line kept before it, or
+    later than the line after it (a single late line), each dropped with an issue naming the line."""
+    keep: list[Any] = []
+    n = len(items)
+    for i, x in enumerate(items):
+        t = t_of(x)
+        if keep and t < t_of(keep[-1]) - ORDER_TOLERANCE_NS:
+            issues.append(LogIssue(fname, where_of(x), f"time {t * 1e-9:.6f} s is before the previous line's "
+                                   f"{t_of(keep[-1]) * 1e-9:.6f} s (out of order): dropped"))
+            continue
+        if i + 1 < n and t > t_of(items[i + 1]) + ORDER_TOLERANCE_NS:
+            issues.append(LogIssue(fname, where_of(x), f"time {t * 1e-9:.6f} s is after the next line's "
+                                   f"{t_of(items[i + 1]) * 1e-9:.6f} s (out of order): dropped"))
+            continue
+        keep.append(x)
+    return keep
+
+
+def _shift_frames(frames: list[CanFrame], d_ns: int) -> list[CanFrame]:
+    return [dataclasses.replace(f, t_ns=f.t_ns - d_ns) for f in frames]
+
+
+def clean_timeline(log: FlightLog) -> None:
+    """Drop CAN / MAVLink lines out of time order; when the telemetry gives the flight's time span,
+    realign a log whose clock offset is obviously wrong (meta.json missing or from another flight)
+    and drop the lines outside the span (± :data:`TIMELINE_MARGIN_NS`). Each drop is an issue with
+    file and line / offset, so one bad line cannot stretch or shift the whole flight."""
+    iss = log.issues
+    log.frames = _in_order(log.frames, lambda f: f.t_ns, lambda f: f"line {f.line}", log.can_file, iss)
+    log.mavlink = _in_order(log.mavlink, lambda m: m.t_ns, lambda m: f"offset {m.offset}", TLOG_NAME, iss)
+    ts = [r["t_ns"] for r in log.telemetry.rows if isinstance(r.get("t_ns"), int)]
+    if not ts:
+        return
+    lo, hi = min(ts), max(ts)
+    shift: int | None = None
+    if log.frames and not lo - CLOCK_MISMATCH_NS <= log.frames[0].t_ns <= hi + CLOCK_MISMATCH_NS:
+        shift = (log.frames[0].t_ns - lo) // 1000 * 1000
+        log.frames = _shift_frames(log.frames, shift)
+        iss.append(LogIssue(log.can_file, "", f"its times are {shift * 1e-9:.3f} s away from "
+                            f"{TELEMETRY_NAME}'s (clock_offset_ns in {META_NAME} missing or from another "
+                            "flight): aligned its first frame to the first telemetry row"))
+    if log.mavlink and not lo - CLOCK_MISMATCH_NS <= log.mavlink[0].t_ns <= hi + CLOCK_MISMATCH_NS:
+        d = shift if shift is not None else (log.mavlink[0].t_ns - lo) // 1000 * 1000
+        log.mavlink = [dataclasses.replace(m, t_ns=m.t_ns - d) for m in log.mavlink]
+        iss.append(LogIssue(TLOG_NAME, "", f"its times are {d * 1e-9:.3f} s away from {TELEMETRY_NAME}'s: "
+                            "shifted by that much"))
+    a, b = lo - TIMELINE_MARGIN_NS, hi + TIMELINE_MARGIN_NS
+    out = [f for f in log.frames if not a <= f.t_ns <= b]
+    for f in out:
+        iss.append(LogIssue(log.can_file, f"line {f.line}", f"time {f.t_ns * 1e-9:.6f} s is outside the "
+                            f"telemetry's {lo * 1e-9:.3f}..{hi * 1e-9:.3f} s (more than "
+                            f"{TIMELINE_MARGIN_NS * 1e-9:g} s): dropped"))
+    if out:
+        log.frames = [f for f in log.frames if a <= f.t_ns <= b]
+    mout = [m for m in log.mavlink if not a <= m.t_ns <= b]
+    for m in mout:
+        iss.append(LogIssue(TLOG_NAME, f"offset {m.offset}", f"time {m.t_ns * 1e-9:.6f} s is outside the "
+                            f"telemetry's {lo * 1e-9:.3f}..{hi * 1e-9:.3f} s: dropped"))
+    if mout:
+        log.mavlink = [m for m in log.mavlink if a <= m.t_ns <= b]
 
 
 def _load_file(p: Path) -> FlightLog:
@@ -471,6 +644,7 @@ def _load_file(p: Path) -> FlightLog:
     suffix = p.suffix.lower()
     if suffix in (".log", ".blf", ".asc"):
         log.frames, log.issues = read_can_log(p, off)
+        log.can_file = p.name
     elif suffix == ".tlog":
         log.mavlink, log.issues = read_tlog(p, off)
     elif suffix == ".csv":
@@ -481,6 +655,7 @@ def _load_file(p: Path) -> FlightLog:
         raise LogFormatError(f"{p}: unknown log file type {p.suffix!r} (expected .log, .blf, .asc, .tlog, "
                              ".csv or meta.json)")
     log.files.append(p.name)
+    clean_timeline(log)
     return log
 
 

@@ -190,11 +190,11 @@ def decode_flight(log: FlightLog, dbc_path: str | Path = DEFAULT_DBC_PATH,
         name, node, motor, sig, err = dec.decode(f)
         if err:
             bad += 1
-            issues.append(LogIssue("can.log", f"line {f.line}", err))
+            issues.append(LogIssue(log.can_file, f"line {f.line}", err))
         events.append(Event((f.t_ns - t0) * 1e-9, f.t_ns, "can", name, f.bus, "rx" if f.is_rx else "tx",
-                            node, motor, f.arbitration_id, f.data.hex(), sig, f"can.log:{f.line}"))
+                            node, motor, f.arbitration_id, f.data.hex(), sig, f"{log.can_file}:{f.line}"))
     if log.frames and bad > FOREIGN_DBC_FRACTION * len(log.frames):
-        issues.append(LogIssue("can.log", "", f"{bad} of {len(log.frames)} frames do not decode with "
+        issues.append(LogIssue(log.can_file, "", f"{bad} of {len(log.frames)} frames do not decode with "
                                f"{dbc_path}: log probably from another DBC or protocol"))
     for m in log.mavlink:
         if m.msg is None:
@@ -205,6 +205,7 @@ def decode_flight(log: FlightLog, dbc_path: str | Path = DEFAULT_DBC_PATH,
         events.append(Event((m.t_ns - t0) * 1e-9, m.t_ns, "mavlink", m.msg.get_type(), signals=fields,
                             where=f"mavlink.tlog:{m.offset}"))
     events.extend(state_events(log, t0))
+    issues.extend(unknown_states(log))
     events.sort(key=lambda e: e.t_ns)
     return Decoded(log, events, issues, t0, cfg)
 
@@ -249,6 +250,18 @@ def fault_name(v: Any) -> str:
 def _state_num(v: Any) -> float:
     s = state_of(v)
     return float(s.value) if s is not None else math.nan
+
+
+def unknown_states(log: FlightLog) -> list[LogIssue]:
+    """One issue per telemetry ``state`` value that names no state, with its first line."""
+    seen: dict[str, int] = {}
+    lines = log.telemetry.lines
+    for i, row in enumerate(log.telemetry.rows):
+        v = row.get("state")
+        if v is not None and state_of(v) is None and str(v) not in seen:
+            seen[str(v)] = lines[i] if i < len(lines) else 0
+    return [LogIssue("telemetry.csv", f"line {no}", f"unknown state {v!r} (known: "
+                     f"{', '.join(State.__members__)})") for v, no in seen.items()]
 
 
 def state_events(log: FlightLog, t0: int) -> list[Event]:

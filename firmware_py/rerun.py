@@ -35,6 +35,7 @@ from typing import Any
 
 import can
 
+from drivers.flightlog import TLOG_NAME
 from drivers.logreader import CanFrame, FlightLog, MavRecord
 from drivers.mavlink_link import MavlinkTransport
 from drivers.tap import CAN_ERR_FLAG, CAN_ERR_TX_TIMEOUT, failed_send_payload, parse_failed_send
@@ -262,6 +263,23 @@ def _is_torque_frame(ident: int, motors: dict[tuple[str, int], MotorConfig], bus
     return True   # other protocols: every frame to the motor is a command frame
 
 
+# The cycle grid goes past the last recorded cycle by at most this much (the shutdown frames).
+MAX_TAIL_NS = 1_000_000_000
+
+
+def nothing_to_compare(log: FlightLog) -> str | None:
+    """Why ``log`` cannot be re-run meaningfully, or None: the re-run needs the recorded IMU input
+    (mavlink.tlog) and something recorded to compare with (transmitted frames in the CAN log)."""
+    if TLOG_NAME not in log.files or not log.mavlink:
+        what = "missing" if TLOG_NAME not in log.files else "empty"
+        return (f"{TLOG_NAME} {what}: the IMU input is not recorded, so the firmware cannot be re-run on it "
+                "(decode without --rerun to see the CAN frames)")
+    if not any(not f.is_rx for f in log.frames):
+        what = "missing" if not log.files or log.can_file not in log.files else "has no transmitted frames"
+        return f"{log.can_file} {what}: nothing recorded to compare the re-run's torque frames with"
+    return None
+
+
 def cycle_times(log: FlightLog, period_ns: int, motors: dict[tuple[str, int], MotorConfig] | None = None
                 ) -> tuple[list[int], list[dict[str, Any]], list[str]]:
     """T_k per cycle from the telemetry (extended on the period grid to cover the CAN log).
@@ -289,8 +307,13 @@ def cycle_times(log: FlightLog, period_ns: int, motors: dict[tuple[str, int], Mo
             notes.append("no telemetry and no torque frames: cycle times assumed on the control period grid")
     if last_frame is not None and last_frame >= times[-1] + period_ns:
         n0 = len(times)
-        while times[-1] + period_ns <= last_frame:
-            times.append(times[-1] + period_ns)
+        extra = (last_frame - times[-1]) // period_ns
+        cap = max(1, MAX_TAIL_NS // period_ns)
+        if extra > cap:
+            notes.append(f"the last transmitted frame is {(last_frame - times[-1]) * 1e-9:.3f} s after the "
+                         f"last cycle: only {cap} more cycles re-run ({MAX_TAIL_NS * 1e-9:g} s)")
+            extra = cap
+        times.extend(times[-1] + period_ns * (j + 1) for j in range(extra))
         notes.append(f"telemetry ends at cycle {n0 - 1}; {len(times) - n0} more cycles assumed on the "
                      "period grid")
     return times, rows, notes
@@ -317,6 +340,9 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
     from drivers.mavlink_imu import MavlinkImu
     from firmware_py.assembly import build_firmware
 
+    why = nothing_to_compare(log)
+    if why is not None:
+        raise LogFormatError(f"{log.path}: cannot re-run: {why}")
     cfg, cfg_issues = flight_config(log, config)
     notes = [str(i) for i in cfg_issues]
     if cfg is None:
@@ -330,6 +356,10 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
     period_ns = round(1e9 / cfg.control.rate_hz)
     times, rows, more_notes = cycle_times(log, period_ns, motors)
     notes += more_notes
+    dropped = sum(1 for i in log.issues if i.file == log.can_file and i.message.endswith("dropped"))
+    if dropped:
+        notes.append(f"{dropped} line(s) of {log.can_file} dropped (out of order / outside the telemetry): "
+                     "each recorded frame lost that way counts as one mismatch")
     compare_until = len(times)            # cycle windows k < compare_until are compared
     can_end = max((f.t_ns for f in log.frames), default=None)
     if can_end is not None and len(times) > 1 and can_end < times[-1]:

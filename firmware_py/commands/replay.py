@@ -112,9 +112,10 @@ def _run(args: argparse.Namespace) -> int:
     if args.since is not None and args.until is not None and args.until < args.since:
         raise ConfigError(f"--until {args.until:g} is before --since {args.since:g}")
     if args.rerun:
+        from firmware_py.replay import unknown_states
         from firmware_py.rerun import format_result, rerun_flight
 
-        _warn(log.issues)
+        _warn(log.issues + unknown_states(log))
         fallback = None
         if override is None and not isinstance(log.meta.get("config"), dict):
             fallback = load_config(None)
