@@ -138,7 +138,7 @@ def parse_candump_line(line: str) -> tuple[int, str, int, bytes, bool, bool] | s
 def read_can_log(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[CanFrame], list[LogIssue]]:
     """All frames of a candump ``.log`` (or python-can ``.blf``/``.asc``) file, plus its issues."""
     p = Path(path)
-    if p.suffix.lower() in (".blf", ".asc"):
+    if p.suffix.lower() in CAN_OTHER_SUFFIXES:
         return _read_can_other(p, clock_offset_ns)
     text = _open_text(p)
     frames: list[CanFrame] = []
@@ -166,6 +166,95 @@ def read_can_log(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[CanFr
     return frames, issues
 
 
+# CAN log formats python-can reads (besides candump .log, read here): Vector ASC/BLF, PEAK TRC,
+# python-can CSV, ASAM MF4 (when python-can's optional asammdf is installed).
+CAN_OTHER_SUFFIXES = (".asc", ".blf", ".trc", ".csv", ".mf4")
+# Where numeric channels start in each format as python-can returns them (TRC counts from 1).
+CHANNEL_BASE = {".trc": 1}
+PYTHON_CAN_CSV_HEADER = "timestamp,arbitration_id"
+
+
+def is_can_csv(path: Path) -> bool:
+    """A python-can CSV log (not telemetry.csv): its header starts with ``timestamp,arbitration_id``."""
+    try:
+        with path.open("rb") as f:
+            return f.read(len(PYTHON_CAN_CSV_HEADER)).decode("ascii", "replace") == PYTHON_CAN_CSV_HEADER
+    except OSError:
+        return False
+
+
+def parse_bus_map(text: str) -> dict[str, str]:
+    """``--bus-map 0=can0,1=can1`` (or ``vcan0=can0``) → {log channel: config bus}; ValueError text
+    naming the bad item."""
+    out: dict[str, str] = {}
+    for item in (x.strip() for x in text.split(",")):
+        chan, sep, bus = item.partition("=")
+        if not sep or not chan.strip() or not bus.strip():
+            raise ValueError("expected LOGCHANNEL=BUS[,LOGCHANNEL=BUS...] (e.g. 0=can0,1=can1), "
+                             f"found {item!r}")
+        out[chan.strip()] = bus.strip()
+    return out
+
+
+def map_channels(log: FlightLog, buses: list[tuple[str, str]], motor_nodes: list[tuple[str, int]],
+                 explicit: dict[str, str] | None = None) -> None:
+    """Rename the CAN log's channels to the config's bus names, in place.
+
+    ``buses``: (name, uri) in ``[[can.bus]]`` order; ``motor_nodes``: (bus, node_id) of every motor.
+    A channel named in ``explicit`` (``--bus-map``) goes where it says; otherwise a channel that is
+    a bus name stays, one equal to a bus uri's channel (``socketcan:can0`` → ``can0``) maps to that
+    bus, a number maps to the bus at that position (formats counting from 1, TRC, are shifted), and
+    frames whose format has no channel (python-can CSV) go to the one bus with a motor of their
+    node id. Whatever stays unmapped is one issue naming the channel and the fix.
+    """
+    names = [b for b, _ in buses]
+    by_uri = {uri.split(":", 1)[-1]: b for b, uri in buses}
+    base = CHANNEL_BASE.get(Path(log.can_file).suffix.lower(), 0)
+    node_bus: dict[int, set[str]] = {}
+    for b, n in motor_nodes:
+        node_bus.setdefault(n, set()).add(b)
+    chans = sorted({f.bus for f in log.frames if f.bus})
+    mapping: dict[str, str] = {}
+    how: dict[str, str] = {}
+    for c in chans:
+        if explicit and c in explicit:
+            mapping[c], how[c] = explicit[c], "--bus-map"
+        elif c in names:
+            mapping[c] = c
+        elif c in by_uri:
+            mapping[c], how[c] = by_uri[c], "bus uri"
+        elif c.isdigit() and 0 <= int(c) - base < len(names):
+            mapping[c], how[c] = names[int(c) - base], "[[can.bus]] order"
+    if explicit:
+        unused = sorted(set(explicit) - set(chans))
+        if unused:
+            log.issues.append(LogIssue(log.can_file, "", "--bus-map: no channel "
+                                       f"{', '.join(map(repr, unused))} in this log (channels: {', '.join(map(repr, chans)) or 'none'})"))
+    for c in chans:
+        if c not in mapping:
+            log.issues.append(LogIssue(log.can_file, "", f"channel {c!r} is not a configured bus (buses: "
+                                       f"{', '.join(names)}): pass --bus-map {c}=BUS"))
+    moved = {c: b for c, b in mapping.items() if b != c}
+    if moved:
+        log.issues.append(LogIssue(log.can_file, "", "channels mapped to buses: " + ", ".join(
+            f"{c}->{b} ({how[c]})" for c, b in moved.items())))
+    unnamed = 0
+    out: list[CanFrame] = []
+    for f in log.frames:
+        if f.bus:
+            b = mapping.get(f.bus, f.bus)
+        else:
+            cands = node_bus.get(f.arbitration_id >> 5, set())
+            b = next(iter(cands)) if len(cands) == 1 else ""
+            unnamed += 1
+        out.append(f if b == f.bus else dataclasses.replace(f, bus=b))
+    log.frames = out
+    if unnamed:
+        log.issues.append(LogIssue(log.can_file, "", f"{unnamed} frames carry no channel (the format does "
+                                   "not record it): bus taken from the motor with their node id; "
+                                   "rx/tx as the format records it"))
+
+
 def _read_can_other(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list[LogIssue]]:
     import can
 
@@ -175,7 +264,8 @@ def _read_can_other(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list
         reader = can.LogReader(str(p))
         for n, msg in enumerate(reader, start=1):
             wall_ns = round(msg.timestamp * 1e6) * 1000
-            frames.append(CanFrame(wall_ns - clock_offset_ns, str(msg.channel), msg.arbitration_id,
+            chan = "" if msg.channel is None else str(msg.channel)
+            frames.append(CanFrame(wall_ns - clock_offset_ns, chan, msg.arbitration_id,
                                    bytes(msg.data), bool(msg.is_rx), n, bool(msg.is_remote_frame),
                                    bool(msg.is_error_frame)))
     except Exception as exc:  # python-can raises assorted errors on corrupt binary files
@@ -642,9 +732,12 @@ def _load_file(p: Path) -> FlightLog:
         log.meta = meta
     off = log.clock_offset_ns
     suffix = p.suffix.lower()
-    if suffix in (".log", ".blf", ".asc"):
+    if suffix == ".log" or (suffix in CAN_OTHER_SUFFIXES and (suffix != ".csv" or is_can_csv(p))):
         log.frames, log.issues = read_can_log(p, off)
         log.can_file = p.name
+        if not meta_path.exists() or not (p.parent / TLOG_NAME).exists():
+            log.issues.append(LogIssue(p.name, "", "a CAN log on its own: no meta.json (times as recorded, "
+                                       "no config/DBC check), no mavlink.tlog (--rerun needs the IMU log)"))
     elif suffix == ".tlog":
         log.mavlink, log.issues = read_tlog(p, off)
     elif suffix == ".csv":
@@ -652,8 +745,8 @@ def _load_file(p: Path) -> FlightLog:
     elif suffix == ".json":
         log.meta, log.issues = read_meta(p)
     else:
-        raise LogFormatError(f"{p}: unknown log file type {p.suffix!r} (expected .log, .blf, .asc, .tlog, "
-                             ".csv or meta.json)")
+        raise LogFormatError(f"{p}: unknown log file type {p.suffix!r} (expected a CAN log .log .asc .blf "
+                             ".trc .csv .mf4, .tlog, telemetry .csv or meta.json)")
     log.files.append(p.name)
     clean_timeline(log)
     return log

@@ -18,9 +18,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from drivers.flightlog import DEFAULT_DBC_PATH
-from drivers.logreader import LogIssue, load_flight
+from drivers.logreader import FlightLog, LogIssue, load_flight, map_channels, parse_bus_map
 from firmware_py.commands.common import add_config_arg, finite_float, print_json
-from firmware_py.config import load_config
+from firmware_py.config import Config, load_config
 from firmware_py.errors import ConfigError, LogFormatError
 from firmware_py.replay import (
     FORMATS,
@@ -28,6 +28,7 @@ from firmware_py.replay import (
     config_to_toml,
     decode_flight,
     filter_events,
+    flight_config,
     format_events,
     plot_flight,
 )
@@ -61,6 +62,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="write the config recorded with the flight as TOML "
                         "(edit a gain, then --rerun --config FILE)")
     p.add_argument("--law", default=None, metavar="NAME", help="with --rerun: override the recorded law")
+    p.add_argument("--bus-map", default=None, metavar="CH=BUS,...",
+                   help="map the log's CAN channels to config buses, e.g. 0=can0,1=can1 or vcan0=can0 "
+                        "(default: bus names as recorded, numeric channels in [[can.bus]] order)")
     p.add_argument("--dbc", default=str(DEFAULT_DBC_PATH), metavar="FILE",
                    help="CAN database (default: %(default)s)")
     add_config_arg(p)
@@ -99,7 +103,31 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
 
+def _bus_map(args: argparse.Namespace) -> dict[str, str] | None:
+    if args.bus_map is None:
+        return None
+    try:
+        return parse_bus_map(args.bus_map)
+    except ValueError as exc:
+        raise ConfigError(f"--bus-map: {exc}") from None
+
+
+def _map_buses(log: FlightLog, cfg: Config | None, explicit: dict[str, str] | None) -> None:
+    """Name the log's CAN channels after the config's buses (see :func:`drivers.logreader.map_channels`)."""
+    if cfg is None:
+        return
+    names = [b.name for b in cfg.can.buses]
+    if explicit:
+        bad = sorted(b for b in explicit.values() if b not in names)
+        if bad:
+            raise ConfigError(f"--bus-map: {bad[0]!r} is not a bus of {cfg.source} "
+                              f"(buses: {', '.join(names)})")
+    map_channels(log, [(b.name, b.uri) for b in cfg.can.buses], [(m.bus, m.node_id) for m in cfg.motors],
+                 explicit)
+
+
 def _run(args: argparse.Namespace) -> int:
+    explicit = _bus_map(args)
     log = load_flight(args.path)
     if args.export_config:
         snap = log.meta.get("config")
@@ -115,10 +143,11 @@ def _run(args: argparse.Namespace) -> int:
         from firmware_py.replay import unknown_states
         from firmware_py.rerun import format_result, rerun_flight
 
-        _warn(log.issues + unknown_states(log))
         fallback = None
         if override is None and not isinstance(log.meta.get("config"), dict):
             fallback = load_config(None)
+        _map_buses(log, flight_config(log, override)[0] or fallback, explicit)
+        _warn(log.issues + unknown_states(log))
         res = rerun_flight(log, config=override, law=args.law, fallback_config=fallback)
         if args.json:
             print_json(res.as_dict())
@@ -131,6 +160,7 @@ def _run(args: argparse.Namespace) -> int:
             fallback = load_config(None)
         except ConfigError:
             fallback = None
+    _map_buses(log, flight_config(log, override)[0] or fallback, explicit)
     dec = decode_flight(log, args.dbc, config=override, fallback_config=fallback)
     if not dec.events and not log.telemetry.rows:
         _warn(dec.issues)
