@@ -229,7 +229,8 @@ def map_channels(log: FlightLog, buses: list[tuple[str, str]], motor_nodes: list
         unused = sorted(set(explicit) - set(chans))
         if unused:
             log.issues.append(LogIssue(log.can_file, "", "--bus-map: no channel "
-                                       f"{', '.join(map(repr, unused))} in this log (channels: {', '.join(map(repr, chans)) or 'none'})"))
+                                       f"{', '.join(map(repr, unused))} in this log (channels: "
+                                       f"{', '.join(map(repr, chans)) or 'none'})"))
     for c in chans:
         if c not in mapping:
             log.issues.append(LogIssue(log.can_file, "", f"channel {c!r} is not a configured bus (buses: "
