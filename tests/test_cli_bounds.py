@@ -105,8 +105,12 @@ def test_a_normal_sim_is_not_diverged() -> None:
                     lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=3), c, max_size=3),
                     max_leaves=10))
 def test_json_safe_always_gives_strict_json(v: Any) -> None:
-    text = json.dumps(json_safe(v), allow_nan=False)
-    assert "NaN" not in text and "Infinity" not in text
+    text = json.dumps(json_safe(v), allow_nan=False)   # raises ValueError on a non-finite float
+
+    def no_constants(c: str) -> Any:
+        raise AssertionError(f"non-standard JSON constant {c}")
+
+    json.loads(text, parse_constant=no_constants)
 
 
 # -------------------------------------------------------------- agro hil ---
