@@ -179,7 +179,8 @@ def test_mutated_configs_never_trace_back_and_ok_means_run_builds(tmp_path: Path
         assert err.startswith("agro check-config: error: ") and len(err.strip().splitlines()) == 1
 
 
-def test_rate_the_bus_cannot_carry_is_rejected_by_check_config(tmp_path: Path, raw_cfg: dict[str, Any]) -> None:
+def test_rate_the_bus_cannot_carry_is_rejected_by_check_config(tmp_path: Path,
+                                                              raw_cfg: dict[str, Any]) -> None:
     raw_cfg["control"]["rate_hz"] = 9000.0          # inside the range, but 8 motors' frames at 9 kHz
     p = write(tmp_path, raw_cfg)
     rc, out, err = agro("check-config", "--config", str(p))
