@@ -12,7 +12,9 @@ Times: the files carry wall-clock stamps (firmware clock + ``clock_offset_ns`` f
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
+import math
 import re
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -23,6 +25,7 @@ from drivers.canid import CAN_ERR_FLAG, CAN_ERR_MASK, STANDARD_ID_MAX
 from drivers.errors import LogFormatError
 from drivers.flightlog_format import (
     CAN_LOG_NAME,
+    FLIGHT_PREFIX,
     FORMAT_NAME,
     META_NAME,
     TELEMETRY_NAME,
@@ -86,6 +89,7 @@ class Telemetry:
 
     columns: list[str]
     rows: list[dict[str, Any]]
+    lines: list[int] = field(default_factory=list)   # each row's line in the file (1-based)
 
     def column(self, name: str) -> list[Any]:
         return [r.get(name) for r in self.rows]
@@ -134,7 +138,7 @@ def parse_candump_line(line: str) -> tuple[int, str, int, bytes, bool, bool] | s
 def read_can_log(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[CanFrame], list[LogIssue]]:
     """All frames of a candump ``.log`` (or python-can ``.blf``/``.asc``) file, plus its issues."""
     p = Path(path)
-    if p.suffix.lower() in (".blf", ".asc"):
+    if p.suffix.lower() in CAN_OTHER_SUFFIXES:
         return _read_can_other(p, clock_offset_ns)
     text = _open_text(p)
     frames: list[CanFrame] = []
@@ -162,6 +166,96 @@ def read_can_log(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[CanFr
     return frames, issues
 
 
+# CAN log formats python-can reads (besides candump .log, read here): Vector ASC/BLF, PEAK TRC,
+# python-can CSV, ASAM MF4 (when python-can's optional asammdf is installed).
+CAN_OTHER_SUFFIXES = (".asc", ".blf", ".trc", ".csv", ".mf4")
+# Where numeric channels start in each format as python-can returns them (TRC counts from 1).
+CHANNEL_BASE = {".trc": 1}
+PYTHON_CAN_CSV_HEADER = "timestamp,arbitration_id"
+
+
+def is_can_csv(path: Path) -> bool:
+    """A python-can CSV log (not telemetry.csv): its header starts with ``timestamp,arbitration_id``."""
+    try:
+        with path.open("rb") as f:
+            return f.read(len(PYTHON_CAN_CSV_HEADER)).decode("ascii", "replace") == PYTHON_CAN_CSV_HEADER
+    except OSError:
+        return False
+
+
+def parse_bus_map(text: str) -> dict[str, str]:
+    """``--bus-map 0=can0,1=can1`` (or ``vcan0=can0``) → {log channel: config bus}; ValueError text
+    naming the bad item."""
+    out: dict[str, str] = {}
+    for item in (x.strip() for x in text.split(",")):
+        chan, sep, bus = item.partition("=")
+        if not sep or not chan.strip() or not bus.strip():
+            raise ValueError("expected LOGCHANNEL=BUS[,LOGCHANNEL=BUS...] (e.g. 0=can0,1=can1), "
+                             f"found {item!r}")
+        out[chan.strip()] = bus.strip()
+    return out
+
+
+def map_channels(log: FlightLog, buses: list[tuple[str, str]], motor_nodes: list[tuple[str, int]],
+                 explicit: dict[str, str] | None = None) -> None:
+    """Rename the CAN log's channels to the config's bus names, in place.
+
+    ``buses``: (name, uri) in ``[[can.bus]]`` order; ``motor_nodes``: (bus, node_id) of every motor.
+    A channel named in ``explicit`` (``--bus-map``) goes where it says; otherwise a channel that is
+    a bus name stays, one equal to a bus uri's channel (``socketcan:can0`` → ``can0``) maps to that
+    bus, a number maps to the bus at that position (formats counting from 1, TRC, are shifted), and
+    frames whose format has no channel (python-can CSV) go to the one bus with a motor of their
+    node id. Whatever stays unmapped is one issue naming the channel and the fix.
+    """
+    names = [b for b, _ in buses]
+    by_uri = {uri.split(":", 1)[-1]: b for b, uri in buses}
+    base = CHANNEL_BASE.get(Path(log.can_file).suffix.lower(), 0)
+    node_bus: dict[int, set[str]] = {}
+    for b, n in motor_nodes:
+        node_bus.setdefault(n, set()).add(b)
+    chans = sorted({f.bus for f in log.frames if f.bus})
+    mapping: dict[str, str] = {}
+    how: dict[str, str] = {}
+    for c in chans:
+        if explicit and c in explicit:
+            mapping[c], how[c] = explicit[c], "--bus-map"
+        elif c in names:
+            mapping[c] = c
+        elif c in by_uri:
+            mapping[c], how[c] = by_uri[c], "bus uri"
+        elif c.isdigit() and 0 <= int(c) - base < len(names):
+            mapping[c], how[c] = names[int(c) - base], "[[can.bus]] order"
+    if explicit:
+        unused = sorted(set(explicit) - set(chans))
+        if unused:
+            log.issues.append(LogIssue(log.can_file, "", "--bus-map: no channel "
+                                       f"{', '.join(map(repr, unused))} in this log (channels: "
+                                       f"{', '.join(map(repr, chans)) or 'none'})"))
+    for c in chans:
+        if c not in mapping:
+            log.issues.append(LogIssue(log.can_file, "", f"channel {c!r} is not a configured bus (buses: "
+                                       f"{', '.join(names)}): pass --bus-map {c}=BUS"))
+    moved = {c: b for c, b in mapping.items() if b != c}
+    if moved:
+        log.issues.append(LogIssue(log.can_file, "", "channels mapped to buses: " + ", ".join(
+            f"{c}->{b} ({how[c]})" for c, b in moved.items())))
+    unnamed = 0
+    out: list[CanFrame] = []
+    for f in log.frames:
+        if f.bus:
+            b = mapping.get(f.bus, f.bus)
+        else:
+            cands = node_bus.get(f.arbitration_id >> 5, set())
+            b = next(iter(cands)) if len(cands) == 1 else ""
+            unnamed += 1
+        out.append(f if b == f.bus else dataclasses.replace(f, bus=b))
+    log.frames = out
+    if unnamed:
+        log.issues.append(LogIssue(log.can_file, "", f"{unnamed} frames carry no channel (the format does "
+                                   "not record it): bus taken from the motor with their node id; "
+                                   "rx/tx as the format records it"))
+
+
 def _read_can_other(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list[LogIssue]]:
     import can
 
@@ -171,7 +265,8 @@ def _read_can_other(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list
         reader = can.LogReader(str(p))
         for n, msg in enumerate(reader, start=1):
             wall_ns = round(msg.timestamp * 1e6) * 1000
-            frames.append(CanFrame(wall_ns - clock_offset_ns, str(msg.channel), msg.arbitration_id,
+            chan = "" if msg.channel is None else str(msg.channel)
+            frames.append(CanFrame(wall_ns - clock_offset_ns, chan, msg.arbitration_id,
                                    bytes(msg.data), bool(msg.is_rx), n, bool(msg.is_remote_frame),
                                    bool(msg.is_error_frame)))
     except Exception as exc:  # python-can raises assorted errors on corrupt binary files
@@ -344,9 +439,17 @@ def read_telemetry(path: str | Path) -> tuple[Telemetry, list[LogIssue]]:
     if not lines or not lines[0]:
         return Telemetry([], []), ([LogIssue(p.name, "line 1", "empty telemetry file (no header)")]
                                    if text else [])
-    columns = next(csv.reader([lines[0]]))
+    head = _find_header(lines)
+    if head is None:
+        return Telemetry([], []), [LogIssue(p.name, "line 1", "no header row with a 't_ns' column found: "
+                                            f"not a telemetry file? {lines[0][:60]!r}")]
+    first, columns = head
+    if first > 0:
+        issues.append(LogIssue(p.name, f"line 1..{first}", f"{first} line(s) of garbage before the header "
+                               "skipped"))
     rows: list[dict[str, Any]] = []
-    for no, line in enumerate(lines[1:], start=2):
+    line_nos: list[int] = []
+    for no, line in enumerate(lines[first + 1:], start=first + 2):
         if not line:
             continue
         try:
@@ -370,7 +473,60 @@ def read_telemetry(path: str | Path) -> tuple[Telemetry, list[LogIssue]]:
             issues.append(LogIssue(p.name, f"line {no}", "last row has no newline (file cut short?); "
                                    "kept because it is complete"))
         rows.append(row)
-    return Telemetry(columns, rows), issues
+        line_nos.append(no)
+    rows, line_nos = _flag_cells(rows, line_nos, p.name, issues)
+    return Telemetry(columns, rows, line_nos), issues
+
+
+MAX_HEADER_SEARCH = 50    # garbage lines tolerated before the header
+
+
+def _find_header(lines: list[str]) -> tuple[int, list[str]] | None:
+    """(index, columns) of the header: the first line that parses as CSV with a ``t_ns`` column."""
+    for i, line in enumerate(lines[:MAX_HEADER_SEARCH]):
+        try:
+            cols = next(csv.reader([line]))
+        except (csv.Error, StopIteration):
+            continue
+        if "t_ns" in cols:
+            return i, cols
+    return None
+
+
+def _flag_cells(rows: list[dict[str, Any]], line_nos: list[int], name: str,
+                issues: list[LogIssue]) -> tuple[list[dict[str, Any]], list[int]]:
+    """Flag NaN / inf cells; drop (with an issue each) rows out of cycle or time order."""
+    nan_first: dict[str, int] = {}
+    nan_count = 0
+    for r, no in zip(rows, line_nos, strict=True):
+        for c, v in r.items():
+            if isinstance(v, float) and not math.isfinite(v):
+                nan_count += 1
+                nan_first.setdefault(c, no)
+    if nan_count:
+        where = ", ".join(f"{c} (line {n})" for c, n in list(nan_first.items())[:4])
+        issues.append(LogIssue(name, f"line {min(nan_first.values())}", f"{nan_count} non-finite cell(s) "
+                               f"(NaN/inf), first in {where}"))
+    keep: list[dict[str, Any]] = []
+    keep_nos: list[int] = []
+    for r, no in zip(rows, line_nos, strict=True):
+        prev = keep[-1] if keep else None
+        if prev is not None and _before(r, prev):
+            issues.append(LogIssue(name, f"line {no}", f"out of order (cycle {r.get('cycle')}, t_ns "
+                                   f"{r.get('t_ns')} after cycle {prev.get('cycle')}, t_ns "
+                                   f"{prev.get('t_ns')}): dropped"))
+            continue
+        keep.append(r)
+        keep_nos.append(no)
+    return keep, keep_nos
+
+
+def _before(r: dict[str, Any], prev: dict[str, Any]) -> bool:
+    """Row ``r`` does not come after ``prev`` (by t_ns, or by cycle number)."""
+    t, tp = r.get("t_ns"), prev.get("t_ns")
+    c, cp = r.get("cycle"), prev.get("cycle")
+    return (isinstance(t, int) and isinstance(tp, int) and t < tp) or \
+        (isinstance(c, int) and isinstance(cp, int) and c <= cp)
 
 
 # ---------------------------------------------------------------- meta ---
@@ -378,18 +534,47 @@ def read_meta(path: str | Path) -> tuple[dict[str, Any], list[LogIssue]]:
     """``meta.json`` as a dict ({} with an issue when missing or corrupt)."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        raw = p.read_bytes()
     except OSError as exc:
         return {}, [LogIssue(p.name, "", f"cannot read: {exc.strerror or exc}")]
     try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        return {}, [LogIssue(p.name, f"line {line}", f"byte 0x{raw[exc.start]:02x} at offset {exc.start} is "
+                             "not UTF-8: metadata ignored (times as recorded, no config/DBC check)")]
+    if not text.strip():
+        return {}, [LogIssue(p.name, "", "empty: metadata ignored (times as recorded, no config/DBC check)")]
+    try:
         meta = json.loads(text)
     except json.JSONDecodeError as exc:
-        return {}, [LogIssue(p.name, f"line {exc.lineno}", f"not valid JSON: {exc.msg}")]
+        return {}, [LogIssue(p.name, f"line {exc.lineno}", f"not valid JSON: {exc.msg}; metadata ignored")]
+    except RecursionError:
+        return {}, [LogIssue(p.name, "", "not valid JSON: nested too deeply; metadata ignored")]
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
-        return (meta if isinstance(meta, dict) else {}), [
+        return (_checked_meta(meta, p.name, [])[0] if isinstance(meta, dict) else {}), [
             LogIssue(p.name, "", f"not an {FORMAT_NAME} metadata file (format = "
                      f"{meta.get('format') if isinstance(meta, dict) else None!r})")]
-    return meta, []
+    return _checked_meta(meta, p.name, [])
+
+
+# Keys of meta.json the readers rely on, and the type each must have.
+META_TYPES: dict[str, type | tuple[type, ...]] = {
+    "clock_offset_ns": int, "first_t_ns": int, "last_t_ns": int, "config": dict, "dbc": dict,
+    "law": str, "flight_id": str, "telemetry_columns": list, "buses": list}
+
+
+def _checked_meta(meta: dict[str, Any], name: str, issues: list[LogIssue]) -> tuple[dict[str, Any],
+                                                                                    list[LogIssue]]:
+    """``meta`` without the keys whose value has the wrong type (one issue each)."""
+    out = dict(meta)
+    for key, typ in META_TYPES.items():
+        v = out.get(key)
+        if key in out and v is not None and (not isinstance(v, typ) or isinstance(v, bool)):
+            issues.append(LogIssue(name, key, f"expected {getattr(typ, '__name__', typ)}, found {v!r:.60}; "
+                                   "ignored"))
+            del out[key]
+    return out, issues
 
 
 # ---------------------------------------------------------------- flight ---
@@ -404,6 +589,7 @@ class FlightLog:
     telemetry: Telemetry = field(default_factory=lambda: Telemetry([], []))
     issues: list[LogIssue] = field(default_factory=list)
     files: list[str] = field(default_factory=list)
+    can_file: str = CAN_LOG_NAME          # the CAN log's file name, for messages
 
     @property
     def clock_offset_ns(self) -> int:
@@ -449,16 +635,94 @@ def load_flight(path: str | Path) -> FlightLog:
         log.issues += iss
         log.files.append(CAN_LOG_NAME)
     else:
-        log.issues.append(LogIssue(CAN_LOG_NAME, "", "missing"))
+        log.issues.append(LogIssue(CAN_LOG_NAME, "", "missing: no CAN frames recorded"))
     if (p / TLOG_NAME).exists():
         log.mavlink, iss = read_tlog(p / TLOG_NAME, off)
         log.issues += iss
         log.files.append(TLOG_NAME)
+        if not log.mavlink and not iss:
+            log.issues.append(LogIssue(TLOG_NAME, "", "empty: no IMU messages recorded"))
+    else:
+        log.issues.append(LogIssue(TLOG_NAME, "", "missing: no IMU messages recorded"))
     if (p / TELEMETRY_NAME).exists():
         log.telemetry, iss = read_telemetry(p / TELEMETRY_NAME)
         log.issues += iss
         log.files.append(TELEMETRY_NAME)
+    fid = log.meta.get("flight_id")
+    if isinstance(fid, str) and fid.startswith(FLIGHT_PREFIX) and p.name.startswith(FLIGHT_PREFIX) \
+            and fid != p.name:
+        log.issues.append(LogIssue(META_NAME, "flight_id", f"from flight {fid!r}, not {p.name!r}: its "
+                                   "clock offset and config may not belong to these logs"))
+    clean_timeline(log)
     return log
+
+
+ORDER_TOLERANCE_NS = 1_000_000          # a line this much out of order is still taken as in order
+TIMELINE_MARGIN_NS = 1_000_000_000      # frames this far outside the telemetry's time span are dropped
+CLOCK_MISMATCH_NS = 10_000_000_000      # a log this far from the telemetry: its clock offset is wrong
+
+
+def _in_order(items: list[Any], t_of: Any, where_of: Any, fname: str, issues: list[LogIssue]) -> list[Any]:
+    """``items`` without the lines out of time order: one earlier than the line kept before it, or
+    later than the line after it (a single late line), each dropped with an issue naming the line."""
+    keep: list[Any] = []
+    n = len(items)
+    for i, x in enumerate(items):
+        t = t_of(x)
+        if keep and t < t_of(keep[-1]) - ORDER_TOLERANCE_NS:
+            issues.append(LogIssue(fname, where_of(x), f"time {t * 1e-9:.6f} s is before the previous line's "
+                                   f"{t_of(keep[-1]) * 1e-9:.6f} s (out of order): dropped"))
+            continue
+        if i + 1 < n and t > t_of(items[i + 1]) + ORDER_TOLERANCE_NS:
+            issues.append(LogIssue(fname, where_of(x), f"time {t * 1e-9:.6f} s is after the next line's "
+                                   f"{t_of(items[i + 1]) * 1e-9:.6f} s (out of order): dropped"))
+            continue
+        keep.append(x)
+    return keep
+
+
+def _shift_frames(frames: list[CanFrame], d_ns: int) -> list[CanFrame]:
+    return [dataclasses.replace(f, t_ns=f.t_ns - d_ns) for f in frames]
+
+
+def clean_timeline(log: FlightLog) -> None:
+    """Drop CAN / MAVLink lines out of time order; when the telemetry gives the flight's time span,
+    realign a log whose clock offset is obviously wrong (meta.json missing or from another flight)
+    and drop the lines outside the span (± :data:`TIMELINE_MARGIN_NS`). Each drop is an issue with
+    file and line / offset, so one bad line cannot stretch or shift the whole flight."""
+    iss = log.issues
+    log.frames = _in_order(log.frames, lambda f: f.t_ns, lambda f: f"line {f.line}", log.can_file, iss)
+    log.mavlink = _in_order(log.mavlink, lambda m: m.t_ns, lambda m: f"offset {m.offset}", TLOG_NAME, iss)
+    ts = [r["t_ns"] for r in log.telemetry.rows if isinstance(r.get("t_ns"), int)]
+    if not ts:
+        return
+    lo, hi = min(ts), max(ts)
+    shift: int | None = None
+    if log.frames and not lo - CLOCK_MISMATCH_NS <= log.frames[0].t_ns <= hi + CLOCK_MISMATCH_NS:
+        shift = (log.frames[0].t_ns - lo) // 1000 * 1000
+        log.frames = _shift_frames(log.frames, shift)
+        iss.append(LogIssue(log.can_file, "", f"its times are {shift * 1e-9:.3f} s away from "
+                            f"{TELEMETRY_NAME}'s (clock_offset_ns in {META_NAME} missing or from another "
+                            "flight): aligned its first frame to the first telemetry row"))
+    if log.mavlink and not lo - CLOCK_MISMATCH_NS <= log.mavlink[0].t_ns <= hi + CLOCK_MISMATCH_NS:
+        d = shift if shift is not None else (log.mavlink[0].t_ns - lo) // 1000 * 1000
+        log.mavlink = [dataclasses.replace(m, t_ns=m.t_ns - d) for m in log.mavlink]
+        iss.append(LogIssue(TLOG_NAME, "", f"its times are {d * 1e-9:.3f} s away from {TELEMETRY_NAME}'s: "
+                            "shifted by that much"))
+    a, b = lo - TIMELINE_MARGIN_NS, hi + TIMELINE_MARGIN_NS
+    out = [f for f in log.frames if not a <= f.t_ns <= b]
+    for f in out:
+        iss.append(LogIssue(log.can_file, f"line {f.line}", f"time {f.t_ns * 1e-9:.6f} s is outside the "
+                            f"telemetry's {lo * 1e-9:.3f}..{hi * 1e-9:.3f} s (more than "
+                            f"{TIMELINE_MARGIN_NS * 1e-9:g} s): dropped"))
+    if out:
+        log.frames = [f for f in log.frames if a <= f.t_ns <= b]
+    mout = [m for m in log.mavlink if not a <= m.t_ns <= b]
+    for m in mout:
+        iss.append(LogIssue(TLOG_NAME, f"offset {m.offset}", f"time {m.t_ns * 1e-9:.6f} s is outside the "
+                            f"telemetry's {lo * 1e-9:.3f}..{hi * 1e-9:.3f} s: dropped"))
+    if mout:
+        log.mavlink = [m for m in log.mavlink if a <= m.t_ns <= b]
 
 
 def _load_file(p: Path) -> FlightLog:
@@ -469,8 +733,12 @@ def _load_file(p: Path) -> FlightLog:
         log.meta = meta
     off = log.clock_offset_ns
     suffix = p.suffix.lower()
-    if suffix in (".log", ".blf", ".asc"):
+    if suffix == ".log" or (suffix in CAN_OTHER_SUFFIXES and (suffix != ".csv" or is_can_csv(p))):
         log.frames, log.issues = read_can_log(p, off)
+        log.can_file = p.name
+        if not meta_path.exists() or not (p.parent / TLOG_NAME).exists():
+            log.issues.append(LogIssue(p.name, "", "a CAN log on its own: no meta.json (times as recorded, "
+                                       "no config/DBC check), no mavlink.tlog (--rerun needs the IMU log)"))
     elif suffix == ".tlog":
         log.mavlink, log.issues = read_tlog(p, off)
     elif suffix == ".csv":
@@ -478,9 +746,10 @@ def _load_file(p: Path) -> FlightLog:
     elif suffix == ".json":
         log.meta, log.issues = read_meta(p)
     else:
-        raise LogFormatError(f"{p}: unknown log file type {p.suffix!r} (expected .log, .blf, .asc, .tlog, "
-                             ".csv or meta.json)")
+        raise LogFormatError(f"{p}: unknown log file type {p.suffix!r} (expected a CAN log .log .asc .blf "
+                             ".trc .csv .mf4, .tlog, telemetry .csv or meta.json)")
     log.files.append(p.name)
+    clean_timeline(log)
     return log
 
 

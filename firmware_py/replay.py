@@ -36,8 +36,7 @@ from drivers.logreader import CanFrame, FlightLog, LogIssue
 from drivers.protocols import mit_ranges
 from drivers.tap import parse_failed_send
 from firmware_py.config import Config, MotorConfig, parse_config
-from firmware_py.config import config_to_toml as config_to_toml  # still importable here; lives in config
-from firmware_py.errors import LogFormatError
+from firmware_py.errors import ConfigError, LogFormatError
 from firmware_py.limits import actuator_names
 from firmware_py.state_machine import FaultCode, State
 
@@ -221,11 +220,11 @@ def decode_flight(log: FlightLog, dbc_path: str | Path = DEFAULT_DBC_PATH,
         name, node, motor, sig, err = dec.decode(f)
         if err:
             bad += 1
-            issues.append(LogIssue("can.log", f"line {f.line}", err))
+            issues.append(LogIssue(log.can_file, f"line {f.line}", err))
         events.append(Event((f.t_ns - t0) * 1e-9, f.t_ns, "can", name, f.bus, "rx" if f.is_rx else "tx",
-                            node, motor, f.arbitration_id, f.data.hex(), sig, f"can.log:{f.line}"))
+                            node, motor, f.arbitration_id, f.data.hex(), sig, f"{log.can_file}:{f.line}"))
     if log.frames and bad > FOREIGN_DBC_FRACTION * len(log.frames):
-        issues.append(LogIssue("can.log", "", f"{bad} of {len(log.frames)} frames do not decode with "
+        issues.append(LogIssue(log.can_file, "", f"{bad} of {len(log.frames)} frames do not decode with "
                                f"{dbc_path}: log probably from another DBC or protocol"))
     for m in log.mavlink:
         if m.msg is None:
@@ -236,6 +235,7 @@ def decode_flight(log: FlightLog, dbc_path: str | Path = DEFAULT_DBC_PATH,
         events.append(Event((m.t_ns - t0) * 1e-9, m.t_ns, "mavlink", m.msg.get_type(), signals=fields,
                             where=f"mavlink.tlog:{m.offset}"))
     events.extend(state_events(log, t0))
+    issues.extend(unknown_states(log))
     events.sort(key=lambda e: e.t_ns)
     return Decoded(log, events, issues, t0, cfg)
 
@@ -280,6 +280,18 @@ def fault_name(v: Any) -> str:
 def _state_num(v: Any) -> float:
     s = state_of(v)
     return float(s.value) if s is not None else math.nan
+
+
+def unknown_states(log: FlightLog) -> list[LogIssue]:
+    """One issue per telemetry ``state`` value that names no state, with its first line."""
+    seen: dict[str, int] = {}
+    lines = log.telemetry.lines
+    for i, row in enumerate(log.telemetry.rows):
+        v = row.get("state")
+        if v is not None and state_of(v) is None and str(v) not in seen:
+            seen[str(v)] = lines[i] if i < len(lines) else 0
+    return [LogIssue("telemetry.csv", f"line {no}", f"unknown state {v!r} (known: "
+                     f"{', '.join(State.__members__)})") for v, no in seen.items()]
 
 
 def state_events(log: FlightLog, t0: int) -> list[Event]:
@@ -345,7 +357,7 @@ def format_events(events: Sequence[Event], fmt: str, issues: Sequence[LogIssue] 
         w.writerows(rows)
         return buf.getvalue().rstrip("\n")
     if fmt != "table":
-        raise ValueError(f"--format: expected one of {', '.join(FORMATS)}, found {fmt!r}")
+        raise ConfigError(f"--format: expected one of {', '.join(FORMATS)}, found {fmt!r}")
     widths = [max([len(c)] + [len(r[i]) for r in rows]) for i, c in enumerate(cols[:-1])]
     lines = ["  ".join(c.ljust(w) for c, w in zip(cols[:-1], widths, strict=True)) + "  signals"]
     for r in rows:

@@ -33,9 +33,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from firmware_py.config import load_raw
+from firmware_py.config import config_to_toml, load_raw
 from firmware_py.errors import AgroError
-from firmware_py.replay import config_to_toml
 from hil.netns import in_private_netns
 from hil.procs import FIRST_PORT, GROUPS, IMU_PORT, run_children
 from hil.scenario import Scenario

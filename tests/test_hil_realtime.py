@@ -23,8 +23,7 @@ from typing import Any
 import cantools
 import pytest
 
-from firmware_py.config import load_config, load_raw
-from firmware_py.replay import config_to_toml
+from firmware_py.config import config_to_toml, load_config, load_raw
 from hil import netns
 from hil.lockstep import run_lockstep
 from hil.scenario import load_scenario

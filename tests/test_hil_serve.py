@@ -16,9 +16,8 @@ import can
 import pytest
 
 from drivers import cansimple as cs
-from firmware_py.config import load_config, load_raw, parse_config
+from firmware_py.config import config_to_toml, load_config, load_raw, parse_config
 from firmware_py.errors import ConfigError
-from firmware_py.replay import config_to_toml
 from firmware_py.state_machine import State
 from hil.lockstep import unique_channel
 from hil.realtime import runner_config

@@ -18,14 +18,16 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from drivers.flightlog_format import DEFAULT_DBC_PATH
-from drivers.logreader import LogIssue, load_flight
+from drivers.logreader import FlightLog, LogIssue, load_flight, map_channels, parse_bus_map
 from firmware_py.commands.common import add_config_arg, finite_float, print_json
-from firmware_py.config import config_to_toml, load_config
+from firmware_py.config import Config, config_to_toml, load_config
 from firmware_py.errors import ConfigError, LogFormatError
 from firmware_py.replay import (
     FORMATS,
+    Event,
     decode_flight,
     filter_events,
+    flight_config,
     format_events,
     plot_flight,
 )
@@ -59,6 +61,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="write the config recorded with the flight as TOML "
                         "(edit a gain, then --rerun --config FILE)")
     p.add_argument("--law", default=None, metavar="NAME", help="with --rerun: override the recorded law")
+    p.add_argument("--bus-map", default=None, metavar="CH=BUS,...",
+                   help="map the log's CAN channels to config buses, e.g. 0=can0,1=can1 or vcan0=can0 "
+                        "(default: bus names as recorded, numeric channels in [[can.bus]] order)")
     p.add_argument("--dbc", default=str(DEFAULT_DBC_PATH), metavar="FILE",
                    help="CAN database (default: %(default)s)")
     add_config_arg(p)
@@ -72,6 +77,21 @@ def _warn(issues: Sequence[LogIssue]) -> None:
         print(f"agro replay: warning: ... and {len(issues) - MAX_ISSUE_LINES} more problems", file=sys.stderr)
 
 
+def unmatched_nodes(events: Sequence[Event], nodes: Sequence[str]) -> list[str]:
+    """The ``--node`` values no event of the flight matches (by node id or motor name)."""
+    return [n for n in nodes if not filter_events(events, [n])]
+
+
+def node_hint(events: Sequence[Event], node: str) -> str:
+    """Why ``--node node`` matches nothing, and what the flight has instead."""
+    ids = sorted({e.node for e in events if e.node is not None})
+    names = sorted({e.motor for e in events if e.motor})
+    what = ("no frame matches (node ids are integers 0..63 or motor names)"
+            if node.lstrip("-").isdigit() and not node.isdigit() else "no frame matches")
+    return (f"{what}; this flight has node ids {', '.join(map(str, ids)) or 'none'} and motors "
+            f"{', '.join(names) or 'none'}")
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         return _run(args)
@@ -82,25 +102,55 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
 
+def _bus_map(args: argparse.Namespace) -> dict[str, str] | None:
+    if args.bus_map is None:
+        return None
+    try:
+        return parse_bus_map(args.bus_map)
+    except ValueError as exc:
+        raise ConfigError(f"--bus-map: {exc}") from None
+
+
+def _map_buses(log: FlightLog, cfg: Config | None, explicit: dict[str, str] | None) -> None:
+    """Name the log's CAN channels after the config's buses (see :func:`drivers.logreader.map_channels`)."""
+    if cfg is None:
+        return
+    names = [b.name for b in cfg.can.buses]
+    if explicit:
+        bad = sorted(b for b in explicit.values() if b not in names)
+        if bad:
+            raise ConfigError(f"--bus-map: {bad[0]!r} is not a bus of {cfg.source} "
+                              f"(buses: {', '.join(names)})")
+    map_channels(log, [(b.name, b.uri) for b in cfg.can.buses], [(m.bus, m.node_id) for m in cfg.motors],
+                 explicit)
+
+
 def _run(args: argparse.Namespace) -> int:
+    explicit = _bus_map(args)
     log = load_flight(args.path)
     if args.export_config:
         snap = log.meta.get("config")
         if not isinstance(snap, dict):
             raise LogFormatError(f"{log.path}: no config snapshot in meta.json to export")
-        Path(args.export_config).write_text(config_to_toml(snap), encoding="utf-8")
+        try:
+            text = config_to_toml(snap)
+        except ValueError as exc:
+            raise LogFormatError(f"{log.path}: meta.json config: {exc}") from exc
+        Path(args.export_config).write_text(text, encoding="utf-8")
         print(f"agro replay: recorded config written to {args.export_config}", file=sys.stderr)
         return 0
     override = load_config(args.config) if args.config else None
     if args.since is not None and args.until is not None and args.until < args.since:
         raise ConfigError(f"--until {args.until:g} is before --since {args.since:g}")
     if args.rerun:
+        from firmware_py.replay import unknown_states
         from firmware_py.rerun import format_result, rerun_flight
 
-        _warn(log.issues)
         fallback = None
         if override is None and not isinstance(log.meta.get("config"), dict):
             fallback = load_config(None)
+        _map_buses(log, flight_config(log, override)[0] or fallback, explicit)
+        _warn(log.issues + unknown_states(log))
         res = rerun_flight(log, config=override, law=args.law, fallback_config=fallback)
         if args.json:
             print_json(res.as_dict())
@@ -113,6 +163,7 @@ def _run(args: argparse.Namespace) -> int:
             fallback = load_config(None)
         except ConfigError:
             fallback = None
+    _map_buses(log, flight_config(log, override)[0] or fallback, explicit)
     dec = decode_flight(log, args.dbc, config=override, fallback_config=fallback)
     if not dec.events and not log.telemetry.rows:
         _warn(dec.issues)
@@ -120,6 +171,11 @@ def _run(args: argparse.Namespace) -> int:
     events = filter_events(dec.events, args.node, args.message, args.since, args.until)
     fmt = "json" if args.json else args.format
     _warn(dec.issues)
+    unmatched = unmatched_nodes(dec.events, args.node)
+    for n in unmatched:
+        print(f"agro replay: warning: --node {n}: {node_hint(dec.events, n)}", file=sys.stderr)
+    if unmatched and not events:
+        return 1
     print(format_events(events, fmt, dec.issues, str(log.path)))
     if args.plot:
         out = plot_flight(dec, args.plot)
