@@ -50,7 +50,7 @@ from drivers.can_bus import open_bus
 from drivers.protocols import TorqueFrames
 from firmware_py.clock import MonotonicClock
 from firmware_py.config import Config
-from firmware_py.errors import AgroError
+from firmware_py.errors import AgroError, ConfigError
 from firmware_py.state_machine import State
 from hil.imu_sim import ImuFault
 from hil.lockstep import FlightSeries, HilResult
@@ -103,13 +103,13 @@ def select_nodes(cfg: Config, only: Sequence[str], skip: Sequence[str]) -> tuple
     for flag, given in (("--only-nodes", only), ("--skip-nodes", skip)):
         for n in given:
             if n not in names:
-                raise ValueError(f"{flag}: expected motor names of the config ({', '.join(names)}), "
+                raise ConfigError(f"{flag}: expected motor names of the config ({', '.join(names)}), "
                                  f"found {n!r}")
     if only and skip:
-        raise ValueError("--only-nodes and --skip-nodes: give one of them")
+        raise ConfigError("--only-nodes and --skip-nodes: give one of them")
     served = tuple(n for n in names if (n in only if only else n not in skip))
     if not served:
-        raise ValueError(f"--skip-nodes: leaves no motor to serve ({', '.join(skip)})")
+        raise ConfigError(f"--skip-nodes: leaves no motor to serve ({', '.join(skip)})")
     return served
 
 
@@ -235,7 +235,7 @@ class Server:
             raise AgroError(f"scenario {sc.name}: a bus_off fault acts on the firmware's own CAN "
                             f"controller and cannot be served (use agro hil --mode lockstep)")
         if opts.repeat > 1 and sc.expect.outcome == "fault_zero_torque":
-            raise ValueError(f"--repeat: scenario {sc.name} ends in a latched FAULT, which the firmware "
+            raise ConfigError(f"--repeat: scenario {sc.name} ends in a latched FAULT, which the firmware "
                              f"must have cleared before another throw; expected --repeat 1, found "
                              f"{opts.repeat}")
         self.served = select_nodes(cfg, opts.only_nodes, opts.skip_nodes)

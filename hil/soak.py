@@ -24,7 +24,7 @@ import time
 from collections import Counter
 from typing import Any
 
-from firmware_py.errors import AgroError
+from firmware_py.errors import AgroError, ConfigError
 from hil.scenario import Scenario
 
 SOAK_SCENARIO = "paper-realistic"
@@ -66,7 +66,7 @@ def run_soak(config_path: str | None, sc: Scenario, minutes: float, rate_hz: flo
     from hil.serve import GAP_S
 
     if not (0.0 < minutes <= 24 * 60):
-        raise ValueError(f"--soak: expected minutes in (0, 1440], found {minutes:g}")
+        raise ConfigError(f"--soak: expected minutes in (0, 1440], found {minutes:g}")
     throws = max(1, math.floor(minutes * 60.0 / (sc.run_s + GAP_S)))
     ctx = mp.get_context("fork")
     q: Any = ctx.Queue()

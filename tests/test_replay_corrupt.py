@@ -39,7 +39,8 @@ def agro(*argv: str) -> tuple[int, str, str]:
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return fly(tmp_path_factory.mktemp("flights"), load_config(REPO / "config" / "agro.toml"), "paper", "bs")
+    cfg = load_config(REPO / "config" / "agro.toml")   # the shipped law: a re-run without meta.json flies it
+    return fly(tmp_path_factory.mktemp("flights"), cfg, "paper", cfg.control.law)
 
 
 @pytest.fixture()

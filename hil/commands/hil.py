@@ -293,7 +293,7 @@ def run_realtime_mode(sc: Any, args: argparse.Namespace) -> int:
     from hil.realtime import run_served
 
     if args.duration is not None:
-        raise ValueError("--duration: a lockstep option (a served flight lasts the scenario's run)")
+        raise ConfigError("--duration: a lockstep option (a served flight lasts the scenario's run)")
     ensure_private_netns(sys.argv[1:])        # returns only inside the namespace
     res = run_served(args.config, sc, controller=args.controller, seed=args.seed,
                      arithmetic=getattr(args, "arithmetic", None), record_dir=args.record, plot=args.plot)
