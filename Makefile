@@ -4,7 +4,7 @@ VENV    ?= .venv
 BIN     := $(VENV)/bin
 PYTEST_ARGS ?= -n 2
 
-.PHONY: setup test lint sim hil replay bench run check-config clean
+.PHONY: setup test vcan-test lint sim hil replay bench run check-config clean
 
 $(BIN)/agro: pyproject.toml
 	@$(PY) -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null || \
@@ -21,6 +21,11 @@ setup: $(BIN)/agro
 test: setup
 	$(BIN)/pytest $(PYTEST_ARGS) -m "not realtime"
 	$(BIN)/pytest -m realtime
+
+# Tests marked socketcan, on vcan0/vcan1: here when the kernel has them, else in a throw-away
+# qemu VM (tests/vm/, docs/vcan.md). Exit status = the tests'.
+vcan-test: setup
+	tests/vm/vcan-test.sh
 
 lint: setup
 	$(BIN)/ruff check firmware_py drivers hil tests

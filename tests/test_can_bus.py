@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import shutil
-import socket
 import subprocess
 import sys
 import textwrap
@@ -99,16 +98,7 @@ def test_missing_socketcan_interface_is_a_bus_error_naming_the_uri() -> None:
         open_bus("socketcan:agronosuch0")
 
 
-def _has_af_can() -> bool:
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except (OSError, AttributeError):
-        return False
-    return True
-
-
-@pytest.mark.skipif(not _has_af_can() or not Path("/sys/class/net/vcan0").exists(),
-                    reason="needs SocketCAN with a vcan0 interface (absent here: the kernel has no AF_CAN)")
+@pytest.mark.socketcan
 def test_vcan0_round_trip() -> None:
     got, _own = _round_trip("socketcan:vcan0", 0x067, bytes.fromhex("0800000000000000"))
     assert got is not None and got.arbitration_id == 0x067

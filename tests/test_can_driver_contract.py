@@ -1,5 +1,7 @@
 """The MotorDriver contract, run against both protocols with their simulated peers:
-OdriveDriver + SimOdrive (CANSimple) and MitDriver + SimMit (CubeMars MIT mode)."""
+OdriveDriver + SimOdrive (CANSimple) and MitDriver + SimMit (CubeMars MIT mode), each on
+python-can's in-process ``virtual`` bus and (marked ``socketcan``) on real SocketCAN sockets
+on vcan0, driver and simulator each with its own socket."""
 
 from __future__ import annotations
 
@@ -24,9 +26,12 @@ _ch = itertools.count()
 
 
 class Harness:
-    def __init__(self, protocol: str) -> None:
-        ch = f"test_can_contract_{next(_ch)}"
-        self.buses = [can.Bus(interface="virtual", channel=ch) for _ in range(2)]
+    def __init__(self, protocol: str, backend: str = "virtual") -> None:
+        if backend == "socketcan":
+            self.buses = [can.Bus(interface="socketcan", channel="vcan0") for _ in range(2)]
+        else:
+            ch = f"test_can_contract_{next(_ch)}"
+            self.buses = [can.Bus(interface="virtual", channel=ch) for _ in range(2)]
         motors = [m for m in CFG.motors if m.bus == "can0"]
         motors[0] = dataclasses.replace(motors[0], sign=-1, gear_ratio=2.0, torque_limit_nm=12.0)
         self.protocol = protocol
@@ -83,9 +88,14 @@ class Harness:
         raise AssertionError(self.driver.fault_reason(self.now_ns))
 
 
-@pytest.fixture(params=["odrive", "mit"])
+@pytest.fixture(params=[
+    "odrive", "mit",
+    pytest.param("odrive-socketcan", marks=pytest.mark.socketcan),
+    pytest.param("mit-socketcan", marks=pytest.mark.socketcan),
+])
 def h(request: pytest.FixtureRequest) -> Iterator[Harness]:
-    harness = Harness(request.param)
+    protocol, _sep, backend = str(request.param).partition("-")
+    harness = Harness(protocol, backend or "virtual")
     yield harness
     for b in harness.buses:
         b.shutdown()
