@@ -7,6 +7,10 @@ group), builds a :class:`~drivers.mavlink_imu.MavlinkImu` from ``[imu]`` and the
 named by ``control.law``. The HIL passes its own virtual ``buses`` and a MemoryLink-backed
 ``imu`` instead.
 
+On SocketCAN buses opened here, each driver's kernel receive filters are installed
+(:mod:`drivers.can_filters`): only frames of the configured node ids (ODrive) or the master
+id (MIT) reach the firmware, and the recorder.
+
 With a ``recorder``, every bus is wrapped in :class:`drivers.tap.RecordingBus` (CAN frames
 time-stamped with the firmware clock) and a MavlinkImu built here taps its raw frames into
 ``recorder.mavlink``. Buses opened here are shut down by ``Firmware.shutdown``.
@@ -20,7 +24,9 @@ from typing import Any
 
 import can
 
+from drivers import can_filters
 from drivers.can_bus import open_bus
+from drivers.can_driver import CanAxesDriver
 from drivers.imu import ImuSource
 from drivers.mavlink_imu import MavlinkImu
 from drivers.motor import MotorDriver
@@ -54,6 +60,20 @@ def make_driver(protocol: str, bus: can.BusABC, motors: list[MotorConfig], cfg: 
         driver: MotorDriver = MitDriver(bus, motors, cfg.can)
         return driver
     raise ConfigError(f"motor {motors[0].name!r}: unknown protocol {protocol!r}")
+
+
+def install_receive_filters(bus_map: Mapping[str, can.BusABC], drivers: list[MotorDriver]) -> None:
+    """Per bus, the union of its drivers' kernel receive filters (SocketCAN buses only)."""
+    per_bus: dict[str, list[can.typechecking.CanFilter]] = {}
+    for d in drivers:
+        if not isinstance(d, CanAxesDriver):
+            continue
+        master_id = getattr(d, "master_id", None)
+        filters = (can_filters.mit_filters(master_id) if isinstance(master_id, int)
+                   else can_filters.odrive_filters(m.node_id for m in d.motors))
+        per_bus.setdefault(d.bus_name, []).extend(filters)
+    for name, filters in per_bus.items():
+        can_filters.install(bus_map[name], filters)
 
 
 def open_buses(cfg: Config) -> dict[str, can.BusABC]:
@@ -94,6 +114,8 @@ def build_firmware(cfg: Config, clock: Clock, *, buses: Mapping[str, can.BusABC]
                 raise ConfigError(f"motor {motors[0].name!r}: bus {bus_name!r} was not provided "
                                   f"(have: {', '.join(sorted(bus_map)) or 'none'})")
             drivers.append(make_driver(protocol, bus_map[bus_name], motors, cfg))
+        if owned:
+            install_receive_filters(bus_map, drivers)
         if imu is None:
             imu = MavlinkImu(cfg.imu, tap=recorder.mavlink if recorder is not None else None)
         fw = Firmware(cfg, imu, drivers, clock, the_law, recorder, **firmware_kw)
