@@ -8,6 +8,7 @@ interface before ``send`` returns, so nothing here waits on a clock.
 from __future__ import annotations
 
 import dataclasses
+import socket
 import struct
 from collections.abc import Iterator
 
@@ -54,31 +55,56 @@ def _frame(arb_id: int, data: bytes = bytes(8), extended: bool = False) -> can.M
     return can.Message(arbitration_id=arb_id, is_extended_id=extended, data=data)
 
 
-def _flood(tx: can.BusABC, own_nodes: set[int]) -> list[int]:
-    """Foreign frames (every other node id and cmd, extended ids), with one heartbeat-id frame of
-    each own node after each 100 foreign ones; returns the ids of the own frames sent."""
+_FRAME = struct.Struct("=IB3x8s")                 # struct can_frame
+
+
+class RawSender:
+    """A bare AF_CAN socket on vcan0 (cheaper per frame than python-can's send: floods fast)."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        self.sock.bind(("vcan0",))
+        self.sent = 0
+
+    def send(self, can_id: int, data: bytes = bytes(8)) -> None:
+        self.sock.send(_FRAME.pack(can_id, len(data), data))
+        self.sent += 1
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.fixture()
+def raw() -> Iterator[RawSender]:
+    s = RawSender()
+    yield s
+    s.close()
+
+
+def _flood(tx: RawSender, own_nodes: set[int]) -> list[int]:
+    """Foreign frames (every other node id with every cmd, and extended ids), with one heartbeat
+    of each own node after each 100 foreign ones; returns the ids of the own frames sent."""
     own_sent = []
     k = 0
     for node in range(cs.MAX_NODE_ID + 1):
+        if node in own_nodes:
+            continue
         for cmd in range(cs.CMD_MASK + 1):
-            if node in own_nodes:
-                continue
-            tx.send(_frame(cs.arbitration_id(node, cmd)))
-            tx.send(_frame((node << 5 | cmd) << 18 | 0x155, extended=True))
+            tx.send(cs.arbitration_id(node, cmd))
+            tx.send(socket.CAN_EFF_FLAG | (node << 5 | cmd) << 18 | 0x155)
             k += 2
             if k % 100 == 0:
                 for n in sorted(own_nodes):
-                    tx.send(_frame(cs.arbitration_id(n, cs.Cmd.HEARTBEAT), bytes(8)))
+                    tx.send(cs.arbitration_id(n, cs.Cmd.HEARTBEAT))
                     own_sent.append(cs.arbitration_id(n, cs.Cmd.HEARTBEAT))
     return own_sent
 
 
 # ------------------------------------------------------------------ filters ---
-def test_kernel_filters_pass_only_configured_nodes(buses: list[can.BusABC]) -> None:
+def test_kernel_filters_pass_only_configured_nodes(buses: list[can.BusABC], raw: RawSender) -> None:
     nodes = {1, 2, 3, 4}
     rx = _open(buses, can_filters=odrive_filters(nodes))
-    tx = _open(buses)
-    own = _flood(tx, nodes)
+    own = _flood(raw, nodes)
     got = _drain(rx)
     assert len(own) >= 100                       # the flood is thousands of foreign frames
     assert [m.arbitration_id for m in got] == own
@@ -86,24 +112,23 @@ def test_kernel_filters_pass_only_configured_nodes(buses: list[can.BusABC]) -> N
     assert rx_drops(rx) == 0
 
 
-def test_without_filters_the_same_flood_overflows_the_socket(buses: list[can.BusABC]) -> None:
+def test_without_filters_the_same_flood_overflows_the_socket(buses: list[can.BusABC], raw: RawSender) -> None:
     rx = _open(buses)
-    tx = _open(buses)
-    own = _flood(tx, {1, 2, 3, 4})
+    own = _flood(raw, {1, 2, 3, 4})
     got = _drain(rx)
-    sent = 2 * 60 * 32 + len(own)
+    sent = raw.sent
+    assert sent == 2 * 60 * 32 + len(own)
     drops = rx_drops(rx)
     assert drops is not None and drops > 0
     assert len(got) + drops == sent              # the kernel's own count: nothing else lost
 
 
-def test_firmware_installs_filters_on_its_socketcan_buses(buses: list[can.BusABC]) -> None:
+def test_firmware_installs_filters_on_its_socketcan_buses(buses: list[can.BusABC], raw: RawSender) -> None:
     fw_bus = _open(buses)
-    sim = _open(buses)
     motors = [m for m in CFG.motors if m.bus == "can0"]
     driver = make_driver("odrive", fw_bus, motors, CFG)
     install_receive_filters({"can0": fw_bus}, [driver])
-    own = _flood(sim, {m.node_id for m in motors})
+    own = _flood(raw, {m.node_id for m in motors})
     assert isinstance(driver, OdriveDriver)
     while driver.poll(0):
         pass
@@ -196,14 +221,14 @@ def test_bus_off_error_frame_is_a_driver_fault(buses: list[can.BusABC]) -> None:
 
 
 # ----------------------------------------------------------------- overflow ---
-def test_overflow_is_counted_by_the_kernel_and_the_driver_keeps_running(buses: list[can.BusABC]) -> None:
+def test_overflow_is_counted_by_the_kernel_and_the_driver_keeps_running(buses: list[can.BusABC],
+                                                                        raw: RawSender) -> None:
     fw = _open(buses)
     motors = [m for m in CFG.motors if m.bus == "can0"]
     driver: CanAxesDriver = OdriveDriver(fw, motors, CFG.can)
-    tx = _open(buses)
-    n = 5000
+    n = 3000
     for k in range(n):
-        tx.send(_frame(cs.arbitration_id(1, cs.Cmd.GET_ENCODER_ESTIMATES), struct.pack("<ff", k, 0.0)))
+        raw.send(cs.arbitration_id(1, cs.Cmd.GET_ENCODER_ESTIMATES), struct.pack("<ff", k, 0.0))
     drops = rx_drops(fw)
     assert drops is not None and 0 < drops < n
     while driver.poll(0):
@@ -212,7 +237,7 @@ def test_overflow_is_counted_by_the_kernel_and_the_driver_keeps_running(buses: l
     assert driver.stats.garbage_frames == 0
     # the last feedback is the last frame the socket kept, not the last one sent
     assert driver.feedback[0].pos_rad == pytest.approx((n - drops - 1) * 2 * 3.141592653589793, rel=1e-6)
-    tx.send(_frame(cs.arbitration_id(1, cs.Cmd.GET_ENCODER_ESTIMATES), struct.pack("<ff", 7.0, 0.0)))
+    raw.send(cs.arbitration_id(1, cs.Cmd.GET_ENCODER_ESTIMATES), struct.pack("<ff", 7.0, 0.0))
     driver.poll(0)
     assert driver.feedback[0].pos_rad == pytest.approx(7 * 2 * 3.141592653589793, rel=1e-6)
     assert rx_drops(fw) == drops

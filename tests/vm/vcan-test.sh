@@ -35,7 +35,7 @@ if native; then
 else
     "$here/build.sh"
     brc=$?
-    [ "$brc" -eq 0 ] || { echo "vcan-test: SocketCAN was not tested (VM build failed, status $brc)" >&2; exit 3; }
+    [ "$brc" -eq 0 ] || { echo "vcan-test: SocketCAN was not tested (VM build failed, status $brc; CI: AGRO_SKIP_VCAN=1 skips it)" >&2; exit 3; }
     built=$(date +%s)
     "$here/boot.sh" "$body"
     rc=$?
