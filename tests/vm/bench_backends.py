@@ -7,8 +7,9 @@ no network card), after ``ip link set lo multicast on; ip route add 224.0.0.0/4 
 its frames stay on lo (TTL 1).
 
 Method: per backend, a sender bus and a receiver bus; ``BATCH`` frames sent back to back
-(send cost = elapsed / BATCH), then the receiver drains them with ``recv(timeout=0)``
-(receive cost = elapsed / BATCH; a batch fits in every socket buffer). ``ROUNDS`` batches,
+(send cost = elapsed / BATCH); after a pause the receiver drains what arrived with
+``recv(timeout=0)`` (receive cost = elapsed / frames received; a batch fits in the socket
+buffers, ``lost`` counts any frame that did not arrive). ``ROUNDS`` batches,
 median per-frame cost reported.
 """
 
@@ -24,7 +25,8 @@ from pathlib import Path
 import can
 
 BATCH = 200
-ROUNDS = 15
+ROUNDS = 10
+SETTLE_S = 0.2
 CAN_ARPHRD = 280
 
 
@@ -61,18 +63,15 @@ def measure(backend: str) -> tuple[float, float, int]:
             for _ in range(BATCH):
                 tx.send(msg)
             t1 = time.perf_counter_ns()
+            time.sleep(SETTLE_S)                       # everything delivered before the drain
             got = 0
-            deadline = time.monotonic() + 2.0
             t2 = time.perf_counter_ns()
-            while got < BATCH and time.monotonic() < deadline:
-                if rx.recv(timeout=0) is not None:
-                    got += 1
+            while rx.recv(timeout=0) is not None:
+                got += 1
             t3 = time.perf_counter_ns()
             lost += BATCH - got
             send_us.append((t1 - t0) / BATCH / 1e3)
             recv_us.append((t3 - t2) / max(got, 1) / 1e3)
-            while rx.recv(timeout=0) is not None:      # leftovers (udp: own frames)
-                pass
     finally:
         tx.shutdown()
         rx.shutdown()
