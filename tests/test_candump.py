@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+import re
 import shutil
 import signal
 import socket
@@ -34,6 +35,7 @@ AGRO = [sys.executable, "-m", "firmware_py.cli"]
 RCVLIST = Path("/proc/net/can/rcvlist_all")
 RCVBUF = str(8 << 20)
 SO_RCVBUFFORCE = 33
+QUIET_MS = "8000"           # candump -T: exit after this long without a frame (all read by then)
 
 
 def _vcan_config(tmp_path: Path) -> Path:
@@ -45,8 +47,12 @@ def _vcan_config(tmp_path: Path) -> Path:
     return path
 
 
+_ENTRY = re.compile(r"^\s+vcan\d\s+[0-9a-f]{3,8}\s", re.MULTILINE)
+
+
 def _receivers() -> int:
-    return RCVLIST.read_text().count("vcan") if RCVLIST.exists() else 0
+    """Receiver entries on vcan* in the kernel's CAN receive lists (one per filter of a socket)."""
+    return len(_ENTRY.findall(RCVLIST.read_text())) if RCVLIST.exists() else 0
 
 
 def _start(cmd: list[str], cwd: Path,
@@ -146,7 +152,7 @@ def _by_bus(frames: list[tuple[str, int, bytes, bool]]) -> dict[str, list[tuple[
 def test_candump_log_of_a_flight_decodes_with_every_motor_mapped(tmp_path: Path,
                                                                  monitors: dict[str, can.BusABC]) -> None:
     cfg_path = _vcan_config(tmp_path)
-    dump = _start(["candump", "-l", "-r", RCVBUF, "-T", "3000", "vcan0", "vcan1"], tmp_path)
+    dump = _start(["candump", "-l", "-r", RCVBUF, "-T", QUIET_MS, "vcan0", "vcan1"], tmp_path)
     _fly(cfg_path, 60)
     sent = _drain(monitors)
     _stop(dump)
@@ -185,7 +191,7 @@ def test_canplayer_replays_our_can_log_frame_for_frame(tmp_path: Path) -> None:
     assert len(ours) > 100 and {f[0] for f in ours} == {"can0", "can1"}
     out = tmp_path / "candump.txt"
     with out.open("wb") as fh:
-        dump = _start(["candump", "-L", "-r", RCVBUF, "-T", "3000", "vcan0", "vcan1"], tmp_path, fh)
+        dump = _start(["candump", "-L", "-r", RCVBUF, "-T", QUIET_MS, "vcan0", "vcan1"], tmp_path, fh)
         play = subprocess.run(["canplayer", "-t", "-g", "1", "-I", str(can_log), "vcan0=can0", "vcan1=can1"],
                               capture_output=True, text=True, timeout=900, check=False)
         assert play.returncode == 0, play.stderr

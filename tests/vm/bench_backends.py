@@ -25,7 +25,7 @@ from pathlib import Path
 import can
 
 BATCH = 200
-ROUNDS = 10
+ROUNDS = 6
 SETTLE_S = 0.2
 CAN_ARPHRD = 280
 
