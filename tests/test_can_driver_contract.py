@@ -19,6 +19,7 @@ from drivers.odrive import OdriveDriver
 from firmware_py.config import load_config
 from hil.mit_sim import SimMit
 from hil.odrive_sim import SimOdrive
+from tests.socketcan_env import Barrier
 
 CFG = load_config()
 MS = 1_000_000
@@ -27,8 +28,10 @@ _ch = itertools.count()
 
 class Harness:
     def __init__(self, protocol: str, backend: str = "virtual") -> None:
+        self.barrier: Barrier | None = None
         if backend == "socketcan":
             self.buses = [can.Bus(interface="socketcan", channel="vcan0") for _ in range(2)]
+            self.barrier = Barrier("vcan0")       # delivery is not synchronous with send on SocketCAN
         else:
             ch = f"test_can_contract_{next(_ch)}"
             self.buses = [can.Bus(interface="virtual", channel=ch) for _ in range(2)]
@@ -47,7 +50,11 @@ class Harness:
 
     # simulator-side views, same meaning for both protocols
     def process(self) -> None:
+        if self.barrier is not None:
+            self.barrier.wait()                   # the simulator sees all the driver sent ...
         (self.sim_o if self.protocol == "odrive" else self.sim_m).process(self.now_ns)
+        if self.barrier is not None:
+            self.barrier.wait()                   # ... and the driver all the simulator replied
 
     def torque(self) -> list[float]:
         return list((self.sim_o if self.protocol == "odrive" else self.sim_m).torque_cmd_nm)
@@ -99,6 +106,8 @@ def h(request: pytest.FixtureRequest) -> Iterator[Harness]:
     yield harness
     for b in harness.buses:
         b.shutdown()
+    if harness.barrier is not None:
+        harness.barrier.close()
 
 
 def _tol(h: Harness) -> float:

@@ -23,11 +23,19 @@ from drivers.can_filters import odrive_filters, rx_drops
 from drivers.odrive import OdriveDriver
 from firmware_py.assembly import install_receive_filters, make_driver
 from firmware_py.config import load_config
+from tests.socketcan_env import SENTINEL_ID, Barrier
 
 pytestmark = pytest.mark.socketcan
 
 CFG = load_config()
 CAN_ERR_MASK = 0x1FFFFFFF
+
+
+@pytest.fixture()
+def barrier() -> Iterator[Barrier]:
+    b = Barrier()
+    yield b
+    b.close()
 
 
 @pytest.fixture()
@@ -45,9 +53,11 @@ def _open(opened: list[can.BusABC], **kw: object) -> can.BusABC:
 
 
 def _drain(bus: can.BusABC) -> list[can.Message]:
+    """What the socket holds (call after Barrier.wait), without the barrier's sentinels."""
     got = []
     while (m := bus.recv(timeout=0)) is not None:
-        got.append(m)
+        if m.arbitration_id != SENTINEL_ID:
+            got.append(m)
     return got
 
 
@@ -101,10 +111,12 @@ def _flood(tx: RawSender, own_nodes: set[int]) -> list[int]:
 
 
 # ------------------------------------------------------------------ filters ---
-def test_kernel_filters_pass_only_configured_nodes(buses: list[can.BusABC], raw: RawSender) -> None:
+def test_kernel_filters_pass_only_configured_nodes(
+        buses: list[can.BusABC], raw: RawSender, barrier: Barrier) -> None:
     nodes = {1, 2, 3, 4}
     rx = _open(buses, can_filters=odrive_filters(nodes))
     own = _flood(raw, nodes)
+    barrier.wait()
     got = _drain(rx)
     assert len(own) >= 100                       # the flood is thousands of foreign frames
     assert [m.arbitration_id for m in got] == own
@@ -112,23 +124,28 @@ def test_kernel_filters_pass_only_configured_nodes(buses: list[can.BusABC], raw:
     assert rx_drops(rx) == 0
 
 
-def test_without_filters_the_same_flood_overflows_the_socket(buses: list[can.BusABC], raw: RawSender) -> None:
+def test_without_filters_the_same_flood_overflows_the_socket(
+        buses: list[can.BusABC], raw: RawSender, barrier: Barrier) -> None:
     rx = _open(buses)
     own = _flood(raw, {1, 2, 3, 4})
+    barrier.wait()
+    drops = rx_drops(rx)
     got = _drain(rx)
     sent = raw.sent
     assert sent == 2 * 60 * 32 + len(own)
-    drops = rx_drops(rx)
     assert drops is not None and drops > 0
-    assert len(got) + drops == sent              # the kernel's own count: nothing else lost
+    assert len(got) + drops in (sent, sent + 1)  # + 1: the barrier's sentinel, when it was dropped too
+                # the kernel's own count: nothing else lost
 
 
-def test_firmware_installs_filters_on_its_socketcan_buses(buses: list[can.BusABC], raw: RawSender) -> None:
+def test_firmware_installs_filters_on_its_socketcan_buses(
+        buses: list[can.BusABC], raw: RawSender, barrier: Barrier) -> None:
     fw_bus = _open(buses)
     motors = [m for m in CFG.motors if m.bus == "can0"]
     driver = make_driver("odrive", fw_bus, motors, CFG)
     install_receive_filters({"can0": fw_bus}, [driver])
     own = _flood(raw, {m.node_id for m in motors})
+    barrier.wait()
     assert isinstance(driver, OdriveDriver)
     while driver.poll(0):
         pass
@@ -136,7 +153,7 @@ def test_firmware_installs_filters_on_its_socketcan_buses(buses: list[can.BusABC
     assert driver.stats.frames_rx == len(own)
 
 
-def test_mit_filter_is_the_master_id(buses: list[can.BusABC]) -> None:
+def test_mit_filter_is_the_master_id(buses: list[can.BusABC], barrier: Barrier) -> None:
     motors = [dataclasses.replace(m, protocol="mit") for m in CFG.motors if m.bus == "can0"]
     fw_bus = _open(buses)
     driver = make_driver("mit", fw_bus, motors, CFG)
@@ -145,6 +162,7 @@ def test_mit_filter_is_the_master_id(buses: list[can.BusABC]) -> None:
     for arb in (0x000, 0x001, 0x005, 0x100, 0x7FF):
         tx.send(_frame(arb, bytes([1, 0x80, 0, 0x80, 0x08, 0, 40, 0])))
     tx.send(_frame(0x000, bytes(8), extended=True))
+    barrier.wait()
     assert [m.arbitration_id for m in _drain(fw_bus)] == [0x000]
 
 
@@ -158,11 +176,13 @@ def test_filters_are_not_installed_on_other_backends() -> None:
 
 
 # --------------------------------------------------------------------- echo ---
-def test_own_frames_are_not_echoed_to_the_sender_but_reach_other_sockets(buses: list[can.BusABC]) -> None:
+def test_own_frames_are_not_echoed_to_the_sender_but_reach_other_sockets(
+        buses: list[can.BusABC], barrier: Barrier) -> None:
     fw = _open(buses)                            # as the firmware opens it (drivers.can_bus.open_bus)
     other = _open(buses)
     fw.send(_frame(0x06C))
-    assert fw.recv(timeout=0) is None            # CAN_RAW_RECV_OWN_MSGS off
+    barrier.wait()
+    assert _drain(fw) == []                      # CAN_RAW_RECV_OWN_MSGS off
     m = other.recv(timeout=0)
     assert m is not None and m.arbitration_id == 0x06C
     # the kernel marks every locally generated frame (MSG_DONTROUTE), whichever local socket sent
@@ -170,28 +190,33 @@ def test_own_frames_are_not_echoed_to_the_sender_but_reach_other_sockets(buses: 
     assert not m.is_rx
 
 
-def test_receive_own_messages_marks_them_tx(buses: list[can.BusABC]) -> None:
+def test_receive_own_messages_marks_them_tx(buses: list[can.BusABC], barrier: Barrier) -> None:
     me = _open(buses, receive_own_messages=True)
     me.send(_frame(0x06C))
+    barrier.wait()
     m = me.recv(timeout=0)
     assert m is not None and m.arbitration_id == 0x06C and not m.is_rx
 
 
-def test_no_local_loopback_hides_frames_from_other_local_sockets(buses: list[can.BusABC]) -> None:
+def test_no_local_loopback_hides_frames_from_other_local_sockets(
+        buses: list[can.BusABC], barrier: Barrier) -> None:
     quiet = _open(buses, local_loopback=False)
     other = _open(buses)
     quiet.send(_frame(0x06C))
-    assert other.recv(timeout=0) is None         # on vcan the frame exists only through loopback
+    barrier.wait()
+    assert _drain(other) == []         # on vcan the frame exists only through loopback
 
 
-def test_driver_counts_no_echo_frames_on_socketcan(buses: list[can.BusABC]) -> None:
+def test_driver_counts_no_echo_frames_on_socketcan(buses: list[can.BusABC], barrier: Barrier) -> None:
     fw = _open(buses)
     motors = [m for m in CFG.motors if m.bus == "can0"]
     driver = OdriveDriver(fw, motors, CFG.can)
     driver.start(0)
     driver.send_torques([1.0] * len(motors), 0)
+    barrier.wait()
     driver.poll(0)
-    assert driver.stats.echo_frames == 0 and driver.stats.frames_rx == 0
+    assert driver.stats.echo_frames == 0
+    assert driver.stats.frames_rx == driver.stats.unknown_frames == 1   # the barrier's sentinel only
 
 
 # ------------------------------------------------------------- error frames ---
@@ -205,7 +230,7 @@ def test_error_frame_mask_is_every_class(buses: list[can.BusABC]) -> None:
     assert _err_filter(_open(buses, ignore_rx_error_frames=True)) == 0
 
 
-def test_bus_off_error_frame_is_a_driver_fault(buses: list[can.BusABC]) -> None:
+def test_bus_off_error_frame_is_a_driver_fault(buses: list[can.BusABC], barrier: Barrier) -> None:
     fw = _open(buses)
     motors = [m for m in CFG.motors if m.bus == "can0"]
     driver = OdriveDriver(fw, motors, CFG.can)
@@ -215,29 +240,34 @@ def test_bus_off_error_frame_is_a_driver_fault(buses: list[can.BusABC]) -> None:
     tx = _open(buses)
     tx.send(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, is_extended_id=False,
                         data=bytes(8)))
+    barrier.wait()
     driver.poll(0)
     assert driver.fault_reason(0) == "CAN bus 'can0': bus-off"
     assert deaf.recv(timeout=0) is None
 
 
 # ----------------------------------------------------------------- overflow ---
-def test_overflow_is_counted_by_the_kernel_and_the_driver_keeps_running(buses: list[can.BusABC],
-                                                                        raw: RawSender) -> None:
+def test_overflow_is_counted_by_the_kernel_and_the_driver_keeps_running(
+        buses: list[can.BusABC], raw: RawSender, barrier: Barrier) -> None:
     fw = _open(buses)
     motors = [m for m in CFG.motors if m.bus == "can0"]
     driver: CanAxesDriver = OdriveDriver(fw, motors, CFG.can)
     n = 3000
     for k in range(n):
         raw.send(cs.arbitration_id(1, cs.Cmd.GET_ENCODER_ESTIMATES), struct.pack("<ff", k, 0.0))
+    barrier.wait()
     drops = rx_drops(fw)
     assert drops is not None and 0 < drops < n
     while driver.poll(0):
         pass
-    assert driver.stats.frames_rx == n - drops    # only what the socket kept; the newest are lost
+    # only what the socket kept (the newest are lost); + 1: the barrier's sentinel, kept or dropped
+    assert driver.stats.frames_rx + drops == n + 1
+    kept = driver.stats.frames_rx - driver.stats.unknown_frames
     assert driver.stats.garbage_frames == 0
     # the last feedback is the last frame the socket kept, not the last one sent
-    assert driver.feedback[0].pos_rad == pytest.approx((n - drops - 1) * 2 * 3.141592653589793, rel=1e-6)
+    assert driver.feedback[0].pos_rad == pytest.approx((kept - 1) * 2 * 3.141592653589793, rel=1e-6)
     raw.send(cs.arbitration_id(1, cs.Cmd.GET_ENCODER_ESTIMATES), struct.pack("<ff", 7.0, 0.0))
+    barrier.wait()
     driver.poll(0)
     assert driver.feedback[0].pos_rad == pytest.approx(7 * 2 * 3.141592653589793, rel=1e-6)
     assert rx_drops(fw) == drops
