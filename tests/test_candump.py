@@ -13,7 +13,6 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,6 +22,7 @@ import pytest
 
 from drivers.logreader import parse_candump_line
 from firmware_py.assembly import install_receive_filters, make_driver, motor_groups
+from firmware_py.cli import main as cli_main
 from firmware_py.config import load_config
 from hil.odrive_sim import SimOdrive
 
@@ -31,7 +31,6 @@ pytestmark = [pytest.mark.socketcan,
                                  reason="needs can-utils (apt-get install can-utils)")]
 
 ROOT = Path(__file__).resolve().parent.parent
-AGRO = [sys.executable, "-m", "firmware_py.cli"]
 RCVLIST = Path("/proc/net/can/rcvlist_all")
 RCVBUF = str(8 << 20)
 SO_RCVBUFFORCE = 33
@@ -149,8 +148,8 @@ def _by_bus(frames: list[tuple[str, int, bytes, bool]]) -> dict[str, list[tuple[
     return out
 
 
-def test_candump_log_of_a_flight_decodes_with_every_motor_mapped(tmp_path: Path,
-                                                                 monitors: dict[str, can.BusABC]) -> None:
+def test_candump_log_of_a_flight_decodes_with_every_motor_mapped(
+        tmp_path: Path, monitors: dict[str, can.BusABC], capsys: pytest.CaptureFixture[str]) -> None:
     cfg_path = _vcan_config(tmp_path)
     dump = _start(["candump", "-l", "-r", RCVBUF, "-T", QUIET_MS, "vcan0", "vcan1"], tmp_path)
     _fly(cfg_path, 60)
@@ -163,11 +162,13 @@ def test_candump_log_of_a_flight_decodes_with_every_motor_mapped(tmp_path: Path,
     assert _by_bus(recorded) == _by_bus(sent)
     assert {f[0] for f in recorded} == {"vcan0", "vcan1"}
     # and agro replay decodes it with the config naming the buses after the interfaces
-    proc = subprocess.run([*AGRO, "replay", str(logs[0]), "--config", str(cfg_path), "--format", "csv"],
-                          capture_output=True, text=True, cwd=ROOT, timeout=600, check=False)
-    assert proc.returncode == 0, proc.stderr
-    assert "no configured motor" not in proc.stderr and "do not decode" not in proc.stderr, proc.stderr
-    rows = [r for r in csv.DictReader(io.StringIO(proc.stdout)) if r["source"] == "can"]
+    # (in-process: a second interpreter start-up over 9p costs tens of seconds in the VM)
+    capsys.readouterr()
+    rc = cli_main(["replay", str(logs[0]), "--config", str(cfg_path), "--format", "csv"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "no configured motor" not in err and "do not decode" not in err, err
+    rows = [r for r in csv.DictReader(io.StringIO(out)) if r["source"] == "can"]
     assert len(rows) == len(recorded)
     cfg = load_config(cfg_path)
     assert {r["motor"] for r in rows} == {m.name for m in cfg.motors}
@@ -175,11 +176,10 @@ def test_candump_log_of_a_flight_decodes_with_every_motor_mapped(tmp_path: Path,
 
 
 def _record_flight(tmp_path: Path) -> Path:
-    proc = subprocess.run([*AGRO, "hil", "--mode", "lockstep", "--scenario", "paper", "--duration", "0.1",
-                           "--record", str(tmp_path / "rec")],
-                          capture_output=True, text=True, cwd=ROOT, timeout=900, check=False)
+    rc = cli_main(["hil", "--mode", "lockstep", "--scenario", "paper", "--duration", "0.1",
+                   "--record", str(tmp_path / "rec")])
     # 0 or 1: a flight cut at 0.1 s may not reach the scenario's expected outcome; its log is whole
-    assert proc.returncode in (0, 1), proc.stderr
+    assert rc in (0, 1)
     logs = list((tmp_path / "rec").glob("flight-*/can.log"))
     assert len(logs) == 1
     return logs[0]
@@ -198,5 +198,6 @@ def test_canplayer_replays_our_can_log_frame_for_frame(tmp_path: Path) -> None:
         _stop(dump)
     seen = _frames(out.read_text().splitlines())
     rename = {"can0": "vcan0", "can1": "vcan1"}
-    assert seen == [(rename[c], i, d, r) for c, i, d, r in ours]
+    # per bus, frame for frame; across the two buses candump's order is its read order of two sockets
+    assert _by_bus(seen) == _by_bus([(rename[c], i, d, r) for c, i, d, r in ours])
     assert os.path.getsize(out) > 0
