@@ -243,7 +243,7 @@ def test_bus_off_error_frame_is_a_driver_fault(buses: list[can.BusABC], barrier:
     barrier.wait()
     driver.poll(0)
     assert driver.fault_reason(0) == "CAN bus 'can0': bus-off"
-    assert deaf.recv(timeout=0) is None
+    assert _drain(deaf) == []                    # only the barrier sentinel came, no error frame
 
 
 # ----------------------------------------------------------------- overflow ---
