@@ -26,9 +26,9 @@ from collections.abc import Iterable, Sequence
 import can
 
 from drivers import cansimple as cs
+from drivers.canid import STANDARD_ID_MAX
 
-ODRIVE_NODE_MASK = cs.MAX_STD_ID & ~cs.CMD_MASK        # 0x7E0
-STD_ID_MASK = cs.MAX_STD_ID                            # 0x7FF
+ODRIVE_NODE_MASK = STANDARD_ID_MAX & ~cs.CMD_MASK      # 0x7E0
 SO_MEMINFO = 55                                        # linux/asm-generic/socket.h
 SK_MEMINFO_DROPS = 8                                   # linux/sock_diag.h
 SK_MEMINFO_VARS = 9
@@ -42,7 +42,7 @@ def odrive_filters(node_ids: Iterable[int]) -> list[can.typechecking.CanFilter]:
 
 def mit_filters(master_id: int) -> list[can.typechecking.CanFilter]:
     """The MIT replies: standard id == master id."""
-    return [{"can_id": master_id, "can_mask": STD_ID_MASK, "extended": False}]
+    return [{"can_id": master_id, "can_mask": STANDARD_ID_MAX, "extended": False}]
 
 
 def is_socketcan(bus: can.BusABC) -> bool:
