@@ -16,11 +16,13 @@ class ImuSample:
     """Latest IMU state, updated in place (no allocation per cycle).
 
     Times are CLOCK_MONOTONIC nanoseconds on the firmware's clock when the message was
-    *received* (``*_rx_ns``); ``attitude_boot_ms`` is the autopilot's own time stamp.
+    *received* (``*_rx_ns``); ``attitude_boot_ms`` is the autopilot's own time stamp and
+    ``attitude_sample_ns`` that stamp mapped onto the firmware's clock (a source without its own
+    time stamps sets it to the receive time).
     """
 
     __slots__ = ("accel_m_s2", "accel_rx_ns", "attitude_boot_ms", "attitude_rad", "attitude_rx_ns",
-                 "rates_rad_s", "updates")
+                 "attitude_sample_ns", "rates_rad_s", "updates")
 
     def __init__(self) -> None:
         self.attitude_rad = [0.0, 0.0, 0.0]   # roll, pitch, yaw
@@ -29,11 +31,16 @@ class ImuSample:
         self.attitude_rx_ns = -1              # -1: never received
         self.accel_rx_ns = -1
         self.attitude_boot_ms = 0
+        self.attitude_sample_ns = -1          # -1: never received
         self.updates = 0                      # attitude updates so far
 
     def attitude_age_ns(self, now_ns: int) -> int:
         """Age of the attitude; a very large number when none has arrived yet."""
         return now_ns - self.attitude_rx_ns if self.attitude_rx_ns >= 0 else 1 << 62
+
+    def sample_age_ns(self, now_ns: int) -> int:
+        """Age of the attitude sample itself (from its mapped time stamp), very large when none yet."""
+        return now_ns - self.attitude_sample_ns if self.attitude_sample_ns >= 0 else 1 << 62
 
     def accel_age_ns(self, now_ns: int) -> int:
         return now_ns - self.accel_rx_ns if self.accel_rx_ns >= 0 else 1 << 62

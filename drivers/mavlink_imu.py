@@ -14,13 +14,31 @@ preallocated :class:`~drivers.imu.ImuSample` in place:
 Validity. A frame with a bad CRC, a bad signature (signing on), a NaN/inf field or a
 value outside the envelope (|angle| > imu.max_angle_deg, |rate| > imu.max_rate_rad_s,
 |a| > max_accel_m_s2, |q| not ≈ 1) is counted in :class:`MavlinkImuStats` and never
-touches the sample. Sequence numbers are tracked per (system, component):
-lost = (seq − last − 1) mod 256. Over the last ``imu.seq_gap_window`` frames a sliding
-window sums lost messages, bad CRCs, invalid samples and signature failures;
+touches the sample.
+
+One autopilot. Attitude, IMU and COMMAND_ACK frames are used only from the autopilot
+(imu.autopilot_system / imu.autopilot_component; 0 = the first source whose HEARTBEAT says it is
+an autopilot: type not MAV_TYPE_GCS, autopilot not MAV_AUTOPILOT_INVALID; a 0 component alone
+takes that system's first such component; the lock holds for the run). Frames from any other
+source are ignored and counted per source (``stats.foreign``, :meth:`MavlinkImu.foreign_sources`);
+frames before the lock are counted in ``stats.unlocked``. COMPONENT_ARM_DISARM is honoured only
+from the autopilot's system or one of imu.command_systems.
+
+Sequence numbers are tracked per source by :class:`~drivers.mavlink_seq.SeqTracker`: a
+duplicate or a late (reordered) frame is dropped and counted (``duplicates``, ``late``), only a
+forward jump is loss, and a late frame takes its loss back. Over the last ``imu.seq_gap_window``
+frames a sliding window sums lost messages, bad CRCs, invalid samples and signature failures;
 :meth:`MavlinkImu.fault_reason` names the first sum at its limit (not latched: the
 loop's state machine latches). Staleness is the loop's check
 (``sample.attitude_age_ns(now)`` against imu.max_age_ms); :meth:`MavlinkImu.check`
 combines both.
+
+Sample time: the autopilot's ``time_boot_ms`` is mapped onto the local clock,
+t_local = time_boot_ms·10⁶ + ô, with ô a running estimate of (receive time − autopilot time): the
+minimum seen, leaking upwards by ``OFFSET_LEAK_PPM`` of the elapsed time (follows clock drift in
+either direction) and reset when the offset jumps by more than ``OFFSET_RESET_NS`` (an autopilot
+reboot). ``sample.attitude_sample_ns`` is t_local: the age of the sample itself, relative to the
+fastest delivery seen (a one-way link latency cannot be observed), as opposed to the receive time.
 
 Start-up: :meth:`open` sends COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL (511; param1 = message
 id, param2 = interval µs) for ATTITUDE at imu.attitude_rate_hz and HIGHRES_IMU at
@@ -56,6 +74,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from drivers.imu import ImuSample, ImuSource, ImuStats
+from drivers.mavlink_seq import DUPLICATE, LATE, SeqTracker
 from drivers.mavlink_link import (
     BadFrame,
     MavlinkCodec,
@@ -76,6 +95,7 @@ MSG_COMMAND_LONG = mavlink2.MAVLINK_MSG_ID_COMMAND_LONG
 MSG_COMMAND_ACK = mavlink2.MAVLINK_MSG_ID_COMMAND_ACK
 MSG_BAD_DATA = mavlink2.MAVLINK_MSG_ID_BAD_DATA
 MSG_UNKNOWN = mavlink2.MAVLINK_MSG_ID_UNKNOWN
+MSG_HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
 CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
 CMD_ARM_DISARM = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
 
@@ -87,6 +107,11 @@ QUAT_NORM2_TOL = 0.02           # |q|² must be within 1 ± this (float32 quater
 REQUEST_PERIOD_NS = 1_000_000_000
 REQUEST_TRIES = 10
 HIGHRES_ACCEL_BITS = 0b111      # fields_updated bits of xacc, yacc, zacc
+SEQ_RESYNC_NS = 20_000_000      # a source silent this long resynchronises its sequence number
+SEQ_SLOTS = 8                   # tracked sources: the autopilot + command senders
+FOREIGN_SLOTS = 16              # distinct foreign sources named in stats (more are summed)
+OFFSET_LEAK_PPM = 200           # time-offset estimate: upward leak per elapsed time (> clock drift)
+OFFSET_RESET_NS = 1_000_000_000  # offset jump above this → new estimate (autopilot rebooted)
 
 # fault_reason() strings (constants: the loop may call it every cycle)
 FAULT_SEQ_GAP = "imu seq gap burst"
@@ -99,8 +124,8 @@ FAULT_STALE = "imu stale"
 class MavlinkImuStats(ImuStats):
     """:class:`ImuStats` plus what only a MAVLink link has."""
 
-    __slots__ = ("acks", "arm_commands", "garbage", "malformed", "parser_errors", "requests_sent",
-                 "stream_acks", "stream_nacks")
+    __slots__ = ("acks", "arm_commands", "duplicates", "foreign", "garbage", "heartbeats", "late",
+                 "malformed", "parser_errors", "requests_sent", "stream_acks", "stream_nacks", "unlocked")
 
     def __init__(self) -> None:
         super().__init__()
@@ -112,6 +137,11 @@ class MavlinkImuStats(ImuStats):
         self.stream_nacks = 0     # refused SET_MESSAGE_INTERVAL
         self.requests_sent = 0    # SET_MESSAGE_INTERVAL commands sent
         self.arm_commands = 0     # ARM_DISARM commands accepted from a GCS
+        self.foreign = 0          # frames from a source that is not the autopilot (ignored)
+        self.unlocked = 0         # sensor frames before the autopilot lock (imu.autopilot_system = 0)
+        self.duplicates = 0       # repeated sequence numbers (dropped)
+        self.late = 0             # older sequence numbers, reordered (dropped)
+        self.heartbeats = 0       # HEARTBEATs from the autopilot
 
     def as_dict(self) -> dict[str, int]:
         d = {k: getattr(self, k) for k in ImuStats.__slots__}
@@ -231,9 +261,36 @@ class MavlinkImu(ImuSource):
         self.signature_fault = signature_fault
         self.max_chunks_per_poll = max_chunks_per_poll
         self._window = _Window(imu_cfg.seq_gap_window)
-        self._last_seq = [-1] * 65536          # per (sys << 8 | comp)
-        self.autopilot_system = 1             # learned from the first sensor frame
-        self.autopilot_component = 1
+        # the autopilot: configured, or locked on at its first HEARTBEAT (0 = not yet)
+        self.cfg_autopilot_system = imu_cfg.autopilot_system
+        self.cfg_autopilot_component = imu_cfg.autopilot_component
+        self.autopilot_system = imu_cfg.autopilot_system
+        self.autopilot_component = imu_cfg.autopilot_component
+        self.locked = imu_cfg.autopilot_system != 0 and imu_cfg.autopilot_component != 0
+        self._ap_src = (self.autopilot_system << 8 | self.autopilot_component) if self.locked else -1
+        self.lock_type = -1                   # HEARTBEAT type / autopilot of the lock (−1: configured)
+        self.lock_autopilot = -1
+        self.lock_noted = self.locked         # False until the status thread has reported the lock
+        self._command_systems = [False] * 256
+        for sysid in imu_cfg.command_systems:
+            self._command_systems[sysid] = True
+        # sequence tracking: slot per (sys << 8 | comp) of the sources we use (−1: none yet)
+        self._seq = SeqTracker(SEQ_SLOTS, SEQ_RESYNC_NS)
+        self._seq_slot = [-1] * 65536
+        self._seq_used = 0
+        # foreign sources: count per (sys << 8 | comp), the first FOREIGN_SLOTS distinct ones named
+        self._foreign_count = [0] * 65536
+        self._foreign_src = [-1] * FOREIGN_SLOTS
+        self._foreign_n = 0
+        # time_boot_ms → local clock (see the module docstring)
+        self._offset_ns = 0
+        self._offset_at_ns = -1               # −1: no estimate yet
+        # the window and rejection as they were when the loop latched a fault (latch_detail)
+        self._snap = [0, 0, 0, 0]
+        self._snap_field = ""
+        self._snap_value = 0.0
+        self._snap_limit = 0.0
+        self._snap_valid = False
         self._heard = False
         self._next_request_ns = 0
         self._request_tries = 0
@@ -395,18 +452,44 @@ class MavlinkImu(ImuSource):
         buf = msg._msgbuf
         if self.tap is not None:
             self.tap(now_ns, bytes(buf))
-        # sequence tracking per source (8-bit wrap)
         if buf[0] == mavlink2.PROTOCOL_MARKER_V2:
             seq = buf[4]
             src = (buf[5] << 8) | buf[6]
         else:
             seq = buf[2]
             src = (buf[3] << 8) | buf[4]
-        last = self._last_seq[src]
-        lost = 0 if last < 0 else (seq - last - 1) & 0xFF
-        self._last_seq[src] = seq
-        st.seq_lost += lost
         self._heard = True
+        if src != self._ap_src:
+            if mid == MSG_HEARTBEAT and not self.locked and self._try_lock(msg, src):
+                pass                    # now the autopilot: its HEARTBEAT goes on below
+            elif mid == MSG_COMMAND_LONG and (self._command_systems[src >> 8]
+                                              or (self.locked and src >> 8 == self.autopilot_system)):
+                slot = self._slot(src)
+                if slot >= 0 and self._seq.classify(slot, seq, now_ns) < 0:
+                    return 0            # a repeated / reordered command: never twice
+                self._on_command(msg)
+                return 0
+            else:
+                if not self.locked and mid != MSG_HEARTBEAT and mid != MSG_COMMAND_LONG:
+                    st.unlocked += 1
+                else:
+                    self._count_foreign(src)
+                return 0
+        # from the autopilot: sequence tracking (duplicates and late frames are dropped)
+        slot = self._seq_slot[src]
+        if slot < 0:
+            slot = self._slot(src)
+        lost = self._seq.classify(slot, seq, now_ns)
+        if lost < 0:
+            if lost == DUPLICATE:
+                st.duplicates += 1
+                return 0
+            st.late += 1
+            if lost == LATE:
+                st.seq_lost -= 1        # it had been counted lost when the sequence jumped over it
+                win.push(-1, 0, 0, 0)
+            return 0
+        st.seq_lost += lost
         if mid == MSG_ATTITUDE:
             ok = self._on_attitude(now_ns, msg, sample)
         elif mid == MSG_HIGHRES_IMU:
@@ -422,6 +505,9 @@ class MavlinkImu(ImuSource):
             ok = self._on_command(msg)
         elif mid == MSG_COMMAND_ACK:
             ok = self._on_ack(msg)
+        elif mid == MSG_HEARTBEAT:
+            st.heartbeats += 1
+            ok = 0
         else:
             st.unknown += 1
             ok = 0
@@ -431,11 +517,84 @@ class MavlinkImu(ImuSource):
             return 1
         return 0
 
-    def _learn_source(self, msg: Any) -> None:
-        if self.stats.received == 0:
-            h = msg._header
-            self.autopilot_system = h.srcSystem
-            self.autopilot_component = h.srcComponent
+    def _try_lock(self, msg: Any, src: int) -> bool:
+        """Lock on to ``src`` if its HEARTBEAT is an autopilot's and matches a configured non-zero id."""
+        if msg.type == mavlink2.MAV_TYPE_GCS or msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
+            return False
+        sysid, comp = src >> 8, src & 0xFF
+        if self.cfg_autopilot_system not in (0, sysid) or self.cfg_autopilot_component not in (0, comp):
+            return False
+        self.autopilot_system = sysid
+        self.autopilot_component = comp
+        self._ap_src = src
+        self.lock_type = msg.type
+        self.lock_autopilot = msg.autopilot
+        self.locked = True
+        return True
+
+    def _slot(self, src: int) -> int:
+        """The sequence-tracker slot of a used source (−1 when all are taken: then no tracking)."""
+        slot = self._seq_slot[src]
+        if slot < 0 and self._seq_used < SEQ_SLOTS:
+            slot = self._seq_used
+            self._seq_used += 1
+            self._seq_slot[src] = slot
+        return slot
+
+    def _count_foreign(self, src: int) -> None:
+        self.stats.foreign += 1
+        c = self._foreign_count
+        if c[src] == 0 and self._foreign_n < FOREIGN_SLOTS:
+            self._foreign_src[self._foreign_n] = src
+            self._foreign_n += 1
+        c[src] += 1
+
+    def foreign_sources(self) -> list[tuple[int, int, int]]:
+        """(system, component, frames) of every foreign source named so far (allocates: off the loop)."""
+        return [(src >> 8, src & 0xFF, self._foreign_count[src])
+                for src in self._foreign_src[:self._foreign_n]]
+
+    def foreign_text(self) -> str:
+        """'foreign 2/1: 120, 255/190: 3' or '' (allocates: for status and exit lines)."""
+        fs = self.foreign_sources()
+        if not fs:
+            return ""
+        text = "foreign " + ", ".join(f"{s}/{c}: {n}" for s, c, n in fs)
+        rest = self.stats.foreign - sum(n for _s, _c, n in fs)
+        return text + (f", others: {rest}" if rest else "")
+
+    def lock_text(self) -> str:
+        """What the link is waiting for or locked on to (allocates: for status lines)."""
+        if not self.locked:
+            want = ("any autopilot" if self.cfg_autopilot_system == 0
+                    else f"autopilot system {self.cfg_autopilot_system}")
+            return f"no autopilot HEARTBEAT yet (imu.autopilot_system = {self.cfg_autopilot_system}: {want})"
+        text = f"autopilot {self.autopilot_system}/{self.autopilot_component}"
+        if self.lock_type >= 0:
+            text += f" (locked on HEARTBEAT type {self.lock_type}, autopilot {self.lock_autopilot})"
+        return text
+
+    def take_lock_note(self) -> str:
+        """Once, after a HEARTBEAT lock: the line to log; else ''. For the status thread."""
+        if self.lock_noted or not self.locked:
+            return ""
+        self.lock_noted = True
+        return f"imu: locked on to {self.lock_text()}"
+
+    def _map_time(self, now_ns: int, boot_ms: int) -> int:
+        """Local-clock time of an autopilot sample stamped ``boot_ms`` (running offset estimate)."""
+        t = boot_ms * 1_000_000
+        off = now_ns - t
+        at = self._offset_at_ns
+        if at < 0:
+            est = off
+        else:
+            est = self._offset_ns + (now_ns - at) * OFFSET_LEAK_PPM // 1_000_000
+            if off < est or off - est > OFFSET_RESET_NS:
+                est = off
+        self._offset_ns = est
+        self._offset_at_ns = now_ns
+        return t + est
 
     def _on_attitude(self, now_ns: int, msg: Any, sample: ImuSample) -> int:
         """ATTITUDE → sample; +1 accepted, −1 invalid/out of range."""
@@ -472,7 +631,6 @@ class MavlinkImu(ImuSource):
         if abs(wx) > w or abs(wy) > w or abs(wz) > w:
             self.stats.out_of_range += 1
             return self._reject(_msg_name(msg), _ATT_FIELDS[3:], (wx, wy, wz), w)
-        self._learn_source(msg)
         att = sample.attitude_rad
         att[0] = r
         att[1] = p
@@ -483,6 +641,7 @@ class MavlinkImu(ImuSource):
         rates[2] = wz
         sample.attitude_rx_ns = now_ns
         sample.attitude_boot_ms = msg.time_boot_ms
+        sample.attitude_sample_ns = self._map_time(now_ns, msg.time_boot_ms)
         sample.updates += 1
         return 1
 
@@ -573,14 +732,35 @@ class MavlinkImu(ImuSource):
         r = self.fault_reason()
         return r if r else self.stale_reason(now_ns, sample)
 
-    def fault_detail(self) -> str:
-        """Human-readable window sums and limits (allocates: for logs and status lines only)."""
+    def latch_detail(self) -> None:
+        """Keep the window sums and the last rejection as they are now (the loop calls it when it
+        latches a fault); :meth:`fault_detail` then shows these. No allocation."""
         w = self._window
-        text = (f"last {w.n} frames: lost {w.lost} (limit {self.seq_gap_fault}), bad crc {w.bad_crc} "
-                f"(limit {self.bad_crc_fault}), invalid {w.invalid} (limit {self.invalid_fault}), "
-                f"bad signature {w.sig} (limit {self.signature_fault})")
-        if self.rejected_field:
-            v, lim = self.rejected_value, self.rejected_limit
+        snap = self._snap
+        snap[0] = w.lost
+        snap[1] = w.bad_crc
+        snap[2] = w.invalid
+        snap[3] = w.sig
+        self._snap_field = self.rejected_field
+        self._snap_value = self.rejected_value
+        self._snap_limit = self.rejected_limit
+        self._snap_valid = True
+
+    def fault_detail(self, latched: bool = True) -> str:
+        """Human-readable window sums and limits (allocates: for logs and status lines only): as
+        they were at the last :meth:`latch_detail` (``latched``, when there was one), else now."""
+        w = self._window
+        if latched and self._snap_valid:
+            lost, bad, inv, sig = self._snap
+            field, value, limit = self._snap_field, self._snap_value, self._snap_limit
+        else:
+            lost, bad, inv, sig = w.lost, w.bad_crc, w.invalid, w.sig
+            field, value, limit = self.rejected_field, self.rejected_value, self.rejected_limit
+        text = (f"last {w.n} frames: lost {lost} (limit {self.seq_gap_fault}), bad crc {bad} "
+                f"(limit {self.bad_crc_fault}), invalid {inv} (limit {self.invalid_fault}), "
+                f"bad signature {sig} (limit {self.signature_fault})")
+        if field:
+            v, lim = value, limit
             why = "not finite" if lim == math.inf else f"limit ±{lim:g}"
-            text += f"; last rejected: {self.rejected_field} = {v!r} ({why})"
+            text += f"; last rejected: {field} = {v!r} ({why})"
         return text

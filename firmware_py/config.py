@@ -252,6 +252,11 @@ class ImuConfig:
     seq_gap_window: int
     signing_key_hex: str
     serial_baud: int
+    # the one autopilot whose attitude/IMU is used (0 = lock on to the first autopilot HEARTBEAT)
+    autopilot_system: int = 0
+    autopilot_component: int = 0
+    # systems besides the autopilot's own whose COMPONENT_ARM_DISARM is honoured (e.g. a GCS)
+    command_systems: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -458,7 +463,13 @@ def _imu(t: _Table) -> ImuConfig:
         seq_gap_window=t.integer("seq_gap_window", default=100, lo=1),
         signing_key_hex=key,
         serial_baud=t.integer("serial_baud", default=921600, lo=9600),
+        autopilot_system=t.integer("autopilot_system", default=0, lo=0, hi=255),
+        autopilot_component=t.integer("autopilot_component", default=0, lo=0, hi=255),
+        command_systems=tuple(t.int_list("command_systems", default=[])),
     )
+    for sysid in c.command_systems:
+        if not 1 <= sysid <= 255:
+            raise t.fail("command_systems", "system ids 1..255", sysid)
     t.reject_unknown()
     return c
 

@@ -80,14 +80,14 @@ def _stream(seed: int, n: int) -> list[bytes]:
         hri = ap.encode(HRI(k * 1000, rng.uniform(-20, 20), 0.0 if r < 0.2 else rng.uniform(-20, 20),
                             rng.uniform(-20, 20), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
                             rng.choice([0, 0b111, 0b011, 0b111111]), 0))
-        if r < 0.55:
-            out += [hri, att]
+        if r < 0.55:                                     # in sequence order (a reordered frame is late)
+            out += [att, hri]
         elif r < 0.62:                                   # bad CRC
             b = bytearray(att)
             b[-1] ^= 0x40
             out += [hri, bytes(b)]
         elif r < 0.67:                                   # two frames in one chunk
-            out.append(hri + att)
+            out.append(att + hri)
         elif r < 0.72:                                   # split across chunks
             c = rng.randrange(1, len(att))
             out += [att[:c], att[c:], hri]

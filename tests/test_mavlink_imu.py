@@ -358,7 +358,7 @@ def test_replayed_signed_frame_is_rejected(mem_rig: Callable[..., Rig]) -> None:
 # ---- GCS arm/disarm ------------------------------------------------------------------------
 
 def test_arm_disarm_command_is_acked_and_pending(mem_rig: Callable[..., Rig]) -> None:
-    rig = mem_rig()
+    rig = mem_rig(command_systems=(250,))
     gcs = MavlinkCodec(250, 190)
     sysid, compid = rig.imu.system_id, rig.imu.component_id
     arm = gcs.mav.command_long_encode(sysid, compid, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0,
