@@ -285,6 +285,8 @@ class MavlinkImu(ImuSource):
         # time_boot_ms → local clock (see the module docstring)
         self._offset_ns = 0
         self._offset_at_ns = -1               # −1: no estimate yet
+        self._att_rx_ns = -1                  # receive time of the previous attitude sample
+        self.attitude_interval_ns = 1 << 62   # between the last two attitude samples (receive times)
         # the window and rejection as they were when the loop latched a fault (latch_detail)
         self._snap = [0, 0, 0, 0]
         self._snap_field = ""
@@ -574,6 +576,28 @@ class MavlinkImu(ImuSource):
             text += f" (locked on HEARTBEAT type {self.lock_type}, autopilot {self.lock_autopilot})"
         return text
 
+    @property
+    def ready_to_arm(self) -> bool:
+        """The autopilot is known and its attitude comes often enough for imu.max_age_ms (an
+        autopilot that ignores SET_MESSAGE_INTERVAL and stays at 50 Hz never is)."""
+        return self.locked and self.attitude_interval_ns <= self.max_age_ns
+
+    def arm_block_text(self) -> str:
+        """Why :attr:`ready_to_arm` is False ('' when it is True); allocates: for status lines."""
+        if not self.locked:
+            return self.lock_text()
+        if self.attitude_interval_ns >= 1 << 61:
+            text = f"no attitude stream from autopilot {self.autopilot_system}/{self.autopilot_component} yet"
+        elif self.attitude_interval_ns > self.max_age_ns:
+            text = (f"attitude every {self.attitude_interval_ns / 1e6:.1f} ms from autopilot "
+                    f"{self.autopilot_system}/{self.autopilot_component}, imu.max_age_ms = "
+                    f"{self.cfg.max_age_ms:g} (stream requests acknowledged: "
+                    f"{self.stats.stream_acks}/{len(self.streams)})")
+        else:
+            return ""
+        foreign = self.foreign_text()
+        return f"{text}; {foreign}" if foreign else text
+
     def take_lock_note(self) -> str:
         """Once, after a HEARTBEAT lock: the line to log; else ''. For the status thread."""
         if self.lock_noted or not self.locked:
@@ -642,6 +666,9 @@ class MavlinkImu(ImuSource):
         sample.attitude_rx_ns = now_ns
         sample.attitude_boot_ms = msg.time_boot_ms
         sample.attitude_sample_ns = self._map_time(now_ns, msg.time_boot_ms)
+        if self._att_rx_ns >= 0 and now_ns > self._att_rx_ns:
+            self.attitude_interval_ns = now_ns - self._att_rx_ns
+        self._att_rx_ns = now_ns
         sample.updates += 1
         return 1
 

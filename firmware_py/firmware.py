@@ -151,7 +151,8 @@ class Firmware:
         self.cycle = 0
         self.state = State.IDLE
         self.fault_now = 0              # this cycle's fault evaluation (0 = clean)
-        self.imu_age_ns = 1 << 62
+        self.imu_age_ns = 1 << 62       # receive → step delay of the attitude the step used
+        self.imu_sample_age_ns = 1 << 62  # age of that sample itself (its autopilot time stamp)
         self.max_abs_torque_nm = 0.0    # max |actuator torque| since the status thread last reset it
         self.exceptions = 0
         self.last_exception = ""
@@ -169,6 +170,12 @@ class Firmware:
         # from a GCS: MavlinkImu.take_arm_request); polled each cycle.
         take = getattr(imu, "take_arm_request", None)
         self._take_arm: Callable[[], int] | None = take if callable(take) else None
+        # Optional: keep the IMU's fault window as it is when a fault latches (MavlinkImu.latch_detail)
+        latch = getattr(imu, "latch_detail", None)
+        self._latch_imu: Callable[[], None] | None = latch if callable(latch) else None
+        # Optional: the IMU source's own arming condition (MavlinkImu.ready_to_arm: the autopilot is
+        # known and its attitude rate fits imu.max_age_ms)
+        self._imu_arm_ok = hasattr(imu, "ready_to_arm")
 
     # ----------------------------------------------------------- wiring ---
     @staticmethod
@@ -295,6 +302,7 @@ class Firmware:
         active = prev is _ARMED or prev is _AIRBORNE
         age = s.attitude_age_ns(now)
         self.imu_age_ns = age
+        self.imu_sample_age_ns = s.sample_age_ns(now)
         r = imu.fault_reason()
         if r:
             fault, reason = FaultCode.IMU_INVALID, r
@@ -357,7 +365,8 @@ class Firmware:
                 sm.request_arm()
             elif req < 0:
                 sm.request_disarm()
-        can_arm = all_ready and not fault and age <= self.max_age_ns and accel_fresh
+        can_arm = all_ready and not fault and age <= self.max_age_ns and accel_fresh and (
+            not self._imu_arm_ok or bool(imu.ready_to_arm))  # type: ignore[attr-defined]
         acc_norm = math.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]) if accel_fresh else 0.0
         state = sm.update(now, fault, reason, acc_norm, accel_fresh, can_arm)
         self.state = state
@@ -427,6 +436,8 @@ class Firmware:
 
     # ---------------------------------------------------------- helpers ---
     def _on_transition(self, prev: State, state: State) -> None:
+        if state is _FAULT and self._latch_imu is not None:
+            self._latch_imu()
         if state is _AIRBORNE:
             self.law_state.reset()          # a new flight starts with L̂ = 0
             self.ref.set_level()

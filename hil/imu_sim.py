@@ -21,6 +21,21 @@ firmware sees silence, then a sequence gap), NAN (attitude fields NaN), LATENCY_
 (value = extra seconds), BAD_CRC (CRC bytes flipped), SEQ_GAP (each frame dropped with
 probability value, from a separate RNG so the noise sequence does not change), GARBAGE
 (value bytes of random junk each tick).
+
+What real peers do (all off by default, each from its own seeded RNG so the measurement noise
+does not change):
+
+* ``heartbeat_rate_hz``: HEARTBEAT (type ``mav_type``, autopilot ``mav_autopilot``) at the first
+  tick and then at this rate (0 = none; real autopilots send 1 Hz; the HIL rig turns it on);
+* ``clock_drift_ppm``: the autopilot's crystal runs fast by this much: its sample periods are
+  period / (1 + ppm·10⁻⁶) on the tick clock and its time stamps (t − boot)·(1 + ppm·10⁻⁶);
+* ``ignore_message_interval``: SET_MESSAGE_INTERVAL is neither honoured nor acknowledged (the
+  configured default rates stay, e.g. 50 Hz);
+* ``foreign_system``: a second MAVLink system on the link (a GCS, a second vehicle, a replayed log)
+  sending, with every ATTITUDE of the autopilot, its own ATTITUDE (``foreign_mirror``: the mirror
+  image, −angles and −rates) and a 1 Hz HEARTBEAT (``foreign_is_autopilot``: an autopilot's, else a
+  GCS's);
+* ``duplicate_prob`` / ``reorder_prob``: each datagram is sent twice / swapped with the next one.
 """
 
 from __future__ import annotations
@@ -89,6 +104,17 @@ class ImuSimConfig:
     signing_timestamp: int = 0       # 10 µs units; outgoing signatures start here (+ sim time)
     boot_ns: int = 0                 # sim time of the autopilot's boot (time_boot_ms = 0)
     faults: tuple[ImuFault, ...] = field(default_factory=tuple)
+    heartbeat_rate_hz: float = 0.0
+    mav_type: int = mavlink2.MAV_TYPE_GROUND_ROVER
+    mav_autopilot: int = mavlink2.MAV_AUTOPILOT_PX4
+    clock_drift_ppm: float = 0.0
+    ignore_message_interval: bool = False
+    foreign_system: int = 0          # 0 = no second system on the link
+    foreign_component: int = 1
+    foreign_mirror: bool = True
+    foreign_is_autopilot: bool = True
+    duplicate_prob: float = 0.0
+    reorder_prob: float = 0.0
 
 
 def specific_force_body(attitude_rad: Sequence[float], accel_world_m_s2: Sequence[float],
@@ -116,7 +142,8 @@ def euler_to_quaternion(r: float, p: float, y: float) -> tuple[float, float, flo
 
 
 class ImuSimStats:
-    __slots__ = ("acks_sent", "bytes_sent", "commands", "corrupted", "dropped", "generated", "sent")
+    __slots__ = ("acks_sent", "bytes_sent", "commands", "corrupted", "dropped", "duplicated", "foreign_sent",
+                 "generated", "heartbeats", "ignored_commands", "reordered", "sent")
 
     def __init__(self) -> None:
         self.generated = 0     # frames sampled
@@ -126,6 +153,11 @@ class ImuSimStats:
         self.bytes_sent = 0
         self.commands = 0      # COMMAND_LONGs handled
         self.acks_sent = 0
+        self.heartbeats = 0
+        self.foreign_sent = 0  # frames of the second system
+        self.duplicated = 0
+        self.reordered = 0
+        self.ignored_commands = 0
 
     def as_dict(self) -> dict[str, int]:
         return {k: getattr(self, k) for k in self.__slots__}
@@ -140,9 +172,15 @@ class ImuSimulator:
         key = parse_signing_key(cfg.signing_key_hex)
         self.codec = MavlinkCodec(cfg.system_id, cfg.component_id, key, cfg.signing_timestamp)
         self.signed = key is not None
-        seeds = np.random.SeedSequence(cfg.seed).spawn(2)
+        seeds = np.random.SeedSequence(cfg.seed).spawn(3)
         self.rng = np.random.default_rng(seeds[0])
         self.fault_rng = np.random.default_rng(seeds[1])
+        self.wire_rng = np.random.default_rng(seeds[2])    # duplicates / reordering
+        self.drift = 1.0 + cfg.clock_drift_ppm * 1e-6
+        self.foreign: MavlinkCodec | None = (MavlinkCodec(cfg.foreign_system, cfg.foreign_component)
+                                             if cfg.foreign_system else None)
+        self._next_heartbeat_ns: int | None = None
+        self._held: bytes | None = None                     # reorder: waits for the next datagram
         self.faults: list[ImuFault] = list(cfg.faults)
         self.default_rates_hz = {MSG_ATTITUDE: cfg.attitude_rate_hz,
                                  MSG_ATTITUDE_QUATERNION: cfg.quaternion_rate_hz,
@@ -193,7 +231,7 @@ class ImuSimulator:
             rate = self.rates_hz[msg_id]
             if rate <= 0.0:
                 continue
-            period_ns = round(1e9 / rate)
+            period_ns = round(1e9 / (rate * self.drift))
             due = self._next_due_ns[msg_id]
             if due is None or due < now_ns - period_ns:
                 due = now_ns                      # (re)start, or skip samples missed in a pause
@@ -201,6 +239,9 @@ class ImuSimulator:
                 self._sample(msg_id, due, t_s, attitude_rad, rates_rad_s, specific_force_m_s2)
                 due += period_ns
             self._next_due_ns[msg_id] = due
+        if self.cfg.heartbeat_rate_hz > 0.0 and (self._next_heartbeat_ns is None
+                                                 or now_ns >= self._next_heartbeat_ns):
+            self._heartbeats(now_ns)
         garbage = self._fault(ImuFaultKind.GARBAGE, t_s)
         if garbage is not None and garbage.value >= 1.0:
             junk = self.fault_rng.integers(0, 256, int(garbage.value), dtype=np.uint8).tobytes()
@@ -208,14 +249,64 @@ class ImuSimulator:
             self.stats.bytes_sent += len(junk)
         return self._deliver(now_ns)
 
+    def _heartbeats(self, now_ns: int) -> None:
+        cfg = self.cfg
+        self._next_heartbeat_ns = now_ns + round(1e9 / cfg.heartbeat_rate_hz)
+        hb = self.codec.mav.heartbeat_encode(cfg.mav_type, cfg.mav_autopilot, 0, 0,
+                                             mavlink2.MAV_STATE_ACTIVE, 3)
+        self._queue.append((now_ns + self.latency_ns, self.codec.encode(hb)))
+        self.stats.heartbeats += 1
+        f = self.foreign
+        if f is not None:
+            if cfg.foreign_is_autopilot:
+                hb = f.mav.heartbeat_encode(cfg.mav_type, cfg.mav_autopilot, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3)
+            else:
+                hb = f.mav.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                                            mavlink2.MAV_STATE_ACTIVE, 3)
+            self._queue.append((now_ns + self.latency_ns, f.encode(hb)))
+            self.stats.foreign_sent += 1
+
     def _deliver(self, now_ns: int) -> int:
         n = 0
         q = self._queue
+        cfg = self.cfg
+        wire = cfg.duplicate_prob > 0.0 or cfg.reorder_prob > 0.0
         while q and q[0][0] <= now_ns:
             data = q.popleft()[1]
-            self.transport.write(data)
-            self.stats.sent += 1                  # includes COMMAND_ACKs
-            self.stats.bytes_sent += len(data)
+            if wire:
+                n += self._write_quirky(data)
+                continue
+            self._write(data)
+            n += 1
+        if self._held is not None and not q:      # nothing to swap with: do not hold it back longer
+            held, self._held = self._held, None
+            self._write(held)
+            n += 1
+        return n
+
+    def _write(self, data: bytes) -> None:
+        self.transport.write(data)
+        self.stats.sent += 1                      # includes COMMAND_ACKs and HEARTBEATs
+        self.stats.bytes_sent += len(data)
+
+    def _write_quirky(self, data: bytes) -> int:
+        """One datagram through a link that duplicates and reorders (UDP)."""
+        cfg = self.cfg
+        rng = self.wire_rng
+        n = 0
+        if self._held is None and rng.random() < cfg.reorder_prob:
+            self._held = data                     # goes out after the next one
+            return 0
+        self._write(data)
+        n += 1
+        if rng.random() < cfg.duplicate_prob:
+            self._write(data)
+            self.stats.duplicated += 1
+            n += 1
+        if self._held is not None:
+            held, self._held = self._held, None
+            self._write(held)
+            self.stats.reordered += 1
             n += 1
         return n
 
@@ -230,6 +321,8 @@ class ImuSimulator:
         boot_ns = t_ns - cfg.boot_ns
         if boot_ns < 0:
             boot_ns = 0
+        if self.drift != 1.0:
+            boot_ns = round(boot_ns * self.drift)
         mav = self.codec.mav
         rb = cfg.rate_bias_rad_s
         nr = rng.normal(0.0, 1.0, 3) * cfg.rate_noise_rad_s if cfg.rate_noise_rad_s > 0.0 else (0.0, 0.0, 0.0)
@@ -254,6 +347,12 @@ class ImuSimulator:
                 if nan:
                     r = p = y = math.nan
                 data = self.codec.encode_values(_ATTITUDE, (tb, r, p, y, wx, wy, wz))
+                f = self.foreign
+                if f is not None:
+                    m = -1.0 if cfg.foreign_mirror else 1.0
+                    other = f.encode_values(_ATTITUDE, (tb, m * r, m * p, m * y, m * wx, m * wy, m * wz))
+                    self._queue.append((t_ns + self.latency_ns, other))
+                    self.stats.foreign_sent += 1
             else:
                 qw, qx, qy, qz = euler_to_quaternion(r, p, y)
                 if nan:
@@ -296,6 +395,9 @@ class ImuSimulator:
         if msg.target_system not in (0, cfg.system_id) or msg.target_component not in (0, cfg.component_id):
             return
         self.stats.commands += 1
+        if cfg.ignore_message_interval and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self.stats.ignored_commands += 1
+            return
         result = mavlink2.MAV_RESULT_UNSUPPORTED
         if msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id = int(msg.param1)

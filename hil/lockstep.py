@@ -210,6 +210,15 @@ class HilResult:
                 res["applied_torque_zero_after_fault_ms"] = (
                     round((zero - t_fault) / 1e6, 3) if zero is not None else None)
             achieved = "fault_zero_torque" if not why else "failed"
+        elif ex.outcome == "never_arms":
+            armed = [k for k, st in enumerate(self.series.state) if st in (State.ARMED, State.AIRBORNE)]
+            if armed:
+                why.append(f"{State(self.series.state[armed[0]]).name} at "
+                           f"{self.series.t_ns[armed[0]] / 1e6:.1f} ms")
+            last = self.last_nonzero_torque_frame_ns()
+            if last is not None:
+                why.append(f"non-zero torque frame at {last / 1e6:.1f} ms")
+            achieved = "never_arms" if not why else "failed"
         else:
             if t_fault is not None:
                 why.append(f"FAULT at {t_fault / 1e6:.1f} ms: {self.fault_reason}")
@@ -374,7 +383,10 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
         "driver_garbage_frames": sum(d.stats.garbage_frames for d in drivers),
         "driver_unknown_frames": sum(d.stats.unknown_frames for d in drivers),
         "imu": {"sent": imu_rig.sim.stats.sent, "dropped": imu_rig.sim.stats.dropped,
-                "accepted": imu.stats.received, "invalid": imu.stats.invalid},
+                "accepted": imu.stats.received, "invalid": imu.stats.invalid,
+                "foreign": imu.stats.foreign, "duplicates": imu.stats.duplicates, "late": imu.stats.late,
+                "seq_lost": imu.stats.seq_lost, "sim_foreign_sent": imu_rig.sim.stats.foreign_sent,
+                "sim_duplicated": imu_rig.sim.stats.duplicated, "sim_reordered": imu_rig.sim.stats.reordered},
         "peak_wheel_speed_rad_s": float(np.max(np.abs(np.asarray(ser.wheel_speed_rad_s))))
         if ser.wheel_speed_rad_s else 0.0,
         "seed": seed,

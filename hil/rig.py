@@ -332,7 +332,11 @@ def imu_sim_config(sc: Scenario, seed: int) -> ImuSimConfig:
                         attitude_noise_rad=math.radians(m.noise_attitude_deg),
                         rate_noise_rad_s=m.noise_rate_rad_s,
                         accel_noise_m_s2=m.noise_accel_m_s2, rate_bias_rad_s=(b[0], b[1], b[2]),
-                        latency_s=m.latency_ms / 1e3, seed=seed, faults=tuple(faults))
+                        latency_s=m.latency_ms / 1e3, seed=seed, faults=tuple(faults),
+                        clock_drift_ppm=m.clock_drift_ppm, heartbeat_rate_hz=m.heartbeat_rate_hz,
+                        system_id=m.system_id, ignore_message_interval=m.ignore_message_interval,
+                        foreign_system=m.foreign_system, foreign_mirror=m.foreign_mirror,
+                        duplicate_prob=m.duplicate_prob, reorder_prob=m.reorder_prob)
 
 
 class ImuRig:

@@ -15,11 +15,14 @@ File layout (all keys except ``description`` and ``[expect] outcome`` have defau
     [robot]   dynamics ("paper"|"rigid"), wheel_momentum, speed_limit, lag_ms, steering_dynamics,
               module_inertia_kgm2, inertia_scale, substeps
     [imu]     noise_attitude_deg, noise_rate_rad_s, noise_accel_m_s2, bias_rate_rad_s (3),
-              latency_ms, rate_hz
+              latency_ms, rate_hz (the autopilot's rate until SET_MESSAGE_INTERVAL is honoured),
+              clock_drift_ppm, heartbeat_rate_hz, system_id, ignore_message_interval,
+              foreign_system (a second MAVLink system, 0 = none), foreign_mirror,
+              duplicate_prob, reorder_prob
     [firmware] wheel_speed_limit_rad_s (overrides robot.wheel_speed_limit_rad_s of the config),
               steering ("fixed"|"reconfig": control.steering.mode), steering_choose ("release"|
               "continuous": control.steering.choose), body_box (control.body_box)
-    [expect]  outcome = "lands_upright" | "rides_through" | "fault_zero_torque"
+    [expect]  outcome = "lands_upright" | "rides_through" | "fault_zero_torque" | "never_arms"
               settle_deg ("5"|"2"|"1"|"0.5"), within_ms (settle deadline after release),
               upright_deg (|roll|, |pitch| at impact), detect_ms (fault → FAULT deadline)
     [[fault]] kind = imu_dropout | imu_nan | imu_latency | heartbeat_loss | driver_error |
@@ -32,6 +35,8 @@ Outcomes:
 - ``rides_through``: the same, with faults injected that the firmware must tolerate.
 - ``fault_zero_torque``: FAULT within ``detect_ms`` of the first injection, and no non-zero torque
   frame from the firmware later than one control period after entering FAULT.
+- ``never_arms``: the firmware (asked to arm at start) never leaves IDLE for ARMED/AIRBORNE and no
+  non-zero torque frame is ever sent (no usable attitude stream).
 """
 
 from __future__ import annotations
@@ -45,7 +50,7 @@ from hil.metrics import SETTLE_THRESHOLDS_DEG
 from hil.robot import RobotFeatures, Throw
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
-OUTCOMES = ("lands_upright", "rides_through", "fault_zero_torque")
+OUTCOMES = ("lands_upright", "rides_through", "fault_zero_torque", "never_arms")
 FAULT_KINDS = ("imu_dropout", "imu_nan", "imu_latency", "heartbeat_loss", "driver_error", "can_drop",
                "can_flood", "bus_off")
 _MOTOR_FAULTS = ("heartbeat_loss", "driver_error")
@@ -62,6 +67,14 @@ class ImuEffects:
     bias_rate_rad_s: tuple[float, ...] = (0.0, 0.0, 0.0)
     latency_ms: float = 0.0
     rate_hz: float = 1000.0
+    clock_drift_ppm: float = 0.0
+    heartbeat_rate_hz: float = 1.0
+    system_id: int = 1
+    ignore_message_interval: bool = False
+    foreign_system: int = 0
+    foreign_mirror: bool = True
+    duplicate_prob: float = 0.0
+    reorder_prob: float = 0.0
 
     @property
     def ideal(self) -> bool:
@@ -101,6 +114,8 @@ class Expectation:
     def describe(self) -> str:
         if self.outcome == "fault_zero_torque":
             return f"FAULT within {self.detect_ms:g} ms, zero torque within one period"
+        if self.outcome == "never_arms":
+            return "never arms, zero torque throughout (no usable autopilot attitude)"
         verb = "rides through, lands" if self.outcome == "rides_through" else "lands"
         return (f"{verb} upright (|roll|,|pitch| <= {self.upright_deg:g} deg at impact), "
                 f"inside {self.settle_deg} deg within {self.within_ms:g} ms")
@@ -181,6 +196,14 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
         bias_rate_rad_s=m.vector("bias_rate_rad_s", 3, default=[0.0, 0.0, 0.0], lo=-1.0, hi=1.0),
         latency_ms=m.number("latency_ms", default=0.0, lo=0.0, hi=100.0),
         rate_hz=m.number("rate_hz", default=1000.0, lo=10.0, hi=10000.0),
+        clock_drift_ppm=m.number("clock_drift_ppm", default=0.0, lo=-1000.0, hi=1000.0),
+        heartbeat_rate_hz=m.number("heartbeat_rate_hz", default=1.0, lo=0.0, hi=100.0),
+        system_id=m.integer("system_id", default=1, lo=1, hi=255),
+        ignore_message_interval=m.boolean("ignore_message_interval", default=False),
+        foreign_system=m.integer("foreign_system", default=0, lo=0, hi=255),
+        foreign_mirror=m.boolean("foreign_mirror", default=True),
+        duplicate_prob=m.number("duplicate_prob", default=0.0, lo=0.0, hi=1.0),
+        reorder_prob=m.number("reorder_prob", default=0.0, lo=0.0, hi=1.0),
     )
     m.reject_unknown()
 

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.mavlink_imu import MavlinkImu
+from drivers.mavlink_imu import OFFSET_LEAK_PPM, MavlinkImu
 from drivers.mavlink_link import MemoryLink
 from drivers.odrive import OdriveDriver
 from firmware_py.assembly import build_firmware, motor_groups
@@ -321,3 +321,80 @@ def test_mixed_protocols_odrive_hubs_and_mit_steering(cfg: Config, raw_cfg: dict
             b.shutdown()
         odrv.bus.shutdown()
         mit_sim.bus.shutdown()
+
+
+# ---- one autopilot, the fault window at latch, the sample's own age ------------------------------
+
+def test_a_link_that_only_hears_a_foreign_system_never_arms_and_says_why(cfg: Config) -> None:
+    from firmware_py.commands.run import status_line
+
+    r = Rig(cfg, ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0, system_id=2))
+    r.fw.arm()
+    assert r.cycles(500) is State.IDLE
+    assert r.fw.sample.updates == 0 and r.fw.max_abs_torque_nm == 0.0
+    line = status_line(r.fw, 0, 1.0)
+    assert "arm pending" in line and "no attitude stream from autopilot 1/1 yet" in line
+    assert "foreign 2/1: " in line
+
+
+def test_mirrored_second_system_does_not_change_a_single_torque(cfg: Config) -> None:
+    def torques(sim_cfg: ImuSimConfig) -> list[list[float]]:
+        r = Rig(cfg, sim_cfg)
+        r.airborne()
+        out = []
+        for _ in range(50):
+            r.cycles(1)
+            out.append(list(r.fw.actuator_nm))
+        assert r.fw.state is State.AIRBORNE
+        return out
+
+    base = ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0)
+    clean = torques(base)
+    mirrored = torques(replace(base, foreign_system=2, foreign_mirror=True))
+    assert any(abs(v) > 0.1 for row in clean for v in row)
+    assert mirrored == clean
+
+
+def test_fault_text_shows_the_window_at_latch_and_stale_faults_carry_none(cfg: Config) -> None:
+    from firmware_py.commands.run import fault_text
+
+    r = Rig(cfg, ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0,
+                              faults=(ImuFault(ImuFaultKind.SEQ_GAP, 0.4, 0.45, 0.6),)))
+    r.airborne()
+    for _ in range(200):
+        if r.cycles(1) is State.FAULT:
+            break
+    assert r.fw.sm.fault_code is FaultCode.IMU_INVALID
+    text = fault_text(r.fw)
+    latched = r.fw.imu.fault_detail()
+    lost_at_latch = int(text.split("lost ")[1].split(" ")[0])
+    assert lost_at_latch >= cfg.imu.seq_gap_fault
+    r.cycles(300)                                   # the window has long been clean again
+    assert r.fw.imu.fault_detail(latched=False).startswith(f"last {cfg.imu.seq_gap_window} frames: lost 0 ")
+    assert fault_text(r.fw) == text and r.fw.imu.fault_detail() == latched
+    # a stale IMU: no frame window in the text
+    s = Rig(cfg, ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0,
+                              faults=(ImuFault(ImuFaultKind.LATENCY_SPIKE, 0.4, 0.401, 0.05),)))
+    s.airborne()
+    for _ in range(200):
+        if s.cycles(1) is State.FAULT:
+            break
+    assert s.fw.sm.fault_code is FaultCode.IMU_STALE
+    assert fault_text(s.fw) == "IMU_STALE: imu attitude stale"
+
+
+def test_status_line_age_is_the_samples_own_age_not_the_receive_delay(cfg: Config) -> None:
+    """The simulator stamps each sample at its sampling instant and delivers it 2 ms later (the
+    first samples 0 ms late: the offset estimate learns the fastest delivery as 0)."""
+    from firmware_py.commands.run import status_line
+
+    r = Rig(cfg, ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0,
+                              faults=(ImuFault(ImuFaultKind.LATENCY_SPIKE, 0.1, 0.3, 0.002),)))
+    r.cycles(50)
+    r.cycles(150)                                   # inside the 2 ms extra latency
+    assert r.fw.imu_age_ns == 0                     # just received: the old "age"
+    # but sampled 2 ms ago, less the estimate's leak (OFFSET_LEAK_PPM of the 100 ms since the change)
+    leak_ns = OFFSET_LEAK_PPM * 100 * P_NS // 1_000_000
+    assert 2 * P_NS - leak_ns - 1000 <= r.fw.imu_sample_age_ns <= 2 * P_NS
+    line = status_line(r.fw, 0, 1.0)
+    assert "(rx→step 0.00 ms)" in line and f"age {r.fw.imu_sample_age_ns / 1e6:.2f} ms" in line

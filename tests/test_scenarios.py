@@ -111,3 +111,20 @@ def test_rides_through_scenarios_really_had_the_fault(cfg: Config) -> None:
     flood = _flown(cfg, "can-flood").summary()
     assert flood["flood_frames"] > 500
     assert flood["driver_garbage_frames"] > 100 and flood["driver_unknown_frames"] > 100
+
+
+def test_mavlink_scenarios_really_had_the_peer_behaviour(cfg: Config) -> None:
+    second = _flown(cfg, "imu-second-system").extra["imu"]
+    assert second["foreign"] == second["sim_foreign_sent"] > 500
+    only = _flown(cfg, "imu-foreign-only")
+    assert only.extra["imu"]["accepted"] == 0 and only.extra["imu"]["foreign"] > 500
+    assert State.ARMED not in only.series.state
+    dup = _flown(cfg, "imu-udp-duplicates").extra["imu"]
+    assert dup["duplicates"] == dup["sim_duplicated"] > 20
+    assert dup["late"] == dup["sim_reordered"] > 10
+    assert dup["seq_lost"] == 0
+    ignored = _flown(cfg, "imu-ignores-interval")
+    assert ignored.extra["imu"]["accepted"] < 100              # 50 Hz for the whole run
+    assert State.ARMED not in ignored.series.state
+    honoured = _flown(cfg, "imu-default-50hz").extra["imu"]
+    assert honoured["accepted"] > 900                          # 1 kHz after the request

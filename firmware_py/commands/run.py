@@ -55,31 +55,46 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def fault_text(fw: Firmware) -> str:
-    """'CODE: reason', plus the IMU driver's detail (which field, value, limit) for an IMU fault."""
+    """'CODE: reason', plus for an invalid-IMU fault the IMU driver's detail (the frame window as it
+    was when the fault latched; which field, value, limit). A stale IMU carries no window."""
     text = f"{FaultCode(fw.sm.fault_code).name}: {fw.sm.fault_reason}"
     detail = getattr(fw.imu, "fault_detail", None)
-    if fw.sm.fault_reason.startswith("imu") and callable(detail):
+    if fw.sm.fault_code == FaultCode.IMU_INVALID and callable(detail):
         extra = detail()
         if extra and extra != fw.sm.fault_reason:
             text += f" [{extra}]"
     return text
 
 
+def _ms(ns: int) -> str:
+    return f"{ns / 1e6:.2f} ms" if 0 <= ns < (1 << 61) else "none"
+
+
+def imu_text(fw: Firmware) -> str:
+    """'' or what the IMU link ignored: '  foreign 2/1: 120' (MAVLink: other systems on the link)."""
+    foreign = getattr(fw.imu, "foreign_text", None)
+    text = foreign() if callable(foreign) else ""
+    return f"  {text}" if text else ""
+
+
 def status_line(fw: Firmware, prev_updates: int, dt_s: float) -> str:
-    """One line: state (+ fault), IMU rate and age, overruns, max |actuator torque| since last line."""
+    """One line: state (+ fault), IMU rate, sample age (autopilot time stamp) and receive → step
+    delay, overruns, max |actuator torque| since last line, foreign MAVLink sources."""
     s = fw.state
     imu_hz = (fw.sample.updates - prev_updates) / dt_s if dt_s > 0 else 0.0
-    age = fw.imu_age_ns
-    age_txt = f"{age / 1e6:.2f} ms" if age < (1 << 61) else "none"
     fault = ""
     if s is State.FAULT:
         fault = f"  fault {fault_text(fw)}"
     elif fw.sm.arm_pending:
-        fault = "  (arm pending: waiting for IMU and drivers)"
+        block = getattr(fw.imu, "arm_block_text", None)
+        text = block() if callable(block) else ""
+        why = f"; imu: {text}" if text else ""
+        fault = f"  (arm pending: waiting for IMU and drivers{why})"
     torque = fw.max_abs_torque_nm
     fw.max_abs_torque_nm = 0.0
-    return (f"state {State(s).name:<8} imu {imu_hz:6.0f} Hz age {age_txt}  overruns {fw.stats.overruns}"
-            f"  max torque {torque:6.2f} N·m{fault}")
+    return (f"state {State(s).name:<8} imu {imu_hz:6.0f} Hz age {_ms(fw.imu_sample_age_ns)} "
+            f"(rx→step {_ms(fw.imu_age_ns)})  overruns {fw.stats.overruns}"
+            f"  max torque {torque:6.2f} N·m{imu_text(fw)}{fault}")
 
 
 class StatusPrinter:
@@ -97,7 +112,12 @@ class StatusPrinter:
     def _run(self) -> None:
         prev = self.fw.sample.updates
         t_prev = time.monotonic()
+        note = getattr(self.fw.imu, "take_lock_note", None)
         while not self._stop.wait(self.interval_s):
+            if callable(note):
+                text = note()
+                if text:
+                    print(text, flush=True)
             now = time.monotonic()
             line = status_line(self.fw, prev, now - t_prev)
             prev, t_prev = self.fw.sample.updates, now
@@ -177,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
     st = fw.stats
     print(f"agro run: stopped in state {State(fw.state).name}"
           + (f" (fault {fault_text(fw)})"
-             if fw.state is State.FAULT else ""), flush=True)
+             if fw.state is State.FAULT else "") + imu_text(fw), flush=True)
     print(st.one_line(), flush=True)
     if fw.exceptions:
         print(f"exceptions in the step: {fw.exceptions} (last: {fw.last_exception})", file=sys.stderr)
