@@ -74,7 +74,6 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from drivers.imu import ImuSample, ImuSource, ImuStats
-from drivers.mavlink_seq import DUPLICATE, LATE, SeqTracker
 from drivers.mavlink_link import (
     BadFrame,
     MavlinkCodec,
@@ -85,6 +84,7 @@ from drivers.mavlink_link import (
     parse_signing_key,
     wire_spec,
 )
+from drivers.mavlink_seq import DUPLICATE, LATE, SeqTracker
 from firmware_py.config import ImuConfig
 
 MSG_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE

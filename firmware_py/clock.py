@@ -13,6 +13,10 @@ the last ``spin_us`` microseconds, which absorbs the kernel's wake-up latency.
 :class:`SimClock`: ``sleep_until(d)`` calls ``on_advance(now, d)`` — where the HIL
 advances plant, simulated drivers and IMU over [now, d) — and then sets now = d.
 Successive calls therefore hand on_advance contiguous, non-overlapping intervals.
+``SimClock.next_event`` (optional, set by the HIL) returns when the simulated world next has
+something for the firmware (the IMU simulator's next visible frame): the IMU-triggered loop then
+jumps there instead of polling every ``loop.imu_trigger_poll_us`` — fewer, larger steps, and the
+same deterministic result on every run.
 """
 
 from __future__ import annotations
@@ -110,6 +114,7 @@ class SimClock:
     def __init__(self, start_ns: int = 0, on_advance: Callable[[int, int], None] | None = None) -> None:
         self._now_ns = int(start_ns)
         self.on_advance = on_advance
+        self.next_event: Callable[[], int] | None = None   # see the module docstring
 
     def now_ns(self) -> int:
         return self._now_ns

@@ -625,7 +625,9 @@ class Firmware:
         expected sample (previous detection + one period), then spin-polls until
         ``spin_us`` after it, and blocks again (until the watchdog) if the sample is later —
         a waking thread costs tens of µs here, a poll about one. Without ``wait`` (simulated
-        clock) the clock sleeps ``imu_trigger_poll_us`` between polls."""
+        clock) the clock jumps to its ``next_event()`` (the simulated IMU's next visible frame)
+        when it has one, else sleeps ``imu_trigger_poll_us`` between polls; never past the
+        watchdog deadline."""
         clock = self.clock
         imu = self.imu
         s = self.sample
@@ -633,6 +635,7 @@ class Firmware:
         poll_ns = self.imu_poll_ns
         spin_from = self._expect_ns - self.imu_spin_ns
         spin_to = self._expect_ns + self.imu_spin_ns
+        next_event: Callable[[], int] | None = getattr(clock, "next_event", None) if wait is None else None
         while True:
             now = clock.now_ns()
             try:
@@ -651,5 +654,7 @@ class Firmware:
                     wait(watchdog_ns - now)
                 # else: inside the spin window, poll again at once
             else:
-                nxt = now + poll_ns
+                nxt = next_event() if next_event is not None else now
+                if nxt <= now:
+                    nxt = now + poll_ns
                 clock.sleep_until(nxt if nxt < watchdog_ns else watchdog_ns)

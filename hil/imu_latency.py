@@ -56,8 +56,10 @@ def free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _imu_sender(port: int, n: int, rate_hz: float, t0_ns: int, cpu: int, prio: int, out: Any) -> None:
-    """Child: n samples at rate_hz from t0 (absolute deadlines), stamps of every ATTITUDE send."""
+def _imu_sender(port: int, n: int, rate_hz: float, t0_ns: int, cpu: int, prio: int, out: Any,
+                drift_ppm: float = 0.0) -> None:
+    """Child: n samples at rate_hz from t0 (absolute deadlines), stamps of every ATTITUDE send. The
+    autopilot's clock runs fast by ``drift_ppm``: its period on this clock is 1 / (rate·(1 + ppm·10⁻⁶))."""
     with_rt = []
     try:
         os.sched_setaffinity(0, {cpu})
@@ -79,10 +81,10 @@ def _imu_sender(port: int, n: int, rate_hz: float, t0_ns: int, cpu: int, prio: i
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     dst = ("127.0.0.1", port)
     clock = MonotonicClock(spin_us=100)
-    period = round(1e9 / rate_hz)
+    period = 1e9 / (rate_hz * (1.0 + drift_ppm * 1e-6))
     mono = time.monotonic_ns
     for k in range(n):
-        clock.sleep_until(t0_ns + k * period)
+        clock.sleep_until(t0_ns + round(k * period))
         sock.sendto(hri[k], dst)
         sent[k] = mono()
         sock.sendto(att[k], dst)
@@ -136,11 +138,14 @@ class _StampBus(can.BusABC):
 
 def measure_imu_to_can(cfg: Config, *, imu_trigger: bool, seconds: float = 10.0, imu_rate_hz: float = 1000.0,
                        blocking_wait: bool = True, controller: str = "abs", warmup_s: float = 0.5,
-                       realtime: bool = True, spin_us: int | None = None) -> dict[str, Any]:
+                       realtime: bool = True, spin_us: int | None = None,
+                       drift_ppm: float = 0.0) -> dict[str, Any]:
     """IMU → CAN latency (µs, p50/p99/max, first and last torque frame of the step) and loop
     counters for one real-time run. ``blocking_wait`` False hides ``MavlinkImu.wait_input`` so
     the triggered loop spin-polls instead of blocking; ``spin_us`` overrides ``loop.spin_us`` (the grid
-    clock's final spin, and the triggered loop's spin window around the expected sample)."""
+    clock's final spin, and the triggered loop's spin window around the expected sample); ``drift_ppm``:
+    the sender's clock drift against ours. ``doubled_samples``: steps that used the same sample as
+    the step before; ``skipped_samples``: samples in the window that no step used."""
     port = free_udp_port()
     tag = unique_channel("agro-lat")
     buses = tuple(BusConfig(b.name, f"virtual:{tag}-{b.name}", b.bitrate) for b in cfg.can.buses)
@@ -173,7 +178,7 @@ def measure_imu_to_can(cfg: Config, *, imu_trigger: bool, seconds: float = 10.0,
     out: Any = ctx.Queue()
     ncpu = os.cpu_count() or 1
     t0 = time.monotonic_ns() + 300_000_000
-    sender = ctx.Process(target=_imu_sender, args=(port, n_samples, imu_rate_hz, t0, 0, 70, out),
+    sender = ctx.Process(target=_imu_sender, args=(port, n_samples, imu_rate_hz, t0, 0, 70, out, drift_ppm),
                          name="agro-lat-imu")
     sender.start()
     rt_rep = apply_realtime(replace(c.loop, cpu_affinity=(1,) if ncpu > 1 else ()), lock_memory=False) \
@@ -201,16 +206,26 @@ def measure_imu_to_can(cfg: Config, *, imu_trigger: bool, seconds: float = 10.0,
     st = np.asarray(stamps, dtype=np.int64).reshape(-1, 2)
     t_from = t0 + round(warmup_s * 1e9)
     first_lat, last_lat = [], []
+    doubled = 0
+    used: set[int] = set()
     i, m = 0, len(st)
     while i < m:
         t, n = st[i]
         j = i
         while j + 1 < m and st[j + 1, 1] == n and j - i < 7:
             j += 1
-        if 0 <= n < len(sent) and sent[n] >= t_from and sent[n] > 0 and (i == 0 or st[i - 1, 1] != n):
-            first_lat.append(t - sent[n])
-            last_lat.append(st[j, 0] - sent[n])
+        if 0 <= n < len(sent) and sent[n] >= t_from and sent[n] > 0:
+            if i == 0 or st[i - 1, 1] != n:
+                first_lat.append(t - sent[n])
+                last_lat.append(st[j, 0] - sent[n])
+                used.add(int(n))
+            else:
+                doubled += 1
         i = j + 1
+    skipped = 0
+    if used:
+        lo, hi = min(used), max(used)
+        skipped = (hi - lo + 1) - len(used)
     stats = fw.stats.summary()
 
     def pct(v: list[int]) -> dict[str, float]:
@@ -231,6 +246,9 @@ def measure_imu_to_can(cfg: Config, *, imu_trigger: bool, seconds: float = 10.0,
         "last_frame_us": pct(last_lat),
         "samples_in_window": n_window,
         "samples_used": len(first_lat),
+        "doubled_samples": doubled,
+        "skipped_samples": skipped,
+        "drift_ppm": drift_ppm,
         "watchdog_steps": fw.watchdog_steps,
         "cycles": fw.cycle,
         "overruns": fw.stats.overruns,

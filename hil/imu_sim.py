@@ -258,11 +258,9 @@ class ImuSimulator:
         self.stats.heartbeats += 1
         f = self.foreign
         if f is not None:
-            if cfg.foreign_is_autopilot:
-                hb = f.mav.heartbeat_encode(cfg.mav_type, cfg.mav_autopilot, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3)
-            else:
-                hb = f.mav.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
-                                            mavlink2.MAV_STATE_ACTIVE, 3)
+            kind = ((cfg.mav_type, cfg.mav_autopilot) if cfg.foreign_is_autopilot
+                    else (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID))
+            hb = f.mav.heartbeat_encode(kind[0], kind[1], 0, 0, mavlink2.MAV_STATE_ACTIVE, 3)
             self._queue.append((now_ns + self.latency_ns, f.encode(hb)))
             self.stats.foreign_sent += 1
 
@@ -309,6 +307,20 @@ class ImuSimulator:
             self.stats.reordered += 1
             n += 1
         return n
+
+    def next_visible_ns(self) -> int:
+        """When the firmware can next see a frame from this simulator: the queued frame's visible
+        time, else the next due sample's (+ latency); a large number when nothing is scheduled.
+        (A lockstep clock jumps there: ``SimClock.next_event``.)"""
+        t = self._queue[0][0] if self._queue else 1 << 62
+        for msg_id in STREAM_IDS:
+            if self.rates_hz[msg_id] <= 0.0:
+                continue
+            due = self._next_due_ns[msg_id]
+            v = (self.now_ns if due is None else due) + self.latency_ns
+            if v < t:
+                t = v
+        return t
 
     def pending(self) -> int:
         """Frames sampled but not yet visible (latency)."""

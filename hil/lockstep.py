@@ -355,6 +355,7 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
             progress(t1 * 1e-9)
 
     clock.on_advance = on_advance
+    clock.next_event = imu_rig.sim.next_visible_ns     # the IMU-triggered loop jumps to the next frame
     recorder = recorder_factory(clock.now_ns, fw_cfg, controller) if recorder_factory is not None else None
     imu = MavlinkImu(fw_cfg.imu, transport=link.firmware_end(),
                      tap=recorder.mavlink if recorder is not None else None)

@@ -87,6 +87,7 @@ class Rig:
         self.rates = [0.1, -0.2, 0.05]
         self.accel = [0.0, 0.0, -G]             # FRD, at rest
         self.clock = SimClock(0, self.on_advance)
+        self.clock.next_event = self.imu_sim.next_visible_ns   # the IMU-locked loop jumps, not polls
         self.zero_checks: list[int] = []
         self.fw: Firmware = build_firmware(cfg, self.clock, buses=self.fw_bus,
                                            imu=MavlinkImu(cfg.imu, transport=link.firmware_end()), law=law)

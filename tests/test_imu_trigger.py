@@ -315,3 +315,51 @@ def test_config_key_parses_and_rejects_garbage(raw_cfg: dict) -> None:  # type: 
     raw_cfg["loop"]["imu_trigger_poll_us"] = 0
     with pytest.raises(ConfigError, match="imu_trigger_poll_us"):
         parse_config(raw_cfg)
+
+
+# ---- lockstep: the simulated clock jumps to the next IMU frame, the shipped loop is locked ----------
+
+def test_shipped_config_runs_locked_to_the_imu(cfg: Config) -> None:
+    assert cfg.loop.imu_trigger is True
+
+
+def test_sim_clock_jumps_to_the_next_event_instead_of_polling(cfg: Config) -> None:
+    c = trig_cfg(cfg, poll_us=20)
+    arrivals = [333_333, 1_333_333, 2_333_334, 3_333_335]     # off any poll grid
+    fw, imu, hubs, _steer, clock = rig(c, arrivals)
+    clock.next_event = lambda: next((a for a in arrivals if a > clock.now_ns()), 1 << 62)
+    fw.run(max_cycles=5)
+    assert step_times(hubs) == [0, *arrivals]                  # exactly at each arrival
+    # a step's own poll plus one poll after each jump; a 20 µs poll grid would need ~250 polls
+    assert len(imu.polls) <= 3 * len(arrivals) + 2
+
+
+def test_lockstep_with_a_drifting_autopilot_uses_every_sample_once(cfg: Config) -> None:
+    """50 ppm fast autopilot clock, the shipped (IMU-locked) loop: each step sees exactly one new
+    attitude sample (none doubled, none skipped), at the sample's arrival; and the run repeats exactly."""
+    from drivers.mavlink_imu import MavlinkImu
+    from drivers.mavlink_link import MemoryLink
+    from hil.imu_sim import ImuSimConfig, ImuSimulator
+
+    def run() -> tuple[list[int], list[int]]:
+        link = MemoryLink()
+        sim = ImuSimulator(link.sim_end(), ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0,
+                                                        clock_drift_ppm=50.0, latency_s=0.0003))
+        fw, _fake, hubs, _steer, clock = make_rig(cfg)
+        imu = MavlinkImu(cfg.imu, link.firmware_end())
+        fw.imu = imu
+        clock.on_advance = lambda t0, t1: sim.tick(t1, (0.1, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, -G))
+        clock.next_event = sim.next_visible_ns
+        updates = []
+        for _ in range(400):
+            fw.run(max_cycles=1)
+            updates.append(fw.sample.updates)
+        return step_times(hubs), updates
+
+    steps, updates = run()
+    assert (steps, updates) == run()
+    used = [b - a for a, b in zip(updates[50:], updates[51:], strict=False)]
+    assert used == [1] * len(used)
+    # the autopilot's period on our clock: 1 ms / (1 + 50e-6) → 999 950 ns between steps
+    gaps = {b - a for a, b in zip(steps[50:], steps[51:], strict=False)}
+    assert gaps <= {999_950, 999_949, 999_951}

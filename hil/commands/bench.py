@@ -584,6 +584,7 @@ def bench_loop(cfg: Config, cfg_path: str | None, duration_s: float, fakes_s: fl
     lat = out["imu_to_can_latency_us"]
     out["imu_to_can_latency_us_p50"] = lat["p50"]
     out["imu_to_can_latency_us_p99"] = lat["p99"]
+    out["imu_to_can_hil_latency_us_p99"] = lat["p99"]
     if fakes_s > 0:
         progress(f"1 kHz loop for {fakes_s:g} s (fake I/O: firmware + clock only)")
         out["loop_firmware_only"] = loop_fakes(cfg, fakes_s)
@@ -593,18 +594,37 @@ def bench_loop(cfg: Config, cfg_path: str | None, duration_s: float, fakes_s: fl
     return out
 
 
+IMU_DRIFT_PPM = 50.0     # an autopilot's crystal against the companion computer's
+
+
 def bench_imu_trigger(cfg: Config, seconds: float, progress: Callable[[str], None]) -> Json:
-    """IMU → CAN latency with the loop phase-locked to the IMU (``[loop] imu_trigger = true``)
-    against the fixed 1 kHz grid (the shipped default), both in one process with a real-time
-    MAVLink/UDP IMU at 1000.7 Hz so its phase sweeps the period (:mod:`hil.imu_latency`)."""
+    """IMU → CAN latency over a real-time MAVLink/UDP IMU at 1 kHz whose clock drifts
+    ``IMU_DRIFT_PPM`` from ours (:mod:`hil.imu_latency`), with the shipped loop (``[loop]
+    imu_trigger`` as configured: locked to the IMU) and, for comparison, the other mode. On the
+    fixed grid the drift sweeps the sample's phase through the period: samples are doubled or
+    skipped; locked to the IMU there are none. ``imu_to_can_latency_us_p99`` (the headline key)
+    is the shipped loop's."""
     from hil.imu_latency import measure_imu_to_can
 
-    progress(f"IMU -> CAN for {seconds:g} s each: loop on the 1 kHz grid, then triggered by IMU arrival")
-    grid = measure_imu_to_can(cfg, imu_trigger=False, seconds=seconds)
-    trig = measure_imu_to_can(cfg, imu_trigger=True, seconds=seconds)
+    progress(f"IMU -> CAN for {seconds:g} s each, IMU clock {IMU_DRIFT_PPM:g} ppm fast: shipped loop "
+             f"(imu_trigger = {str(cfg.loop.imu_trigger).lower()}), then the other mode")
+    shipped = measure_imu_to_can(cfg, imu_trigger=cfg.loop.imu_trigger, seconds=seconds,
+                                 drift_ppm=IMU_DRIFT_PPM)
+    other = measure_imu_to_can(cfg, imu_trigger=not cfg.loop.imu_trigger, seconds=seconds,
+                               drift_ppm=IMU_DRIFT_PPM)
+    grid, trig = (other, shipped) if cfg.loop.imu_trigger else (shipped, other)
     return {"imu_to_can_grid_us": grid["first_frame_us"], "imu_to_can_imu_trigger_us": trig["first_frame_us"],
             "imu_to_can_imu_trigger_last_frame_us": trig["last_frame_us"],
-            "imu_to_can_latency_us_p99_imu_trigger": trig["first_frame_us"]["p99"]}
+            "imu_to_can_latency_us_p99_imu_trigger": trig["first_frame_us"]["p99"],
+            "imu_to_can_drift_ppm": IMU_DRIFT_PPM,
+            "imu_to_can_shipped_loop": "imu_trigger" if cfg.loop.imu_trigger else "grid",
+            "imu_to_can_shipped_us": shipped["first_frame_us"],
+            "imu_to_can_latency_us_p99": shipped["first_frame_us"]["p99"],
+            "imu_doubled_samples": shipped["doubled_samples"],
+            "imu_skipped_samples": shipped["skipped_samples"],
+            "imu_doubled_samples_grid": grid["doubled_samples"],
+            "imu_skipped_samples_grid": grid["skipped_samples"],
+            "imu_to_can_state": shipped["state"], "imu_to_can_fault": shipped["fault_reason"]}
 
 
 # --------------------------------------------------------------- lockstep ---
@@ -788,7 +808,13 @@ def format_report(r: Json) -> str:
         lines.append(f"  period error  {_fmt(r.get('loop_period_error_us'))}   (target p99 < 100 us)")
         lines.append(f"  overruns      {r.get('loop_overruns')}   (target 0)")
         lines.append(f"  step time     {_fmt(r.get('loop_step_us'))}")
-        lines.append(f"  IMU->CAN      {_fmt(r.get('imu_to_can_latency_us'))}   (target p99 < 300 us)")
+        lines.append(f"  IMU->CAN      {_fmt(r.get('imu_to_can_latency_us'))}   (HIL loop)")
+        if r.get("imu_to_can_shipped_us") is not None:
+            lines.append(f"  IMU->CAN, shipped loop ({r.get('imu_to_can_shipped_loop')}), IMU clock "
+                         f"{r.get('imu_to_can_drift_ppm'):g} ppm: {_fmt(r.get('imu_to_can_shipped_us'))}"
+                         f"   (target p99 < 300 us); doubled {r.get('imu_doubled_samples')}, skipped "
+                         f"{r.get('imu_skipped_samples')} samples "
+                         f"(grid: {r.get('imu_doubled_samples_grid')}, {r.get('imu_skipped_samples_grid')})")
         if r.get("imu_to_can_imu_trigger_us") is not None:
             lines.append(f"  IMU->CAN, in-process, loop on the 1 kHz grid:           "
                          f"{_fmt(r.get('imu_to_can_grid_us'))}")
