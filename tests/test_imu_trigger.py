@@ -8,6 +8,7 @@ times are computed independently from the arrival schedule. No timing assertions
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import replace
@@ -319,10 +320,6 @@ def test_config_key_parses_and_rejects_garbage(raw_cfg: dict) -> None:  # type: 
 
 # ---- lockstep: the simulated clock jumps to the next IMU frame, the shipped loop is locked ----------
 
-def test_shipped_config_runs_locked_to_the_imu(cfg: Config) -> None:
-    assert cfg.loop.imu_trigger is True
-
-
 def test_sim_clock_jumps_to_the_next_event_instead_of_polling(cfg: Config) -> None:
     c = trig_cfg(cfg, poll_us=20)
     arrivals = [333_333, 1_333_333, 2_333_334, 3_333_335]     # off any poll grid
@@ -335,7 +332,7 @@ def test_sim_clock_jumps_to_the_next_event_instead_of_polling(cfg: Config) -> No
 
 
 def test_lockstep_with_a_drifting_autopilot_uses_every_sample_once(cfg: Config) -> None:
-    """50 ppm fast autopilot clock, the shipped (IMU-locked) loop: each step sees exactly one new
+    """50 ppm fast autopilot clock, the IMU-locked loop: each step sees exactly one new
     attitude sample (none doubled, none skipped), at the sample's arrival; and the run repeats exactly."""
     from drivers.mavlink_imu import MavlinkImu
     from drivers.mavlink_link import MemoryLink
@@ -345,7 +342,7 @@ def test_lockstep_with_a_drifting_autopilot_uses_every_sample_once(cfg: Config) 
         link = MemoryLink()
         sim = ImuSimulator(link.sim_end(), ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0,
                                                         clock_drift_ppm=50.0, latency_s=0.0003))
-        fw, _fake, hubs, _steer, clock = make_rig(cfg)
+        fw, _fake, hubs, _steer, clock = make_rig(trig_cfg(cfg))
         imu = MavlinkImu(cfg.imu, link.firmware_end())
         fw.imu = imu
         clock.on_advance = lambda t0, t1: sim.tick(t1, (0.1, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, -G))
@@ -358,8 +355,8 @@ def test_lockstep_with_a_drifting_autopilot_uses_every_sample_once(cfg: Config) 
 
     steps, updates = run()
     assert (steps, updates) == run()
-    used = [b - a for a, b in zip(updates[50:], updates[51:], strict=False)]
+    used = [b - a for a, b in itertools.pairwise(updates[50:])]
     assert used == [1] * len(used)
     # the autopilot's period on our clock: 1 ms / (1 + 50e-6) → 999 950 ns between steps
-    gaps = {b - a for a, b in zip(steps[50:], steps[51:], strict=False)}
+    gaps = {b - a for a, b in itertools.pairwise(steps[50:])}
     assert gaps <= {999_950, 999_949, 999_951}
