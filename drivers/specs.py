@@ -32,6 +32,11 @@ class ImuConfig:
     seq_gap_window: int
     signing_key_hex: str
     serial_baud: int
+    # the one autopilot whose attitude/IMU is used (0 = lock on to the first autopilot HEARTBEAT)
+    autopilot_system: int = 0
+    autopilot_component: int = 0
+    # systems besides the autopilot's own whose COMPONENT_ARM_DISARM is honoured (e.g. a GCS)
+    command_systems: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -75,7 +75,7 @@ class Autopilot(ImuSimulator):
         super().__init__(transport, cfg)
         self.heartbeats_sent = 0
         self.arm_commands_sent = 0
-        self._next_heartbeat_ns = 0
+        self._next_served_heartbeat_ns = 0
 
     @classmethod
     def open_url(cls, url: str, cfg: ImuSimConfig, baud: int) -> Autopilot:
@@ -87,9 +87,9 @@ class Autopilot(ImuSimulator):
 
     def heartbeat_due(self, now_ns: int) -> None:
         """Queue a HEARTBEAT (MAV_TYPE_QUADROTOR, generic autopilot, active) once a second."""
-        if now_ns < self._next_heartbeat_ns:
+        if now_ns < self._next_served_heartbeat_ns:
             return
-        self._next_heartbeat_ns = now_ns + HEARTBEAT_PERIOD_NS
+        self._next_served_heartbeat_ns = now_ns + HEARTBEAT_PERIOD_NS
         hb = self.codec.mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC,
                                              0, 0, mavlink2.MAV_STATE_ACTIVE)
         self._queue.append((now_ns, self.codec.encode(hb)))
