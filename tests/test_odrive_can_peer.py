@@ -118,8 +118,9 @@ def _fly_against_mocks(cfg: Config, can_changes: dict[str, Any], max_s: float) -
 
 
 def test_drivers_hand_shake_with_the_odrive_can_mock_and_refuse_its_zero_rad_encoders(cfg: Config) -> None:
-    # the mock heartbeats every 200 ms (5 Hz): configured as such, with 3 periods of timeout
-    fw = _fly_against_mocks(cfg, {"heartbeat_rate_hz": 5.0, "heartbeat_timeout_ms": 600.0}, max_s=10.0)
+    # the mock heartbeats every 200 ms (5 Hz): configured as such; the timeout is generous (it shares
+    # this process's GIL with the loop, and on a loaded machine its heartbeats come up to ~1 s late)
+    fw = _fly_against_mocks(cfg, {"heartbeat_rate_hz": 5.0, "heartbeat_timeout_ms": 3000.0}, max_s=10.0)
     assert fw.state is State.IDLE, fw.sm.fault_reason
     assert all(d.ready for d in fw.drivers)                  # start-up reached closed loop on all 8
     # in torque control the mock reports 0 rad: the firmware does not believe it
