@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Iterable
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 from typing import NamedTuple
@@ -241,6 +242,13 @@ def node_of(arb_id: int) -> int:
 def cmd_of(arb_id: int) -> int:
     """The command of an 11-bit frame id (``id & 0x1F``), without range checks (tools)."""
     return arb_id & CMD_MASK
+
+
+def rx_filters(node_ids: Iterable[int]) -> list[dict[str, int | bool]]:
+    """python-can filters accepting every frame id of these nodes (``node << 5 | cmd``, any cmd):
+    what an ODrive driver receives on a bus it shares (drivers.bus_fanout)."""
+    node_mask = STANDARD_ID_MAX & ~CMD_MASK
+    return [{"can_id": n << CMD_BITS, "can_mask": node_mask, "extended": False} for n in node_ids]
 
 
 def torque_command_id(node_id: int) -> int:

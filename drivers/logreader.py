@@ -16,7 +16,6 @@ import dataclasses
 import json
 import math
 import re
-from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -751,8 +750,3 @@ def _load_file(p: Path) -> FlightLog:
     log.files.append(p.name)
     clean_timeline(log)
     return log
-
-
-def iter_issues(logs: Iterable[FlightLog]) -> Iterator[LogIssue]:
-    for log in logs:
-        yield from log.issues

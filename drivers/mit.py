@@ -23,7 +23,7 @@ Reply (motor → host, id = master id (0 by default), 6 bytes, 8 on newer firmwa
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import NamedTuple
@@ -117,6 +117,18 @@ _SPECIAL_FRAMES = (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, ZERO_POSITION)
 def node_of(arb_id: int) -> int:
     """The motor a host → motor frame addresses: its 11-bit id is the motor id."""
     return arb_id
+
+
+def is_reply(arb_id: int, master_id: int = DEFAULT_MASTER_ID) -> bool:
+    """True for a motor → host frame id: every reply goes to the master id; byte 0 names the motor."""
+    return arb_id == master_id
+
+
+def rx_filters(motor_ids: Iterable[int], master_id: int = DEFAULT_MASTER_ID) -> list[dict[str, int | bool]]:
+    """python-can filters accepting what an MIT driver receives on a bus it shares
+    (drivers.bus_fanout): the replies (the master id) and echoes of its own command ids."""
+    return [{"can_id": i, "can_mask": STANDARD_ID_MAX, "extended": False}
+            for i in (master_id, *motor_ids)]
 
 
 def torque_command_id(motor_id: int) -> int:

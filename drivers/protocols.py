@@ -13,13 +13,19 @@ mit        the motor id                 8-byte MIT command, 12-bit τ (drivers.m
 :class:`TorqueFrames` maps the configured motors onto those ids: a transmitted frame is a
 torque command of motor m when its (bus, id) is m's torque command id and m's protocol says
 the frame is a command; its output torque is sign · gear_ratio · motor torque.
+
+On a bus shared by both protocols each driver receives what :func:`rx_filters` accepts
+(drivers.bus_fanout); :func:`shared_bus_conflict` refuses a layout where one frame id would
+belong to both (an ODrive node's ``node << 5 | cmd`` range holding an AK motor's id or the
+master id its replies go to).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 from drivers import cansimple, mit
+from drivers.bus_fanout import filter_ids
 from drivers.errors import ProtocolError
 from drivers.specs import MotorConfig
 
@@ -36,6 +42,37 @@ def is_torque_command(motor: MotorConfig, arb_id: int, data: bytes | bytearray) 
     if motor.protocol == "mit":
         return mit.is_torque_command(arb_id, data)
     return cansimple.is_torque_command(arb_id, data)
+
+
+def rx_filters(protocol: str, motors: Iterable[MotorConfig]) -> list[dict[str, int | bool]]:
+    """python-can filters for what the driver of ``motors`` (one protocol, one bus) receives."""
+    ids = [m.node_id for m in motors]
+    if protocol == "mit":
+        return mit.rx_filters(ids, mit.DEFAULT_MASTER_ID)
+    return cansimple.rx_filters(ids)
+
+
+def shared_bus_conflict(motors: Sequence[MotorConfig]) -> str:
+    """'' or why two protocols on one bus would claim the same frame id (first conflict found)."""
+    for bus in dict.fromkeys(m.bus for m in motors):
+        on_bus = [m for m in motors if m.bus == bus]
+        odrives = [m for m in on_bus if m.protocol != "mit"]
+        aks = [m for m in on_bus if m.protocol == "mit"]
+        if not odrives or not aks:
+            continue
+        mit_ids = set(filter_ids(rx_filters("mit", aks)))
+        for m in odrives:
+            lo = cansimple.arbitration_id(m.node_id, 0)
+            hi = lo + cansimple.CMD_MASK
+            if not any(lo <= i <= hi for i in mit_ids):
+                continue
+            ak = next((a for a in aks if lo <= a.node_id <= hi), None)
+            what = f"AK motor {ak.name!r} (MIT id {ak.node_id})" if ak is not None else \
+                f"the MIT master id {mit.DEFAULT_MASTER_ID} (where AK replies go)"
+            return (f"motor {m.name!r}: ODrive node {m.node_id} on bus {bus!r} uses frame ids "
+                    f"0x{lo:03X}..0x{hi:03X}, which include {what}; expected an ODrive node_id "
+                    f"whose ids hold no MIT id (node_id >= 2 on a bus shared with AK motors)")
+    return ""
 
 
 def mit_ranges(motor: MotorConfig) -> mit.MitRanges:

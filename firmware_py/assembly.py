@@ -2,10 +2,12 @@
 
 ``build_firmware(cfg, clock)`` on the robot opens every ``[[can.bus]]`` that carries a
 motor with :func:`drivers.can_bus.open_bus`, groups the motors per (bus, protocol) into
-one :class:`~drivers.odrive.OdriveDriver` or ``MitDriver`` each (config order within a
-group), builds a :class:`~drivers.mavlink_imu.MavlinkImu` from ``[imu]`` and the law
+one :class:`~drivers.odrive.OdriveDriver` or :class:`~drivers.mit.MitDriver` each (config
+order within a group), builds a :class:`~drivers.mavlink_imu.MavlinkImu` from ``[imu]`` and the law
 named by ``control.law``. The HIL passes its own virtual ``buses`` and a MemoryLink-backed
-``imu`` instead.
+``imu`` instead. A bus that carries both protocols gets one :class:`drivers.bus_fanout.BusFanout`:
+each of its drivers reads its own view, filtered by its protocol
+(:func:`drivers.protocols.rx_filters`); a bus with one driver is handed to it as it is.
 
 With a ``recorder``, every bus is wrapped in :class:`drivers.tap.RecordingBus` (CAN frames
 time-stamped with the firmware clock) and a MavlinkImu built here taps its raw frames into
@@ -15,14 +17,18 @@ time-stamped with the firmware clock) and a MavlinkImu built here taps its raw f
 from __future__ import annotations
 
 import contextlib
+from collections import Counter
 from collections.abc import Mapping
 from typing import Any
 
 import can
 
+from drivers import protocols
+from drivers.bus_fanout import BusFanout
 from drivers.can_bus import open_bus
 from drivers.imu import ImuSource
 from drivers.mavlink_imu import MavlinkImu
+from drivers.mit import MitDriver
 from drivers.motor import MotorDriver
 from drivers.odrive import OdriveDriver
 from drivers.tap import RecordingBus
@@ -47,12 +53,7 @@ def make_driver(protocol: str, bus: can.BusABC, motors: list[MotorConfig], cfg: 
     if protocol == "odrive":
         return OdriveDriver(bus, motors, cfg.can)
     if protocol == "mit":
-        try:
-            from drivers.mit import MitDriver
-        except ImportError as exc:  # pragma: no cover - only before drivers/mit.py exists
-            raise ConfigError(f"motor {motors[0].name!r}: protocol 'mit' is not available: {exc}") from exc
-        driver: MotorDriver = MitDriver(bus, motors, cfg.can)
-        return driver
+        return MitDriver(bus, motors, cfg.can)
     raise ConfigError(f"motor {motors[0].name!r}: unknown protocol {protocol!r}")
 
 
@@ -88,12 +89,19 @@ def build_firmware(cfg: Config, clock: Clock, *, buses: Mapping[str, can.BusABC]
     try:
         if recorder is not None:
             bus_map = {name: RecordingBus(bus, name, clock.now_ns, recorder) for name, bus in bus_map.items()}
+        groups = motor_groups(cfg)
         drivers: list[MotorDriver] = []
-        for (bus_name, protocol), motors in motor_groups(cfg).items():
+        for (bus_name, _protocol), motors in groups.items():
             if bus_name not in bus_map:
                 raise ConfigError(f"motor {motors[0].name!r}: bus {bus_name!r} was not provided "
                                   f"(have: {', '.join(sorted(bus_map)) or 'none'})")
-            drivers.append(make_driver(protocol, bus_map[bus_name], motors, cfg))
+        per_bus = Counter(b for b, _p in groups)
+        fanouts = {name: BusFanout(bus_map[name], name) for name, n in per_bus.items() if n > 1}
+        for (bus_name, protocol), motors in groups.items():
+            fan = fanouts.get(bus_name)
+            bus = bus_map[bus_name] if fan is None else \
+                fan.view(f"{protocol} driver", protocols.rx_filters(protocol, motors))
+            drivers.append(make_driver(protocol, bus, motors, cfg))
         if imu is None:
             imu = MavlinkImu(cfg.imu, tap=recorder.mavlink if recorder is not None else None)
         fw = Firmware(cfg, imu, drivers, clock, the_law, recorder, **firmware_kw)

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivers.protocols import shared_bus_conflict
 from drivers.specs import BusConfig, CanConfig, ImuConfig, LogConfig, MotorConfig
 from firmware_py.errors import ConfigError
 from firmware_py.feedback import conditioning_of_spread
@@ -572,6 +573,9 @@ def _motors(tables: list[_Table], can: CanConfig) -> tuple[MotorConfig, ...]:
             raise ConfigError(f"motor {m.name!r}: node_id {m.node_id} on bus {m.bus!r} is already used by "
                               f"{seen[(m.bus, m.node_id)]!r}")
         seen[(m.bus, m.node_id)] = m.name
+    conflict = shared_bus_conflict(motors)
+    if conflict:
+        raise ConfigError(f"{tables[0].source if tables else ''}: {conflict}")
     return tuple(motors)
 
 
