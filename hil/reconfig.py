@@ -10,7 +10,7 @@ Each control period (1 kHz, ZOH, RK4 at 10 kHz as in :mod:`hil.sim`):
    (direction-preserving) when one binds;
 3. the body torque the actuators produce at the *actual* angles (``body_torque``) drives the plant,
    whose J1 follows the actual angles;
-4. :class:`firmware_py.steering.SteeringReconfig` chooses the angles for a demand direction —
+4. :class:`hil.steering_choice.SteeringReconfig` chooses the angles for a demand direction —
    ``error``: the roll/pitch attitude error, every period; ``torque``: the law's demanded
    acceleration u/J1, every period; ``once``: the initial error axis, chosen at release and only
    for a throw that starts nearly at rest (|Ω| < ONCE_MAX_RATE_RAD_S) — and the joints follow the
@@ -37,11 +37,11 @@ import numpy as np
 
 from firmware_py.config import Config, load_config
 from firmware_py.control import Reference, make_law
-from firmware_py.control.mintime import CoordinatedMintimeLaw
 from firmware_py.model import Allocator, AxisModel, body_torque, clamp_axes
-from firmware_py.steering import SteeringReconfig
 from hil.metrics import settle_ms
+from hil.mintime_sync import CoordinatedMintimeLaw
 from hil.plant import RigidBodyPlant
+from hil.steering_choice import SteeringReconfig
 
 MODULE_INERTIA_KGM2 = 0.02  # one wheel module about its steering axis (hil/robot.py default)
 STEERING_MODES = ("fixed", "error", "torque", "once")

@@ -21,7 +21,6 @@ from firmware_py.cli import main
 from firmware_py.config import parse_config
 from firmware_py.control import LAW_FACTORIES, LawState, Reference, make_law
 from firmware_py.control.mintime import (
-    CoordinatedMintimeLaw,
     MintimeLaw,
     MintimeState,
     arc_durations,
@@ -37,6 +36,7 @@ from firmware_py.control.mintime import (
 from firmware_py.errors import ConfigError
 from firmware_py.model import AxisModel
 from hil.metrics import overshoot_deg
+from hil.mintime_sync import CoordinatedMintimeLaw
 from hil.plant import RigidBodyPlant
 from hil.sim import simulate
 

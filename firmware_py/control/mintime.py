@@ -54,7 +54,6 @@ from firmware_py.config import MintimeConfig, RobotParams
 from firmware_py.control.backstepping import AdaptiveBacksteppingLaw, BacksteppingLaw
 from firmware_py.control.base import AttitudeLaw, LawState, Reference
 from firmware_py.model import AxisModel
-from firmware_py.steering import authority_j1_rad_s2
 
 SEGMENTS = 3  # per axis: accelerate, coast (zero length for pure bang-bang), decelerate
 # Share of the wheel-speed limit the plan may use: the firmware's wheel-speed guard
@@ -160,7 +159,7 @@ class MintimeState(LawState):
     Everything is plain floats, so :meth:`copy` gives an exact restartable snapshot.
     """
 
-    __slots__ = ("accel", "authority", "k", "next_ref", "plan_ref", "planned", "replans", "seg_t", "seg_u",
+    __slots__ = ("accel", "k", "next_ref", "plan_ref", "planned", "replans", "seg_t", "seg_u",
                  "seg_v", "seg_x", "t0_s", "target", "vmax")
 
     def __init__(self) -> None:
@@ -173,7 +172,6 @@ class MintimeState(LawState):
         self.target = [0.0, 0.0, 0.0]
         self.accel = [0.0, 0.0, 0.0]           # planned |ẍ_d| per axis (rad/s²)
         self.vmax = [math.inf, math.inf, math.inf]  # planned rate caps (rad/s), inf = none
-        self.authority = 0.0                   # coordinated plan: authority it was planned with
         self.plan_ref = Reference()
         self.next_ref = Reference()  # scratch: the plan one period ahead
         self.k = 0
@@ -182,7 +180,11 @@ class MintimeState(LawState):
         self.replans = 0
 
     def copy(self) -> MintimeState:
-        c = MintimeState()
+        c = type(self)()
+        self._copy_into(c)
+        return c
+
+    def _copy_into(self, c: MintimeState) -> None:
         c.l_hat[:] = self.l_hat
         c.seg_t[:] = self.seg_t
         c.seg_x[:] = self.seg_x
@@ -191,12 +193,10 @@ class MintimeState(LawState):
         c.target[:] = self.target
         c.accel[:] = self.accel
         c.vmax[:] = self.vmax
-        c.authority = self.authority
         c.plan_ref.x[:] = self.plan_ref.x
         c.plan_ref.xdot[:] = self.plan_ref.xdot
         c.plan_ref.xddot[:] = self.plan_ref.xddot
         c.k, c.t0_s, c.planned, c.replans = self.k, self.t0_s, self.planned, self.replans
-        return c
 
     def reset(self) -> None:
         super().reset()
@@ -259,7 +259,6 @@ class MintimeLaw(AttitudeLaw):
     """Time-optimal bang-bang (or bang-coast-bang) feedforward tracked by backstepping."""
 
     name = "mintime"
-    coordinated = False
 
     def __init__(self, cfg: MintimeConfig, robot: RobotParams, period_s: float) -> None:
         law = AdaptiveBacksteppingLaw if cfg.adaptive else BacksteppingLaw
@@ -286,10 +285,6 @@ class MintimeLaw(AttitudeLaw):
         """Write the planned |ẍ_d| per axis into ``st.accel`` (per-axis box: :meth:`plan_accel`)."""
         for i in range(3):
             st.accel[i] = self.plan_accel(model, i)
-
-    def needs_replan(self, model: AxisModel, st: MintimeState) -> bool:
-        """Extra replan trigger besides the tracking thresholds (none for the per-axis plan)."""
-        return False
 
     def replan(self, x: Sequence[float], xdot: Sequence[float], target: Sequence[float], model: AxisModel,
                st: MintimeState, t_s: float) -> None:
@@ -325,8 +320,7 @@ class MintimeLaw(AttitudeLaw):
             eval_axis(st, i, tau, p)
         thr, thr_v = self.replan_rad, self.replan_rad_s
         for i in range(3):
-            if abs(x[i] - p.x[i]) > thr or abs(xdot[i] - p.xdot[i]) > thr_v or (
-                    i == 0 and self.coordinated and self.needs_replan(model, st)):
+            if abs(x[i] - p.x[i]) > thr or abs(xdot[i] - p.xdot[i]) > thr_v:
                 self.replan(x, xdot, ref.x, model, st, t_s)
                 tau = 0.0
                 for j in range(3):
@@ -340,57 +334,3 @@ class MintimeLaw(AttitudeLaw):
             p.xddot[i] = (nxt.xdot[i] - p.xdot[i]) * self.inv_period
         # Feedback: the paper's (adaptive) backstepping law itself, tracking the plan.
         self.feedback.step(x, xdot, p, model, st, out)
-
-
-class CoordinatedMintimeLaw(MintimeLaw):
-    """Eigenaxis variant for steering reconfiguration: roll and pitch planned together.
-
-    From rest, per-axis bang-bang with accelerations a_i = accel_fraction · k · |e_i| (e the unit
-    roll/pitch error, k = :func:`firmware_py.steering.authority_j1_rad_s2` at the measured steering
-    angles and the model's J1) makes both axes switch and arrive together, 2 sqrt(|x0| / (accel_fraction k)):
-    the demanded torque stays on ±J1 ⊙ e, the one direction the authority is computed for, so a
-    steering configuration that puts more authority on the error axis shortens the plan. Yaw keeps
-    its per-axis plan. Each axis' acceleration is floored at ``floor_fraction`` of its per-axis
-    value (an axis without error still needs some authority to cancel its rate). While the joints
-    move, the law replans when the authority along the planned axis has grown by ``replan_gain``.
-    ``box_nm``: the per-axis body-torque limit included in k (inf: hub limits only).
-    Not registered in LAW_FACTORIES: used by the offline study hil/reconfig.py.
-    """
-
-    name = "mintime_sync"
-    coordinated = True
-
-    def __init__(self, cfg: MintimeConfig, robot: RobotParams, period_s: float, box_nm: float | None = None,
-                 replan_gain: float = 0.05, floor_fraction: float = 0.25) -> None:
-        super().__init__(cfg, robot, period_s)
-        self.box_nm = robot.body_torque_limit_nm if box_nm is None else box_nm
-        self.hub_limit_nm = robot.hub_torque_limit_nm
-        self.replan_gain = replan_gain
-        self.floor_fraction = floor_fraction
-
-    def plan_accels(self, x: Sequence[float], target: Sequence[float], model: AxisModel,
-                    st: MintimeState) -> None:
-        ex, ey = x[0] - target[0], x[1] - target[1]
-        n = math.hypot(ex, ey)
-        for i in range(3):
-            st.accel[i] = self.plan_accel(model, i)
-        if not n > 1e-9:
-            st.authority = 0.0
-            return
-        d, j1 = model.delta_rad, model.j1
-        k = authority_j1_rad_s2(d[0], d[1], j1[0], j1[1], self.hub_limit_nm, ex / n, ey / n, self.box_nm)
-        st.authority = k
-        f = self.floor_fraction
-        for i, e in ((0, ex), (1, ey)):
-            a = self.accel_fraction * k * abs(e) / n
-            lo = f * st.accel[i]
-            st.accel[i] = a if a > lo else lo
-
-    def needs_replan(self, model: AxisModel, st: MintimeState) -> bool:
-        ex, ey = st.seg_x[0], st.seg_x[SEGMENTS]
-        n = math.hypot(ex, ey)
-        if not (n > 1e-9 and st.authority > 0.0):
-            return False
-        d, j1 = model.delta_rad, model.j1
-        k = authority_j1_rad_s2(d[0], d[1], j1[0], j1[1], self.hub_limit_nm, ex / n, ey / n, self.box_nm)
-        return k > st.authority * (1.0 + self.replan_gain)
