@@ -26,9 +26,7 @@ import numpy as np
 
 from firmware_py.config import Config
 from firmware_py.control.backstepping import bs_accel
-from hil.montecarlo import BatchLaw, BatchLawFactory
-
-Arr = np.ndarray[Any, np.dtype[np.float64]]
+from hil.batch_law import Arr, BatchLaw
 
 
 def plan_arrays(x0: Arr, v0: Arr, accel: float | Arr) -> tuple[Arr, Arr, Arr]:
@@ -118,5 +116,3 @@ class BatchMintimeLaw(BatchLaw):
             if self.adaptive:
                 np.clip(lh + self.adapt_gain * e2, -self.l_hat_limit, self.l_hat_limit, out=lh)
 
-
-BATCH_LAW_FACTORIES: dict[str, BatchLawFactory] = {"mintime": BatchMintimeLaw}

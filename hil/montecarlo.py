@@ -35,9 +35,8 @@ A batch law is an object with::
 
 Subclass :class:`BatchLaw` (whose ``__init__(cfg, n)`` sets ``self.n``, ``self.period_s``,
 ``self.model`` = nominal :class:`~firmware_py.model.AxisModel`) and provide a factory
-``(cfg: Config, n: int) -> BatchLaw``. A factory is found in :data:`BATCH_LAWS` (built-in:
-pd, fl, bs, abs, sbs) or in a plug-in module listed in :data:`PLUGIN_MODULES` that defines
-``BATCH_LAW_FACTORIES: dict[str, BatchLawFactory]`` (imported lazily; absent → skipped).
+``(cfg: Config, n: int) -> BatchLaw`` (both in :mod:`hil.batch_law`), and register it by name
+in :data:`BATCH_LAWS` (pd, fl, bs, abs, sbs here; mintime from :mod:`hil.mintime_batch`).
 Every built-in batch law reuses the per-axis arithmetic of the firmware law
 (:func:`~firmware_py.control.pd.pd_accel`, :func:`~firmware_py.control.backstepping.bs_accel`),
 so the batch and the scalar laws cannot drift apart.
@@ -49,11 +48,9 @@ depend on the number of workers or chunks.
 
 from __future__ import annotations
 
-import importlib
 import math
 import multiprocessing
 import time
-from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
@@ -65,8 +62,8 @@ from firmware_py.config import Config
 from firmware_py.control import backstepping, pd
 from firmware_py.control.smooth import available_torque_nm
 from firmware_py.model import AxisModel
-
-Arr = np.ndarray[Any, np.dtype[np.float64]]
+from hil.batch_law import Arr, BatchLaw, BatchLawFactory
+from hil.mintime_batch import BatchMintimeLaw
 
 # The firmware's per-axis arithmetic, annotated for floats but pure arithmetic: it takes arrays.
 pd_accel = cast(Callable[..., Any], pd.pd_accel)
@@ -76,27 +73,6 @@ MAX_ANGLE_DEG = 45.0
 MAX_RATE_RAD_S = 3.0
 INERTIA_FRAC = 0.20
 SUCCESS_TOL_DEG = 1.0
-
-
-# ------------------------------------------------------------- interface ---
-class BatchLaw(ABC):
-    """A control law over N throws at once (see the module docstring for the contract)."""
-
-    name: str = ""
-
-    def __init__(self, cfg: Config, n: int) -> None:
-        if n < 1:
-            raise ValueError(f"batch size: expected an integer >= 1, found {n}")
-        self.n = n
-        self.period_s = cfg.control.period_s
-        self.model = AxisModel.nominal(cfg.robot)
-
-    @abstractmethod
-    def step(self, x: Sequence[Arr], xdot: Sequence[Arr], k: int, out: Sequence[Arr]) -> None:
-        """Write the body torque [τx, τy, τz] (N·m, arrays of shape (N,)) into ``out`` in place."""
-
-
-BatchLawFactory = Callable[[Config, int], BatchLaw]
 
 
 class BatchPDLaw(BatchLaw):
@@ -201,25 +177,8 @@ BATCH_LAWS: dict[str, BatchLawFactory] = {
     "bs": BatchBacksteppingLaw,
     "abs": BatchAdaptiveBacksteppingLaw,
     "sbs": BatchSmoothBacksteppingLaw,
+    "mintime": BatchMintimeLaw,
 }
-
-# Plug-in modules defining BATCH_LAW_FACTORIES (e.g. the min-time law's batch version).
-PLUGIN_MODULES: tuple[str, ...] = ("hil.mintime_batch",)
-
-
-def batch_law_factories() -> dict[str, BatchLawFactory]:
-    """Built-in batch laws plus those of every importable plug-in module."""
-    out = dict(BATCH_LAWS)
-    for mod_name in PLUGIN_MODULES:
-        try:
-            mod = importlib.import_module(mod_name)
-        except ModuleNotFoundError as exc:
-            if exc.name is not None and (mod_name == exc.name or mod_name.startswith(exc.name + ".")):
-                continue
-            raise
-        out.update(getattr(mod, "BATCH_LAW_FACTORIES", {}))
-    return out
-
 
 # ---------------------------------------------------------------- throws ---
 @dataclass(frozen=True)
@@ -372,10 +331,9 @@ def simulate_batch(cfg: Config, law: str | BatchLawFactory, throws: Throws, *, d
     if substeps < 1:
         raise ValueError(f"substeps: expected an integer >= 1, found {substeps}")
     if isinstance(law, str):
-        factories = batch_law_factories()
-        if law not in factories:
-            raise ValueError(f"batch law: expected one of {', '.join(factories)}, found {law!r}")
-        factory = factories[law]
+        if law not in BATCH_LAWS:
+            raise ValueError(f"batch law: expected one of {', '.join(BATCH_LAWS)}, found {law!r}")
+        factory = BATCH_LAWS[law]
     else:
         factory = law
     n = throws.n

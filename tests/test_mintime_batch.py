@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from firmware_py.control.mintime import MintimeState, eval_axis, min_time_s, plan_axis
 from hil.mintime_batch import eval_arrays, plan_arrays
-from hil.montecarlo import Throws, batch_law_factories, sample_throws, simulate_batch, success_summary
+from hil.montecarlo import BATCH_LAWS, Throws, sample_throws, simulate_batch, success_summary
 from hil.sim import simulate
 
 
@@ -54,7 +54,7 @@ def test_batch_law_flies_like_the_scalar_law(cfg: Any) -> None:
 def test_monte_carlo_mintime_beats_backstepping(cfg: Any) -> None:
     """The bench's envelope (±45°, ±3 rad/s, inertia ±20 %), 1500 seeded throws: success at landing
     t = 1 s is at least backstepping's, and strictly higher when the robot lands sooner (0.5 s)."""
-    assert "mintime" in batch_law_factories()
+    assert "mintime" in BATCH_LAWS
     throws = sample_throws(1500, seed=7)
     rates = {}
     for dur in (1.0, 0.5):

@@ -14,7 +14,6 @@ from hil.montecarlo import (
     BatchLaw,
     BatchPlant,
     Throws,
-    batch_law_factories,
     run_monte_carlo,
     sample_throws,
     simulate_batch,
@@ -36,7 +35,9 @@ def hand_throws() -> Throws:
     return Throws(np.radians(X0_DEG), RATES.copy(), SCALE.copy())
 
 
-@pytest.mark.parametrize("law", sorted(BATCH_LAWS))
+# The laws that reuse the firmware's per-axis arithmetic; mintime's batch twin is an independent
+# implementation, checked against the scalar law in tests/test_mintime_batch.py.
+@pytest.mark.parametrize("law", sorted(set(BATCH_LAWS) - {"mintime"}))
 def test_batch_matches_scalar_simulate(cfg: Config, law: str) -> None:
     """An independent second implementation: same IC and inertia → same trajectory to 1e-9 rad.
 
@@ -163,7 +164,9 @@ def test_unknown_law_and_bad_args(cfg: Config) -> None:
         simulate_batch(cfg, "pd", th, substeps=0)
     with pytest.raises(ValueError, match="throws"):
         sample_throws(0)
-    assert set(BATCH_LAWS) <= set(batch_law_factories())
+    # one plain registry, mintime included; each law registered under its own name
+    assert set(BATCH_LAWS) == {"pd", "fl", "bs", "abs", "sbs", "mintime"}
+    assert all(f.name == name for name, f in BATCH_LAWS.items())  # type: ignore[attr-defined]
 
 
 def test_paper_ic_success_matches_scalar_final_error(cfg: Config) -> None:

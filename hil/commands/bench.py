@@ -102,9 +102,9 @@ def flight_states(cfg: Config, law: str, throws: int = 8, seed: int = 0
     returned throw after throw in time order as plain lists (what the loop hands a law), so
     stateful laws (L̂, a min-time plan) see the sequence they would see in flight.
     """
-    from hil.montecarlo import batch_law_factories, sample_throws, simulate_batch
+    from hil.montecarlo import BATCH_LAWS, sample_throws, simulate_batch
 
-    name = law if law in batch_law_factories() else "bs"
+    name = law if law in BATCH_LAWS else "bs"
     res = simulate_batch(cfg, name, sample_throws(throws, seed), duration_s=1.0, record=True)
     assert res.x_traj_rad is not None and res.w_traj_rad_s is not None
     x = np.transpose(res.x_traj_rad, (1, 0, 2)).reshape(-1, 3)
@@ -663,9 +663,9 @@ def bench_montecarlo(cfg: Config, throws: int, workers: int, plot_dir: Path | No
     (the same size as 10 vs 20 substeps, or a 1e-15 rad change of the initial attitude).
     ``monte_carlo_substep_check`` re-measures this on ``check_throws`` throws in every run.
     """
-    from hil.montecarlo import batch_law_factories, plot_success_map, run_monte_carlo
+    from hil.montecarlo import BATCH_LAWS, plot_success_map, run_monte_carlo
 
-    laws = list(batch_law_factories())
+    laws = list(BATCH_LAWS)
     progress(f"Monte Carlo: {throws} throws x 1 s, laws {', '.join(laws)}, {workers} worker(s)")
     chunk = min(5000, math.ceil(throws / max(1, workers)))
     t0 = time.perf_counter()
