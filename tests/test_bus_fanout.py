@@ -236,12 +236,30 @@ def test_mixed_bus_example_is_within_the_ceiling_and_mixes_protocols_per_bus() -
         assert sorted(m.protocol for m in cfg.motors if m.bus == bus) == ["mit", "odrive"]
 
 
-def test_mixed_bus_example_flies_in_lockstep_hil() -> None:
-    """An ODrive joint and an AK joint on each of can1 and can2: arms, flies, lands upright."""
+def test_mixed_bus_example_flies_in_lockstep_hil_and_reruns_all_eight_motors(tmp_path: Path) -> None:
+    """An ODrive joint and an AK joint on each of can1 and can2: arms, flies, lands upright; the
+    recorded flight re-runs with 0 mismatches on every motor's torque frames."""
+    from drivers.flightlog import FlightRecorder
+    from drivers.logreader import load_flight
+    from firmware_py.rerun import rerun_flight
     from hil.lockstep import run_lockstep
     from hil.scenario import load_scenario
 
-    res = run_lockstep(load_config(MIXED), load_scenario("paper"), "bs")
+    cfg = load_config(MIXED)
+    made: list[FlightRecorder] = []
+
+    def factory(now_ns: Any, fw_cfg: Config, law: str) -> FlightRecorder:
+        rec = FlightRecorder(tmp_path, fw_cfg.log, config=fw_cfg, law=law, clock_now_ns=now_ns)
+        made.append(rec)
+        return rec
+
+    res = run_lockstep(cfg, load_scenario("paper"), "bs", recorder_factory=factory)
     s = res.summary()
-    assert s["passed"], s
-    assert s["driver_unknown_frames"] == 0, s
+    assert s["passed"] and s["outcome"] == "lands_upright", s
+    assert s["fault_reason"] == "" and s["driver_unknown_frames"] == 0 and s["driver_garbage_frames"] == 0, s
+    made[0].close()
+    assert made[0].path is not None
+    rr = rerun_flight(load_flight(made[0].path))
+    assert rr.mismatches == 0
+    assert sorted(rr.by_motor) == sorted(m.name for m in cfg.motors)
+    assert all(c["frames"] > 100 and c["mismatches"] == 0 for c in rr.by_motor.values()), rr.by_motor
