@@ -6,8 +6,10 @@ otherwise; the kernel then drops non-matching frames before they cost the 1 kHz 
 ``received_id & can_mask == can_id & can_mask`` (standard 11-bit ids only: ``extended`` False
 makes the kernel compare the EFF flag too, so 29-bit frames never pass).
 
-- ODrive CANSimple: id = node_id << 5 | cmd, so one filter per node, mask 0x7E0.
-- MIT mode: replies carry the master id (motor id in data[0]): one filter, mask 0x7FF.
+The filters themselves are the protocol modules' (:func:`drivers.cansimple.rx_filters`: one per
+node, mask 0x7E0, since id = node_id << 5 | cmd; :func:`drivers.mit.rx_filters`: the master id the
+replies carry, mask 0x7FF, and the motors' own ids); the same lists route frames in
+:mod:`drivers.bus_fanout` where two protocols share a bus.
 
 Error frames are selected separately (``CAN_RAW_ERR_FILTER``, python-can sets every class), so
 bus-off still reaches the drivers with these filters installed.
@@ -21,28 +23,13 @@ from __future__ import annotations
 
 import socket
 import struct
-from collections.abc import Iterable, Sequence
+from collections.abc import Mapping, Sequence
 
 import can
 
-from drivers import cansimple as cs
-from drivers.canid import STANDARD_ID_MAX
-
-ODRIVE_NODE_MASK = STANDARD_ID_MAX & ~cs.CMD_MASK      # 0x7E0
 SO_MEMINFO = 55                                        # linux/asm-generic/socket.h
 SK_MEMINFO_DROPS = 8                                   # linux/sock_diag.h
 SK_MEMINFO_VARS = 9
-
-
-def odrive_filters(node_ids: Iterable[int]) -> list[can.typechecking.CanFilter]:
-    """One (node_id << 5, 0x7E0) filter per node: every CANSimple command of those nodes."""
-    return [{"can_id": n << cs.CMD_BITS, "can_mask": ODRIVE_NODE_MASK, "extended": False}
-            for n in sorted(set(node_ids))]
-
-
-def mit_filters(master_id: int) -> list[can.typechecking.CanFilter]:
-    """The MIT replies: standard id == master id."""
-    return [{"can_id": master_id, "can_mask": STANDARD_ID_MAX, "extended": False}]
 
 
 def is_socketcan(bus: can.BusABC) -> bool:
@@ -53,10 +40,10 @@ def is_socketcan(bus: can.BusABC) -> bool:
     return type(inner).__name__ == "SocketcanBus"
 
 
-def install(bus: can.BusABC, filters: Sequence[can.typechecking.CanFilter]) -> None:
+def install(bus: can.BusABC, filters: Sequence[Mapping[str, int | bool]]) -> None:
     """Install ``filters`` on a SocketCAN bus (in the kernel); other backends are left unfiltered."""
     if is_socketcan(bus):
-        bus.set_filters(list(filters))
+        bus.set_filters([dict(f) for f in filters])  # type: ignore[misc]  # python-can's CanFilter TypedDict
 
 
 def rx_drops(bus: can.BusABC) -> int | None:

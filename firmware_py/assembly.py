@@ -2,10 +2,12 @@
 
 ``build_firmware(cfg, clock)`` on the robot opens every ``[[can.bus]]`` that carries a
 motor with :func:`drivers.can_bus.open_bus`, groups the motors per (bus, protocol) into
-one :class:`~drivers.odrive.OdriveDriver` or ``MitDriver`` each (config order within a
-group), builds a :class:`~drivers.mavlink_imu.MavlinkImu` from ``[imu]`` and the law
+one :class:`~drivers.odrive.OdriveDriver` or :class:`~drivers.mit.MitDriver` each (config
+order within a group), builds a :class:`~drivers.mavlink_imu.MavlinkImu` from ``[imu]`` and the law
 named by ``control.law``. The HIL passes its own virtual ``buses`` and a MemoryLink-backed
-``imu`` instead.
+``imu`` instead. A bus that carries both protocols gets one :class:`drivers.bus_fanout.BusFanout`:
+each of its drivers reads its own view, filtered by its protocol
+(:func:`drivers.protocols.rx_filters`); a bus with one driver is handed to it as it is.
 
 On SocketCAN buses opened here, each driver's kernel receive filters are installed
 (:mod:`drivers.can_filters`): only frames of the configured node ids (ODrive) or the master
@@ -19,16 +21,19 @@ time-stamped with the firmware clock) and a MavlinkImu built here taps its raw f
 from __future__ import annotations
 
 import contextlib
+from collections import Counter
 from collections.abc import Mapping
 from typing import Any
 
 import can
 
-from drivers import can_filters
+from drivers import can_filters, cansimple, mit, protocols
+from drivers.bus_fanout import BusFanout
 from drivers.can_bus import open_bus
 from drivers.can_driver import CanAxesDriver
 from drivers.imu import ImuSource
 from drivers.mavlink_imu import MavlinkImu
+from drivers.mit import MitDriver
 from drivers.motor import MotorDriver
 from drivers.odrive import OdriveDriver
 from drivers.tap import RecordingBus
@@ -53,24 +58,19 @@ def make_driver(protocol: str, bus: can.BusABC, motors: list[MotorConfig], cfg: 
     if protocol == "odrive":
         return OdriveDriver(bus, motors, cfg.can)
     if protocol == "mit":
-        try:
-            from drivers.mit import MitDriver
-        except ImportError as exc:  # pragma: no cover - only before drivers/mit.py exists
-            raise ConfigError(f"motor {motors[0].name!r}: protocol 'mit' is not available: {exc}") from exc
-        driver: MotorDriver = MitDriver(bus, motors, cfg.can)
-        return driver
+        return MitDriver(bus, motors, cfg.can)
     raise ConfigError(f"motor {motors[0].name!r}: unknown protocol {protocol!r}")
 
 
 def install_receive_filters(bus_map: Mapping[str, can.BusABC], drivers: list[MotorDriver]) -> None:
     """Per bus, the union of its drivers' kernel receive filters (SocketCAN buses only)."""
-    per_bus: dict[str, list[can.typechecking.CanFilter]] = {}
+    per_bus: dict[str, list[dict[str, int | bool]]] = {}
     for d in drivers:
         if not isinstance(d, CanAxesDriver):
             continue
-        master_id = getattr(d, "master_id", None)
-        filters = (can_filters.mit_filters(master_id) if isinstance(master_id, int)
-                   else can_filters.odrive_filters(m.node_id for m in d.motors))
+        ids = [m.node_id for m in d.motors]
+        filters = (mit.rx_filters(ids, d.master_id) if isinstance(d, MitDriver)
+                   else cansimple.rx_filters(ids))
         per_bus.setdefault(d.bus_name, []).extend(filters)
     for name, filters in per_bus.items():
         can_filters.install(bus_map[name], filters)
@@ -108,12 +108,19 @@ def build_firmware(cfg: Config, clock: Clock, *, buses: Mapping[str, can.BusABC]
     try:
         if recorder is not None:
             bus_map = {name: RecordingBus(bus, name, clock.now_ns, recorder) for name, bus in bus_map.items()}
+        groups = motor_groups(cfg)
         drivers: list[MotorDriver] = []
-        for (bus_name, protocol), motors in motor_groups(cfg).items():
+        for (bus_name, _protocol), motors in groups.items():
             if bus_name not in bus_map:
                 raise ConfigError(f"motor {motors[0].name!r}: bus {bus_name!r} was not provided "
                                   f"(have: {', '.join(sorted(bus_map)) or 'none'})")
-            drivers.append(make_driver(protocol, bus_map[bus_name], motors, cfg))
+        per_bus = Counter(b for b, _p in groups)
+        fanouts = {name: BusFanout(bus_map[name], name) for name, n in per_bus.items() if n > 1}
+        for (bus_name, protocol), motors in groups.items():
+            fan = fanouts.get(bus_name)
+            bus = bus_map[bus_name] if fan is None else \
+                fan.view(f"{protocol} driver", protocols.rx_filters(protocol, motors))
+            drivers.append(make_driver(protocol, bus, motors, cfg))
         if owned:
             install_receive_filters(bus_map, drivers)
         if imu is None:

@@ -19,7 +19,8 @@ from can.interfaces.socketcan.constants import CAN_RAW_ERR_FILTER, SOL_CAN_RAW
 from drivers import can_filters
 from drivers import cansimple as cs
 from drivers.can_driver import CAN_ERR_BUSOFF, CanAxesDriver
-from drivers.can_filters import odrive_filters, rx_drops
+from drivers.can_filters import rx_drops
+from drivers.cansimple import rx_filters as odrive_filters
 from drivers.odrive import OdriveDriver
 from firmware_py.assembly import install_receive_filters, make_driver
 from firmware_py.config import load_config
