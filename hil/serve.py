@@ -8,20 +8,23 @@ One process, one 1 kHz loop on absolute CLOCK_MONOTONIC deadlines (serve clock t
     ATTITUDE / HIGHRES_IMU, answers COMMAND_LONG with COMMAND_ACK, sends HEARTBEAT at 1 Hz.
 
 CAN: the config's ``[[can.bus]]`` URIs (``socketcan:``, ``udp_multicast:``, ``virtual:``), each
-answered as the configured motors of that bus (:class:`~hil.rig.MotorRig`). ``--skip-nodes``
+answered as the configured motors of that bus (:class:`~hil.rig.MotorRig`): ODrives (CANSimple:
+heartbeats, encoder estimates) and CubeMars AK motors (MIT: a reply to every frame). ``--skip-nodes``
 leaves motors to real hardware on the bus: the simulated axis still reads the firmware's
-setpoints (the plant applies them, as the real motor does) but never sends a frame.
+setpoints (the plant applies them, as the real motor does) but never sends a frame (an ODrive's
+heartbeats and estimates, an AK motor's replies: the real drive sends its own).
 
-Phases: WAIT (until every served axis was commanded to CLOSED_LOOP_CONTROL and the firmware
-asked for its IMU streams, at most ``wait_s``; else :class:`FirmwareNotSeenError` names what never
-appeared) → READY (:data:`READY_S`: the firmware arms; the autopilot sends the GCS's
+Phases: WAIT (until every served axis is in closed loop — an ODrive commanded to
+CLOSED_LOOP_CONTROL, an AK motor put in motor mode — and the firmware asked for its IMU
+streams, at most ``wait_s``; else :class:`FirmwareNotSeenError` names what never appeared) → READY (:data:`READY_S`: the firmware arms; the autopilot sends the GCS's
 COMPONENT_ARM_DISARM) → THROW (the scenario's run clock tt = t − origin: held still until
 release_s, released, flown with the scenario's faults and realism until impact + 50 ms) →
 the next throw (new robot, re-armed after :data:`GAP_S`) or the end.
 
 Judging from this side of the wire only (so it does not depend on the firmware's exit code or
 its log): control start = the first tick after release at which any axis holds a non-zero
-torque setpoint (the firmware commands torque only while AIRBORNE); FAULT = from the first tick
+torque setpoint (the firmware commands torque only while AIRBORNE; an AK motor's zero command
+is ½ LSB off zero, :func:`zero_torque_nm`); FAULT = from the first tick
 after control start at which every axis' setpoint is zero and stays zero until impact. The
 per-tick state series built that way feeds the same :class:`~hil.lockstep.HilResult` evaluation
 as lockstep. Frames lost: the firmware's torque frames per node should be equal in number on a
@@ -45,17 +48,19 @@ from typing import Any
 import can
 
 from drivers import cansimple as cs
+from drivers import mit
 from drivers.bus_wrapper import ForwardingBus
 from drivers.can_bus import open_bus
-from drivers.protocols import TorqueFrames
+from drivers.protocols import TorqueFrames, mit_ranges
+from drivers.specs import MotorConfig
 from firmware_py.clock import MonotonicClock
 from firmware_py.config import Config
 from firmware_py.errors import AgroError
+from firmware_py.limits import actuator_names
 from firmware_py.state_machine import State
 from hil.imu_sim import ImuFault
 from hil.lockstep import FlightSeries, HilResult
 from hil.mit_sim import SimMit
-from hil.odrive_sim import SimOdrive
 from hil.rig import MotorRig, fault_window_ns, imu_sim_config
 from hil.robot import SimRobot
 from hil.scenario import Scenario
@@ -69,8 +74,12 @@ _NO_FDS: list[int] = []
 LINGER_S = 0.2           # after the last throw: keep answering while the firmware settles
 HOST_CMDS = frozenset(int(c) for c in (cs.Cmd.ESTOP, cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_CONTROLLER_MODE,
                                        cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.CLEAR_ERRORS, cs.Cmd.SET_INPUT_POS))
-_TORQUE = int(cs.Cmd.SET_INPUT_TORQUE)
 _CL = int(cs.AxisState.CLOSED_LOOP_CONTROL)
+
+
+class ServeArgumentError(AgroError, ValueError):
+    """A flag of ``agro hil serve`` / ``agro bench --soak`` that does not fit the config or scenario
+    (the message names the flag, the value and what was expected)."""
 
 
 class FirmwareNotSeenError(AgroError):
@@ -98,31 +107,42 @@ class ServeOptions:
 
 
 def select_nodes(cfg: Config, only: Sequence[str], skip: Sequence[str]) -> tuple[str, ...]:
-    """Names of the motors serve answers as; ValueError naming the flag and the unknown name."""
+    """Names of the motors serve answers as; :class:`ServeArgumentError` naming the flag and the
+    unknown name."""
     names = [m.name for m in cfg.motors]
     for flag, given in (("--only-nodes", only), ("--skip-nodes", skip)):
         for n in given:
             if n not in names:
-                raise ValueError(f"{flag}: expected motor names of the config ({', '.join(names)}), "
+                raise ServeArgumentError(f"{flag}: expected motor names of the config ({', '.join(names)}), "
                                  f"found {n!r}")
     if only and skip:
-        raise ValueError("--only-nodes and --skip-nodes: give one of them")
+        raise ServeArgumentError("--only-nodes and --skip-nodes: give one of them")
     served = tuple(n for n in names if (n in only if only else n not in skip))
     if not served:
-        raise ValueError(f"--skip-nodes: leaves no motor to serve ({', '.join(skip)})")
+        raise ServeArgumentError(f"--skip-nodes: leaves no motor to serve ({', '.join(skip)})")
     return served
 
 
 class WireBus(ForwardingBus):
-    """Serve's end of one CAN bus: never sends for skipped nodes, drops its own multicast echoes,
-    counts the firmware's frames and (``record``) keeps every frame either side sent."""
+    """Serve's end of one CAN bus: never sends for skipped motors, drops its own multicast echoes,
+    counts the firmware's frames and (``record``) keeps every frame either side sent.
 
-    def __init__(self, bus: can.BusABC, name: str, uri: str, silent_nodes: frozenset[int],
-                 now_ns: Callable[[], int], record: bool) -> None:
+    Frames are told apart per protocol of the bus's motors: to an AK motor (MIT) every frame on
+    its motor id is the firmware's (command or enter / exit motor mode / zero), and a reply is
+    the frame on the master id whose byte 0 is that motor id; to an ODrive the CANSimple host
+    commands on ``node_id << 5 | cmd``. A skipped motor's frames — an AK motor's replies, an
+    ODrive's heartbeats and encoder estimates — are withheld (the real drive sends its own)."""
+
+    def __init__(self, bus: can.BusABC, name: str, uri: str, motors: Sequence[MotorConfig],
+                 silent: frozenset[str], now_ns: Callable[[], int], record: bool) -> None:
         super().__init__(bus, f"serve({uri})")
         self.name = name
         self.uri = uri
-        self._silent = silent_nodes
+        mine = [m for m in motors if m.bus == name]
+        self._torque = TorqueFrames(mine)
+        self._mit_ids = frozenset(m.node_id for m in mine if m.protocol == "mit")
+        self._silent_mit = frozenset(m.node_id for m in mine if m.protocol == "mit" and m.name in silent)
+        self._silent_odrive = frozenset(m.node_id for m in mine if m.protocol != "mit" and m.name in silent)
         self._now = now_ns
         self._echoes = uri.startswith("udp_multicast:")      # that backend hears its own frames
         self._pending: Counter[tuple[int, bytes]] = Counter()
@@ -136,7 +156,7 @@ class WireBus(ForwardingBus):
         self.dropped = 0
         self._rng_state = 0x9E3779B9
         self.torque_log: list[tuple[int, int, bytes]] | None = None   # during a throw: t, id, data
-        self.torque_per_node: Counter[int] = Counter()
+        self.torque_per_motor: Counter[str] = Counter()
 
     def _drop(self) -> bool:
         if self.drop_probability <= 0.0:
@@ -152,8 +172,24 @@ class WireBus(ForwardingBus):
             return True
         return False
 
+    def silenced(self, msg: can.Message) -> bool:
+        """True for a frame serve sends as a skipped motor (see the class docstring)."""
+        if msg.is_extended_id:
+            return False
+        arb, data = msg.arbitration_id, msg.data
+        if self._mit_ids and arb == mit.DEFAULT_MASTER_ID and len(data) and data[0] in self._mit_ids:
+            return data[0] in self._silent_mit            # an AK motor's reply
+        return (arb >> cs.CMD_BITS) in self._silent_odrive
+
+    def is_host_frame(self, msg: can.Message) -> bool:
+        """True for a frame the firmware sent to one of the motors (see the class docstring)."""
+        if msg.is_extended_id or msg.is_error_frame:
+            return False
+        arb = msg.arbitration_id
+        return arb in self._mit_ids or (arb & cs.CMD_MASK) in HOST_CMDS
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if not msg.is_extended_id and (msg.arbitration_id >> cs.CMD_BITS) in self._silent:
+        if self.silenced(msg):
             self.withheld += 1
             return
         if self._drop():
@@ -188,10 +224,11 @@ class WireBus(ForwardingBus):
             if self._drop():
                 continue
             arb = msg.arbitration_id
-            if not msg.is_extended_id and not msg.is_error_frame and (arb & cs.CMD_MASK) in HOST_CMDS:
+            if self.is_host_frame(msg):
                 self.rx_host += 1
-                if (arb & cs.CMD_MASK) == _TORQUE:
-                    self.torque_per_node[arb >> cs.CMD_BITS] += 1
+                m = self._torque.motor(self.name, arb, data)
+                if m is not None:
+                    self.torque_per_motor[m.name] += 1
                     if self.torque_log is not None:
                         self.torque_log.append((self._now(), arb, data))
             else:
@@ -235,7 +272,7 @@ class Server:
             raise AgroError(f"scenario {sc.name}: a bus_off fault acts on the firmware's own CAN "
                             f"controller and cannot be served (use agro hil --mode lockstep)")
         if opts.repeat > 1 and sc.expect.outcome == "fault_zero_torque":
-            raise ValueError(f"--repeat: scenario {sc.name} ends in a latched FAULT, which the firmware "
+            raise ServeArgumentError(f"--repeat: scenario {sc.name} ends in a latched FAULT, which the firmware "
                              f"must have cleared before another throw; expected --repeat 1, found "
                              f"{opts.repeat}")
         self.served = select_nodes(cfg, opts.only_nodes, opts.skip_nodes)
@@ -243,12 +280,11 @@ class Server:
         self.clock = MonotonicClock(0)
         self._t0 = 0
         self.t_ns = 0                    # serve clock of the current tick
-        silent = {b.name: frozenset(m.node_id for m in cfg.motors if m.bus == b.name
-                                    and m.name not in self.served) for b in cfg.can.buses}
+        silent = frozenset(m.name for m in cfg.motors if m.name not in self.served)
         self.buses: dict[str, WireBus] = {}
         try:
             for b in cfg.can.buses:
-                self.buses[b.name] = WireBus(open_bus(b.uri, b.bitrate), b.name, b.uri, silent[b.name],
+                self.buses[b.name] = WireBus(open_bus(b.uri, b.bitrate), b.name, b.uri, cfg.motors, silent,
                                              self._now, opts.record)
             self.mavlink_url = opts.mavlink_url or served_url(cfg.imu.url)
             self.imu_cfg = imu_sim_config(sc, opts.seed)
@@ -257,13 +293,7 @@ class Server:
             self.close()
             raise
         self.rig = MotorRig(cfg, sc, dict(self.buses), dict(self.buses), seed=opts.seed)
-        for m in cfg.motors:
-            if m.name in self.served and m.protocol != "odrive" and isinstance(self.rig.axis_of(m.name)[0],
-                                                                               SimOdrive):
-                self.close()
-                raise AgroError(f"motor {m.name}: protocol {m.protocol!r} is not simulated by agro hil serve "
-                                f"(ODrive CANSimple only); leave it to the real drive with --skip-nodes "
-                                f"{m.name}")
+        self.zero_nm = zero_torque_nm(cfg)
         self._fds: list[int] = []
         try:
             self._fds = [b.fileno() for b in self.buses.values()]
@@ -281,7 +311,8 @@ class Server:
 
     # ---------------------------------------------------------------- set-up ---
     def _served_axes(self) -> list[tuple[str, str, int, int]]:
-        """(bus, motor, node id, axis state) of every served motor."""
+        """(bus, motor, node id, axis state) of every served motor; an AK motor's axis state is
+        CLOSED_LOOP_CONTROL in motor mode, IDLE out of it."""
         out = []
         for m in self.cfg.motors:
             if m.name in self.served:
@@ -308,10 +339,14 @@ class Server:
             if bus.rx_host == 0:
                 parts.append(f"no CAN start-up frames on bus {name} ({bus.uri})")
             else:
-                lagging = [f"{m} (node {n})" for m, n, s in mine if s != _CL]
+                proto = {m.name: m.protocol for m in self.cfg.motors}
+                lagging = [f"{m} (node {n})" for m, n, s in mine if s != _CL and proto[m] != "mit"]
                 if lagging:
                     parts.append(f"bus {name} ({bus.uri}): {', '.join(lagging)} never commanded to "
                                  f"closed loop")
+                idle = [f"{m} (motor id {n})" for m, n, s in mine if s != _CL and proto[m] == "mit"]
+                if idle:
+                    parts.append(f"bus {name} ({bus.uri}): {', '.join(idle)} never put in motor mode")
         ap = self.autopilot
         if ap.bytes_received == 0:
             parts.append(f"no MAVLink from the firmware on {self.mavlink_url} (firmware imu.url "
@@ -342,7 +377,7 @@ class Server:
         th.wall0 = time.perf_counter()
         for b in self.buses.values():
             b.torque_log = []
-            b.torque_per_node.clear()
+            b.torque_per_motor.clear()
 
     def run(self) -> list[HilResult]:
         from hil.procs import _quiet_gc, _rt_priority
@@ -494,13 +529,13 @@ class Server:
         ser = th.series
         wall = time.perf_counter() - th.wall0
         ser.state = infer_states(ser.t_ns, ser.applied_nm, round(sc.throw.release_s * 1e9),
-                                 round(sc.throw.impact_time_s * 1e9))
+                                 round(sc.throw.impact_time_s * 1e9), self.zero_nm)
         frames: list[tuple[int, str, int, bytes]] = []
         missing = 0
         for name, b in self.buses.items():
             for t_ns, arb, data in b.torque_log or ():
                 frames.append((t_ns - th.origin_ns, name, arb, data))
-            counts = [b.torque_per_node.get(m.node_id, 0) for m in self.cfg.motors if m.bus == name]
+            counts = [b.torque_per_motor.get(m.name, 0) for m in self.cfg.motors if m.bus == name]
             if counts:
                 missing += sum(max(counts) - c for c in counts)
             b.torque_log = None
@@ -566,13 +601,30 @@ class Server:
         return out
 
 
+def zero_torque_nm(cfg: Config) -> tuple[float, ...]:
+    """Per actuator [hub1..4, steer1..4]: the largest applied output torque that is still the
+    firmware's "no torque". ODrive: 0 (Set_Input_Torque carries 0.0 exactly). AK motor: the MIT
+    command's 12-bit τ field has no exact zero; the firmware's zero command decodes to −½ LSB,
+    so |τ_out| ≤ |sign · gear_ratio| · LSB (LSB = 2 t_max / 4095) counts as zero."""
+    motors = {m.name: m for m in cfg.motors}
+    out = []
+    for name in actuator_names(cfg):
+        m = motors[name]
+        out.append(abs(m.sign * m.gear_ratio) * mit_ranges(m).t_lsb_nm if m.protocol == "mit" else 0.0)
+    return tuple(out)
+
+
 def infer_states(t_ns: Sequence[int], applied: Sequence[Sequence[float]], release_ns: int,
-                 impact_ns: int) -> list[int]:
+                 impact_ns: int, zero_nm: Sequence[float] | None = None) -> list[int]:
     """The firmware's state per tick as the wire shows it (see the module docstring):
     ARMED until control start, AIRBORNE, FAULT from the first all-zero tick that stays zero
-    until impact (only after control start), LANDED from impact."""
+    until impact (only after control start), LANDED from impact. An axis holds torque at a tick
+    when |applied| > its ``zero_nm`` entry (:func:`zero_torque_nm`; default 0 on every axis)."""
     n = len(t_ns)
-    nonzero = [any(v != 0.0 for v in a) for a in applied]
+    if zero_nm is None:
+        nonzero = [any(v != 0.0 for v in a) for a in applied]
+    else:
+        nonzero = [any(abs(v) > z for v, z in zip(a, zero_nm, strict=True)) for a in applied]
     k_ctrl = next((k for k in range(n) if t_ns[k] >= release_ns and nonzero[k]), None)
     k_imp = next((k for k in range(n) if t_ns[k] >= impact_ns), n)
     k_fault = None

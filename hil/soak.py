@@ -63,10 +63,10 @@ def run_soak(config_path: str | None, sc: Scenario, minutes: float, rate_hz: flo
              sched_priority: int) -> dict[str, Any]:
     """The soak (must already be inside the private namespace); one JSON-able dict."""
     from hil.realtime import run_served
-    from hil.serve import GAP_S
+    from hil.serve import GAP_S, ServeArgumentError
 
     if not (0.0 < minutes <= 24 * 60):
-        raise ValueError(f"--soak: expected minutes in (0, 1440], found {minutes:g}")
+        raise ServeArgumentError(f"--soak: expected minutes in (0, 1440], found {minutes:g}")
     throws = max(1, math.floor(minutes * 60.0 / (sc.run_s + GAP_S)))
     ctx = mp.get_context("fork")
     q: Any = ctx.Queue()

@@ -61,6 +61,17 @@ def triggered_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return p
 
 
+@pytest.fixture(scope="module")
+def ak_triggered_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """config/examples/ak-steering.toml (steering joints on CubeMars AK motors, MIT mode, on two
+    buses of their own) with the IMU-triggered loop, as :func:`triggered_config`."""
+    raw = load_raw(REPO / "config" / "examples" / "ak-steering.toml")
+    raw["loop"]["imu_trigger"] = True
+    p = tmp_path_factory.mktemp("rt-ak") / "robot.toml"
+    p.write_text(config_to_toml(raw), encoding="utf-8")
+    return p
+
+
 def _lockstep(name: str, config: Path | None = None) -> dict[str, Any]:
     cfg = load_config(config)
     sc = load_scenario(name, motor_names=tuple(m.name for m in cfg.motors),
@@ -102,6 +113,29 @@ def test_served_flight_meets_expectation_and_matches_lockstep(scenario: str, tri
         whys.append(why)
     else:
         pytest.fail(f"{scenario}: served flight missed the acceptance in 3 attempts: {whys}")
+
+
+@pytest.mark.realtime
+@needs_netns
+def test_served_ak_steering_flies_paper(ak_triggered_config: Path) -> None:
+    """AK motors served: the real agro run enables them (motor mode), flies paper on MIT
+    commands and lands upright within 8 % of lockstep; the result carries the smoothness keys."""
+    ls = _lockstep("paper", ak_triggered_config)
+    assert ls["passed"], ls["why"]
+    whys = []
+    for _attempt in range(3):
+        s = _realtime("--scenario", "paper", "--controller", "bs", "--config", str(ak_triggered_config))
+        assert s["served_nodes"] == [f"hub{i}" for i in range(1, 5)] + [f"steer{i}" for i in range(1, 5)]
+        assert len(s["torque_tv_nm_per_ms"]) == 3 and len(s["torque_reversals"]) == 3
+        assert all(isinstance(v, int) and v >= 0 for v in s["torque_reversals"])
+        assert s["frames"]["withheld_skipped_nodes"] == 0
+        why = _meets(s, ls)
+        if not why:
+            assert s["outcome"] == ls["outcome"] == "lands_upright"
+            break
+        whys.append(why)
+    else:
+        pytest.fail(f"ak-steering paper: served flight missed the acceptance in 3 attempts: {whys}")
 
 
 def _official_dbc() -> Any:

@@ -37,9 +37,12 @@ def _free_udp_port() -> int:
     return port
 
 
-def _virtual_config(tmp_path: Path, port: int, heartbeat_timeout_ms: float | None = None
-                    ) -> tuple[Path, dict[str, str]]:
-    raw = load_raw()
+AK_CONFIG = REPO / "config" / "examples" / "ak-steering.toml"
+
+
+def _virtual_config(tmp_path: Path, port: int, heartbeat_timeout_ms: float | None = None,
+                    base: Path | None = None) -> tuple[Path, dict[str, str]]:
+    raw = load_raw(base)
     if heartbeat_timeout_ms is not None:
         raw["can"]["heartbeat_timeout_ms"] = heartbeat_timeout_ms
     chans = {}
@@ -188,14 +191,18 @@ def test_realtime_runner_does_not_import_the_command() -> None:
     ("bench-hil.toml", ["socketcan:can0", "socketcan:can1"], "udpout:192.168.50.2:14550"),
 ])
 def test_example_configs_serve_their_own_endpoints(name: str, channels: list[str], served: str) -> None:
-    cfg = load_config(REPO / "config" / "examples" / name)
-    base = load_config()
+    """Only the endpoints differ from config/agro.toml: the robot, its motors and node ids, the
+    law and every other setting are the shipped ones."""
+    path = REPO / "config" / "examples" / name
+    cfg = load_config(path)
     assert [b.uri for b in cfg.can.buses] == channels
     assert served_url(cfg.imu.url) == served
-    def motors(c: Any) -> list[tuple[str, str, int]]:
-        return [(m.name, m.bus, m.node_id) for m in c.motors]
-
-    assert motors(cfg) == motors(base)
+    raw, base = load_raw(path), load_raw()
+    for doc in (raw, base):
+        doc["imu"].pop("url")
+        for b in doc["can"]["bus"]:
+            b.pop("uri")
+    assert raw == base
 
 
 def test_serve_ctrl_c_stops_cleanly(tmp_path: Path) -> None:
@@ -299,3 +306,161 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
     assert rc == 0
     assert "rt: (slow fake)" in out
     assert "no heartbeat within" not in out, out
+
+
+# ------------------------------------------------------- AK (MIT) motors served ---
+def _bus_with(tmp_path: Path, bus: str, skip: tuple[str, ...]) -> tuple[Any, Any, Any]:
+    from hil.serve import WireBus
+
+    path, chans = _virtual_config(tmp_path, _free_udp_port(), base=AK_CONFIG)
+    cfg = load_config(path)
+    raw_end = can.Bus(interface="virtual", channel=chans[bus], receive_own_messages=False)
+    fw = can.Bus(interface="virtual", channel=chans[bus], receive_own_messages=False)
+    wb = WireBus(raw_end, bus, f"virtual:{chans[bus]}", cfg.motors, frozenset(skip), lambda: 0, False)
+    return cfg, wb, fw
+
+
+def test_wire_bus_tells_ak_frames_apart_and_withholds_a_skipped_ak_motor(tmp_path: Path) -> None:
+    """On an AK bus (motor ids 5, 6): every frame to a motor id is the firmware's, MIT torque
+    commands are counted per motor, and a skipped motor's replies (master id, byte 0 = its id)
+    are not sent while the other motor's are."""
+    from drivers import mit
+
+    cfg, wb, fw = _bus_with(tmp_path, "can1", ("steer2",))
+    try:
+        ids = {m.name: m.node_id for m in cfg.motors}
+        rng = mit.MitRanges()
+        wb.torque_log = []
+        for arb, data in ((ids["steer1"], mit.ENTER_MOTOR_MODE), (ids["steer1"], mit.encode_command(
+                rng, 0.0, 0.0, 0.0, 0.0, 1.5)), (ids["steer2"], mit.encode_command(rng, 0, 0, 0, 0, -2.0)),
+                (ids["steer2"], mit.EXIT_MOTOR_MODE)):
+            fw.send(can.Message(arbitration_id=arb, is_extended_id=False, data=data))
+        got = [wb.recv(0.1) for _ in range(4)]
+        assert all(m is not None for m in got)
+        assert wb.rx_host == 4 and wb.rx_other == 0
+        assert dict(wb.torque_per_motor) == {"steer1": 1, "steer2": 1}
+        assert len(wb.torque_log) == 2
+        for name in ("steer1", "steer2"):
+            wb.send(can.Message(arbitration_id=mit.DEFAULT_MASTER_ID, is_extended_id=False,
+                                data=mit.encode_reply(ids[name], rng, 0.1, 0.0, 0.0)))
+        assert (wb.tx, wb.withheld) == (1, 1)
+        heard = fw.recv(0.1)
+        assert heard is not None and heard.data[0] == ids["steer1"]
+        assert fw.recv(0.05) is None
+    finally:
+        wb.shutdown()
+        fw.shutdown()
+
+
+def test_wire_bus_withholds_a_skipped_odrive_only(tmp_path: Path) -> None:
+    cfg, wb, fw = _bus_with(tmp_path, "can0", ("hub3",))
+    try:
+        ids = {m.name: m.node_id for m in cfg.motors}
+        for name in ("hub2", "hub3"):
+            wb.send(can.Message(arbitration_id=cs.arbitration_id(ids[name], cs.Cmd.HEARTBEAT),
+                                is_extended_id=False, data=bytes(8)))
+        assert (wb.tx, wb.withheld) == (1, 1)
+        fw.send(can.Message(arbitration_id=cs.arbitration_id(ids["hub3"], cs.Cmd.SET_INPUT_TORQUE),
+                            is_extended_id=False, data=cs.encode_input_torque(0.5)))
+        assert wb.recv(0.1) is not None
+        assert wb.torque_per_motor["hub3"] == 1 and wb.rx_host == 1
+    finally:
+        wb.shutdown()
+        fw.shutdown()
+
+
+def test_zero_torque_of_an_ak_motor_is_its_zero_command() -> None:
+    """The firmware's MIT zero command decodes to −½ LSB: that is no torque (no control start,
+    a FAULT is still seen), while an ODrive axis keeps the exact-zero rule."""
+    from drivers import mit
+    from hil.serve import zero_torque_nm
+
+    cfg = load_config(AK_CONFIG)
+    zero = zero_torque_nm(cfg)
+    rng = mit.MitRanges(cfg.motors[4].mit_p_max_rad, cfg.motors[4].mit_v_max_rad_s, cfg.motors[4].mit_t_max_nm)
+    assert zero[:4] == (0.0,) * 4 and zero[4:] == pytest.approx((2 * 18.0 / 4095,) * 4)
+    z = mit.decode_torque_command(5, mit.encode_command(rng, 0, 0, 0, 0, 0.0), rng)
+    assert z != 0.0 and abs(z) <= zero[4]
+    A, R, L, F = int(State.ARMED), int(State.AIRBORNE), int(State.LANDED), int(State.FAULT)
+    hold = (0.0,) * 4 + (z,) * 4
+    push = (1.0,) + (0.0,) * 3 + (z,) * 4
+    applied = [hold, hold, hold, push, push, hold, hold, hold, hold, hold]
+    t = [k * 1_000_000 for k in range(10)]
+    assert infer_states(t, applied, 2_000_000, 8_000_000, zero) == [A, A, A, R, R, F, F, F, F, F]
+    # the exact-zero rule alone would take the zero command for torque: control at release, no FAULT
+    assert infer_states(t, applied, 2_000_000, 8_000_000) == [A, A, R, R, R, R, R, R, L, L]
+
+
+def test_wait_names_an_ak_motor_never_put_in_motor_mode(tmp_path: Path) -> None:
+    """AK motors count as closed loop once in motor mode; the one never enabled is named, and
+    the simulated motors answered the firmware's enter-motor-mode frames."""
+    from drivers import mit
+
+    path, chans = _virtual_config(tmp_path, _free_udp_port(), base=AK_CONFIG)
+    cfg = load_config(path)
+    server = Server(cfg, load_scenario("paper"), ServeOptions(wait_s=0.05, realtime=False))
+    fw = {b: can.Bus(interface="virtual", channel=chans[b], receive_own_messages=False)
+          for b in ("can1", "can2")}
+    try:
+        for m in cfg.motors:
+            if m.protocol == "mit" and m.name != "steer4":
+                fw[m.bus].send(can.Message(arbitration_id=m.node_id, is_extended_id=False,
+                                           data=mit.ENTER_MOTOR_MODE))
+        with pytest.raises(FirmwareNotSeenError) as ei:
+            server.run()
+        replies = [msg for b in fw.values() for msg in iter(lambda b=b: b.recv(0.01), None)]
+    finally:
+        for b in fw.values():
+            b.shutdown()
+        server.close()
+    text = str(ei.value)
+    steer4 = next(m for m in cfg.motors if m.name == "steer4")
+    assert f"bus can2 (virtual:{chans['can2']}): steer4 (motor id {steer4.node_id}) never put in motor mode" in text
+    assert "steer1" not in text and "steer3" not in text and "no CAN start-up frames on bus can1" not in text
+    assert "no CAN start-up frames on bus can0" in text
+    assert sorted(r.data[0] for r in replies if r.arbitration_id == mit.DEFAULT_MASTER_ID) == [
+        m.node_id for m in cfg.motors if m.protocol == "mit" and m.name != "steer4"]
+
+
+def test_served_result_carries_the_smoothness_keys_with_the_body_torque_limit(tmp_path: Path) -> None:
+    """A served throw's summary has torque_tv_nm_per_ms and torque_reversals, the reversals
+    counted in the ±25 % band of the config's robot.body_torque_limit_nm (not of 0)."""
+    import numpy as np
+
+    from hil.metrics import torque_reversals, torque_tv_nm_per_ms
+    from hil.serve import _Throw
+
+    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    cfg = load_config(path)
+    sc = load_scenario("paper")
+    server = Server(cfg, sc, ServeOptions(realtime=False))
+    lim = cfg.robot.body_torque_limit_nm
+    try:
+        th = _Throw(0, 0, server.rig.robot)
+        server._begin(th)
+        release, impact = round(sc.throw.release_s * 1e9), round(sc.throw.impact_time_s * 1e9)
+        ser = th.series
+        for k, t in enumerate(range(0, impact + 20_000_000, 1_000_000)):
+            fly = release < t < impact
+            x = (0.3 if k % 2 else -0.3) * lim if fly else 0.0     # outside the band: a reversal each tick
+            y = (0.2 if k % 2 else -0.2) * lim if fly else 0.0     # inside the band: none
+            ser.t_ns.append(t)
+            ser.attitude_rad.append((0.0, 0.0, 0.0))
+            ser.rates_rad_s.append((0.0, 0.0, 0.0))
+            ser.applied_nm.append((1.0 if fly else 0.0,) + (0.0,) * 7)
+            ser.wheel_speed_rad_s.append((0.0,) * 4)
+            ser.delta_rad.append((0.0, 0.0))
+            ser.body_cmd_nm.append((x, y, 0.0))
+        server._finish(th, ser.t_ns[-1])
+    finally:
+        server.close()
+    res = server.throws[0]
+    assert res.torque_limit_nm == lim
+    s = res.summary()
+    _ts, _att, body, _k0 = res.flight_arrays()
+    assert s["torque_reversals"] == torque_reversals(body, lim)
+    assert s["torque_reversals"][0] == len(body) - 1 > 100 and s["torque_reversals"][1] == 0
+    assert torque_reversals(body, 0.0)[1] == len(body) - 1      # what an unset limit would report
+    assert s["torque_tv_nm_per_ms"] == pytest.approx(torque_tv_nm_per_ms(body, 1e-3), abs=1e-6)
+    assert s["torque_tv_nm_per_ms"][0] == pytest.approx(0.6 * lim, rel=1e-6)
+    assert np.all(np.abs(body[:, 0]) == pytest.approx(0.3 * lim))

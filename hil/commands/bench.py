@@ -748,10 +748,11 @@ def run_soak_cli(cfg: Config, args: argparse.Namespace) -> int:
     """``agro bench --soak MINUTES``: the namespace, then :func:`hil.soak.run_soak`."""
     from hil.netns import ensure_private_netns
     from hil.scenario import load_scenario
+    from hil.serve import ServeArgumentError
     from hil.soak import SOAK_SCENARIO, format_soak, run_soak
 
     if not (0.0 < args.soak <= 24 * 60):
-        raise ValueError(f"--soak: expected minutes in (0, 1440], found {args.soak:g}")
+        raise ServeArgumentError(f"--soak: expected minutes in (0, 1440], found {args.soak:g}")
     ensure_private_netns(sys.argv[1:])
     sc = load_scenario(SOAK_SCENARIO, motor_names=tuple(m.name for m in cfg.motors))
     r = run_soak(args.config, sc, args.soak, cfg.control.rate_hz, cfg.loop.sched_priority)

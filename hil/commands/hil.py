@@ -291,9 +291,10 @@ def run_realtime_mode(sc: Any, args: argparse.Namespace) -> int:
     """``agro hil --mode realtime``: the namespace, then serve + agro run."""
     from hil.netns import ensure_private_netns
     from hil.realtime import run_served
+    from hil.serve import ServeArgumentError
 
     if args.duration is not None:
-        raise ValueError("--duration: a lockstep option (a served flight lasts the scenario's run)")
+        raise ServeArgumentError("--duration: a lockstep option (a served flight lasts the scenario's run)")
     ensure_private_netns(sys.argv[1:])        # returns only inside the namespace
     res = run_served(args.config, sc, controller=args.controller, seed=args.seed,
                      arithmetic=getattr(args, "arithmetic", None), record_dir=args.record, plot=args.plot)
