@@ -16,7 +16,8 @@ heartbeats and estimates, an AK motor's replies: the real drive sends its own).
 
 Phases: WAIT (until every served axis is in closed loop — an ODrive commanded to
 CLOSED_LOOP_CONTROL, an AK motor put in motor mode — and the firmware asked for its IMU
-streams, at most ``wait_s``; else :class:`FirmwareNotSeenError` names what never appeared) → READY (:data:`READY_S`: the firmware arms; the autopilot sends the GCS's
+streams, at most ``wait_s``; else :class:`FirmwareNotSeenError` names what never appeared)
+→ READY (:data:`READY_S`: the firmware arms; the autopilot sends the GCS's
 COMPONENT_ARM_DISARM) → THROW (the scenario's run clock tt = t − origin: held still until
 release_s, released, flown with the scenario's faults and realism until impact + 50 ms) →
 the next throw (new robot, re-armed after :data:`GAP_S`) or the end.
@@ -272,9 +273,9 @@ class Server:
             raise AgroError(f"scenario {sc.name}: a bus_off fault acts on the firmware's own CAN "
                             f"controller and cannot be served (use agro hil --mode lockstep)")
         if opts.repeat > 1 and sc.expect.outcome == "fault_zero_torque":
-            raise ServeArgumentError(f"--repeat: scenario {sc.name} ends in a latched FAULT, which the firmware "
-                             f"must have cleared before another throw; expected --repeat 1, found "
-                             f"{opts.repeat}")
+            raise ServeArgumentError(f"--repeat: scenario {sc.name} ends in a latched FAULT, which the "
+                                     f"firmware must have cleared before another throw; expected --repeat 1, "
+                                     f"found {opts.repeat}")
         self.served = select_nodes(cfg, opts.only_nodes, opts.skip_nodes)
         self.period_ns = round(1e9 / cfg.control.rate_hz)
         self.clock = MonotonicClock(0)

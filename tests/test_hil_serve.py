@@ -377,7 +377,8 @@ def test_zero_torque_of_an_ak_motor_is_its_zero_command() -> None:
 
     cfg = load_config(AK_CONFIG)
     zero = zero_torque_nm(cfg)
-    rng = mit.MitRanges(cfg.motors[4].mit_p_max_rad, cfg.motors[4].mit_v_max_rad_s, cfg.motors[4].mit_t_max_nm)
+    m4 = cfg.motors[4]
+    rng = mit.MitRanges(m4.mit_p_max_rad, m4.mit_v_max_rad_s, m4.mit_t_max_nm)
     assert zero[:4] == (0.0,) * 4 and zero[4:] == pytest.approx((2 * 18.0 / 4095,) * 4)
     z = mit.decode_torque_command(5, mit.encode_command(rng, 0, 0, 0, 0, 0.0), rng)
     assert z != 0.0 and abs(z) <= zero[4]
@@ -415,7 +416,8 @@ def test_wait_names_an_ak_motor_never_put_in_motor_mode(tmp_path: Path) -> None:
         server.close()
     text = str(ei.value)
     steer4 = next(m for m in cfg.motors if m.name == "steer4")
-    assert f"bus can2 (virtual:{chans['can2']}): steer4 (motor id {steer4.node_id}) never put in motor mode" in text
+    assert (f"bus can2 (virtual:{chans['can2']}): steer4 (motor id {steer4.node_id}) never put in "
+            f"motor mode") in text
     assert "steer1" not in text and "steer3" not in text and "no CAN start-up frames on bus can1" not in text
     assert "no CAN start-up frames on bus can0" in text
     assert sorted(r.data[0] for r in replies if r.arbitration_id == mit.DEFAULT_MASTER_ID) == [
