@@ -9,8 +9,11 @@ python-can ``udp_multicast`` datagrams on ``lo``; MAVLink as UDP on 127.0.0.1). 
 2. starts ``agro hil serve --config C --scenario S --json`` and ``agro run --config C --arm`` (the
    installed CLI next to this interpreter: the command that ships to the robot, not an in-process
    copy);
-3. waits for serve's verdict, then stops ``agro run`` with SIGINT (zero torque, axes idle) and
-   returns serve's summary with ``mode = "realtime"`` and a ``firmware`` entry (its exit code,
+3. stops ``agro run`` with SIGINT (zero torque, axes idle) as soon as serve says the last throw
+   was flown (its stderr line ``throw N of N flown``; serve keeps answering for
+   :data:`hil.serve.LINGER_S` after it, so the firmware stops with its links alive and its exit
+   status is its own: 0 after a clean flight, 3 after a latched fault), waits for serve's verdict
+   and returns serve's summary with ``mode = "realtime"`` and a ``firmware`` entry (its exit code,
    its overrun count and last status line as it printed them).
 
 The outcome is serve's (it judges from its side of the wire); nothing here formats a report.
@@ -29,6 +32,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -126,14 +130,26 @@ def _clear_faults(p: subprocess.Popen[str], every_s: float, stop: threading.Even
         p.send_signal(signal.SIGUSR2)
 
 
-def _stop(p: subprocess.Popen[str], timeout_s: float) -> tuple[str, str]:
-    if p.poll() is None:
+def _stop(p: subprocess.Popen[str], timeout_s: float, signalled: threading.Event | None = None
+          ) -> tuple[str, str]:
+    """SIGINT (once: ``signalled`` says it was sent already), then wait; kill after ``timeout_s``."""
+    if p.poll() is None and (signalled is None or not signalled.is_set()):
         p.send_signal(signal.SIGINT)
     try:
         return p.communicate(timeout=timeout_s)
     except subprocess.TimeoutExpired:
         p.kill()
         return p.communicate()
+
+
+def _read_serve(p: subprocess.Popen[str], repeat: int, on_last: Callable[[], None], err: list[str]) -> None:
+    """serve's stderr into ``err``; ``on_last()`` at the line saying the last throw was flown."""
+    assert p.stderr is not None
+    last = f"throw {repeat} of {repeat} flown"
+    for line in p.stderr:
+        err.append(line)
+        if last in line:
+            on_last()
 
 
 def run_served(config_path: str | None, sc: Scenario, *, controller: str | None = None, seed: int = 0,
@@ -176,19 +192,47 @@ def run_served(config_path: str | None, sc: Scenario, *, controller: str | None 
                                        daemon=True)
             clearer.start()
         budget = wait_s + repeat * (sc.run_s + 5.0) + 30.0
+        signalled = threading.Event()
+
+        def stop_firmware() -> None:
+            """The flight is over: no more fault clearing (SIGUSR2 ends a process whose handlers
+            are gone), then SIGINT while serve still answers."""
+            stop_clearing.set()
+            if clearer is not None:
+                clearer.join(1.0)
+            if not signalled.is_set() and fw.poll() is None:
+                signalled.set()
+                fw.send_signal(signal.SIGINT)
+
+        def read_out() -> None:
+            out_parts.append(serve.stdout.read() if serve.stdout is not None else "")
+
+        err_lines = [early]
+        out_parts: list[str] = []
+        pumps = [threading.Thread(target=_read_serve, args=(serve, repeat, stop_firmware, err_lines),
+                                  daemon=True),
+                 threading.Thread(target=read_out, daemon=True)]
+        for th in pumps:
+            th.start()
         try:
-            s_out, s_err = serve.communicate(timeout=budget)
-            s_err = early + s_err
+            serve.wait(timeout=budget)
         except subprocess.TimeoutExpired:
             serve.send_signal(signal.SIGINT)
-            s_out, s_err = _stop(serve, 10.0)
+            try:
+                serve.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                serve.kill()
+                serve.wait()
         finally:
+            for th in pumps:
+                th.join(10.0)
             stop_clearing.set()
             if clearer is not None:
                 clearer.join(5.0)
-            _stop(fw, 15.0)
+            _stop(fw, 15.0, signalled)
             f_out = fw_out_path.read_text(errors="replace")
             f_err = fw_err_path.read_text(errors="replace")
+        s_out, s_err = "".join(out_parts), "".join(err_lines)
     lines = [ln for ln in s_out.strip().splitlines() if ln.startswith("{")]
     if serve.returncode not in (0, 1) or not lines:
         last = (s_err.strip().splitlines() or [f"exit {serve.returncode}"])[-1]

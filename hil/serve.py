@@ -72,7 +72,7 @@ GAP_S = 1.0              # end of one throw → the next throw's clock 0 (picked
 SPLIT_MARGIN_NS = 100_000  # no split this close to the next tick: the tick takes the frames
 BURST_WAIT_S = 40e-6       # after the first frame of a burst, before draining
 _NO_FDS: list[int] = []
-LINGER_S = 0.2           # after the last throw: keep answering while the firmware settles
+LINGER_S = 0.5           # after the last throw: keep answering while the firmware stops
 HOST_CMDS = frozenset(int(c) for c in (cs.Cmd.ESTOP, cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_CONTROLLER_MODE,
                                        cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.CLEAR_ERRORS, cs.Cmd.SET_INPUT_POS))
 _CL = int(cs.AxisState.CLOSED_LOOP_CONTROL)

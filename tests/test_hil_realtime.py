@@ -80,9 +80,16 @@ def _lockstep(name: str, config: Path | None = None) -> dict[str, Any]:
 
 
 def _meets(s: dict[str, Any], ls: dict[str, Any]) -> str:
-    """'' when the served flight meets the acceptance against the lockstep one, else why not."""
+    """'' when the served flight meets the acceptance against the lockstep one, else why not.
+    agro run's own exit status agrees: 3 after the latched fault a fault scenario expects, 0 after
+    a clean flight (it is stopped while serve still answers)."""
     if not s["passed"]:
         return f"{s['outcome']}: {s['why']}"
+    fw = s.get("firmware")
+    if fw is not None:
+        want = 3 if s["expected"] == "fault_zero_torque" else 0
+        if fw["exit_code"] != want:
+            return f"agro run exit {fw['exit_code']}, expected {want} ({fw['stopped']})"
     if s["expected"] == "fault_zero_torque":
         late = s["last_nonzero_torque_after_fault_ms"]
         if late is not None and late > 1.0:

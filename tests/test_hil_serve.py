@@ -466,3 +466,19 @@ def test_served_result_carries_the_smoothness_keys_with_the_body_torque_limit(tm
     assert s["torque_tv_nm_per_ms"] == pytest.approx(torque_tv_nm_per_ms(body, 1e-3), abs=1e-6)
     assert s["torque_tv_nm_per_ms"][0] == pytest.approx(0.6 * lim, rel=1e-6)
     assert np.all(np.abs(body[:, 0]) == pytest.approx(0.3 * lim))
+
+
+def test_runner_stops_the_firmware_at_the_last_throw_only() -> None:
+    """The runner's SIGINT to agro run comes at serve's "throw N of N flown" line, not earlier."""
+    import io
+
+    from hil.realtime import _read_serve
+
+    class Serve:
+        stderr = io.StringIO("agro hil serve: waiting for the firmware\nagro hil serve: throw 1 of 2 flown\n"
+                             "agro hil serve: throw 2 of 2 flown\nagro hil serve: done\n")
+
+    err: list[str] = []
+    at: list[int] = []
+    _read_serve(Serve(), 2, lambda: at.append(len(err)), err)  # type: ignore[arg-type]
+    assert at == [3] and len(err) == 4

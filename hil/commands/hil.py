@@ -94,8 +94,9 @@ def _wait_s(text: str) -> float:
 
 def register_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("serve", help="the simulated robot as a real-time service for the real agro run",
-                       description="Serve the simulated robot on the config's own [[can.bus]] URIs (ODrive "
-                                   "motor drivers) and the other end of its imu.url (a MAVLink autopilot), "
+                       description="Serve the simulated robot on the config's own [[can.bus]] URIs (the "
+                                   "configured motor drivers: ODrive CANSimple, CubeMars AK in MIT mode) "
+                                   "and the other end of its imu.url (a MAVLink autopilot), "
                                    "wait for the firmware (agro run), then fly the scenario's throw(s) in "
                                    "real time and judge each. Exit 0 if every throw met the scenario's "
                                    "expected outcome, 1 if not, 2 on set-up errors.")
@@ -148,6 +149,8 @@ def run_serve(args: argparse.Namespace) -> int:
                         record=bool(args.record))
 
     def on_throw(res: Any) -> None:
+        print(f"agro hil serve: throw {res.extra['throw']} of {args.repeat} flown", file=sys.stderr,
+              flush=True)
         if not args.json:
             print(format_summary(res.summary()), flush=True)
 
