@@ -76,7 +76,7 @@ def _lockstep(name: str, config: Path | None = None) -> dict[str, Any]:
     cfg = load_config(config)
     sc = load_scenario(name, motor_names=tuple(m.name for m in cfg.motors),
                        bus_names=tuple(b.name for b in cfg.can.buses))
-    return run_lockstep(cfg, sc, "bs").summary()
+    return run_lockstep(cfg, sc, cfg.control.law).summary()     # the config's law, as agro run flies
 
 
 def _meets(s: dict[str, Any], ls: dict[str, Any]) -> str:
@@ -109,8 +109,9 @@ def test_served_flight_meets_expectation_and_matches_lockstep(scenario: str, tri
     assert ls["passed"], ls["why"]
     whys = []
     for _attempt in range(3):
-        s = _realtime("--scenario", scenario, "--controller", "bs", "--config", str(triggered_config))
+        s = _realtime("--scenario", scenario, "--config", str(triggered_config))
         assert s["scenario"] == scenario and s["expected"] == ls["expected"]
+        assert s["controller"] == ls["controller"] == "sbs"      # the shipped law
         why = _meets(s, ls)
         if not why:
             assert s["outcome"] == ls["outcome"]
@@ -131,7 +132,7 @@ def test_served_ak_steering_flies_paper(ak_triggered_config: Path) -> None:
     assert ls["passed"], ls["why"]
     whys = []
     for _attempt in range(3):
-        s = _realtime("--scenario", "paper", "--controller", "bs", "--config", str(ak_triggered_config))
+        s = _realtime("--scenario", "paper", "--config", str(ak_triggered_config))
         assert s["served_nodes"] == [f"hub{i}" for i in range(1, 5)] + [f"steer{i}" for i in range(1, 5)]
         assert len(s["torque_tv_nm_per_ms"]) == 3 and len(s["torque_reversals"]) == 3
         assert all(isinstance(v, int) and v >= 0 for v in s["torque_reversals"])
