@@ -61,17 +61,35 @@ def triggered_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return p
 
 
+@pytest.fixture(scope="module")
+def ak_triggered_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """config/examples/ak-steering.toml (steering joints on CubeMars AK motors, MIT mode, on two
+    buses of their own) with the IMU-triggered loop, as :func:`triggered_config`."""
+    raw = load_raw(REPO / "config" / "examples" / "ak-steering.toml")
+    raw["loop"]["imu_trigger"] = True
+    p = tmp_path_factory.mktemp("rt-ak") / "robot.toml"
+    p.write_text(config_to_toml(raw), encoding="utf-8")
+    return p
+
+
 def _lockstep(name: str, config: Path | None = None) -> dict[str, Any]:
     cfg = load_config(config)
     sc = load_scenario(name, motor_names=tuple(m.name for m in cfg.motors),
                        bus_names=tuple(b.name for b in cfg.can.buses))
-    return run_lockstep(cfg, sc, "bs").summary()
+    return run_lockstep(cfg, sc, cfg.control.law).summary()     # the config's law, as agro run flies
 
 
 def _meets(s: dict[str, Any], ls: dict[str, Any]) -> str:
-    """'' when the served flight meets the acceptance against the lockstep one, else why not."""
+    """'' when the served flight meets the acceptance against the lockstep one, else why not.
+    agro run's own exit status agrees: 3 after the latched fault a fault scenario expects, 0 after
+    a clean flight (it is stopped while serve still answers)."""
     if not s["passed"]:
         return f"{s['outcome']}: {s['why']}"
+    fw = s.get("firmware")
+    if fw is not None:
+        want = 3 if s["expected"] == "fault_zero_torque" else 0
+        if fw["exit_code"] != want:
+            return f"agro run exit {fw['exit_code']}, expected {want} ({fw['stopped']})"
     if s["expected"] == "fault_zero_torque":
         late = s["last_nonzero_torque_after_fault_ms"]
         if late is not None and late > 1.0:
@@ -91,8 +109,9 @@ def test_served_flight_meets_expectation_and_matches_lockstep(scenario: str, tri
     assert ls["passed"], ls["why"]
     whys = []
     for _attempt in range(3):
-        s = _realtime("--scenario", scenario, "--controller", "bs", "--config", str(triggered_config))
+        s = _realtime("--scenario", scenario, "--config", str(triggered_config))
         assert s["scenario"] == scenario and s["expected"] == ls["expected"]
+        assert s["controller"] == ls["controller"] == "sbs"      # the shipped law
         why = _meets(s, ls)
         if not why:
             assert s["outcome"] == ls["outcome"]
@@ -102,6 +121,29 @@ def test_served_flight_meets_expectation_and_matches_lockstep(scenario: str, tri
         whys.append(why)
     else:
         pytest.fail(f"{scenario}: served flight missed the acceptance in 3 attempts: {whys}")
+
+
+@pytest.mark.realtime
+@needs_netns
+def test_served_ak_steering_flies_paper(ak_triggered_config: Path) -> None:
+    """AK motors served: the real agro run enables them (motor mode), flies paper on MIT
+    commands and lands upright within 8 % of lockstep; the result carries the smoothness keys."""
+    ls = _lockstep("paper", ak_triggered_config)
+    assert ls["passed"], ls["why"]
+    whys = []
+    for _attempt in range(3):
+        s = _realtime("--scenario", "paper", "--config", str(ak_triggered_config))
+        assert s["served_nodes"] == [f"hub{i}" for i in range(1, 5)] + [f"steer{i}" for i in range(1, 5)]
+        assert len(s["torque_tv_nm_per_ms"]) == 3 and len(s["torque_reversals"]) == 3
+        assert all(isinstance(v, int) and v >= 0 for v in s["torque_reversals"])
+        assert s["frames"]["withheld_skipped_nodes"] == 0
+        why = _meets(s, ls)
+        if not why:
+            assert s["outcome"] == ls["outcome"] == "lands_upright"
+            break
+        whys.append(why)
+    else:
+        pytest.fail(f"ak-steering paper: served flight missed the acceptance in 3 attempts: {whys}")
 
 
 def _official_dbc() -> Any:
