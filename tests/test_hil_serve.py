@@ -191,18 +191,11 @@ def test_realtime_runner_does_not_import_the_command() -> None:
     ("bench-hil.toml", ["socketcan:can0", "socketcan:can1"], "udpout:192.168.50.2:14550"),
 ])
 def test_example_configs_serve_their_own_endpoints(name: str, channels: list[str], served: str) -> None:
-    """Only the endpoints differ from config/agro.toml: the robot, its motors and node ids, the
-    law and every other setting are the shipped ones."""
-    path = REPO / "config" / "examples" / name
-    cfg = load_config(path)
+    """serve opens the example's own buses and serves its MAVLink URL from the other end (that the
+    rest equals config/agro.toml is tests/test_example_configs.py's)."""
+    cfg = load_config(REPO / "config" / "examples" / name)
     assert [b.uri for b in cfg.can.buses] == channels
     assert served_url(cfg.imu.url) == served
-    raw, base = load_raw(path), load_raw()
-    for doc in (raw, base):
-        doc["imu"].pop("url")
-        for b in doc["can"]["bus"]:
-            b.pop("uri")
-    assert raw == base
 
 
 def test_serve_ctrl_c_stops_cleanly(tmp_path: Path) -> None:
