@@ -28,10 +28,10 @@ lint: setup
 	$(BIN)/lint-imports --no-cache --no-logo
 
 sim: setup
-	$(BIN)/agro sim --controller bs
+	$(BIN)/agro sim
 
 hil: setup
-	$(BIN)/agro hil --scenario paper --controller bs --mode lockstep
+	$(BIN)/agro hil --scenario paper --mode lockstep
 
 replay: setup
 	@test -n "$(LOG)" || { echo "usage: make replay LOG=path/to/flight-dir" >&2; exit 2; }

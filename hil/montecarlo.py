@@ -163,7 +163,8 @@ class BatchAdaptiveBacksteppingLaw(BatchBacksteppingLaw):
 
 class BatchSmoothBacksteppingLaw(BatchLaw):
     """Saturation-aware backstepping (firmware_py/control/smooth.py) over arrays:
-    u_i = J1_i (Γ/Λ e1 − f_i + σ'(e1) ė1 + K2 (ė1 + σ(e1))), σ = sign(e1)(√(2A|e1| + c²) − c)."""
+    u_i = J1_i (Γ/Λ e1 − f_i + σ'(e1) ė1 + K2 (ė1 + σ(e1))), σ = k1 e1 for |e1| ≤ A / (2 k1²),
+    else sign(e1)(√(2A|e1|) − A / (2 k1))."""
 
     name = "sbs"
 
@@ -183,10 +184,13 @@ class BatchSmoothBacksteppingLaw(BatchLaw):
             cc = acc / self.k1
             e1 = 0.0 - x[i]
             e1dot = 0.0 - xdot[i]
-            r = np.sqrt(2.0 * acc * np.abs(e1) + cc * cc)
-            sig = np.where(e1 >= 0.0, r - cc, cc - r)
+            ae = np.abs(e1)
+            line = ae <= 0.5 * cc / self.k1
+            r = np.sqrt(2.0 * acc * np.maximum(ae, 0.5 * cc / self.k1))
+            sig = np.where(line, self.k1 * e1, np.sign(e1) * (r - 0.5 * cc))
+            dsig = np.where(line, self.k1, acc / r)
             f = c[i] * xdot[a] * xdot[b]
-            np.multiply(j1[i], self.gamma_over_lambda * e1 - f + (acc / r) * e1dot + self.k2 * (e1dot + sig),
+            np.multiply(j1[i], self.gamma_over_lambda * e1 - f + dsig * e1dot + self.k2 * (e1dot + sig),
                         out=out[i])
 
 

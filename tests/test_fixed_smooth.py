@@ -19,6 +19,8 @@ from firmware_py.model import AxisModel
 CFG = load_config(None)
 FLOAT = SmoothBacksteppingLaw(CFG.control.sbs, CFG.robot)
 FIXED = FixedSmoothBacksteppingLaw(CFG.control.sbs, CFG.robot)
+FLOAT_NB = SmoothBacksteppingLaw(CFG.control.sbs, CFG.robot, body_box=False)
+FIXED_NB = FixedSmoothBacksteppingLaw(CFG.control.sbs, CFG.robot, body_box=False)
 TOL_NM = 0.01
 W = CFG.imu.max_rate_rad_s
 
@@ -45,6 +47,41 @@ def test_fixed_matches_float(x: list[float], w: list[float], d1: float, d2: floa
     uf, uq = _both(x, w, model)
     assert max(abs(a - b) for a, b in zip(uf, uq, strict=True)) <= TOL_NM
     assert SATURATION.count == 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(angle, min_size=3, max_size=3), st.lists(rate, min_size=3, max_size=3), steer, steer,
+       st.floats(0.05, 1.0))
+def test_fixed_matches_float_without_the_box(x: list[float], w: list[float], d1: float, d2: float,
+                                            scale: float) -> None:
+    """body_box = false: the braking deceleration follows the model's steering; the fixed law's state,
+    requantized once at the configured steering, must follow when δ moves (J1 alone may not change)."""
+    model = AxisModel.nominal(CFG.robot)
+    stq = FIXED_NB.new_state()
+    xs = [v * scale for v in x]
+    uq0 = [0.0] * 3
+    FIXED_NB.step(xs, w, Reference(), model, stq, uq0)   # quantized at ±45°
+    model.update(CFG.robot, d1, d2)
+    SATURATION.reset()
+    uf, uq = [0.0] * 3, [0.0] * 3
+    FLOAT_NB.step(xs, w, Reference(), model, FLOAT_NB.new_state(), uf)
+    FIXED_NB.step(xs, w, Reference(), model, stq, uq)
+    assert max(abs(a - b) for a, b in zip(uf, uq, strict=True)) <= TOL_NM
+    assert SATURATION.count == 0
+
+
+def test_fixed_follows_a_steering_swap_that_leaves_j1_alone() -> None:
+    """Swapping δ1 and δ2 keeps J1 and J2/J1 (sums of cos and sin): the state must notice the steering
+    itself, not only J1, to requantize the authority-dependent constants."""
+    model = AxisModel.nominal(CFG.robot)
+    model.update(CFG.robot, math.radians(30.0), math.radians(-60.0))
+    stq = FIXED_NB.new_state()
+    u = [0.0] * 3
+    FIXED_NB.step([0.2, 0.2, 0.0], [0.0] * 3, Reference(), model, stq, u)
+    seen = list(stq.delta_seen)
+    model.update(CFG.robot, math.radians(-60.0), math.radians(30.0))
+    FIXED_NB.step([0.2, 0.2, 0.0], [0.0] * 3, Reference(), model, stq, u)
+    assert stq.delta_seen != seen and stq.delta_seen == model.delta_rad
 
 
 def test_envelope_corners_and_zero() -> None:

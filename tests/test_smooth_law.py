@@ -21,11 +21,18 @@ from hil.sim import simulate
 CFG = load_config(None)
 
 
+def _ptos(e: float, accel: float, k1: float) -> float:
+    """The curve written out independently: √(2A|e|) shifted down to meet the line k1 e with equal slope."""
+    e0 = accel / (2 * k1 * k1)
+    if abs(e) <= e0:
+        return k1 * e
+    return math.copysign(math.sqrt(2 * accel * abs(e)) - accel / (2 * k1), e)
+
+
 @given(st.floats(-3.0, 3.0), st.floats(1.0, 100.0), st.floats(1.0, 60.0))
 def test_sqrt_command_shape(e: float, accel: float, k1: float) -> None:
     s, ds = sqrt_command(e, accel, k1)
-    c = accel / k1
-    assert s == pytest.approx(math.copysign(math.sqrt(2 * accel * abs(e) + c * c) - c, e), abs=1e-12)
+    assert s == pytest.approx(_ptos(e, accel, k1), abs=1e-12)
     assert sqrt_command(-e, accel, k1)[0] == pytest.approx(-s, abs=1e-12)       # odd
     assert 0.0 < ds <= k1 + 1e-12                                              # slope ≤ k1
     assert abs(s) <= k1 * abs(e) + 1e-12 and abs(s) <= math.sqrt(2 * accel * abs(e)) + 1e-12
@@ -35,13 +42,28 @@ def test_sqrt_command_shape(e: float, accel: float, k1: float) -> None:
         assert ds == pytest.approx(num, rel=1e-5)
 
 
+@given(st.floats(1.0, 100.0), st.floats(1.0, 60.0))
+def test_sqrt_command_is_c1_at_the_joint(accel: float, k1: float) -> None:
+    e0 = accel / (2 * k1 * k1)
+    lo, hi = sqrt_command(e0 * (1 - 1e-9), accel, k1), sqrt_command(e0 * (1 + 1e-9), accel, k1)
+    assert lo[0] == pytest.approx(k1 * e0, rel=1e-6) and hi[0] == pytest.approx(k1 * e0, rel=1e-6)
+    assert lo[1] == pytest.approx(k1, rel=1e-6) and hi[1] == pytest.approx(k1, rel=1e-6)
+
+
+def test_no_authority_no_braking_curve() -> None:
+    assert sqrt_command(0.3, 0.0, 25.0) == (0.0, 0.0)
+
+
 def test_braking_curve_far_out() -> None:
-    """On σ's curve, the law's σ' ė1 term is the braking deceleration A (ė1 = −σ → −σ'σ = −A + ...)."""
-    accel, k1, e = 20.0, 25.0, 2.0
+    """On σ's curve the law's σ' ė1 term is the braking deceleration (ė1 = −σ → σ'σ): here
+    A (1 − A / (2 k1 r)), r = √(2A|e|); the earlier rounding √(2A|e| + c²) − c gave A (r − c) / r."""
+    accel, k1, e = 74.0, 25.0, 0.3
     s, ds = sqrt_command(e, accel, k1)
-    # d/dt σ(e1) along ė1 = −σ: σ' · σ = A · (r − c) / r → A for |e| ≫ A/k1²
-    assert ds * s == pytest.approx(accel * (1 - (accel / k1) / (s + accel / k1)), rel=1e-12)
-    assert ds * s > 0.9 * accel
+    r = math.sqrt(2 * accel * e)
+    assert ds * s == pytest.approx(accel * (1 - accel / (2 * k1 * r)), rel=1e-12)
+    c = accel / k1
+    r_old = math.sqrt(2 * accel * e + c * c)
+    assert ds * s > 0.75 * accel > 1.25 * accel * (r_old - c) / r_old    # 0.78 A vs 0.59 A
 
 
 def test_near_target_it_is_backstepping_with_k1() -> None:
@@ -62,7 +84,8 @@ def test_ideal_throw_settles_within_371_ms_in_sim() -> None:
 
 
 @pytest.mark.parametrize("scenario", ["paper", "paper-realistic", "tumbling", "inertia-plus20",
-                                      "inertia-minus20", "steering-free", "imu-latency"])
+                                      "inertia-minus20", "steering-free", "imu-latency",
+                                      "steering-reconfig", "steering-reconfig-fixed"])
 def test_shipped_law_meets_the_expected_outcome(scenario: str) -> None:
     assert CFG.control.law == "sbs" and CFG.control.estimator.kind == "kalman"
     sc = load_scenario(scenario, motor_names=tuple(m.name for m in CFG.motors),
@@ -92,3 +115,26 @@ def test_available_torque_box_and_actuators() -> None:
     assert r == pytest.approx(2 * math.sqrt(2) * p.hub_torque_limit_nm)
     assert q == pytest.approx(2 * math.sqrt(2) * p.hub_torque_limit_nm)
     assert y == pytest.approx(4 * p.steer_torque_limit_nm)
+
+
+def test_without_the_box_the_braking_curve_follows_the_measured_steering() -> None:
+    """body_box = false: A_roll = accel_fraction · 2 τ_hub |sin δ1 − sin δ2| / J1 at the model's δ (the
+    measured steering), so a spread widened to 160° brakes harder than the configured 90° would."""
+    from firmware_py.control.smooth import available_torque_nm
+
+    g, p = CFG.control.sbs, CFG.robot
+    law = SmoothBacksteppingLaw(g, p, body_box=False)
+    model = AxisModel.nominal(p)
+    d1, d2 = math.radians(80.0), math.radians(-80.0)
+    model.update(p, d1, d2)
+    x, w = [0.3, 0.0, 0.0], [-4.0, 0.0, 0.0]
+    u = [0.0] * 3
+    law.step(x, w, Reference(), model, law.new_state(), u)
+    tau = available_torque_nm(p, False, d1, d2)
+    assert tau[0] == pytest.approx(2 * p.hub_torque_limit_nm * 2 * math.sin(d1))
+    j1 = model.j1[0]
+    s, ds = sqrt_command(-0.3, g.accel_fraction * tau[0] / j1, g.k1)
+    expect = j1 * (g.gamma / g.lambda_ * -0.3 + ds * 4.0 + g.k2 * (4.0 + s))
+    assert u[0] == pytest.approx(expect, rel=1e-12)
+    s90, _ = sqrt_command(-0.3, g.accel_fraction * available_torque_nm(p, False)[0] / j1, g.k1)
+    assert abs(s) > 1.1 * abs(s90)                           # 89.5 vs 64.3 N·m: a faster rate allowed

@@ -3,18 +3,21 @@
 Same equations as :class:`~firmware_py.control.smooth.SmoothBacksteppingLaw`, per axis i::
 
     e1 = x_d − x,   ė1 = ẋ_d − ẋ
-    r  = √(2 A_i |e1| + c_i²),   σ = sign(e1) (r − c_i),   σ' ė1 = A_i ė1 / r
+    |e1| ≤ e0,i:  σ = k1 e1,                                        σ' ė1 = k1 ė1
+    |e1| > e0,i:  r = √(2 A_i |e1|),   σ = sign(e1) (r − b_i),      σ' ė1 = A_i ė1 / r
     e2 = ė1 + σ
     a  = Γ/Λ e1 − c_coriolis,i p_i + ẍ_d + σ' ė1 + K2 e2,    u = J1_i a
 
 in the Q formats of :mod:`firmware_py.control.fixed` (angle Q3.28, rate Q8.23, rate product
 Q11.20, acceleration Q19.12, J1 and J2/J1 Q2.29, torque Q20.11). r² is formed in Q11.20 and its
 square root taken with an integer square root (``math.isqrt``, a bit-serial loop on a
-microcontroller) into Q8.23. A_i = accel_fraction · τ_max / J1_i and c_i = A_i / k1 change with the
-steering angles: they are requantized with J1 when the model changes (off the hot path).
+microcontroller) into Q8.23. A_i = accel_fraction · τ_avail,i / J1_i, e0,i = A_i / (2 k1²) and
+b_i = A_i / (2 k1) change with the steering angles (J1, and without the body box the hub
+authority): they are requantized when the model changes (off the hot path).
 
-Unlike the PD/backstepping family this law needs one integer division per axis, A ė1 / r
-(a Q35 / Q23 → Q12 quotient, rounded to nearest; r ≥ c_i > 0 so it never divides by zero).
+Unlike the PD/backstepping family this law needs one integer division per axis on the curve,
+A ė1 / r (a Q35 / Q23 → Q12 quotient, rounded to nearest; there |e1| > e0 so r ≥ A / k1 > 0 and it
+never divides by zero; A ≤ MIN_ACCEL_RAD_S2 gives σ = 0, σ' = 0 as in the float law).
 Everything else is saturating int32 arithmetic from :mod:`firmware_py.fixedpoint`.
 
 Error against the float law: the square root's argument is exact to ½ LSB of Q20 plus the
@@ -44,7 +47,7 @@ from firmware_py.control.fixed import (
     FixedLawState,
     QGain,
 )
-from firmware_py.control.smooth import available_torque_nm
+from firmware_py.control.smooth import MIN_ACCEL_RAD_S2, available_torque_nm
 from firmware_py.errors import ConfigError
 from firmware_py.fixedpoint import add_sat, mul_q, sat32, sub_sat, to_q
 from firmware_py.model import AxisModel
@@ -53,16 +56,18 @@ _SQRT_SHIFT = 2 * RATE_Q - RATE_PRODUCT_Q        # r² Q20 << 26 → isqrt → Q
 
 
 class FixedSmoothState(FixedLawState):
-    """FixedLawState plus the steering-dependent constants of σ: 2A (gain), c (Q23), c² (Q20), A (Q12)."""
+    """FixedLawState plus the steering-dependent constants of σ: 2A (gain), b (Q23), e0 (Q28), A (Q12),
+    and the steering angles they were computed at."""
 
-    __slots__ = ("a_q", "c2_q", "c_q_rate", "two_a")
+    __slots__ = ("a_q", "b_q", "delta_seen", "e0_q", "two_a")
 
     def __init__(self) -> None:
         super().__init__()
         self.two_a: list[QGain] = [QGain(0.0, 0, 0, 0)] * 3
-        self.c_q_rate = [0, 0, 0]
-        self.c2_q = [0, 0, 0]
+        self.b_q = [0, 0, 0]
+        self.e0_q = [0, 0, 0]
         self.a_q = [0, 0, 0]
+        self.delta_seen = [math.nan, math.nan]
 
     def copy(self) -> FixedSmoothState:
         c = FixedSmoothState()
@@ -71,9 +76,10 @@ class FixedSmoothState(FixedLawState):
         c.j1_seen[:] = self.j1_seen
         c.c_seen[:] = self.c_seen
         c.two_a = list(self.two_a)
-        c.c_q_rate[:] = self.c_q_rate
-        c.c2_q[:] = self.c2_q
+        c.b_q[:] = self.b_q
+        c.e0_q[:] = self.e0_q
         c.a_q[:] = self.a_q
+        c.delta_seen[:] = self.delta_seen
         return c
 
 
@@ -90,21 +96,36 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
             self.k2 = QGain.make(gains.k2, RATE_Q, ACCEL_Q)
         except ValueError as e:
             raise ConfigError(f"fixed-point law sbs (control.sbs): {e}") from e
+        try:
+            self.k1_angle = QGain.make(gains.k1, ANGLE_Q, RATE_Q)     # σ = k1 e1 on the line
+            self.k1_rate = QGain.make(gains.k1, RATE_Q, ACCEL_Q)      # σ' ė1 = k1 ė1 on the line
+        except ValueError as e:
+            raise ConfigError(f"fixed-point law sbs (control.sbs): {e}") from e
         self.k1 = gains.k1
-        self.accel_torque = [gains.accel_fraction * t for t in available_torque_nm(robot, body_box)]
+        self.robot = robot
+        self.body_box = body_box
+        self.fraction = gains.accel_fraction
 
     def new_state(self) -> FixedSmoothState:
         return FixedSmoothState()
 
     def _requantize(self, st: FixedSmoothState, model: AxisModel) -> None:
         st.requantize_model(model)
+        d1, d2 = model.delta_rad[0], model.delta_rad[1]
+        torque = available_torque_nm(self.robot, self.body_box, d1, d2)
+        k1 = self.k1
         for i in range(3):
-            a = self.accel_torque[i] / model.j1[i]
-            c = a / self.k1
+            a = self.fraction * torque[i] / model.j1[i]
+            if a <= MIN_ACCEL_RAD_S2:   # no braking curve (as the float law): a_q = 0 marks it
+                st.two_a[i] = QGain(0.0, 0, 0, 0)
+                st.b_q[i] = st.e0_q[i] = st.a_q[i] = 0
+                continue
             st.two_a[i] = QGain.make(2.0 * a, ANGLE_Q, RATE_PRODUCT_Q)
-            st.c_q_rate[i] = to_q(c, RATE_Q)
-            st.c2_q[i] = to_q(c * c, RATE_PRODUCT_Q)
+            st.b_q[i] = to_q(0.5 * a / k1, RATE_Q)
+            st.e0_q[i] = to_q(0.5 * a / (k1 * k1), ANGLE_Q)
             st.a_q[i] = to_q(a, ACCEL_Q)
+        st.delta_seen[0] = d1
+        st.delta_seen[1] = d2
 
     def step(self, x: Sequence[float], xdot: Sequence[float], ref: Reference, model: AxisModel,
              st: LawState, out: MutableSequence[float]) -> None:
@@ -118,9 +139,10 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
             out[0] = out[1] = out[2] = math.nan
             return
         j1, c = model.j1, model.coriolis
-        js, cs = st.j1_seen, st.c_seen
+        js, cs, ds, dm = st.j1_seen, st.c_seen, st.delta_seen, model.delta_rad
         if (j1[0] != js[0] or j1[1] != js[1] or j1[2] != js[2]
-                or c[0] != cs[0] or c[1] != cs[1] or c[2] != cs[2]):
+                or c[0] != cs[0] or c[1] != cs[1] or c[2] != cs[2]
+                or (not self.body_box and (dm[0] != ds[0] or dm[1] != ds[1]))):
             self._requantize(st, model)
         wx = to_q(xdot[0], RATE_Q)
         wy = to_q(xdot[1], RATE_Q)
@@ -140,14 +162,23 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
         """Torque of axis i in Q20.11 from quantized inputs (integers only)."""
         e1 = sub_sat(xd, xi)
         e1dot = sub_sat(xd_dot, wi)
-        ta = st.two_a[i]
-        r2 = add_sat(mul_q(ta.q, e1 if e1 >= 0 else -e1, ta.shift), st.c2_q[i])     # Q20
-        r = sat32(math.isqrt(r2 << _SQRT_SHIFT))                                       # Q23, ≥ c > 0
-        s = sub_sat(r, st.c_q_rate[i])
-        sig = s if e1 >= 0 else -s
-        num = st.a_q[i] * e1dot                                                        # Q35 (64-bit)
-        half = r >> 1
-        dsig_e1dot = sat32((num + half) // r if num >= 0 else -((-num + half) // r))   # Q12
+        ae1 = e1 if e1 >= 0 else -e1
+        if ae1 <= st.e0_q[i] or st.a_q[i] == 0:     # the line σ = k1 e1 (a_q = 0: no braking curve)
+            if st.a_q[i] == 0:
+                sig = dsig_e1dot = 0
+            else:
+                ka, kr = self.k1_angle, self.k1_rate
+                sig = mul_q(ka.q, e1, ka.shift)                                        # Q23
+                dsig_e1dot = mul_q(kr.q, e1dot, kr.shift)                              # Q12
+        else:
+            ta = st.two_a[i]
+            r2 = mul_q(ta.q, ae1, ta.shift)                                            # Q20
+            r = sat32(math.isqrt(r2 << _SQRT_SHIFT))                                   # Q23, ≥ A/k1 > 0
+            s = sub_sat(r, st.b_q[i])
+            sig = s if e1 >= 0 else -s
+            num = st.a_q[i] * e1dot                                                    # Q35 (64-bit)
+            half = r >> 1
+            dsig_e1dot = sat32((num + half) // r if num >= 0 else -((-num + half) // r))  # Q12
         e2 = add_sat(e1dot, sig)
         ge, k2 = self.g_e, self.k2
         a = add_sat(mul_q(ge.q, e1, ge.shift), mul_q(k2.q, e2, k2.shift))
