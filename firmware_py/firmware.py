@@ -143,6 +143,9 @@ class Firmware:
                           if cfg.control.estimator.kind == "kalman" else None)
         self._est_updates = -1
         self._est_tau_nm = [0.0, 0.0, 0.0]
+        # the state the law used this cycle (the estimator's lists or the sample's), for telemetry
+        self._law_x: list[float] = self.sample.attitude_rad
+        self._law_xdot: list[float] = self.sample.rates_rad_s
         self.actuator_nm = [0.0] * 8
         self.wheel_speed_rad_s = [0.0, 0.0, 0.0, 0.0]
         self.sat_scale = 1.0
@@ -386,6 +389,8 @@ class Firmware:
             est.update(x, xdot, s.updates != self._est_updates, tau, self.model.j1, self.model.coriolis)
             self._est_updates = s.updates
             x, xdot = est.x, est.xdot
+        self._law_x = x
+        self._law_xdot = xdot
 
         # ---- state machine
         self.fault_now = fault
@@ -531,6 +536,8 @@ class Firmware:
             rec.fault_code = self.sm.fault_code
             rec.attitude_rad[:] = s.attitude_rad
             rec.rates_rad_s[:] = s.rates_rad_s
+            rec.est_attitude_rad[:] = self._law_x
+            rec.est_rates_rad_s[:] = self._law_xdot
             rec.body_cmd_nm[:] = self.body_nm
             rec.actuator_nm[:] = self.actuator_nm
             rec.steer_rad[:] = self.delta_rad

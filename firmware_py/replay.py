@@ -388,7 +388,7 @@ def actuator_torques_from_frames(d: Decoded) -> dict[str, tuple[list[float], lis
 
 def plot_flight(d: Decoded, path: str | Path) -> Path:
     """PNG: body torque commanded; actuator torque commanded vs on the wire (vs measured when the
-    drivers report it); attitude; state. Needs matplotlib (the ``sim`` extra)."""
+    drivers report it); attitude, of the IMU and (dashed) as the law used it; state. Needs matplotlib (the ``sim`` extra)."""
     try:
         import matplotlib
 
@@ -423,8 +423,12 @@ def plot_flight(d: Decoded, path: str | Path) -> Path:
     ax[1].set_ylabel("actuator torque [N·m]")
     for i, axis in enumerate(("roll", "pitch", "yaw")):
         col = f"attitude_rad_{i}"
+        line = None
         if tel.has(col):
-            ax[2].plot(ts, [math.degrees(v) for v in tel.column(col)], label=axis)
+            (line,) = ax[2].plot(ts, [math.degrees(v) for v in tel.column(col)], label=f"{axis} (IMU)")
+        if tel.has(f"est_attitude_rad_{i}"):   # what the law used: the estimator's output
+            ax[2].plot(ts, [math.degrees(v) for v in tel.column(f"est_attitude_rad_{i}")], ls="--", lw=0.9,
+                       color=line.get_color() if line is not None else None, label=f"{axis} (law)")
     att = [e for e in d.events if e.message == "ATTITUDE"]
     if att and not tel.has("attitude_rad_0"):
         for k in ("roll", "pitch", "yaw"):

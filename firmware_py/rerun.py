@@ -213,7 +213,8 @@ class RerunResult:
                 "notes": self.notes, "motors": self.by_motor}
 
 
-_VIEW = (("attitude_rad", 3), ("rates_rad_s", 3), ("body_cmd_nm", 3), ("actuator_nm", 8), ("steer_rad", 2))
+_VIEW = (("attitude_rad", 3), ("rates_rad_s", 3), ("est_attitude_rad", 3), ("est_rates_rad_s", 3),
+         ("body_cmd_nm", 3), ("actuator_nm", 8), ("steer_rad", 2))
 
 
 def _row_view(row: dict[str, Any] | None) -> dict[str, Any] | None:

@@ -24,16 +24,19 @@ from typing import Protocol
 class CycleRecord:
     """One control cycle, as recorded (SI units, allocator order for actuators)."""
 
-    __slots__ = ("actuator_nm", "attitude_rad", "body_cmd_nm", "cycle", "fault_code", "imu_age_ns",
-                 "limit_flags", "overruns", "rates_rad_s", "sat_scale", "state", "steer_rad", "t_ns")
+    __slots__ = ("actuator_nm", "attitude_rad", "body_cmd_nm", "cycle", "est_attitude_rad", "est_rates_rad_s",
+                 "fault_code", "imu_age_ns", "limit_flags", "overruns", "rates_rad_s", "sat_scale", "state",
+                 "steer_rad", "t_ns")
 
     def __init__(self) -> None:
         self.t_ns = 0                                 # cycle time (firmware clock)
         self.cycle = 0                                # cycle index since start
         self.state = 0                                # State value
         self.fault_code = 0                           # FaultCode value (latched while FAULT)
-        self.attitude_rad = [0.0, 0.0, 0.0]           # roll, pitch, yaw used by the law
-        self.rates_rad_s = [0.0, 0.0, 0.0]            # body rates used by the law
+        self.attitude_rad = [0.0, 0.0, 0.0]           # roll, pitch, yaw of the latest IMU sample (raw)
+        self.rates_rad_s = [0.0, 0.0, 0.0]            # body rates of the latest IMU sample (raw)
+        self.est_attitude_rad = [0.0, 0.0, 0.0]       # roll, pitch, yaw the law used (the estimator's
+        self.est_rates_rad_s = [0.0, 0.0, 0.0]        # output; the raw sample without one) and its rates
         self.body_cmd_nm = [0.0, 0.0, 0.0]            # commanded body torque after the body clamp
         self.actuator_nm = [0.0] * 8                  # [hub1..4, steer1..4] sent to the drivers
         self.steer_rad = [0.0, 0.0]                   # δ1, δ2 used by model and allocator

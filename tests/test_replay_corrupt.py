@@ -39,7 +39,9 @@ def agro(*argv: str) -> tuple[int, str, str]:
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return fly(tmp_path_factory.mktemp("flights"), load_config(REPO / "config" / "agro.toml"), "paper", "bs")
+    # the shipped law: a re-run without meta.json flies the current config's control.law
+    cfg = load_config(REPO / "config" / "agro.toml")
+    return fly(tmp_path_factory.mktemp("flights"), cfg, "paper", cfg.control.law)
 
 
 @pytest.fixture()
