@@ -388,7 +388,8 @@ def actuator_torques_from_frames(d: Decoded) -> dict[str, tuple[list[float], lis
 
 def plot_flight(d: Decoded, path: str | Path) -> Path:
     """PNG: body torque commanded; actuator torque commanded vs on the wire (vs measured when the
-    drivers report it); attitude, of the IMU and (dashed) as the law used it; state. Needs matplotlib (the ``sim`` extra)."""
+    drivers report it); attitude, of the IMU and (dashed) as the law used it; state. Needs
+    matplotlib (the ``sim`` extra)."""
     try:
         import matplotlib
 
