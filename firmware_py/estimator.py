@@ -110,6 +110,11 @@ def group_delay_s(gain: np.ndarray, period_s: float, delay_periods: int, sensor_
     return float(-(p2 - p1) / (2 * h))
 
 
+# A step interval longer than this many periods restarts the filter from the sample (after a FAULT
+# or a stale IMU the model has nothing to propagate over).
+MAX_GAP_PERIODS = 10
+
+
 class AttitudeEstimator:
     """Three axes of the filter; ``x`` and ``xdot`` are the estimates the law uses (updated in place)."""
 
@@ -121,8 +126,11 @@ class AttitudeEstimator:
         self.k_rows = [float(v) for v in k.ravel()]   # k00 k01 k10 k11 k20 k21
         self.d = max(0, round(cfg.latency_ms * 1e-3 / period_s))
         self.beta = math.exp(-period_s / (cfg.lag_ms * 1e-3)) if cfg.lag_ms > 0.0 else 0.0
+        self.lag_s = cfg.lag_ms * 1e-3
+        self.max_gap_s = MAX_GAP_PERIODS * period_s
         n = self.d + 1
         self.hist = [[0.0] * n for _ in range(3)]    # a[j] per axis, ring buffer of d+1 inputs
+        self.hist_dt = [period_s] * n                 # how long each a[j] was applied (s): the step interval
         self.head = 0                                 # index of the newest input a[k−1]
         self.th = [0.0, 0.0, 0.0]                     # delayed estimate ŝ(k − d)
         self.om = [0.0, 0.0, 0.0]
@@ -152,18 +160,30 @@ class AttitudeEstimator:
             h = self.hist[i]
             for j in range(len(h)):
                 h[j] = 0.0
+        for j in range(len(self.hist_dt)):
+            self.hist_dt[j] = self.period_s
         self.started = True
 
     def update(self, attitude_rad: Sequence[float], rates_rad_s: Sequence[float], fresh: bool,
-               tau_cmd_nm: Sequence[float], j1: Sequence[float], coriolis: Sequence[float]) -> None:
-        """One period: ``tau_cmd_nm`` is the body torque commanded over the period that just ended,
-        ``fresh`` whether the sample is new since the last call."""
-        if not self.started:
-            self.reset(attitude_rad, rates_rad_s)
+               tau_cmd_nm: Sequence[float], j1: Sequence[float], coriolis: Sequence[float],
+               dt_s: float | None = None) -> None:
+        """One step: ``tau_cmd_nm`` is the body torque commanded over the interval that just ended,
+        ``dt_s`` that interval (the actual step interval; None: the nominal period), ``fresh``
+        whether the sample is new since the last call.
+
+        Each input a[j] is kept with its own interval h_j, and every prediction uses it:
+        θ ← θ + h ω + h²/2 a,  ω ← ω + h a,  β = exp(−h / τ_lag). On a fixed grid (h = T) this is the
+        fixed-period filter of the module docstring, bit for bit. With the IMU-triggered loop the
+        steps follow the samples' arrival: the filter's clock is then the firmware's clock, so a
+        watchdog step (no sample within 1.5 T) followed by the late sample advances the model by the
+        time that really passed, not by two periods (which would leave it one period ahead of the
+        measurements from then on)."""
+        if not self.started or (dt_s is not None and dt_s > self.max_gap_s):
+            self.reset(attitude_rad, rates_rad_s)   # first sample, or a gap (FAULT, stale IMU): start over
             return
-        t = self.period_s
-        half_t2 = 0.5 * t * t
-        beta = self.beta
+        t = self.period_s if dt_s is None else (dt_s if dt_s > 0.0 else 0.0)
+        beta = self.beta if t == self.period_s else (
+            math.exp(-t / self.lag_s) if self.lag_s > 0.0 else 0.0)
         euler = self.euler
         wb = self.xdot
         n = self.d + 1
@@ -171,6 +191,8 @@ class AttitudeEstimator:
         if head == n:
             head = 0
         self.head = head
+        hdt = self.hist_dt
+        hdt[head] = t
         # body acceleration a[k−1] = τ_a / J1 + f(Ω̂), then in Euler-angle rates: a_e = W(x̂) a
         b0 = beta * self.tau_a[0] + (1.0 - beta) * tau_cmd_nm[0]
         b1 = beta * self.tau_a[1] + (1.0 - beta) * tau_cmd_nm[1]
@@ -206,12 +228,15 @@ class AttitudeEstimator:
             y[2] = rates_rad_s[2]
         k00, k01, k10, k11, k20, k21 = self.k_rows
         ed = self._ed
+        j_old = (head + 1 if head + 1 < n else 0) if n > 1 else head
+        t_old = hdt[j_old]
+        half_t2_old = 0.5 * t_old * t_old
         for i in range(3):
             h = self.hist[i]
             # 1. delayed filter: predict with a[k−d−1] (the slot after head, i.e. the oldest), correct
-            a_old = h[head + 1 if head + 1 < n else 0] if n > 1 else h[head]
-            th = self.th[i] + t * self.om[i] + half_t2 * a_old
-            om = self.om[i] + t * a_old
+            a_old = h[j_old]
+            th = self.th[i] + t_old * self.om[i] + half_t2_old * a_old
+            om = self.om[i] + t_old * a_old
             b = self.bias[i]
             if fresh:
                 r0 = attitude_rad[i] - th
@@ -228,8 +253,9 @@ class AttitudeEstimator:
                 if j >= n:
                     j -= n
                 a = h[j]
-                th += t * om + half_t2 * a
-                om += t * a
+                tj = hdt[j]
+                th += tj * om + 0.5 * tj * tj * a
+                om += tj * a
                 j += 1
             xe[i] = th
             ed[i] = om

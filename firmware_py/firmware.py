@@ -142,6 +142,7 @@ class Firmware:
         self.estimator = (AttitudeEstimator(cfg.control.estimator, cfg.control.period_s)
                           if cfg.control.estimator.kind == "kalman" else None)
         self._est_updates = -1
+        self._est_prev_ns = -1
         self._est_tau_nm = [0.0, 0.0, 0.0]
         # the state the law used this cycle (the estimator's lists or the sample's), for telemetry
         self._law_x: list[float] = self.sample.attitude_rad
@@ -386,7 +387,10 @@ class Firmware:
         est = self.estimator
         if est is not None and not fault and s.updates > 0:
             tau = self._est_tau_nm
-            est.update(x, xdot, s.updates != self._est_updates, tau, self.model.j1, self.model.coriolis)
+            t_est = self._est_prev_ns   # the actual interval since the last update (IMU-triggered loop)
+            est.update(x, xdot, s.updates != self._est_updates, tau, self.model.j1, self.model.coriolis,
+                       (now - t_est) / 1e9 if t_est >= 0 else None)
+            self._est_prev_ns = now
             self._est_updates = s.updates
             x, xdot = est.x, est.xdot
         self._law_x = x
