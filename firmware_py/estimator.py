@@ -23,6 +23,10 @@ Algorithm per step k (:meth:`AttitudeEstimator.update`):
    own commands) to the present: the latency model. An exact model makes the latency vanish
    from the estimate; a model error ε in a costs at most ε·(dT)²/2 in θ̂ and ε·dT in ω̂.
 
+T in the predictions is, per input, the interval it was applied over (the actual step interval:
+equal to the period on the fixed grid, following the samples with ``[loop] imu_trigger``); the gain K
+is the one designed for the nominal period.
+
 The filter's frequency response (measurement → estimate, input a = 0) is the LTI map
 :func:`frequency_response`; its delay cost, the low-frequency group delay of ω̂ against the true
 rate, is :func:`group_delay_s` — both from the same matrices, so docs and tests use one design.
