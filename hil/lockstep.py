@@ -140,6 +140,9 @@ class HilResult:
         realtime_factor (simulated seconds per wall second) and the evaluation."""
         sc = self.scenario
         ts, att, body, k0 = self.flight_arrays()
+        # the series' own spacing: one control period on the grid, finer where the loop is locked
+        # to the IMU and the series follows the simulated clock's events
+        sample_s = float(ts[-1] - ts[0]) / (ts.size - 1) if ts.size > 1 else self.period_s
         at_imp = self.extra.get("attitude_at_impact_rad")
         if at_imp is not None and ts.size:
             ts = np.append(ts, (self.impact_ns - self.series.t_ns[k0 or 0]) * 1e-9)
@@ -160,7 +163,7 @@ class HilResult:
             "control_start_ms": ctrl_ms,
             "flight_ms": round(sc.throw.flight_s * 1e3, 3),
         }
-        out.update(smoothness(body, self.period_s, self.torque_limit_nm))
+        out.update(smoothness(body, sample_s, self.torque_limit_nm))
         if self.adaptive:
             # No external disturbance is injected in HIL (L = 0), so this is mean |L̂| after 0.7 s.
             n = len(ts) - (1 if at_imp is not None and ts.size else 0)

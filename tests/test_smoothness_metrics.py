@@ -101,3 +101,45 @@ def test_hil_flies_config_law_and_reports_metrics(capsys: pytest.CaptureFixture[
     assert d["controller"] == "fl"
     assert len(d["torque_tv_nm_per_ms"]) == 3 and len(d["torque_reversals"]) == 3
     assert max(d["torque_tv_nm_per_ms"]) > 0.0
+
+
+def test_lockstep_summary_tv_is_per_millisecond_whatever_the_series_spacing() -> None:
+    """The series of a loop locked to the IMU follows the simulated clock's events, finer than one
+    control period; TV is the torque change per millisecond of flight either way: the same
+    torque history sampled every 1 ms or every 20 µs (each value held) has the same TV."""
+    from firmware_py.state_machine import State
+    from hil.lockstep import FlightSeries, HilResult
+    from hil.scenario import load_scenario
+
+    sc = load_scenario("paper")
+    release, impact = round(sc.throw.release_s * 1e9), round(sc.throw.impact_time_s * 1e9)
+
+    def summary(step_ns: int) -> dict[str, object]:
+        ser = FlightSeries()
+        for t in range(0, impact + 10_000_000, step_ns):
+            k_ms = t // 1_000_000
+            x = (5.0 if k_ms % 2 else -5.0) if release < t < impact else 0.0
+            ser.t_ns.append(t)
+            ser.attitude_rad.append((0.0, 0.0, 0.0))
+            ser.rates_rad_s.append((0.0, 0.0, 0.0))
+            ser.state.append(int(State.AIRBORNE) if release < t < impact else int(State.IDLE))
+            ser.body_cmd_nm.append((x, 0.0, 0.0))
+            ser.applied_nm.append((0.0,) * 8)
+            ser.wheel_speed_rad_s.append((0.0,) * 4)
+            ser.delta_rad.append((0.0, 0.0))
+            ser.l_hat.append((0.0, 0.0, 0.0))
+            ser.fw_delta_rad.append((0.0, 0.0))
+        res = HilResult(scenario=sc, controller="sbs", mode="lockstep", adaptive=False, period_s=1e-3,
+                        series=ser, frame_log=[], frames_sent=0, frames_received=0, frames_lost=0,
+                        overruns=0, wall_s=1.0, sim_s=impact * 1e-9, fault_reason="",
+                        torque_limit_nm=10.0)
+        return res.summary()
+
+    coarse, fine = summary(1_000_000), summary(20_000)
+    tv_c, tv_f = coarse["torque_tv_nm_per_ms"], fine["torque_tv_nm_per_ms"]
+    assert isinstance(tv_c, list) and isinstance(tv_f, list)
+    assert tv_c[0] == pytest.approx(10.0, rel=0.01)          # a 10 N·m swing every millisecond
+    assert tv_f[0] == pytest.approx(tv_c[0], rel=0.01)
+    rev_c, rev_f = coarse["torque_reversals"], fine["torque_reversals"]
+    assert isinstance(rev_c, list) and isinstance(rev_f, list)
+    assert abs(rev_f[0] - rev_c[0]) <= 1 and rev_c[0] > 1000     # the first partial millisecond at most
