@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
+from drivers.timebase import NEVER_NS
+
 
 class ImuSample:
     """Latest IMU state, updated in place (no allocation per cycle).
@@ -36,14 +38,14 @@ class ImuSample:
 
     def attitude_age_ns(self, now_ns: int) -> int:
         """Age of the attitude; a very large number when none has arrived yet."""
-        return now_ns - self.attitude_rx_ns if self.attitude_rx_ns >= 0 else 1 << 62
+        return now_ns - self.attitude_rx_ns if self.attitude_rx_ns >= 0 else NEVER_NS
 
     def sample_age_ns(self, now_ns: int) -> int:
         """Age of the attitude sample itself (from its mapped time stamp), very large when none yet."""
-        return now_ns - self.attitude_sample_ns if self.attitude_sample_ns >= 0 else 1 << 62
+        return now_ns - self.attitude_sample_ns if self.attitude_sample_ns >= 0 else NEVER_NS
 
     def accel_age_ns(self, now_ns: int) -> int:
-        return now_ns - self.accel_rx_ns if self.accel_rx_ns >= 0 else 1 << 62
+        return now_ns - self.accel_rx_ns if self.accel_rx_ns >= 0 else NEVER_NS
 
 
 class ImuStats:
@@ -66,9 +68,18 @@ class ImuStats:
 
 
 class ImuSource(ABC):
-    """A source of attitude, body rates and acceleration."""
+    """A source of attitude, body rates and acceleration.
+
+    Four calls every source implements (``open``, ``poll``, ``fault_reason``, ``close``), and the
+    optional capabilities below, declared here with the defaults of a plain source (no commands
+    from a ground station, no arming condition of its own, nothing to block on, no detail), so the
+    loop calls them directly. A source that has one overrides it.
+    """
 
     stats: ImuStats
+    #: True when :meth:`wait_input` really blocks until input may have arrived (a MAVLink link's
+    #: select(2)); the IMU-triggered loop then waits on it in real time instead of sleeping.
+    waits_for_input: bool = False
 
     @abstractmethod
     def open(self) -> None:
@@ -85,3 +96,41 @@ class ImuSource(ABC):
     @abstractmethod
     def close(self) -> None:
         """Release the connection."""
+
+    # ---- optional capabilities (defaults: a plain source) -------------------------------------
+    def wait_input(self, timeout_ns: int) -> bool:
+        """Block up to ``timeout_ns`` until input may be pending; True when it may. Default: cannot
+        block, returns True at once (see :attr:`waits_for_input`)."""
+        return True
+
+    def take_arm_request(self) -> int:
+        """A pending arm (+1) / disarm (−1) request from the link, 0 if none; clears it. Polled by
+        every cycle: no allocation. Default: 0."""
+        return 0
+
+    @property
+    def ready_to_arm(self) -> bool:
+        """The source's own arming condition (besides fresh samples, which the loop checks).
+        Default: True."""
+        return True
+
+    def arm_block_text(self) -> str:
+        """Why :attr:`ready_to_arm` is False ('' when it is True); may allocate (status lines)."""
+        return ""
+
+    def latch_detail(self) -> None:
+        """Keep the fault detail as it is now (the loop calls it when a fault latches); no
+        allocation. Default: nothing to keep."""
+        return
+
+    def fault_detail(self, latched: bool = True) -> str:
+        """Human-readable detail of the last fault ('' when none); may allocate."""
+        return ""
+
+    def foreign_text(self) -> str:
+        """What the link ignored from other sources ('' when nothing); may allocate."""
+        return ""
+
+    def take_lock_note(self) -> str:
+        """Once, when the source locked on to its sender: the line to log; else ''."""
+        return ""

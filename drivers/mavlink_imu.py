@@ -87,6 +87,7 @@ from drivers.mavlink_link import (
 )
 from drivers.mavlink_seq import DUPLICATE, LATE, SeqTracker
 from drivers.specs import ImuConfig
+from drivers.timebase import NEVER_NS, NEVER_THRESHOLD_NS
 
 MSG_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
 MSG_ATTITUDE_QUATERNION = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
@@ -232,6 +233,8 @@ class MavlinkImu(ImuSource):
     window make a fault (default 1: a NaN or out-of-envelope sample faults at once).
     """
 
+    waits_for_input = True      # wait_input: select(2) on the link (busy when the transport cannot)
+
     stats: MavlinkImuStats
 
     def __init__(self, imu_cfg: ImuConfig, transport: MavlinkTransport | None = None,
@@ -287,7 +290,7 @@ class MavlinkImu(ImuSource):
         self._offset_ns = 0
         self._offset_at_ns = -1               # −1: no estimate yet
         self._att_rx_ns = -1                  # receive time of the previous attitude sample
-        self.attitude_interval_ns = 1 << 62   # between the last two attitude samples (receive times)
+        self.attitude_interval_ns = NEVER_NS   # between the last two attitude samples (receive times)
         # the window and rejection as they were when the loop latched a fault (latch_detail)
         self._snap = [0, 0, 0, 0]
         self._snap_field = ""
@@ -588,7 +591,7 @@ class MavlinkImu(ImuSource):
         """Why :attr:`ready_to_arm` is False ('' when it is True); allocates: for status lines."""
         if not self.locked:
             return self.lock_text()
-        if self.attitude_interval_ns >= 1 << 61:
+        if self.attitude_interval_ns >= NEVER_THRESHOLD_NS:
             text = f"no attitude stream from autopilot {self.autopilot_system}/{self.autopilot_component} yet"
         elif self.attitude_interval_ns > self.max_age_ns:
             text = (f"attitude every {self.attitude_interval_ns / 1e6:.1f} ms from autopilot "

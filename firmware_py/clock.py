@@ -13,10 +13,19 @@ the last ``spin_us`` microseconds, which absorbs the kernel's wake-up latency.
 :class:`SimClock`: ``sleep_until(d)`` calls ``on_advance(now, d)`` — where the HIL
 advances plant, simulated drivers and IMU over [now, d) — and then sets now = d.
 Successive calls therefore hand on_advance contiguous, non-overlapping intervals.
-``SimClock.next_event`` (optional, set by the HIL) returns when the simulated world next has
-something for the firmware (the IMU simulator's next visible frame): the IMU-triggered loop then
-jumps there instead of polling every ``loop.imu_trigger_poll_us`` — fewer, larger steps, and the
-same deterministic result on every run.
+Besides the two calls every clock has, :class:`Clock` declares what the loop may ask of a
+simulated one, with defaults for a real clock, so the loop calls them directly:
+
+- ``simulated``: True when time moves only through ``sleep_until``/``advance`` (lockstep). The
+  loop then drains telemetry synchronously (deterministic runs) and never blocks on the IMU.
+  Default False.
+- ``advance(dt_ns)``: let time pass by dt (models compute time inside a step). Default:
+  ``sleep_until(now_ns() + dt_ns)``.
+- ``next_event()``: when the simulated world next has something for the firmware (the IMU
+  simulator's next visible frame), or a time not after now (:data:`NO_EVENT`) when it does not
+  know. The IMU-triggered loop jumps there instead of polling every ``loop.imu_trigger_poll_us``
+  — fewer, larger steps, and the same deterministic result on every run. ``SimClock.next_event``
+  is set by the HIL; the default knows nothing.
 """
 
 from __future__ import annotations
@@ -32,9 +41,17 @@ TIMER_ABSTIME = 1
 _EINTR = 4
 
 
+NO_EVENT = -1            # next_event(): nothing known ahead (any time not after now means the same)
+
+
 @runtime_checkable
 class Clock(Protocol):
-    """What the loop needs from time."""
+    """What the loop needs from time: two calls, and three with defaults (module docstring).
+
+    A clock class names :class:`Clock` as its base to inherit the defaults.
+    """
+
+    simulated: bool = False
 
     def now_ns(self) -> int:
         """Current time in nanoseconds (monotonic)."""
@@ -43,6 +60,16 @@ class Clock(Protocol):
     def sleep_until(self, deadline_ns: int) -> None:
         """Return at (not before) ``deadline_ns``; return at once when it has passed."""
         ...
+
+    def advance(self, dt_ns: int) -> None:
+        """Let time pass by ``dt_ns``: ``sleep_until(now_ns() + dt_ns)``."""
+        if dt_ns < 0:
+            raise ValueError(f"dt_ns: expected >= 0, found {dt_ns}")
+        self.sleep_until(self.now_ns() + dt_ns)
+
+    def next_event(self) -> int:
+        """When the world next has input for the firmware; :data:`NO_EVENT` when unknown."""
+        return NO_EVENT
 
 
 class _Timespec(ctypes.Structure):
@@ -62,12 +89,14 @@ def _load_clock_nanosleep() -> Callable[..., int] | None:
     return fn
 
 
-class MonotonicClock:
+class MonotonicClock(Clock):
     """CLOCK_MONOTONIC with absolute sleeps: clock_nanosleep(TIMER_ABSTIME) then a short spin.
 
     ``spin_ns``: the coarse sleep ends this long before the deadline; the rest is a busy
     wait. 0 means sleep all the way (lowest CPU use, kernel wake-up jitter remains).
     """
+
+    now_ns: Callable[[], int]               # time.monotonic_ns, bound in __init__
 
     def __init__(self, spin_us: int = 200) -> None:
         if spin_us < 0:
@@ -103,18 +132,26 @@ class MonotonicClock:
             pass
 
 
-class SimClock:
+def _no_event() -> int:
+    return NO_EVENT
+
+
+class SimClock(Clock):
     """A simulated clock advanced only by ``sleep_until`` (or :meth:`advance`).
 
     ``on_advance(t0_ns, t1_ns)`` runs before the time moves from t0 to t1: the HIL
     integrates the plant and runs the simulated drivers/IMU over that interval.
     A deadline in the past (an overrun) returns at once without calling it.
+    ``next_event``: replace it with the simulated world's own (module docstring).
     """
+
+    simulated = True
+    next_event: Callable[[], int]
 
     def __init__(self, start_ns: int = 0, on_advance: Callable[[int, int], None] | None = None) -> None:
         self._now_ns = int(start_ns)
         self.on_advance = on_advance
-        self.next_event: Callable[[], int] | None = None   # see the module docstring
+        self.next_event = _no_event
 
     def now_ns(self) -> int:
         return self._now_ns
@@ -126,11 +163,5 @@ class SimClock:
                 cb(self._now_ns, deadline_ns)
             self._now_ns = deadline_ns
 
-    def advance(self, dt_ns: int) -> None:
-        """Let time pass by ``dt_ns`` (e.g. to model compute time inside a step)."""
-        if dt_ns < 0:
-            raise ValueError(f"dt_ns: expected >= 0, found {dt_ns}")
-        self.sleep_until(self._now_ns + dt_ns)
 
-
-__all__ = ["CLOCK_MONOTONIC", "TIMER_ABSTIME", "Clock", "MonotonicClock", "SimClock"]
+__all__ = ["CLOCK_MONOTONIC", "NO_EVENT", "TIMER_ABSTIME", "Clock", "MonotonicClock", "SimClock"]

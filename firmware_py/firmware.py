@@ -1,4 +1,4 @@
-"""The firmware: one deterministic control cycle (:meth:`Firmware.step`) and the loop (:meth:`run`).
+"""The firmware: one deterministic control cycle (:meth:`Firmware.step`), wired to IMU, drivers, clock.
 
 One cycle at t = clock.now_ns() (docs/design.md §6)::
 
@@ -25,10 +25,10 @@ is found by the drivers' heartbeat timeout). Steering angles are checked before 
 allocator sees them (firmware_py/feedback.py): a failing check blocks arming and is a
 FEEDBACK_INVALID fault while ARMED/AIRBORNE.
 
-Timing: :meth:`run` uses absolute deadlines t_k = start + k·period (period =
-1/control.rate_hz, integer ns) through the injected :class:`~firmware_py.clock.Clock`,
-never a relative sleep. A step that ends after t_{k+1} is an overrun; the missed grid
-points are skipped (counted) so the loop stays phase-locked to the grid.
+Timing: the schedulers that call the step — the fixed grid of absolute deadlines and the
+IMU-triggered loop — the GC policy and the telemetry writer live in firmware_py/loop.py;
+:meth:`Firmware.run` delegates to the scheduler ``loop.imu_trigger`` selects. After every step
+a scheduler reports the step's timing to :meth:`Firmware.count_deadline`:
 ``loop.overrun_fault_count`` consecutive overrunning cycles are a fault.
 
 The step allocates no containers: every list is preallocated here and written in place.
@@ -37,29 +37,28 @@ The step allocates no containers: every list is preallocated here and written in
 from __future__ import annotations
 
 import contextlib
-import gc
 import math
 import threading
 from collections.abc import Callable, Sequence
 
 from drivers.imu import ImuSample, ImuSource
 from drivers.motor import AxisFeedback, MotorDriver
+from drivers.timebase import NEVER_NS
 from firmware_py.clock import Clock
 from firmware_py.config import Config
 from firmware_py.control.base import AttitudeLaw, Reference
 from firmware_py.errors import ConfigError
 from firmware_py.estimator import AttitudeEstimator
 from firmware_py.feedback import SteeringCheck
-from firmware_py.limits import Limits, actuator_names, guard_body_rates
+from firmware_py.limits import N_ACTUATORS, N_HUBS, STEERS, Limits, actuator_names, guard_body_rates
+from firmware_py.loop import GcPolicy, GridLoop, ImuTriggeredLoop, TelemetryPump
 from firmware_py.model import Allocator, AxisModel, clamp_axes
 from firmware_py.state_machine import FaultCode, State, StateMachine
 from firmware_py.stats import LoopStats
 from firmware_py.steering import SpreadReconfig
-from firmware_py.telemetry import Recorder, TelemetryRing, TelemetryWriter
+from firmware_py.telemetry import Recorder, TelemetryRing
 
 _INF = float("inf")
-# IMU-triggered loop: with no new attitude sample 1.5 periods after the last step, the watchdog steps.
-IMU_WATCHDOG_PERIODS_NUM, IMU_WATCHDOG_PERIODS_DEN = 3, 2
 STEER_EPS_RAD = 1e-4      # re-solve model/allocator when a measured δ moved more than this (~0.006°)
 _AIRBORNE = State.AIRBORNE
 _ARMED = State.ARMED
@@ -82,14 +81,11 @@ class Firmware:
     """The airborne-attitude controller wired to its IMU, motor drivers and clock.
 
     ``telemetry_thread``: drain telemetry into ``recorder`` from a writer thread
-    (default: only when the clock is not a lockstep clock, i.e. has no ``advance``);
-    otherwise each step drains synchronously, which keeps lockstep runs deterministic.
+    (default: only when the clock is not ``simulated``); otherwise each step drains
+    synchronously, which keeps lockstep runs deterministic (:class:`TelemetryPump`).
     ``rate_guard_rad_s``: optional body-rate guard (see :func:`limits.guard_body_rates`).
-    ``manage_gc``: ``agro run`` sets it — :meth:`start` collects and ``gc.freeze()``s the
-    start-up objects, and the cyclic collector is disabled while ARMED/AIRBORNE (a
-    collection walks every tracked object: milliseconds at this heap size, i.e. a missed
-    deadline in flight; the step creates no cyclic garbage, so nothing accumulates from
-    it) and re-enabled in IDLE/LANDED/FAULT and at shutdown.
+    ``manage_gc``: ``agro run`` sets it — no cyclic collection while ARMED/AIRBORNE, start-up
+    heap frozen (:class:`GcPolicy`, firmware_py/loop.py).
     """
 
     def __init__(self, cfg: Config, imu: ImuSource, drivers: Sequence[MotorDriver], clock: Clock,
@@ -101,7 +97,6 @@ class Firmware:
         self.drivers = tuple(drivers)
         self.clock = clock
         self.law = law
-        self.recorder = recorder
         p = cfg.robot
         self.params = p
         self.period_ns = round(1e9 / cfg.control.rate_hz)
@@ -113,16 +108,8 @@ class Firmware:
         self.yaw_limit_nm = _INF if cfg.control.body_box else 4.0 * p.steer_torque_limit_nm
         self.rate_guard_rad_s = rate_guard_rad_s
         self.overrun_fault_count = cfg.loop.overrun_fault_count
-        self.manage_gc = manage_gc
-        # IMU-triggered loop (cfg.loop.imu_trigger, see _run_imu_triggered)
-        self.imu_trigger = cfg.loop.imu_trigger
-        self.imu_poll_ns = cfg.loop.imu_trigger_poll_us * 1000
-        self.imu_watchdog_ns = self.period_ns * IMU_WATCHDOG_PERIODS_NUM // IMU_WATCHDOG_PERIODS_DEN
-        self.watchdog_steps = 0         # IMU-triggered loop: steps the watchdog started (no new sample)
-        self._trigger_updates = -1      # sample.updates after the previous triggered step
-        self._watchdog_at_ns: int | None = None
-        self.imu_spin_ns = cfg.loop.spin_us * 1000   # real time: spin-poll this close to the expected sample
-        self._expect_ns = -(1 << 62)    # when the next sample is expected (last detection + period)
+        self.gc_policy = GcPolicy(manage_gc)
+        self.imu_trigger = cfg.loop.imu_trigger     # which scheduler run() uses (firmware_py/loop.py)
 
         self.sample = ImuSample()
         self.model = AxisModel.nominal(p)
@@ -136,36 +123,35 @@ class Firmware:
         self.spread: SpreadReconfig | None = None
         if cfg.control.steering.mode == "reconfig":
             self.spread = SpreadReconfig(p, cfg.control.steering, cfg.control.period_s, self.body_limit_nm,
-                                         min(self.limits.torque_limit_nm[4:8]))
+                                         min(self.limits.torque_limit_nm[STEERS]))
         self.body_nm = [0.0, 0.0, 0.0]
         # control.estimator.kind = "kalman": the law sees the filtered, latency-compensated state
         self.estimator = (AttitudeEstimator(cfg.control.estimator, cfg.control.period_s)
                           if cfg.control.estimator.kind == "kalman" else None)
         self._est_updates = -1
         self._est_tau_nm = [0.0, 0.0, 0.0]
-        self.actuator_nm = [0.0] * 8
-        self.wheel_speed_rad_s = [0.0, 0.0, 0.0, 0.0]
+        self.actuator_nm = [0.0] * N_ACTUATORS
+        self.wheel_speed_rad_s = [0.0] * N_HUBS
         self.sat_scale = 1.0
         self.limit_flags = 0
 
         self.names = actuator_names(cfg)
-        self.steer_check = SteeringCheck(self.names[4:8], p.steer_min_deg, p.steer_max_deg,
+        self.steer_check = SteeringCheck(self.names[STEERS], p.steer_min_deg, p.steer_max_deg,
                                          p.min_allocation_conditioning)
         self._routes, self._fb = self._map_axes(self.names, self.drivers)
-        self._steer_fb = self._fb[4:8]
+        self._steer_fb = self._fb[STEERS]
         self.stats = LoopStats(stats_capacity)
         self.ring = TelemetryRing(cfg.loop.telemetry_ring)
         if telemetry_thread is None:
-            telemetry_thread = not hasattr(clock, "advance")
-        self._writer: TelemetryWriter | None = (
-            TelemetryWriter(self.ring, recorder) if (telemetry_thread and recorder is not None) else None)
+            telemetry_thread = not clock.simulated
+        self.telemetry = TelemetryPump(self.ring, recorder, telemetry_thread)
 
         # What the status line and tests read (written by the loop only).
         self.cycle = 0
         self.state = State.IDLE
         self.fault_now = 0              # this cycle's fault evaluation (0 = clean)
-        self.imu_age_ns = 1 << 62       # receive → step delay of the attitude the step used
-        self.imu_sample_age_ns = 1 << 62  # age of that sample itself (its autopilot time stamp)
+        self.imu_age_ns = NEVER_NS       # receive → step delay of the attitude the step used
+        self.imu_sample_age_ns = NEVER_NS  # age of that sample itself (its autopilot time stamp)
         self.max_abs_torque_nm = 0.0    # max |actuator torque| since the status thread last reset it
         self.exceptions = 0
         self.last_exception = ""
@@ -173,23 +159,23 @@ class Firmware:
         self.last_send_error = ""
         self.receive_errors = 0         # exceptions from a driver's poll (counted, not a fault)
         self._overrun_burst = False
-        self._grid_start_ns: int | None = None   # t of deadline 0 (first run); later runs continue the grid
-        self._grid_k = 0                         # index of the next deadline
         self._started = False
         self._shut = False
         self._clear_req = False
         # Called last by shutdown() (e.g. closing buses the assembly opened); must not raise.
         self.on_shutdown: list[Callable[[], object]] = []
-        # Optional arm (+1) / disarm (-1) request from the IMU link (MAVLink COMPONENT_ARM_DISARM
-        # from a GCS: MavlinkImu.take_arm_request); polled each cycle.
-        take = getattr(imu, "take_arm_request", None)
-        self._take_arm: Callable[[], int] | None = take if callable(take) else None
-        # Optional: keep the IMU's fault window as it is when a fault latches (MavlinkImu.latch_detail)
-        latch = getattr(imu, "latch_detail", None)
-        self._latch_imu: Callable[[], None] | None = latch if callable(latch) else None
-        # Optional: the IMU source's own arming condition (MavlinkImu.ready_to_arm: the autopilot is
-        # known and its attitude rate fits imu.max_age_ms)
-        self._imu_arm_ok = hasattr(imu, "ready_to_arm")
+        # The two schedulers that call step() (firmware_py/loop.py); run() picks one.
+        self.grid_loop = GridLoop(self)
+        self.imu_loop = ImuTriggeredLoop(self, cfg.loop)
+
+    @property
+    def recorder(self) -> Recorder | None:
+        """Where the telemetry goes (may be set after construction: then drained by the cycle)."""
+        return self.telemetry.recorder
+
+    @recorder.setter
+    def recorder(self, recorder: Recorder | None) -> None:
+        self.telemetry.recorder = recorder
 
     # ----------------------------------------------------------- wiring ---
     @staticmethod
@@ -224,8 +210,8 @@ class Firmware:
         sc = self.steer_check
         if not sc.problem:
             return ""
-        fb = self._fb
-        return sc.message(0.5 * (fb[4].pos_rad + fb[6].pos_rad), 0.5 * (fb[5].pos_rad + fb[7].pos_rad))
+        f1, f2, f3, f4 = self._steer_fb
+        return sc.message(0.5 * (f1.pos_rad + f3.pos_rad), 0.5 * (f2.pos_rad + f4.pos_rad))
 
     # --------------------------------------------------------- commands ---
     def arm(self) -> None:
@@ -253,14 +239,9 @@ class Firmware:
         """Open the IMU and begin every driver's start-up sequence (may block; not in the loop)."""
         if self._started:
             return
-        if self.manage_gc:
-            # Collect before the drivers' start-up clocks begin: a full collection takes tens of
-            # ms, enough to eat the start-up heartbeat window.
-            gc.collect()
-            gc.freeze()
+        self.gc_policy.start()          # before the drivers' start-up clocks begin
         self.imu.open()
-        if self._writer is not None:
-            self._writer.start()
+        self.telemetry.start()
         now = self.clock.now_ns()
         for d in self.drivers:
             d.start(now)
@@ -278,20 +259,11 @@ class Firmware:
                 r.driver.safe_stop()
         with contextlib.suppress(Exception):
             self.imu.close()
-        if self._writer is not None:
-            with contextlib.suppress(Exception):
-                self._writer.stop()
-        if self.recorder is not None:
-            with contextlib.suppress(Exception):
-                self.ring.drain(self.recorder)
-            with contextlib.suppress(Exception):
-                self.recorder.close()
+        self.telemetry.stop()
         for fn in self.on_shutdown:
             with contextlib.suppress(Exception):
                 fn()
-        if self.manage_gc:
-            gc.enable()
-            gc.unfreeze()
+        self.gc_policy.stop()
 
     # ------------------------------------------------------------ cycle ---
     def step(self) -> State:
@@ -358,9 +330,9 @@ class Firmware:
         # ---- estimate: steering angles and wheel speeds from the motor feedback
         fb = self._fb
         w = self.wheel_speed_rad_s
-        for i in range(4):
+        for i in range(N_HUBS):
             w[i] = fb[i].vel_rad_s
-        f1, f2, f3, f4 = fb[4], fb[5], fb[6], fb[7]
+        f1, f2, f3, f4 = self._steer_fb
         # steering angles are checked before they are believed (firmware_py/feedback.py): a failing
         # check blocks arming, is a fault while ARMED/AIRBORNE, and never reaches the allocator
         sc = self.steer_check
@@ -397,15 +369,16 @@ class Firmware:
 
         # ---- state machine
         self.fault_now = fault
-        take = self._take_arm
-        if take is not None:
-            req = take()
-            if req > 0:
-                sm.request_arm()
-            elif req < 0:
-                sm.request_disarm()
-        can_arm = all_ready and not fault and not steer_bad and age <= self.max_age_ns and accel_fresh and (
-            not self._imu_arm_ok or bool(imu.ready_to_arm))  # type: ignore[attr-defined]
+        # arm (+1) / disarm (-1) from the IMU link (MAVLink COMPONENT_ARM_DISARM from a GCS)
+        req = imu.take_arm_request()
+        if req > 0:
+            sm.request_arm()
+        elif req < 0:
+            sm.request_disarm()
+        # the IMU source's own arming condition (MAVLink: the autopilot is known and its attitude
+        # rate fits imu.max_age_ms)
+        can_arm = (all_ready and not fault and not steer_bad and age <= self.max_age_ns and accel_fresh
+                   and imu.ready_to_arm)
         acc_norm = math.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]) if accel_fresh else 0.0
         state = sm.update(now, fault, reason, acc_norm, accel_fresh, can_arm)
         self.state = state
@@ -439,7 +412,7 @@ class Firmware:
                 spread.step(now, rf[0] - x[0], rf[1] - x[1], xdot, self._steer_fb, self.model.j1[0],
                             self.model.j1[1], act)
             m = self.max_abs_torque_nm
-            for i in range(8):
+            for i in range(N_ACTUATORS):
                 a = act[i] if act[i] >= 0.0 else -act[i]
                 if a > m:
                     m = a
@@ -447,7 +420,7 @@ class Firmware:
         else:
             for i in range(3):
                 body[i] = 0.0
-            for i in range(8):
+            for i in range(N_ACTUATORS):
                 act[i] = 0.0
             self.sat_scale = 1.0
             self.limit_flags = 0
@@ -486,22 +459,18 @@ class Firmware:
 
     # ---------------------------------------------------------- helpers ---
     def _on_transition(self, prev: State, state: State) -> None:
-        if state is _FAULT and self._latch_imu is not None:
-            self._latch_imu()
+        if state is _FAULT:
+            self.imu.latch_detail()     # keep the IMU's fault window as it is now
         if state is _AIRBORNE:
             self.law_state.reset()          # a new flight starts with L̂ = 0
             self.ref.set_level()
             if self.spread is not None:
                 self.spread.reset()
-        if self.manage_gc:
-            if state is _ARMED or state is _AIRBORNE:
-                gc.disable()
-            else:
-                gc.enable()
+        self.gc_policy.on_state(state)
 
     def _zero_all(self, now: int) -> None:
         """Zero torque to every driver, ignoring failures (fault path)."""
-        for i in range(8):
+        for i in range(N_ACTUATORS):
             self.actuator_nm[i] = 0.0
         for i in range(3):
             self.body_nm[i] = 0.0
@@ -549,162 +518,45 @@ class Firmware:
             rec.limit_flags = self.limit_flags
             rec.overruns = self.stats.overruns
             age = self.imu_age_ns
-            rec.imu_age_ns = age if age < (1 << 62) else -1
+            rec.imu_age_ns = age if age < NEVER_NS else -1
             ring.commit()
-        if self._writer is None:
-            ring.drain(self.recorder)
+        self.telemetry.after_cycle()
 
     # ------------------------------------------------------------- loop ---
     def run(self, max_cycles: int | None = None, stop: threading.Event | None = None) -> LoopStats:
-        """Run cycles on absolute deadlines start + k·period until ``max_cycles`` or ``stop``.
+        """Run cycles until ``max_cycles`` or ``stop``: on the fixed grid (:class:`GridLoop`) or,
+        with ``loop.imu_trigger``, on each new IMU sample (:class:`ImuTriggeredLoop`).
 
-        ``start`` is the clock at the first call; a later call continues the same grid
-        (its first step is one period after the previous run's last step), so
-        ``run(n); run(m)`` is exactly ``run(n + m)``. Calls :meth:`start` first if needed;
-        does not call :meth:`shutdown` (the caller decides when the axes go idle).
-        Returns the loop statistics. With ``loop.imu_trigger`` the steps follow the IMU
-        instead (:meth:`_run_imu_triggered`).
+        Calls :meth:`start` first if needed; does not call :meth:`shutdown` (the caller decides
+        when the axes go idle). ``run(n); run(m)`` is exactly ``run(n + m)``. Returns the loop
+        statistics.
         """
         self.start()
-        if self.imu_trigger:
-            return self._run_imu_triggered(max_cycles, stop)
-        clock = self.clock
-        period = self.period_ns
-        stats = self.stats
-        limit = self.overrun_fault_count
-        now = clock.now_ns()
-        if self._grid_start_ns is None:
-            start = self._grid_start_ns = now
-            k = 0
-        else:
-            # Resume the same grid: the first deadline is the one after the previous run's
-            # last step (a pause between runs is realigned to the grid, not counted as overruns).
-            start = self._grid_start_ns
-            k = self._grid_k
-            if start + k * period < now:
-                k = (now - start + period - 1) // period
-        n = 0
-        while max_cycles is None or n < max_cycles:
-            if stop is not None and stop.is_set():
-                break
-            deadline = start + k * period
-            clock.sleep_until(deadline)
-            t0 = clock.now_ns()
-            self.step()
-            t1 = clock.now_ns()
-            n += 1
-            k += 1
-            nxt = start + k * period
-            missed = (t1 - nxt - 1) // period + 1 if t1 > nxt else 0   # grid points in [nxt, t1)
-            k += missed
-            self._count_deadline(stats, missed, limit, t1)
-            stats.record(t0 - deadline, t1 - t0, self.imu_age_ns)
-            self._grid_k = k
-        return stats
+        loop = self.imu_loop if self.imu_trigger else self.grid_loop
+        return loop.run(max_cycles, stop)
 
-    def _count_deadline(self, stats: LoopStats, missed: int, limit: int, t1: int) -> None:
-        """Count a step that ended at ``t1`` having missed ``missed`` deadlines (0: on time).
-        ``limit`` consecutive overruns are a FAULT with zero torque sent at once."""
+    @property
+    def watchdog_steps(self) -> int:
+        """IMU-triggered loop: steps the watchdog started (no new sample)."""
+        return self.imu_loop.watchdog_steps
+
+    @property
+    def imu_watchdog_ns(self) -> int:
+        """IMU-triggered loop: the watchdog steps this long after the previous step's start."""
+        return self.imu_loop.watchdog_ns
+
+    def count_deadline(self, missed: int, t1: int) -> None:
+        """Count a step that ended at ``t1`` having missed ``missed`` deadlines (0: on time); the
+        schedulers (firmware_py/loop.py) call it after every step. ``loop.overrun_fault_count``
+        consecutive overruns are a FAULT with zero torque sent at once."""
+        stats = self.stats
         if missed == 0:
             stats.on_time()
             self._overrun_burst = False
             return
         stats.overrun(missed)
-        if stats.consecutive_overruns >= limit and not self._overrun_burst:
+        if stats.consecutive_overruns >= self.overrun_fault_count and not self._overrun_burst:
             self._overrun_burst = True
             self.sm.force_fault(t1, FaultCode.OVERRUN, "overrun burst")
             self.state = _FAULT
             self._zero_all(t1)
-
-    # ------------------------------------------------- IMU-triggered loop ---
-    def _run_imu_triggered(self, max_cycles: int | None, stop: threading.Event | None) -> LoopStats:
-        """Step as soon as a new IMU attitude sample has arrived; the fixed rate is the watchdog.
-
-        docs/design.md §7 (IMU latency): with a free-running grid a sample waits up to a whole period for the
-        next deadline; here it waits only for its own detection. Between steps the loop polls
-        the IMU (:meth:`_wait_for_sample`: ``imu.poll`` into the same sample the step reads)
-        until ``sample.updates`` moves, or until the watchdog deadline — the previous step's
-        start + 1.5 periods — when it steps anyway (stale or lost stream: the step's own checks
-        fault on age). The first step runs at once. A step that ends after its start + one
-        period is an overrun (counted like the grid loop's, same burst fault). The stats'
-        period error is the dispatch delay: step start − sample detection (triggered) or − the
-        watchdog deadline. ``run(n); run(m)`` continues the same watchdog chain.
-        """
-        clock = self.clock
-        period = self.period_ns
-        stats = self.stats
-        limit = self.overrun_fault_count
-        s = self.sample
-        # A real-time source that can block until input arrives (MavlinkImu.wait_input); under a
-        # simulated clock time only moves through sleep_until, so poll every imu_poll_ns there.
-        wait = getattr(self.imu, "wait_input", None) if not hasattr(clock, "advance") else None
-        watchdog = self._watchdog_at_ns
-        if watchdog is None:
-            watchdog = clock.now_ns()
-            self._trigger_updates = s.updates
-        n = 0
-        while max_cycles is None or n < max_cycles:
-            if stop is not None and stop.is_set():
-                break
-            detected = self._wait_for_sample(watchdog, wait)
-            t0 = clock.now_ns()
-            self.step()
-            t1 = clock.now_ns()
-            self._trigger_updates = s.updates
-            n += 1
-            if detected < 0:
-                self.watchdog_steps += 1
-                ref = watchdog
-            else:
-                ref = detected
-            nxt = t0 + period
-            self._count_deadline(stats, (t1 - nxt - 1) // period + 1 if t1 > nxt else 0, limit, t1)
-            stats.record(t0 - ref, t1 - t0, self.imu_age_ns)
-            watchdog = t0 + self.imu_watchdog_ns
-            self._watchdog_at_ns = watchdog
-        return stats
-
-    def _wait_for_sample(self, watchdog_ns: int, wait: Callable[[int], object] | None) -> int:
-        """Poll the IMU until a new attitude sample is in (→ the time it was seen) or the
-        watchdog deadline has come (→ −1). Polls at once, so a sample that arrived during the
-        previous step is taken without waiting. An exception from the IMU ends the wait (the
-        step then meets it again and faults).
-
-        Real time (``wait(timeout_ns)`` blocks until the link may be readable, e.g. select(2)):
-        like the grid loop's clock_nanosleep + spin, it blocks until ``loop.spin_us`` before the
-        expected sample (previous detection + one period), then spin-polls until
-        ``spin_us`` after it, and blocks again (until the watchdog) if the sample is later —
-        a waking thread costs tens of µs here, a poll about one. Without ``wait`` (simulated
-        clock) the clock jumps to its ``next_event()`` (the simulated IMU's next visible frame)
-        when it has one, else sleeps ``imu_trigger_poll_us`` between polls; never past the
-        watchdog deadline."""
-        clock = self.clock
-        imu = self.imu
-        s = self.sample
-        seen = self._trigger_updates
-        poll_ns = self.imu_poll_ns
-        spin_from = self._expect_ns - self.imu_spin_ns
-        spin_to = self._expect_ns + self.imu_spin_ns
-        next_event: Callable[[], int] | None = getattr(clock, "next_event", None) if wait is None else None
-        while True:
-            now = clock.now_ns()
-            try:
-                imu.poll(now, s)
-            except Exception:
-                return now
-            if s.updates != seen:
-                self._expect_ns = now + self.period_ns
-                return now
-            if now >= watchdog_ns:
-                return -1
-            if wait is not None:
-                if now < spin_from:
-                    wait((spin_from if spin_from < watchdog_ns else watchdog_ns) - now)
-                elif now >= spin_to:
-                    wait(watchdog_ns - now)
-                # else: inside the spin window, poll again at once
-            else:
-                nxt = next_event() if next_event is not None else now
-                if nxt <= now:
-                    nxt = now + poll_ns
-                clock.sleep_until(nxt if nxt < watchdog_ns else watchdog_ns)

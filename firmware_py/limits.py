@@ -26,8 +26,13 @@ from collections.abc import MutableSequence, Sequence
 
 from firmware_py.config import Config
 
-N_ACTUATORS = 8
-N_HUBS = 4
+# The actuator vector (allocator output, Limits, telemetry, routing to drivers), in this order:
+# [hub1, hub2, hub3, hub4, steer1, steer2, steer3, steer4].
+N_HUBS = 4                                  # hub motors (wheel spin): indices 0..3
+N_STEER = 4                                 # steering joints: indices 4..7
+N_ACTUATORS = N_HUBS + N_STEER
+HUBS = slice(0, N_HUBS)                     # actuator_nm[HUBS]: the hub torques
+STEERS = slice(N_HUBS, N_ACTUATORS)         # actuator_nm[STEERS]: the steering-joint torques
 _INF = float("inf")
 
 # Bits returned by Limits.apply (which stage changed something).

@@ -40,6 +40,7 @@ from drivers.logreader import CanFrame, FlightLog, MavRecord
 from drivers.mavlink_link import MavlinkTransport
 from drivers.protocols import TorqueFrames
 from drivers.tap import failed_send_payload, parse_failed_send
+from drivers.timebase import NEVER_NS
 from firmware_py.clock import SimClock
 from firmware_py.config import Config
 from firmware_py.errors import LogFormatError
@@ -47,7 +48,7 @@ from firmware_py.replay import _start_ns, fault_name, flight_config, state_name,
 from firmware_py.state_machine import State
 from firmware_py.telemetry import CycleRecord
 
-_NEVER = 1 << 62
+_NEVER = NEVER_NS
 
 
 # ---------------------------------------------------------- replay sources ---

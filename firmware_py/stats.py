@@ -19,7 +19,9 @@ from __future__ import annotations
 import math
 from array import array
 
-_NO_AGE = 1 << 62  # ImuSample's "never received" age
+from drivers.timebase import NEVER_NS
+
+_NO_AGE = NEVER_NS  # ImuSample's "never received" age
 
 
 def _percentile_sorted(values: list[int], q: float) -> int:

@@ -52,6 +52,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from drivers.mavframe import MAVLINK2_SIGNATURE_BYTES, MAVLINK_IFLAG_SIGNED
 from drivers.mavlink_link import MavlinkCodec, MavlinkTransport, PymavlinkTransport, parse_signing_key
+from drivers.timebase import NEVER_NS
 
 G0_M_S2 = 9.80665
 MSG_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
@@ -313,7 +314,7 @@ class ImuSimulator:
         """When the firmware can next see a frame from this simulator: the queued frame's visible
         time, else the next due sample's (+ latency); a large number when nothing is scheduled.
         (A lockstep clock jumps there: ``SimClock.next_event``.)"""
-        t = self._queue[0][0] if self._queue else 1 << 62
+        t = self._queue[0][0] if self._queue else NEVER_NS
         for msg_id in STREAM_IDS:
             if self.rates_hz[msg_id] <= 0.0:
                 continue

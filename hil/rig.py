@@ -37,6 +37,7 @@ from drivers import cansimple as cs
 from drivers import mit
 from drivers.canid import CAN_ERR_BUSOFF
 from drivers.mavlink_link import MavlinkTransport
+from drivers.timebase import NEVER_NS
 from firmware_py.config import Config
 from firmware_py.limits import actuator_names
 from hil.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
@@ -211,7 +212,7 @@ class SimPort(can.BusABC):
 def fault_window_ns(sc: Scenario, f: Fault) -> tuple[int, int]:
     """[start, end) of a fault on the run clock (ns); end = a very large number when open."""
     start = round((sc.throw.release_s + f.at_ms / 1e3) * 1e9)
-    end = start + round(f.duration_ms * 1e6) if f.duration_ms > 0 else 1 << 62
+    end = start + round(f.duration_ms * 1e6) if f.duration_ms > 0 else NEVER_NS
     return start, end
 
 

@@ -16,7 +16,7 @@ from dataclasses import replace
 import pytest
 
 from drivers.imu import ImuSample, ImuSource, ImuStats
-from firmware_py.clock import SimClock
+from firmware_py.clock import Clock, SimClock
 from firmware_py.config import Config, parse_config
 from firmware_py.errors import ConfigError
 from firmware_py.state_machine import State
@@ -210,8 +210,8 @@ def test_triggered_loop_flies_airborne_and_faults_stale_on_silence(cfg: Config) 
     assert fw.watchdog_steps > 0
 
 
-class ManualClock:
-    """A clock without ``advance`` (looks like a real-time clock to the loop), moved by the fake IMU."""
+class ManualClock(Clock):
+    """A clock that is not ``simulated`` (looks like a real-time clock to the loop), moved by the fake IMU."""
 
     def __init__(self) -> None:
         self.t = 0
@@ -225,6 +225,8 @@ class ManualClock:
 
 class BlockingImu(ScheduledImu):
     """Offers ``wait_input(timeout_ns)`` like MavlinkImu: 'blocks' until the next arrival or the timeout."""
+
+    waits_for_input = True
 
     def __init__(self, arrivals_ns: Sequence[int], clock: ManualClock) -> None:
         super().__init__(arrivals_ns)

@@ -36,6 +36,7 @@ import time
 from types import FrameType
 from typing import Any
 
+from drivers.timebase import NEVER_THRESHOLD_NS
 from firmware_py.assembly import build_firmware, open_buses
 from firmware_py.clock import MonotonicClock
 from firmware_py.commands.common import add_config_arg, config_from, positive_float
@@ -69,22 +70,20 @@ def fault_text(fw: Firmware) -> str:
     """'CODE: reason', plus for an invalid-IMU fault the IMU driver's detail (the frame window as it
     was when the fault latched; which field, value, limit). A stale IMU carries no window."""
     text = f"{FaultCode(fw.sm.fault_code).name}: {fw.sm.fault_reason}"
-    detail = getattr(fw.imu, "fault_detail", None)
-    if fw.sm.fault_code == FaultCode.IMU_INVALID and callable(detail):
-        extra = detail()
+    if fw.sm.fault_code == FaultCode.IMU_INVALID:
+        extra = fw.imu.fault_detail()
         if extra and extra != fw.sm.fault_reason:
             text += f" [{extra}]"
     return text
 
 
 def _ms(ns: int) -> str:
-    return f"{ns / 1e6:.2f} ms" if 0 <= ns < (1 << 61) else "none"
+    return f"{ns / 1e6:.2f} ms" if 0 <= ns < NEVER_THRESHOLD_NS else "none"
 
 
 def imu_text(fw: Firmware) -> str:
     """'' or what the IMU link ignored: '  foreign 2/1: 120' (MAVLink: other systems on the link)."""
-    foreign = getattr(fw.imu, "foreign_text", None)
-    text = foreign() if callable(foreign) else ""
+    text = fw.imu.foreign_text()
     return f"  {text}" if text else ""
 
 
@@ -98,8 +97,7 @@ def status_line(fw: Firmware, prev_updates: int, dt_s: float) -> str:
         fault = f"  fault {fault_text(fw)}"
     elif fw.sm.arm_pending:
         blocker = fw.arm_blocker()
-        block = getattr(fw.imu, "arm_block_text", None)
-        text = block() if callable(block) else ""
+        text = fw.imu.arm_block_text()
         why = f"; imu: {text}" if text else ""
         fault = (f"  (arm refused: {blocker})" if blocker
                  else f"  (arm pending: waiting for IMU and drivers{why})")
@@ -125,12 +123,11 @@ class StatusPrinter:
     def _run(self) -> None:
         prev = self.fw.sample.updates
         t_prev = time.monotonic()
-        note = getattr(self.fw.imu, "take_lock_note", None)
+        imu = self.fw.imu
         while not self._stop.wait(self.interval_s):
-            if callable(note):
-                text = note()
-                if text:
-                    print(text, flush=True)
+            text = imu.take_lock_note()
+            if text:
+                print(text, flush=True)
             now = time.monotonic()
             line = status_line(self.fw, prev, now - t_prev)
             prev, t_prev = self.fw.sample.updates, now

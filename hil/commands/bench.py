@@ -46,6 +46,7 @@ import numpy as np
 from drivers.bus_wrapper import ForwardingBus
 from drivers.imu import ImuSample, ImuSource
 from drivers.protocols import TorqueFrames
+from firmware_py.clock import Clock
 from firmware_py.commands.common import add_config_arg, config_from, print_json
 from firmware_py.config import Config
 from firmware_py.control import LAW_FACTORIES, make_law
@@ -311,13 +312,15 @@ def long_flight(cfg: Config, duration_s: float) -> tuple[Config, Any]:
     return fw_cfg, sc
 
 
-class _PacedClock:
+class _PacedClock(Clock):
     """Real time for the firmware: before each absolute sleep, the in-process world moves.
 
     ``sleep_until(d)`` runs ``on_advance(t_prev, d)`` (plant, simulated ODrives, IMU up to d,
     on the run clock: ns since ``origin``) and then sleeps on :class:`MonotonicClock` until d.
     The world's compute therefore eats into the firmware's slack; the deadline is still absolute.
     """
+
+    now_ns: Callable[[], int]
 
     def __init__(self, spin_us: int, on_advance: Callable[[int, int], None]) -> None:
         from firmware_py.clock import MonotonicClock
