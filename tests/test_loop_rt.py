@@ -16,8 +16,9 @@ from firmware_py.clock import SimClock
 from firmware_py.config import Config
 from firmware_py.control import make_law
 from firmware_py.firmware import Firmware
-from firmware_py.loopbench import bench_io, measure_garbage
 from firmware_py.state_machine import State
+from hil.loopbench import measure_garbage
+from hil.sim_io import sim_io
 
 
 class FakeOs:
@@ -104,7 +105,7 @@ def test_freeze_gc_reports_frozen_objects() -> None:
 def test_the_step_leaves_nothing_behind(cfg: Config) -> None:
     """Net live objects after 10 000 AIRBORNE steps (law, allocation, limits, telemetry)."""
     c = replace(cfg, state_machine=replace(cfg.state_machine, airborne_timeout_s=1e6))
-    imu, drivers = bench_io(c)
+    imu, drivers = sim_io(c)
     fw = Firmware(c, imu, drivers, SimClock(), make_law("abs", c))
     fw.arm()
     fw.step()

@@ -555,9 +555,9 @@ def loop_clock_only(cfg: Config, duration_s: float) -> Json:
 
 
 def loop_fakes(cfg: Config, duration_s: float) -> Json:
-    """The firmware's own cost plus the clock: :func:`firmware_py.loopbench.run_loop_benchmark`
+    """The firmware's own cost plus the clock: :func:`hil.loopbench.run_loop_benchmark`
     (in-process fake IMU and drivers, no bus, no simulator)."""
-    from firmware_py.loopbench import run_loop_benchmark
+    from hil.loopbench import run_loop_benchmark
 
     r = run_loop_benchmark(duration_s, cfg, law="bs", garbage=True)
     return {"duration_s": duration_s, "cycles": r["cycles"], "overruns": r["overruns"],
@@ -572,7 +572,7 @@ def bench_loop(cfg: Config, cfg_path: str | None, duration_s: float, fakes_s: fl
     ``setup``: "realtime" (multi-process real-time HIL in a private namespace), "inprocess"
     (:func:`loop_inprocess`), or "auto" (real time when it can run here, else in-process, and
     ``loop_realtime_unavailable`` says why). Also ``loop_firmware_only``: ``fakes_s`` of the loop
-    with fake I/O (firmware + clock only, :func:`firmware_py.loopbench.run_loop_benchmark`), and
+    with fake I/O (firmware + clock only, :func:`hil.loopbench.run_loop_benchmark`), and
     ``loop_clock_only``: ``fakes_s`` of bare absolute-deadline sleeps (the machine's own baseline).
     """
     out: Json | None = None

@@ -3,11 +3,11 @@
 :func:`run_loop_benchmark` runs the real :class:`~firmware_py.firmware.Firmware` on the
 real :class:`~firmware_py.clock.MonotonicClock` for ``duration_s`` with the law running
 (AIRBORNE the whole time), after :func:`~firmware_py.rt.apply_realtime` when ``rt``.
-Default I/O is in-process: :class:`BenchImu` delivers a fresh sample every cycle and
-:class:`BenchDriver` packs one 8-byte CANSimple Set_Input_Torque payload per axis with a
-precompiled struct (no bus), so the figure is the firmware's own cost plus the clock.
-Pass ``imu``/``drivers`` to measure with real drivers (e.g. over a virtual bus with the
-simulators, from ``hil``; this module must not import it).
+Default I/O is in-process (:func:`hil.sim_io.sim_io`): the simulated IMU delivers a fresh
+sample every cycle and the simulated drivers pack one 8-byte CANSimple Set_Input_Torque payload
+per axis with a precompiled struct (no bus), so the figure is the firmware's own cost plus the
+clock. Pass ``imu``/``drivers`` to measure with real drivers (e.g. over a virtual bus with the
+simulators).
 
 It also measures garbage: :func:`measure_garbage` runs windows of 10 000 steps with the
 collector off and reports the net number of gc-tracked objects and of live memory blocks
@@ -18,112 +18,20 @@ from __future__ import annotations
 
 import gc
 import itertools
-import math
-import struct
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
-from drivers.imu import ImuSample, ImuSource, ImuStats
-from drivers.motor import AxisFeedback, MotorDriver
+from drivers.imu import ImuSource
+from drivers.motor import MotorDriver
 from firmware_py.clock import MonotonicClock
 from firmware_py.config import Config
 from firmware_py.control import AttitudeLaw, make_law
 from firmware_py.firmware import Firmware
 from firmware_py.rt import apply_realtime
 from firmware_py.state_machine import State
-
-_F32_PAD = struct.Struct("<f4x")
-
-
-class BenchImu(ImuSource):
-    """A fresh attitude/rates/accel sample on every poll (a slow wobble, 0.3 g free fall)."""
-
-    def __init__(self) -> None:
-        self.stats = ImuStats()
-        self._k = 0
-
-    def open(self) -> None:
-        pass
-
-    def poll(self, now_ns: int, sample: ImuSample) -> int:
-        self._k += 1
-        ph = (self._k % 1000) * 0.006283185307179587    # 2π/1000 per cycle
-        s = math.sin(ph)
-        a = sample.attitude_rad
-        a[0] = 0.2 * s
-        a[1] = -0.2 * s
-        a[2] = 0.05 * s
-        r = sample.rates_rad_s
-        r[0] = 1.2 * s
-        r[1] = -1.2 * s
-        r[2] = 0.3 * s
-        acc = sample.accel_m_s2
-        acc[0] = 0.0
-        acc[1] = 0.0
-        acc[2] = -0.5
-        sample.attitude_rx_ns = now_ns
-        sample.accel_rx_ns = now_ns
-        sample.updates += 1
-        self.stats.received += 1
-        return 1
-
-    def fault_reason(self) -> str:
-        return ""
-
-    def close(self) -> None:
-        pass
-
-
-class BenchDriver(MotorDriver):
-    """Always ready; packs each axis' torque into a preallocated 8-byte frame payload."""
-
-    def __init__(self, names: Sequence[str], pos_rad: Sequence[float] | None = None) -> None:
-        self.names = tuple(names)
-        self.feedback = tuple(AxisFeedback() for _ in self.names)
-        for i, f in enumerate(self.feedback):
-            f.vel_rx_ns = 0
-            f.heartbeat_rx_ns = 0
-            f.axis_state = 8
-            if pos_rad is not None:
-                f.pos_rad = pos_rad[i]
-        self._bufs = tuple(bytearray(8) for _ in self.names)
-        self.frames = 0
-
-    def start(self, now_ns: int) -> None:
-        pass
-
-    @property
-    def ready(self) -> bool:
-        return True
-
-    def poll(self, now_ns: int) -> int:
-        return 0
-
-    def send_torques(self, torques_nm: Sequence[float], now_ns: int) -> None:
-        bufs = self._bufs
-        for i in range(len(bufs)):
-            _F32_PAD.pack_into(bufs[i], 0, torques_nm[i])
-        self.frames += len(bufs)
-
-    def fault_reason(self, now_ns: int) -> str:
-        return ""
-
-    def safe_stop(self) -> None:
-        pass
-
-
-def bench_io(cfg: Config) -> tuple[BenchImu, list[MotorDriver]]:
-    """In-process IMU and one driver per (bus, protocol) group, steering at the nominal angles."""
-    groups: dict[tuple[str, str], list[str]] = {}
-    for m in cfg.motors:
-        groups.setdefault((m.bus, m.protocol), []).append(m.name)
-    d1, d2 = (math.radians(v) for v in cfg.robot.steer_deg)
-    nominal = {"steer1": d1, "steer2": d2, "steer3": d1, "steer4": d2}
-    drivers: list[MotorDriver] = [BenchDriver(names, [nominal.get(n, 0.0) for n in names])
-                                  for names in groups.values()]
-    return BenchImu(), drivers
+from hil.sim_io import sim_io
 
 
 def measure_garbage(fw: Firmware, steps: int = 10_000, windows: int = 3) -> dict[str, Any]:
@@ -178,7 +86,7 @@ def run_loop_benchmark(duration_s: float, cfg: Config, *, imu: ImuSource | None 
                         loop=replace(cfg.loop, overrun_fault_count=1 << 40))
     io = "in-process fakes"
     if imu is None or drivers is None:
-        f_imu, f_drv = bench_io(bench_cfg)
+        f_imu, f_drv = sim_io(bench_cfg)
         imu = imu if imu is not None else f_imu
         drivers = drivers if drivers is not None else f_drv
     else:
