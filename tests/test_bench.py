@@ -13,7 +13,9 @@ import pytest
 
 from firmware_py.config import Config
 from firmware_py.control import LAW_FACTORIES
-from hil.commands.bench import LatencyProbe, flight_states, percentiles_us
+from hil.bench_common import percentiles_us
+from hil.bench_control import flight_states
+from hil.bench_loop import LatencyProbe
 from tests.conftest import REPO
 
 AGRO = [sys.executable, "-m", "firmware_py.cli"]
@@ -118,7 +120,7 @@ def test_latency_probe_pairs_samples_with_the_frames_that_carry_them() -> None:
 
 def test_probed_imu_reports_new_samples_only() -> None:
     from drivers.imu import ImuSample, ImuSource, ImuStats
-    from hil.commands.bench import ProbedImu
+    from hil.bench_loop import ProbedImu
 
     class Scripted(ImuSource):
         def __init__(self) -> None:
@@ -158,3 +160,21 @@ def test_flight_states_are_closed_loop_trajectories(cfg: Config) -> None:
     assert all(abs(v) <= 3.0 for v in ws[0])
     assert max(abs(v) for v in xs[1000][:2]) < math.radians(1.0)
     assert isinstance(xs[0], list) and isinstance(xs[0][0], float)
+
+
+def test_the_command_only_parses_calls_and_prints() -> None:
+    """Harness classes, section runners, the child entry point and the report live in hil/bench_*.py;
+    the command module defines none of them."""
+    import ast
+
+    tree = ast.parse((REPO / "hil" / "commands" / "bench.py").read_text(encoding="utf-8"))
+    defs = {n.name for n in tree.body if isinstance(n, ast.FunctionDef | ast.ClassDef)}
+    assert defs == {"Progress", "register", "run", "run_soak_cli"}
+    assert "__main__" not in (REPO / "hil" / "commands" / "bench.py").read_text(encoding="utf-8")
+
+
+def test_realtime_child_entry_point_refuses_outside_the_namespace() -> None:
+    """``python -m hil.bench_loop --realtime-child S``: outside a private namespace a one-line error."""
+    p = subprocess.run([sys.executable, "-m", "hil.bench_loop", "--realtime-child", "0.1"],
+                       capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert p.returncode != 0 and "private network namespace" in p.stderr

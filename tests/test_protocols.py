@@ -98,7 +98,8 @@ def test_one_name_for_the_constants() -> None:
     assert flightlog_format.STANDARD_ID_MAX is canid.STANDARD_ID_MAX
     assert logreader.MAVLINK2_STX is mavframe.MAVLINK2_STX
     for path in [*(REPO / "drivers").glob("*.py"), REPO / "firmware_py" / "replay.py",
-                 REPO / "firmware_py" / "rerun.py", REPO / "hil" / "commands" / "bench.py"]:
+                 REPO / "firmware_py" / "rerun.py", *(REPO / "hil").glob("bench_*.py"),
+                 REPO / "hil" / "commands" / "bench.py"]:
         if path.name in ("canid.py", "mavframe.py"):
             continue
         text = path.read_text(encoding="utf-8")

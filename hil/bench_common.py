@@ -1,0 +1,24 @@
+"""What the benchmark sections share: the JSON type and p50/p99/max of nanosecond samples."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+Json = dict[str, Any]
+
+
+def percentiles_us(samples_ns: Sequence[int] | np.ndarray) -> Json:
+    """p50/p99/max (nearest rank) of nanosecond samples, in µs; n = count."""
+    a = np.sort(np.asarray(samples_ns, dtype=np.int64))
+    if a.size == 0:
+        return {"p50": None, "p99": None, "max": None, "n": 0}
+
+    def rank(q: float) -> float:
+        k = max(0, min(a.size - 1, math.ceil(q / 100.0 * a.size) - 1))
+        return round(float(a[k]) / 1000.0, 3)
+
+    return {"p50": rank(50), "p99": rank(99), "max": round(float(a[-1]) / 1000.0, 3), "n": int(a.size)}
