@@ -307,7 +307,7 @@ class MavlinkImu(ImuSource):
         self.rejected_limit = 0.0             # |value| limit; inf when the value was NaN/inf
         self._open = False
         # IMU-triggered loop: block until the link may have input (PymavlinkTransport.wait_readable)
-        self._wait: Callable[[int], bool] | None = getattr(self.transport, "wait_readable", None)
+        self._wait: Callable[[int], bool] | None = self.transport.wait_readable   # None: never block
         # Fast path (unsigned links): a chunk that is exactly one valid MAVLink2 ATTITUDE or
         # HIGHRES_IMU frame is decoded here instead of by pymavlink (same fields, same checks after)
         self.fast_decode = imu_cfg.signing_key_hex == ""

@@ -256,6 +256,11 @@ class MavlinkTransport(ABC):
     def close(self) -> None:
         """Release the connection (idempotent)."""
 
+    def wait_readable(self, timeout_ns: int) -> bool:
+        """Block until input may be pending or ``timeout_ns`` has passed; True when it may.
+        Default (a transport with nothing to block on): True at once."""
+        return True
+
 
 class MemoryEnd(MavlinkTransport):
     """One end of a :class:`MemoryLink`: ``write`` lands in the peer's receive queue."""

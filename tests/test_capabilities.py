@@ -89,3 +89,10 @@ def test_actuator_order_matches_the_config(cfg: Config) -> None:
     names = actuator_names(cfg)
     assert names[HUBS] == tuple(m.name for m in cfg.motors_by_role("hub"))
     assert names[STEERS] == tuple(m.name for m in cfg.motors_by_role("steer"))
+
+
+def test_a_transport_without_a_descriptor_never_blocks() -> None:
+    from drivers.mavlink_link import MemoryLink
+
+    end = MemoryLink().firmware_end()
+    assert end.wait_readable(10**9) is True     # the declared default: nothing to block on
