@@ -150,7 +150,7 @@ class Firmware:
         self.cycle = 0
         self.state = State.IDLE
         self.fault_now = 0              # this cycle's fault evaluation (0 = clean)
-        self.imu_age_ns = NEVER_NS       # receive → step delay of the attitude the step used
+        self.imu_age_ns = NEVER_NS      # receive → step delay of the attitude the step used
         self.imu_sample_age_ns = NEVER_NS  # age of that sample itself (its autopilot time stamp)
         self.max_abs_torque_nm = 0.0    # max |actuator torque| since the status thread last reset it
         self.exceptions = 0
