@@ -14,12 +14,10 @@ from collections.abc import Sequence
 import can
 
 from drivers import mit
-from firmware_py.errors import ProtocolError
-
-MAX_RECV_ERRORS = 64     # undecodable datagrams handled per process() before the rest waits
+from hil.peer_rx import PeerRx
 
 
-class SimMit:
+class SimMit(PeerRx):
     """AK motors with the given CAN ids (all with the same encoding ranges)."""
 
     def __init__(self, bus: can.BusABC, motor_ids: Sequence[int], ranges: mit.MitRanges | None = None,
@@ -85,24 +83,4 @@ class SimMit:
 
     def process(self, now_ns: int) -> int:
         """Handle what is queued; a datagram the bus cannot decode (``recv`` raises) is garbage."""
-        n = 0
-        errors = 0
-        while True:
-            try:
-                msg = self.bus.recv(timeout=0)
-            except Exception as exc:
-                self.rx_garbage += 1
-                self.last_error = f"{type(exc).__name__}: {exc}"
-                errors += 1
-                if errors >= MAX_RECV_ERRORS:
-                    break
-                continue
-            if msg is None:
-                break
-            n += 1
-            try:
-                self._handle(msg, now_ns)
-            except ProtocolError as exc:
-                self.rx_garbage += 1
-                self.last_error = str(exc)
-        return n
+        return self.drain(now_ns, self._handle)

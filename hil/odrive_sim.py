@@ -39,8 +39,7 @@ import can
 
 from drivers import cansimple as cs
 from firmware_py.errors import ProtocolError
-
-MAX_RECV_ERRORS = 64     # undecodable datagrams handled per process() before the rest waits
+from hil.peer_rx import PeerRx
 
 ODRIVE_DEFAULT_HEARTBEAT_HZ = 10.0     # ODrive's factory heartbeat_msg_rate_ms = 100
 _CL = int(cs.AxisState.CLOSED_LOOP_CONTROL)
@@ -71,7 +70,7 @@ class SimAxis:
         self.heartbeat_enabled = True
 
 
-class SimOdrive:
+class SimOdrive(PeerRx):
     """ODrive axes with the given node ids on ``bus`` (a bus of its own on the same channel)."""
 
     def __init__(self, bus: can.BusABC, node_ids: Sequence[int], *, heartbeat_rate_hz: float = 100.0,
@@ -223,26 +222,7 @@ class SimOdrive:
     # ----------------------------------------------------------------- run ---
     def process(self, now_ns: int) -> int:
         """Drain received frames, run the watchdog, emit periodic frames due by ``now_ns``."""
-        n = 0
-        errors = 0
-        while True:
-            try:
-                msg = self.bus.recv(timeout=0)
-            except Exception as exc:
-                self.rx_garbage += 1
-                self.last_error = f"{type(exc).__name__}: {exc}"
-                errors += 1
-                if errors >= MAX_RECV_ERRORS:
-                    break
-                continue
-            if msg is None:
-                break
-            n += 1
-            try:
-                self._handle(msg, now_ns)
-            except ProtocolError as exc:
-                self.rx_garbage += 1
-                self.last_error = str(exc)
+        n = self.drain(now_ns, self._handle)
         self.rx_frames += n
         for i, ax in enumerate(self.axes):
             if (ax.axis_state == _CL and self.watchdog_ns > 0

@@ -4,8 +4,6 @@ their traceback."""
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 from pathlib import Path
@@ -19,19 +17,10 @@ from firmware_py import cli
 from firmware_py.cli import main
 from firmware_py.commands.common import json_safe
 from firmware_py.config import load_config
+from tests.cli_run import agro
 from tests.test_replay import make_flight
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-def agro(*argv: str) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            rc = main(list(argv))
-        except SystemExit as exc:
-            rc = int(exc.code or 0)
-    return rc, out.getvalue(), err.getvalue()
 
 
 # ---------------------------------------------------------------- cli.py ---

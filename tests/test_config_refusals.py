@@ -3,9 +3,7 @@ says OK exactly when ``agro run`` would build everything from the file."""
 
 from __future__ import annotations
 
-import contextlib
 import copy
-import io
 import math
 from pathlib import Path
 from typing import Any
@@ -14,24 +12,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from firmware_py.cli import main
 from firmware_py.commands.check_config import build_errors
 from firmware_py.config import config_to_toml, load_config, load_raw, parse_config
 from firmware_py.control import make_law
 from firmware_py.errors import ConfigError
+from tests.cli_run import agro
 
 REPO = Path(__file__).resolve().parent.parent
 SHIPPED = sorted((REPO / "config").glob("*.toml")) + sorted((REPO / "config" / "examples").glob("*.toml"))
-
-
-def agro(*argv: str) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            rc = main(list(argv))
-        except SystemExit as exc:
-            rc = int(exc.code or 0)
-    return rc, out.getvalue(), err.getvalue()
 
 
 def write(tmp: Path, doc: dict[str, Any], name: str = "agro.toml") -> Path:

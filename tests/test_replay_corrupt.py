@@ -7,8 +7,6 @@ run on them through ``firmware_py.cli.main`` with captured output.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import random
 import shutil
@@ -20,21 +18,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers.logreader import load_flight
-from firmware_py.cli import main
 from firmware_py.config import load_config
+from tests.cli_run import agro
 from tests.test_replay_rerun import fly
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-def agro(*argv: str) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            rc = main(list(argv))
-        except SystemExit as exc:
-            rc = int(exc.code or 0)
-    return rc, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture(scope="module")

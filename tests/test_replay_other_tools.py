@@ -3,8 +3,6 @@ decode to the same signal rows as the flight's own can.log, motor names included
 
 from __future__ import annotations
 
-import contextlib
-import io
 import re
 from pathlib import Path
 
@@ -12,22 +10,12 @@ import can
 import pytest
 
 from drivers.logreader import load_flight, map_channels, parse_bus_map
-from firmware_py.cli import main
 from firmware_py.config import load_config
 from firmware_py.replay import decode_flight
+from tests.cli_run import agro
 from tests.test_replay_rerun import fly
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-def agro(*argv: str) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            rc = main(list(argv))
-        except SystemExit as exc:
-            rc = int(exc.code or 0)
-    return rc, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture(scope="module")
