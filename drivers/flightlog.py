@@ -115,6 +115,8 @@ class FlightRecorder:
     case ``directory`` itself is the flight directory. ``clock_now_ns`` is the firmware
     clock (default CLOCK_MONOTONIC); it fixes ``clock_offset_ns`` so that file time
     stamps are wall-clock time while the firmware times are recovered exactly.
+    ``law`` is the law that flew; the config snapshot in ``meta.json`` records it as
+    ``control.law`` too (a ``--law`` override included), so the snapshot reproduces the flight.
 
     ``encoder="process"`` (default): formatting and file I/O run in a child process
     (``python -m drivers.flightlog_encoder encode …``); the recorder's own shipping thread only
@@ -178,7 +180,7 @@ class FlightRecorder:
             "law": law if law is not None else (config.control.law if config else None),
             "config_source": config.source if config else None,
             "config": (dict(config_raw) if config_raw is not None
-                       else config.snapshot() if config is not None else None),
+                       else _flown_snapshot(config, law) if config is not None else None),
             "files": {"can": [CAN_LOG_NAME] + [f"can.{f}" for f in formats], "mavlink": TLOG_NAME,
                       "telemetry": TELEMETRY_NAME},
             "log": dataclasses.asdict(log_cfg),
@@ -436,6 +438,18 @@ class FlightRecorder:
     def _warn(self, text: str) -> None:
         self.warnings.append(text)
         LOG.warning("%s", text)
+
+
+def _flown_snapshot(config: RecordedConfig, law: str | None) -> dict[str, Any] | None:
+    """``config``'s snapshot with ``control.law`` = the law that flew (a ``--law`` / ``--controller``
+    override), so that the snapshot (``--export-config``, a re-run with it) is the config that flew."""
+    snap = config.snapshot()
+    if snap is None or law is None or law == config.control.law:
+        return snap
+    control = snap.get("control")
+    if isinstance(control, dict):
+        snap = {**snap, "control": {**control, "law": law}}
+    return snap
 
 
 def open_recorder(cfg: RecordedConfig, root: str | Path | None = None, **kwargs: Any) -> FlightRecorder:

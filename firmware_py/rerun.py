@@ -317,6 +317,35 @@ def _inferred_command(prev: Any, cur: Any) -> str | None:
     return None
 
 
+MAX_DIFFERENCES_SHOWN = 4
+
+
+def _flat(doc: Any, prefix: str = "") -> dict[str, Any]:
+    """A TOML-shaped dict as dotted keys (``control.sbs.k1``, ``motor[4].node_id``)."""
+    if isinstance(doc, dict):
+        out: dict[str, Any] = {}
+        for k, v in doc.items():
+            out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    if isinstance(doc, list) and doc and all(isinstance(x, dict) for x in doc):
+        out = {}
+        for i, v in enumerate(doc):
+            out.update(_flat(v, f"{prefix}[{i}]"))
+        return out
+    return {prefix: doc}
+
+
+def config_differences(recorded: dict[str, Any], given: dict[str, Any] | None) -> list[str]:
+    """The dotted keys whose values differ between two config snapshots (either side missing counts)."""
+    if given is None:
+        return []
+    a, b = _flat(recorded), _flat(given)
+    return sorted(k for k in set(a) | set(b) if a.get(k, _MISSING) != b.get(k, _MISSING))
+
+
+_MISSING = object()
+
+
 def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None = None,
                  fallback_config: Config | None = None) -> RerunResult:
     """Re-run ``log`` on the firmware (see the module docstring) and compare its torque frames."""
@@ -335,6 +364,17 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
         notes.append(f"using config {cfg.source}")
     recorded_law = log.meta.get("law") if isinstance(log.meta.get("law"), str) else None
     law_name = law or (recorded_law if config is None else None) or cfg.control.law
+    if law is None and config is not None and recorded_law is not None and recorded_law != law_name:
+        notes.append(f"law {law_name!r} from {cfg.source} (control.law); the flight flew {recorded_law!r} "
+                     f"(meta.json): --law {recorded_law} re-runs the recorded law")
+    recorded_snap = log.meta.get("config")
+    if config is not None and isinstance(recorded_snap, dict):
+        differ = config_differences(recorded_snap, config.snapshot())
+        if differ:
+            more = ", ..." if len(differ) > MAX_DIFFERENCES_SHOWN else ""
+            shown = ", ".join(differ[:MAX_DIFFERENCES_SHOWN]) + more
+            notes.append(f"{cfg.source} differs from the config the flight flew (meta.json) in "
+                         f"{len(differ)} key(s): {shown} (--export-config writes the flown one)")
     motors = TorqueFrames(cfg.motors)
     period_ns = round(1e9 / cfg.control.rate_hz)
     times, rows, more_notes = cycle_times(log, period_ns, motors)

@@ -13,6 +13,7 @@ import json
 import subprocess
 import sys
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +39,8 @@ def _agro(*args: str) -> subprocess.CompletedProcess[str]:
                           text=True, timeout=300, check=False)
 
 
-def _fly(root: Path, cfg: Config, scenario: str) -> Path:
+def _fly(root: Path, cfg: Config, scenario: str, law: str | None = None) -> Path:
+    """Fly ``scenario`` in lockstep, recorded; ``law`` defaults to the config's own (control.law)."""
     from hil.lockstep import run_lockstep
     from hil.scenario import load_scenario
 
@@ -49,7 +51,7 @@ def _fly(root: Path, cfg: Config, scenario: str) -> Path:
         made.append(rec)
         return rec
 
-    res = run_lockstep(cfg, load_scenario(scenario), "bs", recorder_factory=factory)
+    res = run_lockstep(cfg, load_scenario(scenario), law or cfg.control.law, recorder_factory=factory)
     assert res.summary()["passed"], res.summary()
     rec = made[0]
     rec.close()
@@ -91,10 +93,11 @@ def test_an_ak_motor_error_is_a_fault_with_zero_torque() -> None:
     from hil.lockstep import run_lockstep
     from hil.scenario import load_scenario
 
-    res = run_lockstep(load_config(AK), load_scenario("driver-error"), "bs")   # injects into steer3
+    cfg = load_config(AK)
+    res = run_lockstep(cfg, load_scenario("driver-error"), cfg.control.law)   # injects into steer3
     ev = res.summary()
     assert ev["outcome"] == "fault_zero_torque" and ev["passed"], ev
-    assert "MIT id 7" in res.fault_reason and "motor error" in res.fault_reason
+    assert "MIT id 6" in res.fault_reason and "motor error" in res.fault_reason
 
 
 def test_shared_bus_views_each_see_every_frame() -> None:
@@ -165,7 +168,9 @@ def test_rerun_cli_with_the_config_file(ak_flight: Path) -> None:
 
 def test_a_changed_gain_gives_mismatches_on_the_mit_joints_too(ak_flight: Path) -> None:
     raw = _raw()
-    raw["control"]["bs"]["k1"] *= 1.5
+    law = raw["control"]["law"]                 # the law the flight flew (the shipped sbs)
+    assert load_flight(ak_flight).meta["law"] == law == "sbs"
+    raw["control"][law]["k1"] *= 1.5
     res = rerun_flight(load_flight(ak_flight), config=parse_config(raw))
     assert res.mismatches > 0 and res.first is not None
     assert all(res.by_motor[f"steer{i}"]["mismatches"] > 0 for i in range(1, 5)), res.by_motor
@@ -203,3 +208,38 @@ def test_replay_timeline_decodes_mit_commands_and_replies(ak_flight: Path) -> No
     assert all(abs(e.signals["t_nm"]) <= 18.0 and e.signals["kp"] == 0.0 for e in cmds)
     assert not [i for i in dec.issues if "MIT" in i.message or "steer" in i.message]
     assert cs.node_of(0x2E) == 1
+
+
+def test_a_flight_flown_with_another_law_reruns_from_its_exported_config(tmp_path: Path) -> None:
+    """A flight flown with a law other than the config's (``agro hil --controller``, ``agro run --law``):
+    the config snapshot records the law that flew, so ``--export-config`` + ``--rerun --config`` of the
+    unedited export reproduces it. The snapshot used to keep the file's control.law (sbs) beside
+    meta.json's law (bs); a re-run with the export (or with the file flown) then re-ran sbs on a bs
+    flight: 256 mismatches on every hub motor, exit 1."""
+    cfg = load_config(AK)
+    assert cfg.control.law == "sbs"
+    flight = _fly(tmp_path / "flights", cfg, "paper-realistic", law="bs")   # flies the file unchanged
+    log = load_flight(flight)
+    assert log.meta["law"] == "bs" and log.meta["config"]["control"]["law"] == "bs"
+    exported = tmp_path / "flown.toml"
+    res = _agro("replay", str(flight), "--export-config", str(exported))
+    assert res.returncode == 0, res.stderr
+    flown = load_config(exported)
+    assert flown.control == replace(cfg.control, law="bs") and flown.motors == cfg.motors
+    res = _agro("replay", str(flight), "--rerun", "--config", str(exported), "--json")
+    assert res.returncode == 0, res.stdout + res.stderr
+    out = json.loads(res.stdout)
+    assert out["law"] == "bs" and out["mismatches"] == 0 and out["notes"] == []
+    assert all(c["frames"] > 100 and c["mismatches"] == 0 for c in out["motors"].values())
+    # the file itself says sbs: re-running it is another law (mismatches, and the note says why) ...
+    res = _agro("replay", str(flight), "--rerun", "--config", str(AK), "--json")
+    assert res.returncode == 1, res.stdout + res.stderr
+    out = json.loads(res.stdout)
+    assert out["law"] == "sbs" and out["mismatches"] > 0
+    assert any("the flight flew 'bs'" in n and "--law bs" in n for n in out["notes"]), out["notes"]
+    assert any("differs from the config the flight flew (meta.json) in 1 key(s): control.law " in n
+               for n in out["notes"]), out["notes"]
+    # ... and --law names the law that flew
+    res = _agro("replay", str(flight), "--rerun", "--config", str(AK), "--law", "bs", "--json")
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert json.loads(res.stdout)["mismatches"] == 0

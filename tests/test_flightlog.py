@@ -8,6 +8,7 @@ mavlogdump.py and mavutil tlog reader.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import gc
 import io
 import json
@@ -174,7 +175,9 @@ def test_meta_has_config_snapshot_versions_dbc_hash(tmp_path: Path, cfg: Config)
     assert rec.path is not None
     meta, issues = read_meta(rec.path / META_NAME)
     assert issues == []
-    assert parse_config(meta["config"]) == cfg
+    # the config that flew: recorded with law "bs", so its control.law is "bs" whatever the file says
+    assert parse_config(meta["config"]) == dataclasses.replace(cfg, control=dataclasses.replace(cfg.control,
+                                                                                               law="bs"))
     assert meta["dbc"]["sha256"] == dbc_sha256(REPO / "config" / "agro.dbc")
     assert meta["law"] == "bs"
     assert meta["counts"] == {"can_rx": 10, "can_tx": 10, "mavlink": 10, "cycles": 10}

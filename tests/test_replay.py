@@ -15,6 +15,7 @@ import struct
 import subprocess
 import sys
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -153,7 +154,8 @@ def test_export_config_round_trips(flight: Path, cfg: Config) -> None:
     snap = load_flight(flight).meta["config"]
     text = config_to_toml(snap)
     assert tomllib.loads(text) == snap
-    assert parse_config(tomllib.loads(text)) == cfg
+    # the config that flew: the recorder's law ("bs") is its control.law
+    assert parse_config(tomllib.loads(text)) == replace(cfg, control=replace(cfg.control, law="bs"))
 
 
 # ---------------------------------------------------------------- bad logs ---
