@@ -122,13 +122,15 @@ def test_replay_decodes_mit_frames_of_a_mit_motor_only() -> None:
     dec = FrameDecoder(motors=cfg.motors)
     rng = mit.MitRanges()
     cmd = mit.encode_command(rng, 0.0, 0.0, 0.0, 0.0, -4.0)
-    name, node, motor, sig, err = dec.decode(CanFrame(0, "can1", 5, cmd, False))
-    assert (name, node, motor, err) == ("MIT command", 5, "steer1", "")
+    ids = {m.name: m.node_id for m in cfg.motors}
+    assert (ids["steer1"], ids["steer2"], ids["hub2"]) == (4, 5, 1)
+    name, node, motor, sig, err = dec.decode(CanFrame(0, "can1", 4, cmd, False))
+    assert (name, node, motor, err) == ("MIT command", 4, "steer1", "")
     assert sig["t_nm"] == pytest.approx(-4.0, abs=rng.t_lsb_nm) and sig["kp"] == 0.0
-    reply = mit.encode_reply(6, rng, 0.5, -1.0, 2.0)
+    reply = mit.encode_reply(5, rng, 0.5, -1.0, 2.0)
     name, node, motor, sig, err = dec.decode(CanFrame(0, "can1", 0, reply, True))
-    assert (name, node, motor, err) == ("MIT reply", 6, "steer2", "")
+    assert (name, node, motor, err) == ("MIT reply", 5, "steer2", "")
     assert math.isclose(sig["p_rad"], 0.5, abs_tol=25 / 65535)
     # an ODrive frame on the ODrive bus still decodes with the DBC
     name, node, motor, sig, err = dec.decode(CanFrame(0, "can0", 0x2E, cs.encode_input_torque(1.0), False))
-    assert (name, node, motor, err) == ("Set_Input_Torque", 1, "hub1", "")
+    assert (name, node, motor, err) == ("Set_Input_Torque", 1, "hub2", "")
