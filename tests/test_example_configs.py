@@ -115,3 +115,14 @@ def test_the_ak_comparison_sees_drift(drift: str) -> None:
     else:
         ak["motor"][4]["torque_limit_nm"] = 9.0      # a steering key that is not the AK layout's
     assert _with_robot_steering(ak, robot) != robot
+
+
+def test_mixed_bus_differs_from_the_robot_only_in_its_steering_layout() -> None:
+    """config/examples/mixed-bus.toml (an ODrive and an AK joint on each steering bus) is the robot
+    too: only the steering layout (protocol, bus, ids, MIT ranges, the extra bus) is its own."""
+    robot = _raw(REPO / "config" / "agro.toml")
+    mixed = _raw(REPO / "config" / "examples" / "mixed-bus.toml")
+    assert _with_robot_steering(mixed, robot) == robot, "mixed-bus.toml drifted from config/agro.toml"
+    cfg = load_config(REPO / "config" / "examples" / "mixed-bus.toml")
+    for bus in ("can1", "can2"):
+        assert {m.protocol for m in cfg.motors if m.bus == bus} == {"odrive", "mit"}
