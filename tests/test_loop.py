@@ -20,6 +20,12 @@ from firmware_py.stats import LoopStats
 from tests.test_firmware_fakes import FakeDriver, FakeImu, make_rig
 
 
+@pytest.fixture()
+def cfg(cfg: Config) -> Config:
+    """These tests are about the fixed-grid scheduler itself: pin it (the shipped config is IMU-locked)."""
+    return replace(cfg, loop=replace(cfg.loop, imu_trigger=False))
+
+
 def test_exact_cycle_count_grid_deadlines_and_contiguous_advances(cfg: Config) -> None:
     intervals: list[tuple[int, int]] = []
     start = 123_456_789
