@@ -33,6 +33,7 @@ from collections.abc import Sequence
 
 import can
 
+from drivers import can_filters
 from drivers.canid import CAN_ERR_BUSOFF
 from drivers.errors import ConfigError
 from drivers.motor import AxisFeedback, MotorDriver
@@ -46,7 +47,7 @@ class DriverStats:
     """Counters of one driver (updated in place; shared by OdriveDriver and MitDriver)."""
 
     __slots__ = ("echo_frames", "frames_rx", "garbage_frames", "last_protocol_error", "receive_errors",
-                 "send_failures", "unknown_frames")
+                 "rx_dropped", "send_failures", "unknown_frames")
 
     def __init__(self) -> None:
         self.frames_rx = 0
@@ -56,6 +57,9 @@ class DriverStats:
         self.receive_errors = 0       # of those: exceptions raised by the bus's recv or the decode
         self.send_failures = 0
         self.last_protocol_error = ""
+        # frames the kernel dropped on this bus's socket (receive buffer full), as of the last
+        # read_rx_dropped(); None where the backend cannot tell (virtual, udp_multicast)
+        self.rx_dropped: int | None = None
 
 
 def check_motors(kind: str, protocol: str, motors: Sequence[MotorConfig]) -> None:
@@ -188,6 +192,15 @@ class CanAxesDriver(MotorDriver):
         for i in range(self._n):
             self._confirmed[i] = False
             self.feedback[i].heartbeat_rx_ns = -1
+
+    def read_rx_dropped(self) -> int | None:
+        """Refresh ``stats.rx_dropped`` from the kernel (SocketCAN) and return it.
+
+        Off the real-time path: one ``getsockopt`` that allocates; the status thread calls it at
+        the status-line rate, never the step. The count is the socket's, so drivers sharing one
+        bus report the same number."""
+        self.stats.rx_dropped = can_filters.rx_drops(self.bus)
+        return self.stats.rx_dropped
 
     @property
     def running(self) -> bool:

@@ -13,10 +13,8 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -156,53 +154,6 @@ def test_decode_log_reports_an_undecodable_frame(tmp_path: Path) -> None:
                  "(1.002000) can0 021#000000 T\n", encoding="ascii")
     tx, rx, bad = decode_log(p, dbc)
     assert (tx, rx, len(bad)) == (1, 2, 2)
-
-
-def _socketcan_why() -> str:
-    if not hasattr(socket, "AF_CAN"):
-        return "this Python has no AF_CAN"
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except OSError as exc:
-        return f"no SocketCAN in this kernel (AF_CAN: {exc})"
-    missing = [n for n in ("vcan0", "vcan1") if not Path("/sys/class/net", n).exists()]
-    if missing:
-        return (f"no {' '.join(missing)} interface "
-                f"(sudo ip link add dev vcan0 type vcan && sudo ip link set vcan0 up)")
-    return ""
-
-
-_SOCKETCAN_WHY = _socketcan_why()
-
-
-@pytest.mark.realtime
-@pytest.mark.socketcan
-@pytest.mark.skipif(bool(_SOCKETCAN_WHY), reason=f"served flight on vcan: {_SOCKETCAN_WHY}")
-def test_served_flight_on_vcan(tmp_path: Path) -> None:
-    """The same served flight over vcan0/vcan1 (config/examples/vcan.toml), no namespace needed."""
-    cfg_path = REPO / "config" / "examples" / "vcan.toml"
-    ls = _lockstep("paper-realistic", cfg_path)
-    whys = []
-    for _attempt in range(3):
-        serve = subprocess.Popen([AGRO, "hil", "serve", "--config", str(cfg_path), "--scenario",
-                                  "paper-realistic", "--json", "--wait", "30"],
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-        time.sleep(1.0)
-        fw = subprocess.Popen([AGRO, "run", "--config", str(cfg_path), "--arm", "--no-log"],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-        try:
-            out, err = serve.communicate(timeout=120)
-        finally:
-            fw.send_signal(2)
-            fw.communicate(timeout=30)
-        assert serve.returncode in (0, 1), err
-        s = json.loads(out.strip().splitlines()[-1])
-        why = _meets(s, ls)
-        if not why:
-            break
-        whys.append(why)
-    else:
-        pytest.fail(f"vcan served flight missed the acceptance in 3 attempts: {whys}")
 
 
 def test_realtime_refuses_without_root(monkeypatch: pytest.MonkeyPatch) -> None:

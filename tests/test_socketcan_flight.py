@@ -1,17 +1,53 @@
-"""Place for the served flight on ``socketcan:vcan0`` / ``socketcan:vcan1`` (marked ``socketcan``).
+"""The served flight on ``socketcan:vcan0`` / ``socketcan:vcan1``, and the firmware's receive-drop count.
 
-To be added once ``agro hil serve`` exists: ``agro hil serve`` and ``agro run`` as separate
-processes on vcan0/vcan1 with the config from :func:`slow_machine_config`; check start-up, torque
-frames on both buses, FAULT and zero torque when the IMU stops, zero torque and IDLE on SIGTERM.
-No test is defined here yet: ``make vcan-test`` collects the other socketcan tests.
+One flight (marked ``socketcan``, run by ``make vcan-test``): ``agro hil serve`` and ``agro run``,
+two subprocesses of the installed CLI, on vcan0/vcan1 with the config of
+:func:`slow_machine_config`, while ``candump -L`` (an independent reader, C, keeps up under
+emulation) records both buses. The scenario is ``imu-dropout`` with the dropout lasting to the
+end of the throw, so the IMU stops mid-air for longer than the loosened ``imu.max_age_ms``.
+Checked from the candump file and the firmware's own lines, never from timings:
+
+- start-up: every configured axis got a Set_Axis_State(CLOSED_LOOP_CONTROL) request;
+- torque frames on both buses, for every axis, non-zero ones during the flight;
+- FAULT (IMU_STALE) when the IMU stopped, and every torque frame after the flight is zero;
+- the firmware stopped (SIGSTOP) while a python-can socket floods its vcan0 socket with frames
+  its kernel filter passes: after SIGCONT its status line and exit line report ``rx_dropped``
+  for can0, at least what a control socket with the same filter and buffer lost to the flood;
+- SIGTERM: the last frames on each bus are the firmware's zero-torque commands and axis-state
+  IDLE requests, per axis, in config order.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
-from typing import Any
+import json
+import queue
+import re
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
 
-from firmware_py.config import parse_config
+import pytest
+
+from drivers import cansimple as cs
+from drivers.logreader import parse_candump_line
+from firmware_py.commands.run import rx_dropped_text, status_line
+from firmware_py.config import config_to_toml, load_raw, parse_config
+
+REPO = Path(__file__).resolve().parent.parent
+AGRO = str(Path(sys.executable).parent / "agro")
+RCVBUF = str(8 << 20)                  # candump's receive buffer (root: SO_RCVBUFFORCE)
+FLOOD_FRAMES = 2000                    # far more than a default receive buffer holds (~300 frames)
+SENTINEL_ID = 0x7FF                    # passes none of the drivers' filters
+PROC_TIMEOUT_S = 600.0                 # safety limits only: nothing here is timed
 
 
 def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
@@ -45,3 +81,265 @@ def test_slow_machine_config_keeps_motors_mapped(raw_cfg: dict[str, Any]) -> Non
     assert raw_cfg["can"]["bus"][0]["uri"] == "socketcan:can0"      # the input is not modified
     cfg = parse_config(slow, "slow")                                  # the loosened values validate
     assert cfg.can.heartbeat_timeout_ms == 1000.0 and cfg.imu.max_age_ms == 200.0
+
+
+# ------------------------------------------------------- rx_dropped reporting (host) ---
+def test_rx_dropped_text_sums_and_names_every_bus() -> None:
+    assert rx_dropped_text({}) == ""
+    assert rx_dropped_text({"can0": 7, "can1": 0}) == "rx_dropped 7 (can0 7, can1 0)"
+
+
+def test_status_line_carries_rx_dropped_only_where_known(cfg: Any) -> None:
+    from firmware_py.assembly import build_firmware
+    from firmware_py.clock import SimClock
+    from firmware_py.commands.run import rx_dropped_by_bus
+    from hil.lockstep import unique_channels, virtual_bus
+    from tests.test_firmware_fakes import FakeImu
+
+    buses = {name: virtual_bus(ch) for name, ch in unique_channels(cfg, "rxdrop").items()}
+    fw = build_firmware(cfg, SimClock(5_000), buses=buses, imu=FakeImu(), law="pd")
+    try:
+        assert "rx_dropped" not in status_line(fw, 0, 1.0)
+        assert "rx_dropped 5 (can0 5)" in status_line(fw, 0, 1.0, {"can0": 5})
+        assert rx_dropped_by_bus(fw) == {}          # virtual buses cannot tell: left out
+        assert all(d.stats.rx_dropped is None for d in fw.drivers)
+    finally:
+        fw.shutdown()
+        for b in buses.values():
+            b.shutdown()
+
+
+# ------------------------------------------------------------ the flight (vcan) ---
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class _Lines:
+    """A subprocess's text stream read by a thread, so the pipe never fills."""
+
+    def __init__(self, stream: IO[str]) -> None:
+        self.lines: list[str] = []
+        self._q: queue.Queue[str] = queue.Queue()
+        self._t = threading.Thread(target=self._run, args=(stream,), daemon=True)
+        self._t.start()
+
+    def _run(self, stream: IO[str]) -> None:
+        for line in stream:
+            self.lines.append(line.rstrip("\n"))
+            self._q.put(line)
+
+    def wait_for(self, pattern: str, timeout_s: float = PROC_TIMEOUT_S) -> re.Match[str]:
+        rx = re.compile(pattern)
+        seen = 0
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in self.lines[seen:]:
+                m = rx.search(line)
+                if m:
+                    return m
+            seen = len(self.lines)
+            with contextlib.suppress(queue.Empty):
+                self._q.get(timeout=0.5)
+        raise AssertionError(f"no line matching {pattern!r} within {timeout_s} s: {self.lines[-10:]}")
+
+    def join(self) -> None:
+        self._t.join(30)
+
+
+def _process_state(pid: int) -> str:
+    text = Path(f"/proc/{pid}/stat").read_text()
+    return text[text.rindex(")") + 2]
+
+
+def _candump_receivers() -> int:
+    p = Path("/proc/net/can/rcvlist_all")
+    return len(re.findall(r"^\s+vcan\d\s+[0-9a-f]{3,8}\s", p.read_text(), re.MULTILINE)) if p.exists() else 0
+
+
+def _sentinel(tag: int) -> None:
+    """A tagged 0x7FF frame on each bus: once candump printed both, it printed all before them."""
+    import can
+
+    for ch in ("vcan0", "vcan1"):
+        with can.Bus(interface="socketcan", channel=ch) as b:
+            b.send(can.Message(arbitration_id=SENTINEL_ID, is_extended_id=False, data=tag.to_bytes(8, "big")))
+
+
+@pytest.fixture()
+def flight_config(tmp_path: Path) -> Path:
+    raw = slow_machine_config(load_raw(REPO / "config" / "agro.toml"))
+    raw["imu"]["url"] = f"udpin:127.0.0.1:{_free_udp_port()}"
+    path = tmp_path / "slow-vcan.toml"
+    path.write_text(config_to_toml(raw), encoding="utf-8")
+    return path
+
+
+@pytest.fixture()
+def candump(tmp_path: Path) -> Iterator[Path]:
+    out = tmp_path / "candump.txt"
+    with out.open("wb") as fh:
+        before = _candump_receivers()
+        proc = subprocess.Popen(["candump", "-L", "-r", RCVBUF, "vcan0", "vcan1"], stdout=fh,
+                                stderr=subprocess.PIPE)
+        deadline = time.monotonic() + PROC_TIMEOUT_S
+        while _candump_receivers() <= before and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        try:
+            yield out
+        finally:
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=30)
+
+
+def _wait_sentinels(dump: Path, tag: int) -> None:
+    want = [f"vcan0 7FF#{tag:016X}", f"vcan1 7FF#{tag:016X}"]
+    deadline = time.monotonic() + PROC_TIMEOUT_S
+    while time.monotonic() < deadline:
+        text = dump.read_text(encoding="ascii", errors="replace")
+        if all(w in text for w in want):
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"candump never printed the sentinels {want}")
+
+
+def _wait_heartbeats(dump: Path, nodes: dict[str, list[int]], serve: subprocess.Popen[str]) -> None:
+    """Until candump printed a heartbeat of every configured node (serve is answering)."""
+    want = {f"v{bus} {n << cs.CMD_BITS | cs.Cmd.HEARTBEAT:03X}#" for bus, ids in nodes.items() for n in ids}
+    deadline = time.monotonic() + PROC_TIMEOUT_S
+    while time.monotonic() < deadline and serve.poll() is None:
+        text = dump.read_text(encoding="ascii", errors="replace")
+        if all(w in text for w in want):
+            return
+        time.sleep(0.2)
+    err = serve.stderr.read() if serve.poll() is not None and serve.stderr else ""
+    raise AssertionError(f"serve's heartbeats never all appeared on vcan0/vcan1 {err[-2000:]}")
+
+
+def _fw_frames(dump: Path, nodes: dict[str, list[int]]) -> dict[str, list[tuple[int, int, int, bytes]]]:
+    """Per bus name: the firmware's frames (wall ns, node, cmd, data) — Set_Axis_State and
+    Set_Input_Torque of a configured node (serve never sends those)."""
+    out: dict[str, list[tuple[int, int, int, bytes]]] = {b: [] for b in nodes}
+    for line in dump.read_text(encoding="ascii").splitlines():
+        p = parse_candump_line(line)
+        assert not isinstance(p, str), f"{line!r}: {p}"
+        wall_ns, chan, arb, data, _rx, _remote = p
+        bus = chan[1:]                                      # vcan0 -> can0
+        node, cmd = arb >> cs.CMD_BITS, arb & cs.CMD_MASK
+        if bus in nodes and node in nodes[bus] and cmd in (cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_INPUT_TORQUE):
+            out[bus].append((wall_ns, node, cmd, data))
+    return out
+
+
+def _torque(data: bytes) -> float:
+    return float(struct.unpack_from("<f", data)[0])
+
+
+def _axis_state(data: bytes) -> int:
+    return int(struct.unpack_from("<I", data)[0])
+
+
+@pytest.mark.socketcan
+@pytest.mark.skipif(sys.platform != "linux", reason="SocketCAN is Linux only")
+def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Path) -> None:
+    import can
+
+    from drivers.can_filters import odrive_filters, rx_drops
+
+    cfg = parse_config(load_raw(flight_config), str(flight_config))
+    nodes: dict[str, list[int]] = {}
+    for m in cfg.motors:
+        nodes.setdefault(m.bus, []).append(m.node_id)
+    assert sorted(nodes) == ["can0", "can1"]
+    scenario = tmp_path / "imu-stops.toml"
+    scenario.write_text((REPO / "hil" / "scenarios" / "imu-dropout.toml").read_text()
+                        .replace("duration_ms = 100.0", "duration_ms = 0.0"))      # 0: to the end
+    assert "duration_ms = 0.0" in scenario.read_text()
+
+    serve = subprocess.Popen([AGRO, "hil", "serve", "--config", str(flight_config), "--scenario",
+                              str(scenario), "--json", "--wait", str(PROC_TIMEOUT_S)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    _wait_heartbeats(candump, nodes, serve)         # serve first: agro run gives drives a start-up window
+    fw = subprocess.Popen([AGRO, "run", "--config", str(flight_config), "--arm", "--no-log", "--no-rt"],
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    assert fw.stdout is not None and fw.stderr is not None
+    fw_out, fw_err = _Lines(fw.stdout), _Lines(fw.stderr)
+    try:
+        s_out, s_err = serve.communicate(timeout=PROC_TIMEOUT_S)
+        t_flight_end_ns = time.time_ns()
+        assert serve.returncode in (0, 1), f"serve exit {serve.returncode}: {s_err[-2000:]}"
+        summary = json.loads(s_out.strip().splitlines()[-1])
+        assert summary["frames"]["received_from_firmware"] > 0, summary["frames"]
+        # the IMU stopped mid-air for good: the firmware is in FAULT, IMU_STALE
+        fw_out.wait_for(r"^state FAULT .*fault IMU_STALE")
+
+        # receive overflow: stop the firmware, flood its can0 socket with frames its filter passes
+        pid = fw.pid
+        fw.send_signal(signal.SIGSTOP)
+        deadline = time.monotonic() + PROC_TIMEOUT_S
+        while _process_state(pid) != "T" and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert _process_state(pid) == "T"
+        node = nodes["can0"][0]
+        control = can.Bus(interface="socketcan", channel="vcan0", can_filters=odrive_filters(nodes["can0"]))
+        heartbeat = can.Message(arbitration_id=node << cs.CMD_BITS | cs.Cmd.HEARTBEAT, is_extended_id=False,
+                                data=bytes([0, 0, 0, 0, 1, 0, 0, 0]))            # no error, IDLE
+        try:
+            with can.Bus(interface="socketcan", channel="vcan0") as flood:
+                for _ in range(FLOOD_FRAMES):
+                    flood.send(heartbeat)
+            _sentinel(1)
+            _wait_sentinels(candump, 1)                 # every flood frame has been delivered
+            control_drops = rx_drops(control)
+        finally:
+            control.shutdown()
+        assert control_drops is not None and 0 < control_drops < FLOOD_FRAMES, control_drops
+        fw.send_signal(signal.SIGCONT)
+        m = fw_out.wait_for(r"rx_dropped (\d+) \(can0 (\d+), can1 (\d+)\)")
+        status_can0 = int(m.group(2))
+        assert control_drops <= status_can0 <= FLOOD_FRAMES, (control_drops, status_can0)
+
+        t_stop_ns = time.time_ns()
+        fw.send_signal(signal.SIGTERM)
+        fw.wait(timeout=PROC_TIMEOUT_S)
+    finally:
+        for p in (serve, fw):
+            if p.poll() is None:
+                p.kill()
+                p.wait(30)
+    fw_out.join()
+    fw_err.join()
+    assert fw.returncode == 3, (fw.returncode, fw_out.lines[-5:], fw_err.lines[-5:])   # a fault latched
+    assert any("stopped in state FAULT (fault IMU_STALE" in ln for ln in fw_out.lines), fw_out.lines[-5:]
+    exit_drops = next(re.search(r"rx_dropped \d+ \(can0 (\d+), can1 (\d+)\)", ln)
+                      for ln in fw_out.lines if ln.startswith("agro run: rx_dropped"))
+    assert exit_drops is not None and int(exit_drops.group(1)) >= status_can0
+
+    _sentinel(2)
+    _wait_sentinels(candump, 2)
+    frames = _fw_frames(candump, nodes)
+    for bus, ids in nodes.items():
+        fr = frames[bus]
+        # start-up: every axis asked for closed loop
+        closed = {n for _t, n, c, d in fr if c == cs.Cmd.SET_AXIS_STATE
+                  and _axis_state(d) == cs.AxisState.CLOSED_LOOP_CONTROL}
+        assert closed == set(ids), (bus, closed)
+        # torque frames for every axis, non-zero ones while flying
+        torques = [(t, n, _torque(d)) for t, n, c, d in fr if c == cs.Cmd.SET_INPUT_TORQUE]
+        assert {n for _t, n, _q in torques} == set(ids), bus
+        assert any(q != 0.0 for t, _n, q in torques if t < t_flight_end_ns), f"{bus}: never a torque"
+        # FAULT: after the flight (IMU gone) every torque command is zero, up to the stop
+        after = [q for t, _n, q in torques if t > t_flight_end_ns]
+        assert after and all(q == 0.0 for q in after), (bus, len(after), max(map(abs, after or [0.0])))
+        # SIGTERM: the bus ends with zero torque + IDLE request per axis, in config order
+        tail = fr[-2 * len(ids):]
+        expect = [(n, c) for n in ids for c in (cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.SET_AXIS_STATE)]
+        assert [(n, c) for _t, n, c, _d in tail] == expect, (bus, [(n, c) for _t, n, c, _d in tail])
+        for _t, _n, c, d in tail:
+            if c == cs.Cmd.SET_INPUT_TORQUE:
+                assert _torque(d) == 0.0
+            else:
+                assert _axis_state(d) == cs.AxisState.IDLE
+        assert all(t >= t_stop_ns for t, _n, _c, _d in tail), f"{bus}: stop frames before SIGTERM"

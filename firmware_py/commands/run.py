@@ -18,6 +18,10 @@ Exit status: 0 for a clean run; :data:`EXIT_FAULT` (3) when the run stopped in F
 fault was latched while ARMED or AIRBORNE (even if cleared later); 2 for bad input
 (config, flags, a bus that cannot be opened); 130 for Ctrl-C before the loop runs.
 
+SocketCAN: each bus gets its drivers' kernel receive filters, and the kernel's count of frames
+its receive socket dropped (buffer full, ``rx_dropped``) is read once a second for the status
+line and once at exit (never in the step); backends that cannot tell print nothing.
+
 Signals: SIGINT/SIGTERM end the loop; on the way out every driver gets zero torque and
 its axes go idle (``Firmware.shutdown``), then the counters are printed.
 SIGUSR1 = arm (as ``--arm``: waits until IMU and drivers are up), SIGUSR2 = clear a
@@ -33,10 +37,11 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from types import FrameType
 from typing import Any
 
-from firmware_py.assembly import build_firmware, open_buses
+from firmware_py.assembly import build_firmware, install_receive_filters, open_buses
 from firmware_py.clock import MonotonicClock
 from firmware_py.commands.common import add_config_arg, config_from, positive_float
 from firmware_py.control import LAW_FACTORIES, make_law
@@ -76,8 +81,32 @@ def fault_text(fw: Firmware) -> str:
     return text
 
 
-def status_line(fw: Firmware, prev_updates: int, dt_s: float) -> str:
-    """One line: state (+ fault), IMU rate and age, overruns, max |actuator torque| since last line."""
+def rx_dropped_by_bus(fw: Firmware) -> dict[str, int]:
+    """Per CAN bus, the frames its receive socket lost (kernel count, SocketCAN only).
+
+    Reads the kernel (one ``getsockopt`` per driver): call it at the status-line rate from the
+    status thread or at exit, never from the step. Buses whose backend cannot tell are left out."""
+    out: dict[str, int] = {}
+    for d in fw.drivers:
+        read = getattr(d, "read_rx_dropped", None)
+        n = read() if callable(read) else None
+        if isinstance(n, int):
+            out.setdefault(str(getattr(d, "bus_name", "?")), n)     # one socket per bus
+    return out
+
+
+def rx_dropped_text(drops: Mapping[str, int]) -> str:
+    """'rx_dropped 3 (can0 0, can1 3)', or '' when no bus can tell."""
+    if not drops:
+        return ""
+    per_bus = ", ".join(f"{b} {n}" for b, n in drops.items())
+    return f"rx_dropped {sum(drops.values())} ({per_bus})"
+
+
+def status_line(fw: Firmware, prev_updates: int, dt_s: float,
+                rx_dropped: Mapping[str, int] | None = None) -> str:
+    """One line: state (+ fault), IMU rate and age, overruns, max |actuator torque| since last line,
+    and the kernel's receive drops per SocketCAN bus (``rx_dropped``, read by the caller)."""
     s = fw.state
     imu_hz = (fw.sample.updates - prev_updates) / dt_s if dt_s > 0 else 0.0
     age = fw.imu_age_ns
@@ -90,8 +119,9 @@ def status_line(fw: Firmware, prev_updates: int, dt_s: float) -> str:
         fault = f"  (arm refused: {blocker})" if blocker else "  (arm pending: waiting for IMU and drivers)"
     torque = fw.max_abs_torque_nm
     fw.max_abs_torque_nm = 0.0
+    drops = rx_dropped_text(rx_dropped or {})
     return (f"state {State(s).name:<8} imu {imu_hz:6.0f} Hz age {age_txt}  overruns {fw.stats.overruns}"
-            f"  max torque {torque:6.2f} N·m{fault}")
+            f"  max torque {torque:6.2f} N·m" + (f"  {drops}" if drops else "") + fault)
 
 
 class StatusPrinter:
@@ -111,7 +141,7 @@ class StatusPrinter:
         t_prev = time.monotonic()
         while not self._stop.wait(self.interval_s):
             now = time.monotonic()
-            line = status_line(self.fw, prev, now - t_prev)
+            line = status_line(self.fw, prev, now - t_prev, rx_dropped_by_bus(self.fw))
             prev, t_prev = self.fw.sample.updates, now
             print(line, flush=True)
 
@@ -149,6 +179,9 @@ def run(args: argparse.Namespace) -> int:
 
             recorder = open_recorder(cfg, args.log_dir, law=law.name, clock_now_ns=clock.now_ns)
         fw = build_firmware(cfg, clock, buses=buses, recorder=recorder, law=law, manage_gc=True)
+        # the buses are opened here, not by build_firmware: install the kernel receive filters
+        # (SocketCAN only) here too, or a foreign node's traffic reaches the loop
+        install_receive_filters(buses, list(fw.drivers))
     except BaseException:
         for b in buses.values():
             b.shutdown()
@@ -187,6 +220,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if timer is not None:
             timer.cancel()
+        drops = rx_dropped_by_bus(fw)               # before shutdown closes the sockets
         fw.shutdown()                               # zero torque + idle on every axis, never raises
         status.stop()
         sys.setswitchinterval(switch_prev)
@@ -199,6 +233,8 @@ def run(args: argparse.Namespace) -> int:
           + (f" (fault {fault_text(fw)})"
              if fw.state is State.FAULT else ""), flush=True)
     print(st.one_line(), flush=True)
+    if drops:
+        print(f"agro run: {rx_dropped_text(drops)}: frames lost to full CAN receive buffers", flush=True)
     if fw.sm.arm_pending and fw.arm_blocker():
         print(f"agro run: never armed: {fw.arm_blocker()}", file=sys.stderr)
     if fw.exceptions:
