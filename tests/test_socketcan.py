@@ -258,6 +258,8 @@ def test_overflow_is_counted_by_the_kernel_and_the_driver_keeps_running(
     barrier.wait()
     drops = rx_drops(fw)
     assert drops is not None and 0 < drops < n
+    assert driver.stats.rx_dropped is None                # read off the loop only, on request
+    assert driver.read_rx_dropped() == drops == driver.stats.rx_dropped
     while driver.poll(0):
         pass
     # only what the socket kept (the newest are lost); + 1: the barrier's sentinel, kept or dropped
@@ -271,3 +273,4 @@ def test_overflow_is_counted_by_the_kernel_and_the_driver_keeps_running(
     driver.poll(0)
     assert driver.feedback[0].pos_rad == pytest.approx(7 * 2 * 3.141592653589793, rel=1e-6)
     assert rx_drops(fw) == drops
+    assert driver.read_rx_dropped() == drops              # a count, not reset by reading

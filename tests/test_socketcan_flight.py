@@ -7,6 +7,7 @@ emulation) records both buses. The scenario is ``imu-dropout`` with the dropout 
 end of the throw, so the IMU stops mid-air for longer than the loosened ``imu.max_age_ms``.
 Checked from the candump file and the firmware's own lines, never from timings:
 
+- agro run's sockets carry its drivers' kernel receive filters (``/proc/net/can/rcvlist_fil``);
 - start-up: every configured axis got a Set_Axis_State(CLOSED_LOOP_CONTROL) request;
 - torque frames on both buses, for every axis, non-zero ones during the flight;
 - FAULT (IMU_STALE) when the IMU stopped, and every torque frame after the flight is zero;
@@ -158,6 +159,18 @@ def _candump_receivers() -> int:
     return len(re.findall(r"^\s+vcan\d\s+[0-9a-f]{3,8}\s", p.read_text(), re.MULTILINE)) if p.exists() else 0
 
 
+def _kernel_filters() -> dict[str, set[int]]:
+    """Per vcan interface, the standard ids of the filters with mask 0x7E0 (an ODrive node each)
+    in the kernel's receive lists: only the firmware's sockets install those here."""
+    p = Path("/proc/net/can/rcvlist_fil")
+    out: dict[str, set[int]] = {}
+    for dev, ident, mask in re.findall(r"^\s+(vcan\d)\s+([0-9a-f]{3})\s+([0-9a-f]{8})\s", p.read_text(),
+                                       re.MULTILINE):
+        if int(mask, 16) & 0x7FF == 0x7E0:
+            out.setdefault(dev, set()).add(int(ident, 16) >> cs.CMD_BITS)
+    return out
+
+
 def _sentinel(tag: int) -> None:
     """A tagged 0x7FF frame on each bus: once candump printed both, it printed all before them."""
     import can
@@ -274,6 +287,8 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
         assert summary["frames"]["received_from_firmware"] > 0, summary["frames"]
         # the IMU stopped mid-air for good: the firmware is in FAULT, IMU_STALE
         fw_out.wait_for(r"^state FAULT .*fault IMU_STALE")
+        # agro run installed its drivers' kernel receive filters: one per node, on its own bus
+        assert _kernel_filters() == {f"v{b}": set(ids) for b, ids in nodes.items()}
 
         # receive overflow: stop the firmware, flood its can0 socket with frames its filter passes
         pid = fw.pid
