@@ -48,7 +48,12 @@ AGRO = str(Path(sys.executable).parent / "agro")
 RCVBUF = str(8 << 20)                  # candump's receive buffer (root: SO_RCVBUFFORCE)
 FLOOD_FRAMES = 2000                    # far more than a default receive buffer holds (~300 frames)
 SENTINEL_ID = 0x7FF                    # passes none of the drivers' filters
-PROC_TIMEOUT_S = 600.0                 # safety limits only: nothing here is timed
+PROC_TIMEOUT_S = 240.0                 # safety limits only: nothing here is timed
+
+
+def _note(text: str) -> None:
+    """Progress on stderr (seen live with ``pytest -s`` on the VM's console)."""
+    print(f"flight: {time.strftime('%H:%M:%S')} {text}", file=sys.stderr, flush=True)
 
 
 def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
@@ -272,9 +277,11 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
     assert "duration_ms = 0.0" in scenario.read_text()
 
     serve = subprocess.Popen([AGRO, "hil", "serve", "--config", str(flight_config), "--scenario",
-                              str(scenario), "--json", "--wait", str(PROC_TIMEOUT_S)],
+                              str(scenario), "--json", "--wait", str(PROC_TIMEOUT_S / 2)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    _note("serve started")
     _wait_heartbeats(candump, nodes, serve)         # serve first: agro run gives drives a start-up window
+    _note("serve's heartbeats seen, starting agro run")
     fw = subprocess.Popen([AGRO, "run", "--config", str(flight_config), "--arm", "--no-log", "--no-rt"],
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     assert fw.stdout is not None and fw.stderr is not None
@@ -282,11 +289,13 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
     try:
         s_out, s_err = serve.communicate(timeout=PROC_TIMEOUT_S)
         t_flight_end_ns = time.time_ns()
+        _note(f"serve exit {serve.returncode}: {s_out.strip().splitlines()[-1:]} {s_err[-300:]}")
         assert serve.returncode in (0, 1), f"serve exit {serve.returncode}: {s_err[-2000:]}"
         summary = json.loads(s_out.strip().splitlines()[-1])
         assert summary["frames"]["received_from_firmware"] > 0, summary["frames"]
         # the IMU stopped mid-air for good: the firmware is in FAULT, IMU_STALE
         fw_out.wait_for(r"^state FAULT .*fault IMU_STALE")
+        _note("firmware in FAULT (IMU_STALE)")
         # agro run installed its drivers' kernel receive filters: one per node, on its own bus
         assert _kernel_filters() == {f"v{b}": set(ids) for b, ids in nodes.items()}
 
@@ -312,10 +321,12 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
             control.shutdown()
         assert control_drops is not None and 0 < control_drops < FLOOD_FRAMES, control_drops
         fw.send_signal(signal.SIGCONT)
+        _note(f"flood sent, control socket dropped {control_drops}")
         m = fw_out.wait_for(r"rx_dropped (\d+) \(can0 (\d+), can1 (\d+)\)")
         status_can0 = int(m.group(2))
         assert control_drops <= status_can0 <= FLOOD_FRAMES, (control_drops, status_can0)
 
+        _note(f"status line: {m.group(0)}")
         t_stop_ns = time.time_ns()
         fw.send_signal(signal.SIGTERM)
         fw.wait(timeout=PROC_TIMEOUT_S)
@@ -324,8 +335,11 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
             if p.poll() is None:
                 p.kill()
                 p.wait(30)
+        _note(f"firmware stdout tail: {fw_out.lines[-8:]}")
+        _note(f"firmware stderr tail: {fw_err.lines[-8:]}")
     fw_out.join()
     fw_err.join()
+    _note(f"agro run exit {fw.returncode}: {fw_out.lines[-4:]} {fw_err.lines[-3:]}")
     assert fw.returncode == 3, (fw.returncode, fw_out.lines[-5:], fw_err.lines[-5:])   # a fault latched
     assert any("stopped in state FAULT (fault IMU_STALE" in ln for ln in fw_out.lines), fw_out.lines[-5:]
     exit_drops = next(re.search(r"rx_dropped \d+ \(can0 (\d+), can1 (\d+)\)", ln)
