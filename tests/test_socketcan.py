@@ -267,10 +267,11 @@ def test_overflow_is_counted_by_the_kernel_and_the_driver_keeps_running(
     kept = driver.stats.frames_rx - driver.stats.unknown_frames
     assert driver.stats.garbage_frames == 0
     # the last feedback is the last frame the socket kept, not the last one sent
-    assert driver.feedback[0].pos_rad == pytest.approx((kept - 1) * 2 * 3.141592653589793, rel=1e-6)
+    axis = [m.node_id for m in motors].index(1)
+    assert driver.feedback[axis].pos_rad == pytest.approx((kept - 1) * 2 * 3.141592653589793, rel=1e-6)
     raw.send(cs.arbitration_id(1, cs.Cmd.GET_ENCODER_ESTIMATES), struct.pack("<ff", 7.0, 0.0))
     barrier.wait()
     driver.poll(0)
-    assert driver.feedback[0].pos_rad == pytest.approx(7 * 2 * 3.141592653589793, rel=1e-6)
+    assert driver.feedback[axis].pos_rad == pytest.approx(7 * 2 * 3.141592653589793, rel=1e-6)
     assert rx_drops(fw) == drops
     assert driver.read_rx_dropped() == drops              # a count, not reset by reading

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import json
+import os
 import queue
 import re
 import signal
@@ -32,7 +33,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -116,6 +117,18 @@ def test_status_line_carries_rx_dropped_only_where_known(cfg: Any) -> None:
 
 
 # ------------------------------------------------------------ the flight (vcan) ---
+def _other_cpu() -> Callable[[], None] | None:
+    """For serve: run on a CPU other than this test's (and agro run's). serve takes SCHED_FIFO for
+    its 1 kHz loop; under emulation it is always late, never sleeps, and on the one CPU that
+    ``make vcan-test`` pins pytest (and so its children) to it starved ``agro run`` of all but the
+    kernel's RT-throttling share (no output at all within minutes)."""
+    mine = os.sched_getaffinity(0)
+    others = set(range(os.cpu_count() or 1)) - mine
+    if not others:
+        return None
+    return lambda: os.sched_setaffinity(0, others)
+
+
 def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -278,7 +291,8 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
 
     serve = subprocess.Popen([AGRO, "hil", "serve", "--config", str(flight_config), "--scenario",
                               str(scenario), "--json", "--wait", str(PROC_TIMEOUT_S / 2)],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                             preexec_fn=_other_cpu())
     _note("serve started")
     _wait_heartbeats(candump, nodes, serve)         # serve first: agro run gives drives a start-up window
     _note("serve's heartbeats seen, starting agro run")
