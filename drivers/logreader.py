@@ -680,6 +680,22 @@ def _in_order(items: list[Any], t_of: Any, where_of: Any, fname: str, issues: li
     return keep
 
 
+def _in_order_per_bus(frames: list[CanFrame], fname: str, issues: list[LogIssue]) -> list[CanFrame]:
+    """:func:`_in_order` judged on each bus's own frames: ``candump -l`` on several interfaces writes
+    each socket's frames in time order but interleaves the sockets as it reads them, so frames of
+    different buses may step back in time without anything being wrong."""
+    by_bus: dict[str, list[CanFrame]] = {}
+    for f in frames:
+        by_bus.setdefault(f.bus, []).append(f)
+    if len(by_bus) <= 1:
+        return _in_order(frames, lambda f: f.t_ns, lambda f: f"line {f.line}", fname, issues)
+    kept: set[int] = set()
+    for group in by_bus.values():
+        ordered = _in_order(group, lambda f: f.t_ns, lambda f: f"line {f.line}", fname, issues)
+        kept.update(id(f) for f in ordered)
+    return [f for f in frames if id(f) in kept]
+
+
 def _shift_frames(frames: list[CanFrame], d_ns: int) -> list[CanFrame]:
     return [dataclasses.replace(f, t_ns=f.t_ns - d_ns) for f in frames]
 
@@ -690,7 +706,7 @@ def clean_timeline(log: FlightLog) -> None:
     and drop the lines outside the span (± :data:`TIMELINE_MARGIN_NS`). Each drop is an issue with
     file and line / offset, so one bad line cannot stretch or shift the whole flight."""
     iss = log.issues
-    log.frames = _in_order(log.frames, lambda f: f.t_ns, lambda f: f"line {f.line}", log.can_file, iss)
+    log.frames = _in_order_per_bus(log.frames, log.can_file, iss)
     log.mavlink = _in_order(log.mavlink, lambda m: m.t_ns, lambda m: f"offset {m.offset}", TLOG_NAME, iss)
     ts = [r["t_ns"] for r in log.telemetry.rows if isinstance(r.get("t_ns"), int)]
     if not ts:

@@ -69,7 +69,9 @@ def install_receive_filters(bus_map: Mapping[str, can.BusABC], drivers: list[Mot
         if not isinstance(d, CanAxesDriver):
             continue
         ids = [m.node_id for m in d.motors]
-        filters = (mit.rx_filters(ids, d.master_id) if isinstance(d, MitDriver)
+        # MIT: only the replies (master id) reach the socket; the motors' own command ids that the
+        # fan-out also routes (drivers.bus_fanout) are other senders' traffic to the kernel
+        filters = (mit.rx_filters((), d.master_id) if isinstance(d, MitDriver)
                    else cansimple.rx_filters(ids))
         per_bus.setdefault(d.bus_name, []).extend(filters)
     for name, filters in per_bus.items():

@@ -388,7 +388,8 @@ class Server:
         run_ns = round(sc.run_s * 1e9)
         drops = [(f, *fault_window_ns(sc, f)) for f in sc.faults if f.kind == "can_drop"]
         if self.opts.realtime:
-            _rt_priority(max(1, self.cfg.loop.sched_priority - 10))
+            if self.cfg.loop.sched_priority > 0:    # 0 = no SCHED_FIFO (as agro run reads it)
+                _rt_priority(max(1, self.cfg.loop.sched_priority - 10))
             _quiet_gc()
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         clock = self.clock

@@ -95,3 +95,19 @@ def test_explicit_bus_map_overrides_the_order(recorded: Path, tmp_path: Path) ->
 def test_bad_bus_map_is_one_line(recorded: Path, bad: str) -> None:
     rc, _, err = agro("replay", str(recorded / "can.log"), "--bus-map", bad)
     assert rc == 2 and "--bus-map" in err and "Traceback" not in err
+
+
+def test_candump_any_interleaving_across_buses_is_not_out_of_order(tmp_path: Path) -> None:
+    """``candump -l`` on two interfaces writes each socket's frames in order but interleaves the
+    sockets as it reads them: a vcan1 frame stamped 3 ms before the vcan0 frame above it is fine.
+    Only a step back on the same bus is out of order."""
+    lines = ["(1700000000.000000) vcan0 001#00", "(1700000000.010000) vcan0 001#01",
+             "(1700000000.007000) vcan1 081#02",            # read late from its socket: fine
+             "(1700000000.011000) vcan1 081#03", "(1700000000.020000) vcan0 001#04",
+             "(1700000000.015000) vcan0 001#05"]            # the line before it is late on its own bus
+    log = tmp_path / "candump-any.log"
+    log.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    flight = load_flight(log)
+    assert [f.data[0] for f in flight.frames] == [0, 1, 2, 3, 5]
+    dropped = [i for i in flight.issues if "out of order" in i.message]
+    assert len(dropped) == 1 and dropped[0].where == "line 5" and dropped[0].file == log.name

@@ -155,7 +155,8 @@ def test_firmware_installs_filters_on_its_socketcan_buses(
 
 
 def test_mit_filter_is_the_master_id(buses: list[can.BusABC], barrier: Barrier) -> None:
-    motors = [dataclasses.replace(m, protocol="mit") for m in CFG.motors if m.bus == "can0"]
+    motors = [dataclasses.replace(m, protocol="mit", node_id=m.node_id + 1)    # MIT ids 1..4: 0 is the master
+              for m in CFG.motors if m.bus == "can0"]
     fw_bus = _open(buses)
     driver = make_driver("mit", fw_bus, motors, CFG)
     install_receive_filters({"can0": fw_bus}, [driver])
@@ -244,7 +245,8 @@ def test_bus_off_error_frame_is_a_driver_fault(buses: list[can.BusABC], barrier:
     barrier.wait()
     driver.poll(0)
     assert driver.fault_reason(0) == "CAN bus 'can0': bus-off"
-    assert _drain(deaf) == []                    # only the barrier sentinel came, no error frame
+    # the deaf socket sees the driver's start-up requests (its first poll sends them), never the error frame
+    assert not [m for m in _drain(deaf) if m.is_error_frame]
 
 
 # ----------------------------------------------------------------- overflow ---
@@ -259,6 +261,8 @@ def test_overflow_is_counted_by_the_kernel_and_the_driver_keeps_running(
     barrier.wait()
     drops = rx_drops(fw)
     assert drops is not None and 0 < drops < n
+    assert driver.stats.rx_dropped is None                # read off the loop only, on request
+    assert driver.read_rx_dropped() == drops == driver.stats.rx_dropped
     while driver.poll(0):
         pass
     # only what the socket kept (the newest are lost); + 1: the barrier's sentinel, kept or dropped
@@ -266,9 +270,11 @@ def test_overflow_is_counted_by_the_kernel_and_the_driver_keeps_running(
     kept = driver.stats.frames_rx - driver.stats.unknown_frames
     assert driver.stats.garbage_frames == 0
     # the last feedback is the last frame the socket kept, not the last one sent
-    assert driver.feedback[0].pos_rad == pytest.approx((kept - 1) * 2 * 3.141592653589793, rel=1e-6)
+    axis = [m.node_id for m in motors].index(1)
+    assert driver.feedback[axis].pos_rad == pytest.approx((kept - 1) * 2 * 3.141592653589793, rel=1e-6)
     raw.send(cs.arbitration_id(1, cs.Cmd.GET_ENCODER_ESTIMATES), struct.pack("<ff", 7.0, 0.0))
     barrier.wait()
     driver.poll(0)
-    assert driver.feedback[0].pos_rad == pytest.approx(7 * 2 * 3.141592653589793, rel=1e-6)
+    assert driver.feedback[axis].pos_rad == pytest.approx(7 * 2 * 3.141592653589793, rel=1e-6)
     assert rx_drops(fw) == drops
+    assert driver.read_rx_dropped() == drops              # a count, not reset by reading
