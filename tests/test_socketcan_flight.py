@@ -277,7 +277,8 @@ def _axis_state(data: bytes) -> int:
 def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Path) -> None:
     import can
 
-    from drivers.can_filters import odrive_filters, rx_drops
+    from drivers.can_filters import rx_drops
+    from drivers.cansimple import rx_filters as odrive_filters
 
     cfg = parse_config(load_raw(flight_config), str(flight_config))
     nodes: dict[str, list[int]] = {}
