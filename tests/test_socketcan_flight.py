@@ -274,6 +274,10 @@ def _axis_state(data: bytes) -> int:
 
 @pytest.mark.socketcan
 @pytest.mark.skipif(sys.platform != "linux", reason="SocketCAN is Linux only")
+@pytest.mark.skipif(os.environ.get("AGRO_VCAN_EMULATED") == "1",
+                    reason="a served real-time flight needs a machine that keeps 1 kHz: under the VM's TCG "
+                           "emulation serve's ticks ran up to 15 s late and the simulated drives' 100 ms "
+                           "watchdog expired; runs on a kernel with native vcan0/vcan1")
 def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Path) -> None:
     import can
 

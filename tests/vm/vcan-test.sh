@@ -39,7 +39,7 @@ else
     brc=$?
     [ "$brc" -eq 0 ] || { echo "vcan-test: SocketCAN was not tested (VM build failed, status $brc; CI: AGRO_SKIP_VCAN=1 skips it)" >&2; exit 3; }
     built=$(date +%s)
-    "$here/boot.sh" "$body"
+    "$here/boot.sh" "export AGRO_VCAN_EMULATED=1; $body"
     rc=$?
     echo "vcan-test: build/check $((built - start)) s, boot + run $(( $(date +%s) - built )) s" >&2
 fi
