@@ -11,6 +11,7 @@ import can
 import pytest
 
 from drivers import cansimple as cs
+from drivers.bus_wrapper import ForwardingBus
 from firmware_py import cli
 from firmware_py.config import Config
 from hil.lockstep import run_lockstep
@@ -68,27 +69,18 @@ def test_encoder_without_absolute_position_reports_0_at_power_up_then_relative()
         b.shutdown()
 
 
-class _Undecodable(can.BusABC):
+class _Undecodable(ForwardingBus):
     """recv raises n times (a datagram the backend cannot unpack), then forwards."""
 
     def __init__(self, inner: can.BusABC, n: int) -> None:
-        self.inner, self.n = inner, n
-        self.channel_info = "undecodable"
-        self._periodic_tasks = []
-        self._filters = None
-        self._is_shutdown = False
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.inner.send(msg, timeout)
+        super().__init__(inner, "undecodable")
+        self.n = n
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         if self.n > 0:
             self.n -= 1
             raise can.CanOperationError("could not unpack received message")
-        return self.inner.recv(timeout)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return self.recv(timeout), True
+        return super().recv(timeout)
 
 
 @pytest.mark.parametrize("kind", ["odrive", "mit"])

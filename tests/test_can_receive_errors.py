@@ -17,6 +17,7 @@ import msgpack
 import pytest
 
 from drivers import cansimple as cs
+from drivers.bus_wrapper import ForwardingBus
 from drivers.can_driver import MAX_RECV_ERRORS_PER_POLL
 from drivers.odrive import OdriveDriver
 from firmware_py.config import MotorConfig, load_config
@@ -32,33 +33,23 @@ def _motors() -> list[MotorConfig]:
     return [dataclasses.replace(m) for m in CFG.motors if m.bus == "can0"]
 
 
-class RaisingBus(can.BusABC):
+class RaisingBus(ForwardingBus):
     """A virtual bus whose ``recv`` raises ``raise_next`` times first (like python-can's
     udp_multicast backend unpacking a datagram that is not one of its frames)."""
 
     def __init__(self, channel: str) -> None:
-        self.inner = can.Bus(interface="virtual", channel=channel)
+        super().__init__(can.Bus(interface="virtual", channel=channel), "raising")
         self.raise_next = 0
         self.error: Exception = ValueError("unpack(b) received extra data.")
-        self.channel_info = "raising"
-        self._periodic_tasks = []
-        self._filters = None
-        self._is_shutdown = False
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.inner.send(msg, timeout)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         if self.raise_next > 0:
             self.raise_next -= 1
             raise self.error
-        return self.inner.recv(timeout)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return self.recv(timeout), True
+        return super().recv(timeout)
 
     def shutdown(self) -> None:
-        self.inner.shutdown()
+        self.wrapped.shutdown()             # this double owns the virtual bus it wraps
         super().shutdown()
 
 
