@@ -61,3 +61,8 @@ class MotorDriver(ABC):
     @abstractmethod
     def safe_stop(self) -> None:
         """Send zero torque to every axis and put them idle. Must not raise."""
+
+    def read_rx_dropped(self) -> int | None:
+        """Frames the driver's receive socket lost (kernel count), or None where the backend
+        cannot tell (the default). Off the real-time path: the status thread calls it."""
+        return None

@@ -41,6 +41,7 @@ from collections.abc import Mapping
 from types import FrameType
 from typing import Any
 
+from drivers.can_driver import CanAxesDriver
 from drivers.timebase import NEVER_THRESHOLD_NS
 from firmware_py.assembly import build_firmware, install_receive_filters, open_buses
 from firmware_py.clock import MonotonicClock
@@ -99,10 +100,9 @@ def rx_dropped_by_bus(fw: Firmware) -> dict[str, int]:
     status thread or at exit, never from the step. Buses whose backend cannot tell are left out."""
     out: dict[str, int] = {}
     for d in fw.drivers:
-        read = getattr(d, "read_rx_dropped", None)
-        n = read() if callable(read) else None
-        if isinstance(n, int):
-            out.setdefault(str(getattr(d, "bus_name", "?")), n)     # one socket per bus
+        n = d.read_rx_dropped()
+        if n is not None and isinstance(d, CanAxesDriver):
+            out.setdefault(d.bus_name, n)     # one socket per bus
     return out
 
 
