@@ -249,11 +249,15 @@ class _Throw:
     max_late_ns: int = 0
     armed: bool = False
     max_work_ns: int = 0
-    torque_frames: list[tuple[int, str, int, bytes]] = field(default_factory=list)
     rx0: dict[str, int] = field(default_factory=dict)
     tx0: dict[str, int] = field(default_factory=dict)
     dropped0: int = 0
     wall0: float = 0.0
+    # taken by Server._finish at the end of the throw (counters only: the loop goes on)
+    end_ns: int = 0
+    wall_s: float = 0.0
+    torque_logs: dict[str, list[tuple[int, int, bytes]]] = field(default_factory=dict)
+    counters: dict[str, Any] = field(default_factory=dict)
 
 
 def _shifted(faults: Sequence[ImuFault], origin_s: float) -> list[ImuFault]:
@@ -264,11 +268,15 @@ class Server:
     """The service (see the module docstring). ``run()`` returns one :class:`HilResult` per throw."""
 
     def __init__(self, cfg: Config, sc: Scenario, opts: ServeOptions,
-                 on_throw: Callable[[HilResult], None] | None = None) -> None:
+                 on_throw: Callable[[HilResult], None] | None = None,
+                 on_flown: Callable[[int], None] | None = None) -> None:
+        """``on_flown(n)``: inside the loop, as throw n (from 1) ends (keep it to a line of output);
+        ``on_throw(result)``: each throw's result, once the loop has ended."""
         self.cfg = cfg
         self.sc = sc
         self.opts = opts
         self.on_throw = on_throw
+        self.on_flown = on_flown
         if any(f.kind == "bus_off" for f in sc.faults):
             raise AgroError(f"scenario {sc.name}: a bus_off fault acts on the firmware's own CAN "
                             f"controller and cannot be served (use agro hil --mode lockstep)")
@@ -304,6 +312,7 @@ class Server:
         self.substeps = 0
         self._stop = False
         self.throws: list[HilResult] = []
+        self._flown: list[_Throw] = []
         self.late_ticks = 0
         self.wait_ms: float | None = None
 
@@ -457,14 +466,15 @@ class Server:
                     if tt >= run_ns:
                         self._finish(th, tt)
                         started = False
-                        if len(self.throws) < self.opts.repeat:
-                            th = self._new_throw(len(self.throws), t + round(GAP_S * 1e9))
+                        if self.throws_flown < self.opts.repeat:
+                            th = self._new_throw(self.throws_flown, t + round(GAP_S * 1e9))
                         else:
                             th = None
                             end_ns = t + round(LINGER_S * 1e9)
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
+        self._settle()
         if self._stop and len(self.throws) < self.opts.repeat:
             raise ServeInterruptedError(f"interrupted after {len(self.throws)} of {self.opts.repeat} throws",
                                    self.throws)
@@ -527,56 +537,86 @@ class Server:
 
     # ------------------------------------------------------------- judging ---
     def _finish(self, th: _Throw, tt_end: int) -> None:
-        sc = self.sc
-        ser = th.series
-        wall = time.perf_counter() - th.wall0
-        ser.state = infer_states(ser.t_ns, ser.applied_nm, round(sc.throw.release_s * 1e9),
-                                 round(sc.throw.impact_time_s * 1e9), self.zero_nm)
-        frames: list[tuple[int, str, int, bytes]] = []
+        """The end of a throw, inside the loop: snapshot the counters and detach the frame logs,
+        nothing more. The firmware is still armed and its IMU must keep arriving on time (a few ms
+        of post-processing here is an IMU_STALE fault at imu.max_age_ms): the result is built by
+        :meth:`_settle` after the loop."""
+        th.end_ns = tt_end
+        th.wall_s = time.perf_counter() - th.wall0
         missing = 0
         for name, b in self.buses.items():
-            for t_ns, arb, data in b.torque_log or ():
-                frames.append((t_ns - th.origin_ns, name, arb, data))
+            th.torque_logs[name] = b.torque_log or []
+            b.torque_log = None
             counts = [b.torque_per_motor.get(m.name, 0) for m in self.cfg.motors if m.bus == name]
             if counts:
                 missing += sum(max(counts) - c for c in counts)
-            b.torque_log = None
-        frames.sort(key=lambda f: f[0])
-        rx = sum(b.rx_host - th.rx0[n] for n, b in self.buses.items())
-        tx = sum(b.tx - th.tx0[n] for n, b in self.buses.items())
-        injected = sum(b.dropped for b in self.buses.values()) - th.dropped0
+        ap = self.autopilot
+        th.counters = {
+            "rx": sum(b.rx_host - th.rx0[n] for n, b in self.buses.items()),
+            "tx": sum(b.tx - th.tx0[n] for n, b in self.buses.items()),
+            "injected": sum(b.dropped for b in self.buses.values()) - th.dropped0,
+            "missing": missing,
+            "withheld": sum(b.withheld for b in self.buses.values()),
+            "substeps": self.substeps,
+            "imu": {"sim": ap.stats.as_dict(), "heartbeats_sent": ap.heartbeats_sent,
+                    "arm_commands_sent": ap.arm_commands_sent},
+            "flood_frames": self.rig.flood_sent,
+            "wait_ms": self.wait_ms,
+        }
+        self._flown.append(th)
+        if self.on_flown is not None:
+            self.on_flown(th.index + 1)
+
+    @property
+    def throws_flown(self) -> int:
+        """Throws ended so far (their results may not be built yet: :meth:`_settle`)."""
+        return len(self.throws) + len(self._flown)
+
+    def _settle(self) -> None:
+        """After the loop: one :class:`HilResult` per throw :meth:`_finish` saw end, in order
+        (``on_throw`` is called with each)."""
+        while self._flown:
+            res = self._result(self._flown.pop(0))
+            self.throws.append(res)
+            if self.on_throw is not None:
+                self.on_throw(res)
+
+    def _result(self, th: _Throw) -> HilResult:
+        sc, ser, c = self.sc, th.series, th.counters
+        ser.state = infer_states(ser.t_ns, ser.applied_nm, round(sc.throw.release_s * 1e9),
+                                 round(sc.throw.impact_time_s * 1e9), self.zero_nm)
+        frames = sorted(((t_ns - th.origin_ns, name, arb, data)
+                         for name, log in th.torque_logs.items() for t_ns, arb, data in log),
+                        key=lambda f: f[0])
+        th.torque_logs = {}
         k_fault = next((k for k, s in enumerate(ser.state) if s == State.FAULT), None)
         reason = (f"torque zero on every axis from {ser.t_ns[k_fault] / 1e6:.1f} ms (seen on the wire)"
                   if k_fault is not None else "")
-        ap = self.autopilot
+        rx, tx, lost = c["rx"], c["tx"], c["missing"] + c["injected"]
         extra: dict[str, Any] = {
             "attitude_at_impact_rad": th.robot.attitude_at_impact_rad,
             "throw": th.index + 1,
             "frames": {"received_from_firmware": rx, "sent_to_firmware": tx,
-                       "torque_frames_missing": missing,
-                       "withheld_skipped_nodes": sum(b.withheld for b in self.buses.values())},
-            "frames_lost_injected": injected,
+                       "torque_frames_missing": c["missing"],
+                       "withheld_skipped_nodes": c["withheld"]},
+            "frames_lost_injected": c["injected"],
             "serve_late_ticks": th.late_ticks,
             "serve_max_late_ms": round(th.max_late_ns / 1e6, 3),
             "serve_max_tick_ms": round(th.max_work_ns / 1e6, 3),
-            "torque_applied_on_arrival": self.substeps,
+            "torque_applied_on_arrival": c["substeps"],
             "served_nodes": list(self.served),
-            "wait_ms": self.wait_ms,
-            "imu": {"sim": ap.stats.as_dict(), "heartbeats_sent": ap.heartbeats_sent,
-                    "arm_commands_sent": ap.arm_commands_sent},
-            "flood_frames": self.rig.flood_sent,
+            "wait_ms": c["wait_ms"],
+            "imu": c["imu"],
+            "flood_frames": c["flood_frames"],
             "peak_wheel_speed_rad_s": max((abs(v) for w in ser.wheel_speed_rad_s for v in w), default=0.0),
             "seed": self.opts.seed,
         }
-        res = HilResult(scenario=sc, controller=self.cfg.control.law, mode="serve", adaptive=False,
-                        period_s=self.period_ns * 1e-9, series=ser, frame_log=frames,
-                        frames_sent=tx + rx, frames_received=rx, frames_lost=missing + injected,
-                        overruns=th.late_ticks, wall_s=wall, sim_s=tt_end * 1e-9, fault_reason=reason,
-                        extra=extra, torque_frames=TorqueFrames(self.cfg.motors),
-                        torque_limit_nm=self.cfg.robot.body_torque_limit_nm)
-        self.throws.append(res)
-        if self.on_throw is not None:
-            self.on_throw(res)
+        return HilResult(scenario=sc, controller=self.cfg.control.law, mode="serve", adaptive=False,
+                         period_s=self.period_ns * 1e-9, series=ser, frame_log=frames,
+                         frames_sent=tx + rx, frames_received=rx, frames_lost=lost,
+                         overruns=th.late_ticks, wall_s=th.wall_s, sim_s=th.end_ns * 1e-9,
+                         fault_reason=reason, extra=extra, torque_frames=TorqueFrames(self.cfg.motors),
+                         torque_limit_nm=self.cfg.robot.body_torque_limit_nm)
 
     # ------------------------------------------------------------- closing ---
     def close(self) -> None:

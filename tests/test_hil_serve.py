@@ -447,6 +447,7 @@ def test_served_result_carries_the_smoothness_keys_with_the_body_torque_limit(tm
             ser.delta_rad.append((0.0, 0.0))
             ser.body_cmd_nm.append((x, y, 0.0))
         server._finish(th, ser.t_ns[-1])
+        server._settle()
     finally:
         server.close()
     res = server.throws[0]
@@ -475,3 +476,49 @@ def test_runner_stops_the_firmware_at_the_last_throw_only() -> None:
     at: list[int] = []
     _read_serve(Serve(), 2, lambda: at.append(len(err)), err)  # type: ignore[arg-type]
     assert at == [3] and len(err) == 4
+
+
+def test_the_end_of_a_throw_computes_nothing_inside_the_loop(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                                            ) -> None:
+    """The firmware is still armed when a throw ends: serve's loop only snapshots the counters there
+    (a result built in the loop took 4-6 ms here, past imu.max_age_ms = 5: the armed firmware
+    faulted IMU_STALE after every clean served flight). The states, frames and result come after
+    the loop, with the counters as they were at the end of the throw; on_flown runs in the loop."""
+    import hil.serve as serve_mod
+    from hil.serve import _Throw
+
+    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    cfg = load_config(path)
+    sc = load_scenario("paper")
+    flown: list[int] = []
+    results: list[Any] = []
+    server = Server(cfg, sc, ServeOptions(realtime=False), on_throw=results.append, on_flown=flown.append)
+    calls: list[str] = []
+    real_infer = serve_mod.infer_states
+
+    def infer(*a: Any, **k: Any) -> Any:
+        calls.append("infer_states")
+        return real_infer(*a, **k)
+
+    monkeypatch.setattr(serve_mod, "infer_states", infer)
+    try:
+        th = _Throw(0, 0, server.rig.robot)
+        server._begin(th)
+        bus = next(iter(server.buses.values()))
+        for k in range(5):
+            th.series.t_ns.append(k * 1_000_000)
+            th.series.applied_nm.append((0.0,) * 8)
+            assert bus.torque_log is not None
+            bus.torque_log.append((k * 1_000_000, 0x0C, bytes(8)))
+        bus.rx_host += 5
+        server._finish(th, 4_000_000)
+        assert calls == [] and server.throws == [] and results == [] and flown == [1]
+        assert server.throws_flown == 1            # what the loop counts to --repeat
+        bus.rx_host += 1000                      # after the throw: not this throw's frames
+        server._settle()
+    finally:
+        server.close()
+    assert calls == ["infer_states"] and len(server.throws) == 1 and results == server.throws
+    res = server.throws[0]
+    assert res.extra["frames"]["received_from_firmware"] == 5 and len(res.frame_log) == 5
+    assert res.sim_s == pytest.approx(4e-3)

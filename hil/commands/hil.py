@@ -148,13 +148,14 @@ def run_serve(args: argparse.Namespace) -> int:
                         only_nodes=args.only_nodes, skip_nodes=args.skip_nodes, repeat=args.repeat,
                         record=bool(args.record))
 
-    def on_throw(res: Any) -> None:
-        print(f"agro hil serve: throw {res.extra['throw']} of {args.repeat} flown", file=sys.stderr,
-              flush=True)
+    def on_flown(n: int) -> None:       # inside serve's loop: one line, nothing computed
+        print(f"agro hil serve: throw {n} of {args.repeat} flown", file=sys.stderr, flush=True)
+
+    def on_throw(res: Any) -> None:      # after the loop: the per-throw summaries
         if not args.json:
             print(format_summary(res.summary()), flush=True)
 
-    server = Server(cfg, sc, opts, on_throw=on_throw)
+    server = Server(cfg, sc, opts, on_throw=on_throw, on_flown=on_flown)
     notes = _override_notes(cfg, sc)
     if notes:
         print(f"agro hil serve: note: scenario {sc.name} assumes the firmware runs with "
