@@ -4,7 +4,8 @@
 real :class:`~firmware_py.clock.MonotonicClock` for ``duration_s`` with the law running
 (AIRBORNE the whole time), after :func:`~firmware_py.rt.apply_realtime` when ``rt``.
 Default I/O is in-process (:func:`hil.sim_io.sim_io`): the simulated IMU delivers a fresh
-sample every cycle and the simulated drivers pack one 8-byte CANSimple Set_Input_Torque payload
+sample once per IMU period of the monotonic clock (what the loop, fixed grid or locked to the
+IMU, steps on) and the simulated drivers pack one 8-byte CANSimple Set_Input_Torque payload
 per axis with a precompiled struct (no bus), so the figure is the firmware's own cost plus the
 clock. Pass ``imu``/``drivers`` to measure with real drivers (e.g. over a virtual bus with the
 simulators).

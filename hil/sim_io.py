@@ -4,11 +4,17 @@ The python-can way: besides the real backends (``drivers.mavlink_imu.MavlinkImu`
 and MIT drivers) there is one simulated backend of each interface, here. The loop benchmark
 (``agro bench``, :mod:`hil.loopbench`) and the firmware tests use the same two classes:
 
-- :class:`SimImu` (an :class:`~drivers.imu.ImuSource`): a fresh sample, received "now", on
-  every poll. By default the sample holds the values in ``attitude_rad`` / ``rates_rad_s`` /
+- :class:`SimImu` (an :class:`~drivers.imu.ImuSource`): an autopilot with its own sample clock.
+  Sample k is due at t_k = ``start_ns`` + k · ``period_ns`` of the clock the poller passes in
+  (simulated or monotonic time); a poll at ``now_ns`` ≥ the next due t_k delivers the newest
+  due sample, received "now", and a poll before it delivers nothing — so a loop locked to
+  the IMU waits for it like for a real link, and a fixed grid on the same period sees one
+  fresh sample per step. Samples that fall due while ``deliver`` is False are lost.
+  :meth:`SimImu.next_sample_ns` is the next t_k (``SimClock.next_event`` in lockstep). By
+  default the sample holds the values in ``attitude_rad`` / ``rates_rad_s`` /
   ``accel_m_s2`` (the paper's initial attitude, at rest, 1 g); with ``wobble=True`` a slow
-  wobble (period 1000 polls: attitude 0.2 · sin, rates 1.2 · sin, specific force −0.5 m/s²
-  on z, i.e. falling), written in place. Faults are scripted by setting attributes between
+  wobble (period 1000 samples: attitude 0.2 · sin(2π k/1000), rates 1.2 · sin, specific
+  force −0.5 m/s² on z, i.e. falling), written in place. Faults are scripted by setting attributes between
   cycles: ``deliver`` / ``deliver_accel`` False (the stream goes stale), ``fault`` (the
   source's ``fault_reason``), ``raise_on_poll``.
 - :class:`SimDriver` (a :class:`~drivers.motor.MotorDriver`): always ready, feedback fresh.
@@ -35,13 +41,18 @@ from firmware_py.config import Config
 
 G0_M_S2 = 9.80665
 _F32_PAD = struct.Struct("<f4x")       # Set_Input_Torque: torque float32, 4 bytes unused
-_WOBBLE_RAD_PER_POLL = 2.0 * math.pi / 1000.0
+_WOBBLE_RAD_PER_SAMPLE = 2.0 * math.pi / 1000.0
 
 
 class SimImu(ImuSource):
-    """A fresh attitude/rates/accel sample on every poll (module docstring)."""
+    """An attitude/rates/accel sample once per ``period_ns`` of the poller's clock (module docstring)."""
 
-    def __init__(self, wobble: bool = False) -> None:
+    def __init__(self, wobble: bool = False, period_ns: int = 1_000_000, start_ns: int = 0) -> None:
+        if period_ns <= 0:
+            raise ValueError(f"period_ns: expected > 0, found {period_ns}")
+        self.period_ns = int(period_ns)
+        self.start_ns = int(start_ns)
+        self._next_ns = self.start_ns          # t_k of the next sample not yet handed out
         self.stats = ImuStats()
         self.wobble = wobble
         self.attitude_rad = [math.radians(-22.5), math.radians(22.5), 0.0]
@@ -58,14 +69,22 @@ class SimImu(ImuSource):
     def open(self) -> None:
         self.opened += 1
 
+    def next_sample_ns(self) -> int:
+        """t_k of the next sample not yet handed out (it is visible from then on)."""
+        return self._next_ns
+
     def poll(self, now_ns: int, sample: ImuSample) -> int:
         self.polls += 1
         if self.raise_on_poll is not None:
             raise self.raise_on_poll
+        if now_ns < self._next_ns:
+            return 0
+        k = (now_ns - self.start_ns) // self.period_ns      # newest due sample
+        self._next_ns = self.start_ns + (k + 1) * self.period_ns
         if not self.deliver:
             return 0
         if self.wobble:
-            s = math.sin((self.polls % 1000) * _WOBBLE_RAD_PER_POLL)
+            s = math.sin((k % 1000) * _WOBBLE_RAD_PER_SAMPLE)
             a = sample.attitude_rad
             a[0] = 0.2 * s
             a[1] = -0.2 * s
@@ -167,8 +186,9 @@ class SimDriver(MotorDriver):
 
 
 def sim_io(cfg: Config, *, wobble: bool = True, record: bool = False) -> tuple[SimImu, list[MotorDriver]]:
-    """A :class:`SimImu` and one :class:`SimDriver` per (bus, protocol) group of ``cfg``, the
-    steering joints at the nominal angles (defaults: the benchmark's wobble, nothing recorded)."""
+    """A :class:`SimImu` sampling at ``imu.attitude_rate_hz`` and one :class:`SimDriver` per
+    (bus, protocol) group of ``cfg``, the steering joints at the nominal angles (defaults: the
+    benchmark's wobble, nothing recorded)."""
     groups: dict[tuple[str, str], list[str]] = {}
     for m in cfg.motors:
         groups.setdefault((m.bus, m.protocol), []).append(m.name)
@@ -176,7 +196,7 @@ def sim_io(cfg: Config, *, wobble: bool = True, record: bool = False) -> tuple[S
     nominal = {"steer1": d1, "steer2": d2, "steer3": d1, "steer4": d2}
     drivers: list[MotorDriver] = [SimDriver(names, [nominal.get(n, 0.0) for n in names], record=record)
                                   for names in groups.values()]
-    return SimImu(wobble=wobble), drivers
+    return SimImu(wobble=wobble, period_ns=round(1e9 / cfg.imu.attitude_rate_hz)), drivers
 
 
 __all__ = ["SimDriver", "SimImu", "sim_io"]

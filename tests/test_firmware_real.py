@@ -168,8 +168,9 @@ def _assert_zero_on_the_wire_in_the_fault_cycle(r: Rig, code: FaultCode) -> None
     assert all(v == 0.0 for v in final.values())
     if after is not None:
         assert all(v == 0.0 for vals in after.values() for v in vals), after
-    # one cycle earlier torque was still commanded (so the zero came from this fault)
-    before = dict(r.sent_by_sim).get(t_fault - P_NS)
+    # one cycle earlier torque was still commanded (so the zero came from this fault): what the
+    # simulated ODrives held at the last advance before the faulting cycle (fixed grid: t_fault − P_NS)
+    before = next((v for t, v in reversed(r.sent_by_sim) if t < t_fault), None)
     assert before is not None and any(v != 0.0 for vals in before.values() for v in vals)
 
 

@@ -37,14 +37,15 @@ def test_tests_and_bench_use_the_same_doubles(cfg: Config) -> None:
 def test_wobble_follows_its_formula_and_packs_without_recording(cfg: Config) -> None:
     imu, drivers = sim_io(cfg)
     s = ImuSample()
+    assert imu.period_ns == round(1e9 / cfg.imu.attitude_rate_hz)
     for k in range(1, 300):
-        assert imu.poll(k * 1000, s) == 1
+        assert imu.poll(k * imu.period_ns, s) == 1
         w = math.sin(2.0 * math.pi * k / 1000.0)
         for got, want in zip(s.attitude_rad + s.rates_rad_s, [0.2 * w, -0.2 * w, 0.05 * w,
                                                               1.2 * w, -1.2 * w, 0.3 * w], strict=True):
             assert math.isclose(got, want, rel_tol=1e-9, abs_tol=1e-15)
         assert s.accel_m_s2 == [0.0, 0.0, -0.5]
-        assert s.attitude_rx_ns == s.accel_rx_ns == k * 1000 and s.updates == k
+        assert s.attitude_rx_ns == s.accel_rx_ns == k * imu.period_ns and s.updates == k
     d = drivers[0]
     assert isinstance(d, SimDriver)
     d.send_torques([1.5] * len(d.names), 7)
