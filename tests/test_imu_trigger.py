@@ -306,6 +306,9 @@ def test_real_time_wait_spins_only_around_the_expected_sample(cfg: Config) -> No
 
 
 def test_config_key_parses_and_rejects_garbage(raw_cfg: dict) -> None:  # type: ignore[type-arg]
+    # the shipped config is locked to the IMU; a config without the key keeps the fixed grid
+    assert parse_config(raw_cfg).loop.imu_trigger is True
+    del raw_cfg["loop"]["imu_trigger"]
     assert parse_config(raw_cfg).loop.imu_trigger is False
     raw_cfg["loop"]["imu_trigger"] = True
     raw_cfg["loop"]["imu_trigger_poll_us"] = 25
