@@ -700,6 +700,16 @@ def _shift_frames(frames: list[CanFrame], d_ns: int) -> list[CanFrame]:
     return [dataclasses.replace(f, t_ns=f.t_ns - d_ns) for f in frames]
 
 
+def _offset_wrong(first_ns: int, last_ns: int, lo_ns: int, hi_ns: int) -> bool:
+    """A log (in time order) whose clock offset cannot be the telemetry's: its first line is more
+    than :data:`CLOCK_MISMATCH_NS` away, or every line lies outside the telemetry's span ±
+    :data:`TIMELINE_MARGIN_NS` (dropping them would leave nothing: a meta.json from a flight a few
+    seconds apart)."""
+    if not lo_ns - CLOCK_MISMATCH_NS <= first_ns <= hi_ns + CLOCK_MISMATCH_NS:
+        return True
+    return first_ns > hi_ns + TIMELINE_MARGIN_NS or last_ns < lo_ns - TIMELINE_MARGIN_NS
+
+
 def clean_timeline(log: FlightLog) -> None:
     """Drop CAN / MAVLink lines out of time order; when the telemetry gives the flight's time span,
     realign a log whose clock offset is obviously wrong (meta.json missing or from another flight)
@@ -712,19 +722,19 @@ def clean_timeline(log: FlightLog) -> None:
     if not ts:
         return
     lo, hi = min(ts), max(ts)
+    a, b = lo - TIMELINE_MARGIN_NS, hi + TIMELINE_MARGIN_NS
     shift: int | None = None
-    if log.frames and not lo - CLOCK_MISMATCH_NS <= log.frames[0].t_ns <= hi + CLOCK_MISMATCH_NS:
+    if log.frames and _offset_wrong(log.frames[0].t_ns, log.frames[-1].t_ns, lo, hi):
         shift = (log.frames[0].t_ns - lo) // 1000 * 1000
         log.frames = _shift_frames(log.frames, shift)
         iss.append(LogIssue(log.can_file, "", f"its times are {shift * 1e-9:.3f} s away from "
                             f"{TELEMETRY_NAME}'s (clock_offset_ns in {META_NAME} missing or from another "
                             "flight): aligned its first frame to the first telemetry row"))
-    if log.mavlink and not lo - CLOCK_MISMATCH_NS <= log.mavlink[0].t_ns <= hi + CLOCK_MISMATCH_NS:
+    if log.mavlink and _offset_wrong(log.mavlink[0].t_ns, log.mavlink[-1].t_ns, lo, hi):
         d = shift if shift is not None else (log.mavlink[0].t_ns - lo) // 1000 * 1000
         log.mavlink = [dataclasses.replace(m, t_ns=m.t_ns - d) for m in log.mavlink]
         iss.append(LogIssue(TLOG_NAME, "", f"its times are {d * 1e-9:.3f} s away from {TELEMETRY_NAME}'s: "
                             "shifted by that much"))
-    a, b = lo - TIMELINE_MARGIN_NS, hi + TIMELINE_MARGIN_NS
     out = [f for f in log.frames if not a <= f.t_ns <= b]
     for f in out:
         iss.append(LogIssue(log.can_file, f"line {f.line}", f"time {f.t_ns * 1e-9:.6f} s is outside the "

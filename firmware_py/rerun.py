@@ -246,6 +246,11 @@ def _is_torque_frame(ident: int, data: bytes, motors: TorqueFrames, bus: str) ->
     return motors.is_torque(bus, ident, data)
 
 
+def floor_us(t_ns: int) -> int:
+    """``t_ns`` as can.log and mavlink.tlog store it: floored to the whole µs."""
+    return t_ns - t_ns % 1000
+
+
 # The cycle grid goes past the last recorded cycle by at most this much (the shutdown frames).
 MAX_TAIL_NS = 1_000_000_000
 
@@ -387,13 +392,14 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
                      "each recorded frame lost that way counts as one mismatch")
     compare_until = len(times)            # cycle windows k < compare_until are compared
     can_end = max((f.t_ns for f in log.frames), default=None)
-    if can_end is not None and len(times) > 1 and can_end < times[-1]:
-        kend = bisect.bisect_right(times, can_end) - 1
+    if can_end is not None and len(times) > 1 and can_end < floor_us(times[-1]):
+        kend = bisect.bisect_right([floor_us(t) for t in times], can_end) - 1
         times = times[:kend + 1]
         compare_until = kend
         notes.append(f"can.log ends in cycle {kend} (cut short?) while the telemetry goes on: re-ran cycles "
                      f"0..{kend}, compared 0..{kend - 1}")
     t0 = _start_ns(log)
+    us_times = [floor_us(t) for t in times]     # can.log stamps are whole µs (candump's format)
 
     rx_by_bus: dict[str, list[CanFrame]] = {}
     fail_by_bus: dict[str, list[CanFrame]] = {}
@@ -431,11 +437,10 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
                 _apply(fw, cmd0)
                 commands.append({"cycle": 0, "command": cmd0})
         for k, t in enumerate(times):
-            limit = times[k + 1] if k + 1 < len(times) else _NEVER
             for b in buses.values():
-                b.start_ns = t
-                b.limit_ns = limit
-            transport.limit_ns = limit
+                b.start_ns = us_times[k]
+                b.limit_ns = us_times[k + 1] if k + 1 < len(times) else _NEVER
+            transport.limit_ns = t + 1      # MAVLink stamped up to T_k: read by this step or the wait before it
             if k > 0 and k < len(rec_states):
                 cmd = _inferred_command(rec_states[k - 1], rec_states[k])
                 if cmd is not None:
@@ -444,7 +449,7 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
             clock.sleep_until(t)
             fw.step()
         # Frames recorded after the last cycle's own torque frames: the shutdown's zero torque.
-        last = times[-1]
+        last = us_times[-1]
         rec_last = sum(1 for f in tx_frames
                        if f.t_ns >= last and _is_torque_frame(f.arbitration_id, f.data, motors, f.bus))
         run_last = sum(1 for b in buses.values() for (t, i, d) in b.sent
@@ -461,7 +466,7 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
 
     # ---- compare per cycle window, per (bus, id), in order
     def window(t_ns: int) -> int:
-        return bisect.bisect_right(times, t_ns) - 1   # -1: before the first cycle (start-up)
+        return bisect.bisect_right(us_times, t_ns) - 1   # -1: before the first cycle (start-up)
 
     recorded: dict[tuple[int, str, int], list[CanFrame]] = {}
     other = {"recorded": 0, "rerun": 0, "mismatched": 0}

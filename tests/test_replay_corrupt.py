@@ -102,8 +102,24 @@ def test_meta_json_from_another_flight(copy_of: Callable[[], Path], tmp_path: Pa
     d = copy_of()
     shutil.copy(other / "meta.json", d / "meta.json")
     rc, _out, err = agro("replay", str(d), "--rerun")
-    assert rc in (0, 1) and "Traceback" not in err
+    assert rc in (0, 1) and "Traceback" not in err, err
     assert "from flight" in err                    # named as another flight's metadata
+
+
+@pytest.mark.parametrize("off_s", [-4.0, 3.0, 30.0])
+def test_a_clock_offset_seconds_off_realigns_instead_of_dropping_everything(copy_of: Callable[[], Path],
+                                                                           off_s: float) -> None:
+    """meta.json's clock_offset_ns a few seconds off (another flight's, flown that much earlier or
+    later) puts every CAN and MAVLink line outside the telemetry's span: the logs are realigned to
+    it (named, with the shift) and the re-run still matches, instead of every line being dropped."""
+    d = copy_of()
+    meta = d / "meta.json"
+    doc = json.loads(meta.read_text())
+    doc["clock_offset_ns"] += round(off_s * 1e9)
+    meta.write_text(json.dumps(doc))
+    rc, n, err = mismatches(d)
+    assert (rc, n) == (0, 0), err
+    assert f"{-off_s:.3f} s away from telemetry.csv" in err and "dropped" not in err
 
 
 def test_garbage_before_the_telemetry_header(copy_of: Callable[[], Path]) -> None:
