@@ -21,7 +21,7 @@ from typing import Any
 import cantools
 import pytest
 
-from firmware_py.config import config_to_toml, load_config, load_raw
+from firmware_py.config import load_config
 from hil import netns
 from hil.lockstep import run_lockstep
 from hil.scenario import load_scenario
@@ -50,25 +50,22 @@ def _realtime(*args: str) -> dict[str, Any]:
 
 
 @pytest.fixture(scope="module")
-def triggered_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """config/agro.toml with the IMU-triggered loop: the firmware steps when a sample arrives, so
-    its reaction delay in real time is the wire's (~0.3 ms), not a random phase of its 1 kHz grid
-    (up to 1 ms), which alone moves paper-realistic's time to 1 deg by ~70 ms."""
-    raw = load_raw()
-    raw["loop"]["imu_trigger"] = True
-    p = tmp_path_factory.mktemp("rt") / "robot.toml"
-    p.write_text(config_to_toml(raw), encoding="utf-8")
+def triggered_config() -> Path:
+    """The shipped config/agro.toml, locked to the IMU (``[loop] imu_trigger = true``): the firmware
+    steps when a sample arrives, so its reaction delay in real time is the wire's (~0.3 ms), not a
+    random phase of a 1 kHz grid (up to 1 ms), which alone moves paper-realistic's time to 1 deg by
+    ~70 ms."""
+    p = REPO / "config" / "agro.toml"
+    assert load_config(p).loop.imu_trigger is True
     return p
 
 
 @pytest.fixture(scope="module")
-def ak_triggered_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def ak_triggered_config() -> Path:
     """config/examples/ak-steering.toml (steering joints on CubeMars AK motors, MIT mode, on two
-    buses of their own) with the IMU-triggered loop, as :func:`triggered_config`."""
-    raw = load_raw(REPO / "config" / "examples" / "ak-steering.toml")
-    raw["loop"]["imu_trigger"] = True
-    p = tmp_path_factory.mktemp("rt-ak") / "robot.toml"
-    p.write_text(config_to_toml(raw), encoding="utf-8")
+    buses of their own), locked to the IMU like the shipped config."""
+    p = REPO / "config" / "examples" / "ak-steering.toml"
+    assert load_config(p).loop.imu_trigger is True
     return p
 
 
