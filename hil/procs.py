@@ -315,11 +315,11 @@ def plant_main(cfg: Config, sc: Scenario, t_start_ns: int, duration_s: float, se
         barrier.wait(timeout=30)
         n = math.ceil(duration_s * 1e9 / period)
         late = 0
-        k_stop = 1 << 62
+        k_stop: int | None = None        # set once the firmware is done
         k = -1
-        while k < k_stop:
+        while k_stop is None or k < k_stop:
             k += 1
-            if fw_done.is_set() and k_stop == 1 << 62:
+            if k_stop is None and fw_done.is_set():
                 k_stop = k + 200       # 200 ms more: the firmware's last frames, then stop
             if k > 20 * n + 60_000:
                 raise TimeoutError("plant: the firmware process never finished")
@@ -371,10 +371,10 @@ def imu_main(cfg: Config, sc: Scenario, t_start_ns: int, duration_s: float, seed
         rates = [0.0, 0.0, 0.0]
         sf = [0.0, 0.0, 0.0]
         k = -1
-        k_stop = 1 << 62
-        while k < k_stop:
+        k_stop: int | None = None
+        while k_stop is None or k < k_stop:
             k += 1
-            if fw_done.is_set() and k_stop == 1 << 62:
+            if k_stop is None and fw_done.is_set():
                 k_stop = k + 100
             t_k = k * period
             clock.sleep_until(t_start_ns + t_k)
