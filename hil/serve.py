@@ -105,6 +105,7 @@ class ServeOptions:
     repeat: int = 1
     record: bool = False
     realtime: bool = True                   # SCHED_FIFO + no collector pauses (False: in-process tests)
+    watchdog_ms: float = 100.0              # the simulated ODrives' watchdog (0 = off)
 
 
 def select_nodes(cfg: Config, only: Sequence[str], skip: Sequence[str]) -> tuple[str, ...]:
@@ -301,7 +302,8 @@ class Server:
         except BaseException:
             self.close()
             raise
-        self.rig = MotorRig(cfg, sc, dict(self.buses), dict(self.buses), seed=opts.seed)
+        self.rig = MotorRig(cfg, sc, dict(self.buses), dict(self.buses), seed=opts.seed,
+                            watchdog_ms=opts.watchdog_ms)
         self.zero_nm = zero_torque_nm(cfg)
         self._fds: list[int] = []
         try:

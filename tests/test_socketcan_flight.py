@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import itertools
 import json
 import os
 import queue
@@ -49,6 +50,7 @@ AGRO = str(Path(sys.executable).parent / "agro")
 RCVBUF = str(8 << 20)                  # candump's receive buffer (root: SO_RCVBUFFORCE)
 FLOOD_FRAMES = 2000                    # far more than a default receive buffer holds (~300 frames)
 SENTINEL_ID = 0x7FF                    # passes none of the drivers' filters
+DRIVE_WATCHDOG_MS = 5000.0             # agro hil serve --watchdog-ms: the loosened can.heartbeat_timeout_ms
 PROC_TIMEOUT_S = 240.0                 # safety limits only: nothing here is timed
 
 
@@ -77,6 +79,12 @@ def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
     out["loop"]["overrun_fault_count"] = 100000
     out["loop"]["sched_priority"] = 0
     out["loop"]["cpu_affinity"] = []
+    out["control"]["rate_hz"] = 100.0
+    out["imu"]["attitude_rate_hz"] = 100.0
+    out["imu"]["accel_rate_hz"] = 100.0
+    out["can"]["feedback_rate_hz"] = 20.0
+    out["can"]["heartbeat_rate_hz"] = 20.0
+    out["imu"]["seq_gap_fault"] = 1000
     return out
 
 
@@ -149,14 +157,16 @@ class _Lines:
             self.lines.append(line.rstrip("\n"))
             self._q.put(line)
 
-    def wait_for(self, pattern: str, timeout_s: float = PROC_TIMEOUT_S) -> re.Match[str]:
+    def wait_for(self, pattern: str, timeout_s: float = PROC_TIMEOUT_S, start: int = 0,
+                 accept: Callable[[re.Match[str]], bool] | None = None) -> re.Match[str]:
+        """The first line from index ``start`` on that matches ``pattern`` (and ``accept``)."""
         rx = re.compile(pattern)
-        seen = 0
+        seen = start
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             for line in self.lines[seen:]:
                 m = rx.search(line)
-                if m:
+                if m and (accept is None or accept(m)):
                     return m
             seen = len(self.lines)
             with contextlib.suppress(queue.Empty):
@@ -274,10 +284,6 @@ def _axis_state(data: bytes) -> int:
 
 @pytest.mark.socketcan
 @pytest.mark.skipif(sys.platform != "linux", reason="SocketCAN is Linux only")
-@pytest.mark.skipif(os.environ.get("AGRO_VCAN_EMULATED") == "1",
-                    reason="a served real-time flight needs a machine that keeps 1 kHz: under the VM's TCG "
-                           "emulation serve's ticks ran up to 15 s late and the simulated drives' 100 ms "
-                           "watchdog expired; runs on a kernel with native vcan0/vcan1")
 def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Path) -> None:
     import can
 
@@ -295,7 +301,8 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
     assert "duration_ms = 0.0" in scenario.read_text()
 
     serve = subprocess.Popen([AGRO, "hil", "serve", "--config", str(flight_config), "--scenario",
-                              str(scenario), "--json", "--wait", str(PROC_TIMEOUT_S / 2)],
+                              str(scenario), "--json", "--wait", str(PROC_TIMEOUT_S / 2),
+                              "--watchdog-ms", str(DRIVE_WATCHDOG_MS)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
                              preexec_fn=_other_cpu())
     _note("serve started")
@@ -339,9 +346,13 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
         finally:
             control.shutdown()
         assert control_drops is not None and 0 < control_drops < FLOOD_FRAMES, control_drops
+        resumed_at = len(fw_out.lines)
         fw.send_signal(signal.SIGCONT)
         _note(f"flood sent, control socket dropped {control_drops}")
-        m = fw_out.wait_for(r"rx_dropped (\d+) \(can0 (\d+), can1 (\d+)\)")
+        # a status line after SIGCONT reports the flood (the firmware's socket lost at least what the
+        # never-read control socket lost); one already formatted when SIGSTOP hit may come first
+        m = fw_out.wait_for(r"rx_dropped (\d+) \(can0 (\d+), can1 (\d+)\)", start=resumed_at,
+                            accept=lambda m: int(m.group(2)) >= control_drops)
         status_can0 = int(m.group(2))
         assert control_drops <= status_can0 <= FLOOD_FRAMES, (control_drops, status_can0)
 
@@ -377,6 +388,10 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
         # torque frames for every axis, non-zero ones while flying
         torques = [(t, n, _torque(d)) for t, n, c, d in fr if c == cs.Cmd.SET_INPUT_TORQUE]
         assert {n for _t, n, _q in torques} == set(ids), bus
+        gaps = [b - a for n in ids for a, b in itertools.pairwise([t for t, m, _q in torques
+                                                                  if m == n and t < t_flight_end_ns])]
+        _note(f"{bus}: largest gap between one axis' torque frames up to the end of the flight "
+              f"{max(gaps, default=0) / 1e6:.0f} ms (a figure, not checked)")
         assert any(q != 0.0 for t, _n, q in torques if t < t_flight_end_ns), f"{bus}: never a torque"
         # FAULT: after the flight (IMU gone) every torque command is zero, up to the stop
         after = [q for t, _n, q in torques if t > t_flight_end_ns]

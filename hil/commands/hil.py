@@ -92,6 +92,16 @@ def _wait_s(text: str) -> float:
     return v
 
 
+def _watchdog_ms(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not (0.0 <= v <= 3_600_000.0):
+        raise argparse.ArgumentTypeError(f"expected milliseconds in [0, 3600000] (0 = off), found {text!r}")
+    return v
+
+
 def register_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("serve", help="the simulated robot as a real-time service for the real agro run",
                        description="Serve the simulated robot on the config's own [[can.bus]] URIs (the "
@@ -114,6 +124,9 @@ def register_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
                    help="leave these motors (comma-separated names) to real hardware on the bus")
     p.add_argument("--repeat", type=_positive_int, default=1, metavar="N",
                    help="fly N throws back to back, each judged (default 1)")
+    p.add_argument("--watchdog-ms", type=_watchdog_ms, default=100.0, metavar="MS",
+                   help="the simulated ODrives' watchdog (axis.config.watchdog_timeout): in closed loop, "
+                        "no Set_Input_Torque for MS → WATCHDOG_TIMER_EXPIRED; 0 = off (default 100)")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object (agro hil --json keys + throws)")
     p.add_argument("--record", metavar="DIR", help="write every CAN frame either side sent (candump -l "
@@ -146,7 +159,7 @@ def run_serve(args: argparse.Namespace) -> int:
                        bus_names=tuple(b.name for b in cfg.can.buses))
     opts = ServeOptions(seed=args.seed, wait_s=args.wait, mavlink_url=args.mavlink,
                         only_nodes=args.only_nodes, skip_nodes=args.skip_nodes, repeat=args.repeat,
-                        record=bool(args.record))
+                        record=bool(args.record), watchdog_ms=args.watchdog_ms)
 
     def on_flown(n: int) -> None:       # inside serve's loop: one line, nothing computed
         print(f"agro hil serve: throw {n} of {args.repeat} flown", file=sys.stderr, flush=True)
