@@ -163,6 +163,58 @@ def test_serve_cli_bad_arguments_one_line(tmp_path: Path, args: list[str], needl
     assert "Traceback" not in p.stderr
 
 
+@pytest.mark.parametrize(("flag", "expires_ms"), [
+    ([], 100.0),                                   # the default: an ODrive's watchdog as before
+    (["--watchdog-ms", "250"], 250.0),
+    (["--watchdog-ms", "0"], None),                # off
+])
+def test_serve_watchdog_ms_reaches_the_simulated_drives(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                        flag: list[str], expires_ms: float | None) -> None:
+    """Through the CLI: an axis commanded to closed loop and then sent no torque expires
+    (WATCHDOG_TIMER_EXPIRED, IDLE) after exactly --watchdog-ms of the drive's clock, never with 0."""
+    from firmware_py.cli import main
+
+    path, chans = _virtual_config(tmp_path, _free_udp_port())
+    seen: dict[str, Any] = {}
+
+    def probe(self: Server) -> list[Any]:          # instead of the real-time loop, with the buses open
+        node = next(m.node_id for m in self.cfg.motors if m.bus == "can0")
+        sim = self.rig.sims["can0"]
+        i = sim.node_ids.index(node)
+        with can.Bus(interface="virtual", channel=chans["can0"]) as host:
+            host.send(can.Message(arbitration_id=cs.arbitration_id(node, cs.Cmd.SET_AXIS_STATE),
+                                  data=cs.encode_axis_state(cs.AxisState.CLOSED_LOOP_CONTROL),
+                                  is_extended_id=False))
+            sim.process(1_000_000)                 # the request arrives at t = 1 ms
+        states = []
+        for t_ms in (1.0, 1.0 + (expires_ms or 100.0) - 1.0, 1.0 + (expires_ms or 100.0) + 1.0, 60_000.0):
+            sim.process(round(t_ms * 1e6))
+            states.append((sim.axis_state(i), sim.axes[i].axis_error))
+        seen["states"] = states
+        return []
+
+    monkeypatch.setattr(Server, "run", probe)
+    rc = main(["hil", "serve", "--config", str(path), "--wait", "1", *flag])
+    assert rc == 1                                  # no throw flown: nothing met the outcome
+    cl, idle = int(cs.AxisState.CLOSED_LOOP_CONTROL), int(cs.AxisState.IDLE)
+    expired = (idle, int(cs.AxisError.WATCHDOG_TIMER_EXPIRED))
+    if expires_ms is None:
+        assert seen["states"] == [(cl, 0)] * 4
+    else:
+        assert seen["states"] == [(cl, 0), (cl, 0), expired, expired]
+
+
+@pytest.mark.parametrize("value", ["-1", "abc", "nan", "1e9"])
+def test_serve_watchdog_ms_bad_value_one_line(tmp_path: Path, value: str) -> None:
+    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    p = subprocess.run([AGRO, "hil", "serve", "--config", str(path), "--wait", "0.2", "--watchdog-ms", value],
+                       capture_output=True, text=True, timeout=60, check=False, cwd=REPO)
+    assert p.returncode == 2
+    assert p.stderr.strip().splitlines() == [
+        f"agro hil serve: error: argument --watchdog-ms: expected milliseconds in [0, 3600000] (0 = off), "
+        f"found {value!r}"]
+
+
 # ------------------------------------------------------------------- the runner ---
 def test_runner_config_moves_the_endpoints_and_applies_the_scenario() -> None:
     raw = load_raw()
