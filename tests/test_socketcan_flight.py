@@ -4,7 +4,8 @@ One flight (marked ``socketcan``, run by ``make vcan-test``): ``agro hil serve``
 two subprocesses of the installed CLI, on vcan0/vcan1 with the config of
 :func:`slow_machine_config`, while ``candump -L`` (an independent reader, C, keeps up under
 emulation) records both buses. The scenario is ``imu-dropout`` with the dropout lasting to the
-end of the throw, so the IMU stops mid-air for longer than the loosened ``imu.max_age_ms``.
+end of the throw, so the IMU stops mid-air for longer than the loosened ``imu.max_age_ms``;
+serve's simulated drives run with ``--watchdog-ms`` :data:`DRIVE_WATCHDOG_MS`.
 Checked from the candump file and the firmware's own lines, never from timings:
 
 - agro run's sockets carry its drivers' kernel receive filters (``/proc/net/can/rcvlist_fil``);
@@ -63,11 +64,25 @@ def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
     """``raw`` (the TOML document of config/agro.toml) for a flight on vcan under TCG emulation.
 
     The buses become socketcan:vcan0 / vcan1 (same bus names, so motors stay mapped) and the limits
-    that assume a real-time 1 kHz machine are loosened, because an emulated guest is late by
-    milliseconds (1 kHz loop lateness p99 0.5-2.2 ms, max ~8 ms):
+    that assume a real-time 1 kHz machine are loosened. Measured in the VM: Python work per 1 ms
+    tick exceeds the period (serve's ticks fell up to 15 s behind at 1 kHz); at 100 Hz serve's
+    tick takes up to ~27 ms, runs up to ~60 ms late and catches up, and one axis' torque frames
+    come up to ~370 ms apart (the drives' 100 ms watchdog would expire; serve gets
+    ``--watchdog-ms``, :data:`DRIVE_WATCHDOG_MS`).
 
+    - ``control.rate_hz`` 1000 → 100 (the lowest allowed, RATE_HZ_RANGE): serve runs at the
+      config's rate too, and at 1 kHz neither side keeps up under emulation;
+    - ``imu.attitude_rate_hz`` / ``imu.accel_rate_hz`` 1000 → 100: one sample per cycle, a fifth of
+      the MAVLink parsing on both sides;
+    - ``can.feedback_rate_hz`` / ``can.heartbeat_rate_hz`` 100 → 20: python-can's socketcan receive
+      costs ~0.5 ms per frame under TCG; 8 drives at 100 + 100 Hz were 1 600 frames/s per side,
+      most of a vCPU (the firmware's sockets lost ~19 000 frames per bus);
     - ``can.heartbeat_timeout_ms`` 50 → 5000: feedback frames arrive in bursts, seconds apart at worst;
     - ``imu.max_age_ms`` 5 → 200: an IMU sample is "old" after a scheduling hiccup, not a fault;
+    - ``imu.seq_gap_fault`` 20 → 1000: the IMU's stop is a hole of ``max_age_ms`` in a 200 msg/s
+      stream (40 messages at 200 ms); when the autopilot's 1 Hz HEARTBEAT lands in that hole its
+      sequence jump is a loss burst over 20, and the firmware reported IMU_INVALID (seq gap) before
+      IMU_STALE. Above any gap of this flight, so the stop shows as staleness, the check tested;
     - ``loop.overrun_fault_count`` 10 → 100000: missed deadlines are the emulator's, not the law's;
     - ``loop.sched_priority`` 0 and ``loop.cpu_affinity`` []: no SCHED_FIFO / pinning in the guest.
     """
@@ -96,6 +111,9 @@ def test_slow_machine_config_keeps_motors_mapped(raw_cfg: dict[str, Any]) -> Non
     assert raw_cfg["can"]["bus"][0]["uri"] == "socketcan:can0"      # the input is not modified
     cfg = parse_config(slow, "slow")                                  # the loosened values validate
     assert cfg.can.heartbeat_timeout_ms == 5000.0 and cfg.imu.max_age_ms == 200.0
+    assert cfg.control.rate_hz == 100.0 == cfg.imu.attitude_rate_hz == cfg.imu.accel_rate_hz
+    assert cfg.can.feedback_rate_hz == 20.0 == cfg.can.heartbeat_rate_hz
+    assert cfg.imu.seq_gap_fault == 1000
 
 
 # ------------------------------------------------------- rx_dropped reporting (host) ---

@@ -3,8 +3,8 @@
     agro hil --scenario paper --controller bs --mode lockstep [--json] [--plot F.png] [--record DIR]
     agro hil --list
     agro hil serve --config FILE [--scenario NAME] [--seed N] [--wait S] [--mavlink URL]
-                   [--only-nodes NAMES | --skip-nodes NAMES] [--repeat N] [--json] [--record DIR]
-                   [--plot FILE.png]
+                   [--only-nodes NAMES | --skip-nodes NAMES] [--repeat N] [--watchdog-ms MS] [--json]
+                   [--record DIR] [--plot FILE.png]
 
 ``agro hil serve`` is the simulated robot as a real-time service on the config's own CAN buses
 and MAVLink link (:mod:`hil.serve`, docs/hil-serve.md); the real ``agro run`` flies against it.
