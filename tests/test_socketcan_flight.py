@@ -52,6 +52,7 @@ RCVBUF = str(8 << 20)                  # candump's receive buffer (root: SO_RCVB
 FLOOD_FRAMES = 2000                    # far more than a default receive buffer holds (~300 frames)
 SENTINEL_ID = 0x7FF                    # passes none of the drivers' filters
 DRIVE_WATCHDOG_MS = 5000.0             # agro hil serve --watchdog-ms: the loosened can.heartbeat_timeout_ms
+DROPS_RX = re.compile(r"rx_dropped \d+ \(can0 (\d+), can1 (\d+)\)")
 PROC_TIMEOUT_S = 240.0                 # safety limits only: nothing here is timed
 
 
@@ -345,6 +346,9 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
 
         # receive overflow: stop the firmware, flood its can0 socket with frames its filter passes
         pid = fw.pid
+        # the count is cumulative since the socket opened (frames lost while agro run started up)
+        before = [int(m.group(1)) for ln in fw_out.lines if (m := DROPS_RX.search(ln))]
+        drops_before = before[-1] if before else 0
         fw.send_signal(signal.SIGSTOP)
         deadline = time.monotonic() + PROC_TIMEOUT_S
         while _process_state(pid) != "T" and time.monotonic() < deadline:
@@ -372,7 +376,8 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
         m = fw_out.wait_for(r"rx_dropped (\d+) \(can0 (\d+), can1 (\d+)\)", start=resumed_at,
                             accept=lambda m: int(m.group(2)) >= control_drops)
         status_can0 = int(m.group(2))
-        assert control_drops <= status_can0 <= FLOOD_FRAMES, (control_drops, status_can0)
+        assert control_drops <= status_can0 <= drops_before + FLOOD_FRAMES, (control_drops, status_can0,
+                                                                            drops_before)
 
         _note(f"status line: {m.group(0)}")
         t_stop_ns = time.time_ns()
