@@ -52,6 +52,7 @@ RCVBUF = str(8 << 20)                  # candump's receive buffer (root: SO_RCVB
 FLOOD_FRAMES = 2000                    # far more than a default receive buffer holds (~300 frames)
 SENTINEL_ID = 0x7FF                    # passes none of the drivers' filters
 DRIVE_WATCHDOG_MS = 5000.0             # agro hil serve --watchdog-ms: the loosened can.heartbeat_timeout_ms
+RELEASE_S = 2.0                        # the scenario's hold before release: the firmware arms meanwhile
 DROPS_RX = re.compile(r"rx_dropped \d+ \(can0 (\d+), can1 (\d+)\)")
 PROC_TIMEOUT_S = 240.0                 # safety limits only: nothing here is timed
 
@@ -315,9 +316,15 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
         nodes.setdefault(m.bus, []).append(m.node_id)
     assert sorted(nodes) == ["can0", "can1"]
     scenario = tmp_path / "imu-stops.toml"
+    # the IMU stops 100 ms after release, for good (duration 0: to the end); the robot is held still
+    # RELEASE_S before release (stock 0.05 s): serve throws a fixed time after it saw every axis
+    # in closed loop, and the emulated firmware, slower to confirm its drives and steering
+    # feedback, once armed only after the release and never flew
     scenario.write_text((REPO / "hil" / "scenarios" / "imu-dropout.toml").read_text()
-                        .replace("duration_ms = 100.0", "duration_ms = 0.0"))      # 0: to the end
-    assert "duration_ms = 0.0" in scenario.read_text()
+                        .replace("duration_ms = 100.0", "duration_ms = 0.0")
+                        .replace("[throw]\n", f"[throw]\nrelease_s = {RELEASE_S}\n"))
+    text = scenario.read_text()
+    assert "duration_ms = 0.0" in text and f"release_s = {RELEASE_S}" in text
 
     serve = subprocess.Popen([AGRO, "hil", "serve", "--config", str(flight_config), "--scenario",
                               str(scenario), "--json", "--wait", str(PROC_TIMEOUT_S / 2),
