@@ -68,8 +68,8 @@ def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
     The buses become socketcan:vcan0 / vcan1 (same bus names, so motors stay mapped) and the limits
     that assume a real-time 1 kHz machine are loosened. Measured in the VM: Python work per 1 ms
     tick exceeds the period (serve's ticks fell up to 15 s behind at 1 kHz); at 100 Hz serve's
-    tick takes up to ~27 ms, runs up to ~60 ms late and catches up, and one axis' torque frames
-    come up to ~370 ms apart (the drives' 100 ms watchdog would expire; serve gets
+    tick takes up to ~31 ms, runs up to ~75 ms late and catches up, and one axis' torque frames
+    came up to ~630 ms apart (the drives' 100 ms watchdog would expire; serve gets
     ``--watchdog-ms``, :data:`DRIVE_WATCHDOG_MS`).
 
     - ``control.rate_hz`` 1000 → 100 (the lowest allowed, RATE_HZ_RANGE): serve runs at the
