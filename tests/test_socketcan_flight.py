@@ -69,7 +69,7 @@ def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
     that assume a real-time 1 kHz machine are loosened. Measured in the VM: Python work per 1 ms
     tick exceeds the period (serve's ticks fell up to 15 s behind at 1 kHz); at 100 Hz serve's
     tick takes up to ~31 ms, runs up to ~75 ms late and catches up, and one axis' torque frames
-    came up to ~630 ms apart (the drives' 100 ms watchdog would expire; serve gets
+    came up to ~750 ms apart (the drives' 100 ms watchdog would expire; serve gets
     ``--watchdog-ms``, :data:`DRIVE_WATCHDOG_MS`).
 
     - ``control.rate_hz`` 1000 → 100 (the lowest allowed, RATE_HZ_RANGE): serve runs at the
