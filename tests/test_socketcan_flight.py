@@ -4,7 +4,8 @@ One flight (marked ``socketcan``, run by ``make vcan-test``): ``agro hil serve``
 two subprocesses of the installed CLI, on vcan0/vcan1 with the config of
 :func:`slow_machine_config`, while ``candump -L`` (an independent reader, C, keeps up under
 emulation) records both buses. The scenario is ``imu-dropout`` with the dropout lasting to the
-end of the throw, so the IMU stops mid-air for longer than the loosened ``imu.max_age_ms``.
+end of the throw, so the IMU stops mid-air for longer than the loosened ``imu.max_age_ms``;
+serve's simulated drives run with ``--watchdog-ms`` :data:`DRIVE_WATCHDOG_MS`.
 Checked from the candump file and the firmware's own lines, never from timings:
 
 - agro run's sockets carry its drivers' kernel receive filters (``/proc/net/can/rcvlist_fil``);
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import itertools
 import json
 import os
 import queue
@@ -49,6 +51,9 @@ AGRO = str(Path(sys.executable).parent / "agro")
 RCVBUF = str(8 << 20)                  # candump's receive buffer (root: SO_RCVBUFFORCE)
 FLOOD_FRAMES = 2000                    # far more than a default receive buffer holds (~300 frames)
 SENTINEL_ID = 0x7FF                    # passes none of the drivers' filters
+DRIVE_WATCHDOG_MS = 5000.0             # agro hil serve --watchdog-ms: the loosened can.heartbeat_timeout_ms
+RELEASE_S = 2.0                        # the scenario's hold before release: the firmware arms meanwhile
+DROPS_RX = re.compile(r"rx_dropped \d+ \(can0 (\d+), can1 (\d+)\)")
 PROC_TIMEOUT_S = 240.0                 # safety limits only: nothing here is timed
 
 
@@ -61,11 +66,25 @@ def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
     """``raw`` (the TOML document of config/agro.toml) for a flight on vcan under TCG emulation.
 
     The buses become socketcan:vcan0 / vcan1 (same bus names, so motors stay mapped) and the limits
-    that assume a real-time 1 kHz machine are loosened, because an emulated guest is late by
-    milliseconds (1 kHz loop lateness p99 0.5-2.2 ms, max ~8 ms):
+    that assume a real-time 1 kHz machine are loosened. Measured in the VM: Python work per 1 ms
+    tick exceeds the period (serve's ticks fell up to 15 s behind at 1 kHz); at 100 Hz serve's
+    tick takes up to ~31 ms, runs up to ~75 ms late and catches up, and one axis' torque frames
+    came up to ~750 ms apart (the drives' 100 ms watchdog would expire; serve gets
+    ``--watchdog-ms``, :data:`DRIVE_WATCHDOG_MS`).
 
+    - ``control.rate_hz`` 1000 → 100 (the lowest allowed, RATE_HZ_RANGE): serve runs at the
+      config's rate too, and at 1 kHz neither side keeps up under emulation;
+    - ``imu.attitude_rate_hz`` / ``imu.accel_rate_hz`` 1000 → 100: one sample per cycle, a fifth of
+      the MAVLink parsing on both sides;
+    - ``can.feedback_rate_hz`` / ``can.heartbeat_rate_hz`` 100 → 20: python-can's socketcan receive
+      costs ~0.5 ms per frame under TCG; 8 drives at 100 + 100 Hz were 1 600 frames/s per side,
+      most of a vCPU (the firmware's sockets lost ~19 000 frames per bus);
     - ``can.heartbeat_timeout_ms`` 50 → 5000: feedback frames arrive in bursts, seconds apart at worst;
     - ``imu.max_age_ms`` 5 → 200: an IMU sample is "old" after a scheduling hiccup, not a fault;
+    - ``imu.seq_gap_fault`` 20 → 1000: the IMU's stop is a hole of ``max_age_ms`` in a 200 msg/s
+      stream (40 messages at 200 ms); when the autopilot's 1 Hz HEARTBEAT lands in that hole its
+      sequence jump is a loss burst over 20, and the firmware reported IMU_INVALID (seq gap) before
+      IMU_STALE. Above any gap of this flight, so the stop shows as staleness, the check tested;
     - ``loop.overrun_fault_count`` 10 → 100000: missed deadlines are the emulator's, not the law's;
     - ``loop.sched_priority`` 0 and ``loop.cpu_affinity`` []: no SCHED_FIFO / pinning in the guest.
     """
@@ -77,6 +96,12 @@ def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
     out["loop"]["overrun_fault_count"] = 100000
     out["loop"]["sched_priority"] = 0
     out["loop"]["cpu_affinity"] = []
+    out["control"]["rate_hz"] = 100.0
+    out["imu"]["attitude_rate_hz"] = 100.0
+    out["imu"]["accel_rate_hz"] = 100.0
+    out["can"]["feedback_rate_hz"] = 20.0
+    out["can"]["heartbeat_rate_hz"] = 20.0
+    out["imu"]["seq_gap_fault"] = 1000
     return out
 
 
@@ -88,6 +113,9 @@ def test_slow_machine_config_keeps_motors_mapped(raw_cfg: dict[str, Any]) -> Non
     assert raw_cfg["can"]["bus"][0]["uri"] == "socketcan:can0"      # the input is not modified
     cfg = parse_config(slow, "slow")                                  # the loosened values validate
     assert cfg.can.heartbeat_timeout_ms == 5000.0 and cfg.imu.max_age_ms == 200.0
+    assert cfg.control.rate_hz == 100.0 == cfg.imu.attitude_rate_hz == cfg.imu.accel_rate_hz
+    assert cfg.can.feedback_rate_hz == 20.0 == cfg.can.heartbeat_rate_hz
+    assert cfg.imu.seq_gap_fault == 1000
 
 
 # ------------------------------------------------------- rx_dropped reporting (host) ---
@@ -149,14 +177,16 @@ class _Lines:
             self.lines.append(line.rstrip("\n"))
             self._q.put(line)
 
-    def wait_for(self, pattern: str, timeout_s: float = PROC_TIMEOUT_S) -> re.Match[str]:
+    def wait_for(self, pattern: str, timeout_s: float = PROC_TIMEOUT_S, start: int = 0,
+                 accept: Callable[[re.Match[str]], bool] | None = None) -> re.Match[str]:
+        """The first line from index ``start`` on that matches ``pattern`` (and ``accept``)."""
         rx = re.compile(pattern)
-        seen = 0
+        seen = start
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             for line in self.lines[seen:]:
                 m = rx.search(line)
-                if m:
+                if m and (accept is None or accept(m)):
                     return m
             seen = len(self.lines)
             with contextlib.suppress(queue.Empty):
@@ -274,10 +304,6 @@ def _axis_state(data: bytes) -> int:
 
 @pytest.mark.socketcan
 @pytest.mark.skipif(sys.platform != "linux", reason="SocketCAN is Linux only")
-@pytest.mark.skipif(os.environ.get("AGRO_VCAN_EMULATED") == "1",
-                    reason="a served real-time flight needs a machine that keeps 1 kHz: under the VM's TCG "
-                           "emulation serve's ticks ran up to 15 s late and the simulated drives' 100 ms "
-                           "watchdog expired; runs on a kernel with native vcan0/vcan1")
 def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Path) -> None:
     import can
 
@@ -290,12 +316,19 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
         nodes.setdefault(m.bus, []).append(m.node_id)
     assert sorted(nodes) == ["can0", "can1"]
     scenario = tmp_path / "imu-stops.toml"
+    # the IMU stops 100 ms after release, for good (duration 0: to the end); the robot is held still
+    # RELEASE_S before release (stock 0.05 s): serve throws a fixed time after it saw every axis
+    # in closed loop, and the emulated firmware, slower to confirm its drives and steering
+    # feedback, once armed only after the release and never flew
     scenario.write_text((REPO / "hil" / "scenarios" / "imu-dropout.toml").read_text()
-                        .replace("duration_ms = 100.0", "duration_ms = 0.0"))      # 0: to the end
-    assert "duration_ms = 0.0" in scenario.read_text()
+                        .replace("duration_ms = 100.0", "duration_ms = 0.0")
+                        .replace("[throw]\n", f"[throw]\nrelease_s = {RELEASE_S}\n"))
+    text = scenario.read_text()
+    assert "duration_ms = 0.0" in text and f"release_s = {RELEASE_S}" in text
 
     serve = subprocess.Popen([AGRO, "hil", "serve", "--config", str(flight_config), "--scenario",
-                              str(scenario), "--json", "--wait", str(PROC_TIMEOUT_S / 2)],
+                              str(scenario), "--json", "--wait", str(PROC_TIMEOUT_S / 2),
+                              "--watchdog-ms", str(DRIVE_WATCHDOG_MS)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
                              preexec_fn=_other_cpu())
     _note("serve started")
@@ -320,6 +353,9 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
 
         # receive overflow: stop the firmware, flood its can0 socket with frames its filter passes
         pid = fw.pid
+        # the count is cumulative since the socket opened (frames lost while agro run started up)
+        before = [int(m.group(1)) for ln in fw_out.lines if (m := DROPS_RX.search(ln))]
+        drops_before = before[-1] if before else 0
         fw.send_signal(signal.SIGSTOP)
         deadline = time.monotonic() + PROC_TIMEOUT_S
         while _process_state(pid) != "T" and time.monotonic() < deadline:
@@ -339,11 +375,16 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
         finally:
             control.shutdown()
         assert control_drops is not None and 0 < control_drops < FLOOD_FRAMES, control_drops
+        resumed_at = len(fw_out.lines)
         fw.send_signal(signal.SIGCONT)
         _note(f"flood sent, control socket dropped {control_drops}")
-        m = fw_out.wait_for(r"rx_dropped (\d+) \(can0 (\d+), can1 (\d+)\)")
+        # a status line after SIGCONT reports the flood (the firmware's socket lost at least what the
+        # never-read control socket lost); one already formatted when SIGSTOP hit may come first
+        m = fw_out.wait_for(r"rx_dropped (\d+) \(can0 (\d+), can1 (\d+)\)", start=resumed_at,
+                            accept=lambda m: int(m.group(2)) >= control_drops)
         status_can0 = int(m.group(2))
-        assert control_drops <= status_can0 <= FLOOD_FRAMES, (control_drops, status_can0)
+        assert control_drops <= status_can0 <= drops_before + FLOOD_FRAMES, (control_drops, status_can0,
+                                                                            drops_before)
 
         _note(f"status line: {m.group(0)}")
         t_stop_ns = time.time_ns()
@@ -377,6 +418,10 @@ def test_served_flight_on_vcan(tmp_path: Path, flight_config: Path, candump: Pat
         # torque frames for every axis, non-zero ones while flying
         torques = [(t, n, _torque(d)) for t, n, c, d in fr if c == cs.Cmd.SET_INPUT_TORQUE]
         assert {n for _t, n, _q in torques} == set(ids), bus
+        gaps = [b - a for n in ids for a, b in itertools.pairwise([t for t, m, _q in torques
+                                                                  if m == n and t < t_flight_end_ns])]
+        _note(f"{bus}: largest gap between one axis' torque frames up to the end of the flight "
+              f"{max(gaps, default=0) / 1e6:.0f} ms (a figure, not checked)")
         assert any(q != 0.0 for t, _n, q in torques if t < t_flight_end_ns), f"{bus}: never a torque"
         # FAULT: after the flight (IMU gone) every torque command is zero, up to the stop
         after = [q for t, _n, q in torques if t > t_flight_end_ns]
