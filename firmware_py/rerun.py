@@ -440,7 +440,8 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
             for b in buses.values():
                 b.start_ns = us_times[k]
                 b.limit_ns = us_times[k + 1] if k + 1 < len(times) else _NEVER
-            transport.limit_ns = t + 1      # MAVLink stamped up to T_k: read by this step or the wait before it
+            # MAVLink stamped up to and including T_k: read by this step or by the wait before it
+            transport.limit_ns = t + 1
             if k > 0 and k < len(rec_states):
                 cmd = _inferred_command(rec_states[k - 1], rec_states[k])
                 if cmd is not None:
