@@ -54,6 +54,7 @@ from drivers.bus_wrapper import ForwardingBus
 from drivers.can_bus import open_bus
 from drivers.protocols import TorqueFrames, mit_ranges
 from drivers.specs import MotorConfig
+from drivers.timebase import NEVER_NS
 from firmware_py.clock import MonotonicClock
 from firmware_py.config import Config
 from firmware_py.errors import AgroError
@@ -406,9 +407,9 @@ class Server:
         clock = self.clock
         self._t0 = t0 = clock.now_ns() + period
         wait_ns = round(self.opts.wait_s * 1e9)
-        th: _Throw | None = self._new_throw(0, 1 << 62)
+        th: _Throw | None = self._new_throw(0, NEVER_NS)
         started = False
-        end_ns = 1 << 62
+        end_ns = NEVER_NS
         k = -1
         try:
             while not self._stop:
@@ -425,7 +426,7 @@ class Server:
                 if late:
                     self.late_ticks += 1
                 if th is not None and not started:
-                    if th.origin_ns == 1 << 62:             # waiting for the firmware
+                    if th.origin_ns == NEVER_NS:             # waiting for the firmware
                         if self.firmware_seen():
                             self.wait_ms = t / 1e6
                             th.origin_ns = t + round(READY_S * 1e9)
