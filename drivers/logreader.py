@@ -700,14 +700,16 @@ def _shift_frames(frames: list[CanFrame], d_ns: int) -> list[CanFrame]:
     return [dataclasses.replace(f, t_ns=f.t_ns - d_ns) for f in frames]
 
 
-def _offset_wrong(first_ns: int, last_ns: int, lo_ns: int, hi_ns: int) -> bool:
+def _offset_wrong(times_ns: list[int], lo_ns: int, hi_ns: int) -> bool:
     """A log (in time order) whose clock offset cannot be the telemetry's: its first line is more
-    than :data:`CLOCK_MISMATCH_NS` away, or every line lies outside the telemetry's span ±
-    :data:`TIMELINE_MARGIN_NS` (dropping them would leave nothing: a meta.json from a flight a few
-    seconds apart)."""
-    if not lo_ns - CLOCK_MISMATCH_NS <= first_ns <= hi_ns + CLOCK_MISMATCH_NS:
+    than :data:`CLOCK_MISMATCH_NS` away, or most of its lines lie outside the telemetry's time span
+    (a meta.json from a flight flown a second or more apart: dropping the lines outside the span
+    would leave a fraction of the flight, or nothing). A log recorded with the telemetry has nearly
+    every line inside the span, and a few wild lines cannot shift it: they are a minority."""
+    if not lo_ns - CLOCK_MISMATCH_NS <= times_ns[0] <= hi_ns + CLOCK_MISMATCH_NS:
         return True
-    return first_ns > hi_ns + TIMELINE_MARGIN_NS or last_ns < lo_ns - TIMELINE_MARGIN_NS
+    outside = sum(1 for t in times_ns if not lo_ns <= t <= hi_ns)
+    return 2 * outside > len(times_ns)
 
 
 def clean_timeline(log: FlightLog) -> None:
@@ -724,13 +726,13 @@ def clean_timeline(log: FlightLog) -> None:
     lo, hi = min(ts), max(ts)
     a, b = lo - TIMELINE_MARGIN_NS, hi + TIMELINE_MARGIN_NS
     shift: int | None = None
-    if log.frames and _offset_wrong(log.frames[0].t_ns, log.frames[-1].t_ns, lo, hi):
+    if log.frames and _offset_wrong([f.t_ns for f in log.frames], lo, hi):
         shift = (log.frames[0].t_ns - lo) // 1000 * 1000
         log.frames = _shift_frames(log.frames, shift)
         iss.append(LogIssue(log.can_file, "", f"its times are {shift * 1e-9:.3f} s away from "
                             f"{TELEMETRY_NAME}'s (clock_offset_ns in {META_NAME} missing or from another "
                             "flight): aligned its first frame to the first telemetry row"))
-    if log.mavlink and _offset_wrong(log.mavlink[0].t_ns, log.mavlink[-1].t_ns, lo, hi):
+    if log.mavlink and _offset_wrong([m.t_ns for m in log.mavlink], lo, hi):
         d = shift if shift is not None else (log.mavlink[0].t_ns - lo) // 1000 * 1000
         log.mavlink = [dataclasses.replace(m, t_ns=m.t_ns - d) for m in log.mavlink]
         iss.append(LogIssue(TLOG_NAME, "", f"its times are {d * 1e-9:.3f} s away from {TELEMETRY_NAME}'s: "

@@ -394,6 +394,10 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
     can_end = max((f.t_ns for f in log.frames), default=None)
     if can_end is not None and len(times) > 1 and can_end < floor_us(times[-1]):
         kend = bisect.bisect_right([floor_us(t) for t in times], can_end) - 1
+        if kend < 0:
+            raise LogFormatError(f"{log.path}: cannot re-run: {log.can_file} ends at {can_end * 1e-9:.6f} s, "
+                                 f"before the telemetry's first cycle at {times[0] * 1e-9:.6f} s: nothing "
+                                 "to compare")
         times = times[:kend + 1]
         compare_until = kend
         notes.append(f"can.log ends in cycle {kend} (cut short?) while the telemetry goes on: re-ran cycles "

@@ -6,13 +6,14 @@ import math
 from dataclasses import replace
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from firmware_py.config import load_config
 from firmware_py.control import Reference, make_law
 from firmware_py.control.fixed_smooth import FixedSmoothBacksteppingLaw
 from firmware_py.control.smooth import SmoothBacksteppingLaw
+from firmware_py.feedback import allocation_conditioning
 from firmware_py.fixedpoint import SATURATION
 from firmware_py.model import AxisModel
 
@@ -29,6 +30,13 @@ rate = st.floats(-W, W)
 steer = st.floats(-math.radians(80.0), math.radians(80.0))
 
 
+def _flyable(d1: float, d2: float) -> bool:
+    """Steering the firmware flies with: below robot.min_allocation_conditioning it refuses to arm
+    and faults in flight (firmware_py/feedback.py), so the law never runs there (near δ1 = δ2 the
+    authority constants become tiny and the comparison would be of a state that cannot occur)."""
+    return allocation_conditioning(d1, d2) >= CFG.robot.min_allocation_conditioning
+
+
 def _both(x: list[float], w: list[float], model: AxisModel, ref: Reference | None = None
           ) -> tuple[list[float], list[float]]:
     ref = ref or Reference()
@@ -41,6 +49,7 @@ def _both(x: list[float], w: list[float], model: AxisModel, ref: Reference | Non
 @settings(max_examples=400, deadline=None)
 @given(st.lists(angle, min_size=3, max_size=3), st.lists(rate, min_size=3, max_size=3), steer, steer)
 def test_fixed_matches_float(x: list[float], w: list[float], d1: float, d2: float) -> None:
+    assume(_flyable(d1, d2))
     model = AxisModel.nominal(CFG.robot)
     model.update(CFG.robot, d1, d2)
     SATURATION.reset()
@@ -56,6 +65,7 @@ def test_fixed_matches_float_without_the_box(x: list[float], w: list[float], d1:
                                             scale: float) -> None:
     """body_box = false: the braking deceleration follows the model's steering; the fixed law's state,
     requantized once at the configured steering, must follow when δ moves (J1 alone may not change)."""
+    assume(_flyable(d1, d2))
     model = AxisModel.nominal(CFG.robot)
     stq = FIXED_NB.new_state()
     xs = [v * scale for v in x]

@@ -106,7 +106,7 @@ def test_meta_json_from_another_flight(copy_of: Callable[[], Path], tmp_path: Pa
     assert "from flight" in err                    # named as another flight's metadata
 
 
-@pytest.mark.parametrize("off_s", [-4.0, 3.0, 30.0])
+@pytest.mark.parametrize("off_s", [-4.0, -1.5, 0.8, 3.0, 30.0])
 def test_a_clock_offset_seconds_off_realigns_instead_of_dropping_everything(copy_of: Callable[[], Path],
                                                                            off_s: float) -> None:
     """meta.json's clock_offset_ns a few seconds off (another flight's, flown that much earlier or
@@ -120,6 +120,22 @@ def test_a_clock_offset_seconds_off_realigns_instead_of_dropping_everything(copy
     rc, n, err = mismatches(d)
     assert (rc, n) == (0, 0), err
     assert f"{-off_s:.3f} s away from telemetry.csv" in err and "dropped" not in err
+
+
+def test_a_can_log_that_ends_before_the_first_cycle_is_refused_in_one_line(recorded: Path) -> None:
+    """Frames that all lie before the telemetry's first cycle (as read, past the realignment) leave
+    no cycle to compare: one LogFormatError naming can.log, not an IndexError."""
+    import dataclasses
+
+    from firmware_py.errors import LogFormatError
+    from firmware_py.rerun import rerun_flight
+
+    log = load_flight(recorded)
+    first = min(r["t_ns"] for r in log.telemetry.rows)
+    end = max(f.t_ns for f in log.frames)
+    log.frames = [dataclasses.replace(f, t_ns=f.t_ns - (end - first) - 1000) for f in log.frames]
+    with pytest.raises(LogFormatError, match=r"can\.log ends at .* before the telemetry's first cycle"):
+        rerun_flight(log)
 
 
 def test_garbage_before_the_telemetry_header(copy_of: Callable[[], Path]) -> None:
