@@ -10,9 +10,13 @@ config snapshot and law from ``meta.json`` unless overridden) but on a
   the recorded MAVLink frames (``mavlink.tlog``), bad frames included.
 
 Timing: cycle k ran at T_k (``t_ns`` of telemetry row k). Every input was recorded with
-the firmware-clock time at which the firmware consumed it, so an input with
-T_k ≤ t < T_{k+1} was consumed during cycle k: before step k the replay sources are
-opened up to T_{k+1}, the clock is set to T_k and :meth:`Firmware.step` runs. Operator
+the firmware-clock time at which the firmware consumed it, floored to the whole µs (can.log's
+and mavlink.tlog's resolution; an IMU-locked loop's T_k falls between whole µs). A CAN frame
+received with ⌊T_k⌋ ≤ t < ⌊T_{k+1}⌋ was received during step k (its receive runs after its
+send). A MAVLink frame is stamped with the poll's time: step k's own poll at T_k, or a poll of
+the IMU-locked loop's wait before step k (< T_k); so step k sees the MAVLink frames stamped up
+to and including T_k. Before step k the replay sources are opened that far, the clock is set to
+T_k and :meth:`Firmware.step` runs. Operator
 commands (arm, launch, disarm, clear) are not on the CAN bus or the MAVLink link when
 they come from the command line or a test; they are replayed from the recorded state
 transitions (IDLE/LANDED→ARMED: arm, ARMED→AIRBORNE: launch, →IDLE: disarm or clear)
