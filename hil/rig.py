@@ -370,10 +370,19 @@ class MotorRig:
     def take_setpoints(self, t_ns: int) -> None:
         """Faults due at t, simulated drivers ``process(t)``, their torques become the robot's command."""
         self._inject(t_ns)
+        self.process_drivers(t_ns)
+        self.apply_setpoints()
+
+    def process_drivers(self, t_ns: int) -> None:
+        """Every simulated ODrive and AK motor drains its frames and answers what is due by ``t_ns``."""
         for od in self.sims.values():
             od.process(t_ns)
         for ak in self.mit_sims.values():
             ak.process(t_ns)
+
+    def apply_setpoints(self) -> None:
+        """The drivers' latest torque setpoints (× gear and sign, allocator order) become the robot's
+        command and ``applied_nm``."""
         cmd = self.robot.tau_cmd_nm
         for k, (sim, i, k_out, _) in enumerate(self.route):
             cmd[k] = k_out * sim.torque_cmd_nm[i]

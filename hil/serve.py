@@ -450,14 +450,8 @@ class Server:
                             b.drop_probability = f.probability if tt >= 0 and start <= tt < stop else 0.0
                 if tt >= 0:
                     rig._inject(tt)              # faults on the throw clock ...
-                for sim in rig.sims.values():
-                    sim.process(t)               # ... the drivers on the serve clock (heartbeats go on)
-                for ak in rig.mit_sims.values():
-                    ak.process(t)
-                cmd = rig.robot.tau_cmd_nm
-                for i, (drv, j, k_out, _rad) in enumerate(rig.route):
-                    cmd[i] = k_out * drv.torque_cmd_nm[j]
-                rig.applied_nm[:] = cmd
+                rig.process_drivers(t)           # ... the drivers on the serve clock (heartbeats go on)
+                rig.apply_setpoints()
                 r = rig.robot
                 ap.heartbeat_due(t)
                 ap.tick(t, r.attitude_rad, r.rates_rad_s, r.specific_force_frd_m_s2(max(tt, 0) * 1e-9))
@@ -505,18 +499,12 @@ class Server:
             time.sleep(BURST_WAIT_S)           # the rest of the cycle's frames (sent back to back)
             into = min(clock.now_ns() - t_start, period)
             self.t_ns = t_prev + into
-            for sim in rig.sims.values():
-                sim.process(self.t_ns)
-            for ak in rig.mit_sims.values():
-                ak.process(self.t_ns)
+            rig.process_drivers(self.t_ns)
             n = sum(b.rx_host for b in self.buses.values())
             if n == counted:                    # only our own echoes or feedback: keep waiting
                 continue
             rig.robot.advance(into * 1e-9)      # old torque up to now ...
-            cmd = rig.robot.tau_cmd_nm
-            for i, (drv, j, k_out, _rad) in enumerate(rig.route):
-                cmd[i] = k_out * drv.torque_cmd_nm[j]   # ... the new one from here
-            rig.applied_nm[:] = cmd
+            rig.apply_setpoints()               # ... the new one from here
             self.substeps += 1
             return into
 
