@@ -18,6 +18,7 @@ runner and the service return results.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from collections.abc import Callable
@@ -82,24 +83,25 @@ def _positive_int(text: str) -> int:
     return v
 
 
-def _wait_s(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = -1.0
-    if not (0.0 < v <= 3600.0):
-        raise argparse.ArgumentTypeError(f"expected seconds in (0, 3600], found {text!r}")
-    return v
+def _float_in(lo: float, hi: float, what: str, *, lo_open: bool = False, note: str = ""
+              ) -> Callable[[str], float]:
+    """argparse type: a float in [lo, hi] (``lo_open``: (lo, hi]); else "expected WHAT in ..."."""
+    interval = f"{'(' if lo_open else '['}{lo:.12g}, {hi:.12g}]{note}"
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            v = math.nan                       # fails both comparisons below
+        if not ((lo < v) if lo_open else (lo <= v)) or not v <= hi:
+            raise argparse.ArgumentTypeError(f"expected {what} in {interval}, found {text!r}")
+        return v
+
+    return parse
 
 
-def _watchdog_ms(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = -1.0
-    if not (0.0 <= v <= 3_600_000.0):
-        raise argparse.ArgumentTypeError(f"expected milliseconds in [0, 3600000] (0 = off), found {text!r}")
-    return v
+_wait_s = _float_in(0.0, 3600.0, "seconds", lo_open=True)
+_watchdog_ms = _float_in(0.0, 3_600_000.0, "milliseconds", note=" (0 = off)")
 
 
 def register_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
