@@ -112,6 +112,13 @@ class Rig:
         self.fw.run(max_cycles=n)
         return self.fw.state
 
+    def until(self, state: State, max_cycles: int) -> State:
+        """One cycle at a time until the firmware is in ``state`` (at most ``max_cycles``)."""
+        for _ in range(max_cycles):
+            if self.cycles(1) is state:
+                break
+        return self.fw.state
+
     def sim_torques(self) -> dict[str, float]:
         """Motor name → torque the simulated ODrive decoded from the latest frame."""
         out = {}
@@ -178,9 +185,7 @@ def test_heartbeat_loss_faults_and_zeroes_every_axis(cfg: Config) -> None:
     r = Rig(cfg)
     r.airborne()
     r.sims["can1"].stop_heartbeat(2)
-    for _ in range(200):
-        if r.cycles(1) is State.FAULT:
-            break
+    r.until(State.FAULT, 200)
     _assert_zero_on_the_wire_in_the_fault_cycle(r, FaultCode.DRIVER)
     assert "heartbeat lost" in r.fw.sm.fault_reason and "steer3" in r.fw.sm.fault_reason
 
@@ -189,9 +194,7 @@ def test_axis_error_faults(cfg: Config) -> None:
     r = Rig(cfg)
     r.airborne()
     r.sims["can0"].inject_error(1)
-    for _ in range(100):
-        if r.cycles(1) is State.FAULT:
-            break
+    r.until(State.FAULT, 100)
     _assert_zero_on_the_wire_in_the_fault_cycle(r, FaultCode.DRIVER)
     assert "hub2" in r.fw.sm.fault_reason
 
@@ -216,9 +219,7 @@ def test_imu_faults_from_the_simulator(cfg: Config, kind: ImuFaultKind, code: Fa
                               faults=(ImuFault(kind, 0.4),)))
     r.airborne()
     assert r.clock.now_ns() < 400 * P_NS
-    for _ in range(200):
-        if r.cycles(1) is State.FAULT:
-            break
+    r.until(State.FAULT, 200)
     _assert_zero_on_the_wire_in_the_fault_cycle(r, code)
 
 
@@ -229,9 +230,7 @@ def test_imu_fault_text_names_the_rejected_field(cfg: Config) -> None:
     r = Rig(cfg, ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0,
                               faults=(ImuFault(ImuFaultKind.NAN, 0.4),)))
     r.airborne()
-    for _ in range(200):
-        if r.cycles(1) is State.FAULT:
-            break
+    r.until(State.FAULT, 200)
     text = fault_text(r.fw)
     assert text.startswith("IMU_INVALID: imu invalid data [")
     assert "last rejected: ATTITUDE." in text and "not finite" in text
@@ -335,9 +334,7 @@ def test_clock_stall_between_start_and_first_cycle_still_arms(cfg: Config) -> No
         r.clock.advance(P_NS)
     assert r.clock.now_ns() == 300 * P_NS
     r.fw.arm()
-    for _ in range(600):
-        if r.cycles(1) is State.ARMED:
-            break
+    r.until(State.ARMED, 600)
     assert r.fw.state is State.ARMED, r.fw.sm.fault_reason
     assert r.fw.sm.fault_code is FaultCode.NONE and r.fw.sm.transitions == 1
 
@@ -396,9 +393,7 @@ def test_fault_text_shows_the_window_at_latch_and_stale_faults_carry_none(cfg: C
     r = Rig(cfg, ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0,
                               faults=(ImuFault(ImuFaultKind.SEQ_GAP, 0.4, 0.45, 0.6),)))
     r.airborne()
-    for _ in range(200):
-        if r.cycles(1) is State.FAULT:
-            break
+    r.until(State.FAULT, 200)
     assert r.fw.sm.fault_code is FaultCode.IMU_INVALID
     text = fault_text(r.fw)
     latched = r.fw.imu.fault_detail()
@@ -411,9 +406,7 @@ def test_fault_text_shows_the_window_at_latch_and_stale_faults_carry_none(cfg: C
     s = Rig(cfg, ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0,
                               faults=(ImuFault(ImuFaultKind.LATENCY_SPIKE, 0.4, 0.401, 0.05),)))
     s.airborne()
-    for _ in range(200):
-        if s.cycles(1) is State.FAULT:
-            break
+    s.until(State.FAULT, 200)
     assert s.fw.sm.fault_code is FaultCode.IMU_STALE
     assert fault_text(s.fw) == "IMU_STALE: imu attitude stale"
 
