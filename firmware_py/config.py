@@ -45,6 +45,9 @@ MAX_TORQUE_NM = 1e4                  # any torque limit, N·m
 INERTIA_RANGE_KGM2 = (1e-4, 1e3)     # body and wheel inertias, kg·m²
 MAX_ADAPT_GAIN = 1e6                 # backstepping gamma and sigma (both > 0)
 MIN_TORQUE_CONSTANT_NM_PER_A = 1e-6
+# Gearboxes from 1:1000 to 1000:1; outside, the motor-side torque limit (output limit / gear) leaves
+# float32, which carries it in the ODrive frames.
+GEAR_RATIO_RANGE = (1e-3, 1e3)
 # Below 100 Hz the discretised laws diverge (the gains are continuous-time); above 10 kHz no
 # CAN bus carries the command frames.
 RATE_HZ_RANGE = (100.0, 10000.0)
@@ -555,7 +558,7 @@ def _motors(tables: list[_Table], can: CanConfig) -> tuple[MotorConfig, ...]:
             protocol=mt.string("protocol", default="odrive", choices=PROTOCOLS),
             node_id=mt.integer("node_id", lo=0, hi=63),
             sign=mt.integer("sign", default=1, lo=-1, hi=1),
-            gear_ratio=mt.number("gear_ratio", default=1.0, lo=0.0, lo_open=True),
+            gear_ratio=mt.number("gear_ratio", default=1.0, lo=GEAR_RATIO_RANGE[0], hi=GEAR_RATIO_RANGE[1]),
             torque_constant_nm_per_a=mt.number("torque_constant_nm_per_a", default=0.083,
                                                lo=MIN_TORQUE_CONSTANT_NM_PER_A),
             torque_limit_nm=mt.number("torque_limit_nm", lo=0.0, lo_open=True, hi=MAX_TORQUE_NM),

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from firmware_py.commands.check_config import build_errors
@@ -78,6 +78,8 @@ def test_check_config_refuses_what_run_refuses(tmp_path: Path, raw_cfg: dict[str
     (lambda d: d["control"].setdefault("mintime", {}).update(sigma=1e9), "control.mintime.sigma", "1e"),
     (lambda d: d["motor"][0].update(torque_constant_nm_per_a=1e-9), "motor[0].torque_constant_nm_per_a",
      "1e-09"),
+    (lambda d: d["motor"][5].update(gear_ratio=4.8e-47), "motor[5].gear_ratio", "4.8e-47"),
+    (lambda d: d["motor"][0].update(gear_ratio=1e4), "motor[0].gear_ratio", "10000.0"),
     (lambda d: d["imu"].update(url="udp://127.0.0.1:14550"), "imu.url", "udp://127.0.0.1:14550"),
     (lambda d: d["imu"].update(url="serial:ttyUSB0"), "imu.url", "serial:ttyUSB0"),
     (lambda d: d["imu"].update(url="udpin:127.0.0.1"), "imu.url", "udpin:127.0.0.1"),
@@ -141,6 +143,8 @@ ODD_VALUES = st.one_of(
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.tuples(st.sampled_from(LEAVES), ODD_VALUES), min_size=1, max_size=3))
+# a gear this small passed check-config, then agro run's build overflowed float32 (motor-side limit)
+@example(edits=[(("motor", 5, "gear_ratio"), 4.803543498145612e-47)])
 def test_mutated_configs_never_trace_back_and_ok_means_run_builds(tmp_path: Path,
                                                                   edits: list[tuple[Any, Any]]) -> None:
     doc = copy.deepcopy(BASE)
