@@ -20,7 +20,7 @@ from __future__ import annotations
 import gc
 import itertools
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -72,8 +72,12 @@ def measure_garbage(fw: Firmware, steps: int = 10_000, windows: int = 3) -> dict
 
 def run_loop_benchmark(duration_s: float, cfg: Config, *, imu: ImuSource | None = None,
                        drivers: Sequence[MotorDriver] | None = None, law: AttitudeLaw | str | None = None,
-                       rt: bool = True, garbage: bool = True) -> dict[str, Any]:
+                       rt: bool = True, garbage: bool = True,
+                       attach: Callable[[Firmware], Callable[[], None]] | None = None) -> dict[str, Any]:
     """Run the loop for ``duration_s`` in real time (law active) and return its figures.
+
+    ``attach(fw)``, when given, is called after the warm-up, just before the timed run, and
+    returns the function that detaches it afterwards (e.g. a live view reading the ring).
 
     Keys: duration_s, rate_hz, law, io, rt (what was applied), cycles, overruns,
     period_error_us / step_us / imu_age_us ({p50, p99, max}), final_state, garbage.
@@ -109,9 +113,12 @@ def run_loop_benchmark(duration_s: float, cfg: Config, *, imu: ImuSource | None 
     fw.stats = type(fw.stats)(max(65536, n + 16))    # fresh counters for the timed run
     report = apply_realtime(cfg.loop) if rt else None
     rt_applied = report.as_dict() if report is not None else None
+    detach = attach(fw) if attach is not None else None
     try:
         stats = fw.run(max_cycles=n)
     finally:
+        if detach is not None:
+            detach()
         if report is not None:
             report.restore()
         state = fw.state

@@ -51,6 +51,17 @@ def positive_float(text: str) -> float:
     return v
 
 
+def port_number(text: str) -> int:
+    """argparse type: a TCP/UDP port, 1 … 65535."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number 1 … 65535, found {text!r}") from None
+    if not 1 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 1 … 65535, found {text!r}")
+    return v
+
+
 def json_safe(v: Any) -> Any:
     """``v`` with every non-finite float replaced by None (JSON null): NaN is not JSON."""
     if isinstance(v, float):

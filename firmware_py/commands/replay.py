@@ -60,6 +60,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--export-config", metavar="FILE", default=None,
                    help="write the config recorded with the flight as TOML "
                         "(edit a gain, then --rerun --config FILE)")
+    p.add_argument("--mcap", metavar="OUT.mcap", default=None,
+                   help="write the whole flight as one MCAP file (Foxglove Studio, PlotJuggler) instead "
+                        "of the timeline: telemetry, CAN raw and decoded, MAVLink, the config "
+                        "(docs/flight-logs.md)")
     p.add_argument("--law", default=None, metavar="NAME", help="with --rerun: override the recorded law")
     p.add_argument("--bus-map", default=None, metavar="CH=BUS,...",
                    help="map the log's CAN channels to config buses, e.g. 0=can0,1=can1 or vcan0=can0 "
@@ -176,6 +180,13 @@ def _run(args: argparse.Namespace) -> int:
         print(f"agro replay: warning: --node {n}: {node_hint(dec.events, n)}", file=sys.stderr)
     if unmatched and not events:
         return 1
+    if args.mcap:
+        from firmware_py.mcap_log import write_mcap
+
+        summary = write_mcap(dec, args.mcap)
+        print(f"agro replay: {summary.total} messages on {len(summary.messages)} channels written to "
+              f"{summary.path}", file=sys.stderr)
+        return 0
     print(format_events(events, fmt, dec.issues, str(log.path)))
     if args.plot:
         out = plot_flight(dec, args.plot)

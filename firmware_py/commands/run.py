@@ -38,6 +38,7 @@ import sys
 import threading
 import time
 from collections.abc import Mapping
+from pathlib import Path
 from types import FrameType
 from typing import Any
 
@@ -45,9 +46,11 @@ from drivers.can_driver import CanAxesDriver
 from drivers.timebase import NEVER_THRESHOLD_NS
 from firmware_py.assembly import build_firmware, install_receive_filters, open_buses
 from firmware_py.clock import MonotonicClock
-from firmware_py.commands.common import add_config_arg, config_from, positive_float
+from firmware_py.commands.common import add_config_arg, config_from, port_number, positive_float
 from firmware_py.control import LAW_FACTORIES, make_law
 from firmware_py.firmware import Firmware
+from firmware_py.live import DEFAULT_RATE_HZ, start_live_server
+from firmware_py.mcap_log import LOG_FORMATS, export_flight
 from firmware_py.rt import apply_realtime
 from firmware_py.state_machine import FaultCode, State
 
@@ -69,6 +72,17 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--no-rt", action="store_true", help="skip SCHED_FIFO / mlockall / CPU affinity")
     p.add_argument("--no-log", action="store_true", help="do not record the flight (log.dir)")
     p.add_argument("--log-dir", default=None, metavar="DIR", help="flight log root (default: log.dir)")
+    p.add_argument("--foxglove", type=port_number, default=None, metavar="PORT",
+                   help="live view: a Foxglove WebSocket server on PORT streaming the telemetry at "
+                        "--foxglove-rate-hz, off the loop (needs the 'live' extra)")
+    p.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
+                   help="address the live view listens on (default: %(default)s; 0.0.0.0 for a laptop "
+                        "on the robot's network)")
+    p.add_argument("--foxglove-rate-hz", type=positive_float, default=DEFAULT_RATE_HZ, metavar="HZ",
+                   help="live view rate, at most 1000 (default: %(default)s)")
+    p.add_argument("--log-format", choices=LOG_FORMATS, default="standard",
+                   help="standard: can.log, mavlink.tlog, telemetry.csv, meta.json; mcap: those plus "
+                        "flight.mcap (Foxglove, PlotJuggler), written after the run (default: standard)")
     p.set_defaults(func=run)
 
 
@@ -207,6 +221,17 @@ def run(args: argparse.Namespace) -> int:
             recorder.close()
         raise
     fw.on_shutdown.extend(b.shutdown for b in buses.values())
+    stop_live = None
+    live = None
+    if args.foxglove is not None:
+        try:
+            live, stop_live = start_live_server(fw.ring, args.foxglove, args.foxglove_rate_hz,
+                                                args.foxglove_host)
+        except BaseException:
+            fw.shutdown()
+            raise
+        print(f"agro run: live view on ws://{args.foxglove_host}:{args.foxglove} "
+              f"({args.foxglove_rate_hz:g} Hz, Foxglove: Open connection)", flush=True)
     stop = threading.Event()
     old = _install_signals(fw, stop)
     status = StatusPrinter(fw)
@@ -241,11 +266,17 @@ def run(args: argparse.Namespace) -> int:
         drops = rx_dropped_by_bus(fw)               # before shutdown closes the sockets
         fw.shutdown()                               # zero torque + idle on every axis, never raises
         status.stop()
+        if stop_live is not None:
+            stop_live()
+            if live is not None:
+                print(f"agro run: live view published {live.published} records", flush=True)
         sys.setswitchinterval(switch_prev)
         if report is not None:
             report.restore()
         for sig, h in old.items():
             signal.signal(sig, h)
+    if args.log_format == "mcap" and recorder is not None and recorder.path is not None:
+        write_flight_mcap(recorder.path)
     st = fw.stats
     print(f"agro run: stopped in state {State(fw.state).name}"
           + (f" (fault {fault_text(fw)})"
@@ -258,6 +289,17 @@ def run(args: argparse.Namespace) -> int:
     if fw.exceptions:
         print(f"exceptions in the step: {fw.exceptions} (last: {fw.last_exception})", file=sys.stderr)
     return exit_status(fw)
+
+
+def write_flight_mcap(flight_dir: Path) -> None:
+    """``--log-format mcap``: the closed flight as flight.mcap beside its files; a failure is one
+    warning (the standard files are already written), never a lost exit status."""
+    try:
+        summary = export_flight(flight_dir)
+    except (OSError, ValueError) as exc:
+        print(f"agro run: warning: {flight_dir}: flight.mcap not written: {exc}", file=sys.stderr)
+        return
+    print(f"agro run: {summary.total} messages written to {summary.path}", flush=True)
 
 
 def exit_status(fw: Firmware) -> int:
