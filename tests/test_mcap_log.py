@@ -208,3 +208,25 @@ def test_agro_run_log_format_mcap_writes_flight_mcap(tmp_path: Path) -> None:
     topics = Counter(t for t, *_ in _messages(flight / "flight.mcap"))
     assert topics["/agro/telemetry"] == rows > 100
     assert f"written to {flight / 'flight.mcap'}" in p.stdout
+
+
+def test_a_served_record_converts(flight: Path, tmp_path: Path) -> None:
+    """`agro hil serve --record DIR` writes can-<bus>.log (the simulated robot's side, serve clock):
+    those convert too. The frames of a lockstep flight are written through serve's own writer."""
+    from types import SimpleNamespace
+
+    from hil.serve import Server
+
+    logs: dict[str, list[tuple[int, bool, int, bool, bytes]]] = {"can0": [], "can1": []}
+    for f in can.LogReader(str(flight / "can.log")):
+        # serve logs what *either side* sent; from the robot's side the firmware's frames are rx
+        logs[str(f.channel)].append((int(f.timestamp * 1e9), not f.is_rx, f.arbitration_id,
+                                     f.is_extended_id, bytes(f.data)))
+    fake = SimpleNamespace(buses={k: SimpleNamespace(log=v) for k, v in logs.items()}, t_ns=0)
+    (path0, _path1) = Server.write_record(fake, tmp_path / "served")  # type: ignore[arg-type]
+    out = tmp_path / "served.mcap"
+    assert cli.main(["replay", str(path0), "--config", str(REPO / "config" / "agro.toml"),
+                     "--mcap", str(out)]) == 0
+    topics = Counter(t for t, *_ in _messages(out))
+    assert topics["/can/can0/raw"] == len(logs["can0"])
+    assert topics["/can/can0/hub1/Set_Input_Torque"] > 1000
