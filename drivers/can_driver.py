@@ -20,6 +20,12 @@ and :class:`drivers.mit.MitDriver` (CubeMars MIT mode). Per axis ``i``:
   judged only after it. A stall between ``start`` and the first cycle (real-time set-up,
   page locking) therefore neither faults healthy axes nor leaves them in closed loop without
   torque setpoints (an ODrive's watchdog would trip).
+- Feedback (:meth:`_store_feedback`): each axis's output-side position and velocity are stored
+  as received with their receive time (``AxisFeedback.pos_rx_ns`` / ``vel_rx_ns``, the poll's
+  ``now_ns``), so the loop can judge their age against ``can.feedback_timeout_ms``. A
+  non-finite value from a drive (ODrive's NaN Pos_Estimate) is stored too, counted in
+  ``stats.nonfinite_frames`` and is a fault of that axis (:meth:`_feedback_fault`), never
+  garbage: the last good value is not kept in its place.
 - :meth:`fault_reason` returns the protocol's first fault (:meth:`_find_fault`), latched until
   :meth:`start`; a failed send is a fault naming the motor (or frame id), the bus and the
   exception, and a received SocketCAN bus-off error frame (class bit ``CAN_ERR_BUSOFF``) is a
@@ -39,6 +45,7 @@ from drivers.errors import ConfigError
 from drivers.motor import AxisFeedback, MotorDriver
 from drivers.specs import CanConfig, MotorConfig
 
+_INF = float("inf")
 MAX_FRAMES_PER_POLL = 512      # bound the drain so a flooded bus cannot stall the loop
 MAX_RECV_ERRORS_PER_POLL = 32  # receive exceptions per poll before the drain waits for the next cycle
 
@@ -46,8 +53,8 @@ MAX_RECV_ERRORS_PER_POLL = 32  # receive exceptions per poll before the drain wa
 class DriverStats:
     """Counters of one driver (updated in place; shared by OdriveDriver and MitDriver)."""
 
-    __slots__ = ("echo_frames", "frames_rx", "garbage_frames", "last_protocol_error", "receive_errors",
-                 "rx_dropped", "send_failures", "unknown_frames")
+    __slots__ = ("echo_frames", "frames_rx", "garbage_frames", "last_protocol_error", "nonfinite_frames",
+                 "receive_errors", "rx_dropped", "send_failures", "unknown_frames")
 
     def __init__(self) -> None:
         self.frames_rx = 0
@@ -55,6 +62,7 @@ class DriverStats:
         self.echo_frames = 0          # host commands seen on the bus (udp_multicast loops them back)
         self.garbage_frames = 0       # known id, payload that does not parse; anything recv/decode raised
         self.receive_errors = 0       # of those: exceptions raised by the bus's recv or the decode
+        self.nonfinite_frames = 0     # well-formed feedback carrying NaN/inf: a fault of the axis, not garbage
         self.send_failures = 0
         self.last_protocol_error = ""
         # frames the kernel dropped on this bus's socket (receive buffer full), as of the last
@@ -83,6 +91,7 @@ class CanAxesDriver(MotorDriver):
     _LABEL = "node"                 # fault messages name an axis as "<motor> (<_LABEL> <node_id>)"
     _SILENT_TEXT = "no heartbeat"   # nothing heard from an axis since start-up
     _LOST_TEXT = "heartbeat lost"   # the last frame heard is older than can.heartbeat_timeout_ms
+    _FEEDBACK_TEXT = "feedback"     # the protocol's name for the frame carrying position/velocity
 
     def __init__(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig,
                  torque_msgs: Sequence[can.Message], torque_lo_nm: Sequence[float],
@@ -119,6 +128,10 @@ class CanAxesDriver(MotorDriver):
         self._send_error = ""
         self._bus_off = False                   # a SocketCAN bus-off error frame was received
         self._latched = ""
+        # the first non-finite feedback of each axis since start(): (position, velocity) as stored
+        self._nonfinite = [False] * n
+        self._nonfinite_pos = [0.0] * n
+        self._nonfinite_vel = [0.0] * n
 
     # ------------------------------------------------------ protocol hooks ---
     @abstractmethod
@@ -169,6 +182,30 @@ class CanAxesDriver(MotorDriver):
         if msg.arbitration_id & CAN_ERR_BUSOFF:
             self._bus_off = True
 
+    def _store_feedback(self, i: int, pos_rad: float, vel_rad_s: float, now_ns: int) -> None:
+        """Axis i's output-side position and velocity, received at ``now_ns``: stored as they are
+        (a NaN too) with their receive time; a non-finite one is remembered as a fault (no allocation)."""
+        fb = self.feedback[i]
+        fb.pos_rad = pos_rad
+        fb.vel_rad_s = vel_rad_s
+        fb.pos_rx_ns = now_ns
+        fb.vel_rx_ns = now_ns
+        if not (-_INF < pos_rad < _INF and -_INF < vel_rad_s < _INF):
+            self.stats.nonfinite_frames += 1
+            if not self._nonfinite[i]:
+                self._nonfinite[i] = True
+                self._nonfinite_pos[i] = pos_rad
+                self._nonfinite_vel[i] = vel_rad_s
+
+    def _feedback_fault(self) -> str:
+        """'' or the first axis that sent a non-finite position or velocity since :meth:`start`."""
+        for i in range(self._n):
+            if self._nonfinite[i]:
+                return (f"{self._labels[i]}: {self._FEEDBACK_TEXT} not finite (position "
+                        f"{self._nonfinite_pos[i]} rad, velocity {self._nonfinite_vel[i]} rad/s): "
+                        f"the drive reports an invalid estimate")
+        return ""
+
     def _common_fault(self) -> str:
         """'' or the protocol-independent fault: a failed send, then bus-off."""
         if self._send_error:
@@ -191,6 +228,7 @@ class CanAxesDriver(MotorDriver):
         self._last_request_ns = now_ns
         for i in range(self._n):
             self._confirmed[i] = False
+            self._nonfinite[i] = False
             self.feedback[i].heartbeat_rx_ns = -1
 
     def read_rx_dropped(self) -> int | None:

@@ -376,10 +376,23 @@ def parse_heartbeat(arb_id: int, data: bytes | bytearray) -> Heartbeat:
     return Heartbeat(err, state, result, bool(flags & 1))
 
 
-def parse_encoder_estimates(arb_id: int, data: bytes | bytearray) -> tuple[float, float]:
-    """(pos_turns, vel_turns_s), motor side; NaN/inf is a ProtocolError."""
+def unpack_encoder_estimates(arb_id: int, data: bytes | bytearray) -> tuple[float, float]:
+    """(pos_turns, vel_turns_s), motor side, as the drive sent them — NaN/inf included; only a wrong
+    length is a ProtocolError. The motor driver's decode: a well-formed frame with a non-finite
+    estimate is the drive telling that its estimate is invalid (a fault of that axis), not garbage."""
     _check_len(arb_id, data, Cmd.GET_ENCODER_ESTIMATES)
     pos, vel = F32_PAIR.unpack_from(data)
+    return pos, vel
+
+
+def encode_encoder_estimates_raw(pos_turns: float, vel_turns_s: float) -> bytes:
+    """Get_Encoder_Estimates payload without the finiteness check (a simulated drive reporting NaN)."""
+    return F32_PAIR.pack(pos_turns, vel_turns_s)
+
+
+def parse_encoder_estimates(arb_id: int, data: bytes | bytearray) -> tuple[float, float]:
+    """(pos_turns, vel_turns_s), motor side; NaN/inf is a ProtocolError."""
+    pos, vel = unpack_encoder_estimates(arb_id, data)
     if not (math.isfinite(pos) and math.isfinite(vel)):
         raise ProtocolError(f"Get_Encoder_Estimates frame 0x{arb_id:03X}: non-finite estimate "
                             f"pos={pos!r} vel={vel!r}")

@@ -232,13 +232,16 @@ class MitDriver(CanAxesDriver):
     exits motor mode.) Output angle = sign · p / gear_ratio.
 
     There is no heartbeat in MIT mode: the motor answers every frame, so the age of the last
-    reply plays that role (fault after can.heartbeat_timeout_ms). A reply with a non-zero
-    error code is an axis error.
+    reply plays that role (fault after can.heartbeat_timeout_ms), and every reply stamps the
+    axis's position and velocity receive times (the firmware faults when they are older than
+    can.feedback_timeout_ms). A reply with a non-zero error code is an axis error. The reply's
+    fields are fixed-point, so they always decode finite.
     """
 
     _LABEL = "MIT id"
     _SILENT_TEXT = "no reply"
     _LOST_TEXT = "replies lost"
+    _FEEDBACK_TEXT = "reply"
 
     def __init__(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig, *,
                  master_id: int = DEFAULT_MASTER_ID, startup_timeout_ms: float = 2000.0,
@@ -298,9 +301,7 @@ class MitDriver(CanAxesDriver):
             return
         fb = self.feedback[i]
         k = self._out_to_motor[i]           # sign / gear_ratio: motor → output angle too
-        fb.pos_rad = r.p_rad * k
-        fb.vel_rad_s = r.v_rad_s * k
-        fb.vel_rx_ns = now_ns
+        self._store_feedback(i, r.p_rad * k, r.v_rad_s * k, now_ns)
         fb.heartbeat_rx_ns = now_ns
         fb.axis_error = r.error
         self.temperature_c[i] = r.temperature_c
@@ -318,6 +319,9 @@ class MitDriver(CanAxesDriver):
             return common
         if not self._started or self._stopped:
             return ""
+        bad = self._feedback_fault()       # fixed-point replies decode finite; kept for the contract
+        if bad:
+            return bad
         for i in range(self._n):
             lost = self._liveness_fault(i, now_ns)
             if lost:

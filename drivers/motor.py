@@ -4,8 +4,11 @@ A :class:`MotorDriver` owns a set of axes (one per configured motor) on one CAN 
 and one protocol. The loop calls, every cycle: ``poll`` (drain feedback, non-blocking),
 then ``send_torques`` with the actuator torques at the *output* (N·m, after the
 allocator). The driver applies sign, gear ratio and its per-motor limit, encodes and
-sends. ``feedback`` exposes, per axis, measured position/velocity, heartbeat age and
-error state so the loop can fault on heartbeat loss or a driver error.
+sends. ``feedback`` exposes, per axis, measured position/velocity each with its receive
+time, heartbeat age and error state so the loop can fault on heartbeat loss, a driver
+error or feedback older than ``can.feedback_timeout_ms``. A drive's value is stored as
+received, a non-finite one included (it is a fault, never silently replaced by the last
+good value).
 
 Start-up (clear errors, set torque mode, closed loop, verify by heartbeat) is a
 non-blocking sequence driven by ``start`` then ``poll`` until ``ready``.
@@ -20,12 +23,14 @@ from collections.abc import Sequence
 class AxisFeedback:
     """Latest feedback from one axis, updated in place."""
 
-    __slots__ = ("axis_error", "axis_state", "heartbeat_rx_ns", "pos_rad", "vel_rad_s", "vel_rx_ns")
+    __slots__ = ("axis_error", "axis_state", "heartbeat_rx_ns", "pos_rad", "pos_rx_ns", "vel_rad_s",
+                 "vel_rx_ns")
 
     def __init__(self) -> None:
         self.pos_rad = 0.0          # output-side position (steering angle for a steering joint)
+        self.pos_rx_ns = -1         # when pos_rad was received (clock ns); -1: never
         self.vel_rad_s = 0.0        # output-side velocity (wheel speed for a hub motor)
-        self.vel_rx_ns = -1
+        self.vel_rx_ns = -1         # when vel_rad_s was received; -1: never
         self.heartbeat_rx_ns = -1   # -1: no heartbeat yet
         self.axis_state = 0         # protocol's axis state (ODrive: 1 idle, 8 closed loop)
         self.axis_error = 0         # protocol's error bits; 0 = healthy

@@ -56,6 +56,8 @@ def float32_floor(x: float) -> float:
 class OdriveDriver(CanAxesDriver):
     """The ODrive axes of ``motors`` (all on the one ``bus``), in that order."""
 
+    _FEEDBACK_TEXT = "Get_Encoder_Estimates"
+
     def __init__(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig, *,
                  startup_timeout_ms: float = 2000.0, startup_retry_ms: float = 200.0) -> None:
         check_motors("OdriveDriver", "odrive", motors)
@@ -121,12 +123,10 @@ class OdriveDriver(CanAxesDriver):
                         and not self._stopped:
                     self._confirmed[i] = True
             elif cmd == cs.Cmd.GET_ENCODER_ESTIMATES:
-                pos_turns, vel_turns_s = cs.parse_encoder_estimates(arb_id, msg.data)
-                fb = self.feedback[i]
+                # a NaN estimate is kept (and is a fault of the axis), not dropped as garbage
+                pos_turns, vel_turns_s = cs.unpack_encoder_estimates(arb_id, msg.data)
                 k = self._turns_to_rad[i]
-                fb.pos_rad = pos_turns * k
-                fb.vel_rad_s = vel_turns_s * k
-                fb.vel_rx_ns = now_ns
+                self._store_feedback(i, pos_turns * k, vel_turns_s * k, now_ns)
             elif cmd == cs.Cmd.GET_ERROR:
                 self.active_errors[i], self.disarm_reason[i] = cs.parse_get_error(arb_id, msg.data)
             elif cmd in _HOST_CMDS:
@@ -149,6 +149,9 @@ class OdriveDriver(CanAxesDriver):
             return common
         if not self._started or self._stopped:
             return ""
+        bad = self._feedback_fault()
+        if bad:
+            return bad
         timeout = self._heartbeat_timeout_ns
         for i in range(self._n):
             fb = self.feedback[i]

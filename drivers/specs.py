@@ -53,6 +53,8 @@ class CanConfig:
     heartbeat_timeout_ms: float
     buses: tuple[BusConfig, ...]
     heartbeat_rate_hz: float = 100.0   # what the drivers are set to send (ODrive's factory default: 10)
+    # a feedback value (position, velocity) older than this is a fault of its axis (firmware step)
+    feedback_timeout_ms: float = 30.0
 
     def bus(self, name: str) -> BusConfig:
         for b in self.buses:

@@ -55,6 +55,9 @@ RATE_HZ_RANGE = (100.0, 10000.0)
 MAVLINK_URL_SCHEMES = ("udp", "udpin", "udpout", "udpbcast", "mcast", "tcp", "tcpin")
 ROLES = ("hub", "steer")
 HEARTBEAT_PERIODS_MIN = 2.5    # can.heartbeat_timeout_ms >= this many periods of can.heartbeat_rate_hz
+FEEDBACK_PERIODS_MIN = 2.5     # can.feedback_timeout_ms >= this many periods of can.feedback_rate_hz
+FEEDBACK_TIMEOUT_DEFAULT_PERIODS = 3.0   # can.feedback_timeout_ms when not given: 30 ms at 100 Hz
+FEEDBACK_TIMEOUT_MAX_MS = 1000.0         # a position a second old is no feedback
 
 
 # ---------------------------------------------------------------- readers ---
@@ -535,6 +538,12 @@ def _can(t: _Table) -> CanConfig:
         heartbeat_timeout_ms=t.number("heartbeat_timeout_ms", default=50.0, lo=0.0, lo_open=True),
         buses=tuple(buses),
         heartbeat_rate_hz=t.number("heartbeat_rate_hz", default=feedback_hz, lo=0.0, lo_open=True, hi=1000.0),
+        # can.feedback_timeout_ms (float, (0, 1000] ms, default 3 feedback periods): a steering
+        # position or a wheel/steer velocity older than this, or non-finite, is a fault of its axis
+        feedback_timeout_ms=t.number("feedback_timeout_ms",
+                                     default=min(FEEDBACK_TIMEOUT_DEFAULT_PERIODS * 1e3 / feedback_hz,
+                                                 FEEDBACK_TIMEOUT_MAX_MS),
+                                     lo=0.0, lo_open=True, hi=FEEDBACK_TIMEOUT_MAX_MS),
     )
     # a timeout must cover at least HEARTBEAT_PERIODS_MIN periods: one late or lost heartbeat is not a fault
     min_ms = HEARTBEAT_PERIODS_MIN * 1e3 / c.heartbeat_rate_hz
@@ -542,6 +551,12 @@ def _can(t: _Table) -> CanConfig:
         raise t.fail("heartbeat_timeout_ms", f"at least {HEARTBEAT_PERIODS_MIN:g} heartbeat periods = "
                      f"{min_ms:g} ms at can.heartbeat_rate_hz = {c.heartbeat_rate_hz:g}",
                      c.heartbeat_timeout_ms)
+    # the same rule for the encoder estimates: one late or lost feedback frame is not a fault
+    min_fb_ms = FEEDBACK_PERIODS_MIN * 1e3 / c.feedback_rate_hz
+    if c.feedback_timeout_ms < min_fb_ms:
+        raise t.fail("feedback_timeout_ms", f"at least {FEEDBACK_PERIODS_MIN:g} feedback periods = "
+                     f"{min_fb_ms:g} ms at can.feedback_rate_hz = {c.feedback_rate_hz:g}",
+                     c.feedback_timeout_ms)
     t.reject_unknown()
     return c
 

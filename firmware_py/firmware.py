@@ -3,7 +3,9 @@
 One cycle at t = clock.now_ns() (docs/design.md §6)::
 
     imu.poll → validity (age ≤ imu.max_age_ms, imu.fault_reason, finite)
-      → driver health (fault_reason, ready) → estimate (x, ẋ from the IMU;
+      → driver health (fault_reason, ready) → feedback freshness (every value used below —
+        steering positions, hub velocities, and with reconfig steering the steering
+        velocities — received at most can.feedback_timeout_ms ago) → estimate (x, ẋ from the IMU;
         δ1 = mean(steer1, steer3), δ2 = mean(steer2, steer4) from the steering joints'
         measured positions; AxisModel/Allocator updated in place only when δ moved by
         more than STEER_EPS_RAD) → state machine
@@ -23,7 +25,13 @@ whose fault evaluation is clean. Receiving is not a fault source: an exception f
 driver's ``poll`` is counted (``receive_errors``) and the cycle goes on (a dead receive path
 is found by the drivers' heartbeat timeout). Steering angles are checked before the
 allocator sees them (firmware_py/feedback.py): a failing check blocks arming and is a
-FEEDBACK_INVALID fault while ARMED/AIRBORNE.
+FEEDBACK_INVALID fault while ARMED/AIRBORNE. Every feedback value the allocation, the limits
+or the spread reconfiguration use carries its receive time (``AxisFeedback.pos_rx_ns`` /
+``vel_rx_ns``): one never received or older than ``can.feedback_timeout_ms`` blocks arming
+(:meth:`Firmware.arm_blocker` names the axis and the age) and while ARMED/AIRBORNE is a
+FEEDBACK_STALE fault, found by the first step after the deadline (zero torque that cycle).
+A non-finite value from a drive is the driver's fault (drivers/can_driver.py), and a
+non-finite wheel speed or steering angle is FEEDBACK_INVALID here as well.
 
 Timing: the schedulers that call the step — the fixed grid of absolute deadlines and the
 IMU-triggered loop — the GC policy and the telemetry writer live in firmware_py/loop.py;
@@ -101,6 +109,7 @@ class Firmware:
         self.params = p
         self.period_ns = round(1e9 / cfg.control.rate_hz)
         self.max_age_ns = round(cfg.imu.max_age_ms * 1e6)
+        self.feedback_timeout_ns = round(cfg.can.feedback_timeout_ms * 1e6)
         # control.body_box = false: no per-axis box, only the actuators' own limits: roll/pitch by the
         # hubs (Allocator, direction-preserving in roll/pitch), yaw clamped at what the joints give
         # (4 τ_steer,max); neither axis group's saturation scales the other down
@@ -144,6 +153,12 @@ class Firmware:
                                          p.min_allocation_conditioning)
         self._routes, self._fb = self._map_axes(self.names, self.drivers)
         self._steer_fb = self._fb[STEERS]
+        # the first feedback value found missing or older than can.feedback_timeout_ms this cycle
+        # (_stale_feedback): actuator index (-1 none), position (True) or velocity, its receive time
+        self.stale_axis = -1
+        self._stale_pos = False
+        self._stale_rx_ns = -1
+        self._stale_now_ns = 0
         self.stats = LoopStats(stats_capacity)
         self.ring = TelemetryRing(cfg.loop.telemetry_ring)
         if telemetry_thread is None:
@@ -210,12 +225,50 @@ class Firmware:
         return tuple(routes), tuple(f for f in fb if f is not None)
 
     def arm_blocker(self) -> str:
-        """'' or why the steering feedback currently refuses arming (joint, value and limit)."""
+        """'' or why the motor feedback currently refuses arming: the steering check (joint, value and
+        limit), else a value missing or older than can.feedback_timeout_ms (axis and age)."""
         sc = self.steer_check
-        if not sc.problem:
+        if sc.problem:
+            f1, f2, f3, f4 = self._steer_fb
+            return sc.message(0.5 * (f1.pos_rad + f3.pos_rad), 0.5 * (f2.pos_rad + f4.pos_rad))
+        return self.stale_text()
+
+    def _stale_feedback(self, now: int) -> int:
+        """The first actuator (allocator order) whose used feedback value is missing or older than
+        can.feedback_timeout_ms at ``now``, or -1: hub velocities (wheel-speed taper), steering
+        positions (steering check, allocation) and, with the spread reconfiguration, steering
+        velocities. Allocates nothing; :meth:`stale_text` formats the finding."""
+        t = self.feedback_timeout_ns
+        fb = self._fb
+        for k in range(N_HUBS):
+            rx = fb[k].vel_rx_ns
+            if rx < 0 or now - rx > t:
+                self._stale_pos, self._stale_rx_ns, self._stale_now_ns = False, rx, now
+                return k
+        spread = self.spread is not None
+        for k in range(N_HUBS, N_ACTUATORS):
+            f = fb[k]
+            rx = f.pos_rx_ns
+            if rx < 0 or now - rx > t:
+                self._stale_pos, self._stale_rx_ns, self._stale_now_ns = True, rx, now
+                return k
+            rx = f.vel_rx_ns
+            if spread and (rx < 0 or now - rx > t):
+                self._stale_pos, self._stale_rx_ns, self._stale_now_ns = False, rx, now
+                return k
+        return -1
+
+    def stale_text(self) -> str:
+        """'' or the last cycle's missing / stale feedback value: motor, quantity, age, timeout."""
+        k = self.stale_axis
+        if k < 0:
             return ""
-        f1, f2, f3, f4 = self._steer_fb
-        return sc.message(0.5 * (f1.pos_rad + f3.pos_rad), 0.5 * (f2.pos_rad + f4.pos_rad))
+        what = "position" if self._stale_pos else "velocity"
+        limit = f"can.feedback_timeout_ms = {self.feedback_timeout_ns / 1e6:g}"
+        if self._stale_rx_ns < 0:
+            return f"{self.names[k]}: no {what} feedback received yet ({limit})"
+        age_ms = (self._stale_now_ns - self._stale_rx_ns) / 1e6
+        return f"{self.names[k]}: {what} feedback stale, last received {age_ms:.1f} ms ago ({limit})"
 
     # --------------------------------------------------------- commands ---
     def arm(self) -> None:
@@ -331,6 +384,11 @@ class Firmware:
         if not fault and self._overrun_burst:
             fault, reason = FaultCode.OVERRUN, "overrun burst"
 
+        # ---- validity: feedback freshness (receive time of every value used below)
+        stale = self.stale_axis = self._stale_feedback(now)
+        if stale >= 0 and active and not fault:
+            fault, reason = FaultCode.FEEDBACK_STALE, self.stale_text()
+
         # ---- estimate: steering angles and wheel speeds from the motor feedback
         fb = self._fb
         w = self.wheel_speed_rad_s
@@ -340,13 +398,13 @@ class Firmware:
         # steering angles are checked before they are believed (firmware_py/feedback.py): a failing
         # check blocks arming, is a fault while ARMED/AIRBORNE, and never reaches the allocator
         sc = self.steer_check
-        if f1.vel_rx_ns >= 0 and f3.vel_rx_ns >= 0 and f2.vel_rx_ns >= 0 and f4.vel_rx_ns >= 0:
+        if f1.pos_rx_ns >= 0 and f3.pos_rx_ns >= 0 and f2.pos_rx_ns >= 0 and f4.pos_rx_ns >= 0:
             d1 = 0.5 * (f1.pos_rad + f3.pos_rad)
             d2 = 0.5 * (f2.pos_rad + f4.pos_rad)
             steer_bad = sc.check(f1.pos_rad, f2.pos_rad, f3.pos_rad, f4.pos_rad, d1, d2)
         else:
-            steer_bad = sc.no_feedback(0 if f1.vel_rx_ns < 0 else 1 if f2.vel_rx_ns < 0 else
-                                       2 if f3.vel_rx_ns < 0 else 3)
+            steer_bad = sc.no_feedback(0 if f1.pos_rx_ns < 0 else 1 if f2.pos_rx_ns < 0 else
+                                       2 if f3.pos_rx_ns < 0 else 3)
         if steer_bad:
             d1, d2 = self.delta_rad[0], self.delta_rad[1]
             if active and not fault:
@@ -386,8 +444,8 @@ class Firmware:
             sm.request_disarm()
         # the IMU source's own arming condition (MAVLink: the autopilot is known and its attitude
         # rate fits imu.max_age_ms)
-        can_arm = (all_ready and not fault and not steer_bad and age <= self.max_age_ns and accel_fresh
-                   and imu.ready_to_arm)
+        can_arm = (all_ready and not fault and not steer_bad and stale < 0 and age <= self.max_age_ns
+                   and accel_fresh and imu.ready_to_arm)
         acc_norm = math.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]) if accel_fresh else 0.0
         state = sm.update(now, fault, reason, acc_norm, accel_fresh, can_arm)
         self.state = state

@@ -65,6 +65,7 @@ class FaultCode(IntEnum):
     OVERRUN = 7            # loop.overrun_fault_count consecutive missed deadlines
     EXCEPTION = 8          # an exception inside the step
     FEEDBACK_INVALID = 9   # non-finite motor feedback (steering angle, wheel speed)
+    FEEDBACK_STALE = 10    # a used feedback value older than can.feedback_timeout_ms while ARMED/AIRBORNE
 
 
 S, E = State, Event

@@ -17,7 +17,10 @@ and MIT drivers) there is one simulated backend of each interface, here. The loo
   force −0.5 m/s² on z, i.e. falling), written in place. Faults are scripted by setting attributes between
   cycles: ``deliver`` / ``deliver_accel`` False (the stream goes stale), ``fault`` (the
   source's ``fault_reason``), ``raise_on_poll``.
-- :class:`SimDriver` (a :class:`~drivers.motor.MotorDriver`): always ready, feedback fresh.
+- :class:`SimDriver` (a :class:`~drivers.motor.MotorDriver`): always ready, feedback fresh:
+  each ``poll(now_ns)`` stamps every axis's position and velocity as received at ``now_ns``
+  (set ``live_feedback`` False, or write ``AxisFeedback.pos_rx_ns`` / ``vel_rx_ns`` after
+  the poll, to script stale feedback).
   ``record=True`` keeps every torque command with its time stamp in ``sent`` (tests);
   ``record=False`` packs each axis' torque into a preallocated 8-byte CANSimple
   Set_Input_Torque payload instead (the benchmark: a step that allocates nothing). Faults:
@@ -124,6 +127,7 @@ class SimDriver(MotorDriver):
         self.names = tuple(names)
         self.feedback = tuple(AxisFeedback() for _ in self.names)
         for i, f in enumerate(self.feedback):
+            f.pos_rx_ns = 0
             f.vel_rx_ns = 0
             f.heartbeat_rx_ns = 0
             f.axis_state = AxisState.CLOSED_LOOP_CONTROL
@@ -139,6 +143,7 @@ class SimDriver(MotorDriver):
         self.fail_sets_fault = ""             # a failing send also makes fault_reason report this
         self.fault_after_send = ""            # a non-zero send silently fails and reports this fault
         self.raise_on_poll: Exception | None = None
+        self.live_feedback = True             # poll stamps every value as received now
         self.started = 0
         self.stopped = 0
         self.on_send: Callable[[int], object] | None = None   # run inside send (e.g. to burn sim time)
@@ -154,6 +159,10 @@ class SimDriver(MotorDriver):
     def poll(self, now_ns: int) -> int:
         if self.raise_on_poll is not None:
             raise self.raise_on_poll
+        if self.live_feedback:
+            for f in self.feedback:
+                f.pos_rx_ns = now_ns
+                f.vel_rx_ns = now_ns
         return 0
 
     def send_torques(self, torques_nm: Sequence[float], now_ns: int) -> None:

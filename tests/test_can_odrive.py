@@ -283,13 +283,14 @@ def test_unknown_and_garbage_frames_are_counted_not_fatal(rig: Rig) -> None:
     inj.send(can.Message(arbitration_id=(1 << 5) | 0x15, is_extended_id=False, data=bytes(8)))  # temperature
     inj.send(can.Message(arbitration_id=(1 << 5) | 1, is_extended_id=False, data=b"\x01"))      # short hb
     inj.send(can.Message(arbitration_id=(2 << 5) | 9, is_extended_id=False,
-                         data=struct.pack("<ff", math.nan, 1.0)))                               # NaN estimate
+                         data=struct.pack("<f", 1.0)))                                          # short estimate
     rig.step([0.0] * 4)
     assert rig.driver.stats.unknown_frames == 3
     assert rig.driver.stats.garbage_frames == 2
-    assert "non-finite" in rig.driver.stats.last_protocol_error
+    assert "Get_Encoder_Estimates" in rig.driver.stats.last_protocol_error
     assert rig.driver.fault_reason(rig.now_ns) == ""
-    assert rig.driver.feedback[1].pos_rad == 0.0            # the NaN never reached feedback
+    assert rig.driver.feedback[1].pos_rad == 0.0            # the short frame never reached feedback
+    # (a well-formed NaN estimate is a fault, not garbage: tests/test_feedback_freshness.py)
 
 
 def test_rejects_wrong_protocol_and_duplicate_nodes() -> None:

@@ -114,7 +114,7 @@ def test_decode_exception_is_garbage(monkeypatch: pytest.MonkeyPatch) -> None:
             raise struct_error
 
         struct_error = IndexError("decoder bug")
-        monkeypatch.setattr(cs, "parse_encoder_estimates", boom)
+        monkeypatch.setattr(cs, "unpack_encoder_estimates", boom)
         now[0] += 10 * MS
         sim.process(now[0])
         drv.poll(now[0])

@@ -153,7 +153,7 @@ def test_no_steering_feedback_yet_refuses_to_arm(cfg: Config) -> None:
     imu = FakeImu()
     hubs = FakeDriver([m.name for m in cfg.motors_by_role("hub")])
     steer = FakeDriver([m.name for m in cfg.motors_by_role("steer")], [0.785, -0.785, 0.785, -0.785])
-    steer.feedback[2].vel_rx_ns = -1
+    steer.feedback[2].pos_rx_ns = -1
     from firmware_py.clock import SimClock
     from firmware_py.control import make_law
     from firmware_py.firmware import Firmware
@@ -164,7 +164,7 @@ def test_no_steering_feedback_yet_refuses_to_arm(cfg: Config) -> None:
     fw.step()
     assert fw.state is State.IDLE
     assert fw.arm_blocker() == "steer3: no position feedback yet (steering angle unknown)"
-    steer.feedback[2].vel_rx_ns = 0
+    steer.feedback[2].pos_rx_ns = 0
     clock.advance(1_000_000)
     fw.step()
     assert fw.state is State.ARMED and fw.arm_blocker() == ""

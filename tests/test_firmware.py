@@ -152,7 +152,7 @@ def test_nominal_steering_until_encoders_report(cfg: Config) -> None:
     hubs = FakeDriver([m.name for m in cfg.motors_by_role("hub")])
     steer = FakeDriver([m.name for m in cfg.motors_by_role("steer")])
     for f in steer.feedback:
-        f.vel_rx_ns = -1       # no encoder estimate yet; pos_rad 0.0 must not be used
+        f.pos_rx_ns = -1       # no encoder estimate yet; pos_rad 0.0 must not be used
     fw = Firmware(cfg, imu, [hubs, steer], SimClock(), make_law("pd", cfg))
     fw.step()
     assert fw.delta_rad == pytest.approx([math.radians(v) for v in cfg.robot.steer_deg])
