@@ -26,6 +26,11 @@ What outside peers showed, modelled too: a factory-configured ODrive heartbeats 
 an incremental encoder without index search; the odrive-can mock too) reports its position
 relative to power-up, i.e. 0 rad at start whatever the joint's real angle.
 
+Feedback faults (issue 18): :meth:`SimOdrive.stop_encoder` stops an axis's
+Get_Encoder_Estimates while its heartbeats go on; :meth:`SimOdrive.send_nan` makes its
+estimates carry NaN position and/or velocity (well-formed frames, as a drive whose estimator
+failed sends them).
+
 Deterministic: :meth:`process` consumes everything queued and emits what is due by
 ``now_ns``; nothing depends on wall time. ``torque_cmd_nm[i]`` is the motor-side torque
 the plant must apply.
@@ -49,9 +54,10 @@ _IDLE = int(cs.AxisState.IDLE)
 class SimAxis:
     """State of one simulated axis (public for tests and the HIL)."""
 
-    __slots__ = ("axis_error", "axis_state", "control_mode", "disarm_reason", "heartbeat_enabled",
-                 "input_mode", "input_torque_nm", "last_setpoint_ns", "node_id", "pos_offset_turns",
-                 "pos_turns", "procedure_result", "trajectory_done", "vel_turns_s")
+    __slots__ = ("axis_error", "axis_state", "control_mode", "disarm_reason", "encoder_enabled",
+                 "heartbeat_enabled", "input_mode", "input_torque_nm", "last_setpoint_ns", "nan_pos",
+                 "nan_vel", "node_id", "pos_offset_turns", "pos_turns", "procedure_result",
+                 "trajectory_done", "vel_turns_s")
 
     def __init__(self, node_id: int) -> None:
         self.node_id = node_id
@@ -68,6 +74,9 @@ class SimAxis:
         self.pos_offset_turns: float | None = None   # relative encoder: position at power-up
         self.vel_turns_s = 0.0
         self.heartbeat_enabled = True
+        self.encoder_enabled = True     # False: no Get_Encoder_Estimates, heartbeats go on
+        self.nan_pos = False            # estimates carry NaN position / velocity
+        self.nan_vel = False
 
 
 class SimOdrive(PeerRx):
@@ -124,6 +133,17 @@ class SimOdrive(PeerRx):
         """Fault injection: axis i goes silent (no heartbeat, no encoder estimates), like a lost node."""
         self.axes[i].heartbeat_enabled = not stopped
 
+    def stop_encoder(self, i: int, stopped: bool = True) -> None:
+        """Fault injection: axis i stops sending Get_Encoder_Estimates (also not on request) while
+        its heartbeats go on."""
+        self.axes[i].encoder_enabled = not stopped
+
+    def send_nan(self, i: int, position: bool = True, velocity: bool = False) -> None:
+        """Fault injection: axis i's Get_Encoder_Estimates carry NaN position and/or velocity."""
+        ax = self.axes[i]
+        ax.nan_pos = position
+        ax.nan_vel = velocity
+
     def inject_error(self, i: int, error: int = int(cs.AxisError.DRV_FAULT)) -> None:
         """Fault injection: set error bits on axis i (drops it to IDLE, torque 0)."""
         self._fail(self.axes[i], error)
@@ -160,10 +180,17 @@ class SimOdrive(PeerRx):
             ax.axis_error, ax.axis_state, ax.procedure_result, ax.trajectory_done), now_ns)
 
     def _encoder(self, ax: SimAxis, now_ns: int) -> None:
+        if not ax.encoder_enabled:
+            return
         off = ax.pos_offset_turns
         pos = ax.pos_turns if off is None else 0.0 if off != off else ax.pos_turns - off
-        self._tx(ax.node_id, cs.Cmd.GET_ENCODER_ESTIMATES, cs.encode_encoder_estimates(pos, ax.vel_turns_s),
-                 now_ns)
+        if ax.nan_pos or ax.nan_vel:
+            nan = float("nan")
+            data = cs.encode_encoder_estimates_raw(nan if ax.nan_pos else pos,
+                                                   nan if ax.nan_vel else ax.vel_turns_s)
+        else:
+            data = cs.encode_encoder_estimates(pos, ax.vel_turns_s)
+        self._tx(ax.node_id, cs.Cmd.GET_ENCODER_ESTIMATES, data, now_ns)
 
     def _handle(self, msg: can.Message, now_ns: int) -> None:
         if msg.is_error_frame or msg.is_extended_id:

@@ -39,12 +39,13 @@ from drivers.canid import CAN_ERR_BUSOFF
 from drivers.mavlink_link import MavlinkTransport
 from drivers.timebase import NEVER_NS
 from firmware_py.config import Config
+from firmware_py.errors import ConfigError
 from firmware_py.limits import actuator_names
 from hil.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
 from hil.mit_sim import SimMit
 from hil.odrive_sim import SimOdrive
 from hil.robot import SimRobot
-from hil.scenario import Fault, Scenario
+from hil.scenario import MOTOR_FAULT_KINDS, Fault, Scenario
 
 TWO_PI = 2.0 * math.pi
 FLOOD_UNKNOWN_NODE = 40          # no configured motor uses this node id
@@ -323,16 +324,25 @@ class MotorRig:
     def _inject(self, t0: int) -> None:
         for k, f in enumerate(self.sc.faults):
             start, end = fault_window_ns(self.sc, f)
-            motor_fault = f.kind in ("heartbeat_loss", "driver_error")
+            motor_fault = f.kind in MOTOR_FAULT_KINDS
             if motor_fault and k not in self._motor_faults_done and t0 >= start:
                 sim, i = self.axis_of(f.motor)
                 if isinstance(sim, SimMit):     # an AK motor: silence, or its over-temperature error
-                    if f.kind == "heartbeat_loss":
+                    if f.kind in ("heartbeat_loss", "encoder_stop"):   # replies are its only feedback
                         sim.stop_replies(i)
-                    else:
+                    elif f.kind == "driver_error":
                         sim.inject_error(i)
+                    else:
+                        raise ConfigError(f"{self.sc.source}: fault {f.kind!r} on motor {f.motor!r}: an MIT "
+                                          f"reply is fixed-point and cannot carry NaN (ODrive motors only)")
                 elif f.kind == "heartbeat_loss":
                     sim.stop_heartbeat(i)
+                elif f.kind == "encoder_stop":
+                    sim.stop_encoder(i)
+                elif f.kind == "nan_position":
+                    sim.send_nan(i, position=True)
+                elif f.kind == "nan_velocity":
+                    sim.send_nan(i, position=False, velocity=True)
                 else:
                     sim.inject_error(i, f.error)
                 self._motor_faults_done.add(k)
@@ -340,7 +350,7 @@ class MotorRig:
                 self._flood(f, t0)
 
     def _flood(self, f: Fault, t0: int) -> None:
-        """frames_per_ms frames per ms: garbage on known ids (bad heartbeat state, NaN encoder
+        """frames_per_ms frames per ms: garbage on known ids (bad heartbeat state, short encoder
         estimates, short torque frames) and frames with unknown / extended ids."""
         rng = self._flood_rng
         buses = [b for name, b in self.flood_buses.items() if f.bus in ("all", name)]
@@ -352,9 +362,9 @@ class MotorRig:
             if kind == 0:
                 msg = can.Message(arbitration_id=cs.arbitration_id(node, cs.Cmd.HEARTBEAT),
                                   is_extended_id=False, data=bytes((0, 0, 0, 0, 0xEE, 0, 0, 0)))
-            elif kind == 1:
+            elif kind == 1:     # a short estimate (a well-formed NaN one would be the drive's fault)
                 msg = can.Message(arbitration_id=cs.arbitration_id(node, cs.Cmd.GET_ENCODER_ESTIMATES),
-                                  is_extended_id=False, data=bytes((0, 0, 0xC0, 0x7F, 0, 0, 0xC0, 0x7F)))
+                                  is_extended_id=False, data=bytes((0, 0, 0xC0)))
             elif kind == 2:
                 msg = can.Message(arbitration_id=cs.arbitration_id(node, cs.Cmd.SET_INPUT_TORQUE),
                                   is_extended_id=False, data=bytes((1, 2)))

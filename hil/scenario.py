@@ -33,8 +33,9 @@ File layout (all keys except ``description`` and ``[expect] outcome`` have defau
               upright_deg (|roll|, |pitch| at impact), detect_ms (fault → FAULT deadline),
               reason_contains (never_flies: text the fault or arm refusal must contain)
     [[fault]] kind = imu_dropout | imu_nan | imu_latency | heartbeat_loss | driver_error |
-              can_drop | can_flood | bus_off | can_datagram; at_ms (after release), duration_ms,
-              motor, bus, probability, latency_ms, frames_per_ms, error
+              can_drop | can_flood | bus_off | can_datagram | encoder_stop | nan_position |
+              nan_velocity; at_ms (after release), duration_ms, motor, bus, probability,
+              latency_ms, frames_per_ms, error
 
 Outcomes:
 - ``lands_upright``: no FAULT; at impact |roll|, |pitch| ≤ upright_deg; the attitude error settles
@@ -49,6 +50,11 @@ Outcomes:
 
 ``can_datagram``: ``frames_per_ms`` datagrams per ms that are not CAN frames arrive at the
 firmware's bus (its ``recv`` raises, as python-can's udp_multicast backend does for them).
+
+``encoder_stop``: the motor's encoder estimates stop while its heartbeats go on (an AK motor in
+MIT mode has no separate feedback frame: its replies stop). ``nan_position`` /
+``nan_velocity``: the motor's encoder estimates carry NaN position / velocity (ODrive only:
+an MIT reply is fixed-point and cannot carry NaN, so the scenario refuses an MIT motor).
 """
 
 from __future__ import annotations
@@ -64,8 +70,9 @@ from hil.robot import RobotFeatures, Throw
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 OUTCOMES = ("lands_upright", "rides_through", "fault_zero_torque", "never_flies", "never_arms")
 FAULT_KINDS = ("imu_dropout", "imu_nan", "imu_latency", "heartbeat_loss", "driver_error", "can_drop",
-               "can_flood", "bus_off", "can_datagram")
-_MOTOR_FAULTS = ("heartbeat_loss", "driver_error")
+               "can_flood", "bus_off", "can_datagram", "encoder_stop", "nan_position", "nan_velocity")
+_MOTOR_FAULTS = ("heartbeat_loss", "driver_error", "encoder_stop", "nan_position", "nan_velocity")
+MOTOR_FAULT_KINDS = _MOTOR_FAULTS      # faults of one motor (``motor = NAME``), injected by hil.rig
 _BUS_FAULTS = ("can_drop", "can_flood", "bus_off", "can_datagram")
 _RATE_FAULTS = ("can_flood", "can_datagram")
 

@@ -17,7 +17,8 @@ from hil.scenario import SCENARIO_DIR, list_scenarios, load_scenario, parse_scen
 from tests.raw_samples import raw_samples
 
 REQUIRED = ("paper", "paper-realistic", "tumbling", "inertia-plus20", "inertia-minus20", "imu-dropout",
-            "imu-nan", "imu-latency", "heartbeat-lost", "driver-error", "can-drop", "can-flood", "bus-off")
+            "imu-nan", "imu-latency", "heartbeat-lost", "driver-error", "can-drop", "can-flood", "bus-off",
+            "encoder-stop-steer", "encoder-stop-hub", "nan-position", "nan-velocity")
 
 
 def _names(cfg: Config) -> dict[str, tuple[str, ...]]:
@@ -131,3 +132,36 @@ def test_mavlink_scenarios_really_had_the_peer_behaviour(cfg: Config) -> None:
     assert State.ARMED not in ignored.series.state
     honoured = _flown(cfg, "imu-default-50hz").extra["imu"]
     assert honoured["accepted"] > 900                          # 1 kHz after the request
+
+
+@pytest.mark.parametrize(("name", "motor", "says"), [
+    ("encoder-stop-steer", "steer1", "position feedback stale"),
+    ("encoder-stop-hub", "hub2", "velocity feedback stale"),
+    ("nan-position", "steer1", "Get_Encoder_Estimates not finite (position nan rad"),
+    ("nan-velocity", "hub3", "velocity nan rad/s"),
+])
+def test_feedback_fault_scenarios_name_the_motor_and_the_cause(cfg: Config, name: str, motor: str,
+                                                                says: str) -> None:
+    res = _flown(cfg, name)
+    assert res.fault_reason.startswith(motor) and says in res.fault_reason, res.fault_reason
+    # the heartbeats went on: it is the feedback, not the liveness check, that faulted
+    assert "heartbeat" not in res.fault_reason
+
+
+@pytest.mark.parametrize("name", ["encoder-stop-steer", "encoder-stop-hub"])
+def test_encoder_stop_faults_within_one_period_of_the_deadline(cfg: Config, name: str) -> None:
+    """The deadline is the last encoder frame the sim sent before the stop + can.feedback_timeout_ms;
+    the FAULT step (simulated clock) comes at most one poll + one control period after it."""
+    res = _flown(cfg, name)
+    sc = res.scenario
+    motor = sc.faults[0].motor
+    node = next(m.node_id for m in cfg.motors if m.name == motor)
+    t_inj = round((sc.throw.release_s + sc.faults[0].at_ms / 1e3) * 1e9)
+    enc_id = cs.arbitration_id(node, cs.Cmd.GET_ENCODER_ESTIMATES)
+    last = max(t for t, _b, arb, _d in res.frame_log if arb == enc_id and t <= t_inj)
+    deadline = last + round(cfg.can.feedback_timeout_ms * 1e6)
+    k = res.series.state.index(State.FAULT)
+    t_fault = res.series.t_ns[k]
+    period = round(res.period_s * 1e9)
+    assert deadline < t_fault <= deadline + 2 * period     # frame polled ≤ 1 period late, then 1 step
+    assert not [t for t, _b, arb, _d in res.frame_log if arb == enc_id and t > t_inj]
