@@ -62,7 +62,7 @@ class DriverStats:
         self.echo_frames = 0          # host commands seen on the bus (udp_multicast loops them back)
         self.garbage_frames = 0       # known id, payload that does not parse; anything recv/decode raised
         self.receive_errors = 0       # of those: exceptions raised by the bus's recv or the decode
-        self.nonfinite_frames = 0     # well-formed feedback carrying NaN/inf: a fault of the axis, not garbage
+        self.nonfinite_frames = 0     # well-formed feedback carrying NaN/inf: an axis fault, not garbage
         self.send_failures = 0
         self.last_protocol_error = ""
         # frames the kernel dropped on this bus's socket (receive buffer full), as of the last

@@ -237,7 +237,9 @@ class Firmware:
         """The first actuator (allocator order) whose used feedback value is missing or older than
         can.feedback_timeout_ms at ``now``, or -1: hub velocities (wheel-speed taper), steering
         positions (steering check, allocation) and, with the spread reconfiguration, steering
-        velocities. Allocates nothing; :meth:`stale_text` formats the finding."""
+        velocities (which no other check covers, so their finiteness too; non-finite hub velocities
+        and steering positions are FEEDBACK_INVALID below). Allocates nothing; :meth:`stale_text`
+        formats the finding."""
         t = self.feedback_timeout_ns
         fb = self._fb
         for k in range(N_HUBS):
@@ -252,10 +254,12 @@ class Firmware:
             if rx < 0 or now - rx > t:
                 self._stale_pos, self._stale_rx_ns, self._stale_now_ns = True, rx, now
                 return k
-            rx = f.vel_rx_ns
-            if spread and (rx < 0 or now - rx > t):
-                self._stale_pos, self._stale_rx_ns, self._stale_now_ns = False, rx, now
-                return k
+            if spread:
+                rx = f.vel_rx_ns
+                v = f.vel_rad_s
+                if rx < 0 or now - rx > t or not -_INF < v < _INF:   # the spread's own NaN guard is
+                    self._stale_pos, self._stale_rx_ns, self._stale_now_ns = False, rx, now   # no fault
+                    return k
         return -1
 
     def stale_text(self) -> str:
@@ -268,6 +272,9 @@ class Firmware:
         if self._stale_rx_ns < 0:
             return f"{self.names[k]}: no {what} feedback received yet ({limit})"
         age_ms = (self._stale_now_ns - self._stale_rx_ns) / 1e6
+        if age_ms * 1e6 <= self.feedback_timeout_ns:   # fresh, so it was the value (spread: velocity)
+            value = self._fb[k].pos_rad if self._stale_pos else self._fb[k].vel_rad_s
+            return f"{self.names[k]}: {what} feedback {value} is not finite"
         return f"{self.names[k]}: {what} feedback stale, last received {age_ms:.1f} ms ago ({limit})"
 
     # --------------------------------------------------------- commands ---

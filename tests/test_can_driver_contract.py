@@ -66,6 +66,14 @@ class Harness:
         else:
             self.sim_m.stop_replies(i)
 
+    def stop_feedback(self, i: int) -> None:
+        """Axis i's position/velocity stop arriving (ODrive: encoder estimates stop, heartbeats go on;
+        MIT: the reply is the only feedback frame, so the replies stop)."""
+        if self.protocol == "odrive":
+            self.sim_o.stop_encoder(i)
+        else:
+            self.sim_m.stop_replies(i)
+
     def inject_error(self, i: int) -> None:
         (self.sim_o if self.protocol == "odrive" else self.sim_m).inject_error(i)
 
@@ -167,3 +175,23 @@ def test_safe_stop(h: Harness) -> None:
     assert all(abs(t) <= _tol(h) / 2 for t in h.torque())
     h.step([4.0] * 4, 3)
     assert all(abs(t) <= _tol(h) / 2 for t in h.torque())
+
+
+def test_feedback_carries_its_receive_time(h: Harness) -> None:
+    """pos_rx_ns / vel_rx_ns are the poll time of the frame that carried the value, and stop
+    advancing when the feedback stops (the firmware judges their age: can.feedback_timeout_ms)."""
+    h.start()
+    h.step([0.0] * 4, 20)
+    fb = h.driver.feedback
+    # the newest frame was polled at most one feedback period (ODrive 10 ms; MIT every cycle) ago
+    period = MS if h.protocol == "mit" else round(1e9 / CFG.can.feedback_rate_hz)
+    last_poll = h.now_ns - MS
+    for f in fb:
+        assert last_poll - period <= f.pos_rx_ns <= last_poll and f.vel_rx_ns == f.pos_rx_ns
+    h.stop_feedback(1)
+    h.step([0.0] * 4, 2)              # frames already queued are still received
+    frozen = fb[1].pos_rx_ns
+    h.step([0.0] * 4, 40)
+    assert fb[1].pos_rx_ns == frozen and fb[1].vel_rx_ns == frozen
+    assert h.now_ns - frozen > 40 * MS
+    assert fb[0].pos_rx_ns >= h.now_ns - MS - period     # the other axes stay fresh

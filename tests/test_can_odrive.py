@@ -283,7 +283,7 @@ def test_unknown_and_garbage_frames_are_counted_not_fatal(rig: Rig) -> None:
     inj.send(can.Message(arbitration_id=(1 << 5) | 0x15, is_extended_id=False, data=bytes(8)))  # temperature
     inj.send(can.Message(arbitration_id=(1 << 5) | 1, is_extended_id=False, data=b"\x01"))      # short hb
     inj.send(can.Message(arbitration_id=(2 << 5) | 9, is_extended_id=False,
-                         data=struct.pack("<f", 1.0)))                                          # short estimate
+                         data=struct.pack("<f", 1.0)))                                     # short estimate
     rig.step([0.0] * 4)
     assert rig.driver.stats.unknown_frames == 3
     assert rig.driver.stats.garbage_frames == 2
