@@ -180,6 +180,18 @@ def mavlink_load_for(imu: ImuConfig, attitude_message: str) -> LinkLoad:
 
 
 # ------------------------------------------------------------------ checks ---
+def serial_link_errors(imu: ImuConfig, ceiling_pct: float) -> list[str]:
+    """The MAVLink serial link budget: one line when a UART's load Σ rate·wire_bytes·10 / baud (at
+    ``imu.serial_baud``, which the config resolved from the URL's ``,BAUD`` when it has one) exceeds
+    ``ceiling_pct``; [] for links without a bit rate. ``agro check-config`` (via :func:`check`) and
+    ``agro run`` (before it opens anything) both call it, so both refuse with the same line."""
+    link = mavlink_load(imu)
+    if link.load_pct is not None and link.load_pct > ceiling_pct:
+        return [f"MAVLink serial link {link.url!r}: load {link.load_pct:.1f} % of {link.baud} baud "
+                f"({link.bytes_per_s:.0f} B/s) exceeds can.load_ceiling_pct = {ceiling_pct:g} %"]
+    return []
+
+
 def _shared_multicast_ports(cfg: LoadInputs) -> list[str]:
     """udp_multicast buses that share a UDP port (they would receive each other's frames)."""
     seen: dict[int, str] = {}
@@ -219,10 +231,7 @@ def check(cfg: LoadInputs) -> list[str]:
             errors.append(f"CAN bus {bl.bus!r} ({bl.uri}): worst-case load {bl.load_pct:.1f} % "
                           f"({bl.bits_per_s / 1000:.1f} kbit/s of {bl.bitrate / 1000:g}) exceeds "
                           f"can.load_ceiling_pct = {ceiling:g} %")
-    link = mavlink_load(cfg.imu)
-    if link.load_pct is not None and link.load_pct > ceiling:
-        errors.append(f"MAVLink serial link {link.url!r}: load {link.load_pct:.1f} % of {link.baud} baud "
-                      f"({link.bytes_per_s:.0f} B/s) exceeds can.load_ceiling_pct = {ceiling:g} %")
+    errors.extend(serial_link_errors(cfg.imu, ceiling))
     # can.heartbeat_timeout_ms >= 2.5 periods of can.heartbeat_rate_hz is checked when the config loads
     role_limit = {"hub": cfg.robot.hub_torque_limit_nm, "steer": cfg.robot.steer_torque_limit_nm}
     for m in cfg.motors:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivers.mavlink_url import url_baud
 from drivers.protocols import shared_bus_conflict
 from drivers.specs import BusConfig, CanConfig, ImuConfig, LogConfig, MotorConfig
 from firmware_py.errors import ConfigError
@@ -515,6 +516,14 @@ def _imu(t: _Table) -> ImuConfig:
     for sysid in c.command_systems:
         if not 1 <= sysid <= 255:
             raise t.fail("command_systems", "system ids 1..255", sysid)
+    # One baud, from one place: a serial URL's ",BAUD" is what pymavlink opens the port at, so it is
+    # imu.serial_baud (the link-load check uses it); both given and different is refused.
+    baud_in_url = url_baud(url)
+    if baud_in_url is not None:
+        if "serial_baud" in t.data and c.serial_baud != baud_in_url:
+            raise t.fail("serial_baud", f"{baud_in_url}, the baud in imu.url = {url!r} (give the baud once: "
+                         "the URL's is the one the port opens at)", c.serial_baud)
+        c = dataclasses.replace(c, serial_baud=baud_in_url)
     t.reject_unknown()
     return c
 

@@ -16,7 +16,8 @@ cycle count: overruns do not stretch it.
 
 Exit status: 0 for a clean run; :data:`EXIT_FAULT` (3) when the run stopped in FAULT or a
 fault was latched while ARMED or AIRBORNE (even if cleared later); 2 for bad input
-(config, flags, a bus that cannot be opened); 130 for Ctrl-C before the loop runs.
+(config, flags, a bus that cannot be opened, a MAVLink serial link whose load check-config
+refuses — the same line); 130 for Ctrl-C before the loop runs.
 
 SocketCAN: each bus gets its drivers' kernel receive filters, and the kernel's count of frames
 its receive socket dropped (buffer full, ``rx_dropped``) is read once a second for the status
@@ -41,12 +42,14 @@ from collections.abc import Mapping
 from types import FrameType
 from typing import Any
 
+from drivers import busload
 from drivers.can_driver import CanAxesDriver
 from drivers.timebase import NEVER_THRESHOLD_NS
 from firmware_py.assembly import build_firmware, install_receive_filters, open_buses
 from firmware_py.clock import MonotonicClock
 from firmware_py.commands.common import add_config_arg, config_from, positive_float
 from firmware_py.control import LAW_FACTORIES, make_law
+from firmware_py.errors import ConfigError
 from firmware_py.firmware import Firmware
 from firmware_py.rt import apply_realtime
 from firmware_py.state_machine import FaultCode, State
@@ -187,6 +190,10 @@ def _install_signals(fw: Firmware, stop: threading.Event) -> dict[int, Any]:
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_from(args)
+    # the serial link budget: refused here with check-config's own line (drivers.busload)
+    link_errors = busload.serial_link_errors(cfg.imu, cfg.can.load_ceiling_pct)
+    if link_errors:
+        raise ConfigError("; ".join(link_errors))
     law = make_law(args.law or cfg.control.law, cfg)
     clock = MonotonicClock(cfg.loop.spin_us)
     buses = open_buses(cfg)                       # BusError: one line from the CLI, exit 2
