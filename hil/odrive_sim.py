@@ -26,7 +26,7 @@ What outside peers showed, modelled too: a factory-configured ODrive heartbeats 
 an incremental encoder without index search; the odrive-can mock too) reports its position
 relative to power-up, i.e. 0 rad at start whatever the joint's real angle.
 
-Feedback faults (issue 18): :meth:`SimOdrive.stop_encoder` stops an axis's
+Feedback faults: :meth:`SimOdrive.stop_encoder` stops an axis's
 Get_Encoder_Estimates while its heartbeats go on; :meth:`SimOdrive.send_nan` makes its
 estimates carry NaN position and/or velocity (well-formed frames, as a drive whose estimator
 failed sends them).

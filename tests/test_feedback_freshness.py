@@ -1,4 +1,4 @@
-"""Issue 18 §1: every feedback value the allocation, the limits or the law use carries its receive
+"""Every feedback value the allocation, the limits or the law use carries its receive
 time; a value older than can.feedback_timeout_ms or non-finite ends torque (FAULT, zero torque on
 the wire) within one control period of the deadline, on both driver kinds (ODrive CANSimple, CubeMars
 MIT), and before arming it is a reason not to arm that names the motor and the age or the NaN."""
