@@ -186,8 +186,9 @@ def test_heartbeat_loss_faults_and_zeroes_every_axis(cfg: Config) -> None:
     r.airborne()
     r.sims["can1"].stop_heartbeat(2)
     r.until(State.FAULT, 200)
-    _assert_zero_on_the_wire_in_the_fault_cycle(r, FaultCode.DRIVER)
-    assert "heartbeat lost" in r.fw.sm.fault_reason and "steer3" in r.fw.sm.fault_reason
+    # a silent node's feedback ages past can.feedback_timeout_ms (30) before its heartbeat timeout (50)
+    _assert_zero_on_the_wire_in_the_fault_cycle(r, FaultCode.FEEDBACK_STALE)
+    assert r.fw.sm.fault_reason.startswith("steer3: position feedback stale")
 
 
 def test_axis_error_faults(cfg: Config) -> None:
