@@ -101,6 +101,7 @@ def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
     out["imu"]["accel_rate_hz"] = 100.0
     out["can"]["feedback_rate_hz"] = 20.0
     out["can"]["heartbeat_rate_hz"] = 20.0
+    out["can"]["feedback_timeout_ms"] = 150.0          # 3 feedback periods at 20 Hz (>= 2.5 is checked)
     out["imu"]["seq_gap_fault"] = 1000
     return out
 
