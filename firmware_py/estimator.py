@@ -17,8 +17,8 @@ Algorithm per step k (:meth:`AttitudeEstimator.update`):
 
 1. the delayed estimate ŝ(k − d) is predicted one step with a[k − d − 1] and corrected with
    the fresh sample: ŝ ← ŝ⁻ + K (z − H ŝ⁻), with the steady-state gain K of the filter
-   (:func:`steady_state_gain`, the discrete algebraic Riccati equation solved by iteration at
-   construction, never in the loop);
+   (:func:`steady_state_gain`: the stabilising solution of the discrete algebraic Riccati equation,
+   by a doubling algorithm with a residual check, at construction, never in the loop);
 2. it is propagated open loop over the d inputs a[k − d] … a[k − 1] (known: the firmware's
    own commands) to the present: the latency model. An exact model makes the latency vanish
    from the estimate; a model error ε in a costs at most ε·(dT)²/2 in θ̂ and ε·dT in ω̂.
@@ -43,6 +43,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from firmware_py.config import EstimatorConfig
+from firmware_py.errors import ConfigError
 
 
 def model_matrices(period_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -54,24 +55,94 @@ def model_matrices(period_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return f, g, h
 
 
-def steady_state_gain(cfg: EstimatorConfig, period_s: float, iterations: int = 200_000,
-                      tol: float = 1e-13) -> np.ndarray:
-    """Steady-state Kalman gain K (3×2) of the per-axis model: iterate the Riccati recursion
-    P⁻ ← F P F' + Q,  K = P⁻H'(H P⁻ H' + R)⁻¹,  P ← (I − K H) P⁻  to a fixed point."""
-    f, g, h = model_matrices(period_s)
+# The doubling converges quadratically where a stabilising solution exists (a few tens of steps even
+# for noise ratios of 1e12); this many without convergence means there is none.
+DARE_MAX_DOUBLINGS = 100
+DARE_RESIDUAL_TOL = 1e-9            # relative residual accepted as solved (riccati_residual)
+STABLE_RADIUS_MAX = 1.0 - 1e-9      # spectral radius of the filter's error dynamics (I − KH)F
+
+
+def noise_matrices(cfg: EstimatorConfig, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Q (3×3) and R (2×2) of the per-axis model: Q = σ_a² G G' + diag(0, 0, σ_b² T),
+    R = diag(σ_θ², σ_ω²)."""
+    _, g, _ = model_matrices(period_s)
     q = np.outer(g, g) * cfg.accel_noise_rad_s2 ** 2
     q[2, 2] += cfg.bias_walk_rad_s ** 2 * period_s
     r = np.diag([math.radians(cfg.attitude_noise_deg) ** 2, cfg.rate_noise_rad_s ** 2])
-    p = np.eye(3)
-    k = np.zeros((3, 2))
-    for _ in range(iterations):
-        pm = f @ p @ f.T + q
-        k_new = pm @ h.T @ np.linalg.inv(h @ pm @ h.T + r)
-        p = (np.eye(3) - k_new @ h) @ pm
-        if np.max(np.abs(k_new - k)) < tol:
-            return k_new
-        k = k_new
-    return k
+    return q, r
+
+
+def riccati_residual(p: np.ndarray, f: np.ndarray, h: np.ndarray, q: np.ndarray, r: np.ndarray) -> float:
+    """‖F P F' − F P H' (H P H' + R)⁻¹ H P F' + Q − P‖_max / max(‖P‖_max, ‖Q‖_max): 0 at a solution of
+    the filter's discrete algebraic Riccati equation (P = a priori error covariance); relative, since
+    the covariances of a good sensor are far below 1."""
+    php = h @ p @ h.T + r
+    rhs = f @ p @ f.T - f @ p @ h.T @ np.linalg.solve(php, h @ p @ f.T) + q
+    scale = max(float(np.max(np.abs(p))), float(np.max(np.abs(q))), 1e-300)
+    return float(np.max(np.abs(rhs - p)) / scale)
+
+
+def solve_filter_dare(f: np.ndarray, h: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray | None:
+    """The stabilising solution P of P = F P F' − F P H'(H P H' + R)⁻¹ H P F' + Q, or None.
+
+    Structured doubling algorithm (Chu, Fan, Lin 2005, "A structure-preserving doubling algorithm
+    for discrete-time algebraic Riccati equations") on the dual control equation, A = F', B = H'::
+
+        A₀ = A,  G₀ = B R⁻¹ B',  X₀ = Q
+        W = (I + Gₖ Xₖ)⁻¹:  Aₖ₊₁ = Aₖ W Aₖ,  Gₖ₊₁ = Gₖ + Aₖ W Gₖ Aₖ',  Xₖ₊₁ = Xₖ + Aₖ' Xₖ W Aₖ
+
+    Xₖ → P quadratically when the stabilising solution exists. The result is accepted only when
+    its residual (:func:`riccati_residual`) is below :data:`DARE_RESIDUAL_TOL` and the error
+    dynamics (I − K H) F it gives are stable; None otherwise (e.g. a random-walk state that gets
+    no process noise: its error never grows, the gain decays to 0 and the filter stops tracking).
+    """
+    n = f.shape[0]
+    eye = np.eye(n)
+    a = f.T.copy()
+    g = h.T @ np.linalg.solve(r, h)
+    x = q.copy()
+    for _ in range(DARE_MAX_DOUBLINGS):
+        try:
+            w = np.linalg.inv(eye + g @ x)
+        except np.linalg.LinAlgError:
+            return None
+        a_w = a @ w
+        x_new = x + a.T @ x @ w @ a
+        g = g + a_w @ g @ a.T
+        a = a_w @ a
+        x_new = 0.5 * (x_new + x_new.T)
+        if not np.all(np.isfinite(x_new)):
+            return None
+        done = np.max(np.abs(x_new - x)) <= 1e-15 * max(1.0, float(np.max(np.abs(x_new))))
+        x = x_new
+        if done:
+            break
+    if riccati_residual(x, f, h, q, r) > DARE_RESIDUAL_TOL:
+        return None
+    k = x @ h.T @ np.linalg.inv(h @ x @ h.T + r)
+    if max(abs(np.linalg.eigvals((eye - k @ h) @ f))) >= STABLE_RADIUS_MAX:
+        return None
+    return x
+
+
+def steady_state_gain(cfg: EstimatorConfig, period_s: float) -> np.ndarray:
+    """Steady-state Kalman gain K = P H'(H P H' + R)⁻¹ (3×2) of the per-axis model, P the stabilising
+    solution of the filter's discrete algebraic Riccati equation (:func:`solve_filter_dare`).
+
+    ConfigError naming the ``[control.estimator]`` noise keys when there is none (bias_walk_rad_s = 0:
+    the bias would be estimated with a gain decaying to 0, never converged)."""
+    f, _, h = model_matrices(period_s)
+    q, r = noise_matrices(cfg, period_s)
+    p = solve_filter_dare(f, h, q, r)
+    if p is None:
+        hint = "bias_walk_rad_s > 0" if cfg.bias_walk_rad_s ** 2 * period_s == 0.0 else \
+            "noise values whose ratios fit a float64 Riccati solution"
+        raise ConfigError(
+            f"control.estimator: no stabilising steady-state Kalman gain for bias_walk_rad_s = "
+            f"{cfg.bias_walk_rad_s:g}, accel_noise_rad_s2 = {cfg.accel_noise_rad_s2:g}, attitude_noise_deg = "
+            f"{cfg.attitude_noise_deg:g}, rate_noise_rad_s = {cfg.rate_noise_rad_s:g} at control.rate_hz = "
+            f"{1.0 / period_s:g}; expected {hint}")
+    return np.asarray(p @ h.T @ np.linalg.inv(h @ p @ h.T + r))
 
 
 def frequency_response(gain: np.ndarray, period_s: float, delay_periods: int, omega_rad_s: float,

@@ -72,7 +72,8 @@ def test_latency_model_removes_delay_with_known_input() -> None:
     truth = [(0.5 * a * (k * T) ** 2, a * k * T) for k in range(n + d)]
     results = {}
     for latency_ms in (2.0, 0.0):
-        est = AttitudeEstimator(replace(CFG, latency_ms=latency_ms, bias_walk_rad_s=0.0), T)
+        # bias_walk 0 has no stabilising gain (refused); a tiny walk keeps the bias out of the way
+        est = AttitudeEstimator(replace(CFG, latency_ms=latency_ms, bias_walk_rad_s=1e-6), T)
         est.reset([0.0] * 3, [0.0] * 3)
         for k in range(1, n):
             th, om = truth[max(0, k - d)]      # what the IMU shows at step k
