@@ -12,7 +12,8 @@ interframe space 3; the floor term is the worst-case number of stuff bits. An 8-
 frame: 111 bits without stuffing (the 3-bit IFS included), 135 worst case. (Counting it as
 "111 bits plus ~24 stuff bits plus 3 bits IFS" adds the IFS twice: the 111 already has it.)
 
-Periodic traffic per motor:
+Periodic traffic per motor, as each protocol lists it (``bus_streams`` of its object in
+:data:`drivers.protocols.PROTOCOLS`):
 
 - ODrive CANSimple: Set_Input_Torque (DLC 8) at control.rate_hz, Heartbeat and
   Get_Encoder_Estimates (DLC 8 each) at can.feedback_rate_hz (heartbeats at can.heartbeat_rate_hz).
@@ -37,6 +38,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from drivers import protocols
 from drivers.can_bus import parse_multicast_channel, parse_uri
 from drivers.errors import BusError
 from drivers.mavlink_link import SERIAL_BITS_PER_BYTE, frame_bytes, link_kind
@@ -102,15 +104,12 @@ class BusLoad:
 
 def motor_streams(m: MotorConfig, control_rate_hz: float, feedback_rate_hz: float,
                   heartbeat_rate_hz: float | None = None) -> tuple[FrameStream, ...]:
-    """The periodic frames one motor puts on its bus (heartbeats at ``heartbeat_rate_hz``,
-    default ``feedback_rate_hz``)."""
-    if m.protocol == "mit":
-        return (FrameStream(m.name, "MIT command", control_rate_hz, 8),
-                FrameStream(m.name, "MIT reply", control_rate_hz, 8))
+    """The periodic frames one motor puts on its bus, as its protocol lists them
+    (:meth:`~drivers.motor_protocol.MotorProtocol.bus_streams`; heartbeats at
+    ``heartbeat_rate_hz``, default ``feedback_rate_hz``)."""
     hb = feedback_rate_hz if heartbeat_rate_hz is None else heartbeat_rate_hz
-    return (FrameStream(m.name, "Set_Input_Torque", control_rate_hz, 8),
-            FrameStream(m.name, "Heartbeat", hb, 8),
-            FrameStream(m.name, "Get_Encoder_Estimates", feedback_rate_hz, 8))
+    streams = protocols.of(m).bus_streams(control_rate_hz, feedback_rate_hz, hb)
+    return tuple(FrameStream(m.name, message, rate_hz, dlc) for message, rate_hz, dlc in streams)
 
 
 def can_loads(cfg: LoadInputs) -> tuple[BusLoad, ...]:
@@ -230,7 +229,5 @@ def check(cfg: LoadInputs) -> list[str]:
             errors.append(f"motor {m.name!r}: torque_limit_nm = {m.torque_limit_nm:g} is below "
                           f"robot.{m.role}_torque_limit_nm = {role_limit[m.role]:g} (the allocator would "
                           f"ask for torque the driver clamps)")
-        if m.protocol == "mit" and m.torque_limit_nm / m.gear_ratio > m.mit_t_max_nm:
-            errors.append(f"motor {m.name!r}: torque_limit_nm / gear_ratio = "
-                          f"{m.torque_limit_nm / m.gear_ratio:g} exceeds mit_t_max_nm = {m.mit_t_max_nm:g}")
+        errors.extend(protocols.of(m).limit_problems(m))
     return errors

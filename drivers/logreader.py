@@ -16,6 +16,7 @@ import dataclasses
 import json
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,8 @@ from drivers.mavframe import (
     MAVLINK2_STX,
     MAVLINK_IFLAG_SIGNED,
 )
+from drivers.protocols import frame_nodes
+from drivers.specs import MotorConfig
 
 _CANDUMP = re.compile(
     r"^\((?P<sec>\d+)\.(?P<frac>\d{1,9})\)\s+(?P<chan>\S+)\s+(?P<id>[0-9A-Fa-f]{1,8})"
@@ -195,23 +198,22 @@ def parse_bus_map(text: str) -> dict[str, str]:
     return out
 
 
-def map_channels(log: FlightLog, buses: list[tuple[str, str]], motor_nodes: list[tuple[str, int]],
+def map_channels(log: FlightLog, buses: list[tuple[str, str]], motors: Sequence[MotorConfig],
                  explicit: dict[str, str] | None = None) -> None:
     """Rename the CAN log's channels to the config's bus names, in place.
 
-    ``buses``: (name, uri) in ``[[can.bus]]`` order; ``motor_nodes``: (bus, node_id) of every motor.
+    ``buses``: (name, uri) in ``[[can.bus]]`` order; ``motors``: every configured motor.
     A channel named in ``explicit`` (``--bus-map``) goes where it says; otherwise a channel that is
     a bus name stays, one equal to a bus uri's channel (``socketcan:can0`` → ``can0``) maps to that
     bus, a number maps to the bus at that position (formats counting from 1, TRC, are shifted), and
-    frames whose format has no channel (python-can CSV) go to the one bus with a motor of their
-    node id. Whatever stays unmapped is one issue naming the channel and the fix.
+    frames whose format has no channel (python-can CSV) go to the bus of the motors the frame
+    belongs to, asked of each motor's protocol (:func:`drivers.protocols.frame_nodes`: ODrive
+    ``id >> 5``, MIT the motor id of a command or byte 0 of a reply), when they are all on one
+    bus. Whatever stays unmapped is one issue naming the channel and the fix.
     """
     names = [b for b, _ in buses]
     by_uri = {uri.split(":", 1)[-1]: b for b, uri in buses}
     base = CHANNEL_BASE.get(Path(log.can_file).suffix.lower(), 0)
-    node_bus: dict[int, set[str]] = {}
-    for b, n in motor_nodes:
-        node_bus.setdefault(n, set()).add(b)
     chans = sorted({f.bus for f in log.frames if f.bus})
     mapping: dict[str, str] = {}
     how: dict[str, str] = {}
@@ -244,14 +246,14 @@ def map_channels(log: FlightLog, buses: list[tuple[str, str]], motor_nodes: list
         if f.bus:
             b = mapping.get(f.bus, f.bus)
         else:
-            cands = node_bus.get(f.arbitration_id >> 5, set())
+            cands = {m.bus for m in frame_nodes(motors, f.arbitration_id, f.data, f.is_rx)}
             b = next(iter(cands)) if len(cands) == 1 else ""
             unnamed += 1
         out.append(f if b == f.bus else dataclasses.replace(f, bus=b))
     log.frames = out
     if unnamed:
         log.issues.append(LogIssue(log.can_file, "", f"{unnamed} frames carry no channel (the format does "
-                                   "not record it): bus taken from the motor with their node id; "
+                                   "not record it): bus taken from the motor each frame belongs to; "
                                    "rx/tx as the format records it"))
 
 

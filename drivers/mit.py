@@ -33,9 +33,11 @@ import can
 from drivers.can_driver import CanAxesDriver, check_motors
 from drivers.canid import STANDARD_ID_MAX
 from drivers.errors import ConfigError, ProtocolError
+from drivers.motor_protocol import FrameDecode, MotorProtocol
 from drivers.specs import CanConfig, MotorConfig
 
 DEFAULT_MASTER_ID = 0        # the id replies are sent to (the host's id)
+REPLY_DLC = 8                # what encode_reply sends (newer firmware; older sends 6)
 KP_MAX = 500.0
 KD_MAX = 5.0
 ENTER_MOTOR_MODE = bytes.fromhex("fffffffffffffffc")
@@ -243,7 +245,7 @@ class MitDriver(CanAxesDriver):
     def __init__(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig, *,
                  master_id: int = DEFAULT_MASTER_ID, startup_timeout_ms: float = 2000.0,
                  startup_retry_ms: float = 200.0) -> None:
-        check_motors("MitDriver", "mit", motors)
+        check_motors("MitDriver", MitProtocol.name, motors)
         for m in motors:
             if m.node_id == master_id:
                 raise ConfigError(f"motor {m.name!r}: node_id {m.node_id} equals the master id {master_id}")
@@ -264,9 +266,8 @@ class MitDriver(CanAxesDriver):
         self._send(self.motors[i].node_id, ENTER_MOTOR_MODE)
 
     def start(self, now_ns: int) -> None:
-        """Enter motor mode on every motor (non-blocking); ready when each has replied."""
-        for fb in self.feedback:
-            fb.axis_state = 1
+        """Enter motor mode on every motor (non-blocking); ready when each has replied.
+        MIT mode has no axis state: ``feedback[i].axis_state`` stays 0 (it holds ODrive codes)."""
         super().start(now_ns)
 
     @property
@@ -305,7 +306,6 @@ class MitDriver(CanAxesDriver):
         fb.axis_error = r.error
         self.temperature_c[i] = r.temperature_c
         if self._started and not self._stopped:
-            fb.axis_state = 8
             self._confirmed[i] = True
 
     def _pack_torque(self, i: int, torque_nm: float) -> None:
@@ -339,5 +339,111 @@ class MitDriver(CanAxesDriver):
     def safe_stop(self) -> None:
         """Zero-torque command then exit motor mode on every motor; never raises."""
         super().safe_stop()
-        for fb in self.feedback:
-            fb.axis_state = 1
+
+
+# ---------------------------------------------------------------- protocol ---
+def ranges_of(motor: MotorConfig) -> MitRanges:
+    """The encoding ranges configured for ``motor`` (``mit_p_max_rad`` ...)."""
+    return MitRanges(motor.mit_p_max_rad, motor.mit_v_max_rad_s, motor.mit_t_max_nm)
+
+
+class MitProtocol(MotorProtocol):
+    """CubeMars AK in MIT mode (``[[motor]] protocol = "mit"``): host → motor on the motor id (8-byte
+    command, 12-bit τ); every reply on the master id, byte 0 = the motor id."""
+
+    name = "mit"
+    title = "CubeMars MIT"
+    short = "AK motor"
+    id_label = "MIT id"
+
+    def torque_command_id(self, node_id: int) -> int:
+        return torque_command_id(node_id)
+
+    def is_torque_command(self, arb_id: int, data: bytes | bytearray) -> bool:
+        return is_torque_command(arb_id, data)
+
+    def motor_torque_nm(self, motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> float:
+        return decode_torque_command(arb_id, data, ranges_of(motor))
+
+    def is_zero_torque(self, motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> bool:
+        """The command the driver sends for zero (τ at its zero code, kp = kd = 0; 12 bits have no
+        exact 0)."""
+        return bytes(data) == encode_command(ranges_of(motor), 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def zero_torque_output_nm(self, motor: MotorConfig) -> float:
+        """The zero command decodes to −½ LSB: |τ_out| ≤ |sign · gear_ratio| · LSB counts as zero."""
+        return abs(motor.sign * motor.gear_ratio) * ranges_of(motor).t_lsb_nm
+
+    def frame_node(self, arb_id: int, data: bytes | bytearray, is_rx: bool) -> int | None:
+        if not 0 <= arb_id <= STANDARD_ID_MAX:
+            return None
+        if is_reply(arb_id):
+            return data[0] if data else None     # a reply names its motor in byte 0
+        return node_of(arb_id)
+
+    def is_host_command(self, arb_id: int, data: bytes | bytearray) -> bool:
+        """Every frame on a motor id is the host's (command, enter / exit motor mode, zero)."""
+        return 0 <= arb_id <= STANDARD_ID_MAX and not is_reply(arb_id)
+
+    def message_name(self, arb_id: int, data: bytes | bytearray) -> str:
+        return "MIT reply" if is_reply(arb_id) else message_name(arb_id, data)
+
+    def decode(self, motors: Sequence[MotorConfig], arb_id: int, data: bytes | bytearray,
+               is_rx: bool) -> FrameDecode | None:
+        """A command to one of ``motors`` or its reply to the master id; None otherwise."""
+        by_id = {m.node_id: m for m in motors}
+        m = by_id.get(arb_id)
+        if m is not None and not is_rx and not is_reply(arb_id):
+            name = message_name(arb_id, data)
+            if name != "MIT command":
+                return FrameDecode(name, m.node_id, m.name, {}, "")
+            try:
+                c = parse_command(arb_id, data, ranges_of(m))
+            except ValueError as exc:
+                return FrameDecode(name, m.node_id, m.name, {}, f"id 0x{arb_id:03X} {name}: {exc}")
+            return FrameDecode(name, m.node_id, m.name, c._asdict(), "")
+        if is_reply(arb_id) and data:
+            m = by_id.get(data[0])
+            if m is None:
+                return None
+            try:
+                r = parse_reply(arb_id, data, ranges_of(m))
+            except ValueError as exc:
+                return FrameDecode("MIT reply", m.node_id, m.name, {}, f"id 0x{arb_id:03X} MIT reply: {exc}")
+            return FrameDecode("MIT reply", m.node_id, m.name, r._asdict(), "")
+        return None
+
+    def rx_filters(self, motors: Sequence[MotorConfig]) -> list[dict[str, int | bool]]:
+        return rx_filters([m.node_id for m in motors], DEFAULT_MASTER_ID)
+
+    def kernel_filters(self, motors: Sequence[MotorConfig]) -> list[dict[str, int | bool]]:
+        """Only the replies (master id) reach the socket; the motors' own command ids that the
+        fan-out also routes (drivers.bus_fanout) are other senders' traffic to the kernel."""
+        return rx_filters((), DEFAULT_MASTER_ID)
+
+    def claimed_ids(self, motors: Sequence[MotorConfig]) -> set[int]:
+        return {DEFAULT_MASTER_ID, *(m.node_id for m in motors)}
+
+    def claim_text(self, motors: Sequence[MotorConfig], ids: set[int]) -> str:
+        ak = next((a for a in motors if a.node_id in ids), None)
+        return (f"AK motor {ak.name!r} (MIT id {ak.node_id})" if ak is not None else
+                f"the MIT master id {DEFAULT_MASTER_ID} (where AK replies go)")
+
+    def bus_streams(self, control_rate_hz: float, feedback_rate_hz: float,
+                    heartbeat_rate_hz: float) -> tuple[tuple[str, float, int], ...]:
+        """The motor answers every command: two 8-byte frames per motor and period."""
+        return (("MIT command", control_rate_hz, len(ENTER_MOTOR_MODE)),
+                ("MIT reply", control_rate_hz, REPLY_DLC))
+
+    def limit_problems(self, motor: MotorConfig) -> list[str]:
+        if motor.torque_limit_nm / motor.gear_ratio > motor.mit_t_max_nm:
+            return [f"motor {motor.name!r}: torque_limit_nm / gear_ratio = "
+                    f"{motor.torque_limit_nm / motor.gear_ratio:g} exceeds mit_t_max_nm = "
+                    f"{motor.mit_t_max_nm:g}"]
+        return []
+
+    def make_driver(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig) -> MitDriver:
+        return MitDriver(bus, motors, can_cfg)
+
+
+MIT = MitProtocol()

@@ -27,7 +27,7 @@ class AxisFeedback:
         self.vel_rad_s = 0.0        # output-side velocity (wheel speed for a hub motor)
         self.vel_rx_ns = -1
         self.heartbeat_rx_ns = -1   # -1: no heartbeat yet
-        self.axis_state = 0         # protocol's axis state (ODrive: 1 idle, 8 closed loop)
+        self.axis_state = 0         # ODrive AxisState (1 idle, 8 closed loop); 0 without one (MIT)
         self.axis_error = 0         # protocol's error bits; 0 = healthy
 
 

@@ -31,9 +31,11 @@ from drivers import cansimple as cs
 from drivers.can_driver import CAN_ERR_BUSOFF, MAX_FRAMES_PER_POLL, CanAxesDriver, DriverStats, check_motors
 from drivers.canid import STANDARD_ID_MAX
 from drivers.errors import ProtocolError
+from drivers.motor_protocol import MotorProtocol
 from drivers.specs import CanConfig, MotorConfig
 
-__all__ = ["CAN_ERR_BUSOFF", "MAX_FRAMES_PER_POLL", "DriverStats", "OdriveDriver", "float32_floor"]
+__all__ = ["CANSIMPLE", "CAN_ERR_BUSOFF", "MAX_FRAMES_PER_POLL", "CanSimpleProtocol", "DriverStats",
+           "OdriveDriver", "float32_floor"]
 
 TWO_PI = 2.0 * math.pi
 _F32 = struct.Struct("<f")
@@ -58,7 +60,7 @@ class OdriveDriver(CanAxesDriver):
 
     def __init__(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig, *,
                  startup_timeout_ms: float = 2000.0, startup_retry_ms: float = 200.0) -> None:
-        check_motors("OdriveDriver", "odrive", motors)
+        check_motors("OdriveDriver", CanSimpleProtocol.name, motors)
         # per axis: motor-side limit (f32 floor of the output-side limit / gear ratio)
         self.limit_motor_nm = tuple(float32_floor(m.torque_limit_nm / m.gear_ratio) for m in motors)
         msgs = [can.Message(arbitration_id=cs.arbitration_id(m.node_id, cs.Cmd.SET_INPUT_TORQUE),
@@ -186,3 +188,62 @@ def _state_name(state: int) -> str:
         return cs.AxisState(state).name
     except ValueError:
         return str(state)
+
+
+# ---------------------------------------------------------------- protocol ---
+class CanSimpleProtocol(MotorProtocol):
+    """ODrive CANSimple (``[[motor]] protocol = "odrive"``): ids ``node_id << 5 | cmd``; the torque
+    command is Set_Input_Torque (float32 N·m); frames decoded by config/agro.dbc."""
+
+    name = "odrive"
+    title = "ODrive CANSimple"
+    short = "ODrive"
+    id_label = "node"
+    dbc_decoded = True
+
+    def torque_command_id(self, node_id: int) -> int:
+        return cs.torque_command_id(node_id)
+
+    def is_torque_command(self, arb_id: int, data: bytes | bytearray) -> bool:
+        return cs.is_torque_command(arb_id, data)
+
+    def motor_torque_nm(self, motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> float:
+        return cs.decode_torque_command(arb_id, data)
+
+    def is_zero_torque(self, motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> bool:
+        return cs.decode_torque_command(arb_id, data) == 0.0
+
+    def frame_node(self, arb_id: int, data: bytes | bytearray, is_rx: bool) -> int | None:
+        return cs.node_of(arb_id) if 0 <= arb_id <= STANDARD_ID_MAX else None
+
+    def is_host_command(self, arb_id: int, data: bytes | bytearray) -> bool:
+        return 0 <= arb_id <= STANDARD_ID_MAX and cs.cmd_of(arb_id) in _HOST_CMDS
+
+    def message_name(self, arb_id: int, data: bytes | bytearray) -> str:
+        return cs.message_name(arb_id)
+
+    def rx_filters(self, motors: Sequence[MotorConfig]) -> list[dict[str, int | bool]]:
+        return cs.rx_filters([m.node_id for m in motors])
+
+    def claimed_ids(self, motors: Sequence[MotorConfig]) -> set[int]:
+        return {cs.arbitration_id(m.node_id, 0) + c for m in motors for c in range(cs.CMD_MASK + 1)}
+
+    def claim_text(self, motors: Sequence[MotorConfig], ids: set[int]) -> str:
+        m = next((m for m in motors if any(cs.node_of(i) == m.node_id for i in ids)), None)
+        if m is None:
+            return f"ODrive ids {', '.join(f'0x{i:03X}' for i in sorted(ids))}"
+        lo = cs.arbitration_id(m.node_id, 0)
+        return f"ODrive {m.name!r} (node {m.node_id}, ids 0x{lo:03X}..0x{lo + cs.CMD_MASK:03X})"
+
+    def bus_streams(self, control_rate_hz: float, feedback_rate_hz: float,
+                    heartbeat_rate_hz: float) -> tuple[tuple[str, float, int], ...]:
+        lay = cs.LAYOUTS           # the DLCs the drivers send / the drives answer with
+        return (("Set_Input_Torque", control_rate_hz, lay[cs.Cmd.SET_INPUT_TORQUE].dlc),
+                ("Heartbeat", heartbeat_rate_hz, lay[cs.Cmd.HEARTBEAT].dlc),
+                ("Get_Encoder_Estimates", feedback_rate_hz, lay[cs.Cmd.GET_ENCODER_ESTIMATES].dlc))
+
+    def make_driver(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig) -> OdriveDriver:
+        return OdriveDriver(bus, motors, can_cfg)
+
+
+CANSIMPLE = CanSimpleProtocol()

@@ -1,20 +1,28 @@
-"""What the tools (replay, re-run, bench) need to know about a motor protocol, asked in one place.
+"""The motor-protocol registry: one :class:`~drivers.motor_protocol.MotorProtocol` per name.
 
-Each protocol module says which frame id carries the torque command to a motor, whether a
-frame is a torque command, and how to decode it:
+Like python-can's ``can.interfaces.BACKENDS``, :data:`PROTOCOLS` maps the ``[[motor]] protocol``
+value to the object that answers every question the tools ask about that protocol (which frame
+is the torque command, which motor a frame belongs to, receive filters, bus-load entries,
+replay decoding, its driver):
 
-=========  ===========================  ==============================================
-protocol   torque command id            torque command
-=========  ===========================  ==============================================
-odrive     ``node_id << 5 | 0x0E``      Set_Input_Torque, float32 N·m (drivers.cansimple)
-mit        the motor id                 8-byte MIT command, 12-bit τ (drivers.mit)
-=========  ===========================  ==============================================
+=========  =====================  ===========================  ==============================
+name       object                 torque command id            torque command
+=========  =====================  ===========================  ==============================
+odrive     drivers.odrive         ``node_id << 5 | 0x0E``      Set_Input_Torque, float32 N·m
+mit        drivers.mit            the motor id                 8-byte MIT command, 12-bit τ
+=========  =====================  ===========================  ==============================
 
-:class:`TorqueFrames` maps the configured motors onto those ids: a transmitted frame is a
-torque command of motor m when its (bus, id) is m's torque command id and m's protocol says
-the frame is a command; its output torque is sign · gear_ratio · motor torque.
+Adding a protocol = one module (frames + driver + a ``MotorProtocol`` instance) and one line in
+:data:`PROTOCOLS`; its simulated peer registers in :data:`hil.peers.PEERS` under the same name.
+Only this module and the protocols' own modules compare protocol names (import-linter contract
+``protocol-registry`` in pyproject.toml: nothing but this registry imports the protocol modules'
+frame functions from the firmware or the tools).
 
-On a bus shared by both protocols each driver receives what :func:`rx_filters` accepts
+:class:`TorqueFrames` maps the configured motors onto their torque command ids: a transmitted
+frame is a torque command of motor m when its (bus, id) is m's torque command id and m's
+protocol says the frame is a command; its output torque is sign · gear_ratio · motor torque.
+
+On a bus shared by two protocols each driver receives what its :meth:`rx_filters` accepts
 (drivers.bus_fanout); :func:`shared_bus_conflict` refuses a layout where one frame id would
 belong to both (an ODrive node's ``node << 5 | cmd`` range holding an AK motor's id or the
 master id its replies go to).
@@ -24,74 +32,86 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 
-from drivers import cansimple, mit
-from drivers.bus_fanout import filter_ids
-from drivers.errors import ProtocolError
+from drivers.errors import ConfigError, ProtocolError
+from drivers.mit import MIT
+from drivers.motor_protocol import MotorProtocol
+from drivers.odrive import CANSIMPLE
 from drivers.specs import MotorConfig
+
+#: every motor protocol by its ``[[motor]] protocol`` name; the first is the default
+PROTOCOLS: dict[str, MotorProtocol] = {p.name: p for p in (CANSIMPLE, MIT)}
+DEFAULT_PROTOCOL = next(iter(PROTOCOLS))
+
+
+def protocol(name: str) -> MotorProtocol:
+    """The registered protocol called ``name``; ConfigError naming the choices otherwise."""
+    p = PROTOCOLS.get(name)
+    if p is None:
+        raise ConfigError(f"unknown motor protocol {name!r} (registered: {', '.join(PROTOCOLS)})")
+    return p
+
+
+def of(motor: MotorConfig) -> MotorProtocol:
+    """``motor``'s protocol object."""
+    return protocol(motor.protocol)
 
 
 def torque_command_id(motor: MotorConfig) -> int:
     """The frame id that carries ``motor``'s torque command."""
-    if motor.protocol == "mit":
-        return mit.torque_command_id(motor.node_id)
-    return cansimple.torque_command_id(motor.node_id)
+    return of(motor).torque_command_id(motor.node_id)
 
 
 def is_torque_command(motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> bool:
     """True when the frame (sent to ``motor``'s id) is a torque command in ``motor``'s protocol."""
-    if motor.protocol == "mit":
-        return mit.is_torque_command(arb_id, data)
-    return cansimple.is_torque_command(arb_id, data)
+    return of(motor).is_torque_command(arb_id, data)
 
 
-def rx_filters(protocol: str, motors: Iterable[MotorConfig]) -> list[dict[str, int | bool]]:
-    """python-can filters for what the driver of ``motors`` (one protocol, one bus) receives."""
-    ids = [m.node_id for m in motors]
-    if protocol == "mit":
-        return mit.rx_filters(ids, mit.DEFAULT_MASTER_ID)
-    return cansimple.rx_filters(ids)
+def rx_filters(name: str, motors: Iterable[MotorConfig]) -> list[dict[str, int | bool]]:
+    """python-can filters for what the driver of ``motors`` (protocol ``name``, one bus) receives."""
+    return protocol(name).rx_filters(list(motors))
 
 
 def shared_bus_conflict(motors: Sequence[MotorConfig]) -> str:
-    """'' or why two protocols on one bus would claim the same frame id (first conflict found)."""
+    """'' or why two protocols on one bus would claim the same frame id (first conflict found,
+    named from the motor whose id range is the wider: an ODrive node's 32 ids)."""
     for bus in dict.fromkeys(m.bus for m in motors):
-        on_bus = [m for m in motors if m.bus == bus]
-        odrives = [m for m in on_bus if m.protocol != "mit"]
-        aks = [m for m in on_bus if m.protocol == "mit"]
-        if not odrives or not aks:
-            continue
-        mit_ids = set(filter_ids(rx_filters("mit", aks)))
-        for m in odrives:
-            lo = cansimple.arbitration_id(m.node_id, 0)
-            hi = lo + cansimple.CMD_MASK
-            if not any(lo <= i <= hi for i in mit_ids):
-                continue
-            ak = next((a for a in aks if lo <= a.node_id <= hi), None)
-            what = f"AK motor {ak.name!r} (MIT id {ak.node_id})" if ak is not None else \
-                f"the MIT master id {mit.DEFAULT_MASTER_ID} (where AK replies go)"
-            return (f"motor {m.name!r}: ODrive node {m.node_id} on bus {bus!r} uses frame ids "
-                    f"0x{lo:03X}..0x{hi:03X}, which include {what}; expected an ODrive node_id "
-                    f"whose ids hold no MIT id (node_id >= 2 on a bus shared with AK motors)")
+        groups: dict[str, list[MotorConfig]] = {}
+        for m in motors:
+            if m.bus == bus:
+                groups.setdefault(m.protocol, []).append(m)
+        names = list(groups)
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                pa, pb = protocol(a), protocol(b)
+                if len(pa.claimed_ids(groups[a][:1])) < len(pb.claimed_ids(groups[b][:1])):
+                    a, b, pa, pb = b, a, pb, pa
+                for m in groups[a]:
+                    mine = pa.claimed_ids([m])
+                    ids = mine & pb.claimed_ids(groups[b])
+                    if ids:
+                        return (f"motor {m.name!r}: {pa.short} {pa.id_label} {m.node_id} on bus {bus!r} uses "
+                                f"frame ids 0x{min(mine):03X}..0x{max(mine):03X}, which include "
+                                f"{pb.claim_text(groups[b], ids)}; expected {pa.title} and {pb.title} "
+                                f"ids that do not overlap (an ODrive node_id >= 2 on a bus shared with AK "
+                                f"motors)")
     return ""
-
-
-def mit_ranges(motor: MotorConfig) -> mit.MitRanges:
-    return mit.MitRanges(motor.mit_p_max_rad, motor.mit_v_max_rad_s, motor.mit_t_max_nm)
 
 
 def motor_torque_nm(motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> float:
     """Motor-side torque of a torque command frame; ProtocolError when it does not decode."""
-    if motor.protocol == "mit":
-        return mit.decode_torque_command(arb_id, data, mit_ranges(motor))
-    return cansimple.decode_torque_command(arb_id, data)
+    return of(motor).motor_torque_nm(motor, arb_id, data)
 
 
 def is_zero_torque(motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> bool:
-    """True for a torque command that commands no torque: 0.0 N·m (ODrive), or the command the
-    MIT driver sends for zero (τ field at its zero code, kp = kd = 0; 12 bits have no exact 0)."""
-    if motor.protocol == "mit":
-        return bytes(data) == mit.encode_command(mit_ranges(motor), 0.0, 0.0, 0.0, 0.0, 0.0)
-    return cansimple.decode_torque_command(arb_id, data) == 0.0
+    """True for a torque command that commands no torque (see each protocol's ``is_zero_torque``)."""
+    return of(motor).is_zero_torque(motor, arb_id, data)
+
+
+def frame_nodes(motors: Sequence[MotorConfig], arb_id: int, data: bytes | bytearray, is_rx: bool
+                ) -> list[MotorConfig]:
+    """The configured motors a frame belongs to, asked of each motor's own protocol (a frame of
+    no channel is placed on the bus of the one motor it names)."""
+    return [m for m in motors if of(m).frame_node(arb_id, data, is_rx) == m.node_id]
 
 
 class TorqueFrames:
@@ -126,13 +146,17 @@ class TorqueFrames:
             return None
         try:
             if motor is None:
-                return cansimple.decode_torque_command(arb_id, data)
+                return PROTOCOLS[DEFAULT_PROTOCOL].motor_torque_nm(_NO_MOTOR, arb_id, data)
             return motor.sign * motor.gear_ratio * motor_torque_nm(motor, arb_id, data)
         except ProtocolError:
             return None
 
     @staticmethod
     def message_name(motor: MotorConfig | None, arb_id: int, data: bytes | bytearray | None) -> str:
-        if motor is not None and motor.protocol == "mit":
-            return mit.message_name(arb_id, data or b"")
-        return cansimple.message_name(arb_id)
+        p = of(motor) if motor is not None else PROTOCOLS[DEFAULT_PROTOCOL]
+        return p.message_name(arb_id, data or b"")
+
+
+# decodes a torque frame of no configured motor with the default protocol (tools on a foreign log)
+_NO_MOTOR = MotorConfig(name="", role="hub", index=0, bus="", protocol=DEFAULT_PROTOCOL, node_id=0, sign=1,
+                        gear_ratio=1.0, torque_constant_nm_per_a=1.0, torque_limit_nm=1.0)

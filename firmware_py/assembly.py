@@ -2,16 +2,16 @@
 
 ``build_firmware(cfg, clock)`` on the robot opens every ``[[can.bus]]`` that carries a
 motor with :func:`drivers.can_bus.open_bus`, groups the motors per (bus, protocol) into
-one :class:`~drivers.odrive.OdriveDriver` or :class:`~drivers.mit.MitDriver` each (config
-order within a group), builds a :class:`~drivers.mavlink_imu.MavlinkImu` from ``[imu]`` and the law
+one driver each, built by the protocol's registered object (:data:`drivers.protocols.PROTOCOLS`;
+config order within a group), builds a :class:`~drivers.mavlink_imu.MavlinkImu` from ``[imu]`` and the law
 named by ``control.law``. The HIL passes its own virtual ``buses`` and a MemoryLink-backed
 ``imu`` instead. A bus that carries both protocols gets one :class:`drivers.bus_fanout.BusFanout`:
 each of its drivers reads its own view, filtered by its protocol
 (:func:`drivers.protocols.rx_filters`); a bus with one driver is handed to it as it is.
 
 On SocketCAN buses opened here, each driver's kernel receive filters are installed
-(:mod:`drivers.can_filters`): only frames of the configured node ids (ODrive) or the master
-id (MIT) reach the firmware, and the recorder.
+(:mod:`drivers.can_filters`, each protocol's ``kernel_filters``): only frames of the configured
+node ids (ODrive) or the master id (MIT) reach the firmware, and the recorder.
 
 With a ``recorder``, every bus is wrapped in :class:`drivers.tap.RecordingBus` (CAN frames
 time-stamped with the firmware clock) and a MavlinkImu built here taps its raw frames into
@@ -27,15 +27,13 @@ from typing import Any
 
 import can
 
-from drivers import can_filters, cansimple, mit, protocols
+from drivers import can_filters, protocols
 from drivers.bus_fanout import BusFanout
 from drivers.can_bus import open_bus
 from drivers.can_driver import CanAxesDriver
 from drivers.imu import ImuSource
 from drivers.mavlink_imu import MavlinkImu
-from drivers.mit import MitDriver
 from drivers.motor import MotorDriver
-from drivers.odrive import OdriveDriver
 from drivers.tap import RecordingBus
 from firmware_py.clock import Clock
 from firmware_py.config import Config, MotorConfig
@@ -54,12 +52,12 @@ def motor_groups(cfg: Config) -> dict[tuple[str, str], list[MotorConfig]]:
 
 
 def make_driver(protocol: str, bus: can.BusABC, motors: list[MotorConfig], cfg: Config) -> MotorDriver:
-    """The driver for one (bus, protocol) group."""
-    if protocol == "odrive":
-        return OdriveDriver(bus, motors, cfg.can)
-    if protocol == "mit":
-        return MitDriver(bus, motors, cfg.can)
-    raise ConfigError(f"motor {motors[0].name!r}: unknown protocol {protocol!r}")
+    """The driver for one (bus, protocol) group, built by the registered protocol."""
+    p = protocols.PROTOCOLS.get(protocol)
+    if p is None:
+        raise ConfigError(f"motor {motors[0].name!r}: unknown protocol {protocol!r} "
+                          f"(registered: {', '.join(protocols.PROTOCOLS)})")
+    return p.make_driver(bus, motors, cfg.can)
 
 
 def install_receive_filters(bus_map: Mapping[str, can.BusABC], drivers: list[MotorDriver]) -> None:
@@ -68,11 +66,7 @@ def install_receive_filters(bus_map: Mapping[str, can.BusABC], drivers: list[Mot
     for d in drivers:
         if not isinstance(d, CanAxesDriver):
             continue
-        ids = [m.node_id for m in d.motors]
-        # MIT: only the replies (master id) reach the socket; the motors' own command ids that the
-        # fan-out also routes (drivers.bus_fanout) are other senders' traffic to the kernel
-        filters = (mit.rx_filters((), d.master_id) if isinstance(d, MitDriver)
-                   else cansimple.rx_filters(ids))
+        filters = protocols.of(d.motors[0]).kernel_filters(d.motors)
         per_bus.setdefault(d.bus_name, []).extend(filters)
     for name, filters in per_bus.items():
         can_filters.install(bus_map[name], filters)

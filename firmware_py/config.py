@@ -25,7 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivers.protocols import shared_bus_conflict
+from drivers.protocols import DEFAULT_PROTOCOL, shared_bus_conflict
+from drivers.protocols import PROTOCOLS as REGISTERED_PROTOCOLS
 from drivers.specs import BusConfig, CanConfig, ImuConfig, LogConfig, MotorConfig
 from firmware_py.errors import ConfigError
 from firmware_py.feedback import conditioning_of_spread
@@ -37,7 +38,7 @@ DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.
 
 LAW_NAMES = ("pd", "fl", "bs", "abs", "mintime", "sbs")
 ARITHMETICS = ("float", "fixed")
-PROTOCOLS = ("odrive", "mit")
+PROTOCOLS = tuple(REGISTERED_PROTOCOLS)     # [[motor]] protocol: the registry drivers.protocols
 
 # Magnitudes no robot has: a value outside these ranges is a typo (a missing decimal point, a unit
 # mix-up), refused with the range named.
@@ -555,7 +556,7 @@ def _motors(tables: list[_Table], can: CanConfig) -> tuple[MotorConfig, ...]:
             role=mt.string("role", choices=ROLES),
             index=mt.integer("index", lo=1, hi=4),
             bus=mt.string("bus", choices=sorted(bus_names)),
-            protocol=mt.string("protocol", default="odrive", choices=PROTOCOLS),
+            protocol=mt.string("protocol", default=DEFAULT_PROTOCOL, choices=PROTOCOLS),
             node_id=mt.integer("node_id", lo=0, hi=63),
             sign=mt.integer("sign", default=1, lo=-1, hi=1),
             gear_ratio=mt.number("gear_ratio", default=1.0, lo=GEAR_RATIO_RANGE[0], hi=GEAR_RATIO_RANGE[1]),

@@ -12,9 +12,9 @@ commanded vs wire/measured torques, attitude and state.
 CAN ids are ODrive CANSimple (``node_id << 5 | cmd``, :mod:`drivers.cansimple`); the DBC
 declares each message at node 0, so a frame is looked up by its command and node
 (:func:`drivers.cansimple.cmd_of` / :func:`~drivers.cansimple.node_of`), then named after the
-configured motor on that bus with that node id. On a bus with CubeMars AK motors (protocol
-"mit"), frames to a MIT motor's id and replies to the master id are decoded by
-:mod:`drivers.mit` instead.
+configured motor on that bus with that node id. Frames of a protocol the DBC does not
+describe (CubeMars AK, MIT mode) are decoded by that protocol's registered object
+(:meth:`drivers.motor_protocol.MotorProtocol.decode`) instead.
 """
 
 from __future__ import annotations
@@ -29,11 +29,10 @@ from pathlib import Path
 from typing import Any
 
 from drivers import cansimple as cs
-from drivers import mit
+from drivers import protocols
 from drivers.canid import STANDARD_ID_MAX, error_class_names
 from drivers.flightlog_format import DEFAULT_DBC_PATH, dbc_sha256
 from drivers.logreader import CanFrame, FlightLog, LogIssue
-from drivers.protocols import mit_ranges
 from drivers.tap import parse_failed_send
 from firmware_py.config import Config, MotorConfig, parse_config
 from firmware_py.errors import ConfigError, LogFormatError
@@ -111,43 +110,34 @@ class FrameDecoder:
             raise LogFormatError(f"{dbc_path}: not a CAN database")
         self.db = db
         self.by_cmd = {m.frame_id: m for m in db.messages}
-        self.motors = {(m.bus, m.node_id): m for m in motors if m.protocol != "mit"}
-        self.mit_motors = {(m.bus, m.node_id): m for m in motors if m.protocol == "mit"}
+        # motors whose frames the DBC describes, by (bus, node); the others per (bus, protocol)
+        self.motors = {(m.bus, m.node_id): m for m in motors if protocols.of(m).dbc_decoded}
+        self.own_decoders: dict[tuple[str, str], list[MotorConfig]] = {}
+        for m in motors:
+            if not protocols.of(m).dbc_decoded:
+                self.own_decoders.setdefault((m.bus, m.protocol), []).append(m)
+        self.all_motors = tuple(motors)
         self.sha256 = dbc_sha256(dbc_path)
 
     def motor(self, bus: str, arbitration_id: int) -> MotorConfig | None:
         return self.motors.get((bus, cs.node_of(arbitration_id)))
 
-    def _decode_mit(self, f: CanFrame) -> tuple[str, int | None, str, dict[str, Any], str] | None:
-        """A MIT command to a configured AK motor or its reply to the master id; None otherwise."""
-        ident = f.arbitration_id
-        m = self.mit_motors.get((f.bus, ident))
-        if m is not None and not f.is_rx and ident != mit.DEFAULT_MASTER_ID:
-            name = mit.message_name(ident, f.data)
-            if name != "MIT command":
-                return name, m.node_id, m.name, {}, ""
-            try:
-                c = mit.parse_command(ident, f.data, mit_ranges(m))
-            except ValueError as exc:
-                return name, m.node_id, m.name, {}, f"id 0x{ident:03X} {name}: {exc}"
-            return name, m.node_id, m.name, c._asdict(), ""
-        if ident == mit.DEFAULT_MASTER_ID and f.data:
-            m = self.mit_motors.get((f.bus, f.data[0]))
-            if m is None:
-                return None
-            try:
-                r = mit.parse_reply(ident, f.data, mit_ranges(m))
-            except ValueError as exc:
-                return "MIT reply", m.node_id, m.name, {}, f"id 0x{ident:03X} MIT reply: {exc}"
-            return "MIT reply", m.node_id, m.name, r._asdict(), ""
+    def _decode_own(self, f: CanFrame) -> tuple[str, int | None, str, dict[str, Any], str] | None:
+        """A frame of a protocol the DBC does not describe (MIT), decoded by that protocol."""
+        for (bus, name), motors in self.own_decoders.items():
+            if bus != f.bus:
+                continue
+            d = protocols.protocol(name).decode(motors, f.arbitration_id, f.data, f.is_rx)
+            if d is not None:
+                return d.message, d.node, d.motor, d.signals, d.error
         return None
 
     def decode(self, f: CanFrame) -> tuple[str, int | None, str, dict[str, Any], str]:
         """(message, node, motor name, signals, error); error '' when the frame decoded."""
         if f.is_error:
-            return error_frame_event(f)
-        if self.mit_motors and not f.is_remote and f.arbitration_id <= STANDARD_ID_MAX:
-            decoded = self._decode_mit(f)
+            return error_frame_event(f, self.all_motors)
+        if self.own_decoders and not f.is_remote and f.arbitration_id <= STANDARD_ID_MAX:
+            decoded = self._decode_own(f)
             if decoded is not None:
                 return decoded
         node, cmd = cs.node_of(f.arbitration_id), cs.cmd_of(f.arbitration_id)
@@ -175,14 +165,20 @@ class FrameDecoder:
         return msg.name, node, mname, out, ""
 
 
-def error_frame_event(f: CanFrame) -> tuple[str, int | None, str, dict[str, Any], str]:
-    """A SocketCAN error frame (class bits in the id, linux/can/error.h); a failed send when sent."""
+def error_frame_event(f: CanFrame, motors: Sequence[MotorConfig] = ()
+                      ) -> tuple[str, int | None, str, dict[str, Any], str]:
+    """A SocketCAN error frame (class bits in the id, linux/can/error.h); a failed send when sent,
+    labelled with the motor on that bus whose protocol sends that id (its node / motor id; none
+    when no configured motor does: the id alone does not say which protocol it was)."""
     classes = error_class_names(f.arbitration_id)
     sig: dict[str, Any] = {"class": classes}
     if not f.is_rx:
         attempted = parse_failed_send(f.data)
         sig["failed_send_id"] = f"0x{attempted:03X}"
-        return "SEND_FAILED", cs.node_of(attempted), "", sig, ""
+        owners = protocols.frame_nodes([m for m in motors if m.bus == f.bus], attempted, b"", False)
+        if len(owners) == 1:
+            return "SEND_FAILED", owners[0].node_id, owners[0].name, sig, ""
+        return "SEND_FAILED", None, "", sig, ""
     return "ERROR_FRAME", None, "", sig, ""
 
 
@@ -367,22 +363,25 @@ def format_events(events: Sequence[Event], fmt: str, issues: Sequence[LogIssue] 
 
 # -------------------------------------------------------------- plotting ---
 def actuator_torques_from_frames(d: Decoded) -> dict[str, tuple[list[float], list[float]]]:
-    """Per motor: (t_s, output torque N·m) carried by its Set_Input_Torque frames.
+    """Per motor: (t_s, output torque N·m) carried by its torque command frames (any protocol,
+    :class:`drivers.protocols.TorqueFrames`).
 
-    Output torque = sign · gear_ratio · Input_Torque (motor side), the inverse of what the
-    ODrive driver puts on the wire.
+    Output torque = sign · gear_ratio · motor torque, the inverse of what the driver puts on
+    the wire.
     """
-    motors = {m.name: m for m in d.config.motors} if d.config is not None else {}
+    frames = protocols.TorqueFrames(d.config.motors if d.config is not None else ())
     out: dict[str, tuple[list[float], list[float]]] = {}
     for e in d.events:
-        if e.source == "can" and e.direction == "tx" and e.message == "Set_Input_Torque" and e.motor:
-            m = motors.get(e.motor)
-            v = e.signals.get("Input_Torque")
-            if m is None or not isinstance(v, int | float):
-                continue
-            ts, vs = out.setdefault(e.motor, ([], []))
-            ts.append(e.t_s)
-            vs.append(m.sign * m.gear_ratio * float(v))
+        if e.source != "can" or e.direction != "tx" or e.arbitration_id is None:
+            continue
+        data = bytes.fromhex(e.data_hex)
+        m = frames.motor(e.bus, e.arbitration_id, data)
+        v = frames.output_torque_nm(m, e.arbitration_id, data) if m is not None else None
+        if m is None or v is None:
+            continue
+        ts, vs = out.setdefault(m.name, ([], []))
+        ts.append(e.t_s)
+        vs.append(v)
     return out
 
 

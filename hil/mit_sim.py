@@ -50,6 +50,15 @@ class SimMit(PeerRx):
         self.error[i] = code
         self.torque_cmd_nm[i] = 0.0
 
+    def silence(self, i: int) -> None:
+        """The rig's heartbeat_loss fault: motor i stops replying."""
+        self.stop_replies(i)
+
+    def inject_fault(self, i: int, error: int) -> None:
+        """The rig's driver_error fault; ``error`` is the scenario's ODrive error word, which an AK
+        motor has no place for: it reports over-temperature."""
+        self.inject_error(i)
+
     def _reply(self, i: int, now_ns: int) -> None:
         if self.silent[i]:
             return

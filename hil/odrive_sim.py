@@ -132,6 +132,14 @@ class SimOdrive(PeerRx):
     def axis_state(self, i: int) -> int:
         return self.axes[i].axis_state
 
+    def silence(self, i: int) -> None:
+        """The rig's heartbeat_loss fault."""
+        self.stop_heartbeat(i)
+
+    def inject_fault(self, i: int, error: int) -> None:
+        """The rig's driver_error fault: the scenario's error bits."""
+        self.inject_error(i, error)
+
     # ----------------------------------------------------------- internals ---
     def _fail(self, ax: SimAxis, error: int) -> None:
         ax.axis_error |= error

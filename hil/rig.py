@@ -2,11 +2,11 @@
 
 :class:`MotorRig` owns the :class:`~hil.robot.SimRobot`, one :class:`~hil.odrive_sim.SimOdrive`
 per CAN bus for its ODrive motors (in config order) and one :class:`~hil.mit_sim.SimMit` per
-CubeMars AK motor (protocol "mit"; a bus carrying both protocols is shared through
+CubeMars AK motor (a bus carrying both protocols is shared through
 :class:`SharedBus`, so each simulator sees every frame), the mapping between the
 firmware's actuator order [hub1..4, steer1..4] and the simulated axes, the motor faults
 (heartbeat loss, driver error) and the CAN flood injector. :meth:`MotorRig.advance` runs
-one interval [t0, t1):
+one interval [t0, t1) (each protocol's simulators are built by its peer, :data:`hil.peers.PEERS`):
 
 1. every simulated driver ``process(t0)``: consumes the setpoints the firmware sent at t0 (and
    emits heartbeats / encoder estimates due by t0; an AK motor answers every command);
@@ -34,15 +34,15 @@ import can
 from can.interfaces import virtual as _virtual
 
 from drivers import cansimple as cs
-from drivers import mit
 from drivers.canid import CAN_ERR_BUSOFF
 from drivers.mavlink_link import MavlinkTransport
 from drivers.timebase import NEVER_NS
-from firmware_py.config import Config
+from firmware_py.config import Config, MotorConfig
 from firmware_py.limits import actuator_names
 from hil.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
 from hil.mit_sim import SimMit
 from hil.odrive_sim import SimOdrive
+from hil.peers import PEERS, PeerOptions, peer
 from hil.robot import SimRobot
 from hil.scenario import Fault, Scenario
 
@@ -278,38 +278,48 @@ class MotorRig:
                               sc.rates0_rad_s)
         motors = {m.name: m for m in cfg.motors}
         self.names = actuator_names(cfg)
+        # every simulated drive, built by its protocol's peer (hil.peers); ODrive ones also by bus,
+        # AK motors by name (what procs, serve and the tests look at)
+        by_peer: dict[str, list[SimDriver]] = {name: [] for name in PEERS}
         self.sims: dict[str, SimOdrive] = {}          # bus name -> its ODrive motors
         self.mit_sims: dict[str, SimMit] = {}         # motor name -> its simulated AK motor
+        axis: dict[str, tuple[SimDriver, int, float]] = {}
+        opt = PeerOptions(heartbeat_rate_hz=sc.peer_heartbeat_rate_hz or cfg.can.heartbeat_rate_hz,
+                          encoder_rate_hz=cfg.can.feedback_rate_hz, watchdog_ms=watchdog_ms,
+                          absolute_encoders=sc.peer_absolute_encoders)
         for b in cfg.can.buses:
-            on_bus = [m for m in cfg.motors if m.bus == b.name]
-            nodes = [m.node_id for m in on_bus if m.protocol != "mit"]
-            aks = [m for m in on_bus if m.protocol == "mit"]
-            shared = SharedBus(sim_buses[b.name]) if len(aks) + bool(nodes) > 1 else None
+            groups: dict[str, list[MotorConfig]] = {}
+            for m in cfg.motors:
+                if m.bus == b.name:
+                    groups.setdefault(m.protocol, []).append(m)
+            peers = {name: peer(name) for name in groups}
+            shared: list[SharedBus | None] = [None]
 
-            def port(shared: SharedBus | None = shared, name: str = b.name) -> can.BusABC:
-                return shared.port() if shared is not None else sim_buses[name]
+            def port(name: str = b.name, shared: list[SharedBus | None] = shared) -> can.BusABC:
+                return shared[0].port() if shared[0] is not None else sim_buses[name]
 
-            if nodes:
-                # [can_peers] of the scenario: what the drivers really send (default: as configured)
-                self.sims[b.name] = SimOdrive(port(), nodes,
-                                              heartbeat_rate_hz=sc.peer_heartbeat_rate_hz
-                                              or cfg.can.heartbeat_rate_hz,
-                                              encoder_rate_hz=cfg.can.feedback_rate_hz,
-                                              watchdog_ms=watchdog_ms,
-                                              absolute_encoder=sc.peer_absolute_encoders)
-            for m in aks:
-                self.mit_sims[m.name] = SimMit(port(), [m.node_id], mit.MitRanges(
-                    m.mit_p_max_rad, m.mit_v_max_rad_s, m.mit_t_max_nm), master_id=mit.DEFAULT_MASTER_ID)
+
+            # a bus with several simulated drives is shared: each sees every frame
+            if sum(p.drives(groups[name]) for name, p in peers.items()) > 1:
+                shared[0] = SharedBus(sim_buses[b.name])
+            # [can_peers] of the scenario (opt): what the drives really send (default: as configured)
+            for name, p in peers.items():
+                for sim, ms in p.build(port, groups[name], opt):
+                    by_peer[name].append(sim)
+                    if isinstance(sim, SimOdrive):
+                        self.sims[b.name] = sim
+                    else:
+                        self.mit_sims[ms[0].name] = sim
+                    for i, m in enumerate(ms):
+                        axis[m.name] = (sim, i, p.rad_per_unit)
+        # processed per protocol in registration order, then bus order (the order the frames meet)
+        self.drives: list[SimDriver] = [d for ds in by_peer.values() for d in ds]
         # actuator k -> (sim, axis index, motor→output factor sign·gear, motor rad per feedback unit)
         self.route: list[tuple[SimDriver, int, float, float]] = []
         for name in self.names:
             m = motors[name]
-            k_out = m.sign * m.gear_ratio
-            if m.protocol == "mit":
-                self.route.append((self.mit_sims[m.name], 0, k_out, 1.0))
-            else:
-                sim = self.sims[m.bus]
-                self.route.append((sim, sim.node_ids.index(m.node_id), k_out, TWO_PI))
+            sim, i, unit = axis[name]
+            self.route.append((sim, i, m.sign * m.gear_ratio, unit))
         self.flood_buses = flood_buses or {}
         self._flood_rng = random.Random(seed ^ 0x5EED)
         self.flood_sent = 0
@@ -326,15 +336,10 @@ class MotorRig:
             motor_fault = f.kind in ("heartbeat_loss", "driver_error")
             if motor_fault and k not in self._motor_faults_done and t0 >= start:
                 sim, i = self.axis_of(f.motor)
-                if isinstance(sim, SimMit):     # an AK motor: silence, or its over-temperature error
-                    if f.kind == "heartbeat_loss":
-                        sim.stop_replies(i)
-                    else:
-                        sim.inject_error(i)
-                elif f.kind == "heartbeat_loss":
-                    sim.stop_heartbeat(i)
+                if f.kind == "heartbeat_loss":
+                    sim.silence(i)
                 else:
-                    sim.inject_error(i, f.error)
+                    sim.inject_fault(i, f.error)
                 self._motor_faults_done.add(k)
             elif f.kind == "can_flood" and start <= t0 < end:
                 self._flood(f, t0)
@@ -375,10 +380,8 @@ class MotorRig:
 
     def process_drivers(self, t_ns: int) -> None:
         """Every simulated ODrive and AK motor drains its frames and answers what is due by ``t_ns``."""
-        for od in self.sims.values():
-            od.process(t_ns)
-        for ak in self.mit_sims.values():
-            ak.process(t_ns)
+        for drive in self.drives:
+            drive.process(t_ns)
 
     def apply_setpoints(self) -> None:
         """The drivers' latest torque setpoints (× gear and sign, allocator order) become the robot's

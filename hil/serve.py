@@ -49,10 +49,10 @@ from typing import Any
 import can
 
 from drivers import cansimple as cs
-from drivers import mit
+from drivers import protocols
 from drivers.bus_wrapper import ForwardingBus
 from drivers.can_bus import open_bus
-from drivers.protocols import TorqueFrames, mit_ranges
+from drivers.protocols import TorqueFrames
 from drivers.specs import MotorConfig
 from drivers.timebase import NEVER_NS
 from firmware_py.clock import MonotonicClock
@@ -63,6 +63,7 @@ from firmware_py.state_machine import State
 from hil.imu_sim import ImuFault
 from hil.lockstep import FlightSeries, HilResult
 from hil.mit_sim import SimMit
+from hil.peers import PEERS
 from hil.rig import MotorRig, fault_window_ns, imu_sim_config
 from hil.robot import SimRobot
 from hil.scenario import Scenario
@@ -74,8 +75,6 @@ SPLIT_MARGIN_NS = 100_000  # no split this close to the next tick: the tick take
 BURST_WAIT_S = 40e-6       # after the first frame of a burst, before draining
 _NO_FDS: list[int] = []
 LINGER_S = 0.5           # after the last throw: keep answering while the firmware stops
-HOST_CMDS = frozenset(int(c) for c in (cs.Cmd.ESTOP, cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_CONTROLLER_MODE,
-                                       cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.CLEAR_ERRORS, cs.Cmd.SET_INPUT_POS))
 _CL = int(cs.AxisState.CLOSED_LOOP_CONTROL)
 
 
@@ -143,9 +142,13 @@ class WireBus(ForwardingBus):
         self.uri = uri
         mine = [m for m in motors if m.bus == name]
         self._torque = TorqueFrames(mine)
-        self._mit_ids = frozenset(m.node_id for m in mine if m.protocol == "mit")
-        self._silent_mit = frozenset(m.node_id for m in mine if m.protocol == "mit" and m.name in silent)
-        self._silent_odrive = frozenset(m.node_id for m in mine if m.protocol != "mit" and m.name in silent)
+        # per protocol of this bus: its object, its motors' ids, the skipped ones' ids
+        groups: dict[str, list[MotorConfig]] = {}
+        for m in mine:
+            groups.setdefault(m.protocol, []).append(m)
+        self._protocols = tuple((protocols.protocol(name), frozenset(m.node_id for m in ms),
+                                 frozenset(m.node_id for m in ms if m.name in silent))
+                                for name, ms in groups.items())
         self._now = now_ns
         self._echoes = uri.startswith("udp_multicast:")      # that backend hears its own frames
         self._pending: Counter[tuple[int, bytes]] = Counter()
@@ -180,16 +183,21 @@ class WireBus(ForwardingBus):
         if msg.is_extended_id:
             return False
         arb, data = msg.arbitration_id, msg.data
-        if self._mit_ids and arb == mit.DEFAULT_MASTER_ID and len(data) and data[0] in self._mit_ids:
-            return data[0] in self._silent_mit            # an AK motor's reply
-        return (arb >> cs.CMD_BITS) in self._silent_odrive
+        for p, ids, silent in self._protocols:      # whose frame is it (an AK reply: byte 0)?
+            node = p.frame_node(arb, data, True)
+            if node in ids:
+                return node in silent
+        return False
 
     def is_host_frame(self, msg: can.Message) -> bool:
         """True for a frame the firmware sent to one of the motors (see the class docstring)."""
         if msg.is_extended_id or msg.is_error_frame:
             return False
-        arb = msg.arbitration_id
-        return arb in self._mit_ids or (arb & cs.CMD_MASK) in HOST_CMDS
+        arb, data = msg.arbitration_id, msg.data
+        for p, ids, _silent in self._protocols:
+            if p.is_host_command(arb, data) and p.frame_node(arb, data, False) in ids:
+                return True
+        return False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self.silenced(msg):
@@ -353,13 +361,12 @@ class Server:
                 parts.append(f"no CAN start-up frames on bus {name} ({bus.uri})")
             else:
                 proto = {m.name: m.protocol for m in self.cfg.motors}
-                lagging = [f"{m} (node {n})" for m, n, s in mine if s != _CL and proto[m] != "mit"]
-                if lagging:
-                    parts.append(f"bus {name} ({bus.uri}): {', '.join(lagging)} never commanded to "
-                                 f"closed loop")
-                idle = [f"{m} (motor id {n})" for m, n, s in mine if s != _CL and proto[m] == "mit"]
-                if idle:
-                    parts.append(f"bus {name} ({bus.uri}): {', '.join(idle)} never put in motor mode")
+                for pname in PEERS:              # one clause per protocol, in registration order
+                    label = PEERS[pname].id_label
+                    idle = [f"{m} ({label} {n})" for m, n, s in mine if s != _CL and proto[m] == pname]
+                    if idle:
+                        parts.append(f"bus {name} ({bus.uri}): {', '.join(idle)} "
+                                     f"{PEERS[pname].not_started_text}")
         ap = self.autopilot
         if ap.bytes_received == 0:
             parts.append(f"no MAVLink from the firmware on {self.mavlink_url} (firmware imu.url "
@@ -643,7 +650,7 @@ def zero_torque_nm(cfg: Config) -> tuple[float, ...]:
     out = []
     for name in actuator_names(cfg):
         m = motors[name]
-        out.append(abs(m.sign * m.gear_ratio) * mit_ranges(m).t_lsb_nm if m.protocol == "mit" else 0.0)
+        out.append(protocols.of(m).zero_torque_output_nm(m))
     return tuple(out)
 
 

@@ -84,7 +84,7 @@ def test_explicit_bus_map_overrides_the_order(recorded: Path, tmp_path: Path) ->
             writer.on_message_received(msg)
     cfg = load_config(REPO / "config" / "agro.toml")
     log = load_flight(conv)
-    map_channels(log, [(b.name, b.uri) for b in cfg.can.buses], [(m.bus, m.node_id) for m in cfg.motors],
+    map_channels(log, [(b.name, b.uri) for b in cfg.can.buses], cfg.motors,
                  parse_bus_map("0=can1,1=can0"))
     dec = decode_flight(log, config=cfg)
     assert any("no configured motor" in i.message for i in dec.issues)   # swapped: nodes not on those buses

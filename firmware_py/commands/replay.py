@@ -121,7 +121,7 @@ def _map_buses(log: FlightLog, cfg: Config | None, explicit: dict[str, str] | No
         if bad:
             raise ConfigError(f"--bus-map: {bad[0]!r} is not a bus of {cfg.source} "
                               f"(buses: {', '.join(names)})")
-    map_channels(log, [(b.name, b.uri) for b in cfg.can.buses], [(m.bus, m.node_id) for m in cfg.motors],
+    map_channels(log, [(b.name, b.uri) for b in cfg.can.buses], cfg.motors,
                  explicit)
 
 
