@@ -293,6 +293,13 @@ class FlightRecorder:
             with contextlib.suppress(OSError, ValueError):
                 self._write_meta()
 
+    def add_meta(self, key: str, value: Any) -> None:
+        """Add a JSON-able entry to ``meta.json`` (written at :meth:`close`; before the flight,
+        e.g. what the HIL changed in the config it records). Not for the loop thread."""
+        if self._closed:
+            raise RuntimeError(f"flight log {self.path}: add_meta({key!r}) after close")
+        self._meta[key] = value
+
     def __enter__(self) -> FlightRecorder:
         return self
 

@@ -28,6 +28,7 @@ from typing import Any
 from drivers.protocols import DEFAULT_PROTOCOL, shared_bus_conflict
 from drivers.protocols import PROTOCOLS as REGISTERED_PROTOCOLS
 from drivers.specs import BusConfig, CanConfig, ImuConfig, LogConfig, MotorConfig
+from firmware_py import config_overlay
 from firmware_py.errors import ConfigError
 from firmware_py.feedback import conditioning_of_spread
 
@@ -824,11 +825,13 @@ def _name_duplicate_key(exc: tomllib.TOMLDecodeError, text: str) -> str:
 
 
 def load_config(path: str | Path | None = None) -> Config:
-    """Read and validate a TOML config file (default: the repository's ``config/agro.toml``)."""
+    """Read and validate a TOML config file (default: the repository's ``config/agro.toml``); an
+    overlay (``base = "../agro.toml"``, :mod:`firmware_py.config_overlay`) is merged on its base."""
     p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
-    return parse_config(read_toml(p), source=str(p))
+    return parse_config(load_raw(p), source=str(p))
 
 
 def load_raw(path: str | Path | None = None) -> dict[str, Any]:
-    """The TOML document as a dict, for tools that derive variants (scenarios, tests)."""
-    return read_toml(path if path is not None else DEFAULT_CONFIG_PATH)
+    """The TOML document as a dict (an overlay merged on its base), for tools that derive variants
+    (scenarios, tests) and ``agro check-config --show-merged``."""
+    return config_overlay.resolve(Path(path) if path is not None else DEFAULT_CONFIG_PATH, read_toml)

@@ -46,7 +46,8 @@ from drivers.protocols import TorqueFrames
 from drivers.tap import failed_send_payload, parse_failed_send
 from drivers.timebase import NEVER_NS
 from firmware_py.clock import SimClock
-from firmware_py.config import Config
+from firmware_py.config import Config, parse_config
+from firmware_py.config_overlay import merge
 from firmware_py.errors import LogFormatError
 from firmware_py.replay import _start_ns, fault_name, flight_config, state_name, state_of
 from firmware_py.state_machine import State
@@ -355,6 +356,26 @@ def config_differences(recorded: dict[str, Any], given: dict[str, Any] | None) -
 
 
 _MISSING = object()
+SCENARIO_OVERRIDES_KEY = "scenario_overrides"     # meta.json: {"scenario": name, "config": overlay}
+
+
+def with_recorded_overrides(log: FlightLog, config: Config) -> tuple[Config, str]:
+    """``config`` with the overlay the HIL recorded in ``meta.json`` (what the flight's scenario
+    ``[firmware]`` section changed, e.g. the paper scenario's wheel-speed limit) merged on top,
+    and a note saying so; ``config`` and '' when there is none."""
+    rec = log.meta.get(SCENARIO_OVERRIDES_KEY)
+    over = rec.get("config") if isinstance(rec, dict) else None
+    if not isinstance(over, dict) or not over:
+        return config, ""
+    snap = config.snapshot()
+    name = rec.get("scenario") if isinstance(rec, dict) else None
+    if snap is None:
+        return config, (f"the flight's scenario {name!r} changed {', '.join(_flat(over))} "
+                        f"(meta.json {SCENARIO_OVERRIDES_KEY}); {config.source} cannot be snapshotted, "
+                        "so they are not applied")
+    merged = parse_config(merge(snap, over), source=config.source)
+    return merged, (f"applied the flight's scenario {name!r} [firmware] overrides on top of {config.source}: "
+                    + ", ".join(f"{k} = {v}" for k, v in _flat(over).items()))
 
 
 def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None = None,
@@ -366,8 +387,11 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
     why = nothing_to_compare(log)
     if why is not None:
         raise LogFormatError(f"{log.path}: cannot re-run: {why}")
+    override_note = ""
+    if config is not None:
+        config, override_note = with_recorded_overrides(log, config)
     cfg, cfg_issues = flight_config(log, config)
-    notes = [str(i) for i in cfg_issues]
+    notes = [str(i) for i in cfg_issues] + ([override_note] if override_note else [])
     if cfg is None:
         if fallback_config is None:
             raise LogFormatError(f"{log.path}: no usable config snapshot in meta.json; pass --config FILE")

@@ -34,14 +34,17 @@ import numpy as np
 
 from drivers import cansimple as cs
 from drivers.can_driver import CanAxesDriver
+from drivers.flightlog import FlightRecorder
 from drivers.mavlink_imu import MavlinkImu
 from drivers.mavlink_link import MemoryLink
 from drivers.protocols import TorqueFrames, is_zero_torque
 from firmware_py.assembly import build_firmware
 from firmware_py.clock import SimClock
 from firmware_py.config import Config
+from firmware_py.config_overlay import difference
 from firmware_py.control import make_law
 from firmware_py.firmware import Firmware
+from firmware_py.rerun import SCENARIO_OVERRIDES_KEY
 from firmware_py.state_machine import State
 from firmware_py.telemetry import Recorder
 from hil.metrics import settle_ms, smoothness
@@ -325,6 +328,16 @@ class Sniffer:
 RecorderFactory = Callable[[Callable[[], int], Config, str], Recorder]
 
 
+def record_scenario_overrides(recorder: FlightRecorder, sc: Scenario, cfg: Config, fw_cfg: Config) -> None:
+    """``meta.json`` ``scenario_overrides``: what the scenario's ``[firmware]`` section changed in
+    the config the flight was started with, as an overlay (firmware_py.config_overlay), so that
+    ``agro replay --rerun --config FILE`` can fly FILE with the same changes."""
+    base, flown = cfg.snapshot(), fw_cfg.snapshot()
+    if base is None or flown is None or base == flown:
+        return
+    recorder.add_meta(SCENARIO_OVERRIDES_KEY, {"scenario": sc.name, "config": difference(base, flown)})
+
+
 def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
                  recorder_factory: RecorderFactory | None = None,
                  progress: Callable[[float], None] | None = None) -> HilResult:
@@ -389,6 +402,8 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
     clock.on_advance = on_advance
     clock.next_event = imu_rig.sim.next_visible_ns     # the IMU-triggered loop jumps to the next frame
     recorder = recorder_factory(clock.now_ns, fw_cfg, controller) if recorder_factory is not None else None
+    if isinstance(recorder, FlightRecorder):
+        record_scenario_overrides(recorder, sc, cfg, fw_cfg)
     imu = MavlinkImu(fw_cfg.imu, transport=link.firmware_end(),
                      tap=recorder.mavlink if recorder is not None else None)
     # The firmware exactly as `agro run` wires it, with our buses and IMU link.

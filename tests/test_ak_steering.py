@@ -12,7 +12,6 @@ import copy
 import json
 import subprocess
 import sys
-import tomllib
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,7 @@ from drivers import busload, mit
 from drivers import cansimple as cs
 from drivers.flightlog import FlightRecorder
 from drivers.logreader import FlightLog, load_flight
-from firmware_py.config import Config, load_config, parse_config
+from firmware_py.config import Config, load_config, load_raw, parse_config
 from firmware_py.rerun import rerun_flight
 
 REPO = Path(__file__).resolve().parent.parent
@@ -31,7 +30,7 @@ AK = REPO / "config" / "examples" / "ak-steering.toml"
 
 
 def _raw() -> dict[str, Any]:
-    return tomllib.loads(AK.read_text(encoding="utf-8"))
+    return load_raw(AK)                 # the overlay merged on config/agro.toml
 
 
 def _agro(*args: str) -> subprocess.CompletedProcess[str]:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import itertools
 import subprocess
 import sys
-import tomllib
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -27,7 +26,7 @@ from drivers.errors import BusError
 from drivers.mit import MitDriver
 from drivers.odrive import OdriveDriver
 from drivers.protocols import rx_filters
-from firmware_py.config import Config, ConfigError, load_config, parse_config
+from firmware_py.config import Config, ConfigError, load_config, load_raw, parse_config
 
 REPO = Path(__file__).resolve().parent.parent
 MIXED = REPO / "config" / "examples" / "mixed-bus.toml"
@@ -196,7 +195,7 @@ def test_odrive_and_mit_driver_on_one_bus_both_start(cfg: Config) -> None:
 
 
 def _raw() -> dict[str, Any]:
-    return tomllib.loads(MIXED.read_text(encoding="utf-8"))
+    return load_raw(MIXED)              # the overlay merged on config/agro.toml
 
 
 def test_config_refuses_an_odrive_node_whose_ids_hold_an_ak_id() -> None:
@@ -220,7 +219,8 @@ def test_check_config_exits_2_with_one_line_on_a_conflict(tmp_path: Path) -> Non
     rest = rest.replace("node_id = 2", "node_id = 1", 1)          # steer1: ODrive node 1, ids 32..63
     head2, sep2, rest2 = rest.partition('name = "steer2"')
     rest2 = rest2.replace("node_id = 6", "node_id = 40", 1)       # steer2: AK id 40
-    text = head + sep + head2 + sep2 + rest2
+    text = (head + sep + head2 + sep2 + rest2).replace('base = "../agro.toml"',
+                                                       f'base = "{REPO / "config" / "agro.toml"}"')
     bad = tmp_path / "bad.toml"
     bad.write_text(text, encoding="utf-8")
     r = subprocess.run([sys.executable, "-m", "firmware_py.cli", "check-config", "--config", str(bad)],

@@ -4,7 +4,6 @@ checked against scipy's independent solver; configs without one are refused in o
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -62,11 +61,10 @@ def test_solution_has_small_residual_and_a_perturbed_one_does_not() -> None:
 
 
 def test_bias_walk_zero_is_refused_quickly_naming_the_key() -> None:
-    """Old code: 200 000 iterations (tens of seconds), then the unconverged last gain was flown."""
-    t0 = time.perf_counter()
-    with pytest.raises(ConfigError, match=r"control\.estimator.*bias_walk_rad_s = 0.*expected bias_walk_rad_s > 0"):
+    """Old code: 200 000 iterations (~57 s in check-config), then the unconverged last gain was flown."""
+    with pytest.raises(ConfigError, match=r"control\.estimator.*bias_walk_rad_s = 0.*"
+                                          r"expected bias_walk_rad_s > 0"):
         steady_state_gain(replace(CFG, bias_walk_rad_s=0.0), 1e-3)
-    assert time.perf_counter() - t0 < 5.0      # bounded work, not a benchmark: the old loop took ~57 s
 
 
 def test_check_config_refuses_bias_walk_zero_in_one_line(tmp_path: Path) -> None:

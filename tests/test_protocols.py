@@ -4,7 +4,6 @@ MAVLink framing constants (against linux/can/error.h, pymavlink and hand-built f
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -16,7 +15,7 @@ from drivers import canid, mavframe, mit
 from drivers import cansimple as cs
 from drivers.logreader import CanFrame
 from drivers.protocols import TorqueFrames, is_zero_torque, torque_command_id
-from firmware_py.config import MotorConfig, parse_config
+from firmware_py.config import MotorConfig, load_raw, parse_config
 from firmware_py.replay import FrameDecoder, error_frame_event
 
 REPO = Path(__file__).resolve().parent.parent
@@ -118,7 +117,7 @@ def test_mavlink_framing_constants_against_a_real_frame() -> None:
 
 
 def test_replay_decodes_mit_frames_of_a_mit_motor_only() -> None:
-    raw = tomllib.loads((REPO / "config" / "examples" / "ak-steering.toml").read_text(encoding="utf-8"))
+    raw = load_raw(REPO / "config" / "examples" / "ak-steering.toml")
     cfg = parse_config(raw)
     dec = FrameDecoder(motors=cfg.motors)
     rng = mit.MitRanges()

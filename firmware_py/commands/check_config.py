@@ -1,4 +1,4 @@
-"""``agro check-config [--config FILE] [--json]``: validate a configuration and its bus budgets.
+"""``agro check-config [--config FILE] [--json] [--show-merged]``: validate a config and its bus budgets.
 
 Loads the config (every key checked by :func:`firmware_py.config.load_config`), then builds
 everything ``agro run`` builds — the law of ``control.law`` (fixed-point: its Q-format envelope
@@ -7,18 +7,22 @@ allocator, limits and state machine — so "OK" means ``agro run`` will start wi
 Prints the worst-case load of each CAN bus and of the MAVLink link (:mod:`drivers.busload`) and
 exits 2 with one line per problem (a build refusal, a bus above ``can.load_ceiling_pct`` or
 another check of :func:`drivers.busload.check`). Exit 0 when the config is fine.
+``--show-merged`` first prints the config as loaded (an overlay, ``base = "../agro.toml"``,
+merged on its base: :mod:`firmware_py.config_overlay`) as TOML.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 from typing import Any
 
 import can
 
 from drivers import busload
 from firmware_py.commands.common import add_config_arg, config_from, print_json
-from firmware_py.config import Config
+from firmware_py.config import Config, config_to_toml, load_raw
 from firmware_py.errors import AgroError, BusError, ConfigError
 
 
@@ -66,6 +70,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                        description=__doc__.split("\n\n")[0] if __doc__ else None)
     add_config_arg(p)
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    p.add_argument("--show-merged", action="store_true",
+                   help="print the config as loaded (an overlay merged on its base, every default filled) "
+                        "as TOML, the check's report after it as # comments (--json: key 'merged')")
     p.set_defaults(func=run)
 
 
@@ -120,11 +127,26 @@ def _print_text(rep: dict[str, Any]) -> None:
               f"{m['bytes_per_s'] / 1000:.1f} kB/s [{streams}]")
 
 
+def merged_document(cfg: Config, path: str | None) -> dict[str, Any]:
+    """The config as loaded: its snapshot (defaults filled), else the merged TOML document."""
+    snap = cfg.snapshot()
+    return snap if snap is not None else load_raw(path)
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = config_from(args)
     rep = report(cfg)
+    merged = merged_document(cfg, args.config) if getattr(args, "show_merged", False) else None
     if args.json:
-        print_json(rep)
+        print_json(rep if merged is None else {**rep, "merged": merged})
+    elif merged is not None:
+        print(config_to_toml(merged), end="")     # valid TOML: `> merged.toml` keeps it usable
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            _print_text(rep)
+        print("\n# check-config:")
+        for line in buf.getvalue().splitlines():
+            print(f"# {line}")
     else:
         _print_text(rep)
     if rep["errors"]:
