@@ -381,6 +381,15 @@ class MitProtocol(MotorProtocol):
             return data[0] if data else None     # a reply names its motor in byte 0
         return node_of(arb_id)
 
+    def is_driver_frame(self, arb_id: int, data: bytes | bytearray) -> bool:
+        """A frame on a motor id (command or special frame, 8 bytes; any length for a failed send's
+        bare id), or a reply (6..8 bytes) on the master id."""
+        if not 0 <= arb_id <= STANDARD_ID_MAX:
+            return False
+        if is_reply(arb_id):
+            return 6 <= len(data) <= 8
+        return len(data) in (0, 8)
+
     def is_host_command(self, arb_id: int, data: bytes | bytearray) -> bool:
         """Every frame on a motor id is the host's (command, enter / exit motor mode, zero)."""
         return 0 <= arb_id <= STANDARD_ID_MAX and not is_reply(arb_id)

@@ -10,7 +10,7 @@ question                   method
 =========================  =====================================================
 which frame is the torque  :meth:`torque_command_id`, :meth:`is_torque_command`,
 command, its torque        :meth:`motor_torque_nm`, :meth:`is_zero_torque`
-which motor a frame is of  :meth:`frame_node` (command or reply), :meth:`is_host_command`
+which motor a frame is of  :meth:`frame_node`, :meth:`is_driver_frame`, :meth:`is_host_command`
 receive filters            :meth:`rx_filters` (bus fan-out), :meth:`kernel_filters`
 ids a bus must not share   :meth:`claimed_ids`, :meth:`claim_text`
 bus load                   :meth:`bus_streams` (message, rate, data bytes per motor)
@@ -85,6 +85,11 @@ class MotorProtocol(ABC):
     def frame_node(self, arb_id: int, data: bytes | bytearray, is_rx: bool) -> int | None:
         """The node / motor id a frame of this protocol belongs to (sent by the host when not
         ``is_rx``), None when it names none. ``data`` may be empty (a failed send's id only)."""
+
+    @abstractmethod
+    def is_driver_frame(self, arb_id: int, data: bytes | bytearray) -> bool:
+        """True for a frame this protocol's driver sends or reads, whichever direction (logs do not
+        always record it): what tells two protocols apart on an id both could use."""
 
     @abstractmethod
     def is_host_command(self, arb_id: int, data: bytes | bytearray) -> bool:

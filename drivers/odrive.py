@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import can
 
@@ -45,6 +45,17 @@ _HOST_CMDS = frozenset(int(c) for c in (
     cs.Cmd.ESTOP, cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_CONTROLLER_MODE, cs.Cmd.SET_INPUT_POS,
     cs.Cmd.SET_INPUT_VEL, cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.SET_LIMITS, cs.Cmd.CLEAR_ERRORS,
     cs.Cmd.REBOOT, cs.Cmd.RX_SDO))
+
+# what OdriveDriver sends (start-up, torque) and reads (heartbeat, encoder, errors)
+_DRIVER_CMDS = frozenset(int(c) for c in (
+    cs.Cmd.CLEAR_ERRORS, cs.Cmd.SET_CONTROLLER_MODE, cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.SET_AXIS_STATE,
+    cs.Cmd.HEARTBEAT, cs.Cmd.GET_ENCODER_ESTIMATES, cs.Cmd.GET_ERROR))
+
+_DRIVER_PARSERS: dict[int, Callable[[int, bytes | bytearray], object]] = {
+    int(cs.Cmd.SET_CONTROLLER_MODE): cs.parse_controller_mode,
+    int(cs.Cmd.SET_INPUT_TORQUE): cs.parse_input_torque,
+    int(cs.Cmd.SET_AXIS_STATE): cs.parse_axis_state, int(cs.Cmd.HEARTBEAT): cs.parse_heartbeat,
+    int(cs.Cmd.GET_ENCODER_ESTIMATES): cs.parse_encoder_estimates, int(cs.Cmd.GET_ERROR): cs.parse_get_error}
 
 
 def float32_floor(x: float) -> float:
@@ -215,6 +226,20 @@ class CanSimpleProtocol(MotorProtocol):
 
     def frame_node(self, arb_id: int, data: bytes | bytearray, is_rx: bool) -> int | None:
         return cs.node_of(arb_id) if 0 <= arb_id <= STANDARD_ID_MAX else None
+
+    def is_driver_frame(self, arb_id: int, data: bytes | bytearray) -> bool:
+        """One of the driver's commands; with a payload, one that parses (Set_Axis_State with a
+        known state ...). A bare id (a failed send's) is judged by its command alone."""
+        if not 0 <= arb_id <= STANDARD_ID_MAX or cs.cmd_of(arb_id) not in _DRIVER_CMDS:
+            return False
+        parse = _DRIVER_PARSERS.get(cs.cmd_of(arb_id))
+        if not data or parse is None:
+            return True
+        try:
+            parse(arb_id, data)
+        except ProtocolError:
+            return False
+        return True
 
     def is_host_command(self, arb_id: int, data: bytes | bytearray) -> bool:
         return 0 <= arb_id <= STANDARD_ID_MAX and cs.cmd_of(arb_id) in _HOST_CMDS

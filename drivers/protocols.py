@@ -109,9 +109,11 @@ def is_zero_torque(motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> 
 
 def frame_nodes(motors: Sequence[MotorConfig], arb_id: int, data: bytes | bytearray, is_rx: bool
                 ) -> list[MotorConfig]:
-    """The configured motors a frame belongs to, asked of each motor's own protocol (a frame of
-    no channel is placed on the bus of the one motor it names)."""
-    return [m for m in motors if of(m).frame_node(arb_id, data, is_rx) == m.node_id]
+    """The configured motors a frame belongs to, asked of each motor's own protocol: one whose
+    driver uses such a frame (:meth:`~drivers.motor_protocol.MotorProtocol.is_driver_frame`) and
+    whose id it names (a frame of no channel is placed on the bus of the motors it names)."""
+    return [m for m in motors
+            if of(m).frame_node(arb_id, data, is_rx) == m.node_id and of(m).is_driver_frame(arb_id, data)]
 
 
 class TorqueFrames:
