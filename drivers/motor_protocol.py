@@ -99,6 +99,11 @@ class MotorProtocol(ABC):
     def message_name(self, arb_id: int, data: bytes | bytearray) -> str:
         """A short name of the frame ('Set_Input_Torque', 'MIT command', ...)."""
 
+    def dbc_frame_id(self, arb_id: int) -> int:
+        """The frame id the DBC declares this frame under (a :attr:`dbc_decoded` protocol whose DBC
+        declares each message once, e.g. CANSimple's at node 0: the command)."""
+        return arb_id
+
     def decode(self, motors: Sequence[MotorConfig], arb_id: int, data: bytes | bytearray,
                is_rx: bool) -> FrameDecode | None:
         """The frame decoded for the replay when it is one of ``motors``' (this protocol, one bus);

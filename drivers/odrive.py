@@ -247,6 +247,10 @@ class CanSimpleProtocol(MotorProtocol):
     def message_name(self, arb_id: int, data: bytes | bytearray) -> str:
         return cs.message_name(arb_id)
 
+    def dbc_frame_id(self, arb_id: int) -> int:
+        """config/agro.dbc declares each message at node 0: the command ``id & 0x1F``."""
+        return cs.cmd_of(arb_id)
+
     def rx_filters(self, motors: Sequence[MotorConfig]) -> list[dict[str, int | bool]]:
         return cs.rx_filters([m.node_id for m in motors])
 

@@ -9,9 +9,9 @@ corrupt line). :func:`filter_events` applies ``--node/--message/--since/--until`
 :func:`format_events` renders ``table``, ``csv`` or ``json``; :func:`plot_flight` draws
 commanded vs wire/measured torques, attitude and state.
 
-CAN ids are ODrive CANSimple (``node_id << 5 | cmd``, :mod:`drivers.cansimple`); the DBC
-declares each message at node 0, so a frame is looked up by its command and node
-(:func:`drivers.cansimple.cmd_of` / :func:`~drivers.cansimple.node_of`), then named after the
+CAN ids are ODrive CANSimple (``node_id << 5 | cmd``, the registered protocol whose frames the
+DBC describes); the DBC declares each message at node 0, so a frame is looked up by its command
+and node (the protocol's ``dbc_frame_id`` / ``frame_node``), then named after the
 configured motor on that bus with that node id. Frames of a protocol the DBC does not
 describe (CubeMars AK, MIT mode) are decoded by that protocol's registered object
 (:meth:`drivers.motor_protocol.MotorProtocol.decode`) instead.
@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivers import cansimple as cs
 from drivers import protocols
 from drivers.canid import STANDARD_ID_MAX, error_class_names
 from drivers.flightlog_format import DEFAULT_DBC_PATH, dbc_sha256
@@ -40,6 +39,8 @@ from firmware_py.limits import actuator_names
 from firmware_py.state_machine import FaultCode, State
 
 FORMATS = ("table", "csv", "json")
+# the protocol config/agro.dbc describes (frames no other protocol claims are looked up in it)
+_DBC = next(p for p in protocols.PROTOCOLS.values() if p.dbc_decoded)
 # More undecodable than this fraction of the frames: the log is probably from another DBC.
 FOREIGN_DBC_FRACTION = 0.2
 
@@ -120,7 +121,7 @@ class FrameDecoder:
         self.sha256 = dbc_sha256(dbc_path)
 
     def motor(self, bus: str, arbitration_id: int) -> MotorConfig | None:
-        return self.motors.get((bus, cs.node_of(arbitration_id)))
+        return self.motors.get((bus, _DBC.frame_node(arbitration_id, b"", False) or 0))
 
     def _decode_own(self, f: CanFrame) -> tuple[str, int | None, str, dict[str, Any], str] | None:
         """A frame of a protocol the DBC does not describe (MIT), decoded by that protocol."""
@@ -140,7 +141,7 @@ class FrameDecoder:
             decoded = self._decode_own(f)
             if decoded is not None:
                 return decoded
-        node, cmd = cs.node_of(f.arbitration_id), cs.cmd_of(f.arbitration_id)
+        node, cmd = _DBC.frame_node(f.arbitration_id, b"", False), _DBC.dbc_frame_id(f.arbitration_id)
         motor = self.motor(f.bus, f.arbitration_id)
         mname = motor.name if motor is not None else ""
         msg = self.by_cmd.get(cmd)

@@ -79,6 +79,9 @@ def test_the_repository_keeps_the_layers() -> None:
     ("drivers/can_bus.py", "from hil import plant  # noqa", "nothing imports upward", "drivers.can_bus"),
     ("firmware_py/limits.py", "import hil.plant  # noqa", "nothing imports upward", "firmware_py.limits"),
     ("drivers/errors.py", "import drivers.specs  # noqa", "no import cycles", "allowed in drivers"),
+    # the protocol registry's boundary: a protocol's module reached around drivers.protocols
+    ("firmware_py/assembly.py", "from drivers import mit  # noqa", "through the registry", "drivers.mit"),
+    ("drivers/busload.py", "import drivers.cansimple  # noqa", "through the registry", "drivers.busload"),
 ])
 def test_a_planted_import_fails_the_check(tmp_path: Path, module: str, planted: str, contract: str,
                                           named: str) -> None:
