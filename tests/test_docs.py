@@ -12,7 +12,7 @@ import pytest
 
 from tests.conftest import REPO
 
-README_MAX_LINES = 250
+README_MAX_LINES = 149     # house rule: README.md under 150 lines; detail goes to docs/
 # Directories that are not part of the repository's content (tools, caches, local output).
 SKIP_DIRS = {".git", ".venv", "__pycache__", ".pytest_cache", ".mypy_cache", ".ruff_cache", ".hypothesis",
              "build", "flights", "out", "bench-results"}
@@ -157,3 +157,48 @@ def test_checks_catch_what_they_should(tmp_path: Path) -> None:
                      "```\n[e](also-missing.md)\n```\n", encoding="utf-8")
     bad = broken_links(probe)
     assert len(bad) == 2 and "missing.md" in bad[0] and "no-such" in bad[1]
+
+
+# ------------------------------------------------------------------ facts stated once ---
+def _table_rows(text: str, header_start: str) -> list[list[str]]:
+    lines = text.splitlines()
+    i = next(k for k, line in enumerate(lines) if line.startswith(header_start))
+    rows = []
+    for line in lines[i + 2:]:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip().strip("|").split("|")])
+    return rows
+
+
+def test_one_exit_code_table_and_it_matches_the_code() -> None:
+    """docs/operations.md §3 is the only exit-code table; README and can-drivers.md link to it.
+    Old: README, operations.md and can-drivers.md each had one, and they disagreed (operations.md
+    lacked agro run's 3)."""
+    from firmware_py.cli import build_parser
+    from firmware_py.commands.run import EXIT_FAULT
+
+    ops = (REPO / "docs" / "operations.md").read_text(encoding="utf-8")
+    header = "| command | 0 | 1 | 2 | 3 | 130 |"
+    assert ops.count(header) == 1
+    rows = {r[0]: r[1:] for r in _table_rows(ops, header)}
+    run = rows["`agro run`"]
+    assert EXIT_FAULT == 3 and "FAULT" in run[3] and run[4] != "—"
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    assert {f"`agro {c}`" for c in sub.choices} <= set(rows)
+    for p in doc_files():
+        if p.name == "operations.md":
+            continue
+        text = p.read_text(encoding="utf-8")
+        assert not re.search(r"^\|[^\n]*\bexit status\b[^\n]*\|$", text, flags=re.M | re.I), p.name
+        assert not re.search(r"^\| *(status|0) *\|[^\n]*\| *(130|3) *\|", text, flags=re.M), p.name
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    assert "docs/operations.md#3-exit-codes" in readme
+
+
+def test_readme_states_no_dated_figures() -> None:
+    """Dated results live in docs/results.md (the README quoted 296 ms while agro sim gave 267)."""
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    assert not re.search(r"\b20\d\d-\d\d-\d\d\b", readme)
+    assert not re.search(r"\b\d+ ms \(`agro sim`\)", readme)
+    assert "docs/results.md" in readme
