@@ -48,7 +48,7 @@ def test_every_entry_is_a_command_module_in_its_layer() -> None:
         assert callable(getattr(mod, "register", None)), name
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
-    assert {"check-config", "run", "replay", "sim", "hil", "bench"} <= set(sub.choices) 
+    assert {"check-config", "run", "replay", "sim", "hil", "bench"} <= set(sub.choices)
 
 
 def test_without_hil_the_firmware_commands_remain(tmp_path: Path) -> None:
