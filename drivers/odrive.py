@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import can
 
@@ -31,9 +31,11 @@ from drivers import cansimple as cs
 from drivers.can_driver import CAN_ERR_BUSOFF, MAX_FRAMES_PER_POLL, CanAxesDriver, DriverStats, check_motors
 from drivers.canid import STANDARD_ID_MAX
 from drivers.errors import ProtocolError
+from drivers.motor_protocol import MotorProtocol
 from drivers.specs import CanConfig, MotorConfig
 
-__all__ = ["CAN_ERR_BUSOFF", "MAX_FRAMES_PER_POLL", "DriverStats", "OdriveDriver", "float32_floor"]
+__all__ = ["CANSIMPLE", "CAN_ERR_BUSOFF", "MAX_FRAMES_PER_POLL", "CanSimpleProtocol", "DriverStats",
+           "OdriveDriver", "float32_floor"]
 
 TWO_PI = 2.0 * math.pi
 _F32 = struct.Struct("<f")
@@ -43,6 +45,17 @@ _HOST_CMDS = frozenset(int(c) for c in (
     cs.Cmd.ESTOP, cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_CONTROLLER_MODE, cs.Cmd.SET_INPUT_POS,
     cs.Cmd.SET_INPUT_VEL, cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.SET_LIMITS, cs.Cmd.CLEAR_ERRORS,
     cs.Cmd.REBOOT, cs.Cmd.RX_SDO))
+
+# what OdriveDriver sends (start-up, torque) and reads (heartbeat, encoder, errors)
+_DRIVER_CMDS = frozenset(int(c) for c in (
+    cs.Cmd.CLEAR_ERRORS, cs.Cmd.SET_CONTROLLER_MODE, cs.Cmd.SET_INPUT_TORQUE, cs.Cmd.SET_AXIS_STATE,
+    cs.Cmd.HEARTBEAT, cs.Cmd.GET_ENCODER_ESTIMATES, cs.Cmd.GET_ERROR))
+
+_DRIVER_PARSERS: dict[int, Callable[[int, bytes | bytearray], object]] = {
+    int(cs.Cmd.SET_CONTROLLER_MODE): cs.parse_controller_mode,
+    int(cs.Cmd.SET_INPUT_TORQUE): cs.parse_input_torque,
+    int(cs.Cmd.SET_AXIS_STATE): cs.parse_axis_state, int(cs.Cmd.HEARTBEAT): cs.parse_heartbeat,
+    int(cs.Cmd.GET_ENCODER_ESTIMATES): cs.parse_encoder_estimates, int(cs.Cmd.GET_ERROR): cs.parse_get_error}
 
 
 def float32_floor(x: float) -> float:
@@ -60,7 +73,7 @@ class OdriveDriver(CanAxesDriver):
 
     def __init__(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig, *,
                  startup_timeout_ms: float = 2000.0, startup_retry_ms: float = 200.0) -> None:
-        check_motors("OdriveDriver", "odrive", motors)
+        check_motors("OdriveDriver", CanSimpleProtocol.name, motors)
         # per axis: motor-side limit (f32 floor of the output-side limit / gear ratio)
         self.limit_motor_nm = tuple(float32_floor(m.torque_limit_nm / m.gear_ratio) for m in motors)
         msgs = [can.Message(arbitration_id=cs.arbitration_id(m.node_id, cs.Cmd.SET_INPUT_TORQUE),
@@ -189,3 +202,80 @@ def _state_name(state: int) -> str:
         return cs.AxisState(state).name
     except ValueError:
         return str(state)
+
+
+# ---------------------------------------------------------------- protocol ---
+class CanSimpleProtocol(MotorProtocol):
+    """ODrive CANSimple (``[[motor]] protocol = "odrive"``): ids ``node_id << 5 | cmd``; the torque
+    command is Set_Input_Torque (float32 N·m); frames decoded by config/agro.dbc."""
+
+    name = "odrive"
+    title = "ODrive CANSimple"
+    short = "ODrive"
+    id_label = "node"
+    dbc_decoded = True
+
+    def torque_command_id(self, node_id: int) -> int:
+        return cs.torque_command_id(node_id)
+
+    def is_torque_command(self, arb_id: int, data: bytes | bytearray) -> bool:
+        return cs.is_torque_command(arb_id, data)
+
+    def motor_torque_nm(self, motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> float:
+        return cs.decode_torque_command(arb_id, data)
+
+    def is_zero_torque(self, motor: MotorConfig, arb_id: int, data: bytes | bytearray) -> bool:
+        return cs.decode_torque_command(arb_id, data) == 0.0
+
+    def frame_node(self, arb_id: int, data: bytes | bytearray, is_rx: bool) -> int | None:
+        return cs.node_of(arb_id) if 0 <= arb_id <= STANDARD_ID_MAX else None
+
+    def is_driver_frame(self, arb_id: int, data: bytes | bytearray) -> bool:
+        """One of the driver's commands; with a payload, one that parses (Set_Axis_State with a
+        known state ...). A bare id (a failed send's) is judged by its command alone."""
+        if not 0 <= arb_id <= STANDARD_ID_MAX or cs.cmd_of(arb_id) not in _DRIVER_CMDS:
+            return False
+        parse = _DRIVER_PARSERS.get(cs.cmd_of(arb_id))
+        if not data or parse is None:
+            return True
+        try:
+            parse(arb_id, data)
+        except ProtocolError:
+            return False
+        return True
+
+    def is_host_command(self, arb_id: int, data: bytes | bytearray) -> bool:
+        return 0 <= arb_id <= STANDARD_ID_MAX and cs.cmd_of(arb_id) in _HOST_CMDS
+
+    def message_name(self, arb_id: int, data: bytes | bytearray) -> str:
+        return cs.message_name(arb_id)
+
+    def dbc_frame_id(self, arb_id: int) -> int:
+        """config/agro.dbc declares each message at node 0: the command ``id & 0x1F``."""
+        return cs.cmd_of(arb_id)
+
+    def rx_filters(self, motors: Sequence[MotorConfig]) -> list[dict[str, int | bool]]:
+        return cs.rx_filters([m.node_id for m in motors])
+
+    def claimed_ids(self, motors: Sequence[MotorConfig]) -> set[int]:
+        return {cs.arbitration_id(m.node_id, 0) + c for m in motors for c in range(cs.CMD_MASK + 1)}
+
+    def claim_text(self, motors: Sequence[MotorConfig], ids: set[int]) -> str:
+        m = next((m for m in motors if any(cs.node_of(i) == m.node_id for i in ids)), None)
+        if m is None:
+            return f"ODrive ids {', '.join(f'0x{i:03X}' for i in sorted(ids))}"
+        lo = cs.arbitration_id(m.node_id, 0)
+        return f"ODrive {m.name!r} (node {m.node_id}, ids 0x{lo:03X}..0x{lo + cs.CMD_MASK:03X})"
+
+    def bus_streams(self, control_rate_hz: float, feedback_rate_hz: float,
+                    heartbeat_rate_hz: float) -> tuple[tuple[str, float, int], ...]:
+        lay = cs.LAYOUTS           # the DLCs the drivers send / the drives answer with
+        return (("Set_Input_Torque", control_rate_hz, lay[cs.Cmd.SET_INPUT_TORQUE].dlc),
+                ("Heartbeat", heartbeat_rate_hz, lay[cs.Cmd.HEARTBEAT].dlc),
+                ("Get_Encoder_Estimates", feedback_rate_hz, lay[cs.Cmd.GET_ENCODER_ESTIMATES].dlc))
+
+    def make_driver(self, bus: can.BusABC, motors: Sequence[MotorConfig], can_cfg: CanConfig) -> OdriveDriver:
+        return OdriveDriver(bus, motors, can_cfg)
+
+
+CANSIMPLE = CanSimpleProtocol()

@@ -26,8 +26,10 @@ from pathlib import Path
 from typing import Any
 
 from drivers.mavlink_url import url_baud
-from drivers.protocols import shared_bus_conflict
+from drivers.protocols import DEFAULT_PROTOCOL, shared_bus_conflict
+from drivers.protocols import PROTOCOLS as REGISTERED_PROTOCOLS
 from drivers.specs import BusConfig, CanConfig, ImuConfig, LogConfig, MotorConfig
+from firmware_py import config_overlay
 from firmware_py.errors import ConfigError
 from firmware_py.feedback import conditioning_of_spread
 
@@ -38,7 +40,7 @@ DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.
 
 LAW_NAMES = ("pd", "fl", "bs", "abs", "mintime", "sbs")
 ARITHMETICS = ("float", "fixed")
-PROTOCOLS = ("odrive", "mit")
+PROTOCOLS = tuple(REGISTERED_PROTOCOLS)     # [[motor]] protocol: the registry drivers.protocols
 
 # Magnitudes no robot has: a value outside these ranges is a typo (a missing decimal point, a unit
 # mix-up), refused with the range named.
@@ -579,7 +581,7 @@ def _motors(tables: list[_Table], can: CanConfig) -> tuple[MotorConfig, ...]:
             role=mt.string("role", choices=ROLES),
             index=mt.integer("index", lo=1, hi=4),
             bus=mt.string("bus", choices=sorted(bus_names)),
-            protocol=mt.string("protocol", default="odrive", choices=PROTOCOLS),
+            protocol=mt.string("protocol", default=DEFAULT_PROTOCOL, choices=PROTOCOLS),
             node_id=mt.integer("node_id", lo=0, hi=63),
             sign=mt.integer("sign", default=1, lo=-1, hi=1),
             gear_ratio=mt.number("gear_ratio", default=1.0, lo=GEAR_RATIO_RANGE[0], hi=GEAR_RATIO_RANGE[1]),
@@ -847,11 +849,13 @@ def _name_duplicate_key(exc: tomllib.TOMLDecodeError, text: str) -> str:
 
 
 def load_config(path: str | Path | None = None) -> Config:
-    """Read and validate a TOML config file (default: the repository's ``config/agro.toml``)."""
+    """Read and validate a TOML config file (default: the repository's ``config/agro.toml``); an
+    overlay (``base = "../agro.toml"``, :mod:`firmware_py.config_overlay`) is merged on its base."""
     p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
-    return parse_config(read_toml(p), source=str(p))
+    return parse_config(load_raw(p), source=str(p))
 
 
 def load_raw(path: str | Path | None = None) -> dict[str, Any]:
-    """The TOML document as a dict, for tools that derive variants (scenarios, tests)."""
-    return read_toml(path if path is not None else DEFAULT_CONFIG_PATH)
+    """The TOML document as a dict (an overlay merged on its base), for tools that derive variants
+    (scenarios, tests) and ``agro check-config --show-merged``."""
+    return config_overlay.resolve(Path(path) if path is not None else DEFAULT_CONFIG_PATH, read_toml)

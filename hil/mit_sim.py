@@ -14,6 +14,7 @@ from collections.abc import Sequence
 import can
 
 from drivers import mit
+from drivers.errors import ConfigError
 from hil.peer_rx import PeerRx
 
 
@@ -49,6 +50,24 @@ class SimMit(PeerRx):
     def inject_error(self, i: int, code: int = int(mit.MitError.MOTOR_OVER_TEMPERATURE)) -> None:
         self.error[i] = code
         self.torque_cmd_nm[i] = 0.0
+
+    def silence(self, i: int) -> None:
+        """The rig's heartbeat_loss fault: motor i stops replying."""
+        self.stop_replies(i)
+
+    def inject_fault(self, i: int, error: int) -> None:
+        """The rig's driver_error fault; ``error`` is the scenario's ODrive error word, which an AK
+        motor has no place for: it reports over-temperature."""
+        self.inject_error(i)
+
+    def stop_feedback(self, i: int) -> None:
+        """The rig's encoder_stop fault: an AK motor's replies are its only feedback, so it goes silent."""
+        self.stop_replies(i)
+
+    def inject_nan(self, i: int, position: bool, velocity: bool) -> None:
+        """nan_position / nan_velocity: an MIT reply is fixed-point and cannot carry NaN."""
+        raise ConfigError(f"motor id {self.motor_ids[i]}: an MIT reply is fixed-point and cannot carry NaN "
+                          f"(nan_position / nan_velocity are for ODrive motors only)")
 
     def _reply(self, i: int, now_ns: int) -> None:
         if self.silent[i]:

@@ -152,6 +152,22 @@ class SimOdrive(PeerRx):
     def axis_state(self, i: int) -> int:
         return self.axes[i].axis_state
 
+    def silence(self, i: int) -> None:
+        """The rig's heartbeat_loss fault."""
+        self.stop_heartbeat(i)
+
+    def inject_fault(self, i: int, error: int) -> None:
+        """The rig's driver_error fault: the scenario's error bits."""
+        self.inject_error(i, error)
+
+    def stop_feedback(self, i: int) -> None:
+        """The rig's encoder_stop fault: estimates stop, heartbeats go on."""
+        self.stop_encoder(i)
+
+    def inject_nan(self, i: int, position: bool, velocity: bool) -> None:
+        """The rig's nan_position / nan_velocity faults."""
+        self.send_nan(i, position=position, velocity=velocity)
+
     # ----------------------------------------------------------- internals ---
     def _fail(self, ax: SimAxis, error: int) -> None:
         ax.axis_error |= error
