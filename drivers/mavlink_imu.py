@@ -68,13 +68,14 @@ object per frame (≈ 7–10 µs a frame here) — that allocation is pymavlink'
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from drivers.imu import ImuSample, ImuSource, ImuStats
-from drivers.mavframe import MAVLINK2_OVERHEAD_BYTES, MAVLINK2_STX
+from drivers.mavframe import MAVLINK1_STX, MAVLINK2_HEADER_BYTES, MAVLINK2_OVERHEAD_BYTES, MAVLINK2_STX
 from drivers.mavlink_link import (
     BadFrame,
     MavlinkCodec,
@@ -86,6 +87,16 @@ from drivers.mavlink_link import (
     wire_spec,
 )
 from drivers.mavlink_seq import DUPLICATE, LATE, SeqTracker
+from drivers.mavparse import (
+    INCOMPLETE,
+    NOT_A_FRAME,
+    crc_ok,
+    frame_length,
+    frame_msg_id,
+    frame_seq,
+    frame_source,
+    next_start,
+)
 from drivers.specs import ImuConfig
 from drivers.timebase import NEVER_NS, NEVER_THRESHOLD_NS
 
@@ -98,6 +109,10 @@ MSG_COMMAND_ACK = mavlink2.MAVLINK_MSG_ID_COMMAND_ACK
 MSG_BAD_DATA = mavlink2.MAVLINK_MSG_ID_BAD_DATA
 MSG_UNKNOWN = mavlink2.MAVLINK_MSG_ID_UNKNOWN
 MSG_HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
+MSG_TIMESYNC = mavlink2.MAVLINK_MSG_ID_TIMESYNC
+# what the firmware decodes; every other message is skipped by its length (mavparse)
+USED_MESSAGES = frozenset((MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_HIGHRES_IMU, MSG_SCALED_IMU,
+                           MSG_COMMAND_LONG, MSG_COMMAND_ACK, MSG_HEARTBEAT, MSG_TIMESYNC))
 CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
 CMD_ARM_DISARM = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
 
@@ -114,6 +129,11 @@ SEQ_SLOTS = 8                   # tracked sources: the autopilot + command sende
 FOREIGN_SLOTS = 16              # distinct foreign sources named in stats (more are summed)
 OFFSET_LEAK_PPM = 200           # time-offset estimate: upward leak per elapsed time (> clock drift)
 OFFSET_RESET_NS = 1_000_000_000  # offset jump above this → new estimate (autopilot rebooted)
+TIMESYNC_PERIOD_NS = 1_000_000_000   # one TIMESYNC request a second
+TIMESYNC_MAX_UNANSWERED = 5          # then the autopilot does not answer: time_boot_ms min-filter only
+TIMESYNC_MAX_RTT_NS = 50_000_000     # a longer round trip says nothing about the offset
+TIMESYNC_RTT_SLACK_NS = 1_000_000    # a reply is used when its RTT is within 2·best + this
+STARTUP_DRAIN_BYTES = 65536          # the first poll's backlog read (more is dropped unread)
 
 # fault_reason() strings (constants: the loop may call it every cycle)
 FAULT_SEQ_GAP = "imu seq gap burst"
@@ -127,7 +147,8 @@ class MavlinkImuStats(ImuStats):
     """:class:`ImuStats` plus what only a MAVLink link has."""
 
     __slots__ = ("acks", "arm_commands", "duplicates", "foreign", "garbage", "heartbeats", "late",
-                 "malformed", "parser_errors", "requests_sent", "stream_acks", "stream_nacks", "unlocked")
+                 "malformed", "parser_errors", "requests_sent", "stream_acks", "stream_nacks", "timesyncs",
+                 "unlocked")
 
     def __init__(self) -> None:
         super().__init__()
@@ -144,6 +165,7 @@ class MavlinkImuStats(ImuStats):
         self.duplicates = 0       # repeated sequence numbers (dropped)
         self.late = 0             # older sequence numbers, reordered (dropped)
         self.heartbeats = 0       # HEARTBEATs from the autopilot
+        self.timesyncs = 0        # TIMESYNC replies used for the clock offset
 
     def as_dict(self) -> dict[str, int]:
         d = {k: getattr(self, k) for k in ImuStats.__slots__}
@@ -243,7 +265,8 @@ class MavlinkImu(ImuSource):
                  streams: Sequence[tuple[int, float]] | None = None,
                  max_accel_m_s2: float = DEFAULT_MAX_ACCEL_M_S2,
                  invalid_fault: int = 1, bad_crc_fault: int = 3, signature_fault: int = 3,
-                 max_chunks_per_poll: int = 256, signing_timestamp: int = 0) -> None:
+                 max_chunks_per_poll: int = 256, signing_timestamp: int = 0,
+                 timesync: bool = True) -> None:
         self.cfg = imu_cfg
         self.system_id = imu_cfg.source_system
         self.component_id = component_id
@@ -264,6 +287,29 @@ class MavlinkImu(ImuSource):
         self.bad_crc_fault = bad_crc_fault
         self.signature_fault = signature_fault
         self.max_chunks_per_poll = max_chunks_per_poll
+        self.poll_budget_bytes = imu_cfg.poll_budget_bytes
+        self.max_sample_age_ms = imu_cfg.max_sample_age_ms
+        # a byte stream (serial, TCP): a frame may continue in the next chunk; datagrams never split one
+        self.stream = not getattr(self.transport, "datagrams", False)
+        self._used_ids = USED_MESSAGES
+        self._buf = b""                       # the chunk being parsed, from _pos (budget left the rest)
+        self._pos = 0
+        self._tail = b""                      # stream: a frame's beginning, completed by the next chunk
+        self._chunks: deque[bytes] = deque()  # read, not yet parsed (start-up backlog)
+        self._chunk_bad = False               # this chunk already counted a bad frame / garbage
+        self._chunk_garbage = False
+        self._accepted = 0
+        self._drained = False
+        self.backlog_discarded_bytes = 0      # first poll: stale start-up backlog dropped
+        self.backlog_discarded_samples = 0
+        # TIMESYNC (autopilot clock → ours), else the time_boot_ms min-filter
+        self.timesync = timesync
+        self._next_timesync_ns = 0
+        self.timesync_tries = 0 if timesync else TIMESYNC_MAX_UNANSWERED   # unanswered requests
+        self._ts_sent_ns = -1                 # ts1 of the last request
+        self.timesync_offset_ns = 0           # local − autopilot time (ns), valid when timesync_rtt_ns ≥ 0
+        self.timesync_rtt_ns = -1
+        self._ts_best_rtt_ns = -1
         self._window = _Window(imu_cfg.seq_gap_window)
         # the autopilot: configured, or locked on at its first HEARTBEAT (0 = not yet)
         self.cfg_autopilot_system = imu_cfg.autopilot_system
@@ -290,6 +336,7 @@ class MavlinkImu(ImuSource):
         self._offset_ns = 0
         self._offset_at_ns = -1               # −1: no estimate yet
         self._att_rx_ns = -1                  # receive time of the previous attitude sample
+        self._att_boot_ms = 0                 # and its time_boot_ms
         self.attitude_interval_ns = NEVER_NS   # between the last two attitude samples (receive times)
         # the window and rejection as they were when the loop latched a fault (latch_detail)
         self._snap = [0, 0, 0, 0]
@@ -354,59 +401,248 @@ class MavlinkImu(ImuSource):
 
     # ---- the hot path -----------------------------------------------------------------------
     def poll(self, now_ns: int, sample: ImuSample) -> int:
-        """Drain pending input (non-blocking), update ``sample`` in place; return accepted frames."""
-        accepted = 0
-        codec = self.codec
-        read = self.transport.read
-        fast = self.fast_decode
+        """Parse pending input (non-blocking) up to ``imu.poll_budget_bytes``, update ``sample`` in
+        place; return accepted frames. What the budget leaves is parsed by the next poll."""
+        self._accepted = 0
         try:
-            for _ in range(self.max_chunks_per_poll):
-                data = read()
-                if not data:
-                    break
-                if fast:
-                    frame = self._fast_decode(data)
-                    if frame is not None:
-                        accepted += self._handle(now_ns, frame, sample)
-                        continue
-                msg = codec.feed(data)
-                while msg is not None:
-                    accepted += self._handle(now_ns, msg, sample)
-                    msg = codec.next()
+            if not self._drained:
+                self._drained = True
+                self._startup_drain()
+            self._parse(now_ns, sample)
         except Exception:       # a pymavlink bug must never take the loop down: drop the partial input
             self.stats.parser_errors += 1
-            codec.reset()
-        if (self._heard and now_ns >= self._next_request_ns and not self.streams_acked
-                and self._request_tries < REQUEST_TRIES and self._open):
-            self._next_request_ns = now_ns + REQUEST_PERIOD_NS
-            self.request_streams()
-        return accepted
+            self.codec.reset()
+            self._buf = b""
+            self._pos = 0
+            self._tail = b""
+        if self._heard and self._open:
+            if (now_ns >= self._next_request_ns and not self.streams_acked
+                    and self._request_tries < REQUEST_TRIES):
+                self._next_request_ns = now_ns + REQUEST_PERIOD_NS
+                self.request_streams()
+            if now_ns >= self._next_timesync_ns and self.timesync_tries < TIMESYNC_MAX_UNANSWERED:
+                self._send_timesync(now_ns)
+        return self._accepted
+
+    def _parse(self, now_ns: int, sample: ImuSample) -> None:
+        """Frames out of the pending chunk (then new chunks) until ``poll_budget_bytes`` are used
+        (a frame begun is finished: at most MAVLINK_MAX_FRAME_BYTES over)."""
+        budget = self.poll_budget_bytes
+        used = 0
+        reads = 0
+        buf, pos = self._buf, self._pos
+        chunks = self._chunks
+        read = self.transport.read
+        stream = self.stream
+        while used < budget:
+            end = len(buf)
+            if pos >= end:
+                if chunks:
+                    data = chunks.popleft()
+                else:
+                    if reads >= self.max_chunks_per_poll:
+                        break
+                    data = read()
+                    reads += 1
+                    if not data:
+                        break
+                self._heard = True
+                if self._tail:
+                    data = self._tail + data
+                    self._tail = b""
+                buf, pos, end = data, 0, len(data)
+                self._chunk_bad = False
+                self._chunk_garbage = False
+            b = buf[pos]
+            n = frame_length(buf, pos, end) if b in (MAVLINK2_STX, MAVLINK1_STX) else NOT_A_FRAME
+            if n == NOT_A_FRAME:
+                j = next_start(buf, pos + 1, end)
+                self._garbage()
+                used += j - pos
+                pos = j
+                continue
+            if n == INCOMPLETE or pos + n > end:
+                if stream:
+                    self._tail = buf[pos:end]          # the rest comes with the next chunk
+                else:
+                    self._garbage()                    # a datagram never carries part of a frame
+                used += end - pos
+                pos = end
+                continue
+            k = self._frame(now_ns, buf, pos, n, sample)
+            used += k
+            pos += k
+        self._buf, self._pos = buf, pos
+
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes read from the link and not parsed yet (the byte budget left them for the next poll)."""
+        return len(self._buf) - self._pos + len(self._tail) + sum(len(c) for c in self._chunks)
+
+    def _garbage(self) -> None:
+        """Line garbage: counted once per chunk (one stray datagram is one event)."""
+        if not self._chunk_garbage:
+            self._chunk_garbage = True
+            self.stats.garbage += 1
+
+    def _frame(self, now_ns: int, buf: bytes, pos: int, n: int, sample: ImuSample) -> int:
+        """One complete frame buf[pos:pos + n]: decoded when it is a message the firmware uses, else
+        skipped by its length (no CRC, no decode). Returns the bytes consumed (n; 1 for a frame that
+        fails its CRC on a stream link, whose bytes may hide the next real frame)."""
+        mid = frame_msg_id(buf, pos)
+        if mid not in self._used_ids:
+            src = frame_source(buf, pos)
+            if src == self._ap_src:
+                # the autopilot's other traffic: CRC-checked for the sequence accounting only
+                spec = mavlink2.mavlink_map.get(mid)
+                if spec is not None:
+                    if not crc_ok(buf, pos, n, spec.crc_extra):
+                        return self._bad(now_ns, buf[pos:pos + n], BadFrame.BAD_CRC, n)
+                    self._autopilot_other(now_ns, buf[pos:pos + n], frame_seq(buf, pos), src)
+                    return n
+            self.stats.unknown += 1               # never a source: an unchecked frame proves nothing
+            return n
+        frame = buf[pos:pos + n]
+        if (self.fast_decode and (mid in (MSG_ATTITUDE, MSG_HIGHRES_IMU)) and buf[pos] == MAVLINK2_STX
+                and buf[pos + 2] == 0):
+            fast = self._fast_decode(frame)
+            if fast is None:
+                mav = self.codec.mav            # counted as pymavlink counts a bad frame
+                mav.total_bytes_received += n
+                mav.total_packets_received += 1
+                return self._bad(now_ns, frame, BadFrame.BAD_CRC, n)
+            self._accepted += self._handle(now_ns, fast, sample)
+            return n
+        codec = self.codec
+        msg = codec.feed(frame)
+        while msg is not None:
+            if msg._header.msgId == MSG_BAD_DATA:
+                kind = classify_bad(msg.reason)
+                if kind == BadFrame.GARBAGE:
+                    self._garbage()
+                else:
+                    self._bad(now_ns, bytes(msg._msgbuf), kind, n)
+            else:
+                self._accepted += self._handle(now_ns, msg, sample)
+            msg = codec.next()
+        return n
+
+    def _bad(self, now_ns: int, raw: bytes, kind: BadFrame, n: int) -> int:
+        """A complete frame that failed its CRC / signature / framing: tapped; counted in the window
+        once per chunk (the fragments of one stray datagram are one event). Bytes consumed."""
+        if self.tap is not None:
+            self.tap(now_ns, bytes(raw))
+        if self._chunk_bad:
+            self.stats.garbage += 1
+        else:
+            self._chunk_bad = True
+            st = self.stats
+            win = self._window
+            if kind == BadFrame.SIGNATURE:
+                st.signature_fail += 1
+                win.push(0, 0, 0, 1)
+            elif kind == BadFrame.BAD_CRC:
+                st.bad_crc += 1
+                win.push(0, 1, 0, 0)
+            else:
+                st.malformed += 1
+                win.push(0, 1, 0, 0)
+        return n if not self.stream or kind != BadFrame.BAD_CRC else 1
+
+    def _autopilot_other(self, now_ns: int, raw: bytes, seq: int, src: int) -> None:
+        """A good frame of a type we do not use from the autopilot: only its sequence number counts."""
+        if self.tap is not None:
+            self.tap(now_ns, raw)
+        st = self.stats
+        st.unknown += 1
+        slot = self._seq_slot[src]
+        if slot < 0:
+            slot = self._slot(src)
+        lost = self._seq.classify(slot, seq, now_ns)
+        if lost < 0:
+            if lost == DUPLICATE:
+                st.duplicates += 1
+                return
+            st.late += 1
+            if lost == LATE:
+                st.seq_lost -= 1
+                self._window.push(-1, 0, 0, 0)
+            return
+        st.seq_lost += lost
+        self._window.push(lost, 0, 0, 0)
+
+    def _startup_drain(self) -> None:
+        """The first poll after open: take what the link buffered before we listened (a serial port's
+        backlog, queued datagrams; at most STARTUP_DRAIN_BYTES, the rest dropped unread) and drop
+        what is stale by the autopilot's own clock: everything up to the last ATTITUDE whose
+        time_boot_ms is more than imu.max_sample_age_ms older than the newest one. The rest is parsed
+        by the budgeted polls."""
+        read = self.transport.read
+        got: list[bytes] = []
+        total = 0
+        while True:
+            data = read()
+            if not data:
+                break
+            if total + len(data) > STARTUP_DRAIN_BYTES:
+                self.backlog_discarded_bytes += len(data)
+                continue
+            got.append(data)
+            total += len(data)
+        if not got:
+            return
+        self._heard = True
+        chunks = [b"".join(got)] if self.stream else got
+        times: list[tuple[int, int, int]] = []          # (chunk, end of frame, time_boot_ms)
+        att = self._att_spec
+        for ci, c in enumerate(chunks):
+            pos, end = 0, len(c)
+            while pos < end:
+                n = frame_length(c, pos, end)
+                if n <= 0 or pos + n > end:
+                    pos = next_start(c, pos + 1, end)
+                    continue
+                if (c[pos] == MAVLINK2_STX and frame_msg_id(c, pos) == MSG_ATTITUDE
+                        and crc_ok(c, pos, n, att.crc_extra)):
+                    payload = c[pos + MAVLINK2_HEADER_BYTES:pos + n - 2]
+                    payload += bytes(4 - len(payload)) if len(payload) < 4 else b""
+                    times.append((ci, pos + n, int.from_bytes(payload[:4], "little")))
+                pos += n
+        newest = max((t for _c, _e, t in times), default=-1)
+        cut_chunk, cut_pos = 0, 0
+        for ci, e, t in times:
+            if newest - t > self.max_sample_age_ms:
+                cut_chunk, cut_pos = ci, e
+        for ci in range(cut_chunk):
+            self.backlog_discarded_bytes += len(chunks[ci])
+        self.backlog_discarded_bytes += cut_pos
+        self.backlog_discarded_samples = sum(1 for _c, _e, t in times if newest - t > self.max_sample_age_ms)
+        self._chunks.extend(chunks[cut_chunk:])
+        first = self._chunks[0] if self._chunks else b""
+        if cut_pos and first:
+            self._chunks[0] = first[cut_pos:]
 
     def wait_input(self, timeout_ns: int) -> bool:
         """Block up to ``timeout_ns`` until the link may have input (the IMU-triggered loop's wait,
         ``[loop] imu_trigger``); True when it may. A transport that cannot block returns True at once."""
+        if self._chunks or self._pos < len(self._buf):
+            return True                         # the budget left input for this poll
         wait = self._wait
         return True if wait is None else bool(wait(timeout_ns))
 
     def _fast_decode(self, data: bytes) -> _FastFrame | None:
-        """``data`` decoded when it is exactly one unsigned MAVLink2 ATTITUDE or HIGHRES_IMU frame with
-        a good CRC and the pymavlink parser holds no partial input; else None (pymavlink parses it,
-        and reports bad CRCs, garbage and the rest). Same decoding as pymavlink's ``decode``:
-        CRC-16/MCRF4XX over header[1:] ‖ payload ‖ CRC_EXTRA, a truncated payload zero-extended."""
+        """``data``, exactly one unsigned MAVLink2 ATTITUDE or HIGHRES_IMU frame, decoded; None when its
+        CRC is bad. Same decoding as pymavlink's ``decode``: CRC-16/MCRF4XX over header[1:] ‖
+        payload ‖ CRC_EXTRA, a truncated payload zero-extended."""
         n = len(data)
-        if (n < MAVLINK2_OVERHEAD_BYTES or data[0] != MAVLINK2_STX or data[2] != 0
-                or n != data[1] + MAVLINK2_OVERHEAD_BYTES):
-            return None
         mid = data[7] | (data[8] << 8) | (data[9] << 16)
         if mid == MSG_ATTITUDE:
             spec, frame, idx = self._att_spec, self._att_frame, self._att_idx
-        elif mid == MSG_HIGHRES_IMU:
-            spec, frame, idx = self._hri_spec, self._hri_frame, self._hri_idx
         else:
+            spec, frame, idx = self._hri_spec, self._hri_frame, self._hri_idx
+        if data[2] != 0 or n != data[1] + MAVLINK2_OVERHEAD_BYTES:
             return None
         mav = self.codec.mav
-        if mav.buf_index != len(mav.buf):
-            return None
         if mavlink2.x25crc(data[1:n - 2] + spec.crc_extra_byte).crc != data[n - 2] | (data[n - 1] << 8):
             return None
         size = spec.unpacker.size
@@ -442,19 +678,9 @@ class MavlinkImu(ImuSource):
         if mid == MSG_BAD_DATA:
             kind = classify_bad(msg.reason)
             if kind == BadFrame.GARBAGE:
-                st.garbage += 1
-                return 0
-            if self.tap is not None:
-                self.tap(now_ns, bytes(msg._msgbuf))
-            if kind == BadFrame.BAD_CRC:
-                st.bad_crc += 1
-                win.push(0, 1, 0, 0)
-            elif kind == BadFrame.SIGNATURE:
-                st.signature_fail += 1
-                win.push(0, 0, 0, 1)
+                self._garbage()
             else:
-                st.malformed += 1
-                win.push(0, 1, 0, 0)
+                self._bad(now_ns, bytes(msg._msgbuf), kind, 0)
             return 0
         buf = msg._msgbuf
         if self.tap is not None:
@@ -515,6 +741,8 @@ class MavlinkImu(ImuSource):
         elif mid == MSG_HEARTBEAT:
             st.heartbeats += 1
             ok = 0
+        elif mid == MSG_TIMESYNC:
+            ok = self._on_timesync(now_ns, msg)
         else:
             st.unknown += 1
             ok = 0
@@ -611,7 +839,9 @@ class MavlinkImu(ImuSource):
         return f"imu: locked on to {self.lock_text()}"
 
     def _map_time(self, now_ns: int, boot_ms: int) -> int:
-        """Local-clock time of an autopilot sample stamped ``boot_ms`` (running offset estimate)."""
+        """Local-clock time of an autopilot sample stamped ``boot_ms``: through the TIMESYNC offset
+        when the autopilot answers it, else the running min-filter of (receive − autopilot time);
+        never later than its receive time."""
         t = boot_ms * 1_000_000
         off = now_ns - t
         at = self._offset_at_ns
@@ -623,7 +853,42 @@ class MavlinkImu(ImuSource):
                 est = off
         self._offset_ns = est
         self._offset_at_ns = now_ns
-        return t + est
+        if self.timesync_rtt_ns >= 0:
+            est = self.timesync_offset_ns
+        mapped = t + est
+        return mapped if mapped < now_ns else now_ns
+
+    @property
+    def clock_source(self) -> str:
+        """'timesync' when the TIMESYNC offset maps the autopilot's clock, else 'min-filter'."""
+        return "timesync" if self.timesync_rtt_ns >= 0 else "min-filter"
+
+    def _send_timesync(self, now_ns: int) -> None:
+        """TIMESYNC request (tc1 = 0, ts1 = our time ns); the autopilot answers tc1 = its time."""
+        self._next_timesync_ns = now_ns + TIMESYNC_PERIOD_NS
+        self.timesync_tries += 1
+        self._ts_sent_ns = now_ns
+        msg = self.codec.mav.timesync_encode(0, now_ns)
+        self.transport.write(self.codec.encode(msg))
+
+    def _on_timesync(self, now_ns: int, msg: Any) -> int:
+        """A TIMESYNC reply to our last request: offset = (ts1 + rx)/2 − tc1 (a symmetric link), used
+        when its round trip is within 2·best + TIMESYNC_RTT_SLACK_NS (a slow reply says little)."""
+        if msg.tc1 == 0 or msg.ts1 != self._ts_sent_ns or self._ts_sent_ns < 0:
+            return 0                      # a request from the autopilot, or an answer to another node
+        self._ts_sent_ns = -1
+        rtt = now_ns - msg.ts1
+        if rtt < 0 or rtt > TIMESYNC_MAX_RTT_NS:
+            return 0
+        self.timesync_tries = 0
+        best = self._ts_best_rtt_ns
+        if best < 0 or rtt < best:
+            self._ts_best_rtt_ns = best = rtt
+        if rtt <= 2 * best + TIMESYNC_RTT_SLACK_NS:
+            self.timesync_offset_ns = (msg.ts1 + now_ns) // 2 - msg.tc1
+            self.timesync_rtt_ns = rtt
+            self.stats.timesyncs += 1
+        return 0
 
     def _on_attitude(self, now_ns: int, msg: Any, sample: ImuSample) -> int:
         """ATTITUDE → sample; +1 accepted, −1 invalid/out of range."""
@@ -671,9 +936,14 @@ class MavlinkImu(ImuSource):
         sample.attitude_rx_ns = now_ns
         sample.attitude_boot_ms = msg.time_boot_ms
         sample.attitude_sample_ns = self._map_time(now_ns, msg.time_boot_ms)
-        if self._att_rx_ns >= 0 and now_ns > self._att_rx_ns:
-            self.attitude_interval_ns = now_ns - self._att_rx_ns
+        # the stream's period: receive times, or the autopilot's stamps when one poll got several
+        # samples (a backlog read at once is no fast stream)
+        boot_dt = (msg.time_boot_ms - self._att_boot_ms) * 1_000_000
+        if self._att_rx_ns >= 0 and (now_ns > self._att_rx_ns or boot_dt > 0):
+            rx_dt = now_ns - self._att_rx_ns
+            self.attitude_interval_ns = rx_dt if rx_dt > boot_dt else boot_dt
         self._att_rx_ns = now_ns
+        self._att_boot_ms = msg.time_boot_ms
         sample.updates += 1
         return 1
 

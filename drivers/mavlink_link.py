@@ -240,6 +240,10 @@ def link_load(url: str, baud: int, rates_hz: dict[int, float], signed: bool = Fa
 class MavlinkTransport(ABC):
     """Moves raw MAVLink bytes. ``read`` never blocks; ``open`` may (start-up only)."""
 
+    #: True when every ``read`` returns whole datagrams (UDP): a frame never continues in the next
+    #: chunk. False for byte streams (serial, TCP), where it may.
+    datagrams: bool = False
+
     @abstractmethod
     def open(self) -> None:
         """Open the connection (idempotent)."""
@@ -265,10 +269,11 @@ class MavlinkTransport(ABC):
 class MemoryEnd(MavlinkTransport):
     """One end of a :class:`MemoryLink`: ``write`` lands in the peer's receive queue."""
 
-    __slots__ = ("_peer", "_rx", "bytes_read", "bytes_written", "name")
+    __slots__ = ("_peer", "_rx", "bytes_read", "bytes_written", "datagrams", "name")
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, datagrams: bool = True) -> None:
         self.name = name
+        self.datagrams = datagrams          # False: a byte stream, like a serial port
         self._rx: deque[bytes] = deque()
         self._peer: MemoryEnd | None = None
         self.bytes_written = 0
@@ -300,6 +305,8 @@ class MemoryEnd(MavlinkTransport):
 class MemoryLink:
     """In-process byte pipe with two ends, FIFO, lossless, zero latency.
 
+    ``datagrams`` (default) makes every write one datagram, as over UDP; False makes the link a byte
+    stream, as a serial port (a reader must reassemble frames across chunks).
     ``fw = link.firmware_end()`` goes to :class:`drivers.mavlink_imu.MavlinkImu`,
     ``sim = link.sim_end()`` to :class:`hil.imu_sim.ImuSimulator`; what one end writes the
     other reads, chunk by chunk, in order. Deterministic: nothing depends on wall time.
@@ -307,9 +314,9 @@ class MemoryLink:
 
     __slots__ = ("_fw", "_sim")
 
-    def __init__(self) -> None:
-        self._fw = MemoryEnd("firmware")
-        self._sim = MemoryEnd("sim")
+    def __init__(self, datagrams: bool = True) -> None:
+        self._fw = MemoryEnd("firmware", datagrams)
+        self._sim = MemoryEnd("sim", datagrams)
         self._fw._peer = self._sim
         self._sim._peer = self._fw
 
@@ -370,6 +377,7 @@ class PymavlinkTransport(MavlinkTransport):
             self._poller.register(port, select.POLLIN)
             self._udp_server = bool(getattr(self._conn, "udp_server", False))
             self._wait_fds = [port]
+            self.datagrams = True
         else:
             fd = getattr(self._conn, "fd", None)     # serial: pymavlink's mavserial has the port's fd
             self._wait_fds = [fd] if isinstance(fd, int) and fd >= 0 else None

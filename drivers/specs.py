@@ -37,6 +37,10 @@ class ImuConfig:
     autopilot_component: int = 0
     # systems besides the autopilot's own whose COMPONENT_ARM_DISARM is honoured (e.g. a GCS)
     command_systems: tuple[int, ...] = ()
+    # age of the attitude sample itself (autopilot time stamp mapped to ours) that is a fault
+    max_sample_age_ms: float = 20.0
+    # MAVLink bytes parsed per poll at most (the rest next cycle): bounds the step's parse work
+    poll_budget_bytes: int = 4096
 
 
 @dataclass(frozen=True)

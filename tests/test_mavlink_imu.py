@@ -249,6 +249,9 @@ def test_random_byte_corruption_is_caught_by_the_crc(mem_rig: Callable[..., Rig]
         frame[i] ^= int(rng.integers(1, 256))
         rig.sim_t.write(bytes(frame))
     rig.imu.poll(1, rig.sample)
+    # 8000 bytes: the first poll parses imu.poll_budget_bytes of them (and finishes its last frame)
+    assert rig.imu.stats.bad_crc == -(-rig.imu.poll_budget_bytes // 40)
+    rig.imu.poll(2, rig.sample)
     assert rig.imu.stats.bad_crc == 200
     assert rig.sample.updates == 0
     assert rig.sample.attitude_rad == [0.0, 0.0, 0.0]
