@@ -41,8 +41,10 @@ class ImuSample:
         return now_ns - self.attitude_rx_ns if self.attitude_rx_ns >= 0 else NEVER_NS
 
     def sample_age_ns(self, now_ns: int) -> int:
-        """Age of the attitude sample itself (from its mapped time stamp), very large when none yet."""
-        return now_ns - self.attitude_sample_ns if self.attitude_sample_ns >= 0 else NEVER_NS
+        """Age of the attitude sample itself (from its mapped time stamp; the receive time for a
+        source that has no stamps of its own), very large when none yet."""
+        t = self.attitude_sample_ns if self.attitude_sample_ns >= 0 else self.attitude_rx_ns
+        return now_ns - t if t >= 0 else NEVER_NS
 
     def accel_age_ns(self, now_ns: int) -> int:
         return now_ns - self.accel_rx_ns if self.accel_rx_ns >= 0 else NEVER_NS

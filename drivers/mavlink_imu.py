@@ -131,7 +131,7 @@ OFFSET_LEAK_PPM = 200           # time-offset estimate: upward leak per elapsed 
 OFFSET_RESET_NS = 1_000_000_000  # offset jump above this → new estimate (autopilot rebooted)
 TIMESYNC_PERIOD_NS = 1_000_000_000   # one TIMESYNC request a second
 TIMESYNC_MAX_UNANSWERED = 5          # then the autopilot does not answer: time_boot_ms min-filter only
-TIMESYNC_MAX_RTT_NS = 50_000_000     # a longer round trip says nothing about the offset
+TIMESYNC_MAX_RTT_NS = 250_000_000    # a longer round trip says nothing about the offset
 TIMESYNC_RTT_SLACK_NS = 1_000_000    # a reply is used when its RTT is within 2·best + this
 STARTUP_DRAIN_BYTES = 65536          # the first poll's backlog read (more is dropped unread)
 
@@ -406,7 +406,6 @@ class MavlinkImu(ImuSource):
         self._accepted = 0
         try:
             if not self._drained:
-                self._drained = True
                 self._startup_drain()
             self._parse(now_ns, sample)
         except Exception:       # a pymavlink bug must never take the loop down: drop the partial input
@@ -591,6 +590,7 @@ class MavlinkImu(ImuSource):
             total += len(data)
         if not got:
             return
+        self._drained = True
         self._heard = True
         chunks = [b"".join(got)] if self.stream else got
         times: list[tuple[int, int, int]] = []          # (chunk, end of frame, time_boot_ms)

@@ -38,7 +38,7 @@ class ImuConfig:
     # systems besides the autopilot's own whose COMPONENT_ARM_DISARM is honoured (e.g. a GCS)
     command_systems: tuple[int, ...] = ()
     # age of the attitude sample itself (autopilot time stamp mapped to ours) that is a fault
-    max_sample_age_ms: float = 20.0
+    max_sample_age_ms: float = 40.0
     # MAVLink bytes parsed per poll at most (the rest next cycle): bounds the step's parse work
     poll_budget_bytes: int = 4096
 

@@ -122,18 +122,22 @@ MAX_GAP_PERIODS = 10
 class AttitudeEstimator:
     """Three axes of the filter; ``x`` and ``xdot`` are the estimates the law uses (updated in place)."""
 
-    def __init__(self, cfg: EstimatorConfig, period_s: float) -> None:
+    def __init__(self, cfg: EstimatorConfig, period_s: float, max_latency_s: float = 0.0) -> None:
         self.cfg = cfg
         self.period_s = period_s
         k = steady_state_gain(cfg, period_s)
         self.k = k
         self.k_rows = [float(v) for v in k.ravel()]   # k00 k01 k10 k11 k20 k21
-        self.d = max(0, round(cfg.latency_ms * 1e-3 / period_s))
+        # d: the delay in periods the filter assumes now; control.estimator.latency_ms is its floor, a
+        # measured sample age (update's latency_s) raises it, up to d_max (max_latency_s: the ring)
+        self.d_min = max(0, round(cfg.latency_ms * 1e-3 / period_s))
+        self.d_max = max(self.d_min, math.ceil(max_latency_s / period_s - 1e-9))
+        self.d = self.d_min
         self.beta = math.exp(-period_s / (cfg.lag_ms * 1e-3)) if cfg.lag_ms > 0.0 else 0.0
         self.lag_s = cfg.lag_ms * 1e-3
         self.max_gap_s = MAX_GAP_PERIODS * period_s
-        n = self.d + 1
-        self.hist = [[0.0] * n for _ in range(3)]    # a[j] per axis, ring buffer of d+1 inputs
+        n = self.d_max + 1
+        self.hist = [[0.0] * n for _ in range(3)]    # a[j] per axis, ring buffer of d_max+1 inputs
         self.hist_dt = [period_s] * n                 # how long each a[j] was applied (s): the step interval
         self.head = 0                                 # index of the newest input a[k−1]
         self.th = [0.0, 0.0, 0.0]                     # delayed estimate ŝ(k − d)
@@ -166,14 +170,22 @@ class AttitudeEstimator:
                 h[j] = 0.0
         for j in range(len(self.hist_dt)):
             self.hist_dt[j] = self.period_s
+        self.d = self.d_min
         self.started = True
 
     def update(self, attitude_rad: Sequence[float], rates_rad_s: Sequence[float], fresh: bool,
                tau_cmd_nm: Sequence[float], j1: Sequence[float], coriolis: Sequence[float],
-               dt_s: float | None = None) -> None:
+               dt_s: float | None = None, latency_s: float | None = None) -> None:
         """One step: ``tau_cmd_nm`` is the body torque commanded over the interval that just ended,
         ``dt_s`` that interval (the actual step interval; None: the nominal period), ``fresh``
-        whether the sample is new since the last call.
+        whether the sample is new since the last call, ``latency_s`` the sample's measured age
+        (None: the configured latency).
+
+        Measured latency: with a fresh sample the delay becomes d* = round(latency / T), clamped to
+        [round(latency_ms / T), d_max], approached by at most one period per step, so the delayed
+        estimate ŝ(k − d) advances by m = 1 + d_prev − d ∈ {0, 1, 2} steps (inputs a[k − 1 − d_prev],
+        a[k − d_prev]) before the correction; the propagation to the present then runs over the d
+        inputs a[k − d] … a[k − 1]. With d constant (m = 1) this is the fixed-latency filter.
 
         Each input a[j] is kept with its own interval h_j, and every prediction uses it:
         θ ← θ + h ω + h²/2 a,  ω ← ω + h a,  β = exp(−h / τ_lag). On a fixed grid (h = T) this is the
@@ -190,7 +202,21 @@ class AttitudeEstimator:
             math.exp(-t / self.lag_s) if self.lag_s > 0.0 else 0.0)
         euler = self.euler
         wb = self.xdot
-        n = self.d + 1
+        n = self.d_max + 1
+        d_prev = self.d
+        d = d_prev
+        if fresh and latency_s is not None:
+            target = round(latency_s / self.period_s) if latency_s > 0.0 else 0
+            if target < self.d_min:
+                target = self.d_min
+            elif target > self.d_max:
+                target = self.d_max
+            if target > d:
+                d += 1
+            elif target < d:
+                d -= 1
+            self.d = d
+        steps = 1 + d_prev - d
         head = self.head + 1
         if head == n:
             head = 0
@@ -232,15 +258,30 @@ class AttitudeEstimator:
             y[2] = rates_rad_s[2]
         k00, k01, k10, k11, k20, k21 = self.k_rows
         ed = self._ed
-        j_old = (head + 1 if head + 1 < n else 0) if n > 1 else head
+        # 1. slots of the inputs that advance the delayed estimate: a[k − 1 − d_prev] (and a[k − d_prev])
+        j_old = head - d_prev
+        if j_old < 0:
+            j_old += n
+        j_next = j_old + 1 if j_old + 1 < n else 0
         t_old = hdt[j_old]
         half_t2_old = 0.5 * t_old * t_old
+        t_next = hdt[j_next]
+        half_t2_next = 0.5 * t_next * t_next
+        j_first = head - d + 1               # a[k − d]: the first input of the propagation
+        if j_first < 0:
+            j_first += n
         for i in range(3):
             h = self.hist[i]
-            # 1. delayed filter: predict with a[k−d−1] (the slot after head, i.e. the oldest), correct
-            a_old = h[j_old]
-            th = self.th[i] + t_old * self.om[i] + half_t2_old * a_old
-            om = self.om[i] + t_old * a_old
+            th = self.th[i]
+            om = self.om[i]
+            if steps > 0:
+                a_old = h[j_old]
+                th = th + t_old * om + half_t2_old * a_old     # (the fixed filter's association)
+                om = om + t_old * a_old
+                if steps > 1:
+                    a_next = h[j_next]
+                    th = th + t_next * om + half_t2_next * a_next
+                    om = om + t_next * a_next
             b = self.bias[i]
             if fresh:
                 r0 = attitude_rad[i] - th
@@ -252,8 +293,8 @@ class AttitudeEstimator:
             self.om[i] = om
             self.bias[i] = b
             # 2. latency: propagate over a[k−d] … a[k−1]
-            j = head + 2 if n > 1 else head
-            for _ in range(self.d):
+            j = j_first
+            for _ in range(d):
                 if j >= n:
                     j -= n
                 a = h[j]

@@ -101,6 +101,7 @@ class Firmware:
         self.params = p
         self.period_ns = round(1e9 / cfg.control.rate_hz)
         self.max_age_ns = round(cfg.imu.max_age_ms * 1e6)
+        self.max_sample_age_ns = round(cfg.imu.max_sample_age_ms * 1e6)
         # control.body_box = false: no per-axis box, only the actuators' own limits: roll/pitch by the
         # hubs (Allocator, direction-preserving in roll/pitch), yaw clamped at what the joints give
         # (4 τ_steer,max); neither axis group's saturation scales the other down
@@ -126,7 +127,9 @@ class Firmware:
                                          min(self.limits.torque_limit_nm[STEERS]))
         self.body_nm = [0.0, 0.0, 0.0]
         # control.estimator.kind = "kalman": the law sees the filtered, latency-compensated state
-        self.estimator = (AttitudeEstimator(cfg.control.estimator, cfg.control.period_s)
+        # the filter propagates over the measured sample age, up to imu.max_sample_age_ms (a fault beyond)
+        self.estimator = (AttitudeEstimator(cfg.control.estimator, cfg.control.period_s,
+                                            cfg.imu.max_sample_age_ms * 1e-3)
                           if cfg.control.estimator.kind == "kalman" else None)
         self._est_updates = -1
         self._est_prev_ns = -1
@@ -162,6 +165,10 @@ class Firmware:
         self.send_failures = 0
         self.last_send_error = ""
         self.receive_errors = 0         # exceptions from a driver's poll (counted, not a fault)
+        # before arming an unmet input condition is a reason not to arm yet, never a latched fault:
+        # the code and reason of this cycle's (0 / '' when none), for the status line
+        self.wait_code = 0
+        self.wait_reason = ""
         self._overrun_burst = False
         self._started = False
         self._shut = False
@@ -216,6 +223,37 @@ class Firmware:
             return ""
         f1, f2, f3, f4 = self._steer_fb
         return sc.message(0.5 * (f1.pos_rad + f3.pos_rad), 0.5 * (f2.pos_rad + f4.pos_rad))
+
+    def arm_wait_text(self) -> str:
+        """Why a pending arm has not happened yet, the most specific reason first ('' when nothing
+        holds it): a steering refusal, what the IMU link waits for (no autopilot, no stream, rate not
+        yet honoured), an IMU / feedback condition of this cycle, a driver not ready. Allocates: for
+        the status line and the exit report."""
+        blocker = self.arm_blocker()
+        if blocker:
+            return f"steering: {blocker}"
+        imu_text = self.imu.arm_block_text()
+        if imu_text:
+            return f"imu: {imu_text}"
+        if self.wait_code:
+            text = f"{FaultCode(self.wait_code).name}: {self.wait_reason}"
+            if self.wait_code == FaultCode.IMU_STALE:
+                text += (f" (received {self.imu_age_ns / 1e6:.1f} ms ago, imu.max_age_ms = "
+                         f"{self.cfg.imu.max_age_ms:g}; sampled {self.imu_sample_age_ns / 1e6:.1f} ms ago, "
+                         f"imu.max_sample_age_ms = {self.cfg.imu.max_sample_age_ms:g})"
+                         if self.imu_age_ns < NEVER_NS else " (nothing received)")
+            elif self.wait_code == FaultCode.IMU_INVALID:
+                detail = self.imu.fault_detail(latched=False)
+                if detail:
+                    text += f" [{detail}]"
+            return text
+        for rt in self._routes:
+            if not rt.driver.ready:
+                return f"driver {', '.join(rt.driver.names)} not ready"
+        s = self.sample
+        if s.accel_age_ns(self.clock.now_ns()) > self.max_age_ns:
+            return "imu: no fresh acceleration (HIGHRES_IMU / SCALED_IMU) yet"
+        return ""
 
     # --------------------------------------------------------- commands ---
     def arm(self) -> None:
@@ -299,14 +337,16 @@ class Firmware:
         prev = sm.state
         active = prev is _ARMED or prev is _AIRBORNE
         age = s.attitude_age_ns(now)
+        sample_age = s.sample_age_ns(now)
         self.imu_age_ns = age
-        self.imu_sample_age_ns = s.sample_age_ns(now)
+        self.imu_sample_age_ns = sample_age
         r = imu.fault_reason()
         if r:
             fault, reason = FaultCode.IMU_INVALID, r
         elif (s.updates > 0 or active) and age > self.max_age_ns:
-            # Before the first sample ever arrived (start-up, IDLE) a missing IMU only blocks arming.
             fault, reason = FaultCode.IMU_STALE, "imu attitude stale"
+        elif (s.updates > 0 or active) and sample_age > self.max_sample_age_ns:
+            fault, reason = FaultCode.IMU_STALE, "imu sample too old"
         x, xdot, acc = s.attitude_rad, s.rates_rad_s, s.accel_m_s2
         if not fault and not (-_INF < x[0] < _INF and -_INF < x[1] < _INF and -_INF < x[2] < _INF
                               and -_INF < xdot[0] < _INF and -_INF < xdot[1] < _INF
@@ -316,6 +356,13 @@ class Firmware:
         accel_fresh = s.accel_age_ns(now) <= self.max_age_ns
         if not fault and active and not accel_fresh:
             fault, reason = FaultCode.ACCEL_STALE, "imu accel stale"
+        # Not armed: an IMU that is not (yet) right is a reason not to arm, shown and cleared by itself
+        # (a slow autopilot at start-up, a stray datagram while IDLE); only while armed it latches.
+        wait_code = 0
+        wait_reason = ""
+        if fault and not active:
+            wait_code, wait_reason = fault, reason
+            fault, reason = 0, ""
 
         # ---- validity: drivers (feedback from the previous poll)
         all_ready = True
@@ -353,7 +400,10 @@ class Firmware:
                 fault, reason = FaultCode.FEEDBACK_INVALID, sc.message(
                     0.5 * (f1.pos_rad + f3.pos_rad), 0.5 * (f2.pos_rad + f4.pos_rad))
         if not (-_INF < w[0] < _INF and -_INF < w[1] < _INF and -_INF < w[2] < _INF and -_INF < w[3] < _INF):
-            if not fault:
+            if not active:
+                if not wait_code:
+                    wait_code, wait_reason = FaultCode.FEEDBACK_INVALID, "motor feedback not finite"
+            elif not fault:
                 fault, reason = FaultCode.FEEDBACK_INVALID, "motor feedback not finite"
         elif not steer_bad:
             dl = self.delta_rad
@@ -365,11 +415,11 @@ class Firmware:
 
         # ---- estimate: attitude and rates (filter + latency model), input = last cycle's body torque
         est = self.estimator
-        if est is not None and not fault and s.updates > 0:
+        if est is not None and not fault and not wait_code and s.updates > 0:
             tau = self._est_tau_nm
             t_est = self._est_prev_ns   # the actual interval since the last update (IMU-triggered loop)
             est.update(x, xdot, s.updates != self._est_updates, tau, self.model.j1, self.model.coriolis,
-                       (now - t_est) / 1e9 if t_est >= 0 else None)
+                       (now - t_est) / 1e9 if t_est >= 0 else None, sample_age / 1e9)
             self._est_prev_ns = now
             self._est_updates = s.updates
             x, xdot = est.x, est.xdot
@@ -378,6 +428,8 @@ class Firmware:
 
         # ---- state machine
         self.fault_now = fault
+        self.wait_code = wait_code
+        self.wait_reason = wait_reason
         # arm (+1) / disarm (-1) from the IMU link (MAVLink COMPONENT_ARM_DISARM from a GCS)
         req = imu.take_arm_request()
         if req > 0:
@@ -386,8 +438,8 @@ class Firmware:
             sm.request_disarm()
         # the IMU source's own arming condition (MAVLink: the autopilot is known and its attitude
         # rate fits imu.max_age_ms)
-        can_arm = (all_ready and not fault and not steer_bad and age <= self.max_age_ns and accel_fresh
-                   and imu.ready_to_arm)
+        can_arm = (all_ready and not fault and not wait_code and not steer_bad and age <= self.max_age_ns
+                   and accel_fresh and imu.ready_to_arm)
         acc_norm = math.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]) if accel_fresh else 0.0
         state = sm.update(now, fault, reason, acc_norm, accel_fresh, can_arm)
         self.state = state

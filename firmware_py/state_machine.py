@@ -110,6 +110,7 @@ class StateMachine:
         "_req_disarm",
         "_req_launch",
         "armed_faults",
+        "arms",
         "entered_ns",
         "fault_code",
         "fault_reason",
@@ -139,6 +140,7 @@ class StateMachine:
         self.last_event: Event | None = None
         self.rejected = 0                    # commands dropped (e.g. arm while FAULT, launch not ARMED)
         self.armed_faults = 0                # faults latched while ARMED or AIRBORNE (agro run's exit status)
+        self.arms = 0                        # times ARMED was entered (agro run --arm: never armed?)
         self.first_armed_fault = ""          # "CODE: reason" of the first of them
         self._req_arm = cfg.arm_on_start
         self._req_disarm = False
@@ -234,6 +236,7 @@ class StateMachine:
                 if can_arm:
                     self._req_arm = False
                     self._fire(Event.ARM, now_ns)
+                    self.arms += 1
                     return self.state       # at most one transition per cycle (launch waits)
             else:
                 self._req_arm = False       # already ARMED/AIRBORNE: nothing to do

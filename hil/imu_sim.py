@@ -35,7 +35,20 @@ does not change):
   sending, with every ATTITUDE of the autopilot, its own ATTITUDE (``foreign_mirror``: the mirror
   image, −angles and −rates) and a 1 Hz HEARTBEAT (``foreign_is_autopilot``: an autopilot's, else a
   GCS's);
-* ``duplicate_prob`` / ``reorder_prob``: each datagram is sent twice / swapped with the next one.
+* ``duplicate_prob`` / ``reorder_prob``: each datagram is sent twice / swapped with the next one;
+* a slow start-up (issue 18 §3): ``interval_ignore_s`` — SET_MESSAGE_INTERVAL received before this
+  sim time is dropped unanswered (the autopilot is still booting: "drop then ack"; the firmware
+  re-sends once a second), ``interval_apply_delay_s`` — an accepted request is acknowledged at once
+  but the new rate starts this much later ("ack then apply late");
+* TIMESYNC (``answer_timesync``, on): a request (tc1 = 0) is answered with tc1 = the autopilot's clock
+  (ns since boot, with ``clock_drift_ppm``) and ts1 echoed. The reply goes through the send queue (it
+  keeps the sequence order), so it is delivered behind the samples still in the pipeline; the
+  simulated *link* is symmetric and the latency is the autopilot's pipeline (sample → send), so tc1
+  is stamped at the midpoint of the request's send time (ts1, on this simulator's clock through
+  ``wire_clock_offset_ns``) and the reply's delivery, as a handler on a symmetric link would see it;
+* ``backlog_s``: at the first tick the link already holds every frame the autopilot sampled over the
+  last ``backlog_s`` (a serial port opened while the autopilot streams), written as one chunk;
+* large random datagrams: the GARBAGE fault with ``value`` bytes, one datagram per tick while active.
 """
 
 from __future__ import annotations
@@ -117,6 +130,10 @@ class ImuSimConfig:
     foreign_is_autopilot: bool = True
     duplicate_prob: float = 0.0
     reorder_prob: float = 0.0
+    interval_ignore_s: float = 0.0
+    interval_apply_delay_s: float = 0.0
+    answer_timesync: bool = True
+    backlog_s: float = 0.0
 
 
 def specific_force_body(attitude_rad: Sequence[float], accel_world_m_s2: Sequence[float],
@@ -144,8 +161,8 @@ def euler_to_quaternion(r: float, p: float, y: float) -> tuple[float, float, flo
 
 
 class ImuSimStats:
-    __slots__ = ("acks_sent", "bytes_sent", "commands", "corrupted", "dropped", "duplicated", "foreign_sent",
-                 "generated", "heartbeats", "ignored_commands", "reordered", "sent")
+    __slots__ = ("acks_sent", "backlog_frames", "bytes_sent", "commands", "corrupted", "dropped", "duplicated",
+                 "foreign_sent", "generated", "heartbeats", "ignored_commands", "reordered", "sent", "timesyncs")
 
     def __init__(self) -> None:
         self.generated = 0     # frames sampled
@@ -160,6 +177,8 @@ class ImuSimStats:
         self.duplicated = 0
         self.reordered = 0
         self.ignored_commands = 0
+        self.timesyncs = 0     # TIMESYNC requests answered
+        self.backlog_frames = 0  # frames of the start-up backlog
 
     def as_dict(self) -> dict[str, int]:
         return {k: getattr(self, k) for k in self.__slots__}
@@ -193,6 +212,9 @@ class ImuSimulator:
         self.stats = ImuSimStats()
         self.latency_ns = round(cfg.latency_s * 1e9)
         self.now_ns = cfg.boot_ns
+        self.wire_clock_offset_ns = 0     # the firmware's clock − this simulator's (TIMESYNC ts1)
+        self._pending_rates: list[tuple[int, int, float]] = []   # (apply at, msg id, rate): late honouring
+        self._backlog_done = cfg.backlog_s <= 0.0
 
     @classmethod
     def over_udp(cls, url: str, cfg: ImuSimConfig | None = None) -> ImuSimulator:
@@ -225,6 +247,15 @@ class ImuSimulator:
         """Handle commands, sample due streams, deliver visible frames; return frames written."""
         self.now_ns = now_ns
         self._handle_input(now_ns)
+        if self._pending_rates:
+            due = [p for p in self._pending_rates if p[0] <= now_ns]
+            if due:
+                self._pending_rates = [p for p in self._pending_rates if p[0] > now_ns]
+                for _t, mid, rate in due:
+                    self.set_rate(mid, rate)
+        if not self._backlog_done:
+            self._backlog_done = True
+            self._write_backlog(now_ns, attitude_rad, rates_rad_s, specific_force_m_s2)
         t_s = now_ns * 1e-9
         if self.signed:
             cfg = self.cfg
@@ -250,6 +281,24 @@ class ImuSimulator:
             self.transport.write(junk)
             self.stats.bytes_sent += len(junk)
         return self._deliver(now_ns)
+
+    def _write_backlog(self, now_ns: int, att: Sequence[float], rates: Sequence[float],
+                       sf: Sequence[float]) -> None:
+        """What the autopilot sent over the last backlog_s before now, at its current rates, in one chunk."""
+        start = now_ns - round(self.cfg.backlog_s * 1e9)
+        for msg_id in STREAM_IDS:
+            rate = self.rates_hz[msg_id]
+            if rate > 0.0:
+                period = round(1e9 / (rate * self.drift))
+                for t in range(start, now_ns, period):
+                    self._sample(msg_id, t, t * 1e-9, att, rates, sf)
+        frames = sorted(self._queue, key=lambda e: e[0])
+        self._queue.clear()
+        chunk = b"".join(d for _t, d in frames)
+        self.stats.backlog_frames += len(frames)
+        self.stats.sent += len(frames)
+        self.stats.bytes_sent += len(chunk)
+        self.transport.write(chunk)
 
     def _heartbeats(self, now_ns: int) -> None:
         cfg = self.cfg
@@ -400,16 +449,37 @@ class ImuSimulator:
                 return
             msg = codec.feed(data)
             while msg is not None:
-                if msg._header.msgId == mavlink2.MAVLINK_MSG_ID_COMMAND_LONG:
+                mid = msg._header.msgId
+                if mid == mavlink2.MAVLINK_MSG_ID_COMMAND_LONG:
                     self._on_command(msg)
+                elif mid == mavlink2.MAVLINK_MSG_ID_TIMESYNC and self.cfg.answer_timesync and msg.tc1 == 0:
+                    self._on_timesync(msg)
                 msg = codec.next()
+
+    def autopilot_clock_ns(self, t_ns: int) -> int:
+        """The autopilot's own clock (ns since its boot, running fast by clock_drift_ppm) at sim time t."""
+        boot = t_ns - self.cfg.boot_ns
+        return round(boot * self.drift) if boot > 0 else 0
+
+    def _on_timesync(self, msg: Any) -> None:
+        now = self.now_ns
+        visible = now
+        for t, _d in self._queue:                 # delivered behind what is queued (sequence order)
+            if t > visible:
+                visible = t
+        t_req = msg.ts1 - self.wire_clock_offset_ns
+        t_stamp = (t_req + visible) // 2 if 0 <= now - t_req <= 1_000_000_000 else now
+        reply = self.codec.mav.timesync_encode(self.autopilot_clock_ns(t_stamp), msg.ts1)
+        self._queue.append((now, self.codec.encode(reply)))
+        self.stats.timesyncs += 1
 
     def _on_command(self, msg: Any) -> None:
         cfg = self.cfg
         if msg.target_system not in (0, cfg.system_id) or msg.target_component not in (0, cfg.component_id):
             return
         self.stats.commands += 1
-        if cfg.ignore_message_interval and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+        if msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL and (
+                cfg.ignore_message_interval or self.now_ns < round(cfg.interval_ignore_s * 1e9)):
             self.stats.ignored_commands += 1
             return
         result = mavlink2.MAV_RESULT_UNSUPPORTED
@@ -423,7 +493,11 @@ class ImuSimulator:
                     rate = 0.0
                 else:
                     rate = 1e6 / interval_us
-                self.set_rate(msg_id, rate)
+                if cfg.interval_apply_delay_s > 0.0:
+                    self._pending_rates.append((self.now_ns + round(cfg.interval_apply_delay_s * 1e9),
+                                                msg_id, rate))
+                else:
+                    self.set_rate(msg_id, rate)
                 result = mavlink2.MAV_RESULT_ACCEPTED
             else:
                 result = mavlink2.MAV_RESULT_DENIED

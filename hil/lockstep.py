@@ -322,6 +322,11 @@ class Sniffer:
                 traffic.clear()
 
 
+def _max_sample_age_ms(ages_ns: list[int]) -> float | None:
+    """The oldest sample an AIRBORNE step flew on (ms), None when it never flew."""
+    return round(max(ages_ns) / 1e6, 3) if ages_ns else None
+
+
 RecorderFactory = Callable[[Callable[[], int], Config, str], Recorder]
 
 
@@ -345,7 +350,7 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
     flood = {n: virtual_bus(c) for n, c in channels.items()} if flooding else {}
     fw_buses = {n: FaultyBus(b, n, seed * 1009 + i) for i, (n, b) in enumerate(fw_raw.items())}
     rig = MotorRig(cfg, sc, sim_buses, flood, seed=seed)
-    link = MemoryLink()
+    link = MemoryLink(datagrams=not sc.imu.serial)      # serial: a byte stream, frames span chunks
     imu_rig = ImuRig(link.sim_end(), sc, rig.robot, seed)
 
     ser = FlightSeries()
@@ -355,10 +360,13 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
     bus_faults = [(f, *fault_window_ns(sc, f)) for f in sc.faults
                   if f.kind in ("can_drop", "bus_off", "can_datagram")]
     next_progress = [0]
+    ser_ages: list[int] = []          # the sample age each AIRBORNE step used (ns)
 
     def on_advance(t0: int, t1: int) -> None:
         fw = fw_box[0]
         r = rig.robot
+        if fw.state is State.AIRBORNE:
+            ser_ages.append(fw.imu_sample_age_ns)
         ser.t_ns.append(t0)
         ser.attitude_rad.append((r.state[0], r.state[1], r.state[2]))
         ser.rates_rad_s.append((r.state[3], r.state[4], r.state[5]))
@@ -417,12 +425,18 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
         "driver_unknown_frames": sum(d.stats.unknown_frames for d in drivers),
         "driver_receive_errors": sum(d.stats.receive_errors for d in drivers),
         "non_can_datagrams": sum(b.datagrams_raised for b in fw_buses.values()),
-        "arm_refused": fw.arm_blocker() if fw.sm.arm_pending else "",
+        "arm_refused": fw.arm_wait_text() if fw.sm.arm_pending else "",
         "imu": {"sent": imu_rig.sim.stats.sent, "dropped": imu_rig.sim.stats.dropped,
                 "accepted": imu.stats.received, "invalid": imu.stats.invalid,
                 "foreign": imu.stats.foreign, "duplicates": imu.stats.duplicates, "late": imu.stats.late,
                 "seq_lost": imu.stats.seq_lost, "sim_foreign_sent": imu_rig.sim.stats.foreign_sent,
-                "sim_duplicated": imu_rig.sim.stats.duplicated, "sim_reordered": imu_rig.sim.stats.reordered},
+                "sim_duplicated": imu_rig.sim.stats.duplicated, "sim_reordered": imu_rig.sim.stats.reordered,
+                "garbage": imu.stats.garbage, "bad_crc": imu.stats.bad_crc, "unknown": imu.stats.unknown,
+                "timesyncs": imu.stats.timesyncs, "clock": imu.clock_source,
+                "backlog_discarded_samples": imu.backlog_discarded_samples,
+                "sim_backlog_frames": imu_rig.sim.stats.backlog_frames,
+                "sim_ignored_commands": imu_rig.sim.stats.ignored_commands,
+                "sample_age_ms_max_airborne": _max_sample_age_ms(ser_ages)},
         "peak_wheel_speed_rad_s": float(np.max(np.abs(np.asarray(ser.wheel_speed_rad_s))))
         if ser.wheel_speed_rad_s else 0.0,
         "seed": seed,

@@ -420,6 +420,10 @@ def imu_sim_config(sc: Scenario, seed: int) -> ImuSimConfig:
             faults.append(ImuFault(ImuFaultKind.NAN, start_s, end_s))
         elif f.kind == "imu_latency":
             faults.append(ImuFault(ImuFaultKind.LATENCY_SPIKE, start_s, end_s, f.latency_ms / 1e3))
+        elif f.kind == "imu_garbage":
+            # duration 0 = one datagram (one tick), not "until the end"
+            end = end_s if f.duration_ms > 0 else start_s + 0.0005
+            faults.append(ImuFault(ImuFaultKind.GARBAGE, start_s, end, float(f.bytes)))
     m = sc.imu
     b = m.bias_rate_rad_s
     return ImuSimConfig(attitude_rate_hz=m.rate_hz, highres_rate_hz=m.rate_hz,
@@ -430,7 +434,12 @@ def imu_sim_config(sc: Scenario, seed: int) -> ImuSimConfig:
                         clock_drift_ppm=m.clock_drift_ppm, heartbeat_rate_hz=m.heartbeat_rate_hz,
                         system_id=m.system_id, ignore_message_interval=m.ignore_message_interval,
                         foreign_system=m.foreign_system, foreign_mirror=m.foreign_mirror,
-                        duplicate_prob=m.duplicate_prob, reorder_prob=m.reorder_prob)
+                        duplicate_prob=m.duplicate_prob, reorder_prob=m.reorder_prob,
+                        interval_ignore_s=m.interval_ignore_ms / 1e3,
+                        interval_apply_delay_s=m.interval_apply_delay_ms / 1e3,
+                        answer_timesync=m.timesync, backlog_s=m.backlog_ms / 1e3,
+                        # the autopilot was up long before (a backlog has real time stamps)
+                        boot_ns=-10_000_000_000 if m.backlog_ms > 0 else 0)
 
 
 class ImuRig:

@@ -18,11 +18,15 @@ File layout (all keys except ``description`` and ``[expect] outcome`` have defau
               latency_ms, rate_hz (the autopilot's rate until SET_MESSAGE_INTERVAL is honoured),
               clock_drift_ppm, heartbeat_rate_hz, system_id, ignore_message_interval,
               foreign_system (a second MAVLink system, 0 = none), foreign_mirror,
-              duplicate_prob, reorder_prob
+              duplicate_prob, reorder_prob, interval_ignore_ms / interval_apply_delay_ms (a slow
+              autopilot: SET_MESSAGE_INTERVAL dropped until / honoured this late), timesync (the
+              autopilot answers TIMESYNC, default true), serial (the link is a byte stream, not
+              datagrams), backlog_ms (frames already buffered on the link when the firmware starts)
     [firmware] wheel_speed_limit_rad_s (overrides robot.wheel_speed_limit_rad_s of the config),
               steering ("fixed"|"reconfig": control.steering.mode), steering_choose ("release"|
               "continuous": control.steering.choose), body_box (control.body_box),
-              heartbeat_rate_hz, heartbeat_timeout_ms (can.*)
+              heartbeat_rate_hz, heartbeat_timeout_ms (can.*), estimator ("none"|"kalman":
+              control.estimator.kind — the latency compensation lives in the filter)
     [can_peers] what the simulated motor drivers do (outside peers' behaviour):
               heartbeat_rate_hz (default: the config's can.heartbeat_rate_hz; an ODrive out of
               the box sends 10), absolute_encoders (false: positions relative to power-up, 0 rad
@@ -33,8 +37,9 @@ File layout (all keys except ``description`` and ``[expect] outcome`` have defau
               upright_deg (|roll|, |pitch| at impact), detect_ms (fault → FAULT deadline),
               reason_contains (never_flies: text the fault or arm refusal must contain)
     [[fault]] kind = imu_dropout | imu_nan | imu_latency | heartbeat_loss | driver_error |
-              can_drop | can_flood | bus_off | can_datagram; at_ms (after release), duration_ms,
-              motor, bus, probability, latency_ms, frames_per_ms, error
+              can_drop | can_flood | bus_off | can_datagram | imu_garbage; at_ms (after release),
+              duration_ms, motor, bus, probability, latency_ms, frames_per_ms, error, bytes
+              (imu_garbage: one random datagram of this many bytes per ms while active)
 
 Outcomes:
 - ``lands_upright``: no FAULT; at impact |roll|, |pitch| ≤ upright_deg; the attitude error settles
@@ -64,7 +69,7 @@ from hil.robot import RobotFeatures, Throw
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 OUTCOMES = ("lands_upright", "rides_through", "fault_zero_torque", "never_flies", "never_arms")
 FAULT_KINDS = ("imu_dropout", "imu_nan", "imu_latency", "heartbeat_loss", "driver_error", "can_drop",
-               "can_flood", "bus_off", "can_datagram")
+               "can_flood", "bus_off", "can_datagram", "imu_garbage")
 _MOTOR_FAULTS = ("heartbeat_loss", "driver_error")
 _BUS_FAULTS = ("can_drop", "can_flood", "bus_off", "can_datagram")
 _RATE_FAULTS = ("can_flood", "can_datagram")
@@ -88,6 +93,11 @@ class ImuEffects:
     foreign_mirror: bool = True
     duplicate_prob: float = 0.0
     reorder_prob: float = 0.0
+    interval_ignore_ms: float = 0.0
+    interval_apply_delay_ms: float = 0.0
+    timesync: bool = True
+    serial: bool = False
+    backlog_ms: float = 0.0
 
     @property
     def ideal(self) -> bool:
@@ -109,6 +119,7 @@ class Fault:
     latency_ms: float = 0.0
     frames_per_ms: int = 0
     error: int = 0
+    bytes: int = 0
 
     def active(self, t_after_release_ms: float) -> bool:
         if t_after_release_ms < self.at_ms:
@@ -154,6 +165,7 @@ class Scenario:
     firmware_steering: str = ""                     # [firmware] steering override, "" = the config's
     firmware_steering_choose: str = ""              # [firmware] steering_choose override
     firmware_body_box: bool | None = None           # [firmware] body_box override
+    firmware_estimator: str = ""                    # [firmware] control.estimator.kind override
     firmware_heartbeat_rate_hz: float = 0.0         # [firmware] can.heartbeat_rate_hz override, 0 = config's
     firmware_heartbeat_timeout_ms: float = 0.0      # [firmware] can.heartbeat_timeout_ms override
     peer_heartbeat_rate_hz: float = 0.0             # [can_peers] what the sims send, 0 = firmware's config
@@ -168,8 +180,9 @@ class Scenario:
         st = replace(c.steering, mode=self.firmware_steering or c.steering.mode,
                      choose=self.firmware_steering_choose or c.steering.choose)
         box = c.body_box if self.firmware_body_box is None else self.firmware_body_box
-        if st != c.steering or box != c.body_box:
-            cfg = replace(cfg, control=replace(c, steering=st, body_box=box))
+        est = replace(c.estimator, kind=self.firmware_estimator or c.estimator.kind)
+        if st != c.steering or box != c.body_box or est != c.estimator:
+            cfg = replace(cfg, control=replace(c, steering=st, body_box=box, estimator=est))
         if self.firmware_heartbeat_rate_hz > 0.0 or self.firmware_heartbeat_timeout_ms > 0.0:
             cfg = replace(cfg, can=replace(
                 cfg.can, heartbeat_rate_hz=self.firmware_heartbeat_rate_hz or cfg.can.heartbeat_rate_hz,
@@ -228,6 +241,11 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
         foreign_mirror=m.boolean("foreign_mirror", default=True),
         duplicate_prob=m.number("duplicate_prob", default=0.0, lo=0.0, hi=1.0),
         reorder_prob=m.number("reorder_prob", default=0.0, lo=0.0, hi=1.0),
+        interval_ignore_ms=m.number("interval_ignore_ms", default=0.0, lo=0.0, hi=10000.0),
+        interval_apply_delay_ms=m.number("interval_apply_delay_ms", default=0.0, lo=0.0, hi=10000.0),
+        timesync=m.boolean("timesync", default=True),
+        serial=m.boolean("serial", default=False),
+        backlog_ms=m.number("backlog_ms", default=0.0, lo=0.0, hi=5000.0),
     )
     m.reject_unknown()
 
@@ -236,6 +254,7 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
     fw_steering = fw.string("steering", default="", choices=("", *STEERING_MODES))
     fw_choose = fw.string("steering_choose", default="", choices=("", *STEERING_CHOICES))
     fw_box = fw.boolean("body_box") if "body_box" in fw.data else None
+    fw_est = fw.string("estimator", default="", choices=("", "none", "kalman"))
     fw_hb_hz = fw.number("heartbeat_rate_hz", default=0.0, lo=0.0, hi=1000.0)
     fw_hb_ms = fw.number("heartbeat_timeout_ms", default=0.0, lo=0.0)
     fw.reject_unknown()
@@ -273,6 +292,7 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
                 frames_per_ms=ft.integer("frames_per_ms", default=0, lo=0, hi=1000) if kind in _RATE_FAULTS
                 else 0,
                 error=ft.integer("error", default=0x20, lo=1, hi=0xFFFFFFFF) if kind == "driver_error" else 0,
+                bytes=ft.integer("bytes", lo=1, hi=65507) if kind == "imu_garbage" else 0,
             )
             if kind in _MOTOR_FAULTS:
                 if not f.motor:
@@ -297,7 +317,7 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
     return Scenario(name=name, description=description, x0_deg=x0, rates0_rad_s=rates0, throw=throw,
                     robot=robot, imu=imu, expect=expect, faults=tuple(faults), duration_s=duration_s,
                     source=source, firmware_wheel_speed_limit_rad_s=fw_speed, firmware_steering=fw_steering,
-                    firmware_steering_choose=fw_choose, firmware_body_box=fw_box,
+                    firmware_steering_choose=fw_choose, firmware_body_box=fw_box, firmware_estimator=fw_est,
                     firmware_heartbeat_rate_hz=fw_hb_hz, firmware_heartbeat_timeout_ms=fw_hb_ms,
                     peer_heartbeat_rate_hz=peer_hb_hz, peer_absolute_encoders=peer_abs)
 

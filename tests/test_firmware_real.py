@@ -425,4 +425,4 @@ def test_status_line_age_is_the_samples_own_age_not_the_receive_delay(cfg: Confi
     leak_ns = OFFSET_LEAK_PPM * 100 * P_NS // 1_000_000
     assert 2 * P_NS - leak_ns - 1000 <= r.fw.imu_sample_age_ns <= 2 * P_NS
     line = status_line(r.fw, 0, 1.0)
-    assert "(rx→step 0.00 ms)" in line and f"age {r.fw.imu_sample_age_ns / 1e6:.2f} ms" in line
+    assert "(rx→step 0.00 ms, min-filter)" in line and f"age {r.fw.imu_sample_age_ns / 1e6:.2f} ms" in line

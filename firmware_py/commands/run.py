@@ -15,8 +15,9 @@ second) comes from a normal-priority thread started before the RT setup.
 cycle count: overruns do not stretch it.
 
 Exit status: 0 for a clean run; :data:`EXIT_FAULT` (3) when the run stopped in FAULT or a
-fault was latched while ARMED or AIRBORNE (even if cleared later); 2 for bad input
-(config, flags, a bus that cannot be opened); 130 for Ctrl-C before the loop runs.
+fault was latched while ARMED or AIRBORNE (even if cleared later); :data:`EXIT_NEVER_ARMED` (4)
+when ``--arm`` was given and the run never armed (one stderr line names what it waited for);
+2 for bad input (config, flags, a bus that cannot be opened); 130 for Ctrl-C before the loop runs.
 
 SocketCAN: each bus gets its drivers' kernel receive filters, and the kernel's count of frames
 its receive socket dropped (buffer full, ``rx_dropped``) is read once a second for the status
@@ -53,6 +54,7 @@ from firmware_py.state_machine import FaultCode, State
 
 GIL_SWITCH_S = 0.0005
 EXIT_FAULT = 3      # stopped in FAULT, or a fault latched while ARMED/AIRBORNE
+EXIT_NEVER_ARMED = 4  # --arm given, the run never reached ARMED (the reason on stderr)
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -114,6 +116,11 @@ def rx_dropped_text(drops: Mapping[str, int]) -> str:
     return f"rx_dropped {sum(drops.values())} ({per_bus})"
 
 
+def clock_text(fw: Firmware) -> str:
+    """How the sample age is known: 'timesync' (the autopilot answers TIMESYNC) or 'min-filter'."""
+    return str(getattr(fw.imu, "clock_source", "receive time"))
+
+
 def status_line(fw: Firmware, prev_updates: int, dt_s: float,
                 rx_dropped: Mapping[str, int] | None = None) -> str:
     """One line: state (+ fault), IMU rate, sample age (autopilot time stamp) and receive → step
@@ -126,15 +133,15 @@ def status_line(fw: Firmware, prev_updates: int, dt_s: float,
         fault = f"  fault {fault_text(fw)}"
     elif fw.sm.arm_pending:
         blocker = fw.arm_blocker()
-        text = fw.imu.arm_block_text()
-        why = f"; imu: {text}" if text else ""
+        why = fw.arm_wait_text()
         fault = (f"  (arm refused: {blocker})" if blocker
-                 else f"  (arm pending: waiting for IMU and drivers{why})")
+                 else f"  (arm pending: {why})" if why else "  (arm pending)")
     torque = fw.max_abs_torque_nm
     fw.max_abs_torque_nm = 0.0
     drops = rx_dropped_text(rx_dropped or {})
+    # ages of the sample the last step used (current, not the worst since start)
     return (f"state {State(s).name:<8} imu {imu_hz:6.0f} Hz age {_ms(fw.imu_sample_age_ns)} "
-            f"(rx→step {_ms(fw.imu_age_ns)})  overruns {fw.stats.overruns}"
+            f"(rx→step {_ms(fw.imu_age_ns)}, {clock_text(fw)})  overruns {fw.stats.overruns}"
             f"  max torque {torque:6.2f} N·m" + (f"  {drops}" if drops else "") + imu_text(fw) + fault)
 
 
@@ -253,16 +260,15 @@ def run(args: argparse.Namespace) -> int:
     print(st.one_line(), flush=True)
     if drops:
         print(f"agro run: {rx_dropped_text(drops)}: frames lost to full CAN receive buffers", flush=True)
-    if fw.sm.arm_pending and fw.arm_blocker():
-        print(f"agro run: never armed: {fw.arm_blocker()}", file=sys.stderr)
     if fw.exceptions:
         print(f"exceptions in the step: {fw.exceptions} (last: {fw.last_exception})", file=sys.stderr)
-    return exit_status(fw)
+    return exit_status(fw, arm_requested=args.arm)
 
 
-def exit_status(fw: Firmware) -> int:
-    """0 for a clean run; :data:`EXIT_FAULT` when it stopped in FAULT or a fault latched while armed
-    (the reason on stderr)."""
+def exit_status(fw: Firmware, arm_requested: bool = False) -> int:
+    """0 for a clean run; :data:`EXIT_FAULT` when it stopped in FAULT or a fault latched while armed;
+    :data:`EXIT_NEVER_ARMED` when ``--arm`` was asked for and ARMED was never reached. One stderr line
+    names the reason."""
     sm = fw.sm
     if fw.state is State.FAULT:
         print(f"agro run: exit {EXIT_FAULT}: stopped in FAULT ({fault_text(fw)})", file=sys.stderr)
@@ -271,4 +277,8 @@ def exit_status(fw: Firmware) -> int:
         print(f"agro run: exit {EXIT_FAULT}: {sm.armed_faults} fault(s) latched while armed "
               f"(first: {sm.first_armed_fault})", file=sys.stderr)
         return EXIT_FAULT
+    if arm_requested and sm.arms == 0:
+        why = fw.arm_wait_text() or "the arm request was withdrawn (disarm) before it could be honoured"
+        print(f"agro run: exit {EXIT_NEVER_ARMED}: never armed: {why}", file=sys.stderr)
+        return EXIT_NEVER_ARMED
     return 0
