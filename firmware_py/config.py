@@ -508,9 +508,9 @@ def _imu(t: _Table) -> ImuConfig:
         autopilot_system=t.integer("autopilot_system", default=0, lo=0, hi=255),
         autopilot_component=t.integer("autopilot_component", default=0, lo=0, hi=255),
         command_systems=tuple(t.int_list("command_systems", default=[])),
-        # issue 18 §2: the sample's own age (TIMESYNC / time_boot_ms mapped to our clock) → IMU_STALE
+        # the sample's own age (TIMESYNC / time_boot_ms mapped to our clock) → IMU_STALE
         max_sample_age_ms=t.number("max_sample_age_ms", default=40.0, lo=0.0, lo_open=True, hi=1000.0),
-        # issue 18 §4: parse work per poll is bounded; the rest of a large datagram waits a cycle
+        # parse work per poll is bounded; the rest of a large datagram waits a cycle
         poll_budget_bytes=t.integer("poll_budget_bytes", default=4096, lo=280, hi=1_048_576),
     )
     for sysid in c.command_systems:

@@ -36,7 +36,7 @@ does not change):
   image, −angles and −rates) and a 1 Hz HEARTBEAT (``foreign_is_autopilot``: an autopilot's, else a
   GCS's);
 * ``duplicate_prob`` / ``reorder_prob``: each datagram is sent twice / swapped with the next one;
-* a slow start-up (issue 18 §3): ``interval_ignore_s`` — SET_MESSAGE_INTERVAL received before this
+* a slow start-up: ``interval_ignore_s`` — SET_MESSAGE_INTERVAL received before this
   sim time is dropped unanswered (the autopilot is still booting: "drop then ack"; the firmware
   re-sends once a second), ``interval_apply_delay_s`` — an accepted request is acknowledged at once
   but the new rate starts this much later ("ack then apply late");
@@ -286,13 +286,14 @@ class ImuSimulator:
                        sf: Sequence[float]) -> None:
         """What the autopilot sent over the last backlog_s before now, at its current rates, in one chunk."""
         start = now_ns - round(self.cfg.backlog_s * 1e9)
+        due: list[tuple[int, int]] = []
         for msg_id in STREAM_IDS:
             rate = self.rates_hz[msg_id]
             if rate > 0.0:
-                period = round(1e9 / (rate * self.drift))
-                for t in range(start, now_ns, period):
-                    self._sample(msg_id, t, t * 1e-9, att, rates, sf)
-        frames = sorted(self._queue, key=lambda e: e[0])
+                due += [(t, msg_id) for t in range(start, now_ns, round(1e9 / (rate * self.drift)))]
+        for t, msg_id in sorted(due):              # in time order: the sequence numbers follow it
+            self._sample(msg_id, t, t * 1e-9, att, rates, sf)
+        frames = list(self._queue)
         self._queue.clear()
         chunk = b"".join(d for _t, d in frames)
         self.stats.backlog_frames += len(frames)

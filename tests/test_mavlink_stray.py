@@ -1,4 +1,4 @@
-"""Issue 18 §4 / issue 19: one stray datagram is not a fault, the poll's parse work is bounded, and
+"""One stray datagram is not a fault, the poll's parse work is bounded, and
 only the messages the firmware uses are decoded (MavlinkImu over the in-memory datagram link)."""
 
 from __future__ import annotations
