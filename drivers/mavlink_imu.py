@@ -1,8 +1,10 @@
 """MAVLink IMU input: attitude, body rates and specific force from an autopilot.
 
-``MavlinkImu.poll(now_ns, sample)`` drains every pending chunk from its transport
-without blocking, parses it with pymavlink's MAVLink2 parser and updates the
-preallocated :class:`~drivers.imu.ImuSample` in place:
+``MavlinkImu.poll(now_ns, sample)`` reads pending chunks from its transport without blocking,
+splits them into frames (:mod:`drivers.mavparse`), decodes the frames of the messages below (and
+HEARTBEAT, COMMAND_LONG, COMMAND_ACK, TIMESYNC: :data:`USED_MESSAGES`; every other frame is skipped
+by its length, undecoded and unchecked) and updates the preallocated
+:class:`~drivers.imu.ImuSample` in place:
 
 * ATTITUDE (id 30): roll, pitch, yaw [rad] and body rates rollspeed/pitchspeed/yawspeed [rad/s];
 * ATTITUDE_QUATERNION (id 31): q = (w, x, y, z) → ZYX Euler angles
@@ -34,11 +36,22 @@ loop's state machine latches). Staleness is the loop's check
 combines both.
 
 Sample time: the autopilot's ``time_boot_ms`` is mapped onto the local clock,
-t_local = time_boot_ms·10⁶ + ô, with ô a running estimate of (receive time − autopilot time): the
-minimum seen, leaking upwards by ``OFFSET_LEAK_PPM`` of the elapsed time (follows clock drift in
-either direction) and reset when the offset jumps by more than ``OFFSET_RESET_NS`` (an autopilot
-reboot). ``sample.attitude_sample_ns`` is t_local: the age of the sample itself, relative to the
-fastest delivery seen (a one-way link latency cannot be observed), as opposed to the receive time.
+t_local = time_boot_ms·10⁶ + ô. With TIMESYNC answered (a request once a second, tc1 = 0, ts1 = our
+time; the reply's tc1 = the autopilot's ns since boot) ô = (ts1 + t_rx)/2 − tc1 of a reply whose round
+trip is within 2·best + 1 ms: a constant latency is then seen. Else (five requests unanswered) ô is
+the running minimum of (receive time − autopilot time), leaking upwards by ``OFFSET_LEAK_PPM`` of the
+elapsed time (clock drift) and reset when the offset jumps by more than ``OFFSET_RESET_NS`` (a
+reboot): the age relative to the fastest delivery seen. ``sample.attitude_sample_ns`` is t_local
+(never later than the receive time); the loop checks its age against imu.max_sample_age_ms.
+
+Parse budget: one poll parses at most imu.poll_budget_bytes (finishing the frame it is in); the
+rest of a chunk waits for the next poll (:attr:`pending_bytes`). Bad frames and garbage inside one
+chunk (a datagram, a serial read) count once in the fault window; a frame whose CRC failed or was
+never checked never creates a source. On a datagram link a frame never spans chunks; on a stream
+(serial) a partial frame is completed by the next read and a CRC failure resumes the scan at the next
+byte. Start-up: the first poll that finds input drains what the link buffered (at most
+``STARTUP_DRAIN_BYTES``) and drops every frame up to the last ATTITUDE more than
+imu.max_sample_age_ms older than the newest (a serial port's backlog).
 
 Start-up: :meth:`open` sends COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL (511; param1 = message
 id, param2 = interval µs) for ATTITUDE at imu.attitude_rate_hz and HIGHRES_IMU at
@@ -59,10 +72,10 @@ a dropout); pymavlink stores a stream's signing timestamp before it checks the s
 forged frame with a future timestamp can make later genuine frames look replayed (they are
 then rejected and counted: a fault, never a torque).
 
-Hot path: bad data is recognised by pymavlink's robust parser returning a bad-data
-record (no exceptions); validity checks are arithmetic (x − x == 0 is false only for
-NaN/inf); per-frame state lives in preallocated lists. pymavlink builds one message
-object per frame (≈ 7–10 µs a frame here) — that allocation is pymavlink's.
+Hot path: framing and CRCs are header arithmetic and fastcrc (no exceptions); ATTITUDE and
+HIGHRES_IMU are unpacked here, the other used messages by pymavlink's ``decode`` (one message object
+per frame, ≈ 7–10 µs); validity checks are arithmetic (x − x == 0 is false only for NaN/inf);
+per-frame state lives in preallocated lists.
 """
 
 from __future__ import annotations
@@ -488,7 +501,10 @@ class MavlinkImu(ImuSource):
         """One complete frame buf[pos:pos + n]: decoded when it is a message the firmware uses, else
         skipped by its length (no CRC, no decode). Returns the bytes consumed (n; 1 for a frame that
         fails its CRC on a stream link, whose bytes may hide the next real frame)."""
-        mid = frame_msg_id(buf, pos)
+        if buf[pos] == MAVLINK2_STX:            # (frame_msg_id inlined: the common case)
+            mid = buf[pos + 7] | (buf[pos + 8] << 8) | (buf[pos + 9] << 16)
+        else:
+            mid = buf[pos + 5]
         if mid not in self._used_ids:
             src = frame_source(buf, pos)
             if src == self._ap_src:
@@ -501,7 +517,7 @@ class MavlinkImu(ImuSource):
                     return n
             self.stats.unknown += 1               # never a source: an unchecked frame proves nothing
             return n
-        frame = buf[pos:pos + n]
+        frame = buf if pos == 0 and n == len(buf) else buf[pos:pos + n]   # a datagram of one frame: no copy
         if (self.fast_decode and (mid in (MSG_ATTITUDE, MSG_HIGHRES_IMU)) and buf[pos] == MAVLINK2_STX
                 and buf[pos + 2] == 0):
             fast = self._fast_decode(frame)

@@ -231,7 +231,7 @@ class Firmware:
         the status line and the exit report."""
         blocker = self.arm_blocker()
         if blocker:
-            return f"steering: {blocker}"
+            return blocker                    # (names the steering joints itself)
         imu_text = self.imu.arm_block_text()
         if imu_text:
             return f"imu: {imu_text}"

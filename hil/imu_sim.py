@@ -161,8 +161,9 @@ def euler_to_quaternion(r: float, p: float, y: float) -> tuple[float, float, flo
 
 
 class ImuSimStats:
-    __slots__ = ("acks_sent", "backlog_frames", "bytes_sent", "commands", "corrupted", "dropped", "duplicated",
-                 "foreign_sent", "generated", "heartbeats", "ignored_commands", "reordered", "sent", "timesyncs")
+    __slots__ = ("acks_sent", "backlog_frames", "bytes_sent", "commands", "corrupted", "dropped",
+                 "duplicated", "foreign_sent", "generated", "heartbeats", "ignored_commands", "reordered",
+                 "sent", "timesyncs")
 
     def __init__(self) -> None:
         self.generated = 0     # frames sampled
@@ -248,10 +249,10 @@ class ImuSimulator:
         self.now_ns = now_ns
         self._handle_input(now_ns)
         if self._pending_rates:
-            due = [p for p in self._pending_rates if p[0] <= now_ns]
-            if due:
+            ready = [p for p in self._pending_rates if p[0] <= now_ns]
+            if ready:
                 self._pending_rates = [p for p in self._pending_rates if p[0] > now_ns]
-                for _t, mid, rate in due:
+                for _t, mid, rate in ready:
                     self.set_rate(mid, rate)
         if not self._backlog_done:
             self._backlog_done = True

@@ -406,6 +406,7 @@ class Server:
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         clock = self.clock
         self._t0 = t0 = clock.now_ns() + period
+        ap.wire_clock_offset_ns = t0      # TIMESYNC ts1 is the firmware's CLOCK_MONOTONIC, ticks are t − t0
         wait_ns = round(self.opts.wait_s * 1e9)
         th: _Throw | None = self._new_throw(0, NEVER_NS)
         started = False
