@@ -2,7 +2,8 @@
 
 One cycle at t = clock.now_ns() (docs/design.md §6)::
 
-    imu.poll → validity (age ≤ imu.max_age_ms, imu.fault_reason, finite)
+    imu.poll → validity (age ≤ imu.max_age_ms, sample age ≤ imu.max_sample_age_ms, imu.fault_reason,
+      finite; not armed: a reason to wait for, never a latched fault)
       → driver health (fault_reason, ready) → estimate (x, ẋ from the IMU;
         δ1 = mean(steer1, steer3), δ2 = mean(steer2, steer4) from the steering joints'
         measured positions; AxisModel/Allocator updated in place only when δ moved by
@@ -19,7 +20,10 @@ heartbeat loss or bus-off, a failed send, an overrun burst, an exception anywher
 the step) puts the state machine in FAULT *before* the torque of that cycle is chosen,
 or — when found after sending (send failure, exception) — sends zero torque to every
 driver again in the same cycle. FAULT is latched until :meth:`clear_fault` in a cycle
-whose fault evaluation is clean. Receiving is not a fault source: an exception from a
+whose fault evaluation is clean. Not armed (IDLE, LANDED, FAULT), the IMU's conditions (stale,
+sample too old, invalid burst, NaN) and non-finite wheel speeds are no fault but a reason not to
+arm yet (:attr:`wait_code` / :attr:`wait_reason`, :meth:`arm_wait_text`) that clears by itself;
+driver faults latch in any state. Receiving is not a fault source: an exception from a
 driver's ``poll`` is counted (``receive_errors``) and the cycle goes on (a dead receive path
 is found by the drivers' heartbeat timeout). Steering angles are checked before the
 allocator sees them (firmware_py/feedback.py): a failing check blocks arming and is a

@@ -4,7 +4,8 @@ Transitions are one table, :data:`TRANSITIONS` ((state, event) → next state); 
 that is not in the table for the current state is ignored. Only AIRBORNE commands
 torque (:func:`torque_enabled`)::
 
-    IDLE     --ARM-->      ARMED      (only when the IMU is fresh and every driver ready)
+    IDLE     --ARM-->      ARMED      (only when the IMU is fresh and every driver ready; until
+                                       then the arm request stays pending, nothing latches)
     ARMED    --FREEFALL--> AIRBORNE   (|a| < freefall_accel_g·g held for freefall_hold_ms)
     ARMED    --LAUNCH-->   AIRBORNE   (explicit command)
     AIRBORNE --IMPACT-->   LANDED     (|a| > impact_accel_g·g)
@@ -56,7 +57,7 @@ class FaultCode(IntEnum):
     """Why the firmware is in FAULT (0 = no fault). Recorded in telemetry."""
 
     NONE = 0
-    IMU_STALE = 1          # attitude older than imu.max_age_ms
+    IMU_STALE = 1          # attitude received > imu.max_age_ms or sampled > imu.max_sample_age_ms ago
     IMU_INVALID = 2        # the IMU source reports a fault, or a non-finite sample
     ACCEL_STALE = 3        # accelerometer older than imu.max_age_ms while ARMED/AIRBORNE
     DRIVER = 4             # a driver reports a fault (heartbeat lost, axis error, bus-off)

@@ -413,10 +413,11 @@ def test_fault_text_shows_the_window_at_latch_and_stale_faults_carry_none(cfg: C
 
 def test_status_line_age_is_the_samples_own_age_not_the_receive_delay(cfg: Config) -> None:
     """The simulator stamps each sample at its sampling instant and delivers it 2 ms later (the
-    first samples 0 ms late: the offset estimate learns the fastest delivery as 0)."""
+    first samples 0 ms late: the min-filter learns the fastest delivery as 0; this autopilot does not
+    answer TIMESYNC, tests/test_ages.py has one that does)."""
     from firmware_py.commands.run import status_line
 
-    r = Rig(cfg, ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0,
+    r = Rig(cfg, ImuSimConfig(attitude_rate_hz=1000.0, highres_rate_hz=1000.0, answer_timesync=False,
                               faults=(ImuFault(ImuFaultKind.LATENCY_SPIKE, 0.1, 0.3, 0.002),)))
     r.cycles(50)
     r.cycles(150)                                   # inside the 2 ms extra latency
