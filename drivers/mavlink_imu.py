@@ -466,7 +466,10 @@ class MavlinkImu(ImuSource):
                 self._chunk_bad = False
                 self._chunk_garbage = False
             b = buf[pos]
-            n = frame_length(buf, pos, end) if b in (MAVLINK2_STX, MAVLINK1_STX) else NOT_A_FRAME
+            if b == MAVLINK2_STX and end - pos >= MAVLINK2_OVERHEAD_BYTES and buf[pos + 2] == 0:
+                n = buf[pos + 1] + MAVLINK2_OVERHEAD_BYTES      # an unsigned v2 frame: the common case
+            else:
+                n = frame_length(buf, pos, end) if b in (MAVLINK2_STX, MAVLINK1_STX) else NOT_A_FRAME
             if n == NOT_A_FRAME:
                 j = next_start(buf, pos + 1, end)
                 self._garbage()
