@@ -13,7 +13,10 @@ opens (pure, no I/O):
 :class:`Autopilot` is the :class:`~hil.imu_sim.ImuSimulator` (streams, SET_MESSAGE_INTERVAL →
 COMMAND_ACK for every COMMAND_LONG) plus a 1 Hz HEARTBEAT and the ground station's
 COMPONENT_ARM_DISARM it sends before each throw. Both go through the simulator's send queue, so
-the link stays in sequence-number order even with the scenario's IMU latency.
+the link stays in sequence-number order even with the scenario's IMU latency. Everything the
+scenario's ``[imu]`` asks of the simulator holds here too: TIMESYNC answers (ts1 is the firmware's
+CLOCK_MONOTONIC: ``wire_clock_offset_ns`` is set to the serve loop's start), a slow start-up
+(``interval_ignore_ms`` / ``interval_apply_delay_ms``), a start-up backlog, stray datagrams.
 """
 
 from __future__ import annotations
