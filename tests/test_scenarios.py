@@ -131,3 +131,19 @@ def test_mavlink_scenarios_really_had_the_peer_behaviour(cfg: Config) -> None:
     assert State.ARMED not in ignored.series.state
     honoured = _flown(cfg, "imu-default-50hz").extra["imu"]
     assert honoured["accepted"] > 900                          # 1 kHz after the request
+
+
+def test_age_and_start_up_scenarios_really_had_the_peer_behaviour(cfg: Config) -> None:
+    stray = _flown(cfg, "imu-stray-datagrams").extra["imu"]
+    assert stray["garbage"] >= 2 and stray["foreign"] == 0            # both datagrams seen, no phantom
+    backlog = _flown(cfg, "imu-serial-backlog").extra["imu"]
+    assert backlog["sim_backlog_frames"] > 500 and backlog["backlog_discarded_samples"] > 200
+    drop = _flown(cfg, "imu-late-interval-drop")
+    assert drop.extra["imu"]["sim_ignored_commands"] >= 2             # the first requests went unanswered
+    for name in ("imu-late-interval-drop", "imu-late-interval-apply"):
+        res = _flown(cfg, name)
+        armed = res.series.state.index(State.ARMED)
+        assert res.series.t_ns[armed] > 900_000_000                    # armed only once 1 kHz came
+        assert State.FAULT not in res.series.state[:armed]             # waited, never latched
+    const = _flown(cfg, "imu-latency-constant").extra["imu"]
+    assert const["clock"] == "timesync" and 29.0 <= const["sample_age_ms_max_airborne"] <= 31.5
