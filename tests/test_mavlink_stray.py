@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from drivers.imu import ImuSample
 from drivers.mavlink_imu import USED_MESSAGES, MavlinkImu
-from drivers.mavlink_link import MavlinkCodec, MemoryLink
+from drivers.mavlink_link import MavlinkCodec, MemoryEnd, MemoryLink
 from firmware_py.config import Config
 
 MS = 1_000_000
@@ -95,12 +95,17 @@ def test_a_9000_byte_datagram_is_parsed_under_the_byte_budget(cfg: Config) -> No
     ln.att()                              # a good frame behind the stray datagram
     updates = ln.sample.updates
     polls = 0
+    fw_end = ln.imu.transport
+    assert isinstance(fw_end, MemoryEnd)
+
+    def parsed() -> int:                  # bytes read from the link and not left pending
+        return fw_end.bytes_read - ln.imu.pending_bytes
+
     while ln.sample.updates == updates:
-        before = ln.imu.pending_bytes
+        before = parsed()
         ln.poll()
         polls += 1
-        consumed = before - ln.imu.pending_bytes if before else 0
-        assert consumed <= 2048 + 280     # the budget, plus the frame begun when it ran out
+        assert parsed() - before <= 2048 + 280     # the budget, plus the frame begun when it ran out
         assert polls <= 6
     assert polls >= 9000 // (2048 + 280)   # it really was spread over several cycles
     assert ln.imu.fault_reason() == ""
