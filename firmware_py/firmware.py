@@ -2,7 +2,8 @@
 
 One cycle at t = clock.now_ns() (docs/design.md §6)::
 
-    imu.poll → validity (age ≤ imu.max_age_ms, imu.fault_reason, finite)
+    imu.poll → validity (age ≤ imu.max_age_ms, sample age ≤ imu.max_sample_age_ms, imu.fault_reason,
+      finite; not armed: a reason to wait for, never a latched fault)
       → driver health (fault_reason, ready) → feedback freshness (every value used below —
         steering positions, hub velocities, and with reconfig steering the steering
         velocities — received at most can.feedback_timeout_ms ago) → estimate (x, ẋ from the IMU;
@@ -21,7 +22,10 @@ heartbeat loss or bus-off, a failed send, an overrun burst, an exception anywher
 the step) puts the state machine in FAULT *before* the torque of that cycle is chosen,
 or — when found after sending (send failure, exception) — sends zero torque to every
 driver again in the same cycle. FAULT is latched until :meth:`clear_fault` in a cycle
-whose fault evaluation is clean. Receiving is not a fault source: an exception from a
+whose fault evaluation is clean. Not armed (IDLE, LANDED, FAULT), the IMU's conditions (stale,
+sample too old, invalid burst, NaN) and non-finite wheel speeds are no fault but a reason not to
+arm yet (:attr:`wait_code` / :attr:`wait_reason`, :meth:`arm_wait_text`) that clears by itself;
+driver faults latch in any state. Receiving is not a fault source: an exception from a
 driver's ``poll`` is counted (``receive_errors``) and the cycle goes on (a dead receive path
 is found by the drivers' heartbeat timeout). Steering angles are checked before the
 allocator sees them (firmware_py/feedback.py): a failing check blocks arming and is a
@@ -110,6 +114,7 @@ class Firmware:
         self.period_ns = round(1e9 / cfg.control.rate_hz)
         self.max_age_ns = round(cfg.imu.max_age_ms * 1e6)
         self.feedback_timeout_ns = round(cfg.can.feedback_timeout_ms * 1e6)
+        self.max_sample_age_ns = round(cfg.imu.max_sample_age_ms * 1e6)
         # control.body_box = false: no per-axis box, only the actuators' own limits: roll/pitch by the
         # hubs (Allocator, direction-preserving in roll/pitch), yaw clamped at what the joints give
         # (4 τ_steer,max); neither axis group's saturation scales the other down
@@ -135,7 +140,9 @@ class Firmware:
                                          min(self.limits.torque_limit_nm[STEERS]))
         self.body_nm = [0.0, 0.0, 0.0]
         # control.estimator.kind = "kalman": the law sees the filtered, latency-compensated state
-        self.estimator = (AttitudeEstimator(cfg.control.estimator, cfg.control.period_s)
+        # the filter propagates over the measured sample age, up to imu.max_sample_age_ms (a fault beyond)
+        self.estimator = (AttitudeEstimator(cfg.control.estimator, cfg.control.period_s,
+                                            cfg.imu.max_sample_age_ms * 1e-3)
                           if cfg.control.estimator.kind == "kalman" else None)
         self._est_updates = -1
         self._est_prev_ns = -1
@@ -177,6 +184,10 @@ class Firmware:
         self.send_failures = 0
         self.last_send_error = ""
         self.receive_errors = 0         # exceptions from a driver's poll (counted, not a fault)
+        # before arming an unmet input condition is a reason not to arm yet, never a latched fault:
+        # the code and reason of this cycle's (0 / '' when none), for the status line
+        self.wait_code = 0
+        self.wait_reason = ""
         self._overrun_burst = False
         self._started = False
         self._shut = False
@@ -277,6 +288,37 @@ class Firmware:
             return f"{self.names[k]}: {what} feedback {value} is not finite"
         return f"{self.names[k]}: {what} feedback stale, last received {age_ms:.1f} ms ago ({limit})"
 
+    def arm_wait_text(self) -> str:
+        """Why a pending arm has not happened yet, the most specific reason first ('' when nothing
+        holds it): a steering refusal, what the IMU link waits for (no autopilot, no stream, rate not
+        yet honoured), an IMU / feedback condition of this cycle, a driver not ready. Allocates: for
+        the status line and the exit report."""
+        blocker = self.arm_blocker()
+        if blocker:
+            return blocker                    # (names the steering joints itself)
+        imu_text = self.imu.arm_block_text()
+        if imu_text:
+            return f"imu: {imu_text}"
+        if self.wait_code:
+            text = f"{FaultCode(self.wait_code).name}: {self.wait_reason}"
+            if self.wait_code == FaultCode.IMU_STALE:
+                text += (f" (received {self.imu_age_ns / 1e6:.1f} ms ago, imu.max_age_ms = "
+                         f"{self.cfg.imu.max_age_ms:g}; sampled {self.imu_sample_age_ns / 1e6:.1f} ms ago, "
+                         f"imu.max_sample_age_ms = {self.cfg.imu.max_sample_age_ms:g})"
+                         if self.imu_age_ns < NEVER_NS else " (nothing received)")
+            elif self.wait_code == FaultCode.IMU_INVALID:
+                detail = self.imu.fault_detail(latched=False)
+                if detail:
+                    text += f" [{detail}]"
+            return text
+        for rt in self._routes:
+            if not rt.driver.ready:
+                return f"driver {', '.join(rt.driver.names)} not ready"
+        s = self.sample
+        if s.accel_age_ns(self.clock.now_ns()) > self.max_age_ns:
+            return "imu: no fresh acceleration (HIGHRES_IMU / SCALED_IMU) yet"
+        return ""
+
     # --------------------------------------------------------- commands ---
     def arm(self) -> None:
         """Request ARMED (waits until the IMU is fresh and all drivers are ready)."""
@@ -359,14 +401,16 @@ class Firmware:
         prev = sm.state
         active = prev is _ARMED or prev is _AIRBORNE
         age = s.attitude_age_ns(now)
+        sample_age = s.sample_age_ns(now)
         self.imu_age_ns = age
-        self.imu_sample_age_ns = s.sample_age_ns(now)
+        self.imu_sample_age_ns = sample_age
         r = imu.fault_reason()
         if r:
             fault, reason = FaultCode.IMU_INVALID, r
         elif (s.updates > 0 or active) and age > self.max_age_ns:
-            # Before the first sample ever arrived (start-up, IDLE) a missing IMU only blocks arming.
             fault, reason = FaultCode.IMU_STALE, "imu attitude stale"
+        elif (s.updates > 0 or active) and sample_age > self.max_sample_age_ns:
+            fault, reason = FaultCode.IMU_STALE, "imu sample too old"
         x, xdot, acc = s.attitude_rad, s.rates_rad_s, s.accel_m_s2
         if not fault and not (-_INF < x[0] < _INF and -_INF < x[1] < _INF and -_INF < x[2] < _INF
                               and -_INF < xdot[0] < _INF and -_INF < xdot[1] < _INF
@@ -376,6 +420,13 @@ class Firmware:
         accel_fresh = s.accel_age_ns(now) <= self.max_age_ns
         if not fault and active and not accel_fresh:
             fault, reason = FaultCode.ACCEL_STALE, "imu accel stale"
+        # Not armed: an IMU that is not (yet) right is a reason not to arm, shown and cleared by itself
+        # (a slow autopilot at start-up, a stray datagram while IDLE); only while armed it latches.
+        wait_code = 0
+        wait_reason = ""
+        if fault and not active:
+            wait_code, wait_reason = fault, reason
+            fault, reason = 0, ""
 
         # ---- validity: drivers (feedback from the previous poll)
         all_ready = True
@@ -418,7 +469,10 @@ class Firmware:
                 fault, reason = FaultCode.FEEDBACK_INVALID, sc.message(
                     0.5 * (f1.pos_rad + f3.pos_rad), 0.5 * (f2.pos_rad + f4.pos_rad))
         if not (-_INF < w[0] < _INF and -_INF < w[1] < _INF and -_INF < w[2] < _INF and -_INF < w[3] < _INF):
-            if not fault:
+            if not active:
+                if not wait_code:
+                    wait_code, wait_reason = FaultCode.FEEDBACK_INVALID, "motor feedback not finite"
+            elif not fault:
                 fault, reason = FaultCode.FEEDBACK_INVALID, "motor feedback not finite"
         elif not steer_bad:
             dl = self.delta_rad
@@ -430,11 +484,11 @@ class Firmware:
 
         # ---- estimate: attitude and rates (filter + latency model), input = last cycle's body torque
         est = self.estimator
-        if est is not None and not fault and s.updates > 0:
+        if est is not None and not fault and not wait_code and s.updates > 0:
             tau = self._est_tau_nm
             t_est = self._est_prev_ns   # the actual interval since the last update (IMU-triggered loop)
             est.update(x, xdot, s.updates != self._est_updates, tau, self.model.j1, self.model.coriolis,
-                       (now - t_est) / 1e9 if t_est >= 0 else None)
+                       (now - t_est) / 1e9 if t_est >= 0 else None, sample_age / 1e9)
             self._est_prev_ns = now
             self._est_updates = s.updates
             x, xdot = est.x, est.xdot
@@ -443,6 +497,8 @@ class Firmware:
 
         # ---- state machine
         self.fault_now = fault
+        self.wait_code = wait_code
+        self.wait_reason = wait_reason
         # arm (+1) / disarm (-1) from the IMU link (MAVLink COMPONENT_ARM_DISARM from a GCS)
         req = imu.take_arm_request()
         if req > 0:
@@ -451,7 +507,8 @@ class Firmware:
             sm.request_disarm()
         # the IMU source's own arming condition (MAVLink: the autopilot is known and its attitude
         # rate fits imu.max_age_ms)
-        can_arm = (all_ready and not fault and not steer_bad and stale < 0 and age <= self.max_age_ns
+        can_arm = (all_ready and not fault and not wait_code and not steer_bad and stale < 0
+                   and age <= self.max_age_ns
                    and accel_fresh and imu.ready_to_arm)
         acc_norm = math.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]) if accel_fresh else 0.0
         state = sm.update(now, fault, reason, acc_norm, accel_fresh, can_arm)

@@ -4,7 +4,8 @@ Transitions are one table, :data:`TRANSITIONS` ((state, event) → next state); 
 that is not in the table for the current state is ignored. Only AIRBORNE commands
 torque (:func:`torque_enabled`)::
 
-    IDLE     --ARM-->      ARMED      (only when the IMU is fresh and every driver ready)
+    IDLE     --ARM-->      ARMED      (only when the IMU is fresh and every driver ready; until
+                                       then the arm request stays pending, nothing latches)
     ARMED    --FREEFALL--> AIRBORNE   (|a| < freefall_accel_g·g held for freefall_hold_ms)
     ARMED    --LAUNCH-->   AIRBORNE   (explicit command)
     AIRBORNE --IMPACT-->   LANDED     (|a| > impact_accel_g·g)
@@ -56,7 +57,7 @@ class FaultCode(IntEnum):
     """Why the firmware is in FAULT (0 = no fault). Recorded in telemetry."""
 
     NONE = 0
-    IMU_STALE = 1          # attitude older than imu.max_age_ms
+    IMU_STALE = 1          # attitude received > imu.max_age_ms or sampled > imu.max_sample_age_ms ago
     IMU_INVALID = 2        # the IMU source reports a fault, or a non-finite sample
     ACCEL_STALE = 3        # accelerometer older than imu.max_age_ms while ARMED/AIRBORNE
     DRIVER = 4             # a driver reports a fault (heartbeat lost, axis error, bus-off)
@@ -111,6 +112,7 @@ class StateMachine:
         "_req_disarm",
         "_req_launch",
         "armed_faults",
+        "arms",
         "entered_ns",
         "fault_code",
         "fault_reason",
@@ -140,6 +142,7 @@ class StateMachine:
         self.last_event: Event | None = None
         self.rejected = 0                    # commands dropped (e.g. arm while FAULT, launch not ARMED)
         self.armed_faults = 0                # faults latched while ARMED or AIRBORNE (agro run's exit status)
+        self.arms = 0                        # times ARMED was entered (agro run --arm: never armed?)
         self.first_armed_fault = ""          # "CODE: reason" of the first of them
         self._req_arm = cfg.arm_on_start
         self._req_disarm = False
@@ -235,6 +238,7 @@ class StateMachine:
                 if can_arm:
                     self._req_arm = False
                     self._fire(Event.ARM, now_ns)
+                    self.arms += 1
                     return self.state       # at most one transition per cycle (launch waits)
             else:
                 self._req_arm = False       # already ARMED/AIRBORNE: nothing to do

@@ -165,3 +165,19 @@ def test_encoder_stop_faults_within_one_period_of_the_deadline(cfg: Config, name
     period = round(res.period_s * 1e9)
     assert deadline < t_fault <= deadline + 2 * period     # frame polled ≤ 1 period late, then 1 step
     assert not [t for t, _b, arb, _d in res.frame_log if arb == enc_id and t > t_inj]
+
+
+def test_age_and_start_up_scenarios_really_had_the_peer_behaviour(cfg: Config) -> None:
+    stray = _flown(cfg, "imu-stray-datagrams").extra["imu"]
+    assert stray["garbage"] >= 2 and stray["foreign"] == 0            # both datagrams seen, no phantom
+    backlog = _flown(cfg, "imu-serial-backlog").extra["imu"]
+    assert backlog["sim_backlog_frames"] > 500 and backlog["backlog_discarded_samples"] > 200
+    drop = _flown(cfg, "imu-late-interval-drop")
+    assert drop.extra["imu"]["sim_ignored_commands"] >= 2             # the first requests went unanswered
+    for name in ("imu-late-interval-drop", "imu-late-interval-apply"):
+        res = _flown(cfg, name)
+        armed = res.series.state.index(State.ARMED)
+        assert res.series.t_ns[armed] > 900_000_000                    # armed only once 1 kHz came
+        assert State.FAULT not in res.series.state[:armed]             # waited, never latched
+    const = _flown(cfg, "imu-latency-constant").extra["imu"]
+    assert const["clock"] == "timesync" and 29.0 <= const["sample_age_ms_max_airborne"] <= 31.5
