@@ -206,4 +206,4 @@ def test_exit_code_4_is_documented() -> None:
     ops = (REPO / "docs" / "operations.md").read_text()
     readme = (REPO / "README.md").read_text()
     assert "| command | 0 | 1 | 2 | 3 | 4 |" in ops and "`--arm` given, never armed" in ops
-    assert f"{EXIT_NEVER_ARMED} `--arm` but never armed" in readme
+    assert EXIT_NEVER_ARMED == 4 and "docs/operations.md#3-exit-codes" in readme   # the one table

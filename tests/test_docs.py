@@ -176,14 +176,15 @@ def test_one_exit_code_table_and_it_matches_the_code() -> None:
     Old: README, operations.md and can-drivers.md each had one, and they disagreed (operations.md
     lacked agro run's 3)."""
     from firmware_py.cli import build_parser
-    from firmware_py.commands.run import EXIT_FAULT
+    from firmware_py.commands.run import EXIT_FAULT, EXIT_NEVER_ARMED
 
     ops = (REPO / "docs" / "operations.md").read_text(encoding="utf-8")
-    header = "| command | 0 | 1 | 2 | 3 | 130 |"
+    header = "| command | 0 | 1 | 2 | 3 | 4 | 130 |"
     assert ops.count(header) == 1
     rows = {r[0]: r[1:] for r in _table_rows(ops, header)}
     run = rows["`agro run`"]
-    assert EXIT_FAULT == 3 and "FAULT" in run[3] and run[4] != "—"
+    assert EXIT_FAULT == 3 and "FAULT" in run[3] and EXIT_NEVER_ARMED == 4 and "never armed" in run[4]
+    assert run[5] != "—"
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     assert {f"`agro {c}`" for c in sub.choices} <= set(rows)
     for p in doc_files():
