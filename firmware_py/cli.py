@@ -30,6 +30,7 @@ COMMAND_MODULES = (
     "hil.commands.sim",
     "hil.commands.hil",
     "hil.commands.bench",
+    "hil.commands.campaign",
 )
 
 

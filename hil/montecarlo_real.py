@@ -43,25 +43,33 @@ class RealThrow:
     seed: int
 
 
-def sample_real_throws(n: int, seed: int = 0, angle_deg: float = 45.0, rate_rad_s: float = 3.0
+def sample_real_throws(n: int, seed: int = 0, angle_deg: float = 45.0, rate_rad_s: float = 3.0,
+                       inertia_scale: tuple[float, float] = (0.8, 1.2), bias_rad_s: float = 0.003
                        ) -> list[RealThrow]:
+    """n throws drawn in order from one generator: the first n of a larger draw are the same throws
+    (``agro campaign --resume`` and a longer campaign with the same seed rely on it)."""
     rng = np.random.default_rng(seed)
     out = []
     for j in range(n):
         x0 = rng.uniform(-angle_deg, angle_deg, 3)
         w0 = rng.uniform(-rate_rad_s, rate_rad_s, 3)
-        s = rng.uniform(0.8, 1.2)
-        b = rng.uniform(-0.003, 0.003, 3)
+        s = rng.uniform(inertia_scale[0], inertia_scale[1])
+        b = rng.uniform(-bias_rad_s, bias_rad_s, 3)
         out.append(RealThrow(tuple(float(v) for v in x0), tuple(float(v) for v in w0),  # type: ignore[arg-type]
                              float(s), tuple(float(v) for v in b), seed * 100_003 + j))  # type: ignore[arg-type]
     return out
 
 
-def throw_scenario(cfg: Config, t: RealThrow) -> Scenario:
-    base = load_scenario("paper-realistic", motor_names=tuple(m.name for m in cfg.motors),
+REAL_THROW = Throw(release_s=0.05, height_m=1.0, vz0_m_s=4.1)
+
+
+def throw_scenario(cfg: Config, t: RealThrow, base_name: str = "paper-realistic",
+                   throw: Throw = REAL_THROW) -> Scenario:
+    """The scenario ``base_name`` (its robot and IMU effects) flying throw ``t``, no faults."""
+    base = load_scenario(base_name, motor_names=tuple(m.name for m in cfg.motors),
                          bus_names=tuple(b.name for b in cfg.can.buses))
     return replace(base, name="montecarlo-realistic", x0_deg=t.x0_deg, rates0_rad_s=t.rates0_rad_s,
-                   throw=Throw(release_s=0.05, height_m=1.0, vz0_m_s=4.1),
+                   throw=throw,
                    robot=replace(base.robot, inertia_scale=t.inertia_scale),
                    imu=replace(base.imu, bias_rate_rad_s=t.bias_rad_s), faults=(), duration_s=0.0)
 
@@ -120,4 +128,5 @@ def format_realistic(r: dict[str, Any]) -> list[str]:
     return lines
 
 
-__all__ = ["RealThrow", "format_realistic", "run_realistic", "sample_real_throws", "throw_scenario"]
+__all__ = ["REAL_THROW", "RealThrow", "format_realistic", "run_realistic", "sample_real_throws",
+           "throw_scenario"]
