@@ -62,6 +62,7 @@ HIGHRES_FIELDS_ACC_GYRO = 0b111111   # xacc..zacc, xgyro..zgyro updated
 _ATTITUDE = mavlink2.MAVLink_attitude_message
 _HIGHRES = mavlink2.MAVLink_highres_imu_message
 STREAM_IDS = (MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_HIGHRES_IMU)
+NOISE_BLOCK = 3 * 1024               # standard normals drawn per numpy call (ImuSimulator._noise3)
 
 
 class ImuFaultKind(StrEnum):
@@ -193,6 +194,8 @@ class ImuSimulator:
         self.stats = ImuSimStats()
         self.latency_ns = round(cfg.latency_s * 1e9)
         self.now_ns = cfg.boot_ns
+        self._normals: list[float] = []       # standard normals drawn ahead from rng (_noise3)
+        self._normal_i = 0
 
     @classmethod
     def over_udp(cls, url: str, cfg: ImuSimConfig | None = None) -> ImuSimulator:
@@ -328,10 +331,21 @@ class ImuSimulator:
         """Frames sampled but not yet visible (latency)."""
         return len(self._queue)
 
+    def _noise3(self, sigma: float) -> tuple[float, float, float]:
+        """σ · (3 standard normals), the next three of ``rng.normal(0, 1, ·)``: drawn in blocks of
+        :data:`NOISE_BLOCK` (numpy's Generator gives the same sequence for one call of 3k values as
+        for k calls of 3, and each σ·z is the same double product), without a numpy call per sample."""
+        buf = self._normals
+        i = self._normal_i
+        if i + 3 > len(buf):
+            buf = self._normals = self.rng.normal(0.0, 1.0, NOISE_BLOCK).tolist()
+            i = 0
+        self._normal_i = i + 3
+        return (buf[i] * sigma, buf[i + 1] * sigma, buf[i + 2] * sigma)
+
     def _sample(self, msg_id: int, t_ns: int, t_s: float, att: Sequence[float], rates: Sequence[float],
                 sf: Sequence[float]) -> None:
         cfg = self.cfg
-        rng = self.rng
         boot_ns = t_ns - cfg.boot_ns
         if boot_ns < 0:
             boot_ns = 0
@@ -339,22 +353,20 @@ class ImuSimulator:
             boot_ns = round(boot_ns * self.drift)
         mav = self.codec.mav
         rb = cfg.rate_bias_rad_s
-        nr = rng.normal(0.0, 1.0, 3) * cfg.rate_noise_rad_s if cfg.rate_noise_rad_s > 0.0 else (0.0, 0.0, 0.0)
+        nr = self._noise3(cfg.rate_noise_rad_s) if cfg.rate_noise_rad_s > 0.0 else (0.0, 0.0, 0.0)
         wx, wy, wz = (float(rates[0] + rb[0] + nr[0]), float(rates[1] + rb[1] + nr[1]),
                       float(rates[2] + rb[2] + nr[2]))
         nan = self._fault(ImuFaultKind.NAN, t_s) is not None
         if msg_id == MSG_HIGHRES_IMU:
             ab = cfg.accel_bias_m_s2
-            na = (rng.normal(0.0, 1.0, 3) * cfg.accel_noise_m_s2 if cfg.accel_noise_m_s2 > 0.0
-                  else (0.0, 0.0, 0.0))
+            na = self._noise3(cfg.accel_noise_m_s2) if cfg.accel_noise_m_s2 > 0.0 else (0.0, 0.0, 0.0)
             # encode_values: pymavlink's bytes without its message object (lockstep runs this at 1 kHz)
             data = self.codec.encode_values(_HIGHRES, (
                 boot_ns // 1000, float(sf[0] + ab[0] + na[0]), float(sf[1] + ab[1] + na[1]),
                 float(sf[2] + ab[2] + na[2]), wx, wy, wz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 20.0,
                 HIGHRES_FIELDS_ACC_GYRO, 0))
         else:
-            na = (rng.normal(0.0, 1.0, 3) * cfg.attitude_noise_rad if cfg.attitude_noise_rad > 0.0
-                  else (0.0, 0.0, 0.0))
+            na = self._noise3(cfg.attitude_noise_rad) if cfg.attitude_noise_rad > 0.0 else (0.0, 0.0, 0.0)
             r, p, y = float(att[0] + na[0]), float(att[1] + na[1]), float(att[2] + na[2])
             tb = (boot_ns // 1_000_000) & 0xFFFFFFFF
             if msg_id == MSG_ATTITUDE:

@@ -25,8 +25,8 @@ import itertools
 import math
 import os
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import can
@@ -44,6 +44,7 @@ from firmware_py.control import make_law
 from firmware_py.firmware import Firmware
 from firmware_py.state_machine import State
 from firmware_py.telemetry import Recorder
+from hil.lockstep_bus import LockstepChannel
 from hil.metrics import settle_ms, smoothness
 from hil.rig import FaultyBus, ImuRig, MotorRig, SimPort, fault_window_ns, first_fault_ns
 from hil.scenario import Scenario
@@ -308,7 +309,7 @@ class Sniffer:
     ``VirtualBus`` listening on the channel would receive, without the per-frame copy into it.
     """
 
-    def __init__(self, ports: dict[str, SimPort]) -> None:
+    def __init__(self, ports: Mapping[str, SimPort | LockstepChannel]) -> None:
         self.ports = ports
         self.log: list[tuple[int, str, int, bytes]] = []
 
@@ -325,24 +326,51 @@ class Sniffer:
 RecorderFactory = Callable[[Callable[[], int], Config, str], Recorder]
 
 
+TRANSPORTS = ("lockstep", "virtual")
+LOCKSTEP_TELEMETRY_RING = 16        # loop.telemetry_ring's lower bound
+
+
 def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
                  recorder_factory: RecorderFactory | None = None,
-                 progress: Callable[[float], None] | None = None) -> HilResult:
+                 progress: Callable[[float], None] | None = None, transport: str = "lockstep") -> HilResult:
     """Fly one scenario in lockstep.
 
     ``recorder_factory(clock.now_ns, cfg, law)`` builds the flight recorder (``--record``);
-    ``progress(sim_seconds)`` is called every 50 ms of simulated time.
+    ``progress(sim_seconds)`` is called every 50 ms of simulated time. ``transport``: "lockstep"
+    (:class:`hil.lockstep_bus.LockstepBus` nodes, frames stamped with the simulated clock) or
+    "virtual" (the firmware on python-can ``virtual`` buses, the simulator on a :class:`SimPort`);
+    both carry the same frames in the same order (tests/test_lockstep_bus.py).
     """
+    if transport not in TRANSPORTS:
+        raise ValueError(f"transport: expected one of {', '.join(TRANSPORTS)}, found {transport!r}")
     fw_cfg = sc.firmware_config(cfg)
+    if recorder_factory is None and fw_cfg.loop.telemetry_ring > LOCKSTEP_TELEMETRY_RING:
+        # Without a recorder nothing reads the ring, and the lockstep loop drains it after every
+        # cycle anyway (TelemetryPump, no writer thread): it never holds more than one record, so
+        # its size changes nothing but the start-up cost of 8192 CycleRecords (~30 ms a throw).
+        fw_cfg = replace(fw_cfg, loop=replace(fw_cfg.loop, telemetry_ring=LOCKSTEP_TELEMETRY_RING))
     law = make_law(controller, fw_cfg)
+    clock = SimClock(0)
     channels = unique_channels(cfg, "agro-hil")
-    fw_raw = {n: virtual_bus(c) for n, c in channels.items()}
-    # The simulator's side of each channel (drivers + sniffer in one light node, see SimPort);
-    # the firmware keeps real python-can virtual buses.
-    sim_buses = {n: SimPort(channels[n], n) for n in channels}
-    sniff = Sniffer(sim_buses)
     flooding = any(f.kind == "can_flood" for f in sc.faults)
-    flood = {n: virtual_bus(c) for n, c in channels.items()} if flooding else {}
+    sim_buses: dict[str, can.BusABC]
+    if transport == "lockstep":
+        def stamp() -> float:
+            return clock.now_ns() * 1e-9
+
+        chans = {n: LockstepChannel(c) for n, c in channels.items()}
+        fw_raw: dict[str, can.BusABC] = {n: ch.bus(stamp) for n, ch in chans.items()}
+        sim_buses = {n: ch.bus(stamp) for n, ch in chans.items()}
+        sniff = Sniffer(chans)
+        flood: dict[str, can.BusABC] = {n: ch.bus(stamp) for n, ch in chans.items()} if flooding else {}
+    else:
+        fw_raw = {n: virtual_bus(c) for n, c in channels.items()}
+        # The simulator's side of each channel (drivers + sniffer in one light node, see SimPort);
+        # the firmware keeps real python-can virtual buses.
+        ports = {n: SimPort(channels[n], n) for n in channels}
+        sim_buses = dict(ports)
+        sniff = Sniffer(ports)
+        flood = {n: virtual_bus(c) for n, c in channels.items()} if flooding else {}
     fw_buses = {n: FaultyBus(b, n, seed * 1009 + i) for i, (n, b) in enumerate(fw_raw.items())}
     rig = MotorRig(cfg, sc, sim_buses, flood, seed=seed)
     link = MemoryLink()
@@ -350,7 +378,6 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
 
     ser = FlightSeries()
     period_ns = round(1e9 / cfg.control.rate_hz)
-    clock = SimClock(0)
     fw_box: list[Firmware] = []
     bus_faults = [(f, *fault_window_ns(sc, f)) for f in sc.faults
                   if f.kind in ("can_drop", "bus_off", "can_datagram")]

@@ -46,6 +46,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from firmware_py.config import RobotParams
 from firmware_py.model import AxisModel, body_torque, j2_kgm2
@@ -301,8 +302,7 @@ class SimRobot:
             return
         h = dt_s / n
         if not self.f.steering_dynamics and self._constants_unsigned():
-            for _ in range(n):
-                self._rk4_fixed(h)
+            self._rk4_fixed_steps(h, n)
         else:
             for _ in range(n):
                 self._rk4(h)
@@ -361,6 +361,83 @@ class SimRobot:
         out = y.copy()
         for i in dyn:
             out[i] = y[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        self.state = out
+
+    def _rk4_fixed_steps(self, h: float, n: int) -> None:
+        """``n`` × :meth:`_rk4_fixed` (step ``h``) with the state in local floats: the derivative of
+        :meth:`_deriv_fixed` unrolled into :func:`_deriv_fixed_flat`, the same operations in the same
+        order (tests/test_hil_perf.py checks the two bit for bit), without the per-stage lists."""
+        y = self.state
+        axles, j1 = self._geometry(y[IX_DELTA:IX_DELTA + 4])
+        f = self.f
+        lag = f.lag_s > 0.0
+        par = (axles[0][0], axles[0][1], axles[1][0], axles[1][1], axles[2][0], axles[2][1],
+               axles[3][0], axles[3][1], j1[0], j1[1], j1[2], self.j_spin, f.lag_s, lag,
+               f.speed_limit, self.tau_max_hub, self.omega_lim, f.wheel_momentum, f.dynamics == "paper",
+               self._j2)
+        cmd = tuple(self.tau_cmd_nm)
+        d = _deriv_fixed_flat
+        half = 0.5 * h
+        sixth = h / 6.0
+        # state: 0..9 attitude, rates, wheels; taus (lagged state, or carried unchanged)
+        a0, a1, a2, w0, w1, w2, v0, v1, v2, v3 = y[0:10]
+        t0, t1, t2, t3, t4, t5, t6, t7 = y[IX_TAU:IX_TAU + N_ACT]
+        for _ in range(n):
+            k = d(a0, a1, w0, w1, w2, v0, v1, v2, v3, t0, t1, t2, t3, t4, t5, t6, t7, cmd, par)
+            (ka0, ka1, ka2, kw0, kw1, kw2, kv0, kv1, kv2, kv3, kt0, kt1, kt2, kt3, kt4, kt5, kt6, kt7) = k
+            if lag:
+                m = d(a0 + half * ka0, a1 + half * ka1, w0 + half * kw0, w1 + half * kw1, w2 + half * kw2,
+                      v0 + half * kv0, v1 + half * kv1, v2 + half * kv2, v3 + half * kv3,
+                      t0 + half * kt0, t1 + half * kt1, t2 + half * kt2, t3 + half * kt3,
+                      t4 + half * kt4, t5 + half * kt5, t6 + half * kt6, t7 + half * kt7, cmd, par)
+            else:
+                m = d(a0 + half * ka0, a1 + half * ka1, w0 + half * kw0, w1 + half * kw1, w2 + half * kw2,
+                      v0 + half * kv0, v1 + half * kv1, v2 + half * kv2, v3 + half * kv3,
+                      t0, t1, t2, t3, t4, t5, t6, t7, cmd, par)
+            (ma0, ma1, ma2, mw0, mw1, mw2, mv0, mv1, mv2, mv3, mt0, mt1, mt2, mt3, mt4, mt5, mt6, mt7) = m
+            if lag:
+                q = d(a0 + half * ma0, a1 + half * ma1, w0 + half * mw0, w1 + half * mw1, w2 + half * mw2,
+                      v0 + half * mv0, v1 + half * mv1, v2 + half * mv2, v3 + half * mv3,
+                      t0 + half * mt0, t1 + half * mt1, t2 + half * mt2, t3 + half * mt3,
+                      t4 + half * mt4, t5 + half * mt5, t6 + half * mt6, t7 + half * mt7, cmd, par)
+            else:
+                q = d(a0 + half * ma0, a1 + half * ma1, w0 + half * mw0, w1 + half * mw1, w2 + half * mw2,
+                      v0 + half * mv0, v1 + half * mv1, v2 + half * mv2, v3 + half * mv3,
+                      t0, t1, t2, t3, t4, t5, t6, t7, cmd, par)
+            (qa0, qa1, qa2, qw0, qw1, qw2, qv0, qv1, qv2, qv3, qt0, qt1, qt2, qt3, qt4, qt5, qt6, qt7) = q
+            if lag:
+                r = d(a0 + h * qa0, a1 + h * qa1, w0 + h * qw0, w1 + h * qw1, w2 + h * qw2,
+                      v0 + h * qv0, v1 + h * qv1, v2 + h * qv2, v3 + h * qv3,
+                      t0 + h * qt0, t1 + h * qt1, t2 + h * qt2, t3 + h * qt3,
+                      t4 + h * qt4, t5 + h * qt5, t6 + h * qt6, t7 + h * qt7, cmd, par)
+            else:
+                r = d(a0 + h * qa0, a1 + h * qa1, w0 + h * qw0, w1 + h * qw1, w2 + h * qw2,
+                      v0 + h * qv0, v1 + h * qv1, v2 + h * qv2, v3 + h * qv3,
+                      t0, t1, t2, t3, t4, t5, t6, t7, cmd, par)
+            (ra0, ra1, ra2, rw0, rw1, rw2, rv0, rv1, rv2, rv3, rt0, rt1, rt2, rt3, rt4, rt5, rt6, rt7) = r
+            a0 = a0 + sixth * (ka0 + 2.0 * ma0 + 2.0 * qa0 + ra0)
+            a1 = a1 + sixth * (ka1 + 2.0 * ma1 + 2.0 * qa1 + ra1)
+            a2 = a2 + sixth * (ka2 + 2.0 * ma2 + 2.0 * qa2 + ra2)
+            w0 = w0 + sixth * (kw0 + 2.0 * mw0 + 2.0 * qw0 + rw0)
+            w1 = w1 + sixth * (kw1 + 2.0 * mw1 + 2.0 * qw1 + rw1)
+            w2 = w2 + sixth * (kw2 + 2.0 * mw2 + 2.0 * qw2 + rw2)
+            v0 = v0 + sixth * (kv0 + 2.0 * mv0 + 2.0 * qv0 + rv0)
+            v1 = v1 + sixth * (kv1 + 2.0 * mv1 + 2.0 * qv1 + rv1)
+            v2 = v2 + sixth * (kv2 + 2.0 * mv2 + 2.0 * qv2 + rv2)
+            v3 = v3 + sixth * (kv3 + 2.0 * mv3 + 2.0 * qv3 + rv3)
+            if lag:
+                t0 = t0 + sixth * (kt0 + 2.0 * mt0 + 2.0 * qt0 + rt0)
+                t1 = t1 + sixth * (kt1 + 2.0 * mt1 + 2.0 * qt1 + rt1)
+                t2 = t2 + sixth * (kt2 + 2.0 * mt2 + 2.0 * qt2 + rt2)
+                t3 = t3 + sixth * (kt3 + 2.0 * mt3 + 2.0 * qt3 + rt3)
+                t4 = t4 + sixth * (kt4 + 2.0 * mt4 + 2.0 * qt4 + rt4)
+                t5 = t5 + sixth * (kt5 + 2.0 * mt5 + 2.0 * qt5 + rt5)
+                t6 = t6 + sixth * (kt6 + 2.0 * mt6 + 2.0 * qt6 + rt6)
+                t7 = t7 + sixth * (kt7 + 2.0 * mt7 + 2.0 * qt7 + rt7)
+        out = y.copy()
+        out[0:10] = [a0, a1, a2, w0, w1, w2, v0, v1, v2, v3]
+        if lag:
+            out[IX_TAU:IX_TAU + N_ACT] = [t0, t1, t2, t3, t4, t5, t6, t7]
         self.state = out
 
     def _geometry(self, delta: list[float]) -> tuple[list[tuple[float, float]], tuple[float, float, float]]:
@@ -551,6 +628,79 @@ class SimRobot:
             out[1] = wy * cp - wz * sp
             out[2] = a / ct
         return out
+
+
+def _deriv_fixed_flat(phi: float, theta: float, wx: float, wy: float, wz: float,
+                     w0: float, w1: float, w2: float, w3: float,
+                     s0: float, s1: float, s2: float, s3: float, s4: float, s5: float, s6: float, s7: float,
+                     cmd: tuple[float, ...], par: tuple[Any, ...]) -> tuple[float, ...]:
+    """:meth:`SimRobot._deriv_fixed` on scalars: (attitude, rates, wheel spins, lagged torques) →
+    their derivatives, in the order of the state (0..9, then the 8 torque entries, 0.0 without lag).
+    ``par`` is the constant tuple :meth:`SimRobot._rk4_fixed_steps` builds. Same operations, same
+    order as :meth:`SimRobot._deriv_fixed` (bit-identical; the yaw angle does not enter)."""
+    (ax0, ay0, ax1, ay1, ax2, ay2, ax3, ay3, j1x, j1y, j1z, js, lag_s, lag, speed_limit, tm, wl,
+     wheel_momentum, paper, j2) = par
+    if lag:
+        inv_t = 1.0 / lag_s
+        d0 = (cmd[0] - s0) * inv_t
+        d1 = (cmd[1] - s1) * inv_t
+        d2 = (cmd[2] - s2) * inv_t
+        d3 = (cmd[3] - s3) * inv_t
+        d4 = (cmd[4] - s4) * inv_t
+        d5 = (cmd[5] - s5) * inv_t
+        d6 = (cmd[6] - s6) * inv_t
+        d7 = (cmd[7] - s7) * inv_t
+        t0, t1, t2, t3, t4, t5, t6, t7 = s0, s1, s2, s3, s4, s5, s6, s7
+    else:
+        d0 = d1 = d2 = d3 = d4 = d5 = d6 = d7 = 0.0
+        t0, t1, t2, t3, t4, t5, t6, t7 = cmd
+    if speed_limit:
+        # hub_torque_available, inlined per hub
+        sp = w0 + ax0 * wx + ay0 * wy
+        if not t0 * sp <= 0.0:       # as hub_torque_available (NaN included)
+            cap = tm * (1.0 - abs(sp) / wl)
+            t0 = 0.0 if cap <= 0.0 else cap if t0 > cap else -cap if t0 < -cap else t0
+        sp = w1 + ax1 * wx + ay1 * wy
+        if not t1 * sp <= 0.0:       # as hub_torque_available (NaN included)
+            cap = tm * (1.0 - abs(sp) / wl)
+            t1 = 0.0 if cap <= 0.0 else cap if t1 > cap else -cap if t1 < -cap else t1
+        sp = w2 + ax2 * wx + ay2 * wy
+        if not t2 * sp <= 0.0:       # as hub_torque_available (NaN included)
+            cap = tm * (1.0 - abs(sp) / wl)
+            t2 = 0.0 if cap <= 0.0 else cap if t2 > cap else -cap if t2 < -cap else t2
+        sp = w3 + ax3 * wx + ay3 * wy
+        if not t3 * sp <= 0.0:       # as hub_torque_available (NaN included)
+            cap = tm * (1.0 - abs(sp) / wl)
+            t3 = 0.0 if cap <= 0.0 else cap if t3 > cap else -cap if t3 < -cap else t3
+    tx = 0.0 + t0 * ax0 + t1 * ax1 + t2 * ax2 + t3 * ax3
+    ty = 0.0 + t0 * ay0 + t1 * ay1 + t2 * ay2 + t3 * ay3
+    tz_steer = t4 + t5 + t6 + t7
+    if wheel_momentum:
+        hx = 0.0 - js * w0 * ax0 - js * w1 * ax1 - js * w2 * ax2 - js * w3 * ax3
+        hy = 0.0 - js * w0 * ay0 - js * w1 * ay1 - js * w2 * ay2 - js * w3 * ay3
+    else:
+        hx = hy = 0.0
+    hz = 0.0
+    if paper:
+        gx, gy, gz = j2[0] * wy * wz, j2[1] * wx * wz, j2[2] * wx * wy
+        gx -= wy * hz - wz * hy
+        gy -= wz * hx - wx * hz
+        gz -= wx * hy - wy * hx
+        k0, k1, k2 = wx, wy, wz
+    else:
+        big_hx, big_hy, big_hz = j1x * wx + hx, j1y * wy + hy, j1z * wz + hz
+        gx = -(wy * big_hz - wz * big_hy)
+        gy = -(wz * big_hx - wx * big_hz)
+        gz = -(wx * big_hy - wy * big_hx)
+        sphi, cphi = math.sin(phi), math.cos(phi)
+        ct = math.cos(theta)
+        ct = ct if abs(ct) > 1e-6 else math.copysign(1e-6, ct)
+        a = wy * sphi + wz * cphi
+        k0 = wx + a * math.sin(theta) / ct
+        k1 = wy * cphi - wz * sphi
+        k2 = a / ct
+    return (k0, k1, k2, (gx + tx) / j1x, (gy + ty) / j1y, (gz + tz_steer) / j1z,
+            t0 / js, t1 / js, t2 / js, t3 / js, d0, d1, d2, d3, d4, d5, d6, d7)
 
 
 def rk4_period_scalar(s: Sequence[float], u: Sequence[float], acc: Sequence[float], c: Sequence[float],
