@@ -67,8 +67,8 @@ def test_lockstep_bus_delivers_what_the_virtual_bus_delivers() -> None:
             [bytes(m.data) for m in _messages()]
         assert lch.traffic == [(m.arbitration_id, bytes(m.data)) for m in _messages()]
     finally:
-        for b in (v_tx, v_rx, l_tx, l_rx, l_other):
-            b.shutdown()
+        for node in (v_tx, v_rx, l_tx, l_rx, l_other):
+            node.shutdown()
     assert lch.nodes == []
 
 
@@ -164,7 +164,10 @@ def test_block_drawn_imu_noise_is_the_per_sample_stream() -> None:
         link = MemoryLink()
         sim = ImuSimulator(link.sim_end(), cfg)
         if per_sample:     # the old code: one rng.normal(0, 1, 3) per noise vector
-            sim._noise3 = lambda sigma, s=sim: tuple(s.rng.normal(0.0, 1.0, 3) * sigma)  # type: ignore[method-assign]
+            def per_call(sigma: float, s: ImuSimulator = sim) -> tuple[float, float, float]:
+                z = s.rng.normal(0.0, 1.0, 3) * sigma
+                return (z[0], z[1], z[2])
+            sim._noise3 = per_call  # type: ignore[method-assign]
         fw = link.firmware_end()
         data = bytearray()
         for k in range(2500):         # > one block of normals (1024 triples) of each kind
