@@ -50,6 +50,7 @@ from hil.rig import FaultyBus, ImuRig, MotorRig, SimPort, fault_window_ns, first
 from hil.scenario import Scenario
 
 _RUN_IDS = itertools.count()
+TRAJECTORY_STEP_MS = 10.0           # HilResult.trajectory_deg: served summaries carry it
 
 
 def unique_channel(prefix: str) -> str:
@@ -182,6 +183,25 @@ class HilResult:
             "wall_s": round(self.wall_s, 3),
         })
         out.update({k: v for k, v in self.extra.items() if k != "attitude_at_impact_rad"})
+        if self.mode != "lockstep":
+            # a served flight's trajectory travels in its JSON (the serve process holds the series),
+            # so it can be compared with the lockstep flight of the same throw
+            out["trajectory_deg"] = self.trajectory_deg()
+        return out
+
+    def trajectory_deg(self, step_ms: float = TRAJECTORY_STEP_MS) -> list[list[float]]:
+        """[t_ms since control start, roll, pitch, yaw (deg, truth)] every ``step_ms`` from control
+        start to impact (the sample at or after each grid time): the same grid in every mode."""
+        ts, att, _body, _k0 = self.flight_arrays()
+        out: list[list[float]] = []
+        if not ts.size:
+            return out
+        grid = np.arange(0.0, float(ts[-1]) + 1e-12, step_ms * 1e-3)
+        idx = np.minimum(np.searchsorted(ts, grid - 1e-9, side="left"), ts.size - 1)
+        deg = np.degrees(att[idx])
+        for t, a in zip(grid, deg, strict=True):
+            out.append([round(float(t) * 1e3, 3), round(float(a[0]), 4), round(float(a[1]), 4),
+                        round(float(a[2]), 4)])
         return out
 
     def evaluate(self, settle: dict[str, float | None], ctrl_ms: float | None) -> dict[str, Any]:

@@ -188,6 +188,10 @@ def run_serve(args: argparse.Namespace) -> int:
     finally:
         server.close()
     summary = combined_summary(throws)
+    # the firmware flies its own config: a scenario setting it lacks changes the flight (a served
+    # paper throw with the config's 150 rad/s wheel-speed guard settles 5 deg ~25 ms later than the
+    # scenario's own lockstep flight, docs/hil-serve.md), so the JSON says so too
+    summary["firmware_overrides_not_applied"] = notes
     if args.record:
         from pathlib import Path
 
