@@ -42,6 +42,10 @@ def format_report(r: Json) -> str:
     if r.get("lockstep_realtime_factor") is not None:
         lines.append(f"lockstep HIL   {r['lockstep_realtime_factor']:.2f} x real time   (target >= 5)  "
                      f"[{r.get('lockstep_setup')}]")
+        per_core = r.get("lockstep_realtime_factor_cpu_by_scenario")
+        if per_core:
+            lines.append("  per core (sim_s / cpu_s, target >= 10 on paper-realistic): "
+                         + "  ".join(f"{k} {v:.2f}x" for k, v in per_core.items()))
     if r.get("monte_carlo_10k_s") is not None:
         lines.append(f"Monte Carlo    {r['monte_carlo_throws']} throws x 1 s, "
                      f"{r['monte_carlo_workers']} worker(s): 10k time {r['monte_carlo_10k_s']:.2f} s "

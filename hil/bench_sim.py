@@ -20,16 +20,21 @@ def bench_lockstep(cfg: Config, runs: int, progress: Callable[[str], None]) -> J
 
     motor_names = tuple(m.name for m in cfg.motors)
     factors: dict[str, list[float]] = {}
+    cpu: dict[str, list[float]] = {}
     for name in ("paper", "paper-realistic"):
         sc = load_scenario(name, motor_names=motor_names)
         for i in range(runs):
             progress(f"lockstep HIL {name} run {i + 1}/{runs}")
             res = run_lockstep(cfg, sc, "bs")
             factors.setdefault(name, []).append(res.realtime_factor)
+            cpu.setdefault(name, []).append(res.realtime_factor_cpu or 0.0)
     med = {k: round(float(np.median(v)), 3) for k, v in factors.items()}
+    med_cpu = {k: round(float(np.median(v)), 3) for k, v in cpu.items()}
     return {
         "lockstep_realtime_factor": med["paper"],
         "lockstep_realtime_factor_by_scenario": med,
+        # sim_s / cpu_s (the run's process CPU time, set-up included): one core's speed, load aside
+        "lockstep_realtime_factor_cpu_by_scenario": med_cpu,
         "lockstep_runs": runs,
         "lockstep_setup": "hil.lockstep.run_lockstep, controller bs, simulated s / wall s, median of runs",
     }

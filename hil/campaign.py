@@ -42,6 +42,7 @@ ROWS_FILE = "throws.csv"
 SPEC_FILE = "campaign.json"
 SUMMARY_FILE = "summary.json"
 PLOT_FILE = "campaign.png"
+RAY_START_ATTEMPTS = 3         # local cluster start-ups tried (Ray gives its raylet a fixed 30 s)
 WHEEL_AT_LIMIT = 0.98          # a wheel reached this share of the speed limit: momentum exhausted
 
 # The row, in file order. Add columns at the end; never rename (other tools read these files).
@@ -383,7 +384,7 @@ def run_ray(cfg: Config, spec: CampaignSpec, tasks: list[Task], workers: int, ad
     CPUs). At most 2 tasks per CPU are in flight (bounded memory for 100 000 throws); closing the
     generator cancels the rest and disconnects (a local cluster Ray started is shut down)."""
     try:
-        import ray  # type: ignore[import-not-found]
+        import ray  # type: ignore[import-not-found, unused-ignore]
     except ImportError as exc:
         raise CampaignError("--executor ray: ray is not installed (pip install -e '.[cluster]')") from exc
     kw: dict[str, Any] = {"include_dashboard": False, "logging_level": "ERROR", "log_to_driver": False}
@@ -396,10 +397,17 @@ def run_ray(cfg: Config, spec: CampaignSpec, tasks: list[Task], workers: int, ad
 
         kw["address"] = address
         kw["runtime_env"] = {"py_modules": [firmware_py, drivers, hil]}
-    try:
-        ray.init(**kw)
-    except (ConnectionError, RuntimeError, ValueError) as exc:
-        raise CampaignError(f"--address: could not connect to the Ray cluster {address!r} ({exc})") from exc
+    for attempt in range(1, RAY_START_ATTEMPTS + 1):
+        try:
+            ray.init(**kw)
+            break
+        except Exception as exc:  # ray raises plain Exception when its node does not come up in 30 s
+            ray.shutdown()
+            if address is None and attempt < RAY_START_ATTEMPTS and "timed out" in str(exc):
+                continue          # a loaded machine: the local raylet missed Ray's fixed 30 s start window
+            where = f"the Ray cluster {address!r}" if address else "a local Ray cluster"
+            raise CampaignError(f"--executor ray: could not start or reach {where} "
+                                f"({type(exc).__name__}: {exc})") from exc
     try:
         remote = ray.remote(num_cpus=1, max_retries=2)(fly_throw)
         cfg_ref, spec_ref = ray.put(cfg), ray.put(spec)

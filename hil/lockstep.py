@@ -106,11 +106,18 @@ class HilResult:
     extra: dict[str, Any] = field(default_factory=dict)
     torque_frames: TorqueFrames | None = None    # which logged frames are torque commands, per protocol
     torque_limit_nm: float = 0.0    # per-axis body-torque limit: the ±25 % band of ``torque_reversals``
+    cpu_s: float = 0.0              # process CPU time of the whole run (set-up included); 0 = not measured
 
     # ------------------------------------------------------------ evaluation ---
     @property
     def realtime_factor(self) -> float:
         return self.sim_s / self.wall_s if self.wall_s > 0 else math.inf
+
+    @property
+    def realtime_factor_cpu(self) -> float | None:
+        """Simulated seconds per CPU second of this process (what one core delivers, whatever the
+        machine's load does to the wall clock); None when not measured."""
+        return self.sim_s / self.cpu_s if self.cpu_s > 0 else None
 
     def _first(self, state: State) -> int | None:
         for k, s in enumerate(self.series.state):
@@ -182,6 +189,10 @@ class HilResult:
             "sim_s": round(self.sim_s, 6),
             "wall_s": round(self.wall_s, 3),
         })
+        if self.cpu_s > 0:
+            cpu_factor = self.realtime_factor_cpu
+            out["cpu_s"] = round(self.cpu_s, 4)
+            out["realtime_factor_cpu"] = round(cpu_factor, 3) if cpu_factor is not None else None
         out.update({k: v for k, v in self.extra.items() if k != "attitude_at_impact_rad"})
         if self.mode != "lockstep":
             # a served flight's trajectory travels in its JSON (the serve process holds the series),
@@ -363,6 +374,7 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
     """
     if transport not in TRANSPORTS:
         raise ValueError(f"transport: expected one of {', '.join(TRANSPORTS)}, found {transport!r}")
+    cpu0 = time.process_time()
     fw_cfg = sc.firmware_config(cfg)
     if recorder_factory is None and fw_cfg.loop.telemetry_ring > LOCKSTEP_TELEMETRY_RING:
         # Without a recorder nothing reads the ring, and the lockstep loop drains it after every
@@ -482,4 +494,4 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
                      frames_received=len(sniff.log), frames_lost=lost, overruns=fw.stats.overruns,
                      wall_s=wall, sim_s=clock.now_ns() * 1e-9, fault_reason=reason, extra=extra,
                      torque_frames=TorqueFrames(cfg.motors),
-                     torque_limit_nm=fw_cfg.robot.body_torque_limit_nm)
+                     torque_limit_nm=fw_cfg.robot.body_torque_limit_nm, cpu_s=time.process_time() - cpu0)

@@ -357,7 +357,9 @@ def format_summary(s: dict[str, Any]) -> str:
                  + f" N·m   peak wheel speed {s.get('peak_wheel_speed_rad_s', 0.0):.0f} rad/s")
     lines += smoothness_lines(s)
     lines.append(f"  CAN frames sent {s['frames_sent']}  lost {s['frames_lost']}   overruns "
-                 f"{s['overruns']}   realtime factor {s['realtime_factor']:.2f}x")
+                 f"{s['overruns']}   realtime factor {s['realtime_factor']:.2f}x"
+                 + (f" (wall), {s['realtime_factor_cpu']:.2f}x per core (sim_s / cpu_s)"
+                    if s.get("realtime_factor_cpu") else ""))
     return "\n".join(lines)
 
 
