@@ -81,22 +81,24 @@ def test_pool_rows_equal_in_process_rows(cfg: Config, tmp_path: Path) -> None:
     spec = CampaignSpec(throws=3, seed=9)
     run_campaign(cfg, spec, tmp_path / "one", workers=1)
     run_campaign(cfg, spec, tmp_path / "two", workers=2)
-    assert _no_timing(read_rows(tmp_path / "one" / ROWS_FILE)) == _no_timing(read_rows(tmp_path / "two" / ROWS_FILE))
+    one, two = read_rows(tmp_path / "one" / ROWS_FILE), read_rows(tmp_path / "two" / ROWS_FILE)
+    assert _no_timing(one) == _no_timing(two)
 
 
 @pytest.mark.parametrize(("args", "needle"), [
     (["--throws", "0"], "argument --throws: expected an integer in [1, 10000000], found '0'"),
     (["--throws", "2", "--workers", "x"], "argument --workers: expected an integer in [1, 4096], found 'x'"),
     (["--throws", "2", "--executor", "dask"], "argument --executor: invalid choice: 'dask'"),
-    (["--throws", "2", "--rate-rad-s", "nan"], "argument --rate-rad-s: expected a number in [0, 50], found 'nan'"),
+    (["--throws", "2", "--rate-rad-s", "nan"],
+     "argument --rate-rad-s: expected a number in [0, 50], found 'nan'"),
     (["--throws", "2", "--address", "1.2.3.4:6379"], "--address: only with --executor ray"),
     (["--throws", "2", "--scenario", "nope"], "--scenario: expected one of"),
     (["--throws", "2", "--inertia-scale-min", "1.5"], "--inertia-scale-min: expected <= --inertia-scale-max"),
     (["--throws", "2", "--law", "magic"], "argument --law: invalid choice: 'magic'"),
 ])
 def test_bad_flags_one_line_exit_2(tmp_path: Path, args: list[str], needle: str) -> None:
-    p = subprocess.run([AGRO, "campaign", *args, "--out", str(tmp_path / "c")], capture_output=True, text=True,
-                       cwd=REPO, timeout=60, check=False)
+    p = subprocess.run([AGRO, "campaign", *args, "--out", str(tmp_path / "c")], capture_output=True,
+                       text=True, cwd=REPO, timeout=60, check=False)
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], p.stderr
@@ -163,17 +165,19 @@ def test_ctrl_c_stops_cleanly_without_orphan_workers(tmp_path: Path, sig: signal
     assert [w for w in workers if _alive(w)] == []
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is False and summary["interrupted"] is True
-    rows = read_rows(out / ROWS_FILE)
-    assert summary["throws_done"] == len(rows) >= 1
+    kept = read_rows(out / ROWS_FILE)
+    assert summary["throws_done"] == len(kept) >= 1
     assert (out / ROWS_FILE).read_bytes().endswith(b"\n")          # whole rows only
 
 
+@pytest.mark.slow
 def test_ray_executor_gives_the_local_rows(cfg: Config, tmp_path: Path) -> None:
     pytest.importorskip("ray")
     spec = CampaignSpec(throws=3, seed=5)
     run_campaign(cfg, spec, tmp_path / "local", workers=1)
     run_campaign(cfg, spec, tmp_path / "ray", executor="ray", workers=2)
-    assert _no_timing(read_rows(tmp_path / "ray" / ROWS_FILE)) == _no_timing(read_rows(tmp_path / "local" / ROWS_FILE))
+    ray_rows, local = read_rows(tmp_path / "ray" / ROWS_FILE), read_rows(tmp_path / "local" / ROWS_FILE)
+    assert _no_timing(ray_rows) == _no_timing(local)
 
 
 # ------------------------------------------------------------------ oracle ---
@@ -203,8 +207,8 @@ def test_rest_to_rest_time_is_bang_bang_to_rest(x0: float, v0: float, a: float) 
 @settings(max_examples=100, deadline=None)
 @given(x0=st.floats(-1.0, 1.0), v0=st.floats(-4.0, 4.0), a=st.floats(2.0, 60.0), cap=st.floats(0.5, 6.0),
        t=st.floats(0.05, 1.2), seed=st.integers(0, 2**31 - 1))
-def test_reach_interval_holds_every_admissible_trajectory(x0: float, v0: float, a: float, cap: float, t: float,
-                                                          seed: int) -> None:
+def test_reach_interval_holds_every_admissible_trajectory(x0: float, v0: float, a: float, cap: float,
+                                                          t: float, seed: int) -> None:
     """Random bang-bang controls within |u| <= a and |v| <= cap (independent Euler integration) end
     inside the interval, and the interval's ends are reached by the push-and-coast controls."""
     v_lo, v_hi = -cap, cap
