@@ -105,7 +105,7 @@ def test_lockstep_transport_flies_the_virtual_bus_run_frame_for_frame(cfg: Confi
     assert a.frame_log == b.frame_log and len(a.frame_log) > 1000
     assert a.series == b.series
     sa, sb = a.summary(), b.summary()
-    for k in ("realtime_factor", "wall_s"):
+    for k in ("realtime_factor", "wall_s", "cpu_s", "realtime_factor_cpu"):   # timings
         sa.pop(k)
         sb.pop(k)
     assert sa == sb

@@ -1,4 +1,4 @@
-"""The same throw, the same answer: a served real-time flight against the lockstep flight (issue 20 §4).
+"""The same throw, the same answer: a served real-time flight against the lockstep flight.
 
 The reported gap (paper, bs: 5 deg settle 190–193 ms served against 166 ms lockstep, 1 deg 286
 against 348) is the firmware's config, not timing: ``agro hil serve`` + ``agro run --config X``
