@@ -25,8 +25,8 @@ import itertools
 import math
 import os
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import can
@@ -47,11 +47,13 @@ from firmware_py.firmware import Firmware
 from firmware_py.rerun import SCENARIO_OVERRIDES_KEY
 from firmware_py.state_machine import State
 from firmware_py.telemetry import Recorder
+from hil.lockstep_bus import LockstepChannel
 from hil.metrics import settle_ms, smoothness
 from hil.rig import FaultyBus, ImuRig, MotorRig, SimPort, fault_window_ns, first_fault_ns
 from hil.scenario import Scenario
 
 _RUN_IDS = itertools.count()
+TRAJECTORY_STEP_MS = 10.0           # HilResult.trajectory_deg: served summaries carry it
 
 
 def unique_channel(prefix: str) -> str:
@@ -107,11 +109,18 @@ class HilResult:
     extra: dict[str, Any] = field(default_factory=dict)
     torque_frames: TorqueFrames | None = None    # which logged frames are torque commands, per protocol
     torque_limit_nm: float = 0.0    # per-axis body-torque limit: the ±25 % band of ``torque_reversals``
+    cpu_s: float = 0.0              # process CPU time of the whole run (set-up included); 0 = not measured
 
     # ------------------------------------------------------------ evaluation ---
     @property
     def realtime_factor(self) -> float:
         return self.sim_s / self.wall_s if self.wall_s > 0 else math.inf
+
+    @property
+    def realtime_factor_cpu(self) -> float | None:
+        """Simulated seconds per CPU second of this process (what one core delivers, whatever the
+        machine's load does to the wall clock); None when not measured."""
+        return self.sim_s / self.cpu_s if self.cpu_s > 0 else None
 
     def _first(self, state: State) -> int | None:
         for k, s in enumerate(self.series.state):
@@ -183,7 +192,30 @@ class HilResult:
             "sim_s": round(self.sim_s, 6),
             "wall_s": round(self.wall_s, 3),
         })
+        if self.cpu_s > 0:
+            cpu_factor = self.realtime_factor_cpu
+            out["cpu_s"] = round(self.cpu_s, 4)
+            out["realtime_factor_cpu"] = round(cpu_factor, 3) if cpu_factor is not None else None
         out.update({k: v for k, v in self.extra.items() if k != "attitude_at_impact_rad"})
+        if self.mode != "lockstep":
+            # a served flight's trajectory travels in its JSON (the serve process holds the series),
+            # so it can be compared with the lockstep flight of the same throw
+            out["trajectory_deg"] = self.trajectory_deg()
+        return out
+
+    def trajectory_deg(self, step_ms: float = TRAJECTORY_STEP_MS) -> list[list[float]]:
+        """[t_ms since control start, roll, pitch, yaw (deg, truth)] every ``step_ms`` from control
+        start to impact (the sample at or after each grid time): the same grid in every mode."""
+        ts, att, _body, _k0 = self.flight_arrays()
+        out: list[list[float]] = []
+        if not ts.size:
+            return out
+        grid = np.arange(0.0, float(ts[-1]) + 1e-12, step_ms * 1e-3)
+        idx = np.minimum(np.searchsorted(ts, grid - 1e-9, side="left"), ts.size - 1)
+        deg = np.degrees(att[idx])
+        for t, a in zip(grid, deg, strict=True):
+            out.append([round(float(t) * 1e3, 3), round(float(a[0]), 4), round(float(a[1]), 4),
+                        round(float(a[2]), 4)])
         return out
 
     def evaluate(self, settle: dict[str, float | None], ctrl_ms: float | None) -> dict[str, Any]:
@@ -311,7 +343,7 @@ class Sniffer:
     ``VirtualBus`` listening on the channel would receive, without the per-frame copy into it.
     """
 
-    def __init__(self, ports: dict[str, SimPort]) -> None:
+    def __init__(self, ports: Mapping[str, SimPort | LockstepChannel]) -> None:
         self.ports = ports
         self.log: list[tuple[int, str, int, bytes]] = []
 
@@ -333,6 +365,10 @@ def _max_sample_age_ms(ages_ns: list[int]) -> float | None:
 RecorderFactory = Callable[[Callable[[], int], Config, str], Recorder]
 
 
+TRANSPORTS = ("lockstep", "virtual")
+LOCKSTEP_TELEMETRY_RING = 16        # loop.telemetry_ring's lower bound
+
+
 def record_scenario_overrides(recorder: FlightRecorder, sc: Scenario, cfg: Config, fw_cfg: Config) -> None:
     """``meta.json`` ``scenario_overrides``: what the scenario's ``[firmware]`` section changed in
     the config the flight was started with, as an overlay (firmware_py.config_overlay), so that
@@ -345,22 +381,46 @@ def record_scenario_overrides(recorder: FlightRecorder, sc: Scenario, cfg: Confi
 
 def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
                  recorder_factory: RecorderFactory | None = None,
-                 progress: Callable[[float], None] | None = None) -> HilResult:
+                 progress: Callable[[float], None] | None = None, transport: str = "lockstep") -> HilResult:
     """Fly one scenario in lockstep.
 
     ``recorder_factory(clock.now_ns, cfg, law)`` builds the flight recorder (``--record``);
-    ``progress(sim_seconds)`` is called every 50 ms of simulated time.
+    ``progress(sim_seconds)`` is called every 50 ms of simulated time. ``transport``: "lockstep"
+    (:class:`hil.lockstep_bus.LockstepBus` nodes, frames stamped with the simulated clock) or
+    "virtual" (the firmware on python-can ``virtual`` buses, the simulator on a :class:`SimPort`);
+    both carry the same frames in the same order (tests/test_lockstep_bus.py).
     """
+    if transport not in TRANSPORTS:
+        raise ValueError(f"transport: expected one of {', '.join(TRANSPORTS)}, found {transport!r}")
+    cpu0 = time.process_time()
     fw_cfg = sc.firmware_config(cfg)
+    if recorder_factory is None and fw_cfg.loop.telemetry_ring > LOCKSTEP_TELEMETRY_RING:
+        # Without a recorder nothing reads the ring, and the lockstep loop drains it after every
+        # cycle anyway (TelemetryPump, no writer thread): it never holds more than one record, so
+        # its size changes nothing but the start-up cost of 8192 CycleRecords (~30 ms a throw).
+        fw_cfg = replace(fw_cfg, loop=replace(fw_cfg.loop, telemetry_ring=LOCKSTEP_TELEMETRY_RING))
     law = make_law(controller, fw_cfg)
+    clock = SimClock(0)
     channels = unique_channels(cfg, "agro-hil")
-    fw_raw = {n: virtual_bus(c) for n, c in channels.items()}
-    # The simulator's side of each channel (drivers + sniffer in one light node, see SimPort);
-    # the firmware keeps real python-can virtual buses.
-    sim_buses = {n: SimPort(channels[n], n) for n in channels}
-    sniff = Sniffer(sim_buses)
     flooding = any(f.kind == "can_flood" for f in sc.faults)
-    flood = {n: virtual_bus(c) for n, c in channels.items()} if flooding else {}
+    sim_buses: dict[str, can.BusABC]
+    if transport == "lockstep":
+        def stamp() -> float:
+            return clock.now_ns() * 1e-9
+
+        chans = {n: LockstepChannel(c) for n, c in channels.items()}
+        fw_raw: dict[str, can.BusABC] = {n: ch.bus(stamp) for n, ch in chans.items()}
+        sim_buses = {n: ch.bus(stamp) for n, ch in chans.items()}
+        sniff = Sniffer(chans)
+        flood: dict[str, can.BusABC] = {n: ch.bus(stamp) for n, ch in chans.items()} if flooding else {}
+    else:
+        fw_raw = {n: virtual_bus(c) for n, c in channels.items()}
+        # The simulator's side of each channel (drivers + sniffer in one light node, see SimPort);
+        # the firmware keeps real python-can virtual buses.
+        ports = {n: SimPort(channels[n], n) for n in channels}
+        sim_buses = dict(ports)
+        sniff = Sniffer(ports)
+        flood = {n: virtual_bus(c) for n, c in channels.items()} if flooding else {}
     fw_buses = {n: FaultyBus(b, n, seed * 1009 + i) for i, (n, b) in enumerate(fw_raw.items())}
     rig = MotorRig(cfg, sc, sim_buses, flood, seed=seed)
     link = MemoryLink(datagrams=not sc.imu.serial)      # serial: a byte stream, frames span chunks
@@ -368,7 +428,6 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
 
     ser = FlightSeries()
     period_ns = round(1e9 / cfg.control.rate_hz)
-    clock = SimClock(0)
     fw_box: list[Firmware] = []
     bus_faults = [(f, *fault_window_ns(sc, f)) for f in sc.faults
                   if f.kind in ("can_drop", "bus_off", "can_datagram")]
@@ -464,4 +523,4 @@ def run_lockstep(cfg: Config, sc: Scenario, controller: str, *, seed: int = 0,
                      frames_received=len(sniff.log), frames_lost=lost, overruns=fw.stats.overruns,
                      wall_s=wall, sim_s=clock.now_ns() * 1e-9, fault_reason=reason, extra=extra,
                      torque_frames=TorqueFrames(cfg.motors),
-                     torque_limit_nm=fw_cfg.robot.body_torque_limit_nm)
+                     torque_limit_nm=fw_cfg.robot.body_torque_limit_nm, cpu_s=time.process_time() - cpu0)

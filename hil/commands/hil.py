@@ -188,6 +188,10 @@ def run_serve(args: argparse.Namespace) -> int:
     finally:
         server.close()
     summary = combined_summary(throws)
+    # the firmware flies its own config: a scenario setting it lacks changes the flight (a served
+    # paper throw with the config's 150 rad/s wheel-speed guard settles 5 deg ~25 ms later than the
+    # scenario's own lockstep flight, docs/hil-serve.md), so the JSON says so too
+    summary["firmware_overrides_not_applied"] = notes
     if args.record:
         from pathlib import Path
 
@@ -353,7 +357,9 @@ def format_summary(s: dict[str, Any]) -> str:
                  + f" N·m   peak wheel speed {s.get('peak_wheel_speed_rad_s', 0.0):.0f} rad/s")
     lines += smoothness_lines(s)
     lines.append(f"  CAN frames sent {s['frames_sent']}  lost {s['frames_lost']}   overruns "
-                 f"{s['overruns']}   realtime factor {s['realtime_factor']:.2f}x")
+                 f"{s['overruns']}   realtime factor {s['realtime_factor']:.2f}x"
+                 + (f" (wall), {s['realtime_factor_cpu']:.2f}x per core (sim_s / cpu_s)"
+                    if s.get("realtime_factor_cpu") else ""))
     return "\n".join(lines)
 
 
