@@ -23,10 +23,23 @@ import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, TypeVar
 
+from pydantic import BeforeValidator, Field
+
+from drivers import busload
 from drivers.protocols import shared_bus_conflict
-from drivers.specs import BusConfig, CanConfig, ImuConfig, LogConfig, MotorConfig
+from drivers.schema import STRICT, flag, integer, items, num, table, text, validate
+from drivers.specs import (
+    MAX_TORQUE_NM,
+    PROTOCOLS,  # noqa: F401  (re-exported: callers import the specs from here)
+    ROLES,
+    BusConfig,  # noqa: F401
+    CanConfig,
+    ImuConfig,
+    LogConfig,
+    MotorConfig,
+)
 from firmware_py.errors import ConfigError
 from firmware_py.feedback import conditioning_of_spread
 
@@ -37,11 +50,10 @@ DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.
 
 LAW_NAMES = ("pd", "fl", "bs", "abs", "mintime", "sbs")
 ARITHMETICS = ("float", "fixed")
-PROTOCOLS = ("odrive", "mit")
+_T = TypeVar("_T")
 
 # Magnitudes no robot has: a value outside these ranges is a typo (a missing decimal point, a unit
-# mix-up), refused with the range named.
-MAX_TORQUE_NM = 1e4                  # any torque limit, N·m
+# mix-up), refused with the range named. Every key's own range is on its field below (drivers/schema.py).
 INERTIA_RANGE_KGM2 = (1e-4, 1e3)     # body and wheel inertias, kg·m²
 MAX_ADAPT_GAIN = 1e6                 # backstepping gamma and sigma (both > 0)
 MIN_TORQUE_CONSTANT_NM_PER_A = 1e-6
@@ -51,113 +63,27 @@ GEAR_RATIO_RANGE = (1e-3, 1e3)
 # Below 100 Hz the discretised laws diverge (the gains are continuous-time); above 10 kHz no
 # CAN bus carries the command frames.
 RATE_HZ_RANGE = (100.0, 10000.0)
+# Feedback gains (1/s, 1/s²): below 1 the law does nothing within a fall (a 1e-300 gain left 22° at
+# impact); above 1e6 no discretisation at 10 kHz is stable.
+GAIN_RANGE = (1.0, 1e6)
 # pymavlink's mavlink_connection schemes; anything else with a ':' would be taken for a serial device.
 MAVLINK_URL_SCHEMES = ("udp", "udpin", "udpout", "udpbcast", "mcast", "tcp", "tcpin")
-ROLES = ("hub", "steer")
 HEARTBEAT_PERIODS_MIN = 2.5    # can.heartbeat_timeout_ms >= this many periods of can.heartbeat_rate_hz
+# a nominal steering whose allocator conditioning is below this is singular (no roll or pitch authority),
+# whatever robot.min_allocation_conditioning says
+SINGULAR_CONDITIONING = 1e-3
+MAX_CPUS = 1024                # CPU_SETSIZE of sched_setaffinity
 
 
-# ---------------------------------------------------------------- readers ---
-class _Table:
-    """A TOML table with its dotted path, so every error can name the key."""
-
-    def __init__(self, data: Mapping[str, Any], path: str, source: str) -> None:
-        self.data = data
-        self.path = path
-        self.source = source
-        self.used: set[str] = set()
-
-    def _key(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
-
-    def fail(self, key: str, expected: str, found: object) -> ConfigError:
-        return ConfigError(f"{self.source}: {self._key(key)}: expected {expected}, found {found!r}")
-
-    def _raw(self, key: str, default: Any) -> Any:
-        self.used.add(key)
-        if key in self.data:
-            return self.data[key]
-        if default is _REQUIRED:
-            raise ConfigError(f"{self.source}: {self._key(key)}: missing required key")
-        return default
-
-    def table(self, key: str, required: bool = True) -> _Table:
-        raw = self._raw(key, _REQUIRED if required else {})
-        if not isinstance(raw, Mapping):
-            raise self.fail(key, "a table", raw)
-        return _Table(raw, self._key(key), self.source)
-
-    def tables(self, key: str) -> list[_Table]:
-        raw = self._raw(key, _REQUIRED)
-        if not isinstance(raw, list) or not all(isinstance(t, Mapping) for t in raw):
-            raise self.fail(key, "an array of tables ([[...]])", raw)
-        return [_Table(t, f"{self._key(key)}[{i}]", self.source) for i, t in enumerate(raw)]
-
-    def number(self, key: str, default: Any = None, lo: float | None = None, hi: float | None = None,
-               lo_open: bool = False) -> float:
-        raw = self._raw(key, _REQUIRED if default is None else default)
-        return _check_number(raw, lambda e, v: self.fail(key, e, v), lo, hi, lo_open)
-
-    def integer(self, key: str, default: Any = None, lo: int | None = None, hi: int | None = None) -> int:
-        raw = self._raw(key, _REQUIRED if default is None else default)
-        if isinstance(raw, bool) or not isinstance(raw, int):
-            raise self.fail(key, "an integer", raw)
-        if (lo is not None and raw < lo) or (hi is not None and raw > hi):
-            raise self.fail(key, f"an integer in [{lo}, {hi}]", raw)
-        return raw
-
-    def boolean(self, key: str, default: Any = None) -> bool:
-        raw = self._raw(key, _REQUIRED if default is None else default)
-        if not isinstance(raw, bool):
-            raise self.fail(key, "true or false", raw)
-        return raw
-
-    def string(self, key: str, default: Any = None, choices: Sequence[str] | None = None) -> str:
-        raw = self._raw(key, _REQUIRED if default is None else default)
-        if not isinstance(raw, str):
-            raise self.fail(key, "a string", raw)
-        if choices is not None and raw not in choices:
-            raise self.fail(key, "one of " + ", ".join(repr(c) for c in choices), raw)
-        return raw
-
-    def vector(self, key: str, n: int, default: Any = None, lo: float | None = None,
-               hi: float | None = None, lo_open: bool = False) -> tuple[float, ...]:
-        raw = self._raw(key, _REQUIRED if default is None else default)
-        if not isinstance(raw, list) or len(raw) != n:
-            raise self.fail(key, f"a list of {n} numbers", raw)
-        return tuple(
-            _check_number(v, lambda e, x, i=i: self.fail(f"{key}[{i}]", e, x), lo, hi, lo_open)
-            for i, v in enumerate(raw)
-        )
-
-    def int_list(self, key: str, default: Any = None) -> tuple[int, ...]:
-        raw = self._raw(key, _REQUIRED if default is None else default)
-        if not isinstance(raw, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in raw):
-            raise self.fail(key, "a list of integers", raw)
-        return tuple(raw)
-
-    def reject_unknown(self) -> None:
-        """A typo'd key must not silently fall back to a default."""
-        unknown = sorted(set(self.data) - self.used)
-        if unknown:
-            raise ConfigError(f"{self.source}: {self._key(unknown[0])}: unknown key "
-                              f"(known: {', '.join(sorted(self.used))})")
+def _gain(doc: str, default: float | None = None) -> Any:
+    return num(GAIN_RANGE[0], GAIN_RANGE[1], doc, default=default)
 
 
-_REQUIRED = object()
+def _adapt(doc: str, default: float | None = None) -> Any:
+    return num(1e-6, MAX_ADAPT_GAIN, doc, default=default)
 
 
-def _check_number(raw: Any, fail: Any, lo: float | None, hi: float | None, lo_open: bool) -> float:
-    if isinstance(raw, bool) or not isinstance(raw, int | float):
-        raise fail("a number", raw)
-    value = float(raw)
-    if not math.isfinite(value):
-        raise fail("a finite number", raw)
-    if lo is not None and (value <= lo if lo_open else value < lo):
-        raise fail(f"a number {'>' if lo_open else '>='} {lo:g}", raw)
-    if hi is not None and value > hi:
-        raise fail(f"a number <= {hi:g}", raw)
-    return value
+_Inertia = tuple[Annotated[float, num(INERTIA_RANGE_KGM2[0], INERTIA_RANGE_KGM2[1], "kg·m²")], ...]
 
 
 # ------------------------------------------------------------ dataclasses ---
@@ -165,40 +91,75 @@ def _check_number(raw: Any, fail: Any, lo: float | None, hi: float | None, lo_op
 class RobotParams:
     """Rigid-body and actuator parameters (paper Sec. II and V)."""
 
-    steer_deg: tuple[float, ...]      # (δ1, δ2)
-    J_B_kgm2: tuple[float, ...]       # body inertia about x, y, z
-    J_W_kgm2: tuple[float, ...]       # one wheel's inertia about its x, y (spin), z
-    J_mW_kgm2: tuple[float, ...]      # inertia reflected by the wheel masses
-    body_torque_limit_nm: float
-    hub_torque_limit_nm: float
-    steer_torque_limit_nm: float
-    wheel_speed_limit_rad_s: float
-    steer_min_deg: float
-    steer_max_deg: float
-    steer_slew_deg_s: float
+    __pydantic_config__ = STRICT
+
+    steer_deg: Annotated[tuple[Annotated[float, num(-180.0, 180.0, "deg")], ...],
+                         items(2, 2, "nominal steering angles (δ1, δ2)")]
+    J_B_kgm2: Annotated[_Inertia, items(3, 3, "body inertia about x, y, z")]
+    J_W_kgm2: Annotated[_Inertia, items(3, 3, "one wheel's inertia about its x, y (spin), z")]
+    J_mW_kgm2: Annotated[tuple[Annotated[float, num(0.0, INERTIA_RANGE_KGM2[1], "kg·m²")], ...],
+                         items(3, 3, "inertia reflected by the wheel masses")]
+    body_torque_limit_nm: Annotated[float, num(0.0, MAX_TORQUE_NM, "per body axis", lo_open=True)]
+    hub_torque_limit_nm: Annotated[float, num(0.0, MAX_TORQUE_NM, "per hub actuator", lo_open=True)]
+    steer_torque_limit_nm: Annotated[float, num(0.0, MAX_TORQUE_NM, "per steering actuator", lo_open=True)]
+    # below 1 rad/s the hub wheels cannot store momentum: the law would do nothing
+    wheel_speed_limit_rad_s: Annotated[float, num(1.0, 1e4, "hub wheel speed limit")]
+    steer_min_deg: Annotated[float, num(-180.0, 180.0, "steering joint lower limit", default=-90.0)]
+    steer_max_deg: Annotated[float, num(-180.0, 180.0, "steering joint upper limit", default=90.0)]
+    steer_slew_deg_s: Annotated[float, num(0.0, 1e5, "steering slew rate", default=360.0, lo_open=True)]
     # measured steering angles whose allocator conditioning (firmware_py/feedback.py) is below this
     # refuse arming / fault in flight
-    min_allocation_conditioning: float = 0.1
+    min_allocation_conditioning: Annotated[float, num(0.0, 0.99, "measured steering conditioned worse "
+                                                      "than this: no arming, FAULT in flight",
+                                                      default=0.1)] = 0.1
 
 
 @dataclass(frozen=True)
 class PDGains:
     """u = J1 ⊙ (k_d ė1 + k_p e1) (+ FL terms)."""
 
-    kp: float
-    kd: float
+    __pydantic_config__ = STRICT
+
+    kp: Annotated[float, num(GAIN_RANGE[0], 1e7, "1/s²")]
+    kd: Annotated[float, num(0.0, 1e4, "1/s")]
 
 
 @dataclass(frozen=True)
 class BacksteppingGains:
     """Gains of the (adaptive) backstepping law, scalar times identity (paper Sec. IV)."""
 
-    k1: float
-    k2: float
-    gamma: float
-    lambda_: float
-    sigma: float
-    l_hat_limit_rad_s2: float = 50.0
+    __pydantic_config__ = STRICT
+
+    k1: Annotated[float, _gain("attitude error gain, 1/s")]
+    k2: Annotated[float, _gain("rate error gain, 1/s")]
+    gamma: Annotated[float, _adapt("adaptation weight")]
+    lambda_: Annotated[float, num(1e-6, 1e6, "adaptation gain", default=None), Field(alias="lambda")]
+    sigma: Annotated[float, _adapt("adaptation leakage")]
+    l_hat_limit_rad_s2: Annotated[float, num(0.0, 1e4, "anti-windup bound on |L_hat|", default=50.0,
+                                             lo_open=True)] = 50.0
+
+
+@dataclass(frozen=True)
+class MintimeGains(BacksteppingGains):
+    """[control.mintime]'s backstepping gains (flat in the table); defaults: the Sec. V.A gains."""
+
+    k1: Annotated[float, _gain("attitude error gain, 1/s", 20.0)] = 20.0
+    k2: Annotated[float, _gain("rate error gain, 1/s", 1800.0)] = 1800.0
+    gamma: Annotated[float, _adapt("adaptation weight", 1.0)] = 1.0
+    lambda_: Annotated[float, num(1e-6, 1e6, "adaptation gain", default=1.0), Field(alias="lambda")] = 1.0
+    sigma: Annotated[float, _adapt("adaptation leakage", 1.0)] = 1.0
+
+
+_GAIN_KEYS = ("k1", "k2", "gamma", "lambda", "sigma", "l_hat_limit_rad_s2")
+
+
+def _nest_gains(raw: Any) -> Any:
+    """[control.mintime] keeps its gains flat: nest them as ``gains`` for the dataclass."""
+    if not isinstance(raw, Mapping):
+        return raw
+    out = {k: v for k, v in raw.items() if k not in _GAIN_KEYS}
+    out["gains"] = {k: raw[k] for k in _GAIN_KEYS if k in raw}
+    return out
 
 
 @dataclass(frozen=True)
@@ -211,12 +172,19 @@ class MintimeConfig:
     ``robot.wheel_speed_limit_rad_s`` (bang-coast-bang instead of bang-bang).
     """
 
-    gains: BacksteppingGains
-    adaptive: bool = False
-    accel_fraction: float = 0.85
-    replan_deg: float = 2.0
-    replan_rad_s: float = 0.5
-    limit_wheel_speed: bool = False
+    __pydantic_config__ = STRICT
+
+    gains: Annotated[MintimeGains, table("backstepping feedback gains (flat in the table)")] = field(
+        default_factory=MintimeGains)
+    adaptive: Annotated[bool, flag("also adapt L_hat, clamped as in abs", default=False)] = False
+    accel_fraction: Annotated[float, num(0.0, 1.0, "share of body_torque_limit_nm / J1 the plan uses",
+                                         default=0.85, lo_open=True)] = 0.85
+    replan_deg: Annotated[float, num(0.0, 180.0, "replan when |x - x_d| exceeds this", default=2.0,
+                                     lo_open=True)] = 2.0
+    replan_rad_s: Annotated[float, num(0.0, 100.0, "replan when |xdot - xdot_d| exceeds this", default=0.5,
+                                       lo_open=True)] = 0.5
+    limit_wheel_speed: Annotated[bool, flag("bang-coast-bang so hub wheels stay below "
+                                            "wheel_speed_limit_rad_s", default=False)] = False
 
 
 STEERING_MODES = ("fixed", "reconfig")
@@ -231,32 +199,31 @@ class SteeringConfig:
     ``choose``: "release" (once, at the first AIRBORNE cycle, only when |Ω| < ``max_rate_rad_s``)
     or "continuous" (every cycle while the roll/pitch error exceeds ``min_error_deg``)."""
 
-    mode: str = "fixed"
-    choose: str = "release"
-    spread_min_deg: float = 20.0
-    spread_max_deg: float = 160.0
-    limit_margin_deg: float = 3.0
-    bandwidth_rad_s: float = 40.0
-    damping: float = 1.0
-    module_inertia_kgm2: float = 0.02
-    torque_share: float = 0.75
-    max_rate_rad_s: float = 0.5
-    min_error_deg: float = 2.0
-    hysteresis: float = 0.02
+    __pydantic_config__ = STRICT
 
-
-@dataclass(frozen=True)
-class EstimatorConfig:
-    """[control.estimator]: the filter's noise model, latency and actuator lag."""
-
-    kind: str = "none"                   # none | kalman
-    attitude_noise_deg: float = 0.05     # σ_θ of the ATTITUDE angles
-    rate_noise_rad_s: float = 0.005      # σ_ω of the body rates
-    accel_noise_rad_s2: float = 3.0      # σ_a: unmodelled acceleration (inertia error, disturbance)
-    bias_walk_rad_s: float = 0.01        # σ_b: rate-bias random walk per √s
-    latency_ms: float = 2.0              # IMU sample age when the loop reads it
-    lag_ms: float = 2.0                  # actuator first-order lag
-    kinematics: str = "euler"            # euler: [φ̇, θ̇, ψ̇] = W(φ, θ) Ω | paper: ẋ = Ω (the paper's model)
+    mode: Annotated[str, text("fixed: joints get only the yaw torque | reconfig: also move the spread",
+                              choices=STEERING_MODES, default="fixed")] = "fixed"
+    choose: Annotated[str, text("release: once at the first AIRBORNE cycle | continuous: every cycle",
+                                choices=STEERING_CHOICES, default="release")] = "release"
+    spread_min_deg: Annotated[float, num(0.0, 180.0, "smallest spread d1 - d2", default=20.0,
+                                         lo_open=True)] = 20.0
+    spread_max_deg: Annotated[float, num(0.0, 179.0, "largest spread d1 - d2", default=160.0,
+                                         lo_open=True)] = 160.0
+    limit_margin_deg: Annotated[float, num(0.0, 45.0, "commanded angles stay this far inside the joint "
+                                           "limits", default=3.0)] = 3.0
+    bandwidth_rad_s: Annotated[float, num(0.0, 500.0, "spread tracking natural frequency", default=40.0,
+                                          lo_open=True)] = 40.0
+    damping: Annotated[float, num(0.1, 5.0, "spread tracking damping", default=1.0)] = 1.0
+    module_inertia_kgm2: Annotated[float, num(0.0, 1.0, "one module about its steering axis", default=0.02,
+                                              lo_open=True)] = 0.02
+    torque_share: Annotated[float, num(0.0, 1.0, "share of the joint torque limit for the spread",
+                                       default=0.75, lo_open=True)] = 0.75
+    max_rate_rad_s: Annotated[float, num(0.0, 100.0, "release: choose only when |rate| is below this",
+                                         default=0.5)] = 0.5
+    min_error_deg: Annotated[float, num(0.0, 180.0, "continuous: re-choose while the error exceeds this",
+                                        default=2.0)] = 2.0
+    hysteresis: Annotated[float, num(0.0, 1.0, "move only if the authority grows by more than this share",
+                                     default=0.02)] = 0.02
 
 
 ESTIMATOR_KINDS = ("none", "kalman")
@@ -264,30 +231,62 @@ ESTIMATOR_KINEMATICS = ("euler", "paper")
 
 
 @dataclass(frozen=True)
+class EstimatorConfig:
+    """[control.estimator]: the filter's noise model, latency and actuator lag."""
+
+    __pydantic_config__ = STRICT
+
+    # the noise figures are squared in the filter: bounded so a typo cannot overflow it
+    kind: Annotated[str, text("kalman | none (raw samples)", choices=ESTIMATOR_KINDS,
+                              default="none")] = "none"
+    attitude_noise_deg: Annotated[float, num(1e-6, 10.0, "σ_θ of the ATTITUDE angles",
+                                             default=0.05)] = 0.05
+    rate_noise_rad_s: Annotated[float, num(1e-6, 10.0, "σ_ω of the body rates", default=0.005)] = 0.005
+    accel_noise_rad_s2: Annotated[float, num(1e-6, 1e4, "σ_a: unmodelled acceleration",
+                                             default=3.0)] = 3.0
+    bias_walk_rad_s: Annotated[float, num(0.0, 10.0, "σ_b: rate-bias random walk per √s",
+                                          default=0.01)] = 0.01
+    latency_ms: Annotated[float, num(0.0, 50.0, "IMU sample age when the loop reads it", default=2.0)] = 2.0
+    lag_ms: Annotated[float, num(0.0, 100.0, "actuator first-order lag", default=2.0)] = 2.0
+    kinematics: Annotated[str, text("euler: W(φ, θ) Ω | paper: ẋ = Ω", choices=ESTIMATOR_KINEMATICS,
+                                    default="euler")] = "euler"
+
+
+@dataclass(frozen=True)
 class SmoothGains:
     """[control.sbs]: saturation-aware backstepping (firmware_py/control/smooth.py)."""
 
-    k1: float = 25.0              # slope of the virtual rate command at zero error (1/s)
-    k2: float = 80.0              # rate-error gain (1/s)
-    accel_fraction: float = 0.8   # the virtual command decelerates at this share of limit / J1
-    gamma: float = 1.0
-    lambda_: float = 1.0
+    __pydantic_config__ = STRICT
+
+    k1: Annotated[float, _gain("slope of the virtual rate command at zero error, 1/s", 25.0)] = 25.0
+    k2: Annotated[float, _gain("rate-error gain, 1/s", 80.0)] = 80.0
+    accel_fraction: Annotated[float, num(0.0, 1.0, "the virtual command decelerates at this share of "
+                                         "limit / J1", default=0.8, lo_open=True)] = 0.8
+    gamma: Annotated[float, _adapt("adaptation weight", 1.0)] = 1.0
+    lambda_: Annotated[float, num(1e-6, 1e6, "adaptation gain", default=1.0), Field(alias="lambda")] = 1.0
 
 
 @dataclass(frozen=True)
 class ControlConfig:
-    law: str
-    arithmetic: str
-    rate_hz: float
-    pd: PDGains
-    bs: BacksteppingGains
-    abs: BacksteppingGains
-    mintime: MintimeConfig = field(default_factory=lambda: MintimeConfig(BacksteppingGains(
-        k1=20.0, k2=1800.0, gamma=1.0, lambda_=1.0, sigma=1.0)))
-    steering: SteeringConfig = field(default_factory=SteeringConfig)
-    body_box: bool = True   # per-axis clamp ±robot.body_torque_limit_nm before allocation
-    sbs: SmoothGains = field(default_factory=SmoothGains)
-    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    __pydantic_config__ = STRICT
+
+    law: Annotated[str, text("control law (docs/control.md)", choices=LAW_NAMES)]
+    arithmetic: Annotated[str, text("float or fixed-point law", choices=ARITHMETICS, default="float")]
+    rate_hz: Annotated[float, num(RATE_HZ_RANGE[0], RATE_HZ_RANGE[1], "control rate", default=1000.0)]
+    pd: Annotated[PDGains, table("PD and PD+FL gains")]
+    bs: Annotated[BacksteppingGains, table("backstepping gains (paper Sec. V.A)")]
+    abs: Annotated[BacksteppingGains, table("adaptive backstepping gains (paper Sec. V.B)")]
+    mintime: Annotated[MintimeConfig, table("minimum-time feedforward + backstepping"),
+                       BeforeValidator(_nest_gains)] = field(
+        default_factory=lambda: MintimeConfig(MintimeGains()))
+    steering: Annotated[SteeringConfig, table("steering reconfiguration in flight")] = field(
+        default_factory=SteeringConfig)
+    body_box: Annotated[bool, flag("per-axis clamp ±robot.body_torque_limit_nm before allocation",
+                                   default=True)] = True
+    sbs: Annotated[SmoothGains, table("saturation-aware backstepping")] = field(
+        default_factory=SmoothGains)
+    estimator: Annotated[EstimatorConfig, table("attitude/rate Kalman filter")] = field(
+        default_factory=EstimatorConfig)
 
     @property
     def period_s(self) -> float:
@@ -296,34 +295,53 @@ class ControlConfig:
 
 @dataclass(frozen=True)
 class LoopConfig:
-    sched_priority: int
-    cpu_affinity: tuple[int, ...]
-    spin_us: int
-    overrun_fault_count: int
-    telemetry_ring: int
-    imu_trigger: bool = False       # step on each new IMU sample; the period is the watchdog
-    imu_trigger_poll_us: int = 20   # IMU poll interval while waiting where it cannot block
+    __pydantic_config__ = STRICT
+
+    sched_priority: Annotated[int, integer(0, 99, "SCHED_FIFO priority when permitted (0 = don't ask)",
+                                           default=80)]
+    cpu_affinity: Annotated[tuple[Annotated[int, integer(0, MAX_CPUS - 1, "CPU")], ...],
+                            items(0, MAX_CPUS, "pin the loop thread to these CPUs; [] = leave as is",
+                                  default=())]
+    spin_us: Annotated[int, integer(0, 100000, "sleep until this long before the deadline, then spin",
+                                    default=200)]
+    # more consecutive misses than this is no protection at all
+    overrun_fault_count: Annotated[int, integer(1, 1000, "this many consecutive missed deadlines -> FAULT",
+                                                default=10)]
+    # preallocated: each record costs ~1 kB in the loop's ring and the flight recorder's
+    telemetry_ring: Annotated[int, integer(16, 65536, "preallocated telemetry records between loop and "
+                                           "writer thread", default=8192)]
+    imu_trigger: Annotated[bool, flag("step on each new IMU sample; the period is the watchdog",
+                                      default=False)] = False
+    imu_trigger_poll_us: Annotated[int, integer(1, 100000, "IMU poll interval where it cannot block",
+                                                default=20)] = 20
 
 
 @dataclass(frozen=True)
 class StateMachineConfig:
-    freefall_accel_g: float
-    freefall_hold_ms: float
-    impact_accel_g: float
-    airborne_timeout_s: float
-    arm_on_start: bool
+    __pydantic_config__ = STRICT
+
+    freefall_accel_g: Annotated[float, num(0.0, 1.0, "|accel| below this ...", default=0.3, lo_open=True)]
+    freefall_hold_ms: Annotated[float, num(0.0, 1000.0, "... for this long -> AIRBORNE", default=30.0)]
+    impact_accel_g: Annotated[float, num(1.0, 100.0, "|accel| above this while AIRBORNE -> LANDED",
+                                         default=3.0, lo_open=True)]
+    airborne_timeout_s: Annotated[float, num(0.0, 60.0, "AIRBORNE this long without impact -> LANDED",
+                                             default=3.0, lo_open=True)]
+    arm_on_start: Annotated[bool, flag("start ARMED instead of IDLE", default=False)]
 
 
 @dataclass(frozen=True)
 class Config:
-    robot: RobotParams
-    control: ControlConfig
-    loop: LoopConfig
-    imu: ImuConfig
-    can: CanConfig
-    motors: tuple[MotorConfig, ...]
-    state_machine: StateMachineConfig
-    log: LogConfig
+    __pydantic_config__ = STRICT
+
+    robot: Annotated[RobotParams, table("rigid body and actuator limits")]
+    control: Annotated[ControlConfig, table("law, rate, gains")]
+    loop: Annotated[LoopConfig, table("real-time loop", default_factory=lambda: _defaults(LoopConfig))]
+    imu: Annotated[ImuConfig, table("MAVLink IMU link")]
+    can: Annotated[CanConfig, table("CAN buses")]
+    motors: Annotated[tuple[MotorConfig, ...], items(1, 64, "[[motor]] tables", alias="motor")]
+    state_machine: Annotated[StateMachineConfig, table("flight phases",
+                                                       default_factory=lambda: _defaults(StateMachineConfig))]
+    log: Annotated[LogConfig, table("flight recorder", default_factory=lambda: _defaults(LogConfig))]
     source: str = field(default="<defaults>", compare=False)
 
     def motors_by_role(self, role: str) -> tuple[MotorConfig, ...]:
@@ -335,270 +353,94 @@ class Config:
         return config_snapshot(self)
 
 
+def _defaults(cls: type[_T]) -> _T:
+    """An optional table's value when the TOML has none: every key at its declared default."""
+    return validate(cls, {}, "<defaults>")
+
+
 # ---------------------------------------------------------------- parsing ---
-def _robot(t: _Table) -> RobotParams:
-    r = RobotParams(
-        steer_deg=t.vector("steer_deg", 2, lo=-180.0, hi=180.0),
-        J_B_kgm2=t.vector("J_B_kgm2", 3, lo=INERTIA_RANGE_KGM2[0], hi=INERTIA_RANGE_KGM2[1]),
-        J_W_kgm2=t.vector("J_W_kgm2", 3, lo=INERTIA_RANGE_KGM2[0], hi=INERTIA_RANGE_KGM2[1]),
-        J_mW_kgm2=t.vector("J_mW_kgm2", 3, lo=0.0, hi=INERTIA_RANGE_KGM2[1]),
-        body_torque_limit_nm=t.number("body_torque_limit_nm", lo=0.0, lo_open=True, hi=MAX_TORQUE_NM),
-        hub_torque_limit_nm=t.number("hub_torque_limit_nm", lo=0.0, lo_open=True, hi=MAX_TORQUE_NM),
-        steer_torque_limit_nm=t.number("steer_torque_limit_nm", lo=0.0, lo_open=True, hi=MAX_TORQUE_NM),
-        wheel_speed_limit_rad_s=t.number("wheel_speed_limit_rad_s", lo=0.0, lo_open=True),
-        steer_min_deg=t.number("steer_min_deg", default=-90.0, lo=-180.0, hi=180.0),
-        steer_max_deg=t.number("steer_max_deg", default=90.0, lo=-180.0, hi=180.0),
-        steer_slew_deg_s=t.number("steer_slew_deg_s", default=360.0, lo=0.0, lo_open=True),
-        min_allocation_conditioning=t.number("min_allocation_conditioning", default=0.1, lo=0.0, hi=0.99),
-    )
+def _fail(source: str, key: str, expected: str, found: object) -> ConfigError:
+    return ConfigError(f"{source}: {key}: expected {expected}, found {found!r}")
+
+
+def _cross_checks(cfg: Config, source: str) -> None:
+    """The rules between keys (each key's own range is checked by the schema)."""
+    r = cfg.robot
     if r.steer_min_deg >= r.steer_max_deg:
-        raise t.fail("steer_min_deg", f"a number < steer_max_deg = {r.steer_max_deg:g}", r.steer_min_deg)
+        raise _fail(source, "robot.steer_min_deg", f"a number < steer_max_deg = {r.steer_max_deg:g}",
+                    r.steer_min_deg)
     for i, d in enumerate(r.steer_deg):
         if not r.steer_min_deg <= d <= r.steer_max_deg:
-            raise t.fail(f"steer_deg[{i}]", f"a number in [steer_min_deg, steer_max_deg] = "
-                         f"[{r.steer_min_deg:g}, {r.steer_max_deg:g}]", d)
+            raise _fail(source, f"robot.steer_deg[{i}]", f"a number in [steer_min_deg, steer_max_deg] = "
+                        f"[{r.steer_min_deg:g}, {r.steer_max_deg:g}]", d)
     k = conditioning_of_spread(r.steer_deg[0] - r.steer_deg[1])
+    if k < SINGULAR_CONDITIONING:
+        raise _fail(source, "robot.steer_deg", f"a steering whose allocation conditioning is >= "
+                    f"{SINGULAR_CONDITIONING:g} (this one, {k:.2g}, leaves no roll/pitch authority)",
+                    list(r.steer_deg))
     if k < r.min_allocation_conditioning:
-        raise t.fail("min_allocation_conditioning", f"a floor <= {k:.4f}, the allocation conditioning of "
-                     f"steer_deg = [{r.steer_deg[0]:g}, {r.steer_deg[1]:g}]", r.min_allocation_conditioning)
-    t.reject_unknown()
-    return r
-
-
-def _bs_gains(t: _Table) -> BacksteppingGains:
-    g = BacksteppingGains(
-        k1=t.number("k1", lo=0.0, lo_open=True),
-        k2=t.number("k2", lo=0.0, lo_open=True),
-        gamma=t.number("gamma", lo=0.0, lo_open=True, hi=MAX_ADAPT_GAIN),
-        lambda_=t.number("lambda", lo=0.0, lo_open=True),
-        sigma=t.number("sigma", lo=0.0, lo_open=True, hi=MAX_ADAPT_GAIN),
-        l_hat_limit_rad_s2=t.number("l_hat_limit_rad_s2", default=50.0, lo=0.0, lo_open=True),
-    )
-    t.reject_unknown()
-    return g
-
-
-def _mintime(t: _Table) -> MintimeConfig:
-    """[control.mintime]: optional table; every key has a default (the backstepping gains of Sec. V.A)."""
-    m = MintimeConfig(
-        gains=BacksteppingGains(
-            k1=t.number("k1", default=20.0, lo=0.0, lo_open=True),
-            k2=t.number("k2", default=1800.0, lo=0.0, lo_open=True),
-            gamma=t.number("gamma", default=1.0, lo=0.0, lo_open=True, hi=MAX_ADAPT_GAIN),
-            lambda_=t.number("lambda", default=1.0, lo=0.0, lo_open=True),
-            sigma=t.number("sigma", default=1.0, lo=0.0, lo_open=True, hi=MAX_ADAPT_GAIN),
-            l_hat_limit_rad_s2=t.number("l_hat_limit_rad_s2", default=50.0, lo=0.0, lo_open=True),
-        ),
-        adaptive=t.boolean("adaptive", default=False),
-        accel_fraction=t.number("accel_fraction", default=0.85, lo=0.0, lo_open=True, hi=1.0),
-        replan_deg=t.number("replan_deg", default=2.0, lo=0.0, lo_open=True),
-        replan_rad_s=t.number("replan_rad_s", default=0.5, lo=0.0, lo_open=True),
-        limit_wheel_speed=t.boolean("limit_wheel_speed", default=False),
-    )
-    t.reject_unknown()
-    return m
-
-
-def _control(t: _Table) -> ControlConfig:
-    pd_t = t.table("pd")
-    pd = PDGains(kp=pd_t.number("kp", lo=0.0, lo_open=True), kd=pd_t.number("kd", lo=0.0))
-    pd_t.reject_unknown()
-    c = ControlConfig(
-        law=t.string("law", choices=LAW_NAMES),
-        arithmetic=t.string("arithmetic", default="float", choices=ARITHMETICS),
-        rate_hz=t.number("rate_hz", default=1000.0, lo=RATE_HZ_RANGE[0], hi=RATE_HZ_RANGE[1]),
-        pd=pd,
-        bs=_bs_gains(t.table("bs")),
-        abs=_bs_gains(t.table("abs")),
-        mintime=_mintime(t.table("mintime", required=False)),
-        steering=_steering(t.table("steering", required=False)),
-        body_box=t.boolean("body_box", default=True),
-        sbs=_sbs(t.table("sbs", required=False)),
-        estimator=_estimator(t.table("estimator", required=False)),
-    )
-    t.reject_unknown()
-    return c
-
-
-def _sbs(t: _Table) -> SmoothGains:
-    """[control.sbs]: optional table; every key has a default."""
-    d = SmoothGains()
-    g = SmoothGains(
-        k1=t.number("k1", default=d.k1, lo=0.0, lo_open=True),
-        k2=t.number("k2", default=d.k2, lo=0.0, lo_open=True),
-        accel_fraction=t.number("accel_fraction", default=d.accel_fraction, lo=0.0, lo_open=True, hi=1.0),
-        gamma=t.number("gamma", default=d.gamma, lo=0.0, lo_open=True),
-        lambda_=t.number("lambda", default=d.lambda_, lo=0.0, lo_open=True),
-    )
-    t.reject_unknown()
-    return g
-
-
-def _estimator(t: _Table) -> EstimatorConfig:
-    """[control.estimator]: optional table; every key has a default (kind "none": raw samples)."""
-    d = EstimatorConfig()
-    e = EstimatorConfig(
-        kind=t.string("kind", default=d.kind, choices=ESTIMATOR_KINDS),
-        attitude_noise_deg=t.number("attitude_noise_deg", default=d.attitude_noise_deg, lo=0.0, lo_open=True),
-        rate_noise_rad_s=t.number("rate_noise_rad_s", default=d.rate_noise_rad_s, lo=0.0, lo_open=True),
-        accel_noise_rad_s2=t.number("accel_noise_rad_s2", default=d.accel_noise_rad_s2, lo=0.0, lo_open=True),
-        bias_walk_rad_s=t.number("bias_walk_rad_s", default=d.bias_walk_rad_s, lo=0.0),
-        latency_ms=t.number("latency_ms", default=d.latency_ms, lo=0.0, hi=50.0),
-        lag_ms=t.number("lag_ms", default=d.lag_ms, lo=0.0, hi=100.0),
-        kinematics=t.string("kinematics", default=d.kinematics, choices=ESTIMATOR_KINEMATICS),
-    )
-    t.reject_unknown()
-    return e
-
-
-def _steering(t: _Table) -> SteeringConfig:
-    """[control.steering]: optional table; every key has a default (mode "fixed")."""
-    c = SteeringConfig(
-        mode=t.string("mode", default="fixed", choices=STEERING_MODES),
-        choose=t.string("choose", default="release", choices=STEERING_CHOICES),
-        spread_min_deg=t.number("spread_min_deg", default=20.0, lo=0.0, lo_open=True, hi=180.0),
-        spread_max_deg=t.number("spread_max_deg", default=160.0, lo=0.0, lo_open=True, hi=179.0),
-        limit_margin_deg=t.number("limit_margin_deg", default=3.0, lo=0.0, hi=45.0),
-        bandwidth_rad_s=t.number("bandwidth_rad_s", default=40.0, lo=0.0, lo_open=True, hi=500.0),
-        damping=t.number("damping", default=1.0, lo=0.1, hi=5.0),
-        module_inertia_kgm2=t.number("module_inertia_kgm2", default=0.02, lo=0.0, lo_open=True, hi=1.0),
-        torque_share=t.number("torque_share", default=0.75, lo=0.0, lo_open=True, hi=1.0),
-        max_rate_rad_s=t.number("max_rate_rad_s", default=0.5, lo=0.0),
-        min_error_deg=t.number("min_error_deg", default=2.0, lo=0.0),
-        hysteresis=t.number("hysteresis", default=0.02, lo=0.0, hi=1.0),
-    )
-    if c.spread_min_deg >= c.spread_max_deg:
-        raise t.fail("spread_min_deg", f"a number < spread_max_deg = {c.spread_max_deg:g}", c.spread_min_deg)
-    t.reject_unknown()
-    return c
-
-
-def _loop(t: _Table) -> LoopConfig:
-    c = LoopConfig(
-        sched_priority=t.integer("sched_priority", default=80, lo=0, hi=99),
-        cpu_affinity=t.int_list("cpu_affinity", default=[]),
-        spin_us=t.integer("spin_us", default=200, lo=0, hi=100000),
-        overrun_fault_count=t.integer("overrun_fault_count", default=10, lo=1),
-        telemetry_ring=t.integer("telemetry_ring", default=8192, lo=16),
-        imu_trigger=t.boolean("imu_trigger", default=False),
-        imu_trigger_poll_us=t.integer("imu_trigger_poll_us", default=20, lo=1, hi=100000),
-    )
-    t.reject_unknown()
-    return c
-
-
-def _imu(t: _Table) -> ImuConfig:
-    key = t.string("signing_key_hex", default="")
-    if key and (len(key) != 64 or any(ch not in "0123456789abcdefABCDEF" for ch in key)):
-        raise t.fail("signing_key_hex", "64 hex characters (32 bytes) or an empty string", key)
-    url = t.string("url")
-    check_mavlink_url(t, "url", url)
-    c = ImuConfig(
-        url=url,
-        source_system=t.integer("source_system", default=255, lo=1, hi=255),
-        attitude_rate_hz=t.number("attitude_rate_hz", default=1000.0, lo=0.0, lo_open=True, hi=10000.0),
-        accel_rate_hz=t.number("accel_rate_hz", default=1000.0, lo=0.0, lo_open=True, hi=10000.0),
-        max_age_ms=t.number("max_age_ms", default=5.0, lo=0.0, lo_open=True),
-        max_rate_rad_s=t.number("max_rate_rad_s", default=35.0, lo=0.0, lo_open=True),
-        max_angle_deg=t.number("max_angle_deg", default=180.0, lo=0.0, lo_open=True, hi=360.0),
-        seq_gap_fault=t.integer("seq_gap_fault", default=20, lo=1),
-        seq_gap_window=t.integer("seq_gap_window", default=100, lo=1),
-        signing_key_hex=key,
-        serial_baud=t.integer("serial_baud", default=921600, lo=9600),
-        autopilot_system=t.integer("autopilot_system", default=0, lo=0, hi=255),
-        autopilot_component=t.integer("autopilot_component", default=0, lo=0, hi=255),
-        command_systems=tuple(t.int_list("command_systems", default=[])),
-    )
-    for sysid in c.command_systems:
-        if not 1 <= sysid <= 255:
-            raise t.fail("command_systems", "system ids 1..255", sysid)
-    t.reject_unknown()
-    return c
-
-
-def _can(t: _Table) -> CanConfig:
-    buses = []
-    for bt in t.tables("bus"):
-        uri = bt.string("uri")
-        if ":" not in uri:
-            raise bt.fail("uri", "'interface:channel' (e.g. 'socketcan:can0', 'virtual:agro')", uri)
-        buses.append(BusConfig(name=bt.string("name"), uri=uri,
-                               bitrate=bt.integer("bitrate", default=1000000, lo=10000, hi=8000000)))
-        bt.reject_unknown()
-    names = [b.name for b in buses]
-    if len(set(names)) != len(names):
-        raise t.fail("bus", "unique bus names", names)
-    feedback_hz = t.number("feedback_rate_hz", default=100.0, lo=0.0, lo_open=True, hi=1000.0)
-    c = CanConfig(
-        load_ceiling_pct=t.number("load_ceiling_pct", default=70.0, lo=1.0, hi=100.0),
-        feedback_rate_hz=feedback_hz,
-        heartbeat_timeout_ms=t.number("heartbeat_timeout_ms", default=50.0, lo=0.0, lo_open=True),
-        buses=tuple(buses),
-        heartbeat_rate_hz=t.number("heartbeat_rate_hz", default=feedback_hz, lo=0.0, lo_open=True, hi=1000.0),
-    )
+        raise _fail(source, "robot.min_allocation_conditioning", f"a floor <= {k:.4f}, the allocation "
+                    f"conditioning of steer_deg = [{r.steer_deg[0]:g}, {r.steer_deg[1]:g}]",
+                    r.min_allocation_conditioning)
+    st = cfg.control.steering
+    if st.spread_min_deg >= st.spread_max_deg:
+        raise _fail(source, "control.steering.spread_min_deg",
+                    f"a number < spread_max_deg = {st.spread_max_deg:g}", st.spread_min_deg)
+    imu = cfg.imu
+    check_mavlink_url(source, "imu.url", imu.url)
+    if imu.seq_gap_fault > imu.seq_gap_window:
+        raise _fail(source, "imu.seq_gap_fault", f"at most imu.seq_gap_window = {imu.seq_gap_window} "
+                    "(more losses than the window holds can never fault)", imu.seq_gap_fault)
+    c = cfg.can
     # a timeout must cover at least HEARTBEAT_PERIODS_MIN periods: one late or lost heartbeat is not a fault
     min_ms = HEARTBEAT_PERIODS_MIN * 1e3 / c.heartbeat_rate_hz
     if c.heartbeat_timeout_ms < min_ms:
-        raise t.fail("heartbeat_timeout_ms", f"at least {HEARTBEAT_PERIODS_MIN:g} heartbeat periods = "
-                     f"{min_ms:g} ms at can.heartbeat_rate_hz = {c.heartbeat_rate_hz:g}",
-                     c.heartbeat_timeout_ms)
-    t.reject_unknown()
-    return c
+        raise _fail(source, "can.heartbeat_timeout_ms", f"at least {HEARTBEAT_PERIODS_MIN:g} heartbeat "
+                    f"periods = {min_ms:g} ms at can.heartbeat_rate_hz = {c.heartbeat_rate_hz:g}",
+                    c.heartbeat_timeout_ms)
+    names = [b.name for b in c.buses]
+    if len(set(names)) != len(names):
+        raise _fail(source, "can.bus", "unique bus names", names)
+    _check_motors(cfg, source)
+    if st.mode == "reconfig":
+        for key in ("spread_min_deg", "spread_max_deg"):
+            spread = getattr(st, key)
+            if conditioning_of_spread(spread) < cfg.robot.min_allocation_conditioning:
+                floor = cfg.robot.min_allocation_conditioning
+                raise ConfigError(f"{source}: control.steering.{key}: expected a spread whose allocation "
+                                  f"conditioning {conditioning_of_spread(spread):.4f} is >= "
+                                  f"robot.min_allocation_conditioning = {floor:g}, found {spread!r}")
 
 
-def _motors(tables: list[_Table], can: CanConfig) -> tuple[MotorConfig, ...]:
-    motors = []
-    bus_names = {b.name for b in can.buses}
-    for mt in tables:
-        m = MotorConfig(
-            name=mt.string("name"),
-            role=mt.string("role", choices=ROLES),
-            index=mt.integer("index", lo=1, hi=4),
-            bus=mt.string("bus", choices=sorted(bus_names)),
-            protocol=mt.string("protocol", default="odrive", choices=PROTOCOLS),
-            node_id=mt.integer("node_id", lo=0, hi=63),
-            sign=mt.integer("sign", default=1, lo=-1, hi=1),
-            gear_ratio=mt.number("gear_ratio", default=1.0, lo=GEAR_RATIO_RANGE[0], hi=GEAR_RATIO_RANGE[1]),
-            torque_constant_nm_per_a=mt.number("torque_constant_nm_per_a", default=0.083,
-                                               lo=MIN_TORQUE_CONSTANT_NM_PER_A),
-            torque_limit_nm=mt.number("torque_limit_nm", lo=0.0, lo_open=True, hi=MAX_TORQUE_NM),
-            mit_p_max_rad=mt.number("mit_p_max_rad", default=12.5, lo=0.0, lo_open=True),
-            mit_v_max_rad_s=mt.number("mit_v_max_rad_s", default=50.0, lo=0.0, lo_open=True),
-            mit_t_max_nm=mt.number("mit_t_max_nm", default=18.0, lo=0.0, lo_open=True, hi=MAX_TORQUE_NM),
-        )
-        if m.sign == 0:
-            raise mt.fail("sign", "1 or -1", 0)
-        mt.reject_unknown()
-        motors.append(m)
+def _check_motors(cfg: Config, source: str) -> None:
+    motors = cfg.motors
+    bus_names = sorted(b.name for b in cfg.can.buses)
+    first: dict[str, int] = {}
+    for i, m in enumerate(motors):
+        if m.bus not in bus_names:
+            raise _fail(source, f"motor[{i}].bus", "one of " + ", ".join(repr(b) for b in bus_names), m.bus)
+        # Two [[motor]] tables with one name: telemetry, logs and replay could not tell them apart.
+        if m.name in first:
+            raise _fail(source, f"motor[{i}].name", f"a motor name not used before (motor[{first[m.name]}] "
+                        f"is already named {m.name!r})", m.name)
+        first[m.name] = i
     for role in ROLES:
         idx = sorted(m.index for m in motors if m.role == role)
         if idx != [1, 2, 3, 4]:
-            raise ConfigError(f"{tables[0].source if tables else ''}: motor: expected one {role!r} motor "
-                              f"for each index 1..4, found indices {idx}")
-    _check_unique_motor_names(tables, motors)
+            raise ConfigError(f"{source}: motor: expected one {role!r} motor for each index 1..4, "
+                              f"found indices {idx}")
     seen: dict[tuple[str, int], str] = {}
     for m in motors:
         if (m.bus, m.node_id) in seen:
-            raise ConfigError(f"motor {m.name!r}: node_id {m.node_id} on bus {m.bus!r} is already used by "
-                              f"{seen[(m.bus, m.node_id)]!r}")
+            raise ConfigError(f"{source}: motor {m.name!r}: node_id {m.node_id} on bus {m.bus!r} is already "
+                              f"used by {seen[(m.bus, m.node_id)]!r}")
         seen[(m.bus, m.node_id)] = m.name
-    conflict = shared_bus_conflict(motors)
+    conflict = shared_bus_conflict(list(motors))
     if conflict:
-        raise ConfigError(f"{tables[0].source if tables else ''}: {conflict}")
-    return tuple(motors)
+        raise ConfigError(f"{source}: {conflict}")
 
 
-def _check_unique_motor_names(tables: list[_Table], motors: list[MotorConfig]) -> None:
-    """Two [[motor]] tables with one name: telemetry, logs and replay could not tell them apart."""
-    first: dict[str, int] = {}
-    for i, m in enumerate(motors):
-        if m.name in first:
-            raise tables[i].fail("name", f"a motor name not used before (motor[{first[m.name]}] is "
-                                 f"already named {m.name!r})", m.name)
-        first[m.name] = i
-
-
-def check_mavlink_url(t: _Table, key: str, url: str) -> None:
+def check_mavlink_url(source: str, key: str, url: str) -> None:
     """``imu.url`` must be something pymavlink's ``mavlink_connection`` opens as meant:
     ``udpin:HOST:PORT`` (udp, udpin, udpout, udpbcast, mcast, tcp, tcpin) or a serial device
     path (``/dev/ttyUSB0`` or ``/dev/ttyUSB0,921600``, ``COM3``). Any other ``scheme:`` would be
@@ -608,64 +450,36 @@ def check_mavlink_url(t: _Table, key: str, url: str) -> None:
     device = url.split(",", 1)[0]
     if url.startswith("/") or (device.upper().startswith("COM") and device[3:].isdigit()):
         if "," in url and not url.split(",", 1)[1].isdigit():
-            raise t.fail(key, "a serial device with an integer baud rate after the comma", url)
+            raise _fail(source, key, "a serial device with an integer baud rate after the comma", url)
         return
     scheme, sep, rest = url.partition(":")
     if not sep or scheme.lower() not in MAVLINK_URL_SCHEMES or rest.startswith("//"):
-        raise t.fail(key, expected, url)
+        raise _fail(source, key, expected, url)
     _host, sep, port = rest.rpartition(":")
     if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise t.fail(key, f"'{scheme}:HOST:PORT' with a port in [0, 65535]", url)
-
-
-def _state_machine(t: _Table) -> StateMachineConfig:
-    c = StateMachineConfig(
-        freefall_accel_g=t.number("freefall_accel_g", default=0.3, lo=0.0, lo_open=True, hi=1.0),
-        freefall_hold_ms=t.number("freefall_hold_ms", default=30.0, lo=0.0),
-        impact_accel_g=t.number("impact_accel_g", default=3.0, lo=1.0, lo_open=True),
-        airborne_timeout_s=t.number("airborne_timeout_s", default=3.0, lo=0.0, lo_open=True),
-        arm_on_start=t.boolean("arm_on_start", default=False),
-    )
-    t.reject_unknown()
-    return c
-
-
-def _log(t: _Table) -> LogConfig:
-    c = LogConfig(
-        dir=t.string("dir", default="flights"),
-        max_flight_bytes=t.integer("max_flight_bytes", default=200_000_000, lo=1_000_000),
-        keep_flights=t.integer("keep_flights", default=20, lo=1),
-    )
-    t.reject_unknown()
-    return c
+        raise _fail(source, key, f"'{scheme}:HOST:PORT' with a port in [0, 65535]", url)
 
 
 def parse_config(data: Mapping[str, Any], source: str = "<config>") -> Config:
-    """Validate a parsed TOML document; raise :class:`ConfigError` naming the first bad key."""
-    root = _Table(data, "", source)
-    can = _can(root.table("can"))
-    cfg = Config(
-        robot=_robot(root.table("robot")),
-        control=_control(root.table("control")),
-        loop=_loop(root.table("loop", required=False)),
-        imu=_imu(root.table("imu")),
-        can=can,
-        motors=_motors(root.tables("motor"), can),
-        state_machine=_state_machine(root.table("state_machine", required=False)),
-        log=_log(root.table("log", required=False)),
-        source=source,
-    )
-    root.reject_unknown()
-    st = cfg.control.steering
-    if st.mode == "reconfig":
-        for key in ("spread_min_deg", "spread_max_deg"):
-            spread = getattr(st, key)
-            if conditioning_of_spread(spread) < cfg.robot.min_allocation_conditioning:
-                floor = cfg.robot.min_allocation_conditioning
-                raise ConfigError(f"{source}: control.steering.{key}: expected a spread whose allocation "
-                                  f"conditioning {conditioning_of_spread(spread):.4f} is >= "
-                                  f"robot.min_allocation_conditioning = {floor:g}, found {spread!r}")
+    """Validate a parsed TOML document (or a ``meta.json`` config) against the schema, then the
+    cross-key rules; raise :class:`ConfigError` naming the first bad key."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{source}: expected a table of config sections, found {type(data).__name__}")
+    cfg = validate(Config, data, source)
+    cfg = dataclasses.replace(cfg, source=source)
+    _cross_checks(cfg, source)
     return cfg
+
+
+def refusals(cfg: Config) -> list[str]:
+    """Everything beyond the schema that ``agro check-config`` refuses and ``agro run`` must refuse
+    too: the bus-load ceiling, limits the drivers cannot honour (:func:`drivers.busload.check`)."""
+    return busload.check(cfg)
+
+
+def refusal(cfg: Config, errors: Sequence[str]) -> ConfigError:
+    """The one line check-config and run print for ``errors``."""
+    return ConfigError(f"{cfg.source}: " + "; ".join(errors))
 
 
 _KEY_RENAMES = {"lambda_": "lambda", "buses": "bus", "motors": "motor"}

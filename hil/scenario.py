@@ -53,10 +53,13 @@ firmware's bus (its ``recv`` raises, as python-can's udp_multicast backend does 
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
-from firmware_py.config import STEERING_CHOICES, STEERING_MODES, Config, _Table, read_toml
+from firmware_py.config import STEERING_CHOICES, STEERING_MODES, Config, read_toml
 from firmware_py.errors import ConfigError
 from hil.metrics import SETTLE_THRESHOLDS_DEG
 from hil.robot import RobotFeatures, Throw
@@ -68,6 +71,109 @@ FAULT_KINDS = ("imu_dropout", "imu_nan", "imu_latency", "heartbeat_loss", "drive
 _MOTOR_FAULTS = ("heartbeat_loss", "driver_error")
 _BUS_FAULTS = ("can_drop", "can_flood", "bus_off", "can_datagram")
 _RATE_FAULTS = ("can_flood", "can_datagram")
+
+
+# ------------------------------------------------- the scenario reader ---
+class _Table:
+    """A TOML table with its dotted path, so every error can name the key."""
+
+    def __init__(self, data: Mapping[str, Any], path: str, source: str) -> None:
+        self.data = data
+        self.path = path
+        self.source = source
+        self.used: set[str] = set()
+
+    def _key(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path else key
+
+    def fail(self, key: str, expected: str, found: object) -> ConfigError:
+        return ConfigError(f"{self.source}: {self._key(key)}: expected {expected}, found {found!r}")
+
+    def _raw(self, key: str, default: Any) -> Any:
+        self.used.add(key)
+        if key in self.data:
+            return self.data[key]
+        if default is _REQUIRED:
+            raise ConfigError(f"{self.source}: {self._key(key)}: missing required key")
+        return default
+
+    def table(self, key: str, required: bool = True) -> _Table:
+        raw = self._raw(key, _REQUIRED if required else {})
+        if not isinstance(raw, Mapping):
+            raise self.fail(key, "a table", raw)
+        return _Table(raw, self._key(key), self.source)
+
+    def tables(self, key: str) -> list[_Table]:
+        raw = self._raw(key, _REQUIRED)
+        if not isinstance(raw, list) or not all(isinstance(t, Mapping) for t in raw):
+            raise self.fail(key, "an array of tables ([[...]])", raw)
+        return [_Table(t, f"{self._key(key)}[{i}]", self.source) for i, t in enumerate(raw)]
+
+    def number(self, key: str, default: Any = None, lo: float | None = None, hi: float | None = None,
+               lo_open: bool = False) -> float:
+        raw = self._raw(key, _REQUIRED if default is None else default)
+        return _check_number(raw, lambda e, v: self.fail(key, e, v), lo, hi, lo_open)
+
+    def integer(self, key: str, default: Any = None, lo: int | None = None, hi: int | None = None) -> int:
+        raw = self._raw(key, _REQUIRED if default is None else default)
+        if isinstance(raw, bool) or not isinstance(raw, int):
+            raise self.fail(key, "an integer", raw)
+        if (lo is not None and raw < lo) or (hi is not None and raw > hi):
+            raise self.fail(key, f"an integer in [{lo}, {hi}]", raw)
+        return raw
+
+    def boolean(self, key: str, default: Any = None) -> bool:
+        raw = self._raw(key, _REQUIRED if default is None else default)
+        if not isinstance(raw, bool):
+            raise self.fail(key, "true or false", raw)
+        return raw
+
+    def string(self, key: str, default: Any = None, choices: Sequence[str] | None = None) -> str:
+        raw = self._raw(key, _REQUIRED if default is None else default)
+        if not isinstance(raw, str):
+            raise self.fail(key, "a string", raw)
+        if choices is not None and raw not in choices:
+            raise self.fail(key, "one of " + ", ".join(repr(c) for c in choices), raw)
+        return raw
+
+    def vector(self, key: str, n: int, default: Any = None, lo: float | None = None,
+               hi: float | None = None, lo_open: bool = False) -> tuple[float, ...]:
+        raw = self._raw(key, _REQUIRED if default is None else default)
+        if not isinstance(raw, list) or len(raw) != n:
+            raise self.fail(key, f"a list of {n} numbers", raw)
+        return tuple(
+            _check_number(v, lambda e, x, i=i: self.fail(f"{key}[{i}]", e, x), lo, hi, lo_open)
+            for i, v in enumerate(raw)
+        )
+
+    def int_list(self, key: str, default: Any = None) -> tuple[int, ...]:
+        raw = self._raw(key, _REQUIRED if default is None else default)
+        if not isinstance(raw, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in raw):
+            raise self.fail(key, "a list of integers", raw)
+        return tuple(raw)
+
+    def reject_unknown(self) -> None:
+        """A typo'd key must not silently fall back to a default."""
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise ConfigError(f"{self.source}: {self._key(unknown[0])}: unknown key "
+                              f"(known: {', '.join(sorted(self.used))})")
+
+
+_REQUIRED = object()
+
+
+def _check_number(raw: Any, fail: Any, lo: float | None, hi: float | None, lo_open: bool) -> float:
+    if isinstance(raw, bool) or not isinstance(raw, int | float):
+        raise fail("a number", raw)
+    value = float(raw)
+    if not math.isfinite(value):
+        raise fail("a finite number", raw)
+    if lo is not None and (value <= lo if lo_open else value < lo):
+        raise fail(f"a number {'>' if lo_open else '>='} {lo:g}", raw)
+    if hi is not None and value > hi:
+        raise fail(f"a number <= {hi:g}", raw)
+    return value
 
 
 @dataclass(frozen=True)

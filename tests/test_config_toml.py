@@ -14,6 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drivers.schema import NAME_PATTERN
 from firmware_py.config import (
     ARITHMETICS,
     LAW_NAMES,
@@ -58,6 +59,11 @@ def _set(doc: Any, path: Path_, value: Any) -> None:
     _get(doc, path[:-1])[path[-1]] = value
 
 
+# names as the schema allows them (no comma, '=', whitespace: they would break the status line,
+# --skip-nodes and --bus-map)
+NAMES = st.from_regex(NAME_PATTERN, fullmatch=True)
+
+
 def _parses(raw: dict[str, Any]) -> bool:
     try:
         parse_config(raw)
@@ -96,10 +102,10 @@ def valid_configs(draw: Callable[..., Any]) -> dict[str, Any]:
     raw = copy.deepcopy(BASE)
     # Counts and names: 1..3 buses, the eight motors spread over them in any order, new names.
     n_bus = draw(st.integers(1, 3))
-    bus_names = draw(st.lists(st.text(min_size=1, max_size=8), min_size=n_bus, max_size=n_bus, unique=True))
+    bus_names = draw(st.lists(NAMES, min_size=n_bus, max_size=n_bus, unique=True))
     raw["can"]["bus"] = [{"name": name, "uri": f"virtual:{name}", "bitrate": 1_000_000} for name in bus_names]
     motors = draw(st.permutations(raw["motor"]))
-    names = draw(st.lists(st.text(min_size=1, max_size=10), min_size=len(motors), max_size=len(motors),
+    names = draw(st.lists(NAMES, min_size=len(motors), max_size=len(motors),
                           unique=True))
     node_ids = draw(st.lists(st.integers(0, 63), min_size=len(motors), max_size=len(motors), unique=True))
     for m, name, node in zip(motors, names, node_ids, strict=True):
