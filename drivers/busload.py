@@ -201,6 +201,30 @@ def _shared_multicast_ports(cfg: LoadInputs) -> list[str]:
     return errors
 
 
+def _shared_wires(cfg: LoadInputs, ceiling: float) -> list[str]:
+    """Two [[can.bus]] tables with one uri (``socketcan:can0`` twice) are one wire: their loads add up,
+    and one bit rate must serve both."""
+    errors = []
+    loads = can_loads(cfg)
+    for uri in dict.fromkeys(bl.uri for bl in loads):
+        on_wire = [bl for bl in loads if bl.uri == uri]
+        if len(on_wire) < 2:
+            continue
+        names = ", ".join(repr(bl.bus) for bl in on_wire)
+        rates = sorted({bl.bitrate for bl in on_wire})
+        if len(rates) > 1:
+            errors.append(f"CAN buses {names} share {uri} but differ in bitrate {rates}: one wire has one "
+                          "bit rate")
+            continue
+        bits = sum(bl.bits_per_s for bl in on_wire)
+        pct = 100.0 * bits / rates[0]
+        if pct > ceiling:
+            errors.append(f"CAN buses {names} share {uri}: together worst-case load {pct:.1f} % "
+                          f"({bits / 1000:.1f} kbit/s of {rates[0] / 1000:g}) exceeds "
+                          f"can.load_ceiling_pct = {ceiling:g} %")
+    return errors
+
+
 def check(cfg: LoadInputs) -> list[str]:
     """One line per problem: a bad bus uri, two udp_multicast buses on one port, a bus or UART above
     the ceiling, limits the drivers cannot honour."""
@@ -219,6 +243,7 @@ def check(cfg: LoadInputs) -> list[str]:
             errors.append(f"CAN bus {bl.bus!r} ({bl.uri}): worst-case load {bl.load_pct:.1f} % "
                           f"({bl.bits_per_s / 1000:.1f} kbit/s of {bl.bitrate / 1000:g}) exceeds "
                           f"can.load_ceiling_pct = {ceiling:g} %")
+    errors.extend(_shared_wires(cfg, ceiling))
     link = mavlink_load(cfg.imu)
     if link.load_pct is not None and link.load_pct > ceiling:
         errors.append(f"MAVLink serial link {link.url!r}: load {link.load_pct:.1f} % of {link.baud} baud "

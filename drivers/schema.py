@@ -49,11 +49,11 @@ DERIVED = "(derived)"     # KeySpec.default of a key whose default is computed (
 
 
 def num(lo: float, hi: float, doc: str, *, default: float | None = None, lo_open: bool = False,
-        hi_open: bool = False, unit: str = "") -> Any:
+        hi_open: bool = False) -> Any:
     """A float key in [lo, hi] ((lo, ...] when ``lo_open``); ``default`` None: required."""
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
         raise ValueError(f"a key's range must be finite and non-empty, found [{lo}, {hi}]")
-    bounds: dict[str, float] = {"gt" if lo_open else "ge": lo, "lt" if hi_open else "le": hi}
+    bounds: dict[str, Any] = {"gt" if lo_open else "ge": lo, "lt" if hi_open else "le": hi}
     return _field(doc, default, strict=True, **bounds)
 
 
@@ -217,7 +217,7 @@ def keys(cls: type, prefix: str = "") -> tuple[KeySpec, ...]:
             item_tp, item_info = _unwrap(typing.get_args(base)[0])
             if dataclasses.is_dataclass(item_tp):
                 out.append(KeySpec(path, "tables", **common))
-                out.extend(keys(item_tp, f"{path}[]"))
+                out.extend(keys(typing.cast(type, item_tp), f"{path}[]"))
             else:
                 item = _bounds(item_info)
                 out.append(KeySpec(path, _kind(item_tp) + "s", **{**common, **item,
@@ -252,11 +252,14 @@ def _adapter(cls: type) -> TypeAdapter[Any]:
 def validate(cls: type[_T], data: Mapping[str, Any], source: str) -> _T:
     """``data`` as a ``cls`` instance, or a :class:`ConfigError` naming the first bad key."""
     try:
-        return typing.cast(_T, _adapter(cls).validate_python(data))
+        return typing.cast(_T, _adapter(typing.cast(type, cls)).validate_python(data))
     except ValidationError as exc:
         raise ConfigError(_one_line(cls, exc, source)) from None
     except RecursionError:
         raise ConfigError(f"{source}: nested too deeply (expected a config document)") from None
+
+
+_BOUND_OPS = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}
 
 
 def _one_line(cls: type, exc: ValidationError, source: str) -> str:
@@ -281,6 +284,10 @@ def _one_line(cls: type, exc: ValidationError, source: str) -> str:
     expected = spec.expected() if spec is not None else err["msg"]
     if spec is not None and spec.kind in ("numbers", "integers") and pattern.endswith("[]"):
         expected = spec._scalar()
+    bound = err.get("ctx") or {}
+    if spec is not None and spec.kind.startswith("number") and kind in _BOUND_OPS:
+        # the bound it broke, as the hand-written checks said it ("a number <= 0.99")
+        expected = f"a number {_BOUND_OPS[kind]} {_g(next(iter(bound.values()), None))}"
     if isinstance(value, float) and not math.isfinite(value):
         expected = expected.replace("a number", "a finite number", 1)
     return f"{source}: {dotted}: expected {expected}, found {value!r}"

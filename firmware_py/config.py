@@ -20,14 +20,13 @@ import dataclasses
 import math
 import re
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 from pydantic import BeforeValidator, Field
 
-from drivers import busload
 from drivers.protocols import shared_bus_conflict
 from drivers.schema import STRICT, flag, integer, items, num, table, text, validate
 from drivers.specs import (
@@ -103,7 +102,8 @@ class RobotParams:
     hub_torque_limit_nm: Annotated[float, num(0.0, MAX_TORQUE_NM, "per hub actuator", lo_open=True)]
     steer_torque_limit_nm: Annotated[float, num(0.0, MAX_TORQUE_NM, "per steering actuator", lo_open=True)]
     # below 1 rad/s the hub wheels cannot store momentum: the law would do nothing
-    wheel_speed_limit_rad_s: Annotated[float, num(1.0, 1e4, "hub wheel speed limit")]
+    wheel_speed_limit_rad_s: Annotated[float, num(1.0, 1e6, "hub wheel speed limit (1e6: none, the "
+                                                  "paper's model)")]
     steer_min_deg: Annotated[float, num(-180.0, 180.0, "steering joint lower limit", default=-90.0)]
     steer_max_deg: Annotated[float, num(-180.0, 180.0, "steering joint upper limit", default=90.0)]
     steer_slew_deg_s: Annotated[float, num(0.0, 1e5, "steering slew rate", default=360.0, lo_open=True)]
@@ -429,12 +429,17 @@ def _check_motors(cfg: Config, source: str) -> None:
         if idx != [1, 2, 3, 4]:
             raise ConfigError(f"{source}: motor: expected one {role!r} motor for each index 1..4, "
                               f"found indices {idx}")
-    seen: dict[tuple[str, int], str] = {}
+    # two [[can.bus]] with one uri are one wire: node ids must be unique on the wire
+    wire = {b.name: b.uri for b in cfg.can.buses}
+    seen: dict[tuple[str, int], tuple[str, str]] = {}
     for m in motors:
-        if (m.bus, m.node_id) in seen:
+        key = (wire[m.bus], m.node_id)
+        if key in seen:
+            other, other_bus = seen[key]
+            same = "" if other_bus == m.bus else f" on bus {other_bus!r}, the same wire {wire[m.bus]}"
             raise ConfigError(f"{source}: motor {m.name!r}: node_id {m.node_id} on bus {m.bus!r} is already "
-                              f"used by {seen[(m.bus, m.node_id)]!r}")
-        seen[(m.bus, m.node_id)] = m.name
+                              f"used by {other!r}{same}")
+        seen[key] = (m.name, m.bus)
     conflict = shared_bus_conflict(list(motors))
     if conflict:
         raise ConfigError(f"{source}: {conflict}")
@@ -471,17 +476,6 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> Config:
     return cfg
 
 
-def refusals(cfg: Config) -> list[str]:
-    """Everything beyond the schema that ``agro check-config`` refuses and ``agro run`` must refuse
-    too: the bus-load ceiling, limits the drivers cannot honour (:func:`drivers.busload.check`)."""
-    return busload.check(cfg)
-
-
-def refusal(cfg: Config, errors: Sequence[str]) -> ConfigError:
-    """The one line check-config and run print for ``errors``."""
-    return ConfigError(f"{cfg.source}: " + "; ".join(errors))
-
-
 _KEY_RENAMES = {"lambda_": "lambda", "buses": "bus", "motors": "motor"}
 
 
@@ -500,6 +494,12 @@ def _to_toml(value: Any) -> Any:
     if isinstance(value, tuple | list):
         return [_to_toml(v) for v in value]
     return value
+
+
+def revalidated(cfg: Config) -> Config:
+    """``cfg`` (built with ``dataclasses.replace``, e.g. a scenario's overrides) checked against the
+    schema and the cross-key rules again: a ConfigError naming the key when it no longer passes."""
+    return parse_config(_to_toml(cfg), source=cfg.source)
 
 
 def config_snapshot(cfg: Config) -> dict[str, Any] | None:
@@ -602,6 +602,9 @@ def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {_name_duplicate_key(exc, text)}") from exc
+    except RecursionError:          # tomllib recurses once per nested array / inline table
+        raise ConfigError(f"{p}: not valid {what}: arrays or tables nested too deeply "
+                          f"(expected at most a few levels)") from None
 
 
 def decode_utf8(raw: bytes, source: str) -> str:

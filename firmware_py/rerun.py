@@ -51,6 +51,7 @@ from firmware_py.errors import LogFormatError
 from firmware_py.replay import _start_ns, fault_name, flight_config, state_name, state_of
 from firmware_py.state_machine import State
 from firmware_py.telemetry import CycleRecord
+from firmware_py.validate import checked
 
 _NEVER = NEVER_NS
 
@@ -370,9 +371,12 @@ def rerun_flight(log: FlightLog, config: Config | None = None, law: str | None =
     notes = [str(i) for i in cfg_issues]
     if cfg is None:
         if fallback_config is None:
-            raise LogFormatError(f"{log.path}: no usable config snapshot in meta.json; pass --config FILE")
+            why = f" ({cfg_issues[0].message})" if cfg_issues else ""
+            raise LogFormatError(f"{log.path}: no usable config snapshot in meta.json{why}; "
+                                 "pass --config FILE")
         cfg = fallback_config
         notes.append(f"using config {cfg.source}")
+    checked(cfg, build=False)       # what check-config and run refuse beyond the schema (bus load, limits)
     recorded_law = log.meta.get("law") if isinstance(log.meta.get("law"), str) else None
     law_name = law or (recorded_law if config is None else None) or cfg.control.law
     if law is None and config is not None and recorded_law is not None and recorded_law != law_name:

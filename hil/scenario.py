@@ -59,7 +59,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from firmware_py.config import STEERING_CHOICES, STEERING_MODES, Config, read_toml
+from firmware_py.config import STEERING_CHOICES, STEERING_MODES, Config, read_toml, revalidated
 from firmware_py.errors import ConfigError
 from hil.metrics import SETTLE_THRESHOLDS_DEG
 from hil.robot import RobotFeatures, Throw
@@ -280,7 +280,7 @@ class Scenario:
             cfg = replace(cfg, can=replace(
                 cfg.can, heartbeat_rate_hz=self.firmware_heartbeat_rate_hz or cfg.can.heartbeat_rate_hz,
                 heartbeat_timeout_ms=self.firmware_heartbeat_timeout_ms or cfg.can.heartbeat_timeout_ms))
-        return cfg
+        return revalidated(cfg)         # an override is held to the config's schema too
 
     @property
     def run_s(self) -> float:

@@ -5,7 +5,7 @@ everything ``agro run`` builds — the law of ``control.law`` (fixed-point: its 
 check), the drivers on stand-in buses that are never opened, the MAVLink IMU (not opened), the
 allocator, limits and state machine — so "OK" means ``agro run`` will start with this file.
 Prints the worst-case load of each CAN bus and of the MAVLink link (:mod:`drivers.busload`) and
-exits 2 with one line per problem (a build refusal, a bus above ``can.load_ceiling_pct`` or
+exits 2 with one line naming every problem (a build refusal, a bus above ``can.load_ceiling_pct`` or
 another check of :func:`drivers.busload.check`). Exit 0 when the config is fine.
 """
 
@@ -14,51 +14,12 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-import can
-
 from drivers import busload
-from firmware_py.commands.common import add_config_arg, config_from, print_json
-from firmware_py.config import Config
-from firmware_py.errors import AgroError, BusError, ConfigError
+from firmware_py.commands.common import add_config_arg, print_json
+from firmware_py.config import Config, load_config
+from firmware_py.validate import UnopenedBus, build_errors, refusal, refusals
 
-
-class UnopenedBus(can.BusABC):
-    """Stands in for a configured bus while the drivers are built; it is never opened and refuses
-    every frame, so building a driver on it proves the config without touching the wire."""
-
-    def __init__(self, name: str) -> None:
-        super().__init__(channel=name)
-        self.channel_info = f"unopened {name}"
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        raise BusError(f"bus {self.channel_info!r} is not opened (check-config)")
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return None, False
-
-
-def build_errors(cfg: Config) -> list[str]:
-    """Build what ``agro run`` builds (law, drivers on :class:`UnopenedBus`, IMU, allocator,
-    limits, state machine); one line per refusal (empty: ``agro run`` accepts this config)."""
-    from firmware_py.assembly import build_firmware
-    from firmware_py.clock import MonotonicClock
-    from firmware_py.control import make_law
-
-    try:
-        law = make_law(cfg.control.law, cfg)
-    except (AgroError, ValueError) as exc:
-        return [f"control.law = {cfg.control.law!r} (arithmetic {cfg.control.arithmetic!r}): {exc}"]
-    buses = {b.name: UnopenedBus(b.name) for b in cfg.can.buses}
-    try:
-        fw = build_firmware(cfg, MonotonicClock(cfg.loop.spin_us), buses=buses, law=law,
-                            telemetry_thread=False)
-        del fw
-    except (AgroError, ValueError) as exc:
-        return [f"agro run would refuse this config: {exc}"]
-    finally:
-        for b in buses.values():
-            b.shutdown()
-    return []
+__all__ = ["UnopenedBus", "build_errors", "register", "report", "run"]
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -72,7 +33,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def report(cfg: Config) -> dict[str, Any]:
     """The check-config result as a JSON-able dict."""
     link = busload.mavlink_load(cfg.imu)
-    errors = build_errors(cfg) + busload.check(cfg)
+    errors = refusals(cfg)
     return {
         "config": cfg.source,
         "ok": not errors,
@@ -121,12 +82,12 @@ def _print_text(rep: dict[str, Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = config_from(args)
+    cfg = load_config(args.config)
     rep = report(cfg)
     if args.json:
         print_json(rep)
     else:
         _print_text(rep)
     if rep["errors"]:
-        raise ConfigError("; ".join(rep["errors"]))
+        raise refusal(cfg, rep["errors"])
     return 0

@@ -9,7 +9,8 @@ import sys
 from dataclasses import replace
 from typing import Any
 
-from firmware_py.config import ARITHMETICS, Config, load_config
+from firmware_py.config import ARITHMETICS, Config
+from firmware_py.validate import load_checked
 
 
 def add_config_arg(p: argparse.ArgumentParser) -> None:
@@ -17,8 +18,10 @@ def add_config_arg(p: argparse.ArgumentParser) -> None:
                    help="robot configuration (default: config/agro.toml of this checkout)")
 
 
-def config_from(args: argparse.Namespace) -> Config:
-    return load_config(args.config)
+def config_from(args: argparse.Namespace, build: bool = False) -> Config:
+    """``--config`` loaded and checked as check-config checks it (:mod:`firmware_py.validate`: the
+    schema, the bus budgets; the dry build of the law and drivers too when ``build``)."""
+    return load_checked(args.config, build)
 
 
 def add_arithmetic_arg(p: argparse.ArgumentParser) -> None:

@@ -186,7 +186,7 @@ def _install_signals(fw: Firmware, stop: threading.Event) -> dict[int, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = config_from(args)
+    cfg = config_from(args, build=True)          # refuses what check-config refuses, with its line
     law = make_law(args.law or cfg.control.law, cfg)
     clock = MonotonicClock(cfg.loop.spin_us)
     buses = open_buses(cfg)                       # BusError: one line from the CLI, exit 2
