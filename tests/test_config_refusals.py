@@ -12,11 +12,14 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
+from drivers.schema import leaf_keys
 from firmware_py.commands.check_config import build_errors
-from firmware_py.config import config_to_toml, load_config, load_raw, parse_config
+from firmware_py.config import Config, config_to_toml, load_config, load_raw, parse_config
 from firmware_py.control import make_law
 from firmware_py.errors import ConfigError
+from firmware_py.validate import refusals
 from tests.cli_run import agro
+from tests.schema_strategies import edits as schema_edits
 
 REPO = Path(__file__).resolve().parent.parent
 SHIPPED = sorted((REPO / "config").glob("*.toml")) + sorted((REPO / "config" / "examples").glob("*.toml"))
@@ -125,49 +128,90 @@ def test_duplicate_key_is_named(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------- hypothesis: mutated configs ---
-def _leaves(doc: Any, path: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
-    if isinstance(doc, dict):
-        return [q for k, v in doc.items() for q in _leaves(v, (*path, k))]
-    if isinstance(doc, list) and doc and isinstance(doc[0], dict):
-        return [q for i, v in enumerate(doc) for q in _leaves(v, (*path, i))]
-    return [path]
-
-
 BASE = load_raw(REPO / "config" / "agro.toml")
-LEAVES = _leaves(BASE)
-ODD_VALUES = st.one_of(
-    st.floats(allow_nan=False, allow_infinity=False), st.integers(-10**12, 10**12), st.booleans(),
-    st.text(max_size=12), st.lists(st.floats(-1e9, 1e9), max_size=4),
-    st.sampled_from([0, -1, 1e300, 1e-300, 1e6, "", "udp://x", "mit", "fixed", "mintime"]))
+# the keys and their values come from the schema itself (tests/schema_strategies.py)
+LEAVES = leaf_keys(Config)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.lists(st.tuples(st.sampled_from(LEAVES), ODD_VALUES), min_size=1, max_size=3))
-# a gear this small passed check-config, then agro run's build overflowed float32 (motor-side limit)
-@example(edits=[(("motor", 5, "gear_ratio"), 4.803543498145612e-47)])
-def test_mutated_configs_never_trace_back_and_ok_means_run_builds(tmp_path: Path,
-                                                                  edits: list[tuple[Any, Any]]) -> None:
-    doc = copy.deepcopy(BASE)
+def _apply(doc: dict[str, Any], edits: list[tuple[tuple[Any, ...], Any]]) -> dict[str, Any] | None:
+    doc = copy.deepcopy(doc)
     for path, value in edits:
-        node = doc
+        node: Any = doc
         for k in path[:-1]:
-            node = node[k]
+            if isinstance(k, int):
+                if not isinstance(node, list) or k >= len(node):
+                    return None
+                node = node[k]
+            else:
+                if not isinstance(node, dict):
+                    return None
+                node = node.setdefault(k, {})
+        if not isinstance(node, dict):
+            return None
         node[path[-1]] = value
-    p = tmp_path / "mut.toml"
+    return doc
+
+
+def _write_toml(p: Path, doc: dict[str, Any]) -> bool:
     try:
         p.write_text(config_to_toml(doc), encoding="utf-8")
     except Exception:
-        return                                   # not writable as TOML (e.g. nan): not a config file
+        return False                             # not writable as TOML (e.g. None): not a config file
+    return True
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(schema_edits(LEAVES), min_size=1, max_size=3))
+# a gear this small passed check-config, then agro run's build overflowed float32 (motor-side limit)
+@example(edits=[(("motor", 5, "gear_ratio"), 4.803543498145612e-47)])
+@example(edits=[(("loop", "telemetry_ring"), 10**6)])
+@example(edits=[(("motor", 0, "mit_p_max_rad"), 1e308)])
+@example(edits=[(("loop", "cpu_affinity"), [2**63 - 1])])
+def test_mutated_configs_never_trace_back_and_ok_means_run_builds(tmp_path: Path,
+                                                                  edits: list[tuple[Any, Any]]) -> None:
+    doc = _apply(BASE, edits)
+    p = tmp_path / "mut.toml"
+    if doc is None or not _write_toml(p, doc):
+        return
     rc, out, err = agro("check-config", "--config", str(p))
     assert "Traceback" not in err
     assert out or rc == 2
     assert rc in (0, 2)
     if rc == 0:                                  # OK: agro run builds law, drivers, limits, ...
         cfg = load_config(p)
-        assert build_errors(cfg) == []
+        assert refusals(cfg) == []
         assert math.isfinite(cfg.control.period_s)
     else:
         assert err.startswith("agro check-config: error: ") and len(err.strip().splitlines()) == 1
+
+
+# ---------------------------------------------- check-config and run agree ---
+# agro run opens what it is given: virtual buses and a loopback IMU port, so a config check-config
+# accepts really starts; the keys naming what is opened are left alone
+RUNNABLE = _apply(BASE, [(("can", "bus", i, "uri"), f"virtual:agree{i}") for i in range(2)]
+                  + [(("imu", "url"), "udpin:127.0.0.1:0")])
+RUN_LEAVES = tuple(k for k in LEAVES if k.path not in ("can.bus[].uri", "imu.url", "log.dir"))
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(schema_edits(RUN_LEAVES), min_size=1, max_size=2))
+@example(edits=[(("motor", i, "bus"), "can0") for i in range(8)]
+         + [(("motor", i, "node_id"), i) for i in range(8)])          # 8 motors on can0: 129.6 %
+@example(edits=[(("motor", 0, "torque_limit_nm"), 10.0)])            # below robot.hub_torque_limit_nm
+def test_check_config_and_run_agree(tmp_path: Path, edits: list[tuple[Any, Any]]) -> None:
+    assert RUNNABLE is not None
+    doc = _apply(RUNNABLE, edits)
+    p = tmp_path / "agree.toml"
+    if doc is None or not _write_toml(p, doc):
+        return
+    rc_c, _, err_c = agro("check-config", "--config", str(p))
+    rc_r, _, err_r = agro("run", "--config", str(p), "--no-rt", "--no-log", "--duration", "0.05")
+    assert "Traceback" not in err_c + err_r
+    if rc_c == 2:                               # refused: run refuses it too, with the same line
+        assert rc_r == 2, err_c
+        assert err_c.removeprefix("agro check-config: ") == err_r.removeprefix("agro run: ")
+    else:                                       # accepted: run starts (0, or 3 with no drives answering)
+        assert rc_c == 0 and rc_r in (0, 3), err_r
 
 
 def test_rate_the_bus_cannot_carry_is_rejected_by_check_config(tmp_path: Path,

@@ -211,3 +211,13 @@ def test_a_flight_recorded_with_a_huge_ring_reruns_in_bounded_time(tmp_path: Pat
     rc, _, err = agro("replay", str(flight), "--rerun")
     assert time.monotonic() - t0 < 30.0
     assert rc == 2 and "loop.telemetry_ring" in err and "1000000" in err and "Traceback" not in err, err
+
+
+def test_docs_config_md_is_the_schema() -> None:
+    from firmware_py.config_doc import DOC_PATH, reference_markdown, with_reference
+
+    doc = DOC_PATH.read_text(encoding="utf-8")
+    assert with_reference(doc) == doc, "docs/config.md: run python -m firmware_py.config_doc --write"
+    table = reference_markdown()
+    for k in LEAVES:                       # an independent look: every key and its range is there
+        assert f"| `{k.path}` | {k.expected().replace('|', chr(92) + '|')} |" in table, k.path
