@@ -607,6 +607,8 @@ def resolve_flight(path: str | Path) -> Path:
     p = Path(path)
     if not p.exists():
         raise LogFormatError(f"{p}: no such file or directory")
+    if not (p.is_file() or p.is_dir()):      # a FIFO or a device: reading it would block or never end
+        raise LogFormatError(f"{p}: expected a flight directory or a log file, found a FIFO or device")
     if p.is_dir() and not (p / META_NAME).exists() and not (p / CAN_LOG_NAME).exists():
         flights = list_flights(p)
         if not flights:

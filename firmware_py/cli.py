@@ -18,7 +18,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 from types import ModuleType
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from firmware_py import __version__
 from firmware_py.errors import AgroError
@@ -34,10 +34,17 @@ COMMAND_MODULES = (
 
 
 class OneLineParser(argparse.ArgumentParser):
-    """argparse that reports a usage error as a single line (and exit status 2)."""
+    """argparse that reports a usage error as a single line (and exit status 2), and refuses an
+    empty value for any option or argument (``--record ""`` would otherwise be silently off)."""
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+    def _get_values(self, action: argparse.Action, arg_strings: list[str]) -> Any:
+        if not isinstance(action, argparse._SubParsersAction) and any(a == "" for a in arg_strings):
+            name = "/".join(action.option_strings) or action.metavar or action.dest
+            self.error(f"argument {name}: expected a non-empty value, found ''")
+        return super()._get_values(action, arg_strings)
 
 
 def _available_modules() -> list[ModuleType]:

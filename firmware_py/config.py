@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import stat
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -445,24 +446,31 @@ def _check_motors(cfg: Config, source: str) -> None:
         raise ConfigError(f"{source}: {conflict}")
 
 
-def check_mavlink_url(source: str, key: str, url: str) -> None:
-    """``imu.url`` must be something pymavlink's ``mavlink_connection`` opens as meant:
-    ``udpin:HOST:PORT`` (udp, udpin, udpout, udpbcast, mcast, tcp, tcpin) or a serial device
-    path (``/dev/ttyUSB0`` or ``/dev/ttyUSB0,921600``, ``COM3``). Any other ``scheme:`` would be
-    opened as a serial port of that name."""
-    expected = ("'udpin:HOST:PORT' (schemes " + ", ".join(MAVLINK_URL_SCHEMES)
-                + ") or a serial device ('/dev/ttyUSB0[,BAUD]', 'COM3')")
+def mavlink_url_problem(url: str) -> str:
+    """'' when pymavlink's ``mavlink_connection`` opens ``url`` as meant, else what was expected:
+    ``udpin:HOST:PORT`` (udp, udpin, udpout, udpbcast, mcast, tcp, tcpin; port 0 ... 65535) or a
+    serial device path (``/dev/ttyUSB0`` or ``/dev/ttyUSB0,921600``, ``COM3``). Any other
+    ``scheme:`` would be opened as a serial port of that name."""
     device = url.split(",", 1)[0]
     if url.startswith("/") or (device.upper().startswith("COM") and device[3:].isdigit()):
         if "," in url and not url.split(",", 1)[1].isdigit():
-            raise _fail(source, key, "a serial device with an integer baud rate after the comma", url)
-        return
+            return "a serial device with an integer baud rate after the comma"
+        return ""
     scheme, sep, rest = url.partition(":")
     if not sep or scheme.lower() not in MAVLINK_URL_SCHEMES or rest.startswith("//"):
-        raise _fail(source, key, expected, url)
+        return ("'udpin:HOST:PORT' (schemes " + ", ".join(MAVLINK_URL_SCHEMES)
+                + ") or a serial device ('/dev/ttyUSB0[,BAUD]', 'COM3')")
     _host, sep, port = rest.rpartition(":")
     if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise _fail(source, key, f"'{scheme}:HOST:PORT' with a port in [0, 65535]", url)
+        return f"'{scheme}:HOST:PORT' with a port in [0, 65535]"
+    return ""
+
+
+def check_mavlink_url(source: str, key: str, url: str) -> None:
+    """A :class:`ConfigError` naming ``key`` when :func:`mavlink_url_problem` finds one."""
+    problem = mavlink_url_problem(url)
+    if problem:
+        raise _fail(source, key, problem, url)
 
 
 def parse_config(data: Mapping[str, Any], source: str = "<config>") -> Config:
@@ -594,6 +602,10 @@ def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
     read or isn't TOML (``what`` says which kind of file, e.g. "config", "scenario")."""
     p = Path(path)
     try:
+        mode = p.stat().st_mode
+        if not stat.S_ISREG(mode):       # a FIFO would block the read forever, a device never end
+            kind = "a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "not a file"
+            raise ConfigError(f"{p}: cannot read {what}: expected a regular file, found {kind}")
         raw = p.read_bytes()
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read {what}: {exc.strerror or exc}") from exc

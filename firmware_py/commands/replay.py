@@ -19,7 +19,14 @@ from pathlib import Path
 
 from drivers.flightlog_format import DEFAULT_DBC_PATH
 from drivers.logreader import FlightLog, LogIssue, load_flight, map_channels, parse_bus_map
-from firmware_py.commands.common import add_config_arg, finite_float, print_json
+from firmware_py.commands.common import (
+    add_config_arg,
+    any_output_file,
+    finite_float,
+    input_file,
+    plot_file,
+    print_json,
+)
 from firmware_py.config import Config, config_to_toml, load_config
 from firmware_py.errors import ConfigError, LogFormatError
 from firmware_py.replay import (
@@ -50,21 +57,21 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="only events at or after S seconds from the start of the flight")
     p.add_argument("--until", type=finite_float, default=None, metavar="S",
                    help="only events at or before S seconds from the start of the flight")
-    p.add_argument("--plot", metavar="FILE.png", default=None,
+    p.add_argument("--plot", metavar="FILE.png", default=None, type=plot_file,
                    help="also draw torques (commanded vs on the wire), attitude and state")
     p.add_argument("--rerun", action="store_true",
                    help="re-run the firmware on the recorded inputs and compare its torque frames")
     p.add_argument("--json", action="store_true",
                    help="with --rerun: one JSON object (frames, mismatches, first_mismatch, ...); "
                         "otherwise the same as --format json")
-    p.add_argument("--export-config", metavar="FILE", default=None,
+    p.add_argument("--export-config", metavar="FILE", default=None, type=any_output_file,
                    help="write the config recorded with the flight as TOML "
                         "(edit a gain, then --rerun --config FILE)")
     p.add_argument("--law", default=None, metavar="NAME", help="with --rerun: override the recorded law")
     p.add_argument("--bus-map", default=None, metavar="CH=BUS,...",
                    help="map the log's CAN channels to config buses, e.g. 0=can0,1=can1 or vcan0=can0 "
                         "(default: bus names as recorded, numeric channels in [[can.bus]] order)")
-    p.add_argument("--dbc", default=str(DEFAULT_DBC_PATH), metavar="FILE",
+    p.add_argument("--dbc", default=str(DEFAULT_DBC_PATH), metavar="FILE", type=input_file,
                    help="CAN database (default: %(default)s)")
     add_config_arg(p)
     p.set_defaults(func=run)

@@ -45,7 +45,7 @@ from drivers.can_driver import CanAxesDriver
 from drivers.timebase import NEVER_THRESHOLD_NS
 from firmware_py.assembly import build_firmware, install_receive_filters, open_buses
 from firmware_py.clock import MonotonicClock
-from firmware_py.commands.common import add_config_arg, config_from, positive_float
+from firmware_py.commands.common import add_config_arg, config_from, run_duration
 from firmware_py.control import LAW_FACTORIES, make_law
 from firmware_py.firmware import Firmware
 from firmware_py.rt import apply_realtime
@@ -62,7 +62,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                                    "(zero torque, axes idle).")
     add_config_arg(p)
     p.add_argument("--arm", action="store_true", help="arm as soon as IMU and drivers are up")
-    p.add_argument("--duration", type=positive_float, default=None, metavar="S",
+    p.add_argument("--duration", type=run_duration, default=None, metavar="S",
                    help="stop after S seconds (default: until SIGINT/SIGTERM)")
     p.add_argument("--law", choices=sorted(LAW_FACTORIES), default=None,
                    help="control law (default: control.law of the config)")

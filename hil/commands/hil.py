@@ -30,10 +30,12 @@ from firmware_py.commands.common import (
     add_arithmetic_arg,
     add_config_arg,
     config_from,
+    plot_file,
     print_json,
+    seed_arg,
     with_arithmetic,
 )
-from firmware_py.config import Config
+from firmware_py.config import Config, mavlink_url_problem
 from firmware_py.control import LAW_FACTORIES
 from firmware_py.errors import ConfigError
 from hil.metrics import smoothness_lines
@@ -53,11 +55,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="control law (default: control.law of the config)")
     p.add_argument("--mode", choices=MODES, default="lockstep",
                    help="lockstep (one process, simulated clock) or realtime (processes, namespace)")
-    p.add_argument("--seed", type=int, default=0, help="noise / fault seed (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="noise / fault seed (default 0)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="seconds to run (default: the scenario's: impact + 50 ms)")
     p.add_argument("--json", action="store_true", help="print one JSON object (metric keys + HIL keys)")
-    p.add_argument("--plot", metavar="FILE.png", help="draw attitude, torque, wheel speeds, state")
+    p.add_argument("--plot", metavar="FILE.png", type=plot_file,
+                   help="draw attitude, torque, wheel speeds, state")
     p.add_argument("--record", metavar="DIR", help="record the flight (CAN, MAVLink, telemetry) under DIR "
                                                    "(realtime: serve's CAN logs in DIR/serve, agro run's "
                                                    "flight log in DIR/firmware)")
@@ -71,6 +74,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def _names(text: str) -> tuple[str, ...]:
     return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def _mavlink_url(text: str) -> str:
+    """argparse type: a URL pymavlink opens as meant, port in [0, 65535] (as imu.url)."""
+    problem = mavlink_url_problem(text)
+    if problem:
+        raise argparse.ArgumentTypeError(f"expected {problem}, found {text!r}")
+    return text
 
 
 def _positive_int(text: str) -> int:
@@ -114,10 +125,10 @@ def register_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
                                    "expected outcome, 1 if not, 2 on set-up errors.")
     add_config_arg(p)
     p.add_argument("--scenario", default="paper", help="scenario name or path to a .toml (default: paper)")
-    p.add_argument("--seed", type=int, default=0, help="noise / fault seed (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="noise / fault seed (default 0)")
     p.add_argument("--wait", type=_wait_s, default=30.0, metavar="S",
                    help="seconds to wait for the firmware to appear (default 30)")
-    p.add_argument("--mavlink", default=None, metavar="URL",
+    p.add_argument("--mavlink", default=None, metavar="URL", type=_mavlink_url,
                    help="the autopilot's end of the MAVLink link (default: derived from imu.url)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--only-nodes", type=_names, default=(), metavar="NAMES",
@@ -133,7 +144,8 @@ def register_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
                    help="print one JSON object (agro hil --json keys + throws)")
     p.add_argument("--record", metavar="DIR", help="write every CAN frame either side sent (candump -l "
                                                    "format, can-<bus>.log) and summary.json under DIR")
-    p.add_argument("--plot", metavar="FILE.png", help="draw the (first failed, else last) throw")
+    p.add_argument("--plot", metavar="FILE.png", type=plot_file,
+                   help="draw the (first failed, else last) throw")
     p.set_defaults(func=run_serve)
 
 
@@ -159,6 +171,8 @@ def run_serve(args: argparse.Namespace) -> int:
     cfg = config_from(args)
     sc = load_scenario(args.scenario, motor_names=tuple(m.name for m in cfg.motors),
                        bus_names=tuple(b.name for b in cfg.can.buses))
+    if args.record:
+        check_record_dir(args.record)          # before flying: a verdict must not be lost to a bad DIR
     opts = ServeOptions(seed=args.seed, wait_s=args.wait, mavlink_url=args.mavlink,
                         only_nodes=args.only_nodes, skip_nodes=args.skip_nodes, repeat=args.repeat,
                         record=bool(args.record), watchdog_ms=args.watchdog_ms)

@@ -12,8 +12,10 @@ from firmware_py.commands.common import (
     config_from,
     finite_float,
     json_safe,
+    plot_file,
     positive_float,
     print_json,
+    seed_arg,
     with_arithmetic,
 )
 from firmware_py.control import LAW_FACTORIES, make_law
@@ -44,12 +46,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="initial roll, pitch, yaw in degrees (default: the paper's -22.5 22.5 0)")
     p.add_argument("--rates", type=finite_float, nargs=3, metavar=("P", "Q", "R"), default=[0.0, 0.0, 0.0],
                    help="initial body rates about x, y, z in rad/s (default 0 0 0)")
-    p.add_argument("--seed", type=int, default=0, help="disturbance noise seed (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="disturbance noise seed (default 0)")
     p.add_argument("--substeps", type=_int_arg, default=10,
                    help="RK4 steps per control period (default 10, i.e. 10 kHz at 1 kHz control)")
     add_arithmetic_arg(p)
     p.add_argument("--json", action="store_true", help="print one JSON object (keys: see docs/hil.md)")
-    p.add_argument("--plot", metavar="FILE.png", help="draw attitude, rates, torque (and L vs L̂) to a PNG; "
+    p.add_argument("--plot", metavar="FILE.png", type=plot_file,
+                   help="draw attitude, rates, torque (and L vs L̂) to a PNG; "
                    "a planning law (mintime) also writes planned vs flown to FILE.plan.png")
     add_config_arg(p)
     p.set_defaults(func=run)
