@@ -11,6 +11,7 @@ Times: the files carry wall-clock stamps (firmware clock + ``clock_offset_ns`` f
 
 from __future__ import annotations
 
+import bisect
 import csv
 import dataclasses
 import json
@@ -58,7 +59,7 @@ class LogIssue:
         return f"{self.file}: {self.where}: {self.message}" if self.where else f"{self.file}: {self.message}"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)       # slots: ~100 B less per frame, a log holds millions
 class CanFrame:
     """A recorded CAN frame; ``t_ns`` on the firmware clock, ``line`` in its file (1-based)."""
 
@@ -72,7 +73,7 @@ class CanFrame:
     is_error: bool = False      # SocketCAN error frame: arbitration_id holds the error class bits
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class MavRecord:
     """A recorded MAVLink message: its raw bytes, the decoded message (None if undecodable)."""
 
@@ -143,6 +144,7 @@ def read_can_log(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[CanFr
     frames: list[CanFrame] = []
     issues: list[LogIssue] = []
     lines = text.split("\n")
+    channels: dict[str, str] = {}
     unterminated = bool(lines) and lines[-1] != ""
     if not unterminated:
         lines.pop()
@@ -159,6 +161,7 @@ def read_can_log(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[CanFr
             issues.append(LogIssue(p.name, f"line {no}", "last line has no newline (file cut short?); "
                                    "kept because it parses"))
         wall_ns, chan, ident, data, is_rx, remote = parsed
+        chan = channels.setdefault(chan, chan)     # one str per channel, not per frame
         err = bool(ident & CAN_ERR_FLAG)
         frames.append(CanFrame(wall_ns - clock_offset_ns, chan, ident & CAN_ERR_MASK if err else ident, data,
                                is_rx, no, remote, err))
@@ -255,14 +258,58 @@ def map_channels(log: FlightLog, buses: list[tuple[str, str]], motor_nodes: list
                                    "rx/tx as the format records it"))
 
 
-def _read_can_other(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list[LogIssue]]:
-    import can
+MAX_TIMESTAMP_S = 1e11          # ~3000 years of epoch seconds: anything beyond is a damaged stamp
+
+
+def _read_can_csv(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list[LogIssue]]:
+    """python-can's CSV format (``timestamp,arbitration_id,extended,remote,error,dlc,data``, data
+    base64), one line at a time: a bad line is one issue, not the rest of the file."""
+    import base64
+    import binascii
 
     frames: list[CanFrame] = []
     issues: list[LogIssue] = []
+    lines = _open_text(p).splitlines()
+    for no, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        try:
+            ts, ident, _ext, remote, error, dlc, data = line.split(",")
+            t = float(ts)
+            if not math.isfinite(t) or abs(t) > MAX_TIMESTAMP_S:
+                raise ValueError(f"time stamp {ts!r}")
+            payload = base64.b64decode(data, validate=True)
+            arb = int(ident, 16)
+            if not 0 <= arb <= CAN_ERR_MASK or not 0 <= int(dlc) <= 64 or len(payload) > 64:
+                raise ValueError("id, dlc or payload out of range")
+        except (ValueError, binascii.Error) as exc:
+            issues.append(LogIssue(p.name, f"line {no}", f"not a python-can CSV row ({exc}): {line[:80]!r}"))
+            continue
+        frames.append(CanFrame(round(t * 1e6) * 1000 - clock_offset_ns, "", arb, payload, True, no,
+                               remote == "1", error == "1"))
+    return frames, issues
+
+
+def _read_can_other(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list[LogIssue]]:
+    import can
+
+    if p.suffix.lower() == ".csv":
+        return _read_can_csv(p, clock_offset_ns)
+
+    frames: list[CanFrame] = []
+    issues: list[LogIssue] = []
+    reader: Any = None
     try:
-        reader = can.LogReader(str(p))
+        if p.suffix.lower() == ".blf":
+            from drivers.blf_reader import BoundedBLFReader
+
+            reader = BoundedBLFReader(p)      # python-can's own would expand containers without limit
+        else:
+            reader = can.LogReader(str(p))
         for n, msg in enumerate(reader, start=1):
+            if not math.isfinite(msg.timestamp) or abs(msg.timestamp) > MAX_TIMESTAMP_S:
+                issues.append(LogIssue(p.name, f"message {n}", f"time stamp {msg.timestamp!r}: skipped"))
+                continue
             wall_ns = round(msg.timestamp * 1e6) * 1000
             chan = "" if msg.channel is None else str(msg.channel)
             frames.append(CanFrame(wall_ns - clock_offset_ns, chan, msg.arbitration_id,
@@ -271,6 +318,13 @@ def _read_can_other(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list
     except Exception as exc:  # python-can raises assorted errors on corrupt binary files
         issues.append(LogIssue(p.name, f"message {len(frames) + 1}",
                                f"unreadable from here on ({type(exc).__name__}: {exc})"))
+    skipped = getattr(reader, "skipped", 0)
+    if skipped:
+        issues.append(LogIssue(p.name, "", f"{skipped} damaged BLF object(s) or container(s) skipped"))
+    if getattr(reader, "capped", False):
+        issues.append(LogIssue(p.name, f"message {len(frames) + 1}", f"expands beyond "
+                               f"{reader.budget_bytes} bytes ({p.stat().st_size} bytes on disk): "
+                               "stopped there (a decompression bomb, or a BLF this reader will not hold)"))
     return frames, issues
 
 
@@ -663,23 +717,59 @@ TIMELINE_MARGIN_NS = 1_000_000_000      # frames this far outside the telemetry'
 CLOCK_MISMATCH_NS = 10_000_000_000      # a log this far from the telemetry: its clock offset is wrong
 
 
+def _longest_in_order(ts: list[int]) -> list[int]:
+    """Indices of a longest non-decreasing subsequence of ``ts`` (patience sorting, O(n log n)):
+    the most lines that can be in time order, so k bad time stamps cost at most k lines."""
+    tails: list[int] = []          # tails[k]: smallest last time of an ordered run of length k + 1
+    tail_at: list[int] = []        # ... and the index holding it
+    prev = [-1] * len(ts)
+    for i, t in enumerate(ts):
+        k = bisect.bisect_right(tails, t)
+        prev[i] = tail_at[k - 1] if k else -1
+        if k == len(tails):
+            tails.append(t)
+            tail_at.append(i)
+        else:
+            tails[k], tail_at[k] = t, i
+    out: list[int] = []
+    i = tail_at[-1] if tail_at else -1
+    while i >= 0:
+        out.append(i)
+        i = prev[i]
+    return out[::-1]
+
+
 def _in_order(items: list[Any], t_of: Any, where_of: Any, fname: str, issues: list[LogIssue]) -> list[Any]:
-    """``items`` without the lines out of time order: one earlier than the line kept before it, or
-    later than the line after it (a single late line), each dropped with an issue naming the line."""
-    keep: list[Any] = []
-    n = len(items)
+    """``items`` without the lines out of time order, each dropped with an issue naming the line.
+
+    The lines kept are a longest run in time order (:func:`_longest_in_order`), plus any line
+    within ``ORDER_TOLERANCE_NS`` of the kept lines around it (jitter, not disorder): one bad time
+    stamp, or two in a row, costs those lines and no other."""
+    ts = [t_of(x) for x in items]
+    spine = _longest_in_order(ts)
+    if len(spine) == len(items):
+        return items
+    keep_idx = set(spine)
+    kept: list[Any] = []
+    j = 0                              # spine[j] is the next kept line at or after i
     for i, x in enumerate(items):
-        t = t_of(x)
-        if keep and t < t_of(keep[-1]) - ORDER_TOLERANCE_NS:
+        while j < len(spine) and spine[j] < i:
+            j += 1
+        if i in keep_idx:
+            kept.append(x)
+            continue
+        t = ts[i]
+        before = ts[spine[j - 1]] if j > 0 else None
+        after = ts[spine[j]] if j < len(spine) else None
+        if before is not None and t < before - ORDER_TOLERANCE_NS:
             issues.append(LogIssue(fname, where_of(x), f"time {t * 1e-9:.6f} s is before the previous line's "
-                                   f"{t_of(keep[-1]) * 1e-9:.6f} s (out of order): dropped"))
-            continue
-        if i + 1 < n and t > t_of(items[i + 1]) + ORDER_TOLERANCE_NS:
+                                   f"{before * 1e-9:.6f} s (out of order): dropped"))
+        elif after is not None and t > after + ORDER_TOLERANCE_NS:
             issues.append(LogIssue(fname, where_of(x), f"time {t * 1e-9:.6f} s is after the next line's "
-                                   f"{t_of(items[i + 1]) * 1e-9:.6f} s (out of order): dropped"))
-            continue
-        keep.append(x)
-    return keep
+                                   f"{after * 1e-9:.6f} s (out of order): dropped"))
+        else:
+            kept.append(x)
+    return kept
 
 
 def _in_order_per_bus(frames: list[CanFrame], fname: str, issues: list[LogIssue]) -> list[CanFrame]:
