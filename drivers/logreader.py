@@ -17,6 +17,7 @@ import dataclasses
 import json
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -71,6 +72,9 @@ class CanFrame:
     line: int = 0
     is_remote: bool = False
     is_error: bool = False      # SocketCAN error frame: arbitration_id holds the error class bits
+    # False when the format does not say (classic ``candump -l`` without R/T, python-can CSV):
+    # :func:`infer_direction` then decides from the configured receive ids
+    direction_known: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -135,6 +139,12 @@ def parse_candump_line(line: str) -> tuple[int, str, int, bytes, bool, bool] | s
     return wall_ns, m["chan"], ident, data, m["dir"] != "T", remote
 
 
+def _direction_given(line: str) -> bool:
+    """Whether a candump line (already parsed) ends in R or T."""
+    tail = line.rstrip()
+    return len(tail) > 2 and tail[-1] in "RT" and tail[-2] in " \t"
+
+
 def read_can_log(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[CanFrame], list[LogIssue]]:
     """All frames of a candump ``.log`` (or python-can ``.blf``/``.asc``) file, plus its issues."""
     p = Path(path)
@@ -164,7 +174,7 @@ def read_can_log(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[CanFr
         chan = channels.setdefault(chan, chan)     # one str per channel, not per frame
         err = bool(ident & CAN_ERR_FLAG)
         frames.append(CanFrame(wall_ns - clock_offset_ns, chan, ident & CAN_ERR_MASK if err else ident, data,
-                               is_rx, no, remote, err))
+                               is_rx, no, remote, err, _direction_given(line)))
     return frames, issues
 
 
@@ -198,6 +208,29 @@ def parse_bus_map(text: str) -> dict[str, str]:
     return out
 
 
+ANY_CHANNEL = "any"          # ``candump -l any``: every interface under one name
+SPLIT_BY_NODE = "*"          # ``--bus-map CH=*``: split channel CH across the buses by node id
+
+
+def infer_direction(log: FlightLog, sent_by_host: Callable[[CanFrame], bool]) -> int:
+    """Set ``is_rx`` of the frames whose format does not record a direction, in place, from
+    ``sent_by_host(frame)`` (the configured protocols' ids: :func:`drivers.protocols.host_sent`).
+    Returns how many frames were decided."""
+    n = 0
+    out: list[CanFrame] = []
+    for f in log.frames:
+        if f.direction_known or f.is_error:
+            out.append(f)
+            continue
+        out.append(dataclasses.replace(f, is_rx=not sent_by_host(f), direction_known=True))
+        n += 1
+    log.frames = out
+    if n:
+        log.issues.append(LogIssue(log.can_file, "", f"{n} frames carry no direction (the format does not "
+                                   "record it): inferred from the configured protocols' frame ids"))
+    return n
+
+
 def map_channels(log: FlightLog, buses: list[tuple[str, str]], motor_nodes: list[tuple[str, int]],
                  explicit: dict[str, str] | None = None) -> None:
     """Rename the CAN log's channels to the config's bus names, in place.
@@ -218,7 +251,11 @@ def map_channels(log: FlightLog, buses: list[tuple[str, str]], motor_nodes: list
     chans = sorted({f.bus for f in log.frames if f.bus})
     mapping: dict[str, str] = {}
     how: dict[str, str] = {}
+    split = {c for c in chans if (explicit or {}).get(c) == SPLIT_BY_NODE
+             or (c == ANY_CHANNEL and c not in (explicit or {}) and c not in names)}
     for c in chans:
+        if c in split:
+            continue
         if explicit and c in explicit:
             mapping[c], how[c] = explicit[c], "--bus-map"
         elif c in names:
@@ -233,8 +270,11 @@ def map_channels(log: FlightLog, buses: list[tuple[str, str]], motor_nodes: list
             log.issues.append(LogIssue(log.can_file, "", "--bus-map: no channel "
                                        f"{', '.join(map(repr, unused))} in this log (channels: "
                                        f"{', '.join(map(repr, chans)) or 'none'})"))
+    if split:
+        log.issues.append(LogIssue(log.can_file, "", f"channel(s) {', '.join(map(repr, sorted(split)))} "
+                                   "split across the buses by node id (the bus with a motor of that id)"))
     for c in chans:
-        if c not in mapping:
+        if c not in mapping and c not in split:
             log.issues.append(LogIssue(log.can_file, "", f"channel {c!r} is not a configured bus (buses: "
                                        f"{', '.join(names)}): pass --bus-map {c}=BUS"))
     moved = {c: b for c, b in mapping.items() if b != c}
@@ -244,18 +284,17 @@ def map_channels(log: FlightLog, buses: list[tuple[str, str]], motor_nodes: list
     unnamed = 0
     out: list[CanFrame] = []
     for f in log.frames:
-        if f.bus:
+        if f.bus and f.bus not in split:
             b = mapping.get(f.bus, f.bus)
         else:
             cands = node_bus.get(f.arbitration_id >> 5, set())
             b = next(iter(cands)) if len(cands) == 1 else ""
-            unnamed += 1
+            unnamed += not f.bus
         out.append(f if b == f.bus else dataclasses.replace(f, bus=b))
     log.frames = out
     if unnamed:
         log.issues.append(LogIssue(log.can_file, "", f"{unnamed} frames carry no channel (the format does "
-                                   "not record it): bus taken from the motor with their node id; "
-                                   "rx/tx as the format records it"))
+                                   "not record it): bus taken from the motor with their node id"))
 
 
 MAX_TIMESTAMP_S = 1e11          # ~3000 years of epoch seconds: anything beyond is a damaged stamp
@@ -286,7 +325,7 @@ def _read_can_csv(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list[L
             issues.append(LogIssue(p.name, f"line {no}", f"not a python-can CSV row ({exc}): {line[:80]!r}"))
             continue
         frames.append(CanFrame(round(t * 1e6) * 1000 - clock_offset_ns, "", arb, payload, True, no,
-                               remote == "1", error == "1"))
+                               remote == "1", error == "1", direction_known=False))
     return frames, issues
 
 
@@ -673,10 +712,25 @@ def resolve_flight(path: str | Path) -> Path:
 
 
 def load_flight(path: str | Path) -> FlightLog:
-    """Read a flight directory or one of its files; problems are collected in ``issues``."""
+    """Read a flight directory or one of its files; problems are collected in ``issues``.
+
+    A CAN log in any format inside a flight directory (next to meta.json and mavlink.tlog, e.g. the
+    flight's can.log converted to .blf) is read with that directory's meta.json, mavlink.tlog and
+    telemetry.csv in place of its can.log, so it can be re-run."""
     p = resolve_flight(path)
     if p.is_file():
+        if _is_can_file(p) and (p.parent / META_NAME).is_file() and (p.parent / TLOG_NAME).is_file():
+            return _load_dir(p.parent, p)
         return _load_file(p)
+    return _load_dir(p, p / CAN_LOG_NAME)
+
+
+def _is_can_file(p: Path) -> bool:
+    suffix = p.suffix.lower()
+    return suffix == ".log" or (suffix in CAN_OTHER_SUFFIXES and (suffix != ".csv" or is_can_csv(p)))
+
+
+def _load_dir(p: Path, can_path: Path) -> FlightLog:
     log = FlightLog(p)
     if (p / META_NAME).exists():
         log.meta, iss = read_meta(p / META_NAME)
@@ -685,10 +739,11 @@ def load_flight(path: str | Path) -> FlightLog:
         log.issues.append(LogIssue(META_NAME, "", "missing: times are taken as recorded, no config/DBC "
                                    "check"))
     off = log.clock_offset_ns
-    if (p / CAN_LOG_NAME).exists():
-        log.frames, iss = read_can_log(p / CAN_LOG_NAME, off)
+    if can_path.exists():
+        log.frames, iss = read_can_log(can_path, off)
         log.issues += iss
-        log.files.append(CAN_LOG_NAME)
+        log.can_file = can_path.name
+        log.files.append(can_path.name)
     else:
         log.issues.append(LogIssue(CAN_LOG_NAME, "", "missing: no CAN frames recorded"))
     if (p / TLOG_NAME).exists():
@@ -852,7 +907,7 @@ def _load_file(p: Path) -> FlightLog:
         log.meta = meta
     off = log.clock_offset_ns
     suffix = p.suffix.lower()
-    if suffix == ".log" or (suffix in CAN_OTHER_SUFFIXES and (suffix != ".csv" or is_can_csv(p))):
+    if _is_can_file(p):
         log.frames, log.issues = read_can_log(p, off)
         log.can_file = p.name
         if not meta_path.exists() or not (p.parent / TLOG_NAME).exists():

@@ -52,6 +52,27 @@ def rx_filters(protocol: str, motors: Iterable[MotorConfig]) -> list[dict[str, i
     return cansimple.rx_filters(ids)
 
 
+# CANSimple data frames only the drive sends (cyclic messages and replies); every other data frame,
+# and every remote frame (a request), comes from the host
+_ODRIVE_SENDS = frozenset({
+    cansimple.Cmd.HEARTBEAT, cansimple.Cmd.GET_ERROR, cansimple.Cmd.GET_ENCODER_ESTIMATES, cansimple.Cmd.GET_IQ,
+    cansimple.Cmd.GET_TEMPERATURE, cansimple.Cmd.GET_VERSION, cansimple.Cmd.GET_BUS_VOLTAGE_CURRENT,
+    cansimple.Cmd.GET_TORQUES, cansimple.Cmd.GET_POWERS, cansimple.Cmd.TX_SDO})
+
+
+def host_sent(motors: Sequence[MotorConfig], arb_id: int, is_remote: bool) -> bool:
+    """Whether a frame on the bus of ``motors`` was sent by the host (the firmware), for logs that do
+    not record a direction: MIT commands carry the motor's id (replies go to the master id);
+    CANSimple remote frames and Set_*/Clear_* commands are the host's, cyclic data and replies the
+    drive's."""
+    mit_ids = {m.node_id for m in motors if m.protocol == "mit"}
+    if arb_id in mit_ids:
+        return True
+    if mit_ids and mit.is_reply(arb_id):
+        return False
+    return is_remote or (arb_id & cansimple.CMD_MASK) not in _ODRIVE_SENDS
+
+
 def shared_bus_conflict(motors: Sequence[MotorConfig]) -> str:
     """'' or why two protocols on one bus would claim the same frame id (first conflict found)."""
     for bus in dict.fromkeys(m.bus for m in motors):

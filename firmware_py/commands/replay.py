@@ -18,7 +18,16 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from drivers.flightlog_format import DEFAULT_DBC_PATH
-from drivers.logreader import FlightLog, LogIssue, load_flight, map_channels, parse_bus_map
+from drivers.logreader import (
+    SPLIT_BY_NODE,
+    FlightLog,
+    LogIssue,
+    infer_direction,
+    load_flight,
+    map_channels,
+    parse_bus_map,
+)
+from drivers.protocols import host_sent
 from firmware_py.commands.common import (
     add_config_arg,
     any_output_file,
@@ -70,7 +79,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--law", default=None, metavar="NAME", help="with --rerun: override the recorded law")
     p.add_argument("--bus-map", default=None, metavar="CH=BUS,...",
                    help="map the log's CAN channels to config buses, e.g. 0=can0,1=can1 or vcan0=can0 "
-                        "(default: bus names as recorded, numeric channels in [[can.bus]] order)")
+                        "(default: bus names as recorded, numeric channels in [[can.bus]] order); "
+                        "CH=* splits channel CH across the buses by node id (done for candump's 'any')")
     p.add_argument("--dbc", default=str(DEFAULT_DBC_PATH), metavar="FILE", type=input_file,
                    help="CAN database (default: %(default)s)")
     add_config_arg(p)
@@ -124,12 +134,14 @@ def _map_buses(log: FlightLog, cfg: Config | None, explicit: dict[str, str] | No
         return
     names = [b.name for b in cfg.can.buses]
     if explicit:
-        bad = sorted(b for b in explicit.values() if b not in names)
+        bad = sorted(b for b in explicit.values() if b not in names and b != SPLIT_BY_NODE)
         if bad:
             raise ConfigError(f"--bus-map: {bad[0]!r} is not a bus of {cfg.source} "
                               f"(buses: {', '.join(names)})")
     map_channels(log, [(b.name, b.uri) for b in cfg.can.buses], [(m.bus, m.node_id) for m in cfg.motors],
                  explicit)
+    on_bus = {b.name: [m for m in cfg.motors if m.bus == b.name] for b in cfg.can.buses}
+    infer_direction(log, lambda f: host_sent(on_bus.get(f.bus, cfg.motors), f.arbitration_id, f.is_remote))
 
 
 def _run(args: argparse.Namespace) -> int:
