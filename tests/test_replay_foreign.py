@@ -60,7 +60,7 @@ def test_candump_without_direction_is_inferred_from_the_config(flight: Path) -> 
     lines = (flight / "can.log").read_text(encoding="ascii").splitlines()
     p = flight / "no-direction.log"
     p.write_text("\n".join(line.rsplit(" ", 1)[0] for line in lines) + "\n", encoding="ascii")
-    rc, out, err = agro("replay", str(p), "--rerun")
+    rc, _, err = agro("replay", str(p), "--rerun")
     assert rc == 0, err
     assert "carry no direction" in err
     # independent check: every inferred direction is the one candump recorded
