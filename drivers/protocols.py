@@ -57,7 +57,8 @@ def rx_filters(protocol: str, motors: Iterable[MotorConfig]) -> list[dict[str, i
 _ODRIVE_SENDS = frozenset({
     cansimple.Cmd.HEARTBEAT, cansimple.Cmd.GET_ERROR, cansimple.Cmd.GET_ENCODER_ESTIMATES,
     cansimple.Cmd.GET_IQ, cansimple.Cmd.GET_TEMPERATURE, cansimple.Cmd.GET_VERSION,
-    cansimple.Cmd.GET_BUS_VOLTAGE_CURRENT, cansimple.Cmd.GET_TORQUES, cansimple.Cmd.GET_POWERS, cansimple.Cmd.TX_SDO})
+    cansimple.Cmd.GET_BUS_VOLTAGE_CURRENT, cansimple.Cmd.GET_TORQUES, cansimple.Cmd.GET_POWERS,
+    cansimple.Cmd.TX_SDO})
 
 
 def host_sent(motors: Sequence[MotorConfig], arb_id: int, is_remote: bool) -> bool:
