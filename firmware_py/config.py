@@ -12,6 +12,15 @@ All three representations and the conversions between them live here:
 
 The dict is TOML-shaped (what ``tomllib`` returns; also what a flight log stores in
 ``meta.json``), and ``parse_config(tomllib.loads(config_to_toml(config_snapshot(c)))) == c``.
+
+The schema is the dataclasses below (and drivers/specs.py): adding a key is one annotated field,
+
+    feedback_timeout_ms: Annotated[float, num(1.0, 1000.0, "no feedback for this long -> FAULT",
+                                              default=20.0)] = 20.0
+
+(type, finite range or enumeration, TOML default, doc; drivers/schema.py). parse_config validates
+it, docs/config.md lists it (``python -m firmware_py.config_doc --write``) and the property tests
+mutate it. A rule between keys goes in :func:`_cross_checks`.
 """
 
 from __future__ import annotations
