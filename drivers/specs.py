@@ -89,7 +89,8 @@ class CanConfig:
                                            default=70.0)]
     feedback_rate_hz: Annotated[float, num(0.0, 1000.0, "encoder estimate rate", default=100.0,
                                            lo_open=True)]
-    heartbeat_timeout_ms: Annotated[float, num(0.0, 1000.0, "no heartbeat for this long -> FAULT "
+    # up to 10 s: an emulated bus delivers feedback in bursts seconds apart
+    heartbeat_timeout_ms: Annotated[float, num(0.0, 10000.0, "no heartbeat for this long -> FAULT "
                                                "(>= 2.5 heartbeat periods)", default=50.0, lo_open=True)]
     buses: Annotated[tuple[BusConfig, ...], items(1, 16, "[[can.bus]] tables", alias="bus")]
     heartbeat_rate_hz: Annotated[float, num(0.0, 1000.0, "heartbeat rate the drivers are set to send "

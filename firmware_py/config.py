@@ -314,9 +314,9 @@ class LoopConfig:
                                   default=())]
     spin_us: Annotated[int, integer(0, 100000, "sleep until this long before the deadline, then spin",
                                     default=200)]
-    # more consecutive misses than this is no protection at all
-    overrun_fault_count: Annotated[int, integer(1, 1000, "this many consecutive missed deadlines -> FAULT",
-                                                default=10)]
+    # a counter (no memory); 1e6 periods is 17 min at 1 kHz, what an emulated machine may need
+    overrun_fault_count: Annotated[int, integer(1, 1_000_000, "this many consecutive missed deadlines "
+                                                "-> FAULT", default=10)]
     # preallocated: each record costs ~1 kB in the loop's ring and the flight recorder's
     telemetry_ring: Annotated[int, integer(16, 65536, "preallocated telemetry records between loop and "
                                            "writer thread", default=8192)]

@@ -84,7 +84,8 @@ def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
     - ``imu.seq_gap_fault`` 20 → 1000: the IMU's stop is a hole of ``max_age_ms`` in a 200 msg/s
       stream (40 messages at 200 ms); when the autopilot's 1 Hz HEARTBEAT lands in that hole its
       sequence jump is a loss burst over 20, and the firmware reported IMU_INVALID (seq gap) before
-      IMU_STALE. Above any gap of this flight, so the stop shows as staleness, the check tested;
+      IMU_STALE. Above any gap of this flight, so the stop shows as staleness, the check tested
+      (``imu.seq_gap_window`` 1000 with it: the schema refuses a fault count above the window);
     - ``loop.overrun_fault_count`` 10 → 100000: missed deadlines are the emulator's, not the law's;
     - ``loop.sched_priority`` 0 and ``loop.cpu_affinity`` []: no SCHED_FIFO / pinning in the guest.
     """
@@ -102,6 +103,7 @@ def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
     out["can"]["feedback_rate_hz"] = 20.0
     out["can"]["heartbeat_rate_hz"] = 20.0
     out["imu"]["seq_gap_fault"] = 1000
+    out["imu"]["seq_gap_window"] = 1000      # a fault count above the window could never fault: refused
     return out
 
 
