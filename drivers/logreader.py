@@ -11,12 +11,13 @@ Times: the files carry wall-clock stamps (firmware clock + ``clock_offset_ns`` f
 
 from __future__ import annotations
 
+import bisect
 import csv
 import dataclasses
 import json
 import math
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -61,7 +62,7 @@ class LogIssue:
         return f"{self.file}: {self.where}: {self.message}" if self.where else f"{self.file}: {self.message}"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)       # slots: ~100 B less per frame, a log holds millions
 class CanFrame:
     """A recorded CAN frame; ``t_ns`` on the firmware clock, ``line`` in its file (1-based)."""
 
@@ -73,9 +74,12 @@ class CanFrame:
     line: int = 0
     is_remote: bool = False
     is_error: bool = False      # SocketCAN error frame: arbitration_id holds the error class bits
+    # False when the format does not say (classic ``candump -l`` without R/T, python-can CSV):
+    # :func:`infer_direction` then decides from the configured receive ids
+    direction_known: bool = True
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class MavRecord:
     """A recorded MAVLink message: its raw bytes, the decoded message (None if undecodable)."""
 
@@ -137,6 +141,12 @@ def parse_candump_line(line: str) -> tuple[int, str, int, bytes, bool, bool] | s
     return wall_ns, m["chan"], ident, data, m["dir"] != "T", remote
 
 
+def _direction_given(line: str) -> bool:
+    """Whether a candump line (already parsed) ends in R or T."""
+    tail = line.rstrip()
+    return len(tail) > 2 and tail[-1] in "RT" and tail[-2] in " \t"
+
+
 def read_can_log(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[CanFrame], list[LogIssue]]:
     """All frames of a candump ``.log`` (or python-can ``.blf``/``.asc``) file, plus its issues."""
     p = Path(path)
@@ -146,6 +156,7 @@ def read_can_log(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[CanFr
     frames: list[CanFrame] = []
     issues: list[LogIssue] = []
     lines = text.split("\n")
+    channels: dict[str, str] = {}
     unterminated = bool(lines) and lines[-1] != ""
     if not unterminated:
         lines.pop()
@@ -162,9 +173,10 @@ def read_can_log(path: str | Path, clock_offset_ns: int = 0) -> tuple[list[CanFr
             issues.append(LogIssue(p.name, f"line {no}", "last line has no newline (file cut short?); "
                                    "kept because it parses"))
         wall_ns, chan, ident, data, is_rx, remote = parsed
+        chan = channels.setdefault(chan, chan)     # one str per channel, not per frame
         err = bool(ident & CAN_ERR_FLAG)
         frames.append(CanFrame(wall_ns - clock_offset_ns, chan, ident & CAN_ERR_MASK if err else ident, data,
-                               is_rx, no, remote, err))
+                               is_rx, no, remote, err, _direction_given(line)))
     return frames, issues
 
 
@@ -198,6 +210,29 @@ def parse_bus_map(text: str) -> dict[str, str]:
     return out
 
 
+ANY_CHANNEL = "any"          # ``candump -l any``: every interface under one name
+SPLIT_BY_NODE = "*"          # ``--bus-map CH=*``: split channel CH across the buses by node id
+
+
+def infer_direction(log: FlightLog, sent_by_host: Callable[[CanFrame], bool]) -> int:
+    """Set ``is_rx`` of the frames whose format does not record a direction, in place, from
+    ``sent_by_host(frame)`` (the configured protocols' ids: :func:`drivers.protocols.host_sent`).
+    Returns how many frames were decided."""
+    n = 0
+    out: list[CanFrame] = []
+    for f in log.frames:
+        if f.direction_known or f.is_error:
+            out.append(f)
+            continue
+        out.append(dataclasses.replace(f, is_rx=not sent_by_host(f), direction_known=True))
+        n += 1
+    log.frames = out
+    if n:
+        log.issues.append(LogIssue(log.can_file, "", f"{n} frames carry no direction (the format does not "
+                                   "record it): inferred from the configured protocols' frame ids"))
+    return n
+
+
 def map_channels(log: FlightLog, buses: list[tuple[str, str]], motors: Sequence[MotorConfig],
                  explicit: dict[str, str] | None = None) -> None:
     """Rename the CAN log's channels to the config's bus names, in place.
@@ -217,7 +252,11 @@ def map_channels(log: FlightLog, buses: list[tuple[str, str]], motors: Sequence[
     chans = sorted({f.bus for f in log.frames if f.bus})
     mapping: dict[str, str] = {}
     how: dict[str, str] = {}
+    split = {c for c in chans if (explicit or {}).get(c) == SPLIT_BY_NODE
+             or (c == ANY_CHANNEL and c not in (explicit or {}) and c not in names)}
     for c in chans:
+        if c in split:
+            continue
         if explicit and c in explicit:
             mapping[c], how[c] = explicit[c], "--bus-map"
         elif c in names:
@@ -232,8 +271,11 @@ def map_channels(log: FlightLog, buses: list[tuple[str, str]], motors: Sequence[
             log.issues.append(LogIssue(log.can_file, "", "--bus-map: no channel "
                                        f"{', '.join(map(repr, unused))} in this log (channels: "
                                        f"{', '.join(map(repr, chans)) or 'none'})"))
+    if split:
+        log.issues.append(LogIssue(log.can_file, "", f"channel(s) {', '.join(map(repr, sorted(split)))} "
+                                   "split across the buses by node id (the bus with a motor of that id)"))
     for c in chans:
-        if c not in mapping:
+        if c not in mapping and c not in split:
             log.issues.append(LogIssue(log.can_file, "", f"channel {c!r} is not a configured bus (buses: "
                                        f"{', '.join(names)}): pass --bus-map {c}=BUS"))
     moved = {c: b for c, b in mapping.items() if b != c}
@@ -243,12 +285,12 @@ def map_channels(log: FlightLog, buses: list[tuple[str, str]], motors: Sequence[
     unnamed = 0
     out: list[CanFrame] = []
     for f in log.frames:
-        if f.bus:
+        if f.bus and f.bus not in split:
             b = mapping.get(f.bus, f.bus)
         else:
             cands = {m.bus for m in frame_nodes(motors, f.arbitration_id, f.data, f.is_rx)}
             b = next(iter(cands)) if len(cands) == 1 else ""
-            unnamed += 1
+            unnamed += not f.bus
         out.append(f if b == f.bus else dataclasses.replace(f, bus=b))
     log.frames = out
     if unnamed:
@@ -257,14 +299,59 @@ def map_channels(log: FlightLog, buses: list[tuple[str, str]], motors: Sequence[
                                    "rx/tx as the format records it"))
 
 
-def _read_can_other(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list[LogIssue]]:
-    import can
+
+MAX_TIMESTAMP_S = 1e11          # ~3000 years of epoch seconds: anything beyond is a damaged stamp
+
+
+def _read_can_csv(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list[LogIssue]]:
+    """python-can's CSV format (``timestamp,arbitration_id,extended,remote,error,dlc,data``, data
+    base64), one line at a time: a bad line is one issue, not the rest of the file."""
+    import base64
+    import binascii
 
     frames: list[CanFrame] = []
     issues: list[LogIssue] = []
+    lines = _open_text(p).splitlines()
+    for no, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        try:
+            ts, ident, _ext, remote, error, dlc, data = line.split(",")
+            t = float(ts)
+            if not math.isfinite(t) or abs(t) > MAX_TIMESTAMP_S:
+                raise ValueError(f"time stamp {ts!r}")
+            payload = base64.b64decode(data, validate=True)
+            arb = int(ident, 16)
+            if not 0 <= arb <= CAN_ERR_MASK or not 0 <= int(dlc) <= 64 or len(payload) > 64:
+                raise ValueError("id, dlc or payload out of range")
+        except (ValueError, binascii.Error) as exc:
+            issues.append(LogIssue(p.name, f"line {no}", f"not a python-can CSV row ({exc}): {line[:80]!r}"))
+            continue
+        frames.append(CanFrame(round(t * 1e6) * 1000 - clock_offset_ns, "", arb, payload, True, no,
+                               remote == "1", error == "1", direction_known=False))
+    return frames, issues
+
+
+def _read_can_other(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list[LogIssue]]:
+    import can
+
+    if p.suffix.lower() == ".csv":
+        return _read_can_csv(p, clock_offset_ns)
+
+    frames: list[CanFrame] = []
+    issues: list[LogIssue] = []
+    reader: Any = None
     try:
-        reader = can.LogReader(str(p))
+        if p.suffix.lower() == ".blf":
+            from drivers.blf_reader import BoundedBLFReader
+
+            reader = BoundedBLFReader(p)      # python-can's own would expand containers without limit
+        else:
+            reader = can.LogReader(str(p))
         for n, msg in enumerate(reader, start=1):
+            if not math.isfinite(msg.timestamp) or abs(msg.timestamp) > MAX_TIMESTAMP_S:
+                issues.append(LogIssue(p.name, f"message {n}", f"time stamp {msg.timestamp!r}: skipped"))
+                continue
             wall_ns = round(msg.timestamp * 1e6) * 1000
             chan = "" if msg.channel is None else str(msg.channel)
             frames.append(CanFrame(wall_ns - clock_offset_ns, chan, msg.arbitration_id,
@@ -273,6 +360,13 @@ def _read_can_other(p: Path, clock_offset_ns: int) -> tuple[list[CanFrame], list
     except Exception as exc:  # python-can raises assorted errors on corrupt binary files
         issues.append(LogIssue(p.name, f"message {len(frames) + 1}",
                                f"unreadable from here on ({type(exc).__name__}: {exc})"))
+    skipped = getattr(reader, "skipped", 0)
+    if skipped:
+        issues.append(LogIssue(p.name, "", f"{skipped} damaged BLF object(s) or container(s) skipped"))
+    if getattr(reader, "capped", False):
+        issues.append(LogIssue(p.name, f"message {len(frames) + 1}", f"expands beyond "
+                               f"{reader.budget_bytes} bytes ({p.stat().st_size} bytes on disk): "
+                               "stopped there (a decompression bomb, or a BLF this reader will not hold)"))
     return frames, issues
 
 
@@ -609,6 +703,8 @@ def resolve_flight(path: str | Path) -> Path:
     p = Path(path)
     if not p.exists():
         raise LogFormatError(f"{p}: no such file or directory")
+    if not (p.is_file() or p.is_dir()):      # a FIFO or a device: reading it would block or never end
+        raise LogFormatError(f"{p}: expected a flight directory or a log file, found a FIFO or device")
     if p.is_dir() and not (p / META_NAME).exists() and not (p / CAN_LOG_NAME).exists():
         flights = list_flights(p)
         if not flights:
@@ -619,10 +715,25 @@ def resolve_flight(path: str | Path) -> Path:
 
 
 def load_flight(path: str | Path) -> FlightLog:
-    """Read a flight directory or one of its files; problems are collected in ``issues``."""
+    """Read a flight directory or one of its files; problems are collected in ``issues``.
+
+    A CAN log in any format inside a flight directory (next to meta.json and mavlink.tlog, e.g. the
+    flight's can.log converted to .blf) is read with that directory's meta.json, mavlink.tlog and
+    telemetry.csv in place of its can.log, so it can be re-run."""
     p = resolve_flight(path)
     if p.is_file():
+        if _is_can_file(p) and (p.parent / META_NAME).is_file() and (p.parent / TLOG_NAME).is_file():
+            return _load_dir(p.parent, p)
         return _load_file(p)
+    return _load_dir(p, p / CAN_LOG_NAME)
+
+
+def _is_can_file(p: Path) -> bool:
+    suffix = p.suffix.lower()
+    return suffix == ".log" or (suffix in CAN_OTHER_SUFFIXES and (suffix != ".csv" or is_can_csv(p)))
+
+
+def _load_dir(p: Path, can_path: Path) -> FlightLog:
     log = FlightLog(p)
     if (p / META_NAME).exists():
         log.meta, iss = read_meta(p / META_NAME)
@@ -631,10 +742,11 @@ def load_flight(path: str | Path) -> FlightLog:
         log.issues.append(LogIssue(META_NAME, "", "missing: times are taken as recorded, no config/DBC "
                                    "check"))
     off = log.clock_offset_ns
-    if (p / CAN_LOG_NAME).exists():
-        log.frames, iss = read_can_log(p / CAN_LOG_NAME, off)
+    if can_path.exists():
+        log.frames, iss = read_can_log(can_path, off)
         log.issues += iss
-        log.files.append(CAN_LOG_NAME)
+        log.can_file = can_path.name
+        log.files.append(can_path.name)
     else:
         log.issues.append(LogIssue(CAN_LOG_NAME, "", "missing: no CAN frames recorded"))
     if (p / TLOG_NAME).exists():
@@ -663,23 +775,59 @@ TIMELINE_MARGIN_NS = 1_000_000_000      # frames this far outside the telemetry'
 CLOCK_MISMATCH_NS = 10_000_000_000      # a log this far from the telemetry: its clock offset is wrong
 
 
+def _longest_in_order(ts: list[int]) -> list[int]:
+    """Indices of a longest non-decreasing subsequence of ``ts`` (patience sorting, O(n log n)):
+    the most lines that can be in time order, so k bad time stamps cost at most k lines."""
+    tails: list[int] = []          # tails[k]: smallest last time of an ordered run of length k + 1
+    tail_at: list[int] = []        # ... and the index holding it
+    prev = [-1] * len(ts)
+    for i, t in enumerate(ts):
+        k = bisect.bisect_right(tails, t)
+        prev[i] = tail_at[k - 1] if k else -1
+        if k == len(tails):
+            tails.append(t)
+            tail_at.append(i)
+        else:
+            tails[k], tail_at[k] = t, i
+    out: list[int] = []
+    i = tail_at[-1] if tail_at else -1
+    while i >= 0:
+        out.append(i)
+        i = prev[i]
+    return out[::-1]
+
+
 def _in_order(items: list[Any], t_of: Any, where_of: Any, fname: str, issues: list[LogIssue]) -> list[Any]:
-    """``items`` without the lines out of time order: one earlier than the line kept before it, or
-    later than the line after it (a single late line), each dropped with an issue naming the line."""
-    keep: list[Any] = []
-    n = len(items)
+    """``items`` without the lines out of time order, each dropped with an issue naming the line.
+
+    The lines kept are a longest run in time order (:func:`_longest_in_order`), plus any line
+    within ``ORDER_TOLERANCE_NS`` of the kept lines around it (jitter, not disorder): one bad time
+    stamp, or two in a row, costs those lines and no other."""
+    ts = [t_of(x) for x in items]
+    spine = _longest_in_order(ts)
+    if len(spine) == len(items):
+        return items
+    keep_idx = set(spine)
+    kept: list[Any] = []
+    j = 0                              # spine[j] is the next kept line at or after i
     for i, x in enumerate(items):
-        t = t_of(x)
-        if keep and t < t_of(keep[-1]) - ORDER_TOLERANCE_NS:
+        while j < len(spine) and spine[j] < i:
+            j += 1
+        if i in keep_idx:
+            kept.append(x)
+            continue
+        t = ts[i]
+        before = ts[spine[j - 1]] if j > 0 else None
+        after = ts[spine[j]] if j < len(spine) else None
+        if before is not None and t < before - ORDER_TOLERANCE_NS:
             issues.append(LogIssue(fname, where_of(x), f"time {t * 1e-9:.6f} s is before the previous line's "
-                                   f"{t_of(keep[-1]) * 1e-9:.6f} s (out of order): dropped"))
-            continue
-        if i + 1 < n and t > t_of(items[i + 1]) + ORDER_TOLERANCE_NS:
+                                   f"{before * 1e-9:.6f} s (out of order): dropped"))
+        elif after is not None and t > after + ORDER_TOLERANCE_NS:
             issues.append(LogIssue(fname, where_of(x), f"time {t * 1e-9:.6f} s is after the next line's "
-                                   f"{t_of(items[i + 1]) * 1e-9:.6f} s (out of order): dropped"))
-            continue
-        keep.append(x)
-    return keep
+                                   f"{after * 1e-9:.6f} s (out of order): dropped"))
+        else:
+            kept.append(x)
+    return kept
 
 
 def _in_order_per_bus(frames: list[CanFrame], fname: str, issues: list[LogIssue]) -> list[CanFrame]:
@@ -762,7 +910,7 @@ def _load_file(p: Path) -> FlightLog:
         log.meta = meta
     off = log.clock_offset_ns
     suffix = p.suffix.lower()
-    if suffix == ".log" or (suffix in CAN_OTHER_SUFFIXES and (suffix != ".csv" or is_can_csv(p))):
+    if _is_can_file(p):
         log.frames, log.issues = read_can_log(p, off)
         log.can_file = p.name
         if not meta_path.exists() or not (p.parent / TLOG_NAME).exists():

@@ -71,6 +71,21 @@ def rx_filters(name: str, motors: Iterable[MotorConfig]) -> list[dict[str, int |
     return protocol(name).rx_filters(list(motors))
 
 
+def host_sent(motors: Sequence[MotorConfig], arb_id: int, is_remote: bool) -> bool:
+    """Whether a frame on the bus of ``motors`` was sent by the host (the firmware), for logs that do
+    not record a direction: a remote frame is a request (the host's); a data frame is the host's when
+    it belongs to one of ``motors`` and that motor's protocol calls it a host command (ODrive: the
+    Set_* / Clear_* commands, not cyclic data or replies; MIT: every frame on a motor id, not the
+    replies to the master id)."""
+    if is_remote:
+        return True
+    for m in motors:
+        p = of(m)
+        if p.frame_node(arb_id, b"", False) == m.node_id and p.is_host_command(arb_id, b""):
+            return True
+    return False
+
+
 def shared_bus_conflict(motors: Sequence[MotorConfig]) -> str:
     """'' or why two protocols on one bus would claim the same frame id (first conflict found,
     named from the motor whose id range is the wider: an ODrive node's 32 ids)."""

@@ -44,14 +44,12 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from drivers import busload
 from drivers.can_driver import CanAxesDriver
 from drivers.timebase import NEVER_THRESHOLD_NS
 from firmware_py.assembly import build_firmware, install_receive_filters, open_buses
 from firmware_py.clock import MonotonicClock
-from firmware_py.commands.common import add_config_arg, config_from, port_number, positive_float
+from firmware_py.commands.common import add_config_arg, config_from, port_number, positive_float, run_duration
 from firmware_py.control import LAW_FACTORIES, make_law
-from firmware_py.errors import ConfigError
 from firmware_py.firmware import Firmware
 from firmware_py.live import DEFAULT_RATE_HZ, start_live_server
 from firmware_py.mcap_log import LOG_FORMATS, export_flight
@@ -70,7 +68,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                                    "(zero torque, axes idle).")
     add_config_arg(p)
     p.add_argument("--arm", action="store_true", help="arm as soon as IMU and drivers are up")
-    p.add_argument("--duration", type=positive_float, default=None, metavar="S",
+    p.add_argument("--duration", type=run_duration, default=None, metavar="S",
                    help="stop after S seconds (default: until SIGINT/SIGTERM)")
     p.add_argument("--law", choices=sorted(LAW_FACTORIES), default=None,
                    help="control law (default: control.law of the config)")
@@ -210,11 +208,7 @@ def _install_signals(fw: Firmware, stop: threading.Event) -> dict[int, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = config_from(args)
-    # the serial link budget: refused here with check-config's own line (drivers.busload)
-    link_errors = busload.serial_link_errors(cfg.imu, cfg.can.load_ceiling_pct)
-    if link_errors:
-        raise ConfigError("; ".join(link_errors))
+    cfg = config_from(args, build=True)          # refuses what check-config refuses, with its line
     law = make_law(args.law or cfg.control.law, cfg)
     clock = MonotonicClock(cfg.loop.spin_us)
     buses = open_buses(cfg)                       # BusError: one line from the CLI, exit 2
