@@ -78,7 +78,7 @@ def test_run_refuses_the_link_load_check_config_refuses_with_the_same_line(tmp_p
             f"({pct / 100 * 921600 / 10:.0f} B/s) exceeds can.load_ceiling_pct = "
             f"{raw['can']['load_ceiling_pct']:g} %")
     rc, _out, err = agro("check-config", "--config", str(path))
-    assert rc == 2 and err.strip() == f"agro check-config: error: {line}"
+    assert rc == 2 and err.strip() == f"agro check-config: error: {path}: {line}"   # the file named
     rc, out, err = agro("run", "--config", str(path), "--no-rt", "--no-log", "--duration", "0.1")
-    assert rc == 2 and err.strip() == f"agro run: error: {line}", err
+    assert rc == 2 and err.strip() == f"agro run: error: {path}: {line}", err
     assert out == ""                                      # refused before anything was opened or started
