@@ -3,8 +3,11 @@ PY      ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 VENV    ?= .venv
 BIN     := $(VENV)/bin
 PYTEST_ARGS ?= -n 2
+# DURATIONS=N (CI: 30): pytest's N slowest tests and the N slowest files (tests/conftest.py).
+DURATIONS ?=
+TIMES   := $(if $(DURATIONS),--durations=$(DURATIONS) --durations-min=1 --file-durations=$(DURATIONS))
 
-.PHONY: setup test vcan-test lint sim hil replay bench run check-config clean
+.PHONY: setup test test-slow vcan-test lint sim hil replay bench run check-config clean
 
 $(BIN)/agro: pyproject.toml
 	@$(PY) -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null || \
@@ -17,10 +20,14 @@ $(BIN)/agro: pyproject.toml
 setup: $(BIN)/agro
 
 # Real-time HIL tests start three processes each; they run alone after the parallel pass so
-# the other workers do not starve them of the machine's two cores.
+# the other workers do not starve them of the machine's two cores. Tests marked `slow` (long
+# property runs, benchmarks) are left to `make test-slow`, which CI runs too (.ci/run).
 test: setup
-	$(BIN)/pytest $(PYTEST_ARGS) -m "not realtime"
-	$(BIN)/pytest -m realtime
+	$(BIN)/pytest $(PYTEST_ARGS) $(TIMES) -m "not realtime and not slow"
+	$(BIN)/pytest $(TIMES) -m realtime
+
+test-slow: setup
+	$(BIN)/pytest $(PYTEST_ARGS) $(TIMES) -m "slow and not realtime"
 
 # Tests marked socketcan, on vcan0/vcan1: here when the kernel has them, else in a throw-away
 # qemu VM (tests/vm/, docs/vcan.md). Exit status = the tests'.

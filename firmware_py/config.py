@@ -303,6 +303,10 @@ class LoopConfig:
     telemetry_ring: int
     imu_trigger: bool = False       # step on each new IMU sample; the period is the watchdog
     imu_trigger_poll_us: int = 20   # IMU poll interval while waiting where it cannot block
+    # SCHED_FIFO priority of the simulated robot (agro hil serve; the real-time rig's plant and IMU
+    # processes): 0..98, 0 = don't ask; below sched_priority (the firmware preempts its rig). Not
+    # asked either when sched_priority = 0. Range and rule: _loop(); docs/hil-serve.md.
+    sim_sched_priority: int = 70
 
 
 @dataclass(frozen=True)
@@ -482,7 +486,11 @@ def _loop(t: _Table) -> LoopConfig:
         telemetry_ring=t.integer("telemetry_ring", default=8192, lo=16),
         imu_trigger=t.boolean("imu_trigger", default=False),
         imu_trigger_poll_us=t.integer("imu_trigger_poll_us", default=20, lo=1, hi=100000),
+        sim_sched_priority=t.integer("sim_sched_priority", default=70, lo=0, hi=98),
     )
+    if 0 < c.sched_priority <= c.sim_sched_priority:
+        raise t.fail("sim_sched_priority", f"an integer below sched_priority = {c.sched_priority} (the "
+                     f"simulated robot must not preempt the firmware) or 0", c.sim_sched_priority)
     t.reject_unknown()
     return c
 

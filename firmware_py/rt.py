@@ -27,6 +27,7 @@ import ctypes.util
 import gc
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from firmware_py.config import LoopConfig
@@ -55,6 +56,12 @@ class RtReport:
         aff = ",".join(str(c) for c in self.affinity) if self.affinity else "unchanged"
         return (f"rt: {sched}, mlockall {'yes' if self.mlocked else 'no'}, cpu affinity {aff}, "
                 f"gc frozen {self.gc_frozen} objects")
+
+    def incomplete_text(self) -> str:
+        """The one line that says what could not be applied ('' when everything was)."""
+        if not self.problems:
+            return ""
+        return f"real-time setup incomplete, running without: {'; '.join(self.problems)}"
 
     def as_dict(self) -> dict[str, object]:
         return {"sched_fifo_priority": self.sched_fifo_priority, "mlockall": self.mlocked,
@@ -99,33 +106,43 @@ def _mlockall() -> str:
     return ""
 
 
-def apply_realtime(loop: LoopConfig, *, lock_memory: bool = True) -> RtReport:
-    """Apply SCHED_FIFO, mlockall and affinity to the calling thread; one warning for what fails."""
+def realtime_setup(sched_priority: int, cpu_affinity: Sequence[int] = (), *,
+                   lock_memory: bool = True) -> RtReport:
+    """SCHED_FIFO at ``sched_priority`` (0: not asked), mlockall, affinity (``()``: unchanged) for
+    the calling thread; logs nothing: what failed is in :attr:`RtReport.problems` for the caller
+    to say once (:meth:`RtReport.incomplete_text`). The simulated robot (``agro hil serve``, the
+    real-time rig's plant and IMU processes) uses it with its own, lower priority."""
     rep = RtReport()
-    if loop.sched_priority > 0:
+    if sched_priority > 0:
         try:
             rep._prev_policy = os.sched_getscheduler(0)
             rep._prev_param = os.sched_getparam(0).sched_priority
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(loop.sched_priority))
-            rep.sched_fifo_priority = loop.sched_priority
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(sched_priority))
+            rep.sched_fifo_priority = sched_priority
         except (OSError, AttributeError) as exc:
-            rep.problems.append(f"SCHED_FIFO {loop.sched_priority}: {getattr(exc, 'strerror', None) or exc}")
+            rep.problems.append(f"SCHED_FIFO {sched_priority}: {getattr(exc, 'strerror', None) or exc}")
     if lock_memory:
         why = _mlockall()
         if why:
             rep.problems.append(why)
         else:
             rep.mlocked = True
-    if loop.cpu_affinity:
+    if cpu_affinity:
         try:
             rep._prev_affinity = tuple(sorted(os.sched_getaffinity(0)))
-            os.sched_setaffinity(0, loop.cpu_affinity)
-            rep.affinity = tuple(loop.cpu_affinity)
+            os.sched_setaffinity(0, cpu_affinity)
+            rep.affinity = tuple(cpu_affinity)
         except (OSError, AttributeError, ValueError) as exc:
             err = getattr(exc, "strerror", None) or exc
-            rep.problems.append(f"cpu affinity {list(loop.cpu_affinity)}: {err}")
+            rep.problems.append(f"cpu affinity {list(cpu_affinity)}: {err}")
+    return rep
+
+
+def apply_realtime(loop: LoopConfig, *, lock_memory: bool = True) -> RtReport:
+    """Apply SCHED_FIFO, mlockall and affinity to the calling thread; one warning for what fails."""
+    rep = realtime_setup(loop.sched_priority, loop.cpu_affinity, lock_memory=lock_memory)
     if rep.problems:
-        log.warning("real-time setup incomplete, running without: %s", "; ".join(rep.problems))
+        log.warning("%s", rep.incomplete_text())
     return rep
 
 

@@ -342,6 +342,7 @@ def loop_realtime_child(cfg: Config, duration_s: float, controller: str = "bs") 
         "loop_imu_age_us": fw["imu_age_us"],
         "loop_imu_stats": fw["imu"],
         "loop_plant_late_ticks": results["plant"].get("late_ticks"),
+        "loop_rig_realtime": {"plant": results["plant"].get("rt"), "imu": results["imu"].get("rt")},
         **{k: v for k, v in fw.items() if k.startswith("imu_to_can_")},
     }
 

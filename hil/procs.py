@@ -46,7 +46,7 @@ from firmware_py.config import BusConfig, Config
 from firmware_py.errors import AgroError
 from firmware_py.telemetry import CycleRecord
 from hil.imu_sim import ImuSimulator
-from hil.rig import FaultyBus, MotorRig, fault_window_ns, imu_sim_config
+from hil.rig import FaultyBus, MotorRig, fault_window_ns, imu_sim_config, rig_realtime
 from hil.scenario import Scenario
 
 TRUTH_FIELDS = 10            # t_run_ns, attitude[3], rates[3], specific force FRD[3]
@@ -309,7 +309,8 @@ def plant_main(cfg: Config, sc: Scenario, t_start_ns: int, duration_s: float, se
         series: dict[str, list[Any]] = {"t_ns": [], "att": [], "rates": [], "applied": [], "wheels": [],
                                         "delta": []}
         clock = MonotonicClock(0)
-        _rt_priority(max(1, cfg.loop.sched_priority - 10))   # the ODrives are real-time hardware
+        # the ODrives are real-time hardware: SCHED_FIFO below the firmware, memory locked
+        rt = rig_realtime(cfg.loop.sim_sched_priority, cfg.loop.sched_priority)
         _publish(truth, 0, r.state, r.specific_force_frd_m_s2(0.0))
         _quiet_gc()
         barrier.wait(timeout=30)
@@ -344,7 +345,7 @@ def plant_main(cfg: Config, sc: Scenario, t_start_ns: int, duration_s: float, se
                 series["delta"].append(tuple(r.delta_rad))
         for b in buses.values():
             b.shutdown()
-        out.put({"role": "plant", **series, "late_ticks": late,
+        out.put({"role": "plant", **series, "late_ticks": late, "rt": rt.as_dict(),
                  "attitude_at_impact_rad": r.attitude_at_impact_rad,
                  "sent": {n_: b.sent for n_, b in buses.items()},
                  "received": {n_: b.received for n_, b in buses.items()},
@@ -363,7 +364,7 @@ def imu_main(cfg: Config, sc: Scenario, t_start_ns: int, duration_s: float, seed
         link.open()
         sim = ImuSimulator(link, imu_sim_config(sc, seed))
         clock = MonotonicClock(0)
-        _rt_priority(max(1, cfg.loop.sched_priority - 5))    # so is the autopilot
+        rt = rig_realtime(cfg.loop.sim_sched_priority, cfg.loop.sched_priority)     # so is the autopilot
         _quiet_gc()
         barrier.wait(timeout=30)
         period = round(1e9 / cfg.imu.attitude_rate_hz)
@@ -384,7 +385,8 @@ def imu_main(cfg: Config, sc: Scenario, t_start_ns: int, duration_s: float, seed
                 sf[:] = truth[7:10]
             sim.tick(max(t_k, 0), att, rates, sf)
         link.close()
-        out.put({"role": "imu", "stats": sim.stats.as_dict(), "send_errors": link.send_errors})
+        out.put({"role": "imu", "stats": sim.stats.as_dict(), "send_errors": link.send_errors,
+                 "rt": rt.as_dict()})
     except BaseException:
         out.put({"role": "imu", "error": traceback.format_exc()})
 

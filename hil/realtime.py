@@ -45,8 +45,68 @@ from hil.scenario import Scenario
 
 SERVE_WAIT_S = 30.0
 _OVERRUNS = re.compile(r"\boverruns (\d+)")
+# agro run's exit report (LoopStats.one_line): the worst wake-up lateness and the longest step
+_PERIOD_ERR = re.compile(r"period error p50/p99/max [-\d.]+/[-\d.]+/([-\d.]+) us")
+_STEP = re.compile(r"step p50/p99/max [-\d.]+/[-\d.]+/([-\d.]+) us")
 
-__all__ = ["RealtimeResult", "agro_command", "run_children", "run_served", "runner_config"]
+__all__ = ["RealtimeResult", "agro_command", "attempt_cause", "firmware_loop", "run_children", "run_served",
+           "runner_config", "who_stalled"]
+
+
+def firmware_loop(stdout: str, stall_ms: float) -> dict[str, Any]:
+    """From agro run's exit report: its loop's worst wake-up lateness and longest step (ms), and
+    ``loop_stalled``: it woke ``stall_ms`` or more late (its own loop stalled that long: that alone
+    makes its newest IMU sample too old). The longest step is reported, not judged: the first
+    steps after start-up take ~8 ms here every time, before any input is judged. None when agro
+    run printed no report."""
+    errs, steps = _PERIOD_ERR.findall(stdout), _STEP.findall(stdout)
+    if not errs or not steps:
+        return {"max_period_error_ms": None, "max_step_ms": None, "loop_stalled": None}
+    err_ms, step_ms = float(errs[-1]) / 1e3, float(steps[-1]) / 1e3
+    return {"max_period_error_ms": round(err_ms, 3), "max_step_ms": round(step_ms, 3),
+            "loop_stalled": err_ms >= stall_ms}
+
+
+def who_stalled(summary: dict[str, Any]) -> list[str]:
+    """Who stalled in a served attempt: "rig" (serve's MAVLink went out ``rig_stall_ms`` late or
+    more between the arm command and the end of a throw) and/or "firmware" (agro run's loop
+    woke or stepped that late), from the keys :func:`run_served` puts in its summary."""
+    out = []
+    throws = summary.get("throws") or [summary]
+    if any(t.get("rig_stalled") for t in throws):
+        out.append("rig")
+    if (summary.get("firmware") or {}).get("loop_stalled"):
+        out.append("firmware")
+    return out
+
+
+def attempt_cause(summary: dict[str, Any], failure: str) -> tuple[str, str]:
+    """(verdict, cause) of one served attempt that missed its acceptance for ``failure`` ('' = met).
+
+    verdict: "pass"; "rig stall" (the simulated robot stalled: not the firmware's failure);
+    "firmware stall" (agro run's own loop stalled, the rig did not: the machine starved it);
+    "firmware failure" (nobody stalled: the firmware did not do its job)."""
+    throws = summary.get("throws") or [summary]
+    worst = max((t.get("serve_max_send_late_ms") or 0.0 for t in throws), default=0.0)
+    frames = sum(t.get("serve_imu_frames_late") or 0 for t in throws)
+    steps = sum(t.get("serve_plant_steps_late") or 0 for t in throws)
+    fw = summary.get("firmware") or {}
+    at = next((t.get("serve_max_send_late_at_ms") for t in throws
+               if t.get("serve_max_send_late_ms") == worst), None)
+    rt = [p for t in throws[:1] for p in ((t.get("serve_rt") or {}).get("problems") or [])]
+    rig = (f"serve late up to {worst:g} ms at {at} ms of the throw clock (stall at "
+           f"{throws[0].get('rig_stall_ms')} ms), {frames} IMU frames and {steps} plant steps late"
+           + (f", serve without {'; '.join(rt)}" if rt else ""))
+    loop = (f"agro run's loop woke up to {fw.get('max_period_error_ms')} ms late, longest step "
+            f"{fw.get('max_step_ms')} ms")
+    if not failure:
+        return "pass", f"{rig}; {loop}"
+    stalled = who_stalled(summary)
+    if "rig" in stalled:
+        return "rig stall", f"{failure}; {rig}"
+    if "firmware" in stalled:
+        return "firmware stall", f"{failure}; {loop}"
+    return "firmware failure", f"{failure}; nobody stalled ({rig}; {loop})"
 
 
 def agro_command() -> list[str]:
@@ -244,9 +304,12 @@ def run_served(config_path: str | None, sc: Scenario, *, controller: str | None 
     stopped = next((ln for ln in out_lines if ln.startswith("agro run: stopped")), "")
     summary["mode"] = "realtime"
     summary["serve_overruns"] = summary.get("overruns")
+    stall_ms = summary.get("rig_stall_ms")          # serve's (every throw has the same); none flown: never
+    stall_ms = float(stall_ms) if stall_ms is not None else float("inf")
     summary["firmware"] = {"exit_code": fw.returncode, "overruns": overruns[-1] if overruns else None,
                            "last_line": out_lines[-1] if out_lines else "",
-                           "stopped": stopped}
+                           "stopped": stopped, **firmware_loop(f_out, stall_ms)}
+    summary["stalled"] = who_stalled(summary)
     if overruns:
         summary["overruns"] = overruns[-1]
     return RealtimeResult(summary, s_err, f_out, f_err)

@@ -40,6 +40,7 @@ from drivers.mavlink_link import MavlinkTransport
 from drivers.timebase import NEVER_NS
 from firmware_py.config import Config
 from firmware_py.limits import actuator_names
+from firmware_py.rt import RtReport, realtime_setup
 from hil.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
 from hil.mit_sim import SimMit
 from hil.odrive_sim import SimOdrive
@@ -445,3 +446,14 @@ class ImuRig:
         r = self.robot
         return self.sim.tick(t_ns, r.attitude_rad, r.rates_rad_s, r.specific_force_frd_m_s2(t_ns * 1e-9))
 
+
+def rig_realtime(priority: int, firmware_priority: int) -> RtReport:
+    """What a real robot's drives and autopilot have, for the simulated ones in this process:
+    SCHED_FIFO at ``priority`` (not asked when 0, nor when the firmware itself runs without:
+    ``firmware_priority`` 0) and locked memory. Never raises; the report says what was not applied."""
+    rep = realtime_setup(priority if firmware_priority > 0 else 0, lock_memory=True)
+    if priority > 0 and firmware_priority == 0:
+        rep.problems.append("SCHED_FIFO: not asked (loop.sched_priority = 0: the firmware runs without it)")
+    elif priority == 0:
+        rep.problems.append("SCHED_FIFO: not asked (priority 0)")
+    return rep

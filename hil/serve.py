@@ -59,11 +59,12 @@ from firmware_py.clock import MonotonicClock
 from firmware_py.config import Config
 from firmware_py.errors import AgroError
 from firmware_py.limits import actuator_names
+from firmware_py.rt import RtReport
 from firmware_py.state_machine import State
 from hil.imu_sim import ImuFault
 from hil.lockstep import FlightSeries, HilResult
 from hil.mit_sim import SimMit
-from hil.rig import MotorRig, fault_window_ns, imu_sim_config
+from hil.rig import MotorRig, fault_window_ns, imu_sim_config, rig_realtime
 from hil.robot import SimRobot
 from hil.scenario import Scenario
 from hil.serve_link import Autopilot, served_url
@@ -105,7 +106,8 @@ class ServeOptions:
     skip_nodes: tuple[str, ...] = ()
     repeat: int = 1
     record: bool = False
-    realtime: bool = True                   # SCHED_FIFO + no collector pauses (False: in-process tests)
+    realtime: bool = True                   # SCHED_FIFO + mlockall + no collector pauses (False: tests)
+    sched_priority: int | None = None       # SCHED_FIFO of serve's loop; None: loop.sim_sched_priority
     watchdog_ms: float = 100.0              # the simulated ODrives' watchdog (0 = off)
 
 
@@ -248,6 +250,11 @@ class _Throw:
     robot: SimRobot
     series: FlightSeries = field(default_factory=FlightSeries)
     late_ticks: int = 0
+    # from the arm command to the end of the throw (the firmware judges its inputs from then on)
+    plant_steps_late: int = 0        # ticks that began more than one period late
+    imu_frames_late: int = 0         # MAVLink frames written more than one period after their tick
+    max_send_late_ns: int = 0        # worst lateness of a tick's MAVLink writes
+    max_send_late_at_ns: int = 0     # ... at this serve-clock time
     max_late_ns: int = 0
     armed: bool = False
     max_work_ns: int = 0
@@ -271,14 +278,20 @@ class Server:
 
     def __init__(self, cfg: Config, sc: Scenario, opts: ServeOptions,
                  on_throw: Callable[[HilResult], None] | None = None,
-                 on_flown: Callable[[int], None] | None = None) -> None:
+                 on_flown: Callable[[int], None] | None = None,
+                 on_rt: Callable[[RtReport], None] | None = None) -> None:
         """``on_flown(n)``: inside the loop, as throw n (from 1) ends (keep it to a line of output);
-        ``on_throw(result)``: each throw's result, once the loop has ended."""
+        ``on_throw(result)``: each throw's result, once the loop has ended; ``on_rt(report)``: once,
+        after the real-time set-up (before the loop), with what was and was not applied."""
         self.cfg = cfg
         self.sc = sc
         self.opts = opts
         self.on_throw = on_throw
         self.on_flown = on_flown
+        self.on_rt = on_rt
+        self.rt: RtReport | None = None
+        self.sched_priority = serve_priority(cfg, opts.sched_priority)
+        self.stall_ns = rig_stall_ns(cfg)
         if any(f.kind == "bus_off" for f in sc.faults):
             raise AgroError(f"scenario {sc.name}: a bus_off fault acts on the firmware's own CAN "
                             f"controller and cannot be served (use agro hil --mode lockstep)")
@@ -393,16 +406,17 @@ class Server:
             b.torque_per_motor.clear()
 
     def run(self) -> list[HilResult]:
-        from hil.procs import _quiet_gc, _rt_priority
+        from hil.procs import _quiet_gc
 
         sc, rig, ap = self.sc, self.rig, self.autopilot
         period = self.period_ns
         run_ns = round(sc.run_s * 1e9)
         drops = [(f, *fault_window_ns(sc, f)) for f in sc.faults if f.kind == "can_drop"]
         if self.opts.realtime:
-            if self.cfg.loop.sched_priority > 0:    # 0 = no SCHED_FIFO (as agro run reads it)
-                _rt_priority(max(1, self.cfg.loop.sched_priority - 10))
+            self.rt = rig_realtime(self.sched_priority, self.cfg.loop.sched_priority)
             _quiet_gc()
+            if self.on_rt is not None:
+                self.on_rt(self.rt)
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         clock = self.clock
         self._t0 = t0 = clock.now_ns() + period
@@ -454,7 +468,16 @@ class Server:
                 rig.apply_setpoints()
                 r = rig.robot
                 ap.heartbeat_due(t)
-                ap.tick(t, r.attitude_rad, r.rates_rad_s, r.specific_force_frd_m_s2(max(tt, 0) * 1e-9))
+                sent = ap.tick(t, r.attitude_rad, r.rates_rad_s, r.specific_force_frd_m_s2(max(tt, 0) * 1e-9))
+                if th is not None and th.armed:          # the firmware judges its inputs from here on
+                    send_late = clock.now_ns() - t0 - t
+                    if send_late > th.max_send_late_ns:
+                        th.max_send_late_ns = send_late
+                        th.max_send_late_at_ns = t
+                    if send_late > period:
+                        th.imu_frames_late += sent
+                    if late:
+                        th.plant_steps_late += 1
                 if th is not None and started:
                     work = clock.now_ns() - t0 - t - lateness
                     if work > th.max_work_ns:
@@ -594,6 +617,13 @@ class Server:
             "serve_late_ticks": th.late_ticks,
             "serve_max_late_ms": round(th.max_late_ns / 1e6, 3),
             "serve_max_tick_ms": round(th.max_work_ns / 1e6, 3),
+            "serve_plant_steps_late": th.plant_steps_late,
+            "serve_imu_frames_late": th.imu_frames_late,
+            "serve_max_send_late_ms": round(th.max_send_late_ns / 1e6, 3),
+            "serve_max_send_late_at_ms": round((th.max_send_late_at_ns - th.origin_ns) / 1e6, 1),
+            "rig_stall_ms": round(self.stall_ns / 1e6, 3),
+            "rig_stalled": th.max_send_late_ns >= self.stall_ns,
+            "serve_rt": self.rt.as_dict() if self.rt is not None else None,
             "torque_applied_on_arrival": c["substeps"],
             "served_nodes": list(self.served),
             "wait_ms": c["wait_ms"],
@@ -632,6 +662,31 @@ class Server:
                              f"{'' if is_rx else ' T'}\n")
             out.append(p)
         return out
+
+
+def serve_priority(cfg: Config, flag: int | None) -> int:
+    """serve's SCHED_FIFO priority: ``--sched-priority`` if given, else ``loop.sim_sched_priority``;
+    :class:`ServeArgumentError` when the flag is not below the firmware's ``loop.sched_priority``
+    (the config key is checked when the config is read)."""
+    if flag is None:
+        return cfg.loop.sim_sched_priority
+    if not 0 <= flag <= 98 or 0 < cfg.loop.sched_priority <= flag:
+        below = (f" and below loop.sched_priority = {cfg.loop.sched_priority}" if cfg.loop.sched_priority
+                 else "")
+        raise ServeArgumentError(f"--sched-priority: expected an integer in [0, 98]{below} (the firmware "
+                                 f"preempts its simulated robot), found {flag}")
+    return flag
+
+
+def rig_stall_ns(cfg: Config) -> int:
+    """The simulated robot's stall that can by itself fault the firmware: the shortest of its input
+    timeouts less one period of that input — MAVLink going out ``imu.max_age_ms`` − one attitude
+    period late (the newest sample is then older than ``imu.max_age_ms``), heartbeats
+    ``can.heartbeat_timeout_ms`` − one heartbeat period late. At least one attitude period."""
+    imu_period_ns = round(1e9 / cfg.imu.attitude_rate_hz)
+    hb_period_ns = round(1e9 / cfg.can.heartbeat_rate_hz)
+    return max(imu_period_ns, min(round(cfg.imu.max_age_ms * 1e6) - imu_period_ns,
+                                  round(cfg.can.heartbeat_timeout_ms * 1e6) - hb_period_ns))
 
 
 def zero_torque_nm(cfg: Config) -> tuple[float, ...]:

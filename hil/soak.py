@@ -8,10 +8,13 @@ pinning and no spinning, so it takes nothing from the two processes under test):
 counts (ticks later than one period) are the machine's own, to hold the firmware's overruns
 against.
 
-Reported: throws flown / passed, firmware overruns (agro run's own count), serve's late ticks,
-the clock-only loop's stalls and worst lateness, frames lost (Σ over the throws). After a throw
-that faulted, agro run gets SIGUSR2 (clear fault) as an operator would clear it before the
-next throw; serve re-arms it.
+Reported: throws flown / passed (and the share that met the outcome), firmware overruns (agro
+run's own count), serve's late ticks, the clock-only loop's stalls and worst lateness, frames
+lost (Σ over the throws), and a cause for every throw that missed its outcome: ``rig stall``
+when serve's MAVLink went out ``rig_stall_ms`` late or more during that throw (from the arm
+command on: the simulated robot's stall, enough on its own to fault the firmware), else the
+outcome's own why (the firmware's). After a throw that faulted, agro run gets SIGUSR2 (clear
+fault) as an operator would clear it before the next throw; serve re-arms it.
 """
 
 from __future__ import annotations
@@ -87,6 +90,8 @@ def run_soak(config_path: str | None, sc: Scenario, minutes: float, rate_hz: flo
     ticks, stalls, worst = q.get()
     s = res.summary
     per = s.get("throws", [])
+    failed = [{"throw": t.get("throw", i + 1), "cause": throw_cause(t)} for i, t in enumerate(per)
+              if not t["passed"]]
     return {
         "soak_minutes": minutes,
         "scenario": sc.name,
@@ -94,6 +99,10 @@ def run_soak(config_path: str | None, sc: Scenario, minutes: float, rate_hz: flo
         "throws_planned": throws,
         "throws_flown": len(per),
         "throws_passed": sum(1 for t in per if t["passed"]),
+        "met_pct": round(100.0 * sum(1 for t in per if t["passed"]) / len(per), 2) if per else None,
+        "rig_stalls": sum(1 for f in failed if f["cause"].startswith("rig stall")),
+        "failed": failed,
+        "cause_counts": dict(Counter(re.sub(r"[0-9.]+", "N", f["cause"].split(";")[0]) for f in failed)),
         "outcomes": sorted({t["outcome"] for t in per}),
         "why_counts": dict(Counter(re.sub(r"[0-9.]+", "N", t["why"].split(";")[0]) for t in per
                                    if not t["passed"])),
@@ -109,7 +118,17 @@ def run_soak(config_path: str | None, sc: Scenario, minutes: float, rate_hz: flo
     }
 
 
+def throw_cause(t: dict[str, Any]) -> str:
+    """Why one served throw missed its outcome: the rig's stall if serve stalled during it, else
+    the outcome's why (what the firmware did, seen on the wire)."""
+    if t.get("rig_stalled"):
+        return (f"rig stall: serve {t.get('serve_max_send_late_ms')} ms late at "
+                f"{t.get('serve_max_send_late_at_ms')} ms (stall at {t.get('rig_stall_ms')} ms); {t['why']}")
+    return f"firmware: {t['why']}"
+
+
 def format_soak(r: dict[str, Any]) -> str:
+    causes = r.get("cause_counts") or {}
     return "\n".join([
         f"soak {r['soak_minutes']:g} min ({r['wall_s']} s), scenario {r['scenario']}: "
         f"{r['throws_flown']} of {r['throws_planned']} throws flown, {r['throws_passed']} passed "
@@ -120,4 +139,6 @@ def format_soak(r: dict[str, Any]) -> str:
         f"serve late ticks {r['serve_late_ticks']}",
         f"  frames lost {r['frames_lost']} of {r['frames_from_firmware']} from the firmware   "
         f"load average {r['loadavg_1min']}",
+        f"  met the outcome {r.get('met_pct')} %; rig stalls {r.get('rig_stalls', 0)}",
+        *(f"  {n} x {c}" for c, n in sorted(causes.items(), key=lambda kv: -kv[1])),
     ])

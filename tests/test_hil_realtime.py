@@ -3,10 +3,11 @@ udp_multicast inside a private network namespace (the runner behind `agro hil --
 
 Timings are never asserted beyond the acceptance: the served flight reaches the scenario's
 expected outcome (judged by serve, from its side of the wire) and, for the throws that land,
-settles to 1 deg within 8 % of the deterministic lockstep flight of the same scenario. A shared
-machine can starve a run (an IMU process descheduled past imu.max_age_ms faults the firmware —
-correct behaviour; this VM alone stalls a bare 1 kHz loop past 5 ms every few seconds, and the stalls
-come in clusters): each flight gets at most ATTEMPTS attempts.
+settles to 1 deg within 8 % of the deterministic lockstep flight of the same scenario. serve and
+agro run both run under SCHED_FIFO (the rig below the firmware), so other work on the machine at
+normal priority does not starve them; what still stalls one of them is said per attempt: the retry
+policy (tests/rt_attempts.py) retries an attempt only when serve or agro run stalled, and fails
+at once on a miss with no stall. Every attempt's verdict and cause is printed at the end of the run.
 """
 
 from __future__ import annotations
@@ -25,8 +26,7 @@ from firmware_py.config import load_config
 from hil import netns
 from hil.lockstep import run_lockstep
 from hil.scenario import load_scenario
-
-ATTEMPTS = 6      # a served flight's tries before it counts as failed (see the module docstring)
+from tests import rt_attempts
 
 REPO = Path(__file__).resolve().parent.parent
 AGRO = str(Path(sys.executable).parent / "agro")
@@ -104,20 +104,19 @@ def _meets(s: dict[str, Any], ls: dict[str, Any]) -> str:
 def test_served_flight_meets_expectation_and_matches_lockstep(scenario: str, triggered_config: Path) -> None:
     ls = _lockstep(scenario, triggered_config)
     assert ls["passed"], ls["why"]
-    whys = []
-    for _attempt in range(ATTEMPTS):
+
+    def attempt() -> dict[str, Any]:
         s = _realtime("--scenario", scenario, "--config", str(triggered_config))
         assert s["scenario"] == scenario and s["expected"] == ls["expected"]
         assert s["controller"] == ls["controller"] == "sbs"      # the shipped law
-        why = _meets(s, ls)
-        if not why:
-            assert s["outcome"] == ls["outcome"]
-            if s["expected"] == "fault_zero_torque":
-                assert s["fault_detect_ms"] is not None and s["fault_detect_ms"] >= 0
-            break
-        whys.append(why)
-    else:
-        pytest.fail(f"{scenario}: served flight missed the acceptance in {ATTEMPTS} attempts: {whys}")
+        return s
+
+    s, tries = rt_attempts.fly(scenario, attempt, lambda s: _meets(s, ls))
+    if s is None:
+        pytest.fail(rt_attempts.failure_text(scenario, tries))
+    assert s["outcome"] == ls["outcome"]
+    if s["expected"] == "fault_zero_torque":
+        assert s["fault_detect_ms"] is not None and s["fault_detect_ms"] >= 0
 
 
 @pytest.mark.realtime
@@ -127,20 +126,55 @@ def test_served_ak_steering_flies_paper(ak_triggered_config: Path) -> None:
     commands and lands upright within 8 % of lockstep; the result carries the smoothness keys."""
     ls = _lockstep("paper", ak_triggered_config)
     assert ls["passed"], ls["why"]
-    whys = []
-    for _attempt in range(ATTEMPTS):
+
+    def attempt() -> dict[str, Any]:
         s = _realtime("--scenario", "paper", "--config", str(ak_triggered_config))
         assert s["served_nodes"] == [f"hub{i}" for i in range(1, 5)] + [f"steer{i}" for i in range(1, 5)]
         assert len(s["torque_tv_nm_per_ms"]) == 3 and len(s["torque_reversals"]) == 3
         assert all(isinstance(v, int) and v >= 0 for v in s["torque_reversals"])
         assert s["frames"]["withheld_skipped_nodes"] == 0
-        why = _meets(s, ls)
-        if not why:
-            assert s["outcome"] == ls["outcome"] == "lands_upright"
-            break
-        whys.append(why)
-    else:
-        pytest.fail(f"ak-steering paper: served flight missed the acceptance in {ATTEMPTS} attempts: {whys}")
+        return s
+
+    s, tries = rt_attempts.fly("ak-steering paper", attempt, lambda s: _meets(s, ls))
+    if s is None:
+        pytest.fail(rt_attempts.failure_text("ak-steering paper", tries))
+    assert s["outcome"] == ls["outcome"] == "lands_upright"
+
+
+BUSY_LOOP = "while True:\n    pass\n"
+
+
+@pytest.mark.realtime
+@needs_netns
+def test_served_flight_flies_while_two_busy_loops_run(triggered_config: Path) -> None:
+    """The rig under load, as a busy laptop has it: two CPU-bound processes at normal priority,
+    one per core of this 2-core machine, for the whole flight. serve and agro run are SCHED_FIFO
+    (the rig below the firmware), so the served paper-realistic throw still meets its acceptance,
+    under the same retry policy as the others; the busy loops got their CPU time (they ran)."""
+    ls = _lockstep("paper-realistic", triggered_config)
+    assert ls["passed"], ls["why"]
+    hogs = [subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) for _ in range(2)]
+    try:
+        s, tries = rt_attempts.fly(
+            "paper-realistic, 2 busy loops",
+            lambda: _realtime("--scenario", "paper-realistic", "--config", str(triggered_config)),
+            lambda s: _meets(s, ls))
+        cpu_s = [_cpu_seconds(h.pid) for h in hogs]
+        assert all(h.poll() is None for h in hogs)          # they ran all along
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    if s is None:
+        pytest.fail(rt_attempts.failure_text("paper-realistic, 2 busy loops", tries))
+    assert s["outcome"] == ls["outcome"] == "lands_upright"
+    assert all(c > 1.0 for c in cpu_s), cpu_s                # really CPU-bound, not idle
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process (/proc/PID/stat fields 14, 15)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _official_dbc() -> Any:

@@ -4,7 +4,7 @@
     agro hil --list
     agro hil serve --config FILE [--scenario NAME] [--seed N] [--wait S] [--mavlink URL]
                    [--only-nodes NAMES | --skip-nodes NAMES] [--repeat N] [--watchdog-ms MS] [--json]
-                   [--record DIR] [--plot FILE.png]
+                   [--record DIR] [--plot FILE.png] [--sched-priority N]
 
 ``agro hil serve`` is the simulated robot as a real-time service on the config's own CAN buses
 and MAVLink link (:mod:`hil.serve`, docs/hil-serve.md); the real ``agro run`` flies against it.
@@ -104,6 +104,17 @@ _wait_s = _float_in(0.0, 3600.0, "seconds", lo_open=True)
 _watchdog_ms = _float_in(0.0, 3_600_000.0, "milliseconds", note=" (0 = off)")
 
 
+def _sched_priority(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if not 0 <= v <= 98:
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, 98] (0 = no SCHED_FIFO), "
+                                         f"found {text!r}")
+    return v
+
+
 def register_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("serve", help="the simulated robot as a real-time service for the real agro run",
                        description="Serve the simulated robot on the config's own [[can.bus]] URIs (the "
@@ -129,6 +140,9 @@ def register_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     p.add_argument("--watchdog-ms", type=_watchdog_ms, default=100.0, metavar="MS",
                    help="the simulated ODrives' watchdog (axis.config.watchdog_timeout): in closed loop, "
                         "no Set_Input_Torque for MS → WATCHDOG_TIMER_EXPIRED; 0 = off (default 100)")
+    p.add_argument("--sched-priority", type=_sched_priority, default=None, metavar="N",
+                   help="SCHED_FIFO priority of the simulated robot's loop, 0 = none (default: the config's "
+                        "loop.sim_sched_priority, 70); below the firmware's loop.sched_priority")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object (agro hil --json keys + throws)")
     p.add_argument("--record", metavar="DIR", help="write every CAN frame either side sent (candump -l "
@@ -161,7 +175,8 @@ def run_serve(args: argparse.Namespace) -> int:
                        bus_names=tuple(b.name for b in cfg.can.buses))
     opts = ServeOptions(seed=args.seed, wait_s=args.wait, mavlink_url=args.mavlink,
                         only_nodes=args.only_nodes, skip_nodes=args.skip_nodes, repeat=args.repeat,
-                        record=bool(args.record), watchdog_ms=args.watchdog_ms)
+                        record=bool(args.record), watchdog_ms=args.watchdog_ms,
+                        sched_priority=args.sched_priority)
 
     def on_flown(n: int) -> None:       # inside serve's loop: one line, nothing computed
         print(f"agro hil serve: throw {n} of {args.repeat} flown", file=sys.stderr, flush=True)
@@ -170,7 +185,11 @@ def run_serve(args: argparse.Namespace) -> int:
         if not args.json:
             print(format_summary(res.summary()), flush=True)
 
-    server = Server(cfg, sc, opts, on_throw=on_throw, on_flown=on_flown)
+    def on_rt(rep: Any) -> None:         # once, before the loop: say what real time is missing
+        if rep.problems:
+            print(f"agro hil serve: {rep.incomplete_text()}", file=sys.stderr, flush=True)
+
+    server = Server(cfg, sc, opts, on_throw=on_throw, on_flown=on_flown, on_rt=on_rt)
     notes = _override_notes(cfg, sc)
     if notes:
         print(f"agro hil serve: note: scenario {sc.name} assumes the firmware runs with "

@@ -10,8 +10,9 @@ cd "$repo" || exit 2
 py="$repo/.venv/bin/python"
 [ -x "$py" ] || { echo "vcan-test: no $py (run make setup)" >&2; exit 2; }
 # one CPU for the tests: all their sends share one receive backlog, so frames stay in order
+# (no -q here: pyproject's addopts has one, and a second hides pytest's "N passed, N skipped" line)
 pin=$(command -v taskset >/dev/null && echo "taskset -c 0")
-tests="AGRO_REQUIRE_SOCKETCAN=1 PYTHONDONTWRITEBYTECODE=1 $pin '$py' -m pytest -m socketcan -p no:cacheprovider --color=no -q -rs tests ${VCAN_PYTEST_ARGS:-}"
+tests="AGRO_REQUIRE_SOCKETCAN=1 PYTHONDONTWRITEBYTECODE=1 $pin '$py' -m pytest -m socketcan -p no:cacheprovider --color=no -rs tests ${VCAN_PYTEST_ARGS:-}"
 bench="'$py' tests/vm/bench_backends.py || echo 'vcan-test: benchmark failed (not a test failure)'"
 body="t0=\$(date +%s%3N); $tests; rc=\$?; t1=\$(date +%s%3N); $bench; t2=\$(date +%s%3N)
 echo \"vcan-test: in the VM/host: tests \$(( (t1 - t0) / 1000 )) s, benchmark \$(( (t2 - t1) / 1000 )) s\"
