@@ -38,6 +38,7 @@ def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, object], 
     return json.loads(p.stdout), out  # exactly one JSON document
 
 
+@pytest.mark.slow        # a whole `agro bench --quick`: ~50 s; make test-slow / CI
 def test_quick_json_keys_and_sanity(quick: tuple[dict[str, object], Path]) -> None:
     r, out = quick
     for k in KEYS:
@@ -65,6 +66,7 @@ def test_quick_json_keys_and_sanity(quick: tuple[dict[str, object], Path]) -> No
     assert png.parent == out and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow        # a Monte Carlo section of agro bench: ~30 s; make test-slow / CI
 def test_only_runs_the_named_sections() -> None:
     p = subprocess.run([*AGRO, "bench", "--quick", "--json", "--only", "montecarlo"], capture_output=True,
                        text=True, cwd=REPO, timeout=300)

@@ -141,6 +141,7 @@ ODD_VALUES = st.one_of(
     st.sampled_from([0, -1, 1e300, 1e-300, 1e6, "", "udp://x", "mit", "fixed", "mintime"]))
 
 
+@pytest.mark.slow    # 60 mutated configs, each through check-config and the build: ~25 s; make test-slow / CI
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.tuples(st.sampled_from(LEAVES), ODD_VALUES), min_size=1, max_size=3))
 # a gear this small passed check-config, then agro run's build overflowed float32 (motor-side limit)

@@ -100,6 +100,7 @@ _bad_sets = st.one_of(
 )
 
 
+@pytest.mark.slow    # 60 firmware builds: ~25 s; make test-slow / CI (the in-flight case stays in make test)
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(_bad_sets)
 def test_bad_steering_angles_refuse_to_arm_with_a_message(cfg: Config, p: list[float]) -> None:

@@ -197,6 +197,7 @@ def test_unknown_state_and_nan_cells_are_flagged(copy_of: Callable[[], Path]) ->
     json.loads(out)                                # still valid JSON
 
 
+@pytest.mark.slow    # 25 damaged copies x a replay and a re-run: ~80 s; the cases above stay in make test
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(file=st.sampled_from(["can.log", "mavlink.tlog", "telemetry.csv", "meta.json"]),
        at=st.floats(0, 1), cut=st.booleans(), junk=st.binary(max_size=64))

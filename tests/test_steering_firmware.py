@@ -239,6 +239,7 @@ def test_reconfig_helps_pure_roll_without_the_box(cfg: Config) -> None:
     assert recon <= 0.95 * fixed
 
 
+@pytest.mark.slow    # four full HIL flights: ~20 s; make test-slow / CI
 def test_reconfig_does_not_help_with_the_box_or_on_a_combined_error(cfg: Config) -> None:
     """With the paper's per-axis box the spread is never moved (gain < hysteresis: same flight within
     1 %); without it, on the combined error (30°, 10°) it is slower (measured 246 → 257 ms, +4.5 %,
