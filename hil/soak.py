@@ -77,6 +77,7 @@ def run_soak(config_path: str | None, sc: Scenario, minutes: float, rate_hz: flo
     baseline = ctx.Process(target=clock_only_stalls, name="agro-soak-clock",
                            args=(expected_s, rate_hz, max(1, sched_priority - 20), q))
     wall0 = time.monotonic()
+    load0 = os.getloadavg()[0]
     baseline.start()
     try:
         res = run_served(config_path, sc, repeat=throws, clear_faults_every_s=CLEAR_EVERY_S)
@@ -115,6 +116,7 @@ def run_soak(config_path: str | None, sc: Scenario, minutes: float, rate_hz: flo
         "frames_lost": sum(t["frames_lost"] for t in per),
         "frames_from_firmware": sum(t["frames"]["received_from_firmware"] for t in per),
         "loadavg_1min": round(os.getloadavg()[0], 2),
+        "loadavg_1min_start": round(load0, 2),
     }
 
 
@@ -138,7 +140,7 @@ def format_soak(r: dict[str, Any]) -> str:
         f"worst {r['clock_only_max_late_ms']} ms   "
         f"serve late ticks {r['serve_late_ticks']}",
         f"  frames lost {r['frames_lost']} of {r['frames_from_firmware']} from the firmware   "
-        f"load average {r['loadavg_1min']}",
+        f"load average {r.get('loadavg_1min_start', '?')} at the start, {r['loadavg_1min']} at the end",
         f"  met the outcome {r.get('met_pct')} %; rig stalls {r.get('rig_stalls', 0)}",
         *(f"  {n} x {c}" for c, n in sorted(causes.items(), key=lambda kv: -kv[1])),
     ])
