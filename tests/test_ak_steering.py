@@ -210,6 +210,7 @@ def test_replay_timeline_decodes_mit_commands_and_replies(ak_flight: Path) -> No
     assert cs.node_of(0x2E) == 1
 
 
+@pytest.mark.slow    # 6 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_a_flight_flown_with_another_law_reruns_from_its_exported_config(tmp_path: Path) -> None:
     """A flight flown with a law other than the config's (``agro hil --controller``, ``agro run --law``):
     the config snapshot records the law that flew, so ``--export-config`` + ``--rerun --config`` of the

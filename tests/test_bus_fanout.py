@@ -236,6 +236,7 @@ def test_mixed_bus_example_is_within_the_ceiling_and_mixes_protocols_per_bus() -
         assert sorted(m.protocol for m in cfg.motors if m.bus == bus) == ["mit", "odrive"]
 
 
+@pytest.mark.slow    # 3 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_mixed_bus_example_flies_in_lockstep_hil_and_reruns_all_eight_motors(tmp_path: Path) -> None:
     """An ODrive joint and an AK joint on each of can1 and can2: arms, flies, lands upright; the
     recorded flight re-runs with 0 mismatches on every motor's torque frames."""

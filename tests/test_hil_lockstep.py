@@ -90,6 +90,7 @@ def test_cli_list_and_errors() -> None:
     assert bad.stderr.count("\n") == 1 and "found 'nope'" in bad.stderr
 
 
+@pytest.mark.slow    # 7 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_cli_arithmetic_flag_flies_the_fixed_point_law(tmp_path: Path) -> None:
     """--arithmetic fixed reaches the firmware: the recorded torque frames differ from the float
     law's (integer rounding), the landing and settle times do not (within 1 ms)."""

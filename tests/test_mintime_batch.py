@@ -51,6 +51,7 @@ def test_batch_law_flies_like_the_scalar_law(cfg: Any) -> None:
         assert np.max(np.abs(b.u_traj_nm[:, j, :] - r.u_nm)) < 1e-3
 
 
+@pytest.mark.slow    # 5 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_monte_carlo_mintime_beats_backstepping(cfg: Any) -> None:
     """The bench's envelope (±45°, ±3 rad/s, inertia ±20 %), 1500 seeded throws: success at landing
     t = 1 s is at least backstepping's, and strictly higher when the robot lands sooner (0.5 s)."""

@@ -117,6 +117,7 @@ def _fly_against_mocks(cfg: Config, can_changes: dict[str, Any], max_s: float) -
         mocks.close()
 
 
+@pytest.mark.slow    # 8 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_drivers_hand_shake_with_the_odrive_can_mock_and_refuse_its_zero_rad_encoders(cfg: Config) -> None:
     # the mock heartbeats every 200 ms (5 Hz): configured as such; the timeout is generous (it shares
     # this process's GIL with the loop, and on a loaded machine its heartbeats come up to ~1 s late)
@@ -128,6 +129,7 @@ def test_drivers_hand_shake_with_the_odrive_can_mock_and_refuse_its_zero_rad_enc
     assert fw.sm.arm_pending and fw.max_abs_torque_nm == 0.0
 
 
+@pytest.mark.slow    # 10 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_the_shipped_50_ms_timeout_is_too_short_for_the_mock(cfg: Config) -> None:
     fw = _fly_against_mocks(cfg, {}, max_s=10.0)
     assert fw.state is State.FAULT

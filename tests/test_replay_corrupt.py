@@ -65,6 +65,7 @@ def test_one_late_can_line_is_dropped_with_file_and_line(copy_of: Callable[[], P
     assert max(f.t_ns for f in log.frames) < 10e9  # the grid is bounded by the telemetry's span
 
 
+@pytest.mark.slow    # 17 s, 8 cases (measured 2026-12-23, load 3-5): make test-slow / CI
 @pytest.mark.parametrize("damage", ["missing", "empty", "truncated", "not_json", "latin1", "list",
                                     "wrong_shape", "zero_offset"])
 def test_broken_meta_json_is_a_warning_and_the_rest_decodes(copy_of: Callable[[], Path], damage: str) -> None:
@@ -97,6 +98,7 @@ def test_broken_meta_json_is_a_warning_and_the_rest_decodes(copy_of: Callable[[]
     assert rc in (0, 1) and n < 200, err           # bounded, comparable (with the current config)
 
 
+@pytest.mark.slow    # 4 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_meta_json_from_another_flight(copy_of: Callable[[], Path], tmp_path: Path) -> None:
     other = fly(tmp_path / "other", load_config(REPO / "config" / "agro.toml"), "paper", "abs")
     d = copy_of()
@@ -106,6 +108,7 @@ def test_meta_json_from_another_flight(copy_of: Callable[[], Path], tmp_path: Pa
     assert "from flight" in err                    # named as another flight's metadata
 
 
+@pytest.mark.slow    # 8 s, 5 cases (measured 2026-12-23, load 3-5): make test-slow / CI
 @pytest.mark.parametrize("off_s", [-4.0, -1.5, 0.8, 3.0, 30.0])
 def test_a_clock_offset_seconds_off_realigns_instead_of_dropping_everything(copy_of: Callable[[], Path],
                                                                            off_s: float) -> None:

@@ -33,6 +33,7 @@ def signal_rows(csv_text: str) -> list[tuple[str, ...]]:
     return rows
 
 
+@pytest.mark.slow    # 21 s, 3 formats (measured 2026-12-23, load 3-5): make test-slow / CI
 @pytest.mark.parametrize("ext", ["asc", "blf", "trc"])
 def test_python_can_conversions_decode_like_the_original(recorded: Path, tmp_path: Path, ext: str) -> None:
     conv = tmp_path / f"conv.{ext}"
@@ -63,6 +64,7 @@ def to_candump_any(src: Path, dst: Path, names: dict[str, str]) -> None:
     dst.write_text("\n".join(out) + "\n")
 
 
+@pytest.mark.slow    # 5 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_candump_any_log_with_other_interface_names_decodes_with_bus_map(recorded: Path,
                                                                          tmp_path: Path) -> None:
     log = tmp_path / "candump-2026-12-15_183548.log"

@@ -152,6 +152,7 @@ def test_changed_gain_reports_first_divergent_frame_at_the_right_cycle(paper_fli
     assert fm["recorded"] != fm["rerun"] and fm["t_s"] == pytest.approx(fm["t_ns"] * 1e-9 - res.t0_ns * 1e-9)
 
 
+@pytest.mark.slow    # 3 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_rerun_of_a_bus_off_flight_replays_error_frames_and_failed_sends(
         tmp_path: Path, cfg: Config) -> None:
     flight = fly(tmp_path, cfg, "bus-off", "abs")
@@ -170,6 +171,7 @@ def _agro(*args: str) -> subprocess.CompletedProcess[str]:
                           timeout=300, cwd=REPO)
 
 
+@pytest.mark.slow    # 10 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_cli_rerun_json_and_config_file(paper_flight: Path, tmp_path: Path) -> None:
     r = _agro("replay", str(paper_flight), "--rerun", "--json")
     assert r.returncode == 0, r.stderr

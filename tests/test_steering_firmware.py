@@ -231,6 +231,7 @@ def test_reconfig_flight_stays_in_joint_limits_slew_and_torque(cfg: Config) -> N
     np.testing.assert_allclose(0.5 * (joints[:, 1] - joints[:, 0]), cmd[:, 2], atol=1e-9)
 
 
+@pytest.mark.slow    # 8 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_reconfig_helps_pure_roll_without_the_box(cfg: Config) -> None:
     """Measured (docs/results.md §3.1): 238 → 215 ms at 1° (−9.7 %); asserted with margin: ≥ 5 % faster."""
     fixed = _flight(cfg, (30.0, 0.0, 0.0), "fixed", False).summary()["settle_ms"]["1"]

@@ -85,6 +85,7 @@ def test_estimate_columns_are_what_the_law_used(kalman_flight: Path, cfg: Config
     assert differ == len(rows)
 
 
+@pytest.mark.slow    # 5 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_without_an_estimator_the_columns_are_the_sample(tmp_path: Path, cfg: Config) -> None:
     log = load_flight(_fly(tmp_path, raw_samples(cfg), "paper"))
     rows = _airborne(log)

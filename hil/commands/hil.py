@@ -337,6 +337,9 @@ def run_realtime_mode(sc: Any, args: argparse.Namespace) -> int:
     res = run_served(args.config, sc, controller=args.controller, seed=args.seed,
                      arithmetic=getattr(args, "arithmetic", None), record_dir=args.record, plot=args.plot)
     summary = res.summary
+    rt_missing = (summary.get("serve_rt") or {}).get("problems")
+    if rt_missing:                            # serve said it on its stderr, which the runner keeps
+        print(f"agro hil: the simulated robot ran without: {'; '.join(rt_missing)}", file=sys.stderr)
     if args.json:
         print_json(summary)
     else:
