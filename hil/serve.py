@@ -255,6 +255,7 @@ class _Throw:
     imu_frames_late: int = 0         # MAVLink frames written more than one period after their tick
     max_send_late_ns: int = 0        # worst lateness of a tick's MAVLink writes
     max_send_late_at_ns: int = 0     # ... at this serve-clock time
+    first_stall_at_ns: int = NEVER_NS  # the first tick whose writes were a stall late (rig_stall_ns)
     max_late_ns: int = 0
     armed: bool = False
     max_work_ns: int = 0
@@ -474,6 +475,8 @@ class Server:
                     if send_late > th.max_send_late_ns:
                         th.max_send_late_ns = send_late
                         th.max_send_late_at_ns = t
+                    if send_late >= self.stall_ns and th.first_stall_at_ns == NEVER_NS:
+                        th.first_stall_at_ns = t
                     if send_late > period:
                         th.imu_frames_late += sent
                     if late:
@@ -622,7 +625,11 @@ class Server:
             "serve_max_send_late_ms": round(th.max_send_late_ns / 1e6, 3),
             "serve_max_send_late_at_ms": round((th.max_send_late_at_ns - th.origin_ns) / 1e6, 1),
             "rig_stall_ms": round(self.stall_ns / 1e6, 3),
-            "rig_stalled": th.max_send_late_ns >= self.stall_ns,
+            "serve_first_stall_at_ms": (round((th.first_stall_at_ns - th.origin_ns) / 1e6, 1)
+                                        if th.first_stall_at_ns != NEVER_NS else None),
+            # a stall that can explain the outcome: before the FAULT seen on the wire (if any)
+            "rig_stalled": th.first_stall_at_ns != NEVER_NS and (
+                k_fault is None or th.first_stall_at_ns - th.origin_ns <= ser.t_ns[k_fault]),
             "serve_rt": self.rt.as_dict() if self.rt is not None else None,
             "torque_applied_on_arrival": c["substeps"],
             "served_nodes": list(self.served),

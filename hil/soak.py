@@ -125,7 +125,8 @@ def throw_cause(t: dict[str, Any]) -> str:
     the outcome's why (what the firmware did, seen on the wire)."""
     if t.get("rig_stalled"):
         return (f"rig stall: serve {t.get('serve_max_send_late_ms')} ms late at "
-                f"{t.get('serve_max_send_late_at_ms')} ms (stall at {t.get('rig_stall_ms')} ms); {t['why']}")
+                f"{t.get('serve_max_send_late_at_ms')} ms (stall at {t.get('rig_stall_ms')} ms, first at "
+                f"{t.get('serve_first_stall_at_ms')} ms); {t['why']}")
     return f"firmware: {t['why']}"
 
 

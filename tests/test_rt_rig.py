@@ -249,10 +249,10 @@ def test_soak_names_the_cause_of_every_missed_throw() -> None:
     from hil.soak import format_soak, throw_cause
 
     stalled = {"passed": False, "why": "never AIRBORNE", "rig_stalled": True, "serve_max_send_late_ms": 21.5,
-               "serve_max_send_late_at_ms": -40.0, "rig_stall_ms": 4.0}
+               "serve_max_send_late_at_ms": -40.0, "rig_stall_ms": 4.0, "serve_first_stall_at_ms": -41.0}
     plain = {"passed": False, "why": "FAULT at 300 ms", "rig_stalled": False}
-    assert throw_cause(stalled) == ("rig stall: serve 21.5 ms late at -40.0 ms (stall at 4.0 ms); "
-                                    "never AIRBORNE")
+    assert throw_cause(stalled) == ("rig stall: serve 21.5 ms late at -40.0 ms (stall at 4.0 ms, first at "
+                                    "-41.0 ms); never AIRBORNE")
     assert throw_cause(plain) == "firmware: FAULT at 300 ms"
     r = {"soak_minutes": 1.0, "wall_s": 61.0, "scenario": "paper-realistic", "throws_flown": 40,
          "throws_planned": 40, "throws_passed": 38, "outcomes": ["failed", "lands_upright"],
@@ -321,3 +321,40 @@ def test_load_raw_keeps_the_new_key_in_the_shipped_examples() -> None:
     for p in [REPO / "config" / "agro.toml", *sorted((REPO / "config" / "examples").glob("*.toml"))]:
         loop = load_raw(p)["loop"]
         assert 0 <= loop["sim_sched_priority"] < loop["sched_priority"], p
+
+
+@pytest.mark.parametrize(("stall_at_ms", "stalled"), [(150.0, True), (250.0, False)])
+def test_a_stall_after_the_fault_does_not_explain_it(tmp_path: Path, stall_at_ms: float,
+                                                     stalled: bool) -> None:
+    """The wire shows torque from release, then zero from 200 ms on (a FAULT): serve's first stall
+    at 150 ms can explain it (rig stall), one first at 250 ms cannot (the firmware's own)."""
+    from hil.serve import _Throw
+
+    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    cfg = load_config(path)
+    sc = load_scenario("paper")
+    server = Server(cfg, sc, ServeOptions(realtime=False))
+    try:
+        th = _Throw(0, 0, server.rig.robot)
+        server._begin(th)
+        release, impact = round(sc.throw.release_s * 1e9), round(sc.throw.impact_time_s * 1e9)
+        fault_ns = release + 200_000_000
+        for t in range(0, impact + 20_000_000, 1_000_000):
+            ser = th.series
+            ser.t_ns.append(t)
+            ser.attitude_rad.append((0.0, 0.0, 0.0))
+            ser.rates_rad_s.append((0.0, 0.0, 0.0))
+            ser.applied_nm.append((1.0 if release < t < fault_ns else 0.0,) + (0.0,) * 7)
+            ser.wheel_speed_rad_s.append((0.0,) * 4)
+            ser.delta_rad.append((0.0, 0.0))
+            ser.body_cmd_nm.append((0.0, 0.0, 0.0))
+        th.first_stall_at_ns = release + round(stall_at_ms * 1e6)
+        th.max_send_late_ns = 9_000_000
+        server._finish(th, th.series.t_ns[-1])
+        server._settle()
+    finally:
+        server.close()
+    s = server.throws[0].summary()
+    assert s["outcome"] != "lands_upright" and "FAULT" in s["why"]
+    assert s["serve_first_stall_at_ms"] == pytest.approx(release / 1e6 + stall_at_ms)
+    assert s["rig_stalled"] is stalled
