@@ -327,6 +327,12 @@ class LoopConfig:
                                       default=False)] = False
     imu_trigger_poll_us: Annotated[int, integer(1, 100000, "IMU poll interval where it cannot block",
                                                 default=20)] = 20
+    # SCHED_FIFO priority of the simulated robot (agro hil serve; the real-time rig's plant and IMU
+    # processes): 0 = don't ask; below sched_priority (the firmware preempts its rig); not asked either
+    # when sched_priority = 0. docs/hil-serve.md.
+    sim_sched_priority: Annotated[int, integer(0, 98, "SCHED_FIFO priority of the simulated robot (agro hil "
+                                               "serve, the real-time rig), below sched_priority; 0 = don't "
+                                               "ask", default=70)] = 70
 
 
 @dataclass(frozen=True)
@@ -405,6 +411,11 @@ def _cross_checks(cfg: Config, source: str) -> None:
         raise _fail(source, "imu.seq_gap_fault", f"at most imu.seq_gap_window = {imu.seq_gap_window} "
                     "(more losses than the window holds can never fault)", imu.seq_gap_fault)
     c = cfg.can
+    lp = cfg.loop
+    if 0 < lp.sched_priority <= lp.sim_sched_priority:
+        raise _fail(source, "loop.sim_sched_priority", "an integer below sched_priority = "
+                    f"{lp.sched_priority} (the simulated robot must not preempt the firmware) or 0",
+                    lp.sim_sched_priority)
     # a timeout must cover at least HEARTBEAT_PERIODS_MIN periods: one late or lost heartbeat is not a fault
     min_ms = HEARTBEAT_PERIODS_MIN * 1e3 / c.heartbeat_rate_hz
     if c.heartbeat_timeout_ms < min_ms:

@@ -160,6 +160,7 @@ def _write_toml(p: Path, doc: dict[str, Any]) -> bool:
     return True
 
 
+@pytest.mark.slow    # 60 mutated configs, each through check-config (a process): make test-slow / CI
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(schema_edits(LEAVES), min_size=1, max_size=3))
 # a gear this small passed check-config, then agro run's build overflowed float32 (motor-side limit)
@@ -193,6 +194,7 @@ RUNNABLE = _apply(BASE, [(("can", "bus", i, "uri"), f"virtual:agree{i}") for i i
 RUN_LEAVES = tuple(k for k in LEAVES if k.path not in ("can.bus[].uri", "imu.url", "log.dir"))
 
 
+@pytest.mark.slow    # 20 configs, each through check-config and agro run (two processes): make test-slow / CI
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(schema_edits(RUN_LEAVES), min_size=1, max_size=2))
 @example(edits=[(("motor", i, "bus"), "can0") for i in range(8)]

@@ -231,6 +231,7 @@ def test_reconfig_flight_stays_in_joint_limits_slew_and_torque(cfg: Config) -> N
     np.testing.assert_allclose(0.5 * (joints[:, 1] - joints[:, 0]), cmd[:, 2], atol=1e-9)
 
 
+@pytest.mark.slow    # 8 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_reconfig_helps_pure_roll_without_the_box(cfg: Config) -> None:
     """Measured (docs/results.md §3.1): 238 → 215 ms at 1° (−9.7 %); asserted with margin: ≥ 5 % faster."""
     fixed = _flight(cfg, (30.0, 0.0, 0.0), "fixed", False).summary()["settle_ms"]["1"]
@@ -239,6 +240,7 @@ def test_reconfig_helps_pure_roll_without_the_box(cfg: Config) -> None:
     assert recon <= 0.95 * fixed
 
 
+@pytest.mark.slow    # four full HIL flights: ~20 s; make test-slow / CI
 def test_reconfig_does_not_help_with_the_box_or_on_a_combined_error(cfg: Config) -> None:
     """With the paper's per-axis box the spread is never moved (gain < hysteresis: same flight within
     1 %); without it, on the combined error (30°, 10°) it is slower (measured 246 → 257 ms, +4.5 %,
