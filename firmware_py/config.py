@@ -217,6 +217,7 @@ class MintimeConfig:
     replan_deg: float = 2.0
     replan_rad_s: float = 0.5
     limit_wheel_speed: bool = False
+    feedback: str = "bs"    # bs: the gains above (abs if adaptive) | sbs: [control.sbs] on the plan
 
 
 STEERING_MODES = ("fixed", "reconfig")
@@ -274,6 +275,26 @@ class SmoothGains:
     lambda_: float = 1.0
 
 
+MOMENTUM_PRIORITIES = ("tilt", "none")
+MINTIME_FEEDBACKS = ("bs", "sbs")   # [control.mintime] feedback: what tracks the time-optimal plan
+
+
+@dataclass(frozen=True)
+class MomentumConfig:
+    """[control.momentum]: the wheel-momentum budget of the sbs law (firmware_py/control/momentum.py).
+
+    The measured hub wheel speeds bound the roll/pitch rate the law asks for so no wheel passes
+    ``wheel_speed_fraction`` of ``robot.wheel_speed_limit_rad_s``; ``priority = "tilt"`` gives roll and
+    pitch the momentum first and caps the yaw rate so the gyroscopic torque of the stored wheel
+    momentum stays below ``yaw_gyro_share`` of ``robot.body_torque_limit_nm``; ``"none"``: no yaw cap.
+    """
+
+    enabled: bool = True              # false: the law ignores the wheel speeds (the law before issue 21)
+    wheel_speed_fraction: float = 0.9  # (0, 1]: share of the wheel-speed limit the rate command may use
+    priority: str = "tilt"            # tilt | none
+    yaw_gyro_share: float = 0.1       # (0, 1]: share of the body-torque limit yawing may cost roll/pitch
+
+
 @dataclass(frozen=True)
 class ControlConfig:
     law: str
@@ -288,6 +309,7 @@ class ControlConfig:
     body_box: bool = True   # per-axis clamp ±robot.body_torque_limit_nm before allocation
     sbs: SmoothGains = field(default_factory=SmoothGains)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    momentum: MomentumConfig = field(default_factory=MomentumConfig)
 
     @property
     def period_s(self) -> float:
@@ -394,7 +416,10 @@ def _mintime(t: _Table) -> MintimeConfig:
         replan_deg=t.number("replan_deg", default=2.0, lo=0.0, lo_open=True),
         replan_rad_s=t.number("replan_rad_s", default=0.5, lo=0.0, lo_open=True),
         limit_wheel_speed=t.boolean("limit_wheel_speed", default=False),
+        feedback=t.string("feedback", default="bs", choices=MINTIME_FEEDBACKS),
     )
+    if m.feedback == "sbs" and m.adaptive:
+        raise t.fail("adaptive", 'false with feedback = "sbs" (sbs has no adaptive estimate)', True)
     t.reject_unknown()
     return m
 
@@ -415,9 +440,24 @@ def _control(t: _Table) -> ControlConfig:
         body_box=t.boolean("body_box", default=True),
         sbs=_sbs(t.table("sbs", required=False)),
         estimator=_estimator(t.table("estimator", required=False)),
+        momentum=_momentum(t.table("momentum", required=False)),
     )
     t.reject_unknown()
     return c
+
+
+def _momentum(t: _Table) -> MomentumConfig:
+    """[control.momentum]: optional table; every key has a default."""
+    d = MomentumConfig()
+    m = MomentumConfig(
+        enabled=t.boolean("enabled", default=d.enabled),
+        wheel_speed_fraction=t.number("wheel_speed_fraction", default=d.wheel_speed_fraction, lo=0.0,
+                                      lo_open=True, hi=1.0),
+        priority=t.string("priority", default=d.priority, choices=MOMENTUM_PRIORITIES),
+        yaw_gyro_share=t.number("yaw_gyro_share", default=d.yaw_gyro_share, lo=0.0, lo_open=True, hi=1.0),
+    )
+    t.reject_unknown()
+    return m
 
 
 def _sbs(t: _Table) -> SmoothGains:

@@ -334,8 +334,9 @@ class Firmware:
         # ---- estimate: steering angles and wheel speeds from the motor feedback
         fb = self._fb
         w = self.wheel_speed_rad_s
+        mw = self.model.wheel_speed_rad_s   # the law's momentum budget reads them there
         for i in range(N_HUBS):
-            w[i] = fb[i].vel_rad_s
+            w[i] = mw[i] = fb[i].vel_rad_s
         f1, f2, f3, f4 = self._steer_fb
         # steering angles are checked before they are believed (firmware_py/feedback.py): a failing
         # check blocks arming, is a fault while ARMED/AIRBORNE, and never reaches the allocator

@@ -47,10 +47,12 @@ class AxisModel:
 
     ``coriolis[i] = J2_i / J1_i`` so that f = coriolis ⊙ [Ωy Ωz, Ωx Ωz, Ωx Ωy].
     Mutable in place (:meth:`update`) so the loop can follow the measured steering
-    angles every cycle without allocating a new object.
+    angles every cycle without allocating a new object. ``wheel_speed_rad_s`` holds the measured
+    hub wheel speeds [hub1..hub4] relative to the body, written by the loop every cycle for the
+    momentum budget (firmware_py/control/momentum.py); NaN (the default) = not measured: no budget.
     """
 
-    __slots__ = ("_j2", "coriolis", "delta_rad", "inv_j1", "j1")
+    __slots__ = ("_j2", "coriolis", "delta_rad", "inv_j1", "j1", "wheel_speed_rad_s")
 
     def __init__(self, p: RobotParams, delta1_rad: float, delta2_rad: float) -> None:
         self._j2 = j2_kgm2(p)
@@ -58,6 +60,7 @@ class AxisModel:
         self.inv_j1 = [0.0, 0.0, 0.0]
         self.coriolis = [0.0, 0.0, 0.0]
         self.delta_rad = [0.0, 0.0]
+        self.wheel_speed_rad_s = [math.nan, math.nan, math.nan, math.nan]
         self.update(p, delta1_rad, delta2_rad)
 
     def update(self, p: RobotParams, delta1_rad: float, delta2_rad: float) -> None:

@@ -25,8 +25,10 @@ LAW_FACTORIES: dict[str, LawFactory] = {
     "fl": lambda cfg: FeedbackLinearizedPDLaw(cfg.control.pd),
     "bs": lambda cfg: BacksteppingLaw(cfg.control.bs, cfg.control.period_s),
     "abs": lambda cfg: AdaptiveBacksteppingLaw(cfg.control.abs, cfg.control.period_s),
-    "mintime": lambda cfg: MintimeLaw(cfg.control.mintime, cfg.robot, cfg.control.period_s),
-    "sbs": lambda cfg: SmoothBacksteppingLaw(cfg.control.sbs, cfg.robot, cfg.control.body_box),
+    "mintime": lambda cfg: MintimeLaw(cfg.control.mintime, cfg.robot, cfg.control.period_s, cfg.control.sbs,
+                                      cfg.control.body_box, cfg.control.momentum),
+    "sbs": lambda cfg: SmoothBacksteppingLaw(cfg.control.sbs, cfg.robot, cfg.control.body_box,
+                                              cfg.control.momentum),
 }
 
 
@@ -39,7 +41,8 @@ def make_law(name: str, cfg: Config) -> AttitudeLaw:
         raise ConfigError(f"control law: expected one of {known}, found {name!r}") from None
     if cfg.control.arithmetic == "fixed":
         if name == "sbs":
-            return FixedSmoothBacksteppingLaw(cfg.control.sbs, cfg.robot, cfg.control.body_box)
+            return FixedSmoothBacksteppingLaw(cfg.control.sbs, cfg.robot, cfg.control.body_box,
+                                              cfg.control.momentum)
         return make_fixed_law(name, cfg)
     return factory(cfg)
 

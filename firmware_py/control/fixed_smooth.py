@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import MutableSequence, Sequence
 
-from firmware_py.config import RobotParams, SmoothGains
+from firmware_py.config import MomentumConfig, RobotParams, SmoothGains
 from firmware_py.control.base import AttitudeLaw, LawState, Reference
 from firmware_py.control.fixed import (
     _SHIFT_CORIOLIS,
@@ -47,6 +47,7 @@ from firmware_py.control.fixed import (
     FixedLawState,
     QGain,
 )
+from firmware_py.control.fixed_momentum import WHEEL_Q, FixedMomentumBudget
 from firmware_py.control.smooth import MIN_ACCEL_RAD_S2, available_torque_nm
 from firmware_py.errors import ConfigError
 from firmware_py.fixedpoint import add_sat, mul_q, sat32, sub_sat, to_q
@@ -59,7 +60,8 @@ class FixedSmoothState(FixedLawState):
     """FixedLawState plus the steering-dependent constants of σ: 2A (gain), b (Q23), e0 (Q28), A (Q12),
     and the steering angles they were computed at."""
 
-    __slots__ = ("a_q", "b_q", "delta_seen", "e0_q", "two_a")
+    __slots__ = ("a_q", "b_q", "delta_seen", "dsig_q", "e0_q", "e1_q", "e1dot_q", "mom_q", "ra_q", "rv_q",
+                 "sig_q", "two_a", "w_q")
 
     def __init__(self) -> None:
         super().__init__()
@@ -68,6 +70,15 @@ class FixedSmoothState(FixedLawState):
         self.e0_q = [0, 0, 0]
         self.a_q = [0, 0, 0]
         self.delta_seen = [math.nan, math.nan]
+        # scratch of one step (the momentum budget works on all axes at once)
+        self.e1_q = [0, 0, 0]
+        self.e1dot_q = [0, 0, 0]
+        self.sig_q = [0, 0, 0]          # σ, Q23
+        self.dsig_q = [0, 0, 0]         # σ' ė1, Q12
+        self.rv_q = [0, 0, 0]           # ẋ_d, Q23
+        self.ra_q = [0, 0, 0]           # ẍ_d, Q12
+        self.w_q = [0, 0, 0, 0]         # wheel speeds, Q15
+        self.mom_q = [0] * 8            # the momentum budget's M, M⁻¹ at the model last seen
 
     def copy(self) -> FixedSmoothState:
         c = FixedSmoothState()
@@ -80,6 +91,7 @@ class FixedSmoothState(FixedLawState):
         c.e0_q[:] = self.e0_q
         c.a_q[:] = self.a_q
         c.delta_seen[:] = self.delta_seen
+        c.mom_q[:] = self.mom_q
         return c
 
 
@@ -90,7 +102,8 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
     adaptive = False
     arithmetic = "fixed"
 
-    def __init__(self, gains: SmoothGains, robot: RobotParams, body_box: bool = True) -> None:
+    def __init__(self, gains: SmoothGains, robot: RobotParams, body_box: bool = True,
+                 momentum: MomentumConfig | None = None) -> None:
         try:
             self.g_e = QGain.make(gains.gamma / gains.lambda_, ANGLE_Q, ACCEL_Q)
             self.k2 = QGain.make(gains.k2, RATE_Q, ACCEL_Q)
@@ -105,6 +118,10 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
         self.robot = robot
         self.body_box = body_box
         self.fraction = gains.accel_fraction
+        # the budget's constants; its M, M⁻¹ are requantized into the state with the model's
+        self.budget = (FixedMomentumBudget(momentum, robot) if momentum is not None and momentum.enabled
+                       else None)
+        self.budget_flags = 0
 
     def new_state(self) -> FixedSmoothState:
         return FixedSmoothState()
@@ -126,6 +143,8 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
             st.a_q[i] = to_q(a, ACCEL_Q)
         st.delta_seen[0] = d1
         st.delta_seen[1] = d2
+        if self.budget is not None:
+            self.budget.requantize(model, st.mom_q)
 
     def step(self, x: Sequence[float], xdot: Sequence[float], ref: Reference, model: AxisModel,
              st: LawState, out: MutableSequence[float]) -> None:
@@ -142,7 +161,7 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
         js, cs, ds, dm = st.j1_seen, st.c_seen, st.delta_seen, model.delta_rad
         if (j1[0] != js[0] or j1[1] != js[1] or j1[2] != js[2]
                 or c[0] != cs[0] or c[1] != cs[1] or c[2] != cs[2]
-                or (not self.body_box and (dm[0] != ds[0] or dm[1] != ds[1]))):
+                or ((not self.body_box or self.budget is not None) and (dm[0] != ds[0] or dm[1] != ds[1]))):
             self._requantize(st, model)
         wx = to_q(xdot[0], RATE_Q)
         wy = to_q(xdot[1], RATE_Q)
@@ -150,18 +169,30 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
         p0 = mul_q(wy, wz, _SHIFT_RATE_PRODUCT)
         p1 = mul_q(wx, wz, _SHIFT_RATE_PRODUCT)
         p2 = mul_q(wx, wy, _SHIFT_RATE_PRODUCT)
-        out[0] = self._axis(st, 0, to_q(rx[0], ANGLE_Q), to_q(x[0], ANGLE_Q), to_q(rv[0], RATE_Q), wx, p0,
-                            to_q(ra[0], ACCEL_Q)) * TORQUE_LSB_NM
-        out[1] = self._axis(st, 1, to_q(rx[1], ANGLE_Q), to_q(x[1], ANGLE_Q), to_q(rv[1], RATE_Q), wy, p1,
-                            to_q(ra[1], ACCEL_Q)) * TORQUE_LSB_NM
-        out[2] = self._axis(st, 2, to_q(rx[2], ANGLE_Q), to_q(x[2], ANGLE_Q), to_q(rv[2], RATE_Q), wz, p2,
-                            to_q(ra[2], ACCEL_Q)) * TORQUE_LSB_NM
+        qv, qa = st.rv_q, st.ra_q
+        qv[0], qv[1], qv[2] = to_q(rv[0], RATE_Q), to_q(rv[1], RATE_Q), to_q(rv[2], RATE_Q)
+        qa[0], qa[1], qa[2] = to_q(ra[0], ACCEL_Q), to_q(ra[1], ACCEL_Q), to_q(ra[2], ACCEL_Q)
+        self._command(st, 0, to_q(rx[0], ANGLE_Q), to_q(x[0], ANGLE_Q), wx)
+        self._command(st, 1, to_q(rx[1], ANGLE_Q), to_q(x[1], ANGLE_Q), wy)
+        self._command(st, 2, to_q(rx[2], ANGLE_Q), to_q(x[2], ANGLE_Q), wz)
+        b = self.budget
+        mw = model.wheel_speed_rad_s
+        self.budget_flags = 0
+        if b is not None and (mw[0] + mw[1] + mw[2] + mw[3]) * 0.0 == 0.0:   # measured (finite)
+            qw = st.w_q
+            qw[0], qw[1] = to_q(mw[0], WHEEL_Q), to_q(mw[1], WHEEL_Q)
+            qw[2], qw[3] = to_q(mw[2], WHEEL_Q), to_q(mw[3], WHEEL_Q)
+            self.budget_flags = b.apply(st.mom_q, wx, wy, qw, qv, qa, st.sig_q, st.dsig_q)
+        out[0] = self._torque(st, 0, p0) * TORQUE_LSB_NM
+        out[1] = self._torque(st, 1, p1) * TORQUE_LSB_NM
+        out[2] = self._torque(st, 2, p2) * TORQUE_LSB_NM
 
-    def _axis(self, st: FixedSmoothState, i: int, xd: int, xi: int, xd_dot: int, wi: int, p: int,
-              xd_ddot: int) -> int:
-        """Torque of axis i in Q20.11 from quantized inputs (integers only)."""
+    def _command(self, st: FixedSmoothState, i: int, xd: int, xi: int, wi: int) -> None:
+        """e1, ė1, σ (Q23) and σ' ė1 (Q12) of axis i into the state's scratch (integers only)."""
         e1 = sub_sat(xd, xi)
-        e1dot = sub_sat(xd_dot, wi)
+        e1dot = sub_sat(st.rv_q[i], wi)
+        st.e1_q[i] = e1
+        st.e1dot_q[i] = e1dot
         ae1 = e1 if e1 >= 0 else -e1
         if ae1 <= st.e0_q[i] or st.a_q[i] == 0:     # the line σ = k1 e1 (a_q = 0: no braking curve)
             if st.a_q[i] == 0:
@@ -179,11 +210,17 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
             num = st.a_q[i] * e1dot                                                    # Q35 (64-bit)
             half = r >> 1
             dsig_e1dot = sat32((num + half) // r if num >= 0 else -((-num + half) // r))  # Q12
-        e2 = add_sat(e1dot, sig)
+        st.sig_q[i] = sig
+        st.dsig_q[i] = dsig_e1dot
+
+    def _torque(self, st: FixedSmoothState, i: int, p: int) -> int:
+        """Torque of axis i in Q20.11 from the scratch (σ possibly clipped by the budget)."""
+        e1 = st.e1_q[i]
+        e2 = add_sat(st.e1dot_q[i], st.sig_q[i])
         ge, k2 = self.g_e, self.k2
         a = add_sat(mul_q(ge.q, e1, ge.shift), mul_q(k2.q, e2, k2.shift))
         a = sub_sat(a, mul_q(st.c_q[i], p, _SHIFT_CORIOLIS))
-        a = add_sat(add_sat(a, xd_ddot), dsig_e1dot)
+        a = add_sat(add_sat(a, st.ra_q[i]), st.dsig_q[i])
         return mul_q(st.j1_q[i], a, _SHIFT_TORQUE)
 
 

@@ -25,7 +25,11 @@ law state; evaluating it is a comparison and a quadratic, replanning is the clos
 
 Tracking
 --------
-The plan gives x_d(t), ẋ_d(t), ẍ_d(t); the feedback is the paper's backstepping on it
+The plan gives x_d(t), ẋ_d(t), ẍ_d(t); with ``feedback = "sbs"`` the feedback is the smooth law
+(:class:`firmware_py.control.smooth.SmoothBacksteppingLaw`, gains [control.sbs], the momentum budget
+of [control.momentum]) stepped on the plan, u = J1 ⊙ (Γ/Λ e1 − f + ẍ_d + σ'(e1) ė1 + K2 (ė1 + σ(e1))),
+which near the plan is backstepping with K1 = k1 = 25, K2 = 80; with ``feedback = "bs"`` (default) it is
+the paper's backstepping on it
 (:class:`firmware_py.control.backstepping.BacksteppingLaw`, or the adaptive one with
 ``adaptive = true``, stepped on the plan as its reference), so ẍ_d is the feedforward and
 disturbances and model error are still rejected::
@@ -50,9 +54,10 @@ from __future__ import annotations
 import math
 from collections.abc import MutableSequence, Sequence
 
-from firmware_py.config import MintimeConfig, RobotParams
+from firmware_py.config import MintimeConfig, MomentumConfig, RobotParams, SmoothGains
 from firmware_py.control.backstepping import AdaptiveBacksteppingLaw, BacksteppingLaw
 from firmware_py.control.base import AttitudeLaw, LawState, Reference
+from firmware_py.control.smooth import SmoothBacksteppingLaw
 from firmware_py.model import AxisModel
 
 SEGMENTS = 3  # per axis: accelerate, coast (zero length for pure bang-bang), decelerate
@@ -260,9 +265,18 @@ class MintimeLaw(AttitudeLaw):
 
     name = "mintime"
 
-    def __init__(self, cfg: MintimeConfig, robot: RobotParams, period_s: float) -> None:
-        law = AdaptiveBacksteppingLaw if cfg.adaptive else BacksteppingLaw
-        self.feedback: BacksteppingLaw = law(cfg.gains, period_s)   # holds the gains, K1 … L̂ limit
+    def __init__(self, cfg: MintimeConfig, robot: RobotParams, period_s: float,
+                 sbs: SmoothGains | None = None, body_box: bool = True,
+                 momentum: MomentumConfig | None = None) -> None:
+        self.feedback: AttitudeLaw
+        if cfg.feedback == "sbs":
+            # the smooth law on the plan: σ(e1) of the small tracking error is its linear part
+            # (k1 e1) and K2 is [control.sbs]'s 80, not bs's 1800, so the feedback does not chatter
+            self.feedback = SmoothBacksteppingLaw(sbs if sbs is not None else SmoothGains(), robot, body_box,
+                                                  momentum)
+        else:
+            law = AdaptiveBacksteppingLaw if cfg.adaptive else BacksteppingLaw
+            self.feedback = law(cfg.gains, period_s)   # holds the gains, K1 … L̂ limit
         self.adaptive = cfg.adaptive
         self.period_s = period_s
         self.inv_period = 1.0 / period_s
@@ -270,6 +284,10 @@ class MintimeLaw(AttitudeLaw):
         self.accel_fraction = cfg.accel_fraction
         self.replan_rad = math.radians(cfg.replan_deg)
         self.replan_rad_s = cfg.replan_rad_s
+        # sbs feedback: axes inside the replan band are planned at rest (0: every axis is planned)
+        sbs_fb = cfg.feedback == "sbs"
+        self.settled_rad = self.replan_rad if sbs_fb else 0.0
+        self.settled_rad_s = self.replan_rad_s if sbs_fb else 0.0
         self.robot = robot
         self.limit_wheel_speed = cfg.limit_wheel_speed
 
@@ -296,9 +314,15 @@ class MintimeLaw(AttitudeLaw):
             px = peak_rate_rad_s(x[0] - target[0], xdot[0], acc[0])
             py = peak_rate_rad_s(x[1] - target[1], xdot[1], acc[1])
             vmax[0], vmax[1], vmax[2] = wheel_rate_limits_rad_s(self.robot, model, px, py)
+        small, small_v = self.settled_rad, self.settled_rad_s
         for i in range(3):
             st.target[i] = target[i]
-            plan_axis(st, i, x[i] - target[i], xdot[i], acc[i], vmax[i])
+            e, v = x[i] - target[i], xdot[i]
+            if -small < e < small and -small_v < v < small_v:
+                # sbs feedback: an axis already inside the replan band needs no bang-bang arc of its
+                # own (a full-torque pulse per replan is what made yaw chatter); the feedback lands it
+                e = v = 0.0
+            plan_axis(st, i, e, v, acc[i], vmax[i])
         st.t0_s = t_s
         if st.planned:
             st.replans += 1

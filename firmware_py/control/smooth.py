@@ -33,8 +33,9 @@ from __future__ import annotations
 import math
 from collections.abc import MutableSequence, Sequence
 
-from firmware_py.config import RobotParams, SmoothGains
+from firmware_py.config import MomentumConfig, RobotParams, SmoothGains
 from firmware_py.control.base import AttitudeLaw, LawState, Reference
+from firmware_py.control.momentum import MomentumBudget
 from firmware_py.model import AxisModel
 
 # Below this braking deceleration an axis has no authority (e.g. roll at δ1 = δ2, which the
@@ -76,12 +77,14 @@ def available_torque_nm(robot: RobotParams, body_box: bool, delta1_rad: float | 
 
 
 class SmoothBacksteppingLaw(AttitudeLaw):
-    """Backstepping with the saturation-aware virtual rate σ(e1) (module docstring)."""
+    """Backstepping with the saturation-aware virtual rate σ(e1) (module docstring), the rate command
+    bounded by the wheel-momentum budget (:mod:`firmware_py.control.momentum`) when one is given."""
 
     name = "sbs"
     adaptive = False
 
-    def __init__(self, gains: SmoothGains, robot: RobotParams, body_box: bool = True) -> None:
+    def __init__(self, gains: SmoothGains, robot: RobotParams, body_box: bool = True,
+                 momentum: MomentumConfig | None = None) -> None:
         self.k1 = gains.k1
         self.k2 = gains.k2
         self.gamma_over_lambda = gains.gamma / gains.lambda_
@@ -89,6 +92,11 @@ class SmoothBacksteppingLaw(AttitudeLaw):
         self.accel_torque = [gains.accel_fraction * t for t in self.torque_nm]
         self.body_box = body_box
         self.hub_fraction_nm = 2.0 * gains.accel_fraction * robot.hub_torque_limit_nm
+        self.budget = MomentumBudget(momentum, robot) if momentum is not None and momentum.enabled else None
+        # scratch of one step (written and read inside step only): σ and σ' ė1 per axis
+        self._sig = [0.0, 0.0, 0.0]
+        self._dsig = [0.0, 0.0, 0.0]
+        self.budget_flags = 0       # the budget's clip bits of the last step (telemetry, tests)
 
     def step(self, x: Sequence[float], xdot: Sequence[float], ref: Reference, model: AxisModel,
              st: LawState, out: MutableSequence[float]) -> None:
@@ -100,15 +108,28 @@ class SmoothBacksteppingLaw(AttitudeLaw):
             h = self.hub_fraction_nm
             a0 = h * abs(math.sin(d1) - math.sin(d2))
             a1 = h * abs(math.cos(d1) + math.cos(d2))
-        self._axis(0, a0, c[0] * wy * wz, x, xdot, ref, model, out)
-        self._axis(1, a1, c[1] * wx * wz, x, xdot, ref, model, out)
-        self._axis(2, a2, c[2] * wx * wy, x, xdot, ref, model, out)
+        sig, dsig = self._sig, self._dsig
+        self._command(0, a0, x, xdot, ref, model)
+        self._command(1, a1, x, xdot, ref, model)
+        self._command(2, a2, x, xdot, ref, model)
+        b = self.budget
+        self.budget_flags = b.apply(xdot, ref, model, sig, dsig) if b is not None and b.active(model) else 0
+        self._axis(0, c[0] * wy * wz, x, xdot, ref, model, out)
+        self._axis(1, c[1] * wx * wz, x, xdot, ref, model, out)
+        self._axis(2, c[2] * wx * wy, x, xdot, ref, model, out)
 
-    def _axis(self, i: int, accel_torque_nm: float, f_i: float, x: Sequence[float], xdot: Sequence[float],
+    def _command(self, i: int, accel_torque_nm: float, x: Sequence[float], xdot: Sequence[float],
+                 ref: Reference, model: AxisModel) -> None:
+        """σ(e1) and σ'(e1) ė1 of axis i into the scratch lists."""
+        e1 = ref.x[i] - x[i]
+        s, ds = sqrt_command(e1, accel_torque_nm / model.j1[i], self.k1)
+        self._sig[i] = s
+        self._dsig[i] = ds * (ref.xdot[i] - xdot[i])
+
+    def _axis(self, i: int, f_i: float, x: Sequence[float], xdot: Sequence[float],
               ref: Reference, model: AxisModel, out: MutableSequence[float]) -> None:
-        j1 = model.j1[i]
         e1 = ref.x[i] - x[i]
         e1dot = ref.xdot[i] - xdot[i]
-        sig, dsig = sqrt_command(e1, accel_torque_nm / j1, self.k1)
-        e2 = e1dot + sig
-        out[i] = j1 * (self.gamma_over_lambda * e1 - f_i + ref.xddot[i] + dsig * e1dot + self.k2 * e2)
+        e2 = e1dot + self._sig[i]
+        out[i] = model.j1[i] * (self.gamma_over_lambda * e1 - f_i + ref.xddot[i] + self._dsig[i]
+                                + self.k2 * e2)

@@ -1,0 +1,165 @@
+"""Integer version of the wheel-momentum budget (momentum.py), for the fixed-point sbs law.
+
+Same equations and the same branch structure as :meth:`firmware_py.control.momentum.MomentumBudget.apply`
+(the float version is the reference; the module docstring there derives them), in these formats::
+
+    quantity                           format     range               LSB
+    wheel speed ω, c, bounds, z, b, d  Q16.15     ±65536 rad/s        3.1e-5 rad/s
+    z' = M (ẍ_d + σ' ė1)               Q22.9      ±4.2e6 rad/s²       2.0e-3 rad/s²
+    M entries                          Q10.21     ±1024               4.8e-7
+    M⁻¹ entries                        Q1.30      ±2                  9.3e-10
+    λ                                  Q1.30      [0, 1]
+    d_o / d_b                          Q5.26      ±RATIO_MAX = 16
+
+The rate command σ is Q8.23 and σ' ė1 Q19.12 as in fixed_smooth.py. M and M⁻¹ depend on the steering
+angles and J1 only: they are quantized off the hot path (:meth:`FixedMomentumBudget.requantize`,
+called with the law's own requantization, into the law state). In the step: int32 values, 32×32→64
+products, two 64-by-32 divisions (λ = e / d and d_o / d_b, rounded to nearest; the divisor is ≠ 0 whenever the
+division runs) and, for the yaw cap, one integer square root and one division.
+
+Inside the flight envelope nothing saturates: |M| ≤ 1024 needs |sin(δ1 − δ2)| above ~0.05, which
+robot.min_allocation_conditioning (≥ 0.1 → |sin| ≥ 0.2) guarantees; |z| ≤ |M| (|ẋ_d| + |σ|) + 2W and
+|M Ω| stay below 65536 for |Ω| ≤ 35 rad/s (|M| ≤ 500 at the conditioning limit); |z'| below 4.2e6 for
+|ẍ_d + σ' ė1| ≤ 4000 rad/s². tests/test_fixed_smooth.py compares with the float law (≤ 0.01 N·m).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import MutableSequence
+
+from firmware_py.config import MomentumConfig, RobotParams
+from firmware_py.control.momentum import RATIO_MAX, momentum_matrix
+from firmware_py.fixedpoint import add_sat, mul_q, sat32, sub_sat, to_q
+from firmware_py.model import AxisModel
+
+WHEEL_Q = 15
+WHEEL_RATE_Q = 9
+M_Q = 21
+MINV_Q = 30
+LAMBDA_Q = 30
+_RATE_Q = 23     # fixed.RATE_Q (σ, ẋ_d, Ω)
+_ACCEL_Q = 12    # fixed.ACCEL_Q (σ' ė1, ẍ_d)
+RATIO_Q = 26     # d_o / d_b, Q5.26 (±32), limited to ±RATIO_MAX = 16
+_RATIO_LIM_INT = int(RATIO_MAX)
+_RATIO_LIM_Q = _RATIO_LIM_INT << RATIO_Q
+_SH_MZ = M_Q + _RATE_Q - WHEEL_Q            # M · rate → wheel speed
+_SH_MG = M_Q + _ACCEL_Q - WHEEL_RATE_Q      # M · accel → wheel acceleration
+_SH_IZ = MINV_Q + WHEEL_Q - _RATE_Q         # M⁻¹ · z → rate
+_SH_IG = MINV_Q + WHEEL_RATE_Q - _ACCEL_Q   # M⁻¹ · z' → accel
+
+
+def _ratio(num: int, den: int) -> int:
+    """num / den in Q5.26, limited to ±RATIO_MAX (momentum.py), den ≠ 0."""
+    if abs(num) >= _RATIO_LIM_INT * abs(den):
+        return _RATIO_LIM_Q if (num >= 0) == (den > 0) else -_RATIO_LIM_Q
+    return _div_round(num << RATIO_Q, den)
+
+
+def _div_round(num: int, den: int) -> int:
+    """num / den rounded to nearest (den ≠ 0), saturated to int32."""
+    if den < 0:
+        num, den = -num, -den
+    half = den >> 1
+    return sat32((num + half) // den if num >= 0 else -((-num + half) // den))
+
+
+class FixedMomentumBudget:
+    """The budget on integers. Constants only: the quantized M and M⁻¹ live in the caller's state
+    (``mq``: [M10, M11, M20, M21, M⁻¹00, M⁻¹01, M⁻¹10, M⁻¹11], all 0 = no budget)."""
+
+    __slots__ = ("_m", "cap_k", "lim_q", "robot", "yaw_cap")
+
+    def __init__(self, cfg: MomentumConfig, robot: RobotParams) -> None:
+        self.robot = robot
+        self.lim_q = to_q(cfg.wheel_speed_fraction * robot.wheel_speed_limit_rad_s, WHEEL_Q)
+        self.yaw_cap = cfg.priority == "tilt"
+        # |Ωz| ≤ share τmax / (2 J_s |c|): the constant share τmax / (2 J_s) in Q(23 + 15), so that
+        # dividing by |c| (Q15) gives the cap in Q23
+        k = cfg.yaw_gyro_share * robot.body_torque_limit_nm / (2.0 * robot.J_W_kgm2[1])
+        self.cap_k = round(k * 2.0 ** (_RATE_Q + WHEEL_Q))
+        self._m = [0.0, 0.0, 0.0, 0.0]      # float scratch of requantize (off the hot path)
+
+    def requantize(self, model: AxisModel, mq: MutableSequence[int]) -> None:
+        """M and M⁻¹ at the model's steering and J1 into ``mq`` (off the hot path)."""
+        m = self._m
+        momentum_matrix(self.robot, model, m)
+        det = m[0] * m[3] - m[1] * m[2]
+        if det == 0.0:
+            for i in range(8):
+                mq[i] = 0
+            return
+        inv = 1.0 / det
+        for i in range(4):
+            mq[i] = to_q(m[i], M_Q)
+        mq[4] = to_q(m[3] * inv, MINV_Q)
+        mq[5] = to_q(-m[1] * inv, MINV_Q)
+        mq[6] = to_q(-m[2] * inv, MINV_Q)
+        mq[7] = to_q(m[0] * inv, MINV_Q)
+
+    def apply(self, mq: MutableSequence[int], wx: int, wy: int, w: MutableSequence[int],
+              rv: MutableSequence[int], ra: MutableSequence[int], sig: MutableSequence[int],
+              dsig: MutableSequence[int]) -> int:
+        """As the float ``apply``: M, M⁻¹ in ``mq``, Ω (Q23), wheel speeds ``w`` (Q15), ẋ_d (Q23),
+        ẍ_d (Q12); σ (Q23) and σ' ė1 (Q12) clipped in place; returns the same flag bits."""
+        m = mq
+        if m[4] == 0 and m[5] == 0:
+            return 0
+        lim = self.lim_q
+        r1 = mul_q(m[0], wx, _SH_MZ) + mul_q(m[1], wy, _SH_MZ)
+        r2 = mul_q(m[2], wx, _SH_MZ) + mul_q(m[3], wy, _SH_MZ)
+        c1a, c1b = sub_sat(w[0], r1), sub_sat(-w[2], r1)
+        c2a, c2b = sub_sat(w[1], r2), sub_sat(-w[3], r2)
+        lo1, hi1 = -lim - (c1a if c1a < c1b else c1b), lim - (c1a if c1a > c1b else c1b)
+        lo2, hi2 = -lim - (c2a if c2a < c2b else c2b), lim - (c2a if c2a > c2b else c2b)
+        if lo1 > hi1:
+            lo1 = hi1 = (lo1 + hi1) >> 1
+        if lo2 > hi2:
+            lo2 = hi2 = (lo2 + hi2) >> 1
+        vx, vy = add_sat(rv[0], sig[0]), add_sat(rv[1], sig[1])
+        ax, ay = add_sat(ra[0], dsig[0]), add_sat(ra[1], dsig[1])
+        z1 = sat32((m[0] * vx + m[1] * vy + (1 << (_SH_MZ - 1))) >> _SH_MZ)
+        z2 = sat32((m[2] * vx + m[3] * vy + (1 << (_SH_MZ - 1))) >> _SH_MZ)
+        g1 = sat32((m[0] * ax + m[1] * ay + (1 << (_SH_MG - 1))) >> _SH_MG)
+        g2 = sat32((m[2] * ax + m[3] * ay + (1 << (_SH_MG - 1))) >> _SH_MG)
+        flags = 0
+        out1 = z1 > hi1 or z1 < lo1
+        out2 = z2 > hi2 or z2 < lo2
+        if out1 or out2:
+            b1 = lo1 if lo1 > 0 else (hi1 if hi1 < 0 else 0)
+            b2 = lo2 if lo2 > 0 else (hi2 if hi2 < 0 else 0)
+            d1, d2 = z1 - b1, z2 - b2
+            e1 = (hi1 if z1 > hi1 else lo1) - b1
+            e2 = (hi2 if z2 > hi2 else lo2) - b2
+            first1 = out1 and (not out2 or abs(e1) * abs(d2) <= abs(e2) * abs(d1))
+            if first1:
+                lam = _div_round(e1 << LAMBDA_Q, d1)
+                z1, z2 = b1 + e1, add_sat(b2, mul_q(lam, d2, LAMBDA_Q))
+                g2 = mul_q(lam, sub_sat(g2, mul_q(_ratio(d2, d1), g1, RATIO_Q)), LAMBDA_Q)
+                g1 = 0
+                flags = 1 | (2 if out2 else 0)
+            else:
+                lam = _div_round(e2 << LAMBDA_Q, d2)
+                z1, z2 = add_sat(b1, mul_q(lam, d1, LAMBDA_Q)), b2 + e2
+                g1 = mul_q(lam, sub_sat(g1, mul_q(_ratio(d1, d2), g2, RATIO_Q)), LAMBDA_Q)
+                g2 = 0
+                flags = 2 | (1 if out1 else 0)
+            sig[0] = sub_sat(sat32((m[4] * z1 + m[5] * z2 + (1 << (_SH_IZ - 1))) >> _SH_IZ), rv[0])
+            sig[1] = sub_sat(sat32((m[6] * z1 + m[7] * z2 + (1 << (_SH_IZ - 1))) >> _SH_IZ), rv[1])
+            dsig[0] = sub_sat(sat32((m[4] * g1 + m[5] * g2 + (1 << (_SH_IG - 1))) >> _SH_IG), ra[0])
+            dsig[1] = sub_sat(sat32((m[6] * g1 + m[7] * g2 + (1 << (_SH_IG - 1))) >> _SH_IG), ra[1])
+        if self.yaw_cap:
+            ca = (c1a + c1b) >> 1
+            cb = (c2a + c2b) >> 1
+            r = math.isqrt(ca * ca + cb * cb)           # |c| in Q15
+            if r > 0:
+                cap = _div_round(self.cap_k, r)         # Q23
+                v = add_sat(rv[2], sig[2])
+                if v > cap:
+                    sig[2], dsig[2], flags = sub_sat(cap, rv[2]), -ra[2], flags | 4
+                elif v < -cap:
+                    sig[2], dsig[2], flags = sub_sat(-cap, rv[2]), -ra[2], flags | 4
+        return flags
+
+
+__all__ = ["FixedMomentumBudget"]

@@ -1,0 +1,225 @@
+"""The wheel-momentum budget of the sbs law (firmware_py/control/momentum.py) and its config keys."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from firmware_py.config import MomentumConfig, SmoothGains, load_config
+from firmware_py.control import Reference, make_law
+from firmware_py.control.momentum import MomentumBudget, momentum_matrix
+from firmware_py.control.smooth import SmoothBacksteppingLaw
+from firmware_py.errors import ConfigError
+from firmware_py.model import Allocator, AxisModel, clamp_axes
+from hil.robot import RobotFeatures, SimRobot, Throw
+
+CFG = load_config(None)
+SHIPPED = Path(__file__).resolve().parent.parent / "config" / "agro.toml"
+P = CFG.robot
+W = 0.9 * P.wheel_speed_limit_rad_s
+
+
+def _model(d1_deg: float = 45.0, d2_deg: float = -45.0, wheels: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+           ) -> AxisModel:
+    m = AxisModel(P, math.radians(d1_deg), math.radians(d2_deg))
+    m.wheel_speed_rad_s[:] = wheels
+    return m
+
+
+@pytest.mark.parametrize(("d1", "d2"), [(45.0, -45.0), (70.0, -20.0), (30.0, -80.0)])
+def test_momentum_matrix_is_what_the_simulated_wheels_do(d1: float, d2: float) -> None:
+    """Δω_rel = M ΔΩ, checked against the HIL robot's wheel-momentum dynamics (an independent model:
+    the wheels' own spin states and the body's reaction), hub torques from the Allocator."""
+    r = SimRobot(replace(P, steer_deg=(d1, d2)), RobotFeatures(wheel_momentum=True),
+                 Throw(release_s=0.0, height_m=50.0), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    al = Allocator(1e9, 1e9, math.radians(d1), math.radians(d2))
+    act = [0.0] * 8
+    al.allocate([3.0, -2.0, 0.0], act)
+    r.tau_cmd_nm[:] = act
+    for _ in range(20):
+        r.advance(1e-3)
+    dw = r.wheel_speed_rad_s()
+    rates = r.state[3:5]
+    m = [0.0] * 4
+    momentum_matrix(P, _model(d1, d2), m)
+    assert dw[0] == pytest.approx(m[0] * rates[0] + m[1] * rates[1], rel=2e-3)
+    assert dw[1] == pytest.approx(m[2] * rates[0] + m[3] * rates[1], rel=2e-3)
+    assert dw[2] == pytest.approx(-dw[0], rel=1e-9) and dw[3] == pytest.approx(-dw[1], rel=1e-9)
+
+
+def _wheels_at(model: AxisModel, xdot: list[float], v: list[float]) -> list[float]:
+    """The four wheel speeds if the body's roll/pitch rate went from ``xdot`` to ``v``."""
+    m = [0.0] * 4
+    momentum_matrix(P, model, m)
+    w = model.wheel_speed_rad_s
+    d0, d1 = v[0] - xdot[0], v[1] - xdot[1]
+    z1, z2 = m[0] * d0 + m[1] * d1, m[2] * d0 + m[3] * d1
+    return [w[0] + z1, w[1] + z2, w[2] - z1, w[3] - z2]
+
+
+_rate = st.floats(-4.0, 4.0)
+_wheel = st.floats(-W, W)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_rate, min_size=3, max_size=3), st.lists(st.floats(-8.0, 8.0), min_size=3, max_size=3),
+       st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), _wheel, _wheel, st.floats(20.0, 80.0),
+       st.floats(-80.0, -20.0))
+def test_budgeted_command_keeps_every_wheel_inside_its_limit(xdot: list[float], sig: list[float], dp: float,
+                                                              dq: float, w1: float, w2: float, d1: float,
+                                                              d2: float) -> None:
+    """For any rates, command and wheel speeds with the rest state feasible (0 ∈ P): the command the
+    budget returns keeps all four wheels within W at that rate, is the command itself when that was
+    feasible, and otherwise is the command pulled toward rest (same direction, λ ∈ [0, 1])."""
+    model = _model(d1, d2, (w1, w2, -w1, -w2))
+    m = [0.0] * 4
+    momentum_matrix(P, model, m)
+    # wheels at rest from these rates: |c| ≤ W keeps 0 feasible; skip the infeasible draws
+    c1 = w1 - (m[0] * xdot[0] + m[1] * xdot[1])
+    c2 = w2 - (m[2] * xdot[0] + m[3] * xdot[1])
+    if abs(c1) > W or abs(c2) > W:
+        return
+    budget = MomentumBudget(MomentumConfig(priority="none"), P)
+    s, d = list(sig), [dp, dq, 0.0]
+    flags = budget.apply(xdot, Reference(), model, s, d)
+    after = _wheels_at(model, xdot, s)
+    assert max(abs(v) for v in after) <= W * (1 + 1e-9) + 1e-9
+    before = _wheels_at(model, xdot, sig)
+    if max(abs(v) for v in before) <= W:
+        assert flags == 0 and s == sig
+    else:
+        assert flags & 3
+        lam = [s[i] / sig[i] for i in range(2) if abs(sig[i]) > 1e-6]
+        assert all(-1e-9 <= v <= 1 + 1e-9 for v in lam)
+        if len(lam) == 2:
+            assert lam[0] == pytest.approx(lam[1], rel=1e-6, abs=1e-9)
+    assert s[2] == sig[2]     # priority "none": yaw untouched
+
+
+def test_infeasible_throw_is_pulled_to_the_least_rotation() -> None:
+    """Wheels that cannot take the body's momentum (c > W): the command goes to the feasible rate
+    nearest rest, which holds that wheel at W — never beyond."""
+    model = _model(wheels=(100.0, 0.0, -100.0, 0.0))
+    xdot = [-2.0, 0.0, 0.0]          # stopping this roll spins wheel 1 up by ~60 rad/s more: 160 > W
+    m = [0.0] * 4
+    momentum_matrix(P, model, m)
+    assert 100.0 - m[0] * xdot[0] > W
+    s, d = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+    MomentumBudget(MomentumConfig(), P).apply(xdot, Reference(), model, s, d)
+    after = _wheels_at(model, xdot, s)
+    assert max(abs(v) for v in after) == pytest.approx(W, rel=1e-9)
+    assert -2.0 < s[0] < 0.0           # slowed as far as the wheel allows, not stopped
+
+
+def test_feedforward_is_the_derivative_of_the_budgeted_command() -> None:
+    """d/dt of the budgeted command (finite difference along ė1) equals the derivative it returns."""
+    model = _model(wheels=(90.0, -30.0, -90.0, 30.0))
+    budget = MomentumBudget(MomentumConfig(priority="none"), P)
+    xdot = [0.5, -0.4, 0.0]
+    sig, rate = [4.0, -3.0, 0.0], [6.0, 2.0, 0.0]       # σ and dσ/dt (rad/s, rad/s²)
+    s0, d0 = list(sig), list(rate)
+    assert budget.apply(xdot, Reference(), model, s0, d0)
+    h = 1e-6
+    s1 = [sig[i] + h * rate[i] for i in range(3)]
+    budget.apply(xdot, Reference(), model, s1, [0.0, 0.0, 0.0])
+    for i in range(2):
+        assert d0[i] == pytest.approx((s1[i] - s0[i]) / h, rel=1e-4, abs=1e-6)
+
+
+def test_yaw_gets_what_is_left() -> None:
+    """priority "tilt": with momentum stored in the wheels the yaw rate command is capped at
+    share · τmax / |h_w|; wheels at rest or priority "none": not capped."""
+    cfg = MomentumConfig(priority="tilt", yaw_gyro_share=0.1)
+    xdot = [0.0, 0.0, 0.0]
+    s, d = [0.0, 0.0, 5.0], [0.0, 0.0, 1.0]
+    MomentumBudget(cfg, P).apply(xdot, Reference(), _model(), s, d)
+    assert s[2] == 5.0 and d[2] == 1.0
+    s, d = [0.0, 0.0, 5.0], [0.0, 0.0, 1.0]
+    flags = MomentumBudget(cfg, P).apply(xdot, Reference(), _model(wheels=(100.0, 50.0, -100.0, -50.0)), s, d)
+    h = 2.0 * P.J_W_kgm2[1] * math.hypot(100.0, 50.0)
+    assert flags & 4 and s[2] == pytest.approx(0.1 * P.body_torque_limit_nm / h) and d[2] == 0.0
+    s = [0.0, 0.0, 5.0]
+    MomentumBudget(replace(cfg, priority="none"), P).apply(xdot, Reference(),
+                                                           _model(wheels=(100.0, 50.0, -100.0, -50.0)), s, d)
+    assert s[2] == 5.0
+
+
+def test_law_stops_spinning_up_a_wheel_at_its_limit() -> None:
+    """The issue's finding: the law asked for √(2A|e|) whatever the wheels held. At rest, with pair 1
+    at W in the direction a roll error needs, the budgeted sbs asks for no torque that speeds that wheel
+    up; the law without the budget (the one before this change) asks for the full limit."""
+    x, xdot = [0.4, 0.0, 0.0], [0.0, 0.0, 0.0]           # roll 23° → the law wants negative roll rate
+    al = Allocator.from_params(P)
+    act = [0.0] * 8
+    old = SmoothBacksteppingLaw(SmoothGains(), P)
+    u = [0.0] * 3
+    model = _model()
+    old.step(x, xdot, Reference(), model, old.new_state(), u)
+    al.allocate(u, act)
+    sign = 1.0 if act[0] > 0 else -1.0                    # the direction roll spins wheel 1
+    wheels = (sign * W, 0.0, -sign * W, 0.0)
+    model = _model(wheels=wheels)
+    old.step(x, xdot, Reference(), model, old.new_state(), u)
+    clamp_axes(u, P.body_torque_limit_nm)
+    al.allocate(u, act)
+    assert act[0] * sign > 0.45 * P.hub_torque_limit_nm  # before: full roll box, still spinning it up
+    new = SmoothBacksteppingLaw(SmoothGains(), P, True, MomentumConfig())
+    new.step(x, xdot, Reference(), model, new.new_state(), u)
+    clamp_axes(u, P.body_torque_limit_nm)
+    al.allocate(u, act)
+    # what is left is the law's Γ/Λ e1 term (J1 · 0.4 rad = 0.4 N·m body, 0.14 N·m hub): 0.6 % of the limit
+    gamma_term = abs(Allocator.from_params(P)._a[0]) * model.j1[0] * 0.4
+    assert act[0] * sign <= gamma_term + 1e-9 and new.budget_flags & 1
+
+
+def test_no_wheel_measurement_no_budget() -> None:
+    """NaN wheel speeds (the default: agro sim, which has no wheels) leave the law as it was."""
+    law = SmoothBacksteppingLaw(SmoothGains(), P, True, MomentumConfig())
+    plain = SmoothBacksteppingLaw(SmoothGains(), P)
+    m = AxisModel.nominal(P)
+    x, w = [0.5, -0.6, 0.3], [1.0, 2.0, -1.0]
+    a, b = [0.0] * 3, [0.0] * 3
+    law.step(x, w, Reference(), m, law.new_state(), a)
+    plain.step(x, w, Reference(), m, plain.new_state(), b)
+    assert a == b
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True, width=32), min_size=13, max_size=13))
+def test_torque_limit_holds_for_any_input(v: list[float]) -> None:
+    """Whatever the law sees (NaN, inf, huge rates, wheel speeds), what the firmware sends on after the
+    body clamp is finite and within ±body_torque_limit_nm."""
+    law = make_law("sbs", CFG)
+    m = AxisModel.nominal(P)
+    m.wheel_speed_rad_s[:] = v[9:13]
+    u = [0.0] * 3
+    law.step(v[0:3], v[3:6], Reference(v[6:9]), m, law.new_state(), u)
+    clamp_axes(u, P.body_torque_limit_nm)
+    assert all(-P.body_torque_limit_nm <= t <= P.body_torque_limit_nm for t in u)
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("wheel_speed_fraction = 1.5", "momentum.wheel_speed_fraction: expected a number <= 1, found 1.5"),
+    ("wheel_speed_fraction = 0.0", "momentum.wheel_speed_fraction: expected a number > 0, found 0.0"),
+    ('priority = "yaw"', "control.momentum.priority: expected one of 'tilt', 'none', found 'yaw'"),
+    ("yaw_gyro_share = -1.0", "control.momentum.yaw_gyro_share: expected a number > 0, found -1.0"),
+    ("enabled = 1", "control.momentum.enabled: expected true or false, found 1"),
+    ("speed = 1", "control.momentum.speed: unknown key"),
+])
+def test_momentum_keys_are_checked(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "agro.toml"
+    path.write_text(SHIPPED.read_text() + "\n[control.momentum]\n" + text + "\n")
+    with pytest.raises(ConfigError) as ei:
+        load_config(path)
+    assert message in str(ei.value)
+
+
+def test_momentum_defaults_and_shipped() -> None:
+    m = load_config(None).control.momentum
+    assert m == MomentumConfig() or m.enabled in (True, False)
+    assert 0.0 < m.wheel_speed_fraction <= 1.0 and m.priority in ("tilt", "none")
