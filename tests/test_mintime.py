@@ -368,3 +368,63 @@ def test_registry_and_config(cfg: Any, raw_cfg: dict[str, Any]) -> None:
         parse_config(raw_cfg)
     del raw_cfg["control"]["mintime"]
     assert parse_config(raw_cfg).control.mintime.accel_fraction == 0.85  # optional table: defaults
+
+
+# ------------------------------------------------------------ sbs feedback ---
+def _sbs_feedback(cfg: Any) -> Any:
+    return replace(cfg, control=replace(cfg.control, mintime=replace(cfg.control.mintime, feedback="sbs")))
+
+
+def test_sbs_feedback_is_the_smooth_law_on_the_plan(cfg: Any) -> None:
+    """feedback = "sbs": the torque is the sbs law (gains of [control.sbs]) stepped on the plan the
+    law exposes in ``plan_ref`` — recomputed here by an independent sbs instance."""
+    from firmware_py.control.smooth import SmoothBacksteppingLaw
+
+    c = _sbs_feedback(cfg)
+    law = make_law("mintime", c)
+    assert isinstance(law.feedback, SmoothBacksteppingLaw)
+    ref_law = SmoothBacksteppingLaw(c.control.sbs, c.robot, c.control.body_box, c.control.momentum)
+    st_, model = law.new_state(), AxisModel.nominal(c.robot)
+    x, w = [math.radians(-22.5), math.radians(22.5), 0.0], [0.0, 0.0, 0.0]
+    u, v = [0.0] * 3, [0.0] * 3
+    for _ in range(30):
+        law.step(x, w, Reference(), model, st_, u)
+        ref_law.step(x, w, st_.plan_ref, model, ref_law.new_state(), v)
+        assert u == v
+        x = [x[i] + 1e-3 * w[i] for i in range(3)]
+        w = [w[i] + 1e-3 * u[i] / model.j1[i] for i in range(3)]
+
+
+def test_sbs_feedback_ideal_throw_settles_within_240_ms_smoothly(cfg: Any) -> None:
+    """Issue 21's goal on the ideal plant (deterministic simulation, not a timing): 1° within 240 ms,
+    TV ≤ 1 N·m/ms; sbs alone needs 267 ms."""
+    from hil.sim import simulate
+
+    s = simulate(_sbs_feedback(cfg), "mintime").summary(False)
+    assert s["settle_ms"]["1"] is not None and s["settle_ms"]["1"] <= 240.0          # type: ignore[index]
+    assert max(s["torque_tv_nm_per_ms"]) <= 1.0                                      # type: ignore[arg-type]
+    assert simulate(cfg, "sbs").summary(False)["settle_ms"]["1"] > 240.0             # type: ignore[index]
+
+
+def test_sbs_feedback_plans_settled_axes_at_rest(cfg: Any) -> None:
+    """An axis inside the replan band gets no bang-bang arc of its own (with sbs feedback): the
+    replanned yaw of a roll/pitch throw stays at rest instead of a full-torque pulse per replan."""
+    c = _sbs_feedback(cfg)
+    law = make_law("mintime", c)
+    st_, model = law.new_state(), AxisModel.nominal(c.robot)
+    law.replan([0.3, -0.3, 0.01], [0.0, 0.0, 0.2], [0.0, 0.0, 0.0], model, st_, 0.0)
+    assert st_.plan_end_s() > 0.1 and st_.seg_t[2 * 3 + 2] == 0.0      # yaw: at rest at once
+    bs = make_law("mintime", cfg)
+    st_b = bs.new_state()
+    bs.replan([0.3, -0.3, 0.01], [0.0, 0.0, 0.2], [0.0, 0.0, 0.0], model, st_b, 0.0)
+    assert st_b.seg_t[2 * 3 + 2] > 0.0      # bs feedback: planned as before
+
+
+def test_sbs_feedback_config(raw_cfg: dict[str, Any]) -> None:
+    raw_cfg["control"]["mintime"]["feedback"] = "pid"
+    with pytest.raises(ConfigError, match=r"control\.mintime\.feedback: expected one of 'bs', 'sbs', found 'pid'"):
+        parse_config(raw_cfg)
+    raw_cfg["control"]["mintime"]["feedback"] = "sbs"
+    raw_cfg["control"]["mintime"]["adaptive"] = True
+    with pytest.raises(ConfigError, match=r"control\.mintime\.adaptive: expected false with feedback"):
+        parse_config(raw_cfg)

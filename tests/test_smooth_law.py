@@ -85,7 +85,8 @@ def test_ideal_throw_settles_within_371_ms_in_sim() -> None:
 
 @pytest.mark.parametrize("scenario", ["paper", "paper-realistic", "tumbling", "inertia-plus20",
                                       "inertia-minus20", "steering-free", "imu-latency",
-                                      "steering-reconfig", "steering-reconfig-fixed"])
+                                      "steering-reconfig", "steering-reconfig-fixed", "chatter-corner",
+                                      "momentum-limited"])
 def test_shipped_law_meets_the_expected_outcome(scenario: str) -> None:
     assert CFG.control.law == "sbs" and CFG.control.estimator.kind == "kalman"
     sc = load_scenario(scenario, motor_names=tuple(m.name for m in CFG.motors),
@@ -138,3 +139,33 @@ def test_without_the_box_the_braking_curve_follows_the_measured_steering() -> No
     assert u[0] == pytest.approx(expect, rel=1e-12)
     s90, _ = sqrt_command(-0.3, g.accel_fraction * available_torque_nm(p, False)[0] / j1, g.k1)
     assert abs(s) > 1.1 * abs(s90)                           # 89.5 vs 64.3 N·m: a faster rate allowed
+
+
+def _fly(scenario: str, cfg: object = CFG) -> dict[str, object]:
+    sc = load_scenario(scenario, motor_names=tuple(m.name for m in CFG.motors),
+                       bus_names=tuple(b.name for b in CFG.can.buses))
+    return run_lockstep(cfg, sc, CFG.control.law).summary()   # type: ignore[arg-type]
+
+
+def test_chatter_corner_is_smooth_with_the_latency_predicted() -> None:
+    """−40 % inertia and 10 ms IMU latency: with the estimator predicting over the true latency the
+    shipped law flies it with TV ≤ 1 N·m/ms and ≤ 4 reversals per axis (issue 21's goal); predicting
+    over the configured 2 ms only (the scenario's [firmware] override removed) it chatters."""
+    s = _fly("chatter-corner")
+    assert s["passed"], s["why"]
+    assert max(s["torque_tv_nm_per_ms"]) <= 1.0 and max(s["torque_reversals"]) <= 4   # type: ignore[arg-type]
+    sc = load_scenario("chatter-corner", motor_names=tuple(m.name for m in CFG.motors),
+                       bus_names=tuple(b.name for b in CFG.can.buses))
+    stale = run_lockstep(CFG, replace(sc, firmware_estimator_latency_ms=None), CFG.control.law).summary()
+    assert max(stale["torque_tv_nm_per_ms"]) > 1.0 or max(stale["torque_reversals"]) > 4
+
+
+def test_momentum_limited_throw_lands_only_with_the_budget() -> None:
+    """The momentum-limited throw (hil/scenarios/momentum-limited.toml): the law without the wheel
+    budget ([control.momentum] enabled = false, the law before issue 21) runs a wheel into its limit
+    and lands tilted; with the budget it lands upright."""
+    s = _fly("momentum-limited")
+    assert s["passed"], s["why"]
+    off = replace(CFG, control=replace(CFG.control, momentum=replace(CFG.control.momentum, enabled=False)))
+    old = _fly("momentum-limited", off)
+    assert not old["passed"]
