@@ -290,7 +290,7 @@ class MomentumConfig:
     """
 
     enabled: bool = True              # false: the law ignores the wheel speeds (the law before issue 21)
-    wheel_speed_fraction: float = 0.9  # (0, 1]: share of the wheel-speed limit the rate command may use
+    wheel_speed_fraction: float = 1.0  # (0, 1]: share of the wheel-speed limit the rate command may use
     priority: str = "tilt"            # tilt | none
     yaw_gyro_share: float = 0.1       # (0, 1]: share of the body-torque limit yawing may cost roll/pitch
 

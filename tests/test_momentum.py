@@ -21,7 +21,7 @@ from hil.robot import RobotFeatures, SimRobot, Throw
 CFG = load_config(None)
 SHIPPED = Path(__file__).resolve().parent.parent / "config" / "agro.toml"
 P = CFG.robot
-W = 0.9 * P.wheel_speed_limit_rad_s
+W = MomentumConfig().wheel_speed_fraction * P.wheel_speed_limit_rad_s
 
 
 def _model(d1_deg: float = 45.0, d2_deg: float = -45.0, wheels: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
@@ -50,6 +50,11 @@ def test_momentum_matrix_is_what_the_simulated_wheels_do(d1: float, d2: float) -
     assert dw[0] == pytest.approx(m[0] * rates[0] + m[1] * rates[1], rel=2e-3)
     assert dw[1] == pytest.approx(m[2] * rates[0] + m[3] * rates[1], rel=2e-3)
     assert dw[2] == pytest.approx(-dw[0], rel=1e-9) and dw[3] == pytest.approx(-dw[1], rel=1e-9)
+
+
+def _fresh() -> list[float]:
+    """A law state's wheel_rest before its first step (the filter starts at the measurement)."""
+    return [math.nan] * 4
 
 
 def _wheels_at(model: AxisModel, xdot: list[float], v: list[float]) -> list[float]:
@@ -86,13 +91,13 @@ def test_budgeted_command_keeps_every_wheel_inside_its_limit(xdot: list[float], 
         return
     budget = MomentumBudget(MomentumConfig(priority="none"), P)
     s, d = list(sig), [dp, dq, 0.0]
-    flags = budget.apply(xdot, Reference(), model, s, d)
+    flags = budget.apply(xdot, Reference(), model, _fresh(), s, d)
     after = _wheels_at(model, xdot, s)
     assert max(abs(v) for v in after) <= W * (1 + 1e-9) + 1e-9
-    before = _wheels_at(model, xdot, sig)
-    if max(abs(v) for v in before) <= W:
+    before = max(abs(v) for v in _wheels_at(model, xdot, sig))
+    if before <= W * (1 - 1e-9):                # (clear of the bound either way: rounding)
         assert flags == 0 and s == sig
-    else:
+    elif before > W * (1 + 1e-9):
         assert flags & 3
         lam = [s[i] / sig[i] for i in range(2) if abs(sig[i]) > 1e-6]
         assert all(-1e-9 <= v <= 1 + 1e-9 for v in lam)
@@ -110,7 +115,7 @@ def test_infeasible_throw_is_pulled_to_the_least_rotation() -> None:
     momentum_matrix(P, model, m)
     assert 100.0 - m[0] * xdot[0] > W
     s, d = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
-    MomentumBudget(MomentumConfig(), P).apply(xdot, Reference(), model, s, d)
+    MomentumBudget(MomentumConfig(), P).apply(xdot, Reference(), model, _fresh(), s, d)
     after = _wheels_at(model, xdot, s)
     assert max(abs(v) for v in after) == pytest.approx(W, rel=1e-9)
     assert -2.0 < s[0] < 0.0           # slowed as far as the wheel allows, not stopped
@@ -123,10 +128,10 @@ def test_feedforward_is_the_derivative_of_the_budgeted_command() -> None:
     xdot = [0.5, -0.4, 0.0]
     sig, rate = [4.0, -3.0, 0.0], [6.0, 2.0, 0.0]       # σ and dσ/dt (rad/s, rad/s²)
     s0, d0 = list(sig), list(rate)
-    assert budget.apply(xdot, Reference(), model, s0, d0)
+    assert budget.apply(xdot, Reference(), model, _fresh(), s0, d0)
     h = 1e-6
     s1 = [sig[i] + h * rate[i] for i in range(3)]
-    budget.apply(xdot, Reference(), model, s1, [0.0, 0.0, 0.0])
+    budget.apply(xdot, Reference(), model, _fresh(), s1, [0.0, 0.0, 0.0])
     for i in range(2):
         assert d0[i] == pytest.approx((s1[i] - s0[i]) / h, rel=1e-4, abs=1e-6)
 
@@ -137,15 +142,16 @@ def test_yaw_gets_what_is_left() -> None:
     cfg = MomentumConfig(priority="tilt", yaw_gyro_share=0.1)
     xdot = [0.0, 0.0, 0.0]
     s, d = [0.0, 0.0, 5.0], [0.0, 0.0, 1.0]
-    MomentumBudget(cfg, P).apply(xdot, Reference(), _model(), s, d)
+    MomentumBudget(cfg, P).apply(xdot, Reference(), _model(), _fresh(), s, d)
     assert s[2] == 5.0 and d[2] == 1.0
     s, d = [0.0, 0.0, 5.0], [0.0, 0.0, 1.0]
-    flags = MomentumBudget(cfg, P).apply(xdot, Reference(), _model(wheels=(100.0, 50.0, -100.0, -50.0)), s, d)
+    wheels = (100.0, 50.0, -100.0, -50.0)
+    flags = MomentumBudget(cfg, P).apply(xdot, Reference(), _model(wheels=wheels), _fresh(), s, d)
     h = 2.0 * P.J_W_kgm2[1] * math.hypot(100.0, 50.0)
     assert flags & 4 and s[2] == pytest.approx(0.1 * P.body_torque_limit_nm / h) and d[2] == 0.0
     s = [0.0, 0.0, 5.0]
-    MomentumBudget(replace(cfg, priority="none"), P).apply(xdot, Reference(),
-                                                           _model(wheels=(100.0, 50.0, -100.0, -50.0)), s, d)
+    MomentumBudget(replace(cfg, priority="none"), P).apply(xdot, Reference(), _model(wheels=wheels), _fresh(),
+                                                           s, d)
     assert s[2] == 5.0
 
 

@@ -72,11 +72,20 @@ def test_unknown_scenario_lists_the_known_ones() -> None:
 _RESULTS: dict[str, HilResult] = {}
 
 
+# Scenarios whose physics only a momentum-aware law can fly (the paper's bs ignores the wheel
+# speeds): flown with the shipped config and law; tests/test_smooth_law.py checks the bs-era law fails.
+SHIPPED_LAW_ONLY = frozenset({"momentum-limited"})
+
+
 def _flown(cfg: Config, name: str) -> HilResult:
     if name not in _RESULTS:
-        # the paper's bs on the IMU samples, as the scenarios' limits were set; the shipped law with
-        # its estimator: tests/test_smooth_law.py
-        _RESULTS[name] = run_lockstep(raw_samples(cfg), load_scenario(name, **_names(cfg)), "bs", seed=1)
+        sc = load_scenario(name, **_names(cfg))
+        if name in SHIPPED_LAW_ONLY:
+            _RESULTS[name] = run_lockstep(cfg, sc, cfg.control.law, seed=1)
+        else:
+            # the paper's bs on the IMU samples, as the scenarios' limits were set; the shipped law
+            # with its estimator: tests/test_smooth_law.py
+            _RESULTS[name] = run_lockstep(raw_samples(cfg), sc, "bs", seed=1)
     return _RESULTS[name]
 
 

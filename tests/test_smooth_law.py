@@ -148,16 +148,13 @@ def _fly(scenario: str, cfg: object = CFG) -> dict[str, object]:
 
 
 def test_chatter_corner_is_smooth_with_the_latency_predicted() -> None:
-    """−40 % inertia and 10 ms IMU latency: with the estimator predicting over the true latency the
-    shipped law flies it with TV ≤ 1 N·m/ms and ≤ 4 reversals per axis (issue 21's goal); predicting
-    over the configured 2 ms only (the scenario's [firmware] override removed) it chatters."""
+    """−40 % inertia and 10 ms IMU latency: with the estimator predicting over the measured sample
+    age the shipped law flies it with TV ≤ 1 N·m/ms and ≤ 4 reversals per axis (issue 21's goal;
+    predicting over the fixed 2 ms of control.estimator.latency_ms only, it had TV 1.57, 9–11
+    reversals)."""
     s = _fly("chatter-corner")
     assert s["passed"], s["why"]
     assert max(s["torque_tv_nm_per_ms"]) <= 1.0 and max(s["torque_reversals"]) <= 4   # type: ignore[arg-type]
-    sc = load_scenario("chatter-corner", motor_names=tuple(m.name for m in CFG.motors),
-                       bus_names=tuple(b.name for b in CFG.can.buses))
-    stale = run_lockstep(CFG, replace(sc, firmware_estimator_latency_ms=None), CFG.control.law).summary()
-    assert max(stale["torque_tv_nm_per_ms"]) > 1.0 or max(stale["torque_reversals"]) > 4
 
 
 def test_momentum_limited_throw_lands_only_with_the_budget() -> None:

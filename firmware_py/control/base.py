@@ -10,6 +10,7 @@ estimate L̂). ``step`` writes the body torque into a caller-preallocated list, 
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from collections.abc import MutableSequence, Sequence
 
@@ -36,21 +37,27 @@ class Reference:
 
 
 class LawState:
-    """Internal state of a law: the disturbance estimate L̂ (rad/s²), zero for non-adaptive laws."""
+    """Internal state of a law: the disturbance estimate L̂ (rad/s²), zero for non-adaptive laws, and the
+    momentum budget's filtered wheel speeds at rest (rad/s; NaN until the first budgeted step,
+    firmware_py/control/momentum.py)."""
 
-    __slots__ = ("l_hat",)
+    __slots__ = ("l_hat", "wheel_rest")
 
     def __init__(self) -> None:
         self.l_hat = [0.0, 0.0, 0.0]
+        self.wheel_rest = [math.nan, math.nan, math.nan, math.nan]
 
     def copy(self) -> LawState:
         c = LawState()
         c.l_hat[:] = self.l_hat
+        c.wheel_rest[:] = self.wheel_rest
         return c
 
     def reset(self) -> None:
         for i in range(3):
             self.l_hat[i] = 0.0
+        for i in range(4):
+            self.wheel_rest[i] = math.nan
 
 
 class AttitudeLaw(ABC):

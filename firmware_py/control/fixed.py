@@ -173,6 +173,7 @@ class FixedLawState(LawState):
     def copy(self) -> FixedLawState:
         c = FixedLawState()
         c.l_hat[:] = self.l_hat
+        c.wheel_rest[:] = self.wheel_rest
         c.l_hat_q[:] = self.l_hat_q
         c.l_hat_seen[:] = self.l_hat_seen
         c.j1_q[:] = self.j1_q
@@ -182,8 +183,8 @@ class FixedLawState(LawState):
         return c
 
     def reset(self) -> None:
+        super().reset()
         for i in range(3):
-            self.l_hat[i] = 0.0
             self.l_hat_q[i] = 0
             self.l_hat_seen[i] = 0.0
 

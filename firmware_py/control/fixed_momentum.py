@@ -29,8 +29,8 @@ import math
 from collections.abc import MutableSequence
 
 from firmware_py.config import MomentumConfig, RobotParams
-from firmware_py.control.momentum import RATIO_MAX, momentum_matrix
-from firmware_py.fixedpoint import add_sat, mul_q, sat32, sub_sat, to_q
+from firmware_py.control.momentum import RATIO_MAX, REST_FILTER_SHIFT, momentum_matrix
+from firmware_py.fixedpoint import INT32_MIN, add_sat, mul_q, sat32, sub_sat, to_q
 from firmware_py.model import AxisModel
 
 WHEEL_Q = 15
@@ -40,6 +40,7 @@ MINV_Q = 30
 LAMBDA_Q = 30
 _RATE_Q = 23     # fixed.RATE_Q (σ, ẋ_d, Ω)
 _ACCEL_Q = 12    # fixed.ACCEL_Q (σ' ė1, ẍ_d)
+REST_UNSET = INT32_MIN   # rest[0] before the first budgeted step
 RATIO_Q = 26     # d_o / d_b, Q5.26 (±32), limited to ±RATIO_MAX = 16
 _RATIO_LIM_INT = int(RATIO_MAX)
 _RATIO_LIM_Q = _RATIO_LIM_INT << RATIO_Q
@@ -97,10 +98,11 @@ class FixedMomentumBudget:
         mq[6] = to_q(-m[2] * inv, MINV_Q)
         mq[7] = to_q(m[0] * inv, MINV_Q)
 
-    def apply(self, mq: MutableSequence[int], wx: int, wy: int, w: MutableSequence[int],
+    def apply(self, mq: MutableSequence[int], rest: MutableSequence[int], wx: int, wy: int, w: MutableSequence[int],
               rv: MutableSequence[int], ra: MutableSequence[int], sig: MutableSequence[int],
               dsig: MutableSequence[int]) -> int:
-        """As the float ``apply``: M, M⁻¹ in ``mq``, Ω (Q23), wheel speeds ``w`` (Q15), ẋ_d (Q23),
+        """As the float ``apply``: M, M⁻¹ in ``mq``, the filtered speeds at rest ``rest`` (Q15,
+        REST_UNSET before the first step; advanced here), Ω (Q23), wheel speeds ``w`` (Q15), ẋ_d (Q23),
         ẍ_d (Q12); σ (Q23) and σ' ė1 (Q12) clipped in place; returns the same flag bits."""
         m = mq
         if m[4] == 0 and m[5] == 0:
@@ -110,6 +112,15 @@ class FixedMomentumBudget:
         r2 = mul_q(m[2], wx, _SH_MZ) + mul_q(m[3], wy, _SH_MZ)
         c1a, c1b = sub_sat(w[0], r1), sub_sat(-w[2], r1)
         c2a, c2b = sub_sat(w[1], r2), sub_sat(-w[3], r2)
+        if rest[0] == REST_UNSET:
+            rest[0], rest[1], rest[2], rest[3] = c1a, c1b, c2a, c2b
+        else:   # r += (c − r) · 2⁻ⁿ, rounded (the float filter's REST_FILTER = 2⁻ⁿ)
+            h = 1 << (REST_FILTER_SHIFT - 1)
+            rest[0] += (c1a - rest[0] + h) >> REST_FILTER_SHIFT
+            rest[1] += (c1b - rest[1] + h) >> REST_FILTER_SHIFT
+            rest[2] += (c2a - rest[2] + h) >> REST_FILTER_SHIFT
+            rest[3] += (c2b - rest[3] + h) >> REST_FILTER_SHIFT
+        c1a, c1b, c2a, c2b = rest[0], rest[1], rest[2], rest[3]
         lo1, hi1 = -lim - (c1a if c1a < c1b else c1b), lim - (c1a if c1a > c1b else c1b)
         lo2, hi2 = -lim - (c2a if c2a < c2b else c2b), lim - (c2a if c2a > c2b else c2b)
         if lo1 > hi1:

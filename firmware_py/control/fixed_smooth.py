@@ -47,7 +47,7 @@ from firmware_py.control.fixed import (
     FixedLawState,
     QGain,
 )
-from firmware_py.control.fixed_momentum import WHEEL_Q, FixedMomentumBudget
+from firmware_py.control.fixed_momentum import REST_UNSET, WHEEL_Q, FixedMomentumBudget
 from firmware_py.control.smooth import MIN_ACCEL_RAD_S2, available_torque_nm
 from firmware_py.errors import ConfigError
 from firmware_py.fixedpoint import add_sat, mul_q, sat32, sub_sat, to_q
@@ -60,8 +60,8 @@ class FixedSmoothState(FixedLawState):
     """FixedLawState plus the steering-dependent constants of σ: 2A (gain), b (Q23), e0 (Q28), A (Q12),
     and the steering angles they were computed at."""
 
-    __slots__ = ("a_q", "b_q", "delta_seen", "dsig_q", "e0_q", "e1_q", "e1dot_q", "mom_q", "ra_q", "rv_q",
-                 "sig_q", "two_a", "w_q")
+    __slots__ = ("a_q", "b_q", "delta_seen", "dsig_q", "e0_q", "e1_q", "e1dot_q", "mom_q", "ra_q",
+                 "rest_q", "rv_q", "sig_q", "two_a", "w_q")
 
     def __init__(self) -> None:
         super().__init__()
@@ -79,6 +79,7 @@ class FixedSmoothState(FixedLawState):
         self.ra_q = [0, 0, 0]           # ẍ_d, Q12
         self.w_q = [0, 0, 0, 0]         # wheel speeds, Q15
         self.mom_q = [0] * 8            # the momentum budget's M, M⁻¹ at the model last seen
+        self.rest_q = [REST_UNSET] * 4  # the budget's filtered wheel speeds at rest, Q15
 
     def copy(self) -> FixedSmoothState:
         c = FixedSmoothState()
@@ -92,7 +93,17 @@ class FixedSmoothState(FixedLawState):
         c.a_q[:] = self.a_q
         c.delta_seen[:] = self.delta_seen
         c.mom_q[:] = self.mom_q
+        c.rest_q[:] = self.rest_q
+        c.l_hat[:] = self.l_hat
+        c.l_hat_q[:] = self.l_hat_q
+        c.l_hat_seen[:] = self.l_hat_seen
+        c.wheel_rest[:] = self.wheel_rest
         return c
+
+    def reset(self) -> None:
+        super().reset()
+        for i in range(4):
+            self.rest_q[i] = REST_UNSET
 
 
 class FixedSmoothBacksteppingLaw(AttitudeLaw):
@@ -182,7 +193,7 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
             qw = st.w_q
             qw[0], qw[1] = to_q(mw[0], WHEEL_Q), to_q(mw[1], WHEEL_Q)
             qw[2], qw[3] = to_q(mw[2], WHEEL_Q), to_q(mw[3], WHEEL_Q)
-            self.budget_flags = b.apply(st.mom_q, wx, wy, qw, qv, qa, st.sig_q, st.dsig_q)
+            self.budget_flags = b.apply(st.mom_q, st.rest_q, wx, wy, qw, qv, qa, st.sig_q, st.dsig_q)
         out[0] = self._torque(st, 0, p0) * TORQUE_LSB_NM
         out[1] = self._torque(st, 1, p1) * TORQUE_LSB_NM
         out[2] = self._torque(st, 2, p2) * TORQUE_LSB_NM

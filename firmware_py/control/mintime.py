@@ -191,6 +191,7 @@ class MintimeState(LawState):
 
     def _copy_into(self, c: MintimeState) -> None:
         c.l_hat[:] = self.l_hat
+        c.wheel_rest[:] = self.wheel_rest
         c.seg_t[:] = self.seg_t
         c.seg_x[:] = self.seg_x
         c.seg_v[:] = self.seg_v

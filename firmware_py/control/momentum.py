@@ -54,6 +54,13 @@ PRIORITIES = MOMENTUM_PRIORITIES
 # wheel is already near its limit at rest, where the exact derivative grows without bound (and would
 # overflow the fixed-point version) while the feedback does the work anyway
 RATIO_MAX = 16.0
+# The speeds at rest c = ω − M Ω are filtered, c_f ← c_f + 2⁻ⁿ (c − c_f) per step (τ ≈ 16 periods): the
+# encoder speeds arrive every 10 ms (can.feedback_rate_hz = 100) while Ω is fresh every period, so the
+# raw c jumps by M ΔΩ at each encoder update; c itself is the body's roll/pitch momentum, which only
+# the gyroscopic and model errors change in flight, so the filter costs little. Unfiltered, that
+# jump moved the bound rate command every 10 ms: 13–19 reversals on 5 of 100 campaign throws.
+REST_FILTER_SHIFT = 4
+REST_FILTER = 2.0 ** -REST_FILTER_SHIFT
 
 
 def momentum_matrix(p: RobotParams, model: AxisModel, out: MutableSequence[float]) -> None:
@@ -91,11 +98,12 @@ class MomentumBudget:
         w = model.wheel_speed_rad_s
         return self.enabled and (w[0] + w[1] + w[2] + w[3]) * 0.0 == 0.0
 
-    def apply(self, xdot: Sequence[float], ref: Reference, model: AxisModel, sig: MutableSequence[float],
-              dsig: MutableSequence[float]) -> int:
+    def apply(self, xdot: Sequence[float], ref: Reference, model: AxisModel, rest: MutableSequence[float],
+              sig: MutableSequence[float], dsig: MutableSequence[float]) -> int:
         """Clip the rate command v = ẋ_d + σ (``sig``: σ, rad/s) and its derivative ẍ_d + σ' ė1 (``dsig``:
         σ' ė1, rad/s²) per axis in place; return the clipped wheel pairs as bits (1: pair 1, 2: pair 2,
-        4: yaw). Without a clip nothing is written."""
+        4: yaw). Without a clip nothing is written. ``rest`` (the law state's ``wheel_rest``, NaN at
+        first) holds the filtered speeds at rest and is advanced here."""
         m = self._m
         momentum_matrix(self.robot, model, m)
         w = model.wheel_speed_rad_s
@@ -111,6 +119,15 @@ class MomentumBudget:
         r2 = m[2] * wx + m[3] * wy
         c1a, c1b = w[0] - r1, -w[2] - r1
         c2a, c2b = w[1] - r2, -w[3] - r2
+        if rest[0] != rest[0]:      # first budgeted step: start the filter at the measurement
+            rest[0], rest[1], rest[2], rest[3] = c1a, c1b, c2a, c2b
+        else:
+            f = REST_FILTER
+            rest[0] += (c1a - rest[0]) * f
+            rest[1] += (c1b - rest[1]) * f
+            rest[2] += (c2a - rest[2]) * f
+            rest[3] += (c2b - rest[3]) * f
+        c1a, c1b, c2a, c2b = rest[0], rest[1], rest[2], rest[3]
         lo1, hi1 = -lim - (c1a if c1a < c1b else c1b), lim - (c1a if c1a > c1b else c1b)
         lo2, hi2 = -lim - (c2a if c2a < c2b else c2b), lim - (c2a if c2a > c2b else c2b)
         if lo1 > hi1:
