@@ -26,8 +26,7 @@ File layout (all keys except ``description`` and ``[expect] outcome`` have defau
               steering ("fixed"|"reconfig": control.steering.mode), steering_choose ("release"|
               "continuous": control.steering.choose), body_box (control.body_box),
               heartbeat_rate_hz, heartbeat_timeout_ms (can.*), estimator ("none"|"kalman":
-              control.estimator.kind — the latency compensation lives in the filter),
-              estimator_latency_ms (control.estimator.latency_ms: the IMU latency it predicts over)
+              control.estimator.kind — the latency compensation lives in the filter)
     [can_peers] what the simulated motor drivers do (outside peers' behaviour):
               heartbeat_rate_hz (default: the config's can.heartbeat_rate_hz; an ODrive out of
               the box sends 10), absolute_encoders (false: positions relative to power-up, 0 rad
@@ -169,7 +168,6 @@ class Scenario:
     firmware_estimator: str = ""                    # [firmware] control.estimator.kind override
     firmware_heartbeat_rate_hz: float = 0.0         # [firmware] can.heartbeat_rate_hz override, 0 = config's
     firmware_heartbeat_timeout_ms: float = 0.0      # [firmware] can.heartbeat_timeout_ms override
-    firmware_estimator_latency_ms: float | None = None  # [firmware] control.estimator.latency_ms override
     peer_heartbeat_rate_hz: float = 0.0             # [can_peers] what the sims send, 0 = firmware's config
     peer_absolute_encoders: bool = True             # [can_peers] false: positions relative to power-up
 
@@ -189,10 +187,6 @@ class Scenario:
             cfg = replace(cfg, can=replace(
                 cfg.can, heartbeat_rate_hz=self.firmware_heartbeat_rate_hz or cfg.can.heartbeat_rate_hz,
                 heartbeat_timeout_ms=self.firmware_heartbeat_timeout_ms or cfg.can.heartbeat_timeout_ms))
-        if self.firmware_estimator_latency_ms is not None:
-            c = cfg.control
-            cfg = replace(cfg, control=replace(c, estimator=replace(
-                c.estimator, latency_ms=self.firmware_estimator_latency_ms)))
         return cfg
 
     @property
@@ -263,8 +257,6 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
     fw_est = fw.string("estimator", default="", choices=("", "none", "kalman"))
     fw_hb_hz = fw.number("heartbeat_rate_hz", default=0.0, lo=0.0, hi=1000.0)
     fw_hb_ms = fw.number("heartbeat_timeout_ms", default=0.0, lo=0.0)
-    fw_lat_ms = (fw.number("estimator_latency_ms", lo=0.0, hi=50.0) if "estimator_latency_ms" in fw.data
-                 else None)
     fw.reject_unknown()
 
     cp = root.table("can_peers", required=False)
@@ -327,7 +319,6 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
                     source=source, firmware_wheel_speed_limit_rad_s=fw_speed, firmware_steering=fw_steering,
                     firmware_steering_choose=fw_choose, firmware_body_box=fw_box, firmware_estimator=fw_est,
                     firmware_heartbeat_rate_hz=fw_hb_hz, firmware_heartbeat_timeout_ms=fw_hb_ms,
-                    firmware_estimator_latency_ms=fw_lat_ms,
                     peer_heartbeat_rate_hz=peer_hb_hz, peer_absolute_encoders=peer_abs)
 
 

@@ -422,7 +422,7 @@ def test_sbs_feedback_plans_settled_axes_at_rest(cfg: Any) -> None:
 
 def test_sbs_feedback_config(raw_cfg: dict[str, Any]) -> None:
     raw_cfg["control"]["mintime"]["feedback"] = "pid"
-    with pytest.raises(ConfigError, match=r"control\.mintime\.feedback: expected one of 'bs', 'sbs', found 'pid'"):
+    with pytest.raises(ConfigError, match=r"mintime\.feedback: expected one of 'bs', 'sbs', found 'pid'"):
         parse_config(raw_cfg)
     raw_cfg["control"]["mintime"]["feedback"] = "sbs"
     raw_cfg["control"]["mintime"]["adaptive"] = True

@@ -113,7 +113,8 @@ class SmoothBacksteppingLaw(AttitudeLaw):
         self._command(1, a1, x, xdot, ref, model)
         self._command(2, a2, x, xdot, ref, model)
         b = self.budget
-        self.budget_flags = b.apply(xdot, ref, model, st.wheel_rest, sig, dsig) if b is not None and b.active(model) else 0
+        self.budget_flags = (b.apply(xdot, ref, model, st.wheel_rest, sig, dsig)
+                             if b is not None and b.active(model) else 0)
         self._axis(0, c[0] * wy * wz, x, xdot, ref, model, out)
         self._axis(1, c[1] * wx * wz, x, xdot, ref, model, out)
         self._axis(2, c[2] * wx * wy, x, xdot, ref, model, out)
