@@ -99,8 +99,8 @@ class FixedMomentumBudget:
         mq[7] = to_q(m[0] * inv, MINV_Q)
 
     def apply(self, mq: MutableSequence[int], rest: MutableSequence[int], wx: int, wy: int,
-              w: MutableSequence[int], rv: MutableSequence[int], ra: MutableSequence[int], sig: MutableSequence[int],
-              dsig: MutableSequence[int]) -> int:
+              w: MutableSequence[int], rv: MutableSequence[int], ra: MutableSequence[int],
+              sig: MutableSequence[int], dsig: MutableSequence[int]) -> int:
         """As the float ``apply``: M, M⁻¹ in ``mq``, the filtered speeds at rest ``rest`` (Q15,
         REST_UNSET before the first step; advanced here), Ω (Q23), wheel speeds ``w`` (Q15), ẋ_d (Q23),
         ẍ_d (Q12); σ (Q23) and σ' ė1 (Q12) clipped in place; returns the same flag bits."""
