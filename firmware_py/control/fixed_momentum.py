@@ -30,7 +30,7 @@ from collections.abc import MutableSequence
 
 from firmware_py.config import MomentumConfig, RobotParams
 from firmware_py.control.momentum import RATIO_MAX, REST_FILTER_SHIFT, momentum_matrix
-from firmware_py.fixedpoint import INT32_MIN, add_sat, mul_q, sat32, sub_sat, to_q
+from firmware_py.fixedpoint import INT32_MAX, INT32_MIN, add_sat, mul_q, sat32, sub_sat, to_q
 from firmware_py.model import AxisModel
 
 WHEEL_Q = 15
@@ -163,7 +163,7 @@ class FixedMomentumBudget:
             ca = (c1a + c1b) >> 1
             cb = (c2a + c2b) >> 1
             r = math.isqrt(ca * ca + cb * cb)           # |c| in Q15
-            if r > 0:
+            if self.cap_k < r * INT32_MAX:              # else the cap is beyond Q23's 256 rad/s: none
                 cap = _div_round(self.cap_k, r)         # Q23
                 v = add_sat(rv[2], sig[2])
                 if v > cap:
