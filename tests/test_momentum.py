@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -219,16 +220,21 @@ def test_torque_limit_holds_for_any_input(v: list[float]) -> None:
 ])
 def test_momentum_keys_are_checked(tmp_path: Path, text: str, message: str) -> None:
     path = tmp_path / "agro.toml"
-    path.write_text(SHIPPED.read_text() + "\n[control.momentum]\n" + text + "\n")
+    shipped = re.sub(r"\[control\.momentum\][^\[]*", "", SHIPPED.read_text())   # the table, once: ours
+    path.write_text(shipped + "\n[control.momentum]\n" + text + "\n")
     with pytest.raises(ConfigError) as ei:
         load_config(path)
     assert message in str(ei.value)
 
 
-def test_momentum_defaults_and_shipped() -> None:
-    m = load_config(None).control.momentum
-    assert m == MomentumConfig() or m.enabled in (True, False)
-    assert 0.0 < m.wheel_speed_fraction <= 1.0 and m.priority in ("tilt", "none")
+def test_momentum_shipped_is_the_campaign_winner(tmp_path: Path) -> None:
+    """config/agro.toml ships the budget as measured in docs/control.md; a config without the table
+    gets the same defaults."""
+    shipped = MomentumConfig(enabled=True, wheel_speed_fraction=1.0, priority="tilt", yaw_gyro_share=0.1)
+    assert load_config(None).control.momentum == shipped
+    path = tmp_path / "agro.toml"
+    path.write_text(re.sub(r"\[control\.momentum\][^\[]*", "", SHIPPED.read_text()))
+    assert load_config(path).control.momentum == shipped
 
 
 @pytest.mark.parametrize("scenario", ["momentum-limited", "paper-realistic"])
