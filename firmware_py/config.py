@@ -289,7 +289,7 @@ class MomentumConfig:
     momentum stays below ``yaw_gyro_share`` of ``robot.body_torque_limit_nm``; ``"none"``: no yaw cap.
     """
 
-    enabled: bool = True              # false: the law ignores the wheel speeds (the law before issue 21)
+    enabled: bool = True              # false: the law ignores the wheel speeds (sbs as it was before)
     wheel_speed_fraction: float = 1.0  # (0, 1]: share of the wheel-speed limit the rate command may use
     priority: str = "tilt"            # tilt | none
     yaw_gyro_share: float = 0.1       # (0, 1]: share of the body-torque limit yawing may cost roll/pitch

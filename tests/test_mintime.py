@@ -396,7 +396,7 @@ def test_sbs_feedback_is_the_smooth_law_on_the_plan(cfg: Any) -> None:
 
 
 def test_sbs_feedback_ideal_throw_settles_within_240_ms_smoothly(cfg: Any) -> None:
-    """Issue 21's goal on the ideal plant (deterministic simulation, not a timing): 1° within 240 ms,
+    """The goal on the ideal plant (deterministic simulation, not a timing): 1° within 240 ms,
     TV ≤ 1 N·m/ms; sbs alone needs 267 ms."""
     from hil.sim import simulate
 

@@ -149,7 +149,7 @@ def _fly(scenario: str, cfg: object = CFG) -> dict[str, object]:
 
 def test_chatter_corner_is_smooth_with_the_latency_predicted() -> None:
     """−40 % inertia and 10 ms IMU latency: with the estimator predicting over the measured sample
-    age the shipped law flies it with TV ≤ 1 N·m/ms and ≤ 4 reversals per axis (issue 21's goal;
+    age the shipped law flies it with TV ≤ 1 N·m/ms and ≤ 4 reversals per axis (the goal;
     predicting over the fixed 2 ms of control.estimator.latency_ms only, it had TV 1.57, 9–11
     reversals)."""
     s = _fly("chatter-corner")
@@ -159,7 +159,7 @@ def test_chatter_corner_is_smooth_with_the_latency_predicted() -> None:
 
 def test_momentum_limited_throw_lands_only_with_the_budget() -> None:
     """The momentum-limited throw (hil/scenarios/momentum-limited.toml): the law without the wheel
-    budget ([control.momentum] enabled = false, the law before issue 21) runs a wheel into its limit
+    budget ([control.momentum] enabled = false, sbs as it was before) runs a wheel into its limit
     and lands tilted; with the budget it lands upright."""
     s = _fly("momentum-limited")
     assert s["passed"], s["why"]
