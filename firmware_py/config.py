@@ -60,6 +60,8 @@ from firmware_py.feedback import conditioning_of_spread
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.toml"
 
 LAW_NAMES = ("pd", "fl", "bs", "abs", "mintime", "sbs")
+MOMENTUM_PRIORITIES = ("tilt", "none")
+MINTIME_FEEDBACKS = ("bs", "sbs")   # [control.mintime] feedback: what tracks the time-optimal plan
 ARITHMETICS = ("float", "fixed")
 _T = TypeVar("_T")
 
@@ -198,6 +200,9 @@ class MintimeConfig:
                                        lo_open=True)] = 0.5
     limit_wheel_speed: Annotated[bool, flag("bang-coast-bang so hub wheels stay below "
                                             "wheel_speed_limit_rad_s", default=False)] = False
+    feedback: Annotated[str, text("what tracks the plan: bs = the gains above (abs if adaptive), sbs = "
+                                  "[control.sbs] (+ momentum budget) on the plan", choices=MINTIME_FEEDBACKS,
+                                  default="bs")] = "bs"
 
 
 STEERING_MODES = ("fixed", "reconfig")
@@ -280,6 +285,28 @@ class SmoothGains:
 
 
 @dataclass(frozen=True)
+class MomentumConfig:
+    """[control.momentum]: the wheel-momentum budget of the sbs law (firmware_py/control/momentum.py).
+
+    The measured hub wheel speeds bound the roll/pitch rate the law asks for so no wheel passes
+    ``wheel_speed_fraction`` of ``robot.wheel_speed_limit_rad_s``; ``priority = "tilt"`` gives roll and
+    pitch the momentum first and caps the yaw rate so the gyroscopic torque of the stored wheel
+    momentum stays below ``yaw_gyro_share`` of ``robot.body_torque_limit_nm``; ``"none"``: no yaw cap.
+    """
+
+    __pydantic_config__ = STRICT
+
+    enabled: Annotated[bool, flag("the measured hub wheel speeds bound the rate the law asks for "
+                                  "(false: sbs as before)", default=True)] = True
+    wheel_speed_fraction: Annotated[float, num(0.0, 1.0, "share of robot.wheel_speed_limit_rad_s the rate "
+                                               "command may use", default=1.0, lo_open=True)] = 1.0
+    priority: Annotated[str, text("tilt: roll/pitch get the momentum first, yaw rate capped; none: no yaw "
+                                  "cap", choices=MOMENTUM_PRIORITIES, default="tilt")] = "tilt"
+    yaw_gyro_share: Annotated[float, num(0.0, 1.0, "share of body_torque_limit_nm yawing may cost roll/pitch "
+                                         "(gyroscopic)", default=0.1, lo_open=True)] = 0.1
+
+
+@dataclass(frozen=True)
 class ControlConfig:
     __pydantic_config__ = STRICT
 
@@ -300,6 +327,8 @@ class ControlConfig:
         default_factory=SmoothGains)
     estimator: Annotated[EstimatorConfig, table("attitude/rate Kalman filter")] = field(
         default_factory=EstimatorConfig)
+    momentum: Annotated[MomentumConfig, table("wheel-momentum budget of the sbs law")] = field(
+        default_factory=MomentumConfig)
 
     @property
     def period_s(self) -> float:
@@ -416,6 +445,10 @@ def _cross_checks(cfg: Config, source: str) -> None:
         raise _fail(source, "loop.sim_sched_priority", "an integer below sched_priority = "
                     f"{lp.sched_priority} (the simulated robot must not preempt the firmware) or 0",
                     lp.sim_sched_priority)
+    mt = cfg.control.mintime
+    if mt.feedback == "sbs" and mt.adaptive:
+        raise _fail(source, "control.mintime.adaptive", 'false with feedback = "sbs" (sbs has no adaptive '
+                    "estimate)", True)
     # a timeout must cover at least HEARTBEAT_PERIODS_MIN periods: one late or lost heartbeat is not a fault
     min_ms = HEARTBEAT_PERIODS_MIN * 1e3 / c.heartbeat_rate_hz
     if c.heartbeat_timeout_ms < min_ms:
