@@ -34,6 +34,7 @@ from collections.abc import Sequence
 import can
 
 from drivers import can_filters
+from drivers.can_rx import RxFrame
 from drivers.canid import CAN_ERR_BUSOFF
 from drivers.errors import ConfigError
 from drivers.motor import AxisFeedback, MotorDriver
@@ -119,6 +120,9 @@ class CanAxesDriver(MotorDriver):
         self._send_error = ""
         self._bus_off = False                   # a SocketCAN bus-off error frame was received
         self._latched = ""
+        # True when a drivers.can_rx.RxDrain reads this driver's bus and hands it its frames
+        # (take_frame) before poll: poll then only drives the start-up sequence
+        self.external_rx = False
 
     # ------------------------------------------------------ protocol hooks ---
     @abstractmethod
@@ -126,7 +130,7 @@ class CanAxesDriver(MotorDriver):
         """Send axis i's start-up request (again)."""
 
     @abstractmethod
-    def _handle(self, msg: can.Message, now_ns: int) -> None:
+    def _handle(self, msg: can.Message | RxFrame, now_ns: int) -> None:
         """One received frame; sets ``_confirmed[i]`` when axis i is running."""
 
     @abstractmethod
@@ -164,7 +168,20 @@ class CanAxesDriver(MotorDriver):
         st.receive_errors += 1
         st.last_protocol_error = f"bus {self.bus_name!r}: {what}: {type(exc).__name__}: {exc}"
 
-    def _note_error_frame(self, msg: can.Message) -> None:
+    def note_receive_error(self, what: str, exc: Exception) -> None:
+        """A receive failure found by the bus's drain (:mod:`drivers.can_rx`): counted as garbage."""
+        self._note_receive_error(what, exc)
+
+    def take_frame(self, msg: can.Message | RxFrame, now_ns: int) -> None:
+        """One frame from the bus's drain (:mod:`drivers.can_rx`): as one returned by ``recv`` in
+        :meth:`poll` (counted, decoded; a decode exception is garbage)."""
+        self.stats.frames_rx += 1
+        try:
+            self._handle(msg, now_ns)
+        except Exception as exc:
+            self._note_receive_error(f"frame 0x{msg.arbitration_id:X}", exc)
+
+    def _note_error_frame(self, msg: can.Message | RxFrame) -> None:
         """A received SocketCAN error frame: remember bus-off (a fault until :meth:`start`)."""
         if msg.arbitration_id & CAN_ERR_BUSOFF:
             self._bus_off = True
@@ -222,7 +239,7 @@ class CanAxesDriver(MotorDriver):
         count = 0
         errors = 0
         bus = self.bus
-        while count < MAX_FRAMES_PER_POLL:
+        while count < MAX_FRAMES_PER_POLL and not self.external_rx:
             try:
                 msg = bus.recv(timeout=0)
             except Exception as exc:

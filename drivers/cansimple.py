@@ -356,7 +356,7 @@ class Heartbeat(NamedTuple):
     trajectory_done: bool
 
 
-def _check_len(arb_id: int, data: bytes | bytearray, cmd: Cmd) -> None:
+def _check_len(arb_id: int, data: bytes | bytearray | memoryview, cmd: Cmd) -> None:
     n = len(data)
     if not _MIN_LEN[cmd] <= n <= 8:
         layout = LAYOUTS[cmd]
@@ -364,11 +364,11 @@ def _check_len(arb_id: int, data: bytes | bytearray, cmd: Cmd) -> None:
                             f"found {n}")
 
 
-def _padded(data: bytes | bytearray) -> bytes | bytearray:
+def _padded(data: bytes | bytearray | memoryview) -> bytes | bytearray | memoryview:
     return data if len(data) == 8 else bytes(data) + bytes(8 - len(data))
 
 
-def parse_heartbeat(arb_id: int, data: bytes | bytearray) -> Heartbeat:
+def parse_heartbeat(arb_id: int, data: bytes | bytearray | memoryview) -> Heartbeat:
     _check_len(arb_id, data, Cmd.HEARTBEAT)
     err, state, result, flags = HEARTBEAT.unpack_from(_padded(data))
     if state not in _AXIS_STATE_VALUES:
@@ -376,7 +376,7 @@ def parse_heartbeat(arb_id: int, data: bytes | bytearray) -> Heartbeat:
     return Heartbeat(err, state, result, bool(flags & 1))
 
 
-def parse_encoder_estimates(arb_id: int, data: bytes | bytearray) -> tuple[float, float]:
+def parse_encoder_estimates(arb_id: int, data: bytes | bytearray | memoryview) -> tuple[float, float]:
     """(pos_turns, vel_turns_s), motor side; NaN/inf is a ProtocolError."""
     _check_len(arb_id, data, Cmd.GET_ENCODER_ESTIMATES)
     pos, vel = F32_PAIR.unpack_from(data)
@@ -386,7 +386,7 @@ def parse_encoder_estimates(arb_id: int, data: bytes | bytearray) -> tuple[float
     return pos, vel
 
 
-def parse_get_error(arb_id: int, data: bytes | bytearray) -> tuple[int, int]:
+def parse_get_error(arb_id: int, data: bytes | bytearray | memoryview) -> tuple[int, int]:
     """(active_errors, disarm_reason)."""
     _check_len(arb_id, data, Cmd.GET_ERROR)
     a, d = U32_PAIR.unpack_from(data)

@@ -31,6 +31,7 @@ from typing import NamedTuple
 import can
 
 from drivers.can_driver import CanAxesDriver, check_motors
+from drivers.can_rx import RxFrame
 from drivers.canid import STANDARD_ID_MAX
 from drivers.errors import ConfigError, ProtocolError
 from drivers.specs import CanConfig, MotorConfig
@@ -191,7 +192,7 @@ class Reply(NamedTuple):
     error: int              # MitError code, 0 when absent
 
 
-def parse_reply(arb_id: int, data: bytes | bytearray, rng: MitRanges) -> Reply:
+def parse_reply(arb_id: int, data: bytes | bytearray | memoryview, rng: MitRanges) -> Reply:
     """Decode a motor reply; ProtocolError on a wrong length or an unknown error code."""
     n = len(data)
     if not 6 <= n <= 8:
@@ -278,7 +279,7 @@ class MitDriver(CanAxesDriver):
                 return False
         return True
 
-    def _handle(self, msg: can.Message, now_ns: int) -> None:
+    def _handle(self, msg: can.Message | RxFrame, now_ns: int) -> None:
         if msg.is_error_frame:
             self._note_error_frame(msg)
             return

@@ -29,6 +29,7 @@ import can
 
 from drivers import cansimple as cs
 from drivers.can_driver import CAN_ERR_BUSOFF, MAX_FRAMES_PER_POLL, CanAxesDriver, DriverStats, check_motors
+from drivers.can_rx import RxFrame
 from drivers.canid import STANDARD_ID_MAX
 from drivers.errors import ProtocolError
 from drivers.specs import CanConfig, MotorConfig
@@ -93,7 +94,7 @@ class OdriveDriver(CanAxesDriver):
         return True
 
     # ---------------------------------------------------------------- poll ---
-    def _handle(self, msg: can.Message, now_ns: int) -> None:
+    def _handle(self, msg: can.Message | RxFrame, now_ns: int) -> None:
         if msg.is_error_frame:
             self._note_error_frame(msg)
             return

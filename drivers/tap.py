@@ -26,8 +26,9 @@ candump as ``2000xxxx#...``):
 from __future__ import annotations
 
 import struct
+import time
 from collections.abc import Callable
-from typing import Protocol
+from typing import Any, Protocol
 
 import can
 
@@ -60,15 +61,28 @@ class RecordingBus(ForwardingBus):
     """``bus`` with every sent and received frame recorded under the name ``name``."""
 
     def __init__(self, bus: can.BusABC, name: str, now_ns: Callable[[], int],
-                 recorder: FrameRecorder) -> None:
+                 recorder: FrameRecorder, meter: Any = None) -> None:
         super().__init__(bus, f"recording({getattr(bus, 'channel_info', name)})")
         self._name = name
         self._now_ns = now_ns
+        self._recorder = recorder
         self._record = recorder.can_frame
+        # ``meter.capture_ns`` (an attribute, e.g. drivers.can_rx's drain meter) accumulates what the
+        # recording of sent frames costs, so the step can report the capture apart from the send
+        self.meter = meter
 
     @property
     def name(self) -> str:
         return self._name
+
+    @property
+    def now_ns(self) -> Callable[[], int]:
+        """The firmware clock the frames are stamped with."""
+        return self._now_ns
+
+    @property
+    def recorder(self) -> FrameRecorder:
+        return self._recorder
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         try:
@@ -77,8 +91,14 @@ class RecordingBus(ForwardingBus):
             self._record(self._now_ns(), self._name, CAN_ERR_FLAG | CAN_ERR_TX_TIMEOUT,
                          failed_send_payload(msg.arbitration_id, msg.data), False)
             raise
-        # msg.data is a bytearray; the recorder copies it, so no bytes() copy here.
+        m = self.meter
+        if m is None:
+            # msg.data is a bytearray; the recorder copies it, so no bytes() copy here.
+            self._record(self._now_ns(), self._name, msg.arbitration_id, msg.data, False)  # type: ignore[arg-type]
+            return
+        t0 = time.perf_counter_ns()
         self._record(self._now_ns(), self._name, msg.arbitration_id, msg.data, False)  # type: ignore[arg-type]
+        m.capture_ns += time.perf_counter_ns() - t0
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         msg = self._bus.recv(timeout)

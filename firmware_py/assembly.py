@@ -16,21 +16,30 @@ id (MIT) reach the firmware, and the recorder.
 With a ``recorder``, every bus is wrapped in :class:`drivers.tap.RecordingBus` (CAN frames
 time-stamped with the firmware clock) and a MavlinkImu built here taps its raw frames into
 ``recorder.mavlink``. Buses opened here are shut down by ``Firmware.shutdown``.
+
+Receive path (``fast_rx``, default on): a bus whose backend has a direct reader
+(:func:`drivers.can_rx.fast_reader`: SocketCAN, udp_multicast, with nothing but the recording tap in
+front) gets one :class:`drivers.can_rx.RxDrain` that reads it once per cycle and routes the frames
+to its drivers by their protocol filters (no fan-out needed); other buses (virtual, or a wrapper
+that overrides ``recv``) keep the drivers' generic ``recv``. The taps, the drains and the MAVLink
+tap share one :class:`drivers.can_rx.IoMeter`, so the step reports the capture apart.
 """
 
 from __future__ import annotations
 
 import contextlib
+import time
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import can
 
 from drivers import can_filters, cansimple, mit, protocols
-from drivers.bus_fanout import BusFanout
+from drivers.bus_fanout import BusFanout, filter_ids
 from drivers.can_bus import open_bus
 from drivers.can_driver import CanAxesDriver
+from drivers.can_rx import IoMeter, RxDrain, fast_reader, recording_tap
 from drivers.imu import ImuSource
 from drivers.mavlink_imu import MavlinkImu
 from drivers.mit import MitDriver
@@ -94,12 +103,27 @@ def open_buses(cfg: Config) -> dict[str, can.BusABC]:
     return opened
 
 
+def timed_tap(tap: Callable[[int, bytes], None], meter: IoMeter) -> Callable[[int, bytes], None]:
+    """``tap`` with its cost added to ``meter.capture_ns``."""
+    pc = time.perf_counter_ns
+
+    def timed(t_ns: int, raw: bytes) -> None:
+        t0 = pc()
+        tap(t_ns, raw)
+        meter.capture_ns += pc() - t0
+
+    return timed
+
+
 def build_firmware(cfg: Config, clock: Clock, *, buses: Mapping[str, can.BusABC] | None = None,
                    imu: ImuSource | None = None, recorder: Recorder | None = None,
-                   law: AttitudeLaw | str | None = None, **firmware_kw: Any) -> Firmware:
+                   law: AttitudeLaw | str | None = None, fast_rx: bool = True,
+                   **firmware_kw: Any) -> Firmware:
     """Wire config → buses → drivers → IMU → law → Firmware (see the module docstring).
 
     ``law``: an AttitudeLaw, a registry name, or None for ``cfg.control.law``.
+    ``fast_rx``: drain SocketCAN / udp_multicast buses directly (:mod:`drivers.can_rx`); False keeps
+    python-can's generic ``recv`` everywhere (the reference the fast path is compared with).
     ``firmware_kw``: passed to :class:`Firmware` (e.g. ``manage_gc``, ``telemetry_thread``).
     """
     the_law = make_law(law if isinstance(law, str) else cfg.control.law, cfg) \
@@ -107,9 +131,11 @@ def build_firmware(cfg: Config, clock: Clock, *, buses: Mapping[str, can.BusABC]
     owned = buses is None
     bus_map: dict[str, can.BusABC] = open_buses(cfg) if buses is None else dict(buses)
     closers = [bus.shutdown for bus in bus_map.values()] if owned else []
+    meter = IoMeter()
     try:
         if recorder is not None:
-            bus_map = {name: RecordingBus(bus, name, clock.now_ns, recorder) for name, bus in bus_map.items()}
+            bus_map = {name: RecordingBus(bus, name, clock.now_ns, recorder, meter)
+                       for name, bus in bus_map.items()}
         groups = motor_groups(cfg)
         drivers: list[MotorDriver] = []
         for (bus_name, _protocol), motors in groups.items():
@@ -117,17 +143,32 @@ def build_firmware(cfg: Config, clock: Clock, *, buses: Mapping[str, can.BusABC]
                 raise ConfigError(f"motor {motors[0].name!r}: bus {bus_name!r} was not provided "
                                   f"(have: {', '.join(sorted(bus_map)) or 'none'})")
         per_bus = Counter(b for b, _p in groups)
-        fanouts = {name: BusFanout(bus_map[name], name) for name, n in per_bus.items() if n > 1}
+        readers = {name: fast_reader(bus_map[name]) for name in per_bus} if fast_rx else {}
+        fanouts = {name: BusFanout(bus_map[name], name) for name, n in per_bus.items()
+                   if n > 1 and readers.get(name) is None}
+        sinks: dict[str, list[CanAxesDriver]] = {}
+        routes: dict[str, list[list[int]]] = {}
         for (bus_name, protocol), motors in groups.items():
             fan = fanouts.get(bus_name)
             bus = bus_map[bus_name] if fan is None else \
                 fan.view(f"{protocol} driver", protocols.rx_filters(protocol, motors))
-            drivers.append(make_driver(protocol, bus, motors, cfg))
+            driver = make_driver(protocol, bus, motors, cfg)
+            drivers.append(driver)
+            if readers.get(bus_name) is not None and isinstance(driver, CanAxesDriver):
+                driver.external_rx = True
+                sinks.setdefault(bus_name, []).append(driver)
+                routes.setdefault(bus_name, []).append(filter_ids(protocols.rx_filters(protocol, motors)))
+        drains = []
+        for name, bus_sinks in sinks.items():
+            reader = readers[name]
+            assert reader is not None
+            drains.append(RxDrain(name, reader, bus_sinks, routes[name], recording_tap(bus_map[name]), meter))
         if owned:
             install_receive_filters(bus_map, drivers)
         if imu is None:
-            imu = MavlinkImu(cfg.imu, tap=recorder.mavlink if recorder is not None else None)
-        fw = Firmware(cfg, imu, drivers, clock, the_law, recorder, **firmware_kw)
+            imu = MavlinkImu(cfg.imu, tap=None if recorder is None else timed_tap(recorder.mavlink, meter))
+        fw = Firmware(cfg, imu, drivers, clock, the_law, recorder, rx_drains=drains, io_meter=meter,
+                      **firmware_kw)
     except BaseException:
         for close in closers:
             with contextlib.suppress(Exception):

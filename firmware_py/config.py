@@ -478,7 +478,9 @@ def _loop(t: _Table) -> LoopConfig:
         sched_priority=t.integer("sched_priority", default=80, lo=0, hi=99),
         cpu_affinity=t.int_list("cpu_affinity", default=[]),
         spin_us=t.integer("spin_us", default=200, lo=0, hi=100000),
-        overrun_fault_count=t.integer("overrun_fault_count", default=10, lo=1),
+        # at least this many consecutive late cycles (and at least 2), lasting longer than
+        # imu.max_age_ms, are an OVERRUN fault (Firmware.count_deadline)
+        overrun_fault_count=t.integer("overrun_fault_count", default=2, lo=1),
         telemetry_ring=t.integer("telemetry_ring", default=8192, lo=16),
         imu_trigger=t.boolean("imu_trigger", default=False),
         imu_trigger_poll_us=t.integer("imu_trigger_poll_us", default=20, lo=1, hi=100000),

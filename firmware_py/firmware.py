@@ -39,8 +39,10 @@ from __future__ import annotations
 import contextlib
 import math
 import threading
+import time
 from collections.abc import Callable, Sequence
 
+from drivers.can_rx import IoMeter, RxDrain
 from drivers.imu import ImuSample, ImuSource
 from drivers.motor import AxisFeedback, MotorDriver
 from drivers.timebase import NEVER_NS
@@ -54,7 +56,7 @@ from firmware_py.limits import N_ACTUATORS, N_HUBS, STEERS, Limits, actuator_nam
 from firmware_py.loop import GcPolicy, GridLoop, ImuTriggeredLoop, TelemetryPump
 from firmware_py.model import Allocator, AxisModel, clamp_axes
 from firmware_py.state_machine import FaultCode, State, StateMachine
-from firmware_py.stats import LoopStats
+from firmware_py.stats import LoopStats, StepParts
 from firmware_py.steering import SpreadReconfig
 from firmware_py.telemetry import Recorder, TelemetryRing
 
@@ -63,6 +65,11 @@ STEER_EPS_RAD = 1e-4      # re-solve model/allocator when a measured δ moved mo
 _AIRBORNE = State.AIRBORNE
 _ARMED = State.ARMED
 _FAULT = State.FAULT
+
+
+def _bus_of(driver: MotorDriver) -> str:
+    """The bus a driver's part of the receive is reported under (a non-CAN driver: its class)."""
+    return str(getattr(driver, "bus_name", type(driver).__name__))
 
 
 class _Route:
@@ -86,12 +93,22 @@ class Firmware:
     ``rate_guard_rad_s``: optional body-rate guard (see :func:`limits.guard_body_rates`).
     ``manage_gc``: ``agro run`` sets it — no cyclic collection while ARMED/AIRBORNE, start-up
     heap frozen (:class:`GcPolicy`, firmware_py/loop.py).
+    ``rx_drains``: the buses read by a :class:`drivers.can_rx.RxDrain` (once per cycle, before the
+    drivers' polls); ``io_meter``: the capture-time meter the flight-log taps add to.
+
+    Every step's parts are timed (``time.perf_counter_ns``) into :attr:`parts`
+    (:class:`~firmware_py.stats.StepParts`): ``mavlink_poll`` (the IMU poll and decode),
+    ``send`` (torque frames), ``drain.<bus>`` (receive and decode, per bus), ``capture``
+    (flight-log records of frames and MAVLink messages, taken out of the part it happened in),
+    ``telemetry`` (the cycle record) and ``compute`` (the rest: checks, estimate, state machine,
+    law, allocation); and frames ``rx.<bus>`` / ``tx`` per step.
     """
 
     def __init__(self, cfg: Config, imu: ImuSource, drivers: Sequence[MotorDriver], clock: Clock,
                  law: AttitudeLaw, recorder: Recorder | None = None, *,
                  telemetry_thread: bool | None = None, rate_guard_rad_s: float | None = None,
-                 manage_gc: bool = False, stats_capacity: int = 65536) -> None:
+                 manage_gc: bool = False, stats_capacity: int = 65536,
+                 rx_drains: Sequence[RxDrain] = (), io_meter: IoMeter | None = None) -> None:
         self.cfg = cfg
         self.imu = imu
         self.drivers = tuple(drivers)
@@ -145,6 +162,26 @@ class Firmware:
         self._routes, self._fb = self._map_axes(self.names, self.drivers)
         self._steer_fb = self._fb[STEERS]
         self.stats = LoopStats(stats_capacity)
+        # per-part step timing (class docstring): one drain slot per bus that carries a driver
+        self.rx_drains = tuple(rx_drains)
+        self.io_meter = io_meter if io_meter is not None else IoMeter()
+        bus_names = tuple(dict.fromkeys([dr.name for dr in self.rx_drains]
+                                        + [_bus_of(d) for d in self.drivers]))
+        self.parts = StepParts(("mavlink_poll", "send", "capture", "telemetry", "compute",
+                                *(f"drain.{b}" for b in bus_names)),
+                               (*(f"rx.{b}" for b in bus_names), "tx"), stats_capacity)
+        self._drain_slot = tuple(bus_names.index(dr.name) for dr in self.rx_drains)
+        self._route_slot = tuple(bus_names.index(_bus_of(r.driver)) for r in self._routes)
+        self._tx_per_step = sum(len(r.idx) for r in self._routes)
+        self._n_bus = len(bus_names)
+        # overrun policy (count_deadline): the run of consecutive late cycles, and what each part
+        # cost over it (for the fault text)
+        self.overrun_bound_ns = self.max_age_ns
+        self.min_overrun_cycles = max(2, self.overrun_fault_count)
+        self._behind_from_ns = 0
+        self._run_part_ns = [0] * len(self.parts.part_names)
+        self._run_cycles = 0
+        self.overrun_reason = ""
         self.ring = TelemetryRing(cfg.loop.telemetry_ring)
         if telemetry_thread is None:
             telemetry_thread = not clock.simulated
@@ -283,7 +320,15 @@ class Firmware:
         s = self.sample
         imu = self.imu
         sm = self.sm
+        pc = time.perf_counter_ns
+        meter = self.io_meter
+        part = self.parts.part_ns
+        c_start = meter.capture_ns
+        t_start = pc()
         imu.poll(now, s)
+        t_mav = pc()
+        c_mav = meter.capture_ns
+        part[0] = t_mav - t_start - (c_mav - c_start)       # mavlink_poll
 
         if self._clear_req:
             self._clear_req = False
@@ -329,7 +374,7 @@ class Firmware:
         if not fault and active and not all_ready:
             fault, reason = FaultCode.DRIVER_NOT_READY, "driver not ready"
         if not fault and self._overrun_burst:
-            fault, reason = FaultCode.OVERRUN, "overrun burst"
+            fault, reason = FaultCode.OVERRUN, self.overrun_reason or "overrun burst"
 
         # ---- estimate: steering angles and wheel speeds from the motor feedback
         fb = self._fb
@@ -437,6 +482,8 @@ class Firmware:
             et[0] = et[1] = et[2] = 0.0
 
         # ---- send (a failure is a fault; zero torque goes out again this cycle)
+        t_send = pc()
+        c_send = meter.capture_ns
         for rt in self._routes:
             buf, idx = rt.buf, rt.idx
             for j in range(len(idx)):
@@ -445,6 +492,9 @@ class Firmware:
                 rt.driver.send_torques(buf, now)
             except Exception as exc:
                 self._send_failed(now, exc)
+        t_sent = pc()
+        c_sent = meter.capture_ns
+        part[1] = t_sent - t_send - (c_sent - c_send)       # send
         if sm.state is not _FAULT:
             for rt in self._routes:
                 r = rt.driver.fault_reason(now)
@@ -455,14 +505,42 @@ class Firmware:
         state = self.state = sm.state
 
         # ---- receive feedback for the next cycle (an exception while receiving is garbage, not a
-        # fault: a dead receive path is found by the drivers' heartbeat timeout)
-        for rt in self._routes:
+        # fault: a dead receive path is found by the drivers' heartbeat timeout): each fast bus is
+        # drained once (drivers.can_rx), then every driver polls (its own bus on the generic path)
+        nb = self._n_bus
+        count = self.parts.count
+        for b in range(nb):
+            part[5 + b] = 0
+            count[b] = 0
+        for dr, b in zip(self.rx_drains, self._drain_slot, strict=True):
+            t_b = pc()
+            c_b = meter.capture_ns
             try:
-                rt.driver.poll(now)
+                count[b] += dr.drain(now)
             except Exception:
                 self.receive_errors += 1
+            part[5 + b] += pc() - t_b - (meter.capture_ns - c_b)
+        for rt, b in zip(self._routes, self._route_slot, strict=True):
+            t_b = pc()
+            c_b = meter.capture_ns
+            try:
+                count[b] += rt.driver.poll(now)
+            except Exception:
+                self.receive_errors += 1
+            part[5 + b] += pc() - t_b - (meter.capture_ns - c_b)
+        count[nb] = self._tx_per_step
 
+        t_rec = pc()
+        c_rec = meter.capture_ns
         self._record(now)
+        t_end = pc()
+        part[3] = t_end - t_rec - (meter.capture_ns - c_rec)    # telemetry
+        part[2] = meter.capture_ns - c_start                     # capture
+        other = part[0] + part[1] + part[2] + part[3]
+        for b in range(nb):
+            other += part[5 + b]
+        part[4] = t_end - t_start - other                        # compute
+        self.parts.record()
         self.cycle += 1
         return state
 
@@ -558,16 +636,48 @@ class Firmware:
 
     def count_deadline(self, missed: int, t1: int) -> None:
         """Count a step that ended at ``t1`` having missed ``missed`` deadlines (0: on time); the
-        schedulers (firmware_py/loop.py) call it after every step. ``loop.overrun_fault_count``
-        consecutive overruns are a FAULT with zero torque sent at once."""
+        schedulers (firmware_py/loop.py) call it after every step.
+
+        A late cycle is not a fault: the estimator integrates the real dt. The loop *not keeping
+        up* is: a run of consecutive late cycles (at least :attr:`min_overrun_cycles` = max(2,
+        ``loop.overrun_fault_count``)) that has lasted longer than :attr:`overrun_bound_ns` =
+        ``imu.max_age_ms`` — the run is measured from one period before its first late step ended
+        to the end of this one, i.e. the time the motors have held a torque computed from older data
+        than the IMU check accepts as input. That is a FAULT with zero torque sent at once, whose text
+        names the part of the step that took the most time over the run (:attr:`parts`)."""
         stats = self.stats
         if missed == 0:
             stats.on_time()
             self._overrun_burst = False
+            self._run_cycles = 0
             return
         stats.overrun(missed)
-        if stats.consecutive_overruns >= self.overrun_fault_count and not self._overrun_burst:
+        acc = self._run_part_ns
+        part = self.parts.part_ns
+        if self._run_cycles == 0:
+            self._behind_from_ns = t1 - self.period_ns
+            for i in range(len(acc)):
+                acc[i] = 0
+        self._run_cycles += 1
+        for i in range(len(acc)):
+            acc[i] += part[i]
+        behind = t1 - self._behind_from_ns
+        if (stats.consecutive_overruns >= self.min_overrun_cycles and behind > self.overrun_bound_ns
+                and not self._overrun_burst):
             self._overrun_burst = True
-            self.sm.force_fault(t1, FaultCode.OVERRUN, "overrun burst")
+            self.overrun_reason = self._overrun_text(behind)
+            self.sm.force_fault(t1, FaultCode.OVERRUN, self.overrun_reason)
             self.state = _FAULT
             self._zero_all(t1)
+
+    def _overrun_text(self, behind_ns: int) -> str:
+        """The fault text (fault path only: allocates)."""
+        acc = self._run_part_ns
+        names = self.parts.part_names
+        n = max(1, self._run_cycles)
+        k = max(range(len(acc)), key=acc.__getitem__)
+        total = sum(acc)
+        return (f"overrun burst: the loop could not keep up for {behind_ns / 1e6:.1f} ms "
+                f"(> imu.max_age_ms {self.overrun_bound_ns / 1e6:g}; "
+                f"{self._run_cycles} late cycles in a row); "
+                f"slowest part {names[k]}: {acc[k] / n / 1e3:.0f} us of {total / n / 1e3:.0f} us per step")

@@ -130,3 +130,89 @@ class LoopStats:
         return (f"cycles {s['cycles']}, overruns {s['overruns']}, "
                 f"period error p50/p99/max {pe['p50']}/{pe['p99']}/{pe['max']} us, "
                 f"step p50/p99/max {st['p50']}/{st['p99']}/{st['max']} us, {age_txt}")
+
+
+class StepParts:
+    """What each step's parts cost (ns) and how many frames it moved, in preallocated rings.
+
+    ``parts``: names of the step's parts (``mavlink_poll``, ``drain.<bus>``, ``send``, ``capture``,
+    ``telemetry``, ``compute`` — see :class:`~firmware_py.firmware.Firmware`); ``counts``: names
+    of per-step frame counts (``rx.<bus>``, ``tx``). The step writes one value per name into the
+    preallocated lists :attr:`part_ns` / :attr:`count` and calls :meth:`record` (O(1), no
+    allocation). Percentiles (:meth:`summary`) are computed off the real-time path."""
+
+    __slots__ = ("_counts", "_i", "_n", "_parts", "capacity", "count", "count_names", "max_count",
+                 "max_part_ns", "part_names", "part_ns")
+
+    def __init__(self, parts: tuple[str, ...], counts: tuple[str, ...], capacity: int = 65536) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity: expected an integer >= 1, found {capacity}")
+        self.capacity = capacity
+        self.part_names = parts
+        self.count_names = counts
+        self.part_ns = [0] * len(parts)
+        self.count = [0] * len(counts)
+        self.max_part_ns = [0] * len(parts)
+        self.max_count = [0] * len(counts)
+        self._parts = [array("q", bytes(8 * capacity)) for _ in parts]
+        self._counts = [array("q", bytes(8 * capacity)) for _ in counts]
+        self._i = 0
+        self._n = 0
+
+    def index(self, name: str) -> int:
+        return self.part_names.index(name)
+
+    def record(self) -> None:
+        """Store this step's :attr:`part_ns` and :attr:`count`."""
+        i = self._i
+        pv, mp = self.part_ns, self.max_part_ns
+        for k, ring in enumerate(self._parts):
+            v = pv[k]
+            ring[i] = v
+            if v > mp[k]:
+                mp[k] = v
+        cv, mc = self.count, self.max_count
+        for k, ring in enumerate(self._counts):
+            v = cv[k]
+            ring[i] = v
+            if v > mc[k]:
+                mc[k] = v
+        i += 1
+        self._i = 0 if i == self.capacity else i
+        if self._n < self.capacity:
+            self._n += 1
+
+    @property
+    def steps(self) -> int:
+        """Steps in the window."""
+        return self._n
+
+    def _sorted(self, ring: array[int]) -> list[int]:
+        return sorted(ring[:self._n]) if self._n < self.capacity else sorted(ring)
+
+    def summary(self) -> dict[str, object]:
+        """``{"parts_us": {name: {p50, p99, max}}, "frames_per_step": {name: {p50, p99, max}},
+        "steps": n}`` over the last ``capacity`` steps (max over the whole run)."""
+        parts: dict[str, dict[str, float]] = {}
+        for k, name in enumerate(self.part_names):
+            v = self._sorted(self._parts[k])
+            parts[name] = {"p50": round(_percentile_sorted(v, 50) / 1000.0, 3),
+                           "p99": round(_percentile_sorted(v, 99) / 1000.0, 3),
+                           "max": round(self.max_part_ns[k] / 1000.0, 3)}
+        counts: dict[str, dict[str, int]] = {}
+        for k, name in enumerate(self.count_names):
+            v = self._sorted(self._counts[k])
+            counts[name] = {"p50": _percentile_sorted(v, 50), "p99": _percentile_sorted(v, 99),
+                            "max": self.max_count[k]}
+        return {"steps": self._n, "parts_us": parts, "frames_per_step": counts}
+
+    def one_line(self) -> str:
+        """'step parts p50/p99/max us: mavlink_poll 9/20/41, drain.can0 30/80/400, ...; frames/step
+        p50/max: rx.can0 16/40, tx 8/8'."""
+        s = self.summary()
+        parts = s["parts_us"]
+        counts = s["frames_per_step"]
+        assert isinstance(parts, dict) and isinstance(counts, dict)
+        p = ", ".join(f"{n} {v['p50']:g}/{v['p99']:g}/{v['max']:g}" for n, v in parts.items())
+        c = ", ".join(f"{n} {v['p50']}/{v['max']}" for n, v in counts.items())
+        return f"step parts p50/p99/max us: {p}; frames/step p50/max: {c}"

@@ -109,10 +109,26 @@ def test_overruns_are_counted_and_missed_grid_points_skipped(cfg: Config) -> Non
     assert fw.state is State.IDLE   # isolated overruns are no fault
 
 
+def _late_cycles_to_fault(period: int, step: int, bound: int, min_cycles: int) -> int:
+    """Independent count: steps of ``step`` ns on a grid of ``period`` ns (step in (P, 2P): each
+    misses one deadline, the next starts 2P after the last); the run of late steps is measured from
+    one period before the first one ended, and faults once it is longer than ``bound`` and has
+    ``min_cycles`` steps."""
+    assert period < step < 2 * period
+    first_end = step
+    k = 1
+    while True:
+        end = first_end + (k - 1) * 2 * period
+        if k >= min_cycles and end - (first_end - period) > bound:
+            return k
+        k += 1
+
+
 def test_overrun_burst_faults_with_zero_frames_in_the_same_cycle(cfg: Config) -> None:
     fw, _imu, hubs, steer, clock = make_rig(cfg)
     period = fw.period_ns
-    n = cfg.loop.overrun_fault_count
+    n = _late_cycles_to_fault(period, period + period // 2, round(cfg.imu.max_age_ms * 1e6),
+                              max(2, cfg.loop.overrun_fault_count))
     fw.arm()
     fw.run(max_cycles=1)
     fw.launch()
@@ -126,9 +142,13 @@ def test_overrun_burst_faults_with_zero_frames_in_the_same_cycle(cfg: Config) ->
 
     hubs.on_send = on_send
     sent_before = len(hubs.sent)
-    fw.run(max_cycles=n)
+    fw.run(max_cycles=n - 1)
+    assert fw.stats.consecutive_overruns == n - 1
+    assert fw.state is State.AIRBORNE       # late cycles, but not yet behind for longer than the bound
+    fw.run(max_cycles=1)
     assert fw.stats.consecutive_overruns == n
     assert fw.state is State.FAULT and fw.sm.fault_code is FaultCode.OVERRUN
+    assert "imu.max_age_ms" in fw.sm.fault_reason and "slowest part " in fw.sm.fault_reason
     # the n-th slow cycle sent its torque, then the burst was detected and zero went out
     frames = hubs.sent[sent_before:]
     assert not all(v == 0.0 for v in frames[n - 1][1])
@@ -139,6 +159,54 @@ def test_overrun_burst_faults_with_zero_frames_in_the_same_cycle(cfg: Config) ->
     fw.clear_fault()
     fw.run(max_cycles=1)
     assert fw.state is State.IDLE
+
+
+def test_a_single_late_cycle_is_no_fault_however_long(cfg: Config) -> None:
+    """One step far longer than imu.max_age_ms (a stall) is a late cycle, not an OVERRUN: the next
+    step is on time again and the estimator integrates the real dt."""
+    fw, _imu, hubs, _steer, clock = make_rig(cfg)
+    period = fw.period_ns
+    fw.arm()
+    fw.run(max_cycles=1)
+    fw.launch()
+    fw.run(max_cycles=1)
+    once = {"left": 1}
+    stall = 3 * round(cfg.imu.max_age_ms * 1e6) // period * period
+
+    def on_send(now_ns: int) -> None:
+        if once["left"]:
+            once["left"] -= 1
+            clock.advance(stall)
+
+    hubs.on_send = on_send
+    fw.run(max_cycles=3)
+    # the step ended stall after its deadline: the grid points in (its deadline, its end) are missed
+    assert fw.stats.overrun_cycles == 1 and fw.stats.overruns == stall // period - 1
+    assert fw.sm.fault_code is not FaultCode.OVERRUN
+
+
+def test_overrun_fault_names_the_part_that_took_the_time(cfg: Config) -> None:
+    """The slow part is the torque send (real time burnt in the fake driver's send): the fault text
+    names ``send``."""
+    import time
+
+    fw, _imu, hubs, _steer, clock = make_rig(cfg)
+    period = fw.period_ns
+    fw.arm()
+    fw.run(max_cycles=1)
+    fw.launch()
+    fw.run(max_cycles=1)
+
+    def on_send(now_ns: int) -> None:
+        t_end = time.perf_counter_ns() + 2_000_000      # 2 ms of real time inside send
+        while time.perf_counter_ns() < t_end:
+            pass
+        clock.advance(period + period // 2)
+
+    hubs.on_send = on_send
+    fw.run(max_cycles=20)
+    assert fw.sm.fault_code is FaultCode.OVERRUN
+    assert "slowest part send:" in fw.sm.fault_reason, fw.sm.fault_reason
 
 
 def test_monotonic_clock_never_returns_early(cfg: Config) -> None:

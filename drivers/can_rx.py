@@ -1,0 +1,514 @@
+"""The fast CAN receive path: one drain per bus per cycle, straight from the backend's socket.
+
+python-can's generic ``BusABC.recv`` costs, per frame, a ``select``, a ``recvmsg`` with ancillary
+data, a timestamp decode and a new :class:`can.Message` (and for ``udp_multicast`` a msgpack dict
+turned into keyword arguments and checked). At 8 nodes × 200 frames/s that was most of the 1 kHz
+step. Here python-can still opens and configures the bus (and tools still use it), but the
+firmware's receive reads the bus's own socket:
+
+- SocketCAN (:class:`SocketcanReader`): ``recv_into`` with ``MSG_DONTWAIT`` in a loop into a
+  preallocated buffer, one ``struct can_frame`` / ``canfd_frame`` slot per frame, header parsed with
+  a precompiled ``struct`` (:func:`parse_socketcan`); the loop ends at the kernel's EAGAIN (the
+  one ``BlockingIOError`` per drain is how a non-blocking read says "queue empty"). The kernel
+  filters (:mod:`drivers.can_filters`) already keep other ids out.
+- ``udp_multicast`` (:class:`UdpMulticastReader`): the same loop on the backend's UDP socket, each
+  datagram ``msgpack``-unpacked (python-can 4.6.1 ``can/interfaces/udp_multicast/utils.py``: a map
+  of the ``can.Message`` constructor's keyword arguments, ``data`` as bin) and checked exactly as
+  ``Message(check=True)`` would (:func:`parse_udp_multicast`). That backend has no kernel filter, so
+  the parser drops frames whose id no driver claims before anything else is built (counted in
+  :attr:`DrainStats.filtered`); error frames always pass, as SocketCAN's error filter lets them.
+- any other interface (``virtual`` in lockstep) keeps the generic ``recv`` path of the drivers.
+
+A received frame is a :class:`RxFrame`: a preallocated slot with :class:`can.Message`'s field
+names (what the drivers' ``_handle`` reads), whose ``data`` is a preallocated ``memoryview`` into
+the receive buffer, valid until the next drain. Nothing is allocated per frame beyond what the
+decode itself returns (msgpack's dict for udp_multicast).
+
+:class:`RxDrain` is one bus: :meth:`RxDrain.drain` reads up to :data:`MAX_FRAMES_PER_DRAIN`
+frames, hands them to the flight-log capture (one fixed-size record each into the recorder's
+preallocated ring, time-stamped once per drain with the firmware clock), then routes each to the
+driver whose filters claim its id (error frames to every driver; an unclaimed frame to the first
+driver, counted as unknown there, as :mod:`drivers.bus_fanout` does).
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Protocol
+
+import can
+
+from drivers.bus_wrapper import ForwardingBus
+from drivers.canid import CAN_ERR_FLAG, CAN_ERR_MASK, STANDARD_ID_MAX
+from drivers.errors import ProtocolError
+
+MAX_FRAMES_PER_DRAIN = 512      # per bus per cycle: a flooded bus cannot stall the loop
+MAX_RECV_ERRORS_PER_DRAIN = 32  # receive failures per drain before it waits for the next cycle
+CLASSIC_MAX_LEN = 8
+FD_MAX_LEN = 64
+
+# linux/can.h
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
+CAN_SFF_MASK = 0x7FF
+CAN_MTU = 16
+CANFD_MTU = 72
+CANFD_BRS = 0x01
+CANFD_ESI = 0x02
+CAN_MAX_RAW_DLC = 15
+SOCKETCAN_HEADER = struct.Struct("=IBB1xB")     # can_id, len, flags, len8_dlc (python-can's layout)
+_FD_LENS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+# data length → the CAN FD length python-can rounds it up to (dissect_can_frame); -1: above 64, which
+# python-can refuses (its rounding finds no length)
+_FD_ROUND = (*(next(v for v in _FD_LENS if v >= n) for n in range(FD_MAX_LEN + 1)),
+             *((-1,) * (255 - FD_MAX_LEN)))
+
+UDP_MAX_DATAGRAM = 4096         # python-can's GeneralPurposeUdpMulticastBus.max_buffer
+# the keyword arguments of can.Message a datagram may carry (python-can's pack_message writes these)
+UDP_KEYS = frozenset(("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
+                      "is_error_frame", "channel", "dlc", "data", "is_fd", "is_rx", "bitrate_switch",
+                      "error_state_indicator"))
+UNCLAIMED = -1
+
+
+class RxFrame:
+    """One received frame, with :class:`can.Message`'s field names; a reused preallocated slot."""
+
+    __slots__ = ("arbitration_id", "bitrate_switch", "data", "dlc", "error_state_indicator",
+                 "is_error_frame", "is_extended_id", "is_fd", "is_remote_frame")
+
+    def __init__(self) -> None:
+        self.arbitration_id = 0
+        self.is_extended_id = False
+        self.is_remote_frame = False
+        self.is_error_frame = False
+        self.is_fd = False
+        self.bitrate_switch = False
+        self.error_state_indicator = False
+        self.dlc = 0
+        self.data: memoryview | bytes | bytearray = b""
+
+    def as_tuple(self) -> tuple[int, bool, bool, bool, bool, bool, bool, int, bytes]:
+        """(id, extended, remote, error, fd, brs, esi, dlc, data) — for tests and tools, allocates."""
+        return (self.arbitration_id, self.is_extended_id, self.is_remote_frame, self.is_error_frame,
+                self.is_fd, self.bitrate_switch, self.error_state_indicator, self.dlc, bytes(self.data))
+
+
+def message_tuple(msg: can.Message) -> tuple[int, bool, bool, bool, bool, bool, bool, int, bytes]:
+    """The same tuple as :meth:`RxFrame.as_tuple` for a python-can message."""
+    return (msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, msg.is_fd,
+            msg.bitrate_switch, msg.error_state_indicator, msg.dlc, bytes(msg.data))
+
+
+class FrameSink(Protocol):
+    """What a drain hands frames to (:class:`drivers.can_driver.CanAxesDriver`)."""
+
+    def take_frame(self, msg: RxFrame, now_ns: int) -> None: ...
+
+    def note_receive_error(self, what: str, exc: Exception) -> None: ...
+
+
+class FrameRecorder(Protocol):
+    def can_frame(self, t_ns: int, bus: str, arbitration_id: int, data: bytes, is_rx: bool) -> None: ...
+
+
+class IoMeter:
+    """Time (ns) the flight-log capture took, summed by every tap that shares this meter (the drains,
+    :class:`drivers.tap.RecordingBus` sends, the MAVLink tap); the step reads it before and after
+    each of its parts to report the capture apart."""
+
+    __slots__ = ("capture_ns",)
+
+    def __init__(self) -> None:
+        self.capture_ns = 0
+
+
+# ------------------------------------------------------------ pure parsers ---
+def slot_views(buf: bytearray | memoryview, offset: int, size: int) -> tuple[memoryview, ...]:
+    """Views of ``buf[offset:offset + n]`` for n = 0..8 and one of all ``size`` bytes (last): a
+    classic frame's payload view is then looked up, not sliced, per frame."""
+    mv = memoryview(buf)
+    return (*(mv[offset:offset + n] for n in range(CLASSIC_MAX_LEN + 1)), mv[offset:offset + size])
+
+
+def _view(views: Sequence[memoryview], n: int) -> memoryview:
+    return views[n] if n <= CLASSIC_MAX_LEN else views[-1][:n]
+
+
+def parse_socketcan(buf: bytes | bytearray | memoryview, offset: int, nbytes: int, frame: RxFrame,
+                    data: Sequence[memoryview]) -> None:
+    """Fill ``frame`` from the ``struct can_frame`` (``nbytes`` = 16) or ``canfd_frame`` (72) at
+    ``buf[offset:]``, exactly as python-can's ``capture_message`` builds its Message.
+
+    ``data``: :func:`slot_views` of the payload bytes (``buf[offset + 8:]``); the frame's ``data``
+    becomes one of them. ProtocolError for a length above 64 (python-can's decode fails there too).
+    Standard ids are masked to 11 bits, others to 29; flags come from the EFF/RTR/ERR bits; BRS/ESI only for FD frames; a classic frame's ``len8_dlc`` (9..15) is its
+    dlc when the length is 8; a remote frame carries no data (python-can's Message drops it)."""
+    can_id, length, flags, len8_dlc = SOCKETCAN_HEADER.unpack_from(buf, offset)
+    length = _FD_ROUND[length]
+    if length < 0:
+        raise ProtocolError(f"SocketCAN frame with data length {length} (at most {FD_MAX_LEN})")
+    fd = nbytes == CANFD_MTU
+    dlc = length
+    if not fd:
+        flags = 0
+        if length == CLASSIC_MAX_LEN and CLASSIC_MAX_LEN < len8_dlc <= CAN_MAX_RAW_DLC:
+            dlc = len8_dlc
+    ext = bool(can_id & CAN_EFF_FLAG)
+    rtr = bool(can_id & CAN_RTR_FLAG)
+    frame.arbitration_id = can_id & CAN_ERR_MASK if ext else can_id & CAN_SFF_MASK
+    frame.is_extended_id = ext
+    frame.is_remote_frame = rtr
+    frame.is_error_frame = bool(can_id & CAN_ERR_FLAG)
+    frame.is_fd = fd
+    frame.bitrate_switch = bool(flags & CANFD_BRS)
+    frame.error_state_indicator = bool(flags & CANFD_ESI)
+    frame.dlc = dlc
+    # python-can slices frame[8:8 + len]: never past the bytes read
+    frame.data = data[0] if rtr else _view(data, length if length <= nbytes - 8 else nbytes - 8)
+
+
+def _message_into(msg: can.Message, frame: RxFrame, store: bytearray, view: Sequence[memoryview]) -> None:
+    n = len(msg.data)
+    store[:n] = msg.data
+    frame.arbitration_id = msg.arbitration_id
+    frame.is_extended_id = bool(msg.is_extended_id)
+    frame.is_remote_frame = bool(msg.is_remote_frame)
+    frame.is_error_frame = bool(msg.is_error_frame)
+    frame.is_fd = bool(msg.is_fd)
+    frame.bitrate_switch = bool(msg.bitrate_switch)
+    frame.error_state_indicator = bool(msg.error_state_indicator)
+    frame.dlc = msg.dlc
+    frame.data = _view(view, n)
+
+
+def _slow_udp(datagram: bytes | memoryview, frame: RxFrame, store: bytearray,
+              view: Sequence[memoryview]) -> None:
+    """Anything the fast path does not take (unusual types, keys): python-can's own decode."""
+    from can.interfaces.udp_multicast.utils import unpack_message
+
+    try:
+        msg = unpack_message(datagram, replace={"timestamp": 0.0}, check=True)
+    except Exception as exc:
+        raise ProtocolError(f"udp_multicast datagram is not a python-can frame: {type(exc).__name__}: "
+                            f"{exc}") from exc
+    if len(msg.data) > len(store):
+        raise ProtocolError(f"udp_multicast frame 0x{msg.arbitration_id:X}: {len(msg.data)} data bytes")
+    _message_into(msg, frame, store, view)
+
+
+def parse_udp_multicast(datagram: bytes | memoryview, unpackb: Callable[..., Any], frame: RxFrame,
+                        store: bytearray, view: Sequence[memoryview], accept: Sequence[int] | None) -> bool:
+    """Decode one python-can udp_multicast datagram into ``frame``, as
+    ``unpack_message(datagram, replace={"timestamp": t}, check=True)`` would; False when ``accept``
+    (an 11-bit id → claiming index table, UNCLAIMED = not ours) drops it: an extended id, or a standard
+    id no driver claims. Error frames are never dropped. ProtocolError for what python-can refuses.
+
+    ``store``/``view``: the slot's payload buffer (64 bytes) and its :func:`slot_views`; the frame's
+    data becomes one of them. The timestamp in the datagram is ignored (python-can replaces it
+    with the receive time). Well-typed maps are decoded here; anything else goes to python-can's
+    decoder, so the result is python-can's in every case."""
+    try:
+        d = unpackb(datagram, raw=False)
+    except Exception as exc:
+        raise ProtocolError(f"udp_multicast datagram is not msgpack: {type(exc).__name__}: {exc}") from exc
+    if type(d) is not dict or not d.keys() <= UDP_KEYS:
+        _slow_udp(datagram, frame, store, view)
+        return _accepted(frame, accept)
+    arb = d.get("arbitration_id", 0)
+    ext = d.get("is_extended_id", True)
+    rtr = d.get("is_remote_frame", False)
+    err = d.get("is_error_frame", False)
+    fd = d.get("is_fd", False)
+    brs = d.get("bitrate_switch", False)
+    esi = d.get("error_state_indicator", False)
+    dlc = d.get("dlc")
+    data = d.get("data")
+    if (type(arb) is not int or type(ext) is not bool or type(rtr) is not bool or type(err) is not bool
+            or type(fd) is not bool or type(brs) is not bool or type(esi) is not bool
+            or not (dlc is None or type(dlc) is int) or not (data is None or type(data) is bytes)):
+        _slow_udp(datagram, frame, store, view)
+        return _accepted(frame, accept)
+    # the id filter first: nothing is checked or copied for a frame that is not ours
+    if accept is not None and not err and (ext or not 0 <= arb <= STANDARD_ID_MAX or accept[arb] < 0):
+        return False
+    if data is None or rtr:
+        data = b""
+    n = len(data)
+    if dlc is None:
+        dlc = n
+    # can.Message._check, in its order
+    if rtr and err:
+        raise ProtocolError("udp_multicast frame: a message cannot be a remote and an error frame")
+    if rtr and fd:
+        raise ProtocolError("udp_multicast frame: CAN FD does not support remote frames")
+    if arb < 0 or arb >= (0x20000000 if ext else 0x800):
+        raise ProtocolError(f"udp_multicast frame: arbitration id {arb} out of range "
+                            f"({'extended' if ext else 'standard'})")
+    if dlc < 0 or dlc > (FD_MAX_LEN if fd else CLASSIC_MAX_LEN):
+        raise ProtocolError(f"udp_multicast frame 0x{arb:X}: DLC {dlc} out of range")
+    if not rtr and dlc != n:
+        raise ProtocolError(f"udp_multicast frame 0x{arb:X}: DLC {dlc} but {n} data bytes")
+    if not fd and (brs or esi):
+        raise ProtocolError(f"udp_multicast frame 0x{arb:X}: BRS/ESI set on a classic frame")
+    store[:n] = data
+    frame.arbitration_id = arb
+    frame.is_extended_id = ext
+    frame.is_remote_frame = rtr
+    frame.is_error_frame = err
+    frame.is_fd = fd
+    frame.bitrate_switch = brs
+    frame.error_state_indicator = esi
+    frame.dlc = dlc
+    frame.data = _view(view, n)
+    return True
+
+
+def _accepted(frame: RxFrame, accept: Sequence[int] | None) -> bool:
+    if accept is None or frame.is_error_frame:
+        return True
+    a = frame.arbitration_id
+    return not frame.is_extended_id and 0 <= a <= STANDARD_ID_MAX and accept[a] >= 0
+
+
+# ----------------------------------------------------------------- readers ---
+class DrainStats:
+    """Counters of one bus's drain (updated in place)."""
+
+    __slots__ = ("drains", "errors", "filtered", "frames", "last_error", "last_frames")
+
+    def __init__(self) -> None:
+        self.drains = 0
+        self.frames = 0          # frames handed to the drivers
+        self.last_frames = 0     # of the latest drain
+        self.filtered = 0        # udp_multicast: dropped by the id filter (no kernel filter there)
+        self.errors = 0          # datagrams that are not frames, failed reads
+        self.last_error = ""
+
+
+class SocketcanReader:
+    """Reads python-can's SocketCAN socket directly (see the module docstring)."""
+
+    kind = "socketcan"
+
+    def __init__(self, sock: socket.socket, capacity: int) -> None:
+        self._recv_into = sock.recv_into
+        self._buf = bytearray(CANFD_MTU * capacity)
+        mv = memoryview(self._buf)
+        self._slots = [mv[k * CANFD_MTU:(k + 1) * CANFD_MTU] for k in range(capacity)]
+        self._data = [slot_views(self._buf, k * CANFD_MTU + 8, FD_MAX_LEN) for k in range(capacity)]
+
+    def read(self, frames: list[RxFrame], limit: int, stats: DrainStats,
+             on_error: Callable[[str, Exception], None]) -> int:
+        recv_into, slots, data, buf = self._recv_into, self._slots, self._data, self._buf
+        n = 0
+        errors = 0
+        while n < limit:
+            try:
+                nbytes = recv_into(slots[n], CANFD_MTU, socket.MSG_DONTWAIT)
+            except BlockingIOError:       # the kernel's EAGAIN: the queue is empty
+                break
+            except OSError as exc:        # e.g. ENETDOWN: counted, as the generic path's recv error
+                errors += 1
+                stats.errors += 1
+                on_error("receive", exc)
+                if errors >= MAX_RECV_ERRORS_PER_DRAIN:
+                    break
+                continue
+            try:
+                if nbytes != CAN_MTU and nbytes != CANFD_MTU:
+                    raise ProtocolError(f"SocketCAN read of {nbytes} bytes "
+                                        f"(expected {CAN_MTU} or {CANFD_MTU})")
+                parse_socketcan(buf, n * CANFD_MTU, nbytes, frames[n], data[n])
+            except ProtocolError as exc:
+                errors += 1
+                stats.errors += 1
+                on_error("receive", exc)
+                if errors >= MAX_RECV_ERRORS_PER_DRAIN:
+                    break
+                continue
+            n += 1
+        return n
+
+
+class UdpMulticastReader:
+    """Reads python-can's udp_multicast socket directly (see the module docstring)."""
+
+    kind = "udp_multicast"
+
+    def __init__(self, sock: socket.socket, capacity: int, fd: bool) -> None:
+        import msgpack
+
+        self._unpackb = msgpack.unpackb
+        self._recv_into = sock.recv_into
+        self._dgram = bytearray(UDP_MAX_DATAGRAM)
+        self._dview = memoryview(self._dgram)
+        self._store = [bytearray(FD_MAX_LEN) for _ in range(capacity)]
+        self._views = [slot_views(b, 0, FD_MAX_LEN) for b in self._store]
+        self._fd = fd
+        self.accept: Sequence[int] | None = None
+
+    def read(self, frames: list[RxFrame], limit: int, stats: DrainStats,
+             on_error: Callable[[str, Exception], None]) -> int:
+        recv_into, dview, unpackb, accept = self._recv_into, self._dview, self._unpackb, self.accept
+        store, views = self._store, self._views
+        n = 0
+        errors = 0
+        while n < limit:
+            try:
+                nbytes = recv_into(self._dgram, UDP_MAX_DATAGRAM, socket.MSG_DONTWAIT)
+            except BlockingIOError:       # the kernel's EAGAIN: the queue is empty
+                break
+            except OSError as exc:
+                nbytes = -1
+                err: Exception = exc
+            else:
+                try:
+                    ok = parse_udp_multicast(dview[:nbytes], unpackb, frames[n], store[n], views[n], accept)
+                except ProtocolError as exc:
+                    nbytes = -1
+                    err = exc
+                else:
+                    if ok and (self._fd or not frames[n].is_fd):
+                        n += 1
+                    else:
+                        stats.filtered += 1
+                    continue
+            errors += 1
+            stats.errors += 1
+            on_error("receive", err)
+            if errors >= MAX_RECV_ERRORS_PER_DRAIN:
+                break
+        return n
+
+
+Reader = SocketcanReader | UdpMulticastReader
+
+
+def _chain(bus: can.BusABC) -> tuple[list[can.BusABC], can.BusABC]:
+    """(the wrappers from the outside in, the backend bus)."""
+    wrappers: list[can.BusABC] = []
+    inner = bus
+    while isinstance(inner, ForwardingBus):
+        wrappers.append(inner)
+        inner = inner.wrapped
+    return wrappers, inner
+
+
+def fast_reader(bus: can.BusABC, capacity: int = MAX_FRAMES_PER_DRAIN) -> Reader | None:
+    """The direct reader for ``bus``'s backend, or None where the generic ``recv`` must stay: another
+    interface, or a wrapper in front of the backend that does something with received frames (its
+    own ``recv``) other than the flight-log tap (:class:`drivers.tap.RecordingBus`, whose capture
+    the drain takes over)."""
+    from drivers.tap import RecordingBus
+
+    wrappers, inner = _chain(bus)
+    for w in wrappers:
+        if not isinstance(w, RecordingBus) and type(w).recv is not ForwardingBus.recv:
+            return None
+    name = type(inner).__name__
+    if name == "SocketcanBus":
+        sock = getattr(inner, "socket", None)
+        if isinstance(sock, socket.socket) and sock.gettimeout() in (None, 0.0):
+            return SocketcanReader(sock, capacity)
+    elif name == "UdpMulticastBus":
+        sock = getattr(getattr(inner, "_multicast", None), "_socket", None)
+        if isinstance(sock, socket.socket) and sock.gettimeout() in (None, 0.0):
+            return UdpMulticastReader(sock, capacity, inner.protocol is can.CanProtocol.CAN_FD)
+    return None
+
+
+def recording_tap(bus: can.BusABC) -> tuple[Callable[[], int], FrameRecorder] | None:
+    """(clock, recorder) of the :class:`drivers.tap.RecordingBus` in front of ``bus``, if any."""
+    from drivers.tap import RecordingBus
+
+    for w in _chain(bus)[0]:
+        if isinstance(w, RecordingBus):
+            return w.now_ns, w.recorder
+    return None
+
+
+# ------------------------------------------------------------------- drain ---
+class RxDrain:
+    """One bus's receive: read once per cycle, capture, route to the drivers (module docstring).
+
+    ``routes``: per driver, the 11-bit ids it claims (python-can filter semantics resolved by
+    :func:`drivers.bus_fanout.filter_ids`). ``tap``: the flight-log recorder and its clock.
+    ``meter``: where the capture's cost is added (ns), so the step can report it apart."""
+
+    def __init__(self, name: str, reader: Reader, sinks: Sequence[FrameSink], routes: Sequence[Sequence[int]],
+                 tap: tuple[Callable[[], int], FrameRecorder] | None = None,
+                 meter: IoMeter | None = None, capacity: int = MAX_FRAMES_PER_DRAIN) -> None:
+        self.name = name
+        self.reader = reader
+        self.sinks = tuple(sinks)
+        self.stats = DrainStats()
+        self.capacity = capacity
+        self._frames = [RxFrame() for _ in range(capacity)]
+        route = [UNCLAIMED] * (STANDARD_ID_MAX + 1)
+        for k, ids in enumerate(routes):
+            for i in ids:
+                route[i] = k
+        self._route = route
+        if isinstance(reader, UdpMulticastReader):
+            reader.accept = route       # no kernel filter on that backend: the parser's
+        self._now_ns: Callable[[], int] | None = tap[0] if tap is not None else None
+        self._record: Callable[[int, str, int, bytes, bool], None] | None = \
+            tap[1].can_frame if tap is not None else None
+        self.meter = meter
+        self._on_error = self.sinks[0].note_receive_error if self.sinks else _ignore
+
+    def drain(self, now_ns: int) -> int:
+        """Read what the bus holds (≤ capacity frames), capture it, route it; the frame count."""
+        st = self.stats
+        frames = self._frames
+        n = self.reader.read(frames, self.capacity, st, self._on_error)
+        st.drains += 1
+        st.last_frames = n
+        st.frames += n
+        if n == 0:
+            return 0
+        record = self._record
+        if record is not None and self._now_ns is not None:
+            t0 = time.perf_counter_ns()
+            t = self._now_ns()
+            name = self.name
+            for k in range(n):
+                f = frames[k]
+                ident = f.arbitration_id | CAN_ERR_FLAG if f.is_error_frame else f.arbitration_id
+                record(t, name, ident, f.data, True)  # type: ignore[arg-type]  # a view: the ring copies it
+            m = self.meter
+            if m is not None:
+                m.capture_ns += time.perf_counter_ns() - t0
+        sinks, route = self.sinks, self._route
+        for k in range(n):
+            f = frames[k]
+            if f.is_error_frame:
+                for s in sinks:
+                    s.take_frame(f, now_ns)
+                continue
+            a = f.arbitration_id
+            j = UNCLAIMED if f.is_extended_id or a > STANDARD_ID_MAX else route[a]
+            sinks[0 if j < 0 else j].take_frame(f, now_ns)
+        return n
+
+
+def _ignore(what: str, exc: Exception) -> None:
+    return None
+
+
+def build_drains(bus_map: Mapping[str, can.BusABC], drivers_by_bus: Mapping[str, Sequence[Any]],
+                 routes_by_bus: Mapping[str, Sequence[Sequence[int]]],
+                 meter: IoMeter | None = None) -> dict[str, RxDrain]:
+    """One :class:`RxDrain` per bus whose backend has a fast reader (others: the generic path)."""
+    out: dict[str, RxDrain] = {}
+    for name, sinks in drivers_by_bus.items():
+        bus = bus_map[name]
+        reader = fast_reader(bus)
+        if reader is None:
+            continue
+        out[name] = RxDrain(name, reader, sinks, routes_by_bus[name], recording_tap(bus), meter)
+    return out
