@@ -35,6 +35,7 @@ import can
 
 from drivers import can_filters
 from drivers.can_rx import RxFrame
+from drivers.can_tx import TorqueSender
 from drivers.canid import CAN_ERR_BUSOFF
 from drivers.errors import ConfigError
 from drivers.motor import AxisFeedback, MotorDriver
@@ -123,6 +124,9 @@ class CanAxesDriver(MotorDriver):
         # True when a drivers.can_rx.RxDrain reads this driver's bus and hands it its frames
         # (take_frame) before poll: poll then only drives the start-up sequence
         self.external_rx = False
+        # drivers.can_tx.TorqueSender: the torque frames prebuilt in the backend's wire format
+        # (None: python-can's send)
+        self.fast_tx: TorqueSender | None = None
 
     # ------------------------------------------------------ protocol hooks ---
     @abstractmethod
@@ -144,6 +148,10 @@ class CanAxesDriver(MotorDriver):
     @abstractmethod
     def _find_fault(self, now_ns: int) -> str:
         """'' or the first fault found now."""
+
+    def own_ids(self) -> list[int]:
+        """The 11-bit ids this driver sends (what a udp_multicast socket hears back from itself)."""
+        return []
 
     # ------------------------------------------------------------ start-up ---
     def _note_send_error(self, text: str) -> None:
@@ -273,6 +281,7 @@ class CanAxesDriver(MotorDriver):
     def send_torques(self, torques_nm: Sequence[float], now_ns: int) -> None:
         """τ_motor = clamp(τ_out·sign/gear, [lo, hi]) (NaN → 0), packed in place, one frame per axis."""
         stopped = self._stopped
+        tx = self.fast_tx
         for i in range(self._n):
             t = torques_nm[i] * self._out_to_motor[i]
             if t != t or stopped:
@@ -284,7 +293,10 @@ class CanAxesDriver(MotorDriver):
             self._pack_torque(i, t)
             self.torque_cmd_nm[i] = t
             try:
-                self.bus.send(self._torque_msgs[i])
+                if tx is None:
+                    self.bus.send(self._torque_msgs[i])
+                else:
+                    tx.send(i, self._torque_bufs[i])
             except (can.CanError, OSError) as exc:
                 self._note_send_error(f"{self.names[i]}: CAN send on bus {self.bus_name!r} failed: "
                                       f"{type(exc).__name__}: {exc}")

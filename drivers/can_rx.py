@@ -36,7 +36,7 @@ from __future__ import annotations
 import socket
 import struct
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import can
@@ -145,8 +145,9 @@ def parse_socketcan(buf: bytes | bytearray | memoryview, offset: int, nbytes: in
 
     ``data``: :func:`slot_views` of the payload bytes (``buf[offset + 8:]``); the frame's ``data``
     becomes one of them. ProtocolError for a length above 64 (python-can's decode fails there too).
-    Standard ids are masked to 11 bits, others to 29; flags come from the EFF/RTR/ERR bits; BRS/ESI only for FD frames; a classic frame's ``len8_dlc`` (9..15) is its
-    dlc when the length is 8; a remote frame carries no data (python-can's Message drops it)."""
+    Standard ids are masked to 11 bits, others to 29; flags come from the EFF/RTR/ERR bits; BRS/ESI
+    only for FD frames; a classic frame's ``len8_dlc`` (9..15) is its dlc when the length is 8; a
+    remote frame carries no data (python-can's Message drops it)."""
     can_id, length, flags, len8_dlc = SOCKETCAN_HEADER.unpack_from(buf, offset)
     length = _FD_ROUND[length]
     if length < 0:
@@ -267,6 +268,98 @@ def parse_udp_multicast(datagram: bytes | memoryview, unpackb: Callable[..., Any
     return True
 
 
+# python-can's pack_message layout, up to is_error_frame (a fixmap of 11; timestamp a float64)
+_UDP_HEAD = b"\x8b\xa9timestamp\xcb"
+_UDP_ARB = b"\xaearbitration_id"
+_UDP_EXT = b"\xaeis_extended_id"
+_UDP_RTR = b"\xafis_remote_frame"
+_UDP_ERR = b"\xaeis_error_frame"
+_UDP_FALSE = 0xC2
+
+
+_UDP_CHANNEL_NIL = b"\xa7channel\xc0\xa3dlc"
+_UDP_DATA = b"\xa4data\xc4"
+_UDP_FD = b"\xa5is_fd"
+_UDP_BRS = b"\xaebitrate_switch"
+_UDP_ESI = b"\xb5error_state_indicator"
+_UDP_TRUE = 0xC3
+NOT_RAW = -1
+
+
+def parse_udp_raw(buf: bytearray, nbytes: int, view: memoryview, frame: RxFrame, store: bytearray,
+                  views: Sequence[memoryview], accept: Sequence[int] | None) -> int:
+    """The datagram ``buf[:nbytes]`` decoded from its raw bytes when it is exactly what python-can's
+    ``pack_message`` writes for a frame python-can accepts (11-bit or 29-bit id as uint ≤ 32 bit,
+    booleans, no channel, dlc a fixint, data a bin8 of dlc bytes, nothing after): 1 (``frame``
+    filled), 0 (dropped by ``accept``, as :func:`parse_udp_multicast` would drop it) or
+    :data:`NOT_RAW` (anything else, also what python-can would refuse: decode it with
+    :func:`parse_udp_multicast`, which gives python-can's answer). ``view``: a memoryview of ``buf``.
+    The same field checks as ``can.Message._check``; no msgpack, no dict. A data frame whose id
+    ``accept`` does not claim is dropped as soon as its id and flags are read."""
+    if nbytes < 120 or not buf.startswith(_UDP_HEAD) or not buf.startswith(_UDP_ARB, 20):
+        return NOT_RAW
+    b = buf[35]
+    if b < 0x80:
+        arb, p = b, 36
+    elif b == 0xCC:
+        arb, p = buf[36], 37
+    elif b == 0xCD:
+        arb, p = (buf[36] << 8) | buf[37], 38
+    elif b == 0xCE:
+        arb, p = (buf[36] << 24) | (buf[37] << 16) | (buf[38] << 8) | buf[39], 40
+    else:
+        return NOT_RAW
+    if not (buf.startswith(_UDP_EXT, p) and buf.startswith(_UDP_RTR, p + 16)
+            and buf.startswith(_UDP_ERR, p + 33)):
+        return NOT_RAW
+    ext, rtr, err = buf[p + 15], buf[p + 32], buf[p + 48]
+    if (ext != _UDP_TRUE and ext != _UDP_FALSE) or (err != _UDP_TRUE and err != _UDP_FALSE):
+        return NOT_RAW
+    is_ext = ext == _UDP_TRUE
+    is_err = err == _UDP_TRUE
+    # the id filter first: a frame that is not ours costs nothing more (an invalid rest of such a
+    # datagram, which python-can would refuse, is then not counted as an error)
+    if accept is not None and not is_err and (is_ext or arb > STANDARD_ID_MAX or accept[arb] < 0):
+        return 0
+    if not buf.startswith(_UDP_CHANNEL_NIL, p + 49):
+        return NOT_RAW
+    dlc = buf[p + 62]
+    q = p + 63
+    if dlc >= 0x80 or not buf.startswith(_UDP_DATA, q):
+        return NOT_RAW
+    n = buf[q + 6]
+    d0 = q + 7
+    r = d0 + n
+    if r + 46 != nbytes or not (buf.startswith(_UDP_FD, r) and buf.startswith(_UDP_BRS, r + 7)
+                                and buf.startswith(_UDP_ESI, r + 23)):
+        return NOT_RAW
+    fd, brs, esi = buf[r + 6], buf[r + 22], buf[r + 45]
+    for v in (rtr, fd, brs, esi):
+        if v != _UDP_TRUE and v != _UDP_FALSE:
+            return NOT_RAW
+    is_rtr = rtr == _UDP_TRUE
+    is_fd = fd == _UDP_TRUE
+    # can.Message._check (a remote frame's data is dropped before it)
+    if ((is_rtr and (is_err or is_fd)) or arb >= (0x20000000 if is_ext else 0x800)
+            or dlc > (FD_MAX_LEN if is_fd else CLASSIC_MAX_LEN) or (not is_rtr and dlc != n)
+            or (not is_fd and (brs == _UDP_TRUE or esi == _UDP_TRUE))):
+        return NOT_RAW
+    if is_rtr:
+        n = 0
+    else:
+        store[:n] = view[d0:r]
+    frame.arbitration_id = arb
+    frame.is_extended_id = is_ext
+    frame.is_remote_frame = is_rtr
+    frame.is_error_frame = is_err
+    frame.is_fd = is_fd
+    frame.bitrate_switch = brs == _UDP_TRUE
+    frame.error_state_indicator = esi == _UDP_TRUE
+    frame.dlc = dlc
+    frame.data = _view(views, n)
+    return 1
+
+
 def _accepted(frame: RxFrame, accept: Sequence[int] | None) -> bool:
     if accept is None or frame.is_error_frame:
         return True
@@ -366,6 +459,13 @@ class UdpMulticastReader:
                 nbytes = -1
                 err: Exception = exc
             else:
+                got = parse_udp_raw(self._dgram, nbytes, dview, frames[n], store[n], views[n], accept)
+                if got >= 0:
+                    if got and (self._fd or not frames[n].is_fd):
+                        n += 1
+                    else:
+                        stats.filtered += 1
+                    continue
                 try:
                     ok = parse_udp_multicast(dview[:nbytes], unpackb, frames[n], store[n], views[n], accept)
                 except ProtocolError as exc:
@@ -437,11 +537,13 @@ class RxDrain:
 
     ``routes``: per driver, the 11-bit ids it claims (python-can filter semantics resolved by
     :func:`drivers.bus_fanout.filter_ids`). ``tap``: the flight-log recorder and its clock.
-    ``meter``: where the capture's cost is added (ns), so the step can report it apart."""
+    ``meter``: where the capture's cost is added (ns), so the step can report it apart.
+    ``own_ids``: the 11-bit ids the drivers send on this bus (udp_multicast: not received back)."""
 
     def __init__(self, name: str, reader: Reader, sinks: Sequence[FrameSink], routes: Sequence[Sequence[int]],
                  tap: tuple[Callable[[], int], FrameRecorder] | None = None,
-                 meter: IoMeter | None = None, capacity: int = MAX_FRAMES_PER_DRAIN) -> None:
+                 meter: IoMeter | None = None, capacity: int = MAX_FRAMES_PER_DRAIN,
+                 own_ids: Sequence[int] = ()) -> None:
         self.name = name
         self.reader = reader
         self.sinks = tuple(sinks)
@@ -454,7 +556,14 @@ class RxDrain:
                 route[i] = k
         self._route = route
         if isinstance(reader, UdpMulticastReader):
-            reader.accept = route       # no kernel filter on that backend: the parser's
+            # no kernel filter on that backend: the parser's. It also drops the ids this firmware
+            # sends itself (``own_ids``): multicast loops every datagram back to its sender, where a
+            # SocketCAN socket never receives its own frames
+            accept = list(route)
+            for i in own_ids:
+                if 0 <= i <= STANDARD_ID_MAX:
+                    accept[i] = UNCLAIMED
+            reader.accept = accept
         self._now_ns: Callable[[], int] | None = tap[0] if tap is not None else None
         self._record: Callable[[int, str, int, bytes, bool], None] | None = \
             tap[1].can_frame if tap is not None else None
@@ -500,15 +609,3 @@ def _ignore(what: str, exc: Exception) -> None:
     return None
 
 
-def build_drains(bus_map: Mapping[str, can.BusABC], drivers_by_bus: Mapping[str, Sequence[Any]],
-                 routes_by_bus: Mapping[str, Sequence[Sequence[int]]],
-                 meter: IoMeter | None = None) -> dict[str, RxDrain]:
-    """One :class:`RxDrain` per bus whose backend has a fast reader (others: the generic path)."""
-    out: dict[str, RxDrain] = {}
-    for name, sinks in drivers_by_bus.items():
-        bus = bus_map[name]
-        reader = fast_reader(bus)
-        if reader is None:
-            continue
-        out[name] = RxDrain(name, reader, sinks, routes_by_bus[name], recording_tap(bus), meter)
-    return out

@@ -309,6 +309,10 @@ class MitDriver(CanAxesDriver):
             fb.axis_state = 8
             self._confirmed[i] = True
 
+    def own_ids(self) -> list[int]:
+        """The motors' command ids (each motor's own id)."""
+        return [torque_command_id(m.node_id) for m in self.motors]
+
     def _pack_torque(self, i: int, torque_nm: float) -> None:
         """Command frame with kp = kd = 0, p = v = 0 and the feed-forward torque."""
         pack_command_into(self._torque_bufs[i], self.ranges[i], 0.0, 0.0, 0.0, 0.0, torque_nm)

@@ -138,6 +138,10 @@ class OdriveDriver(CanAxesDriver):
             self.stats.garbage_frames += 1
             self.stats.last_protocol_error = str(exc)
 
+    def own_ids(self) -> list[int]:
+        """Every host command id to this driver's nodes."""
+        return [cs.arbitration_id(m.node_id, c) for m in self.motors for c in sorted(_HOST_CMDS)]
+
     # ---------------------------------------------------------- hot path ---
     def _pack_torque(self, i: int, torque_nm: float) -> None:
         """Set_Input_Torque payload: f32 motor-side N·m, 4 pad bytes."""

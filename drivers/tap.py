@@ -103,6 +103,10 @@ class RecordingBus(ForwardingBus):
     def recv(self, timeout: float | None = None) -> can.Message | None:
         msg = self._bus.recv(timeout)
         if msg is not None:
+            m = self.meter
+            t0 = time.perf_counter_ns() if m is not None else 0
             ident = msg.arbitration_id | CAN_ERR_FLAG if msg.is_error_frame else msg.arbitration_id
             self._record(self._now_ns(), self._name, ident, msg.data, True)  # type: ignore[arg-type]
+            if m is not None:
+                m.capture_ns += time.perf_counter_ns() - t0
         return msg

@@ -17,6 +17,8 @@ With a ``recorder``, every bus is wrapped in :class:`drivers.tap.RecordingBus` (
 time-stamped with the firmware clock) and a MavlinkImu built here taps its raw frames into
 ``recorder.mavlink``. Buses opened here are shut down by ``Firmware.shutdown``.
 
+Send path (``fast_tx``, default on): each CAN driver's torque frames go out prebuilt in the
+backend's wire format (:func:`drivers.can_tx.torque_sender`, SocketCAN and udp_multicast).
 Receive path (``fast_rx``, default on): a bus whose backend has a direct reader
 (:func:`drivers.can_rx.fast_reader`: SocketCAN, udp_multicast, with nothing but the recording tap in
 front) gets one :class:`drivers.can_rx.RxDrain` that reads it once per cycle and routes the frames
@@ -40,6 +42,7 @@ from drivers.bus_fanout import BusFanout, filter_ids
 from drivers.can_bus import open_bus
 from drivers.can_driver import CanAxesDriver
 from drivers.can_rx import IoMeter, RxDrain, fast_reader, recording_tap
+from drivers.can_tx import torque_sender
 from drivers.imu import ImuSource
 from drivers.mavlink_imu import MavlinkImu
 from drivers.mit import MitDriver
@@ -117,13 +120,15 @@ def timed_tap(tap: Callable[[int, bytes], None], meter: IoMeter) -> Callable[[in
 
 def build_firmware(cfg: Config, clock: Clock, *, buses: Mapping[str, can.BusABC] | None = None,
                    imu: ImuSource | None = None, recorder: Recorder | None = None,
-                   law: AttitudeLaw | str | None = None, fast_rx: bool = True,
+                   law: AttitudeLaw | str | None = None, fast_rx: bool = True, fast_tx: bool = True,
                    **firmware_kw: Any) -> Firmware:
     """Wire config → buses → drivers → IMU → law → Firmware (see the module docstring).
 
     ``law``: an AttitudeLaw, a registry name, or None for ``cfg.control.law``.
     ``fast_rx``: drain SocketCAN / udp_multicast buses directly (:mod:`drivers.can_rx`); False keeps
     python-can's generic ``recv`` everywhere (the reference the fast path is compared with).
+    ``fast_tx``: send the torque frames prebuilt in the backend's wire format (:mod:`drivers.can_tx`);
+    False: python-can's ``send``.
     ``firmware_kw``: passed to :class:`Firmware` (e.g. ``manage_gc``, ``telemetry_thread``).
     """
     the_law = make_law(law if isinstance(law, str) else cfg.control.law, cfg) \
@@ -154,6 +159,8 @@ def build_firmware(cfg: Config, clock: Clock, *, buses: Mapping[str, can.BusABC]
                 fan.view(f"{protocol} driver", protocols.rx_filters(protocol, motors))
             driver = make_driver(protocol, bus, motors, cfg)
             drivers.append(driver)
+            if fast_tx and isinstance(driver, CanAxesDriver):
+                driver.fast_tx = torque_sender(bus, driver._torque_msgs, meter)
             if readers.get(bus_name) is not None and isinstance(driver, CanAxesDriver):
                 driver.external_rx = True
                 sinks.setdefault(bus_name, []).append(driver)
@@ -162,7 +169,8 @@ def build_firmware(cfg: Config, clock: Clock, *, buses: Mapping[str, can.BusABC]
         for name, bus_sinks in sinks.items():
             reader = readers[name]
             assert reader is not None
-            drains.append(RxDrain(name, reader, bus_sinks, routes[name], recording_tap(bus_map[name]), meter))
+            drains.append(RxDrain(name, reader, bus_sinks, routes[name], recording_tap(bus_map[name]), meter,
+                                  own_ids=[i for d in bus_sinks for i in d.own_ids()]))
         if owned:
             install_receive_filters(bus_map, drivers)
         if imu is None:

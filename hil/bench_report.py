@@ -39,6 +39,10 @@ def format_report(r: Json) -> str:
                          f"{_fmt(r.get('imu_to_can_grid_us'))}")
             lines.append(f"  IMU->CAN, in-process, [loop] imu_trigger = true:        "
                          f"{_fmt(r.get('imu_to_can_imu_trigger_us'))}")
+    if r.get("io_bus_kind") is not None:
+        from hil.bench_io import format_io
+
+        lines += format_io(r)
     if r.get("lockstep_realtime_factor") is not None:
         lines.append(f"lockstep HIL   {r['lockstep_realtime_factor']:.2f} x real time   (target >= 5)  "
                      f"[{r.get('lockstep_setup')}]")

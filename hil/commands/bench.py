@@ -14,6 +14,15 @@ Sections (``--only`` picks some; the JSON keeps every key, null for a skipped se
   ``loop_period_error_us_p99``, ``loop_overruns`` and, in the same run, IMU → CAN latency
   (``imu_to_can_latency_us_p99``, :class:`hil.bench_loop.LatencyProbe`), plus two baselines: the loop with
   fake I/O (firmware + clock) and bare absolute-deadline sleeps (the machine's own stalls).
+- ``io``: the step split into its parts with real sockets (:mod:`hil.bench_io`): the firmware as
+  ``agro run`` builds it (flight recorder on) against the plant + simulated ODrives and the IMU
+  simulator as outside processes, on the config's own buses when they are SocketCAN, else on
+  udp_multicast in a private network namespace (needs root); ``--io-runs`` runs of ``--io-seconds``
+  (default 10 × 3 s, ``--quick`` 2 × 2 s) plus one with python-can's generic ``recv`` →
+  ``io_parts_us`` (``mavlink_poll``, ``drain.<bus>``, ``send``, ``capture``, ``telemetry``,
+  ``compute``: p50/p99/max), ``io_frames_per_step``, ``io_step_us``, ``io_runs`` (every run),
+  ``io_generic``, ``io_runs_without_overrun``, ``io_inprocess_step_us`` and
+  ``io_step_ratio_p50`` / ``io_step_ratio_p99`` (worst run over the in-process step; goal ≤ 2).
 - ``lockstep``: :func:`hil.lockstep.run_lockstep` speed, simulated s per wall s →
   ``lockstep_realtime_factor`` (paper scenario, bs, median of 3 runs).
 - ``montecarlo``: 10 000 throws × 1 s per law with :mod:`hil.montecarlo` on ``--workers``
@@ -41,11 +50,12 @@ from firmware_py.config import Config
 from firmware_py.errors import ConfigError
 from hil.bench_common import Json
 from hil.bench_control import bench_control
+from hil.bench_io import IO_RUN_S, IO_RUNS, bench_io
 from hil.bench_loop import bench_loop
 from hil.bench_report import format_report
 from hil.bench_sim import bench_lockstep, bench_montecarlo, bench_montecarlo_realistic
 
-SECTIONS = ("control", "loop", "lockstep", "montecarlo")
+SECTIONS = ("control", "loop", "io", "lockstep", "montecarlo")
 
 TARGETS: dict[str, str] = {
     "control_step_us.float.p99": "< 50",
@@ -53,6 +63,9 @@ TARGETS: dict[str, str] = {
     "loop_period_error_us_p99": "< 100",
     "loop_overruns": "== 0 in 60 s",
     "imu_to_can_latency_us_p99": "< 300",
+    "io_step_ratio_p50": "<= 2",
+    "io_step_ratio_p99": "<= 2",
+    "io_runs_without_overrun": "10/10 at load < 2",
     "lockstep_realtime_factor": ">= 5",
     "monte_carlo_10k_s": "< 20 (2 cores)",
 }
@@ -92,6 +105,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "a private network namespace), in-process simulators, or auto (default)")
     p.add_argument("--loop-seconds", type=float, default=None, metavar="S",
                    help="duration of the 1 kHz loop run (default 60, --quick 2)")
+    p.add_argument("--io-runs", type=int, default=None, metavar="N",
+                   help=f"io section: runs with the fast receive path (default {IO_RUNS}, --quick 2)")
+    p.add_argument("--io-seconds", type=float, default=None, metavar="S",
+                   help=f"io section: seconds per run (default {IO_RUN_S:g}, --quick 2)")
     p.add_argument("--soak", type=float, default=None, metavar="MINUTES",
                    help="only a soak: served real-time throws back to back for MINUTES (agro hil serve + "
                         "agro run in a private network namespace, needs root)")
@@ -130,6 +147,12 @@ def run(args: argparse.Namespace) -> int:
     loop_s = args.loop_seconds if args.loop_seconds is not None else (2.0 if quick else 60.0)
     if not (loop_s > 0 and math.isfinite(loop_s)):
         raise ConfigError(f"--loop-seconds: expected a number > 0, found {loop_s}")
+    io_runs = args.io_runs if args.io_runs is not None else (2 if quick else IO_RUNS)
+    if not 1 <= io_runs <= 1000:
+        raise ConfigError(f"--io-runs: expected an integer in [1, 1000], found {io_runs}")
+    io_s = args.io_seconds if args.io_seconds is not None else (2.0 if quick else IO_RUN_S)
+    if not (0 < io_s <= 3600 and math.isfinite(io_s)):
+        raise ConfigError(f"--io-seconds: expected a number in (0, 3600], found {io_s}")
     plot_dir = Path(args.plot_dir) if args.plot_dir else (None if quick else Path("bench-results"))
     progress = Progress()
     result: Json = {
@@ -140,6 +163,12 @@ def run(args: argparse.Namespace) -> int:
         "loop_period_error_us_p99": None,
         "loop_overruns": None,
         "imu_to_can_latency_us_p99": None,
+        "io_parts_us": None,
+        "io_frames_per_step": None,
+        "io_step_us": None,
+        "io_runs_without_overrun": None,
+        "io_step_ratio_p50": None,
+        "io_step_ratio_p99": None,
         "lockstep_realtime_factor": None,
         "monte_carlo_10k_s": None,
         "monte_carlo_success": None,
@@ -148,6 +177,8 @@ def run(args: argparse.Namespace) -> int:
         result.update(bench_control(cfg, 3000 if quick else 50_000, progress))
     if "loop" in sections:
         result.update(bench_loop(cfg, args.config, loop_s, min(loop_s, 10.0), args.loop_setup, progress))
+    if "io" in sections:
+        result.update(bench_io(cfg, args.config, io_s, io_runs, progress))
     if "lockstep" in sections:
         result.update(bench_lockstep(cfg, 1 if quick else 3, progress))
     if "montecarlo" in sections:
