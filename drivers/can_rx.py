@@ -175,13 +175,15 @@ def parse_socketcan(buf: bytes | bytearray | memoryview, offset: int, nbytes: in
 def _message_into(msg: can.Message, frame: RxFrame, store: bytearray, view: Sequence[memoryview]) -> None:
     n = len(msg.data)
     store[:n] = msg.data
+    # the values as python-can keeps them (a foreign sender's None or 1 stays what it is: the
+    # drivers test truthiness only)
     frame.arbitration_id = msg.arbitration_id
-    frame.is_extended_id = bool(msg.is_extended_id)
-    frame.is_remote_frame = bool(msg.is_remote_frame)
-    frame.is_error_frame = bool(msg.is_error_frame)
-    frame.is_fd = bool(msg.is_fd)
-    frame.bitrate_switch = bool(msg.bitrate_switch)
-    frame.error_state_indicator = bool(msg.error_state_indicator)
+    frame.is_extended_id = msg.is_extended_id
+    frame.is_remote_frame = msg.is_remote_frame
+    frame.is_error_frame = msg.is_error_frame
+    frame.is_fd = msg.is_fd
+    frame.bitrate_switch = msg.bitrate_switch
+    frame.error_state_indicator = msg.error_state_indicator
     frame.dlc = msg.dlc
     frame.data = _view(view, n)
 
@@ -360,11 +362,22 @@ def parse_udp_raw(buf: bytearray, nbytes: int, view: memoryview, frame: RxFrame,
     return 1
 
 
+def decode_udp(buf: bytearray, nbytes: int, view: memoryview, unpackb: Callable[..., Any], frame: RxFrame,
+               store: bytearray, views: Sequence[memoryview], accept: Sequence[int] | None) -> bool:
+    """One datagram as the reader decodes it: :func:`parse_udp_raw`, else :func:`parse_udp_multicast`.
+    True: ``frame`` holds it; False: dropped by ``accept``; ProtocolError: python-can refuses it."""
+    got = parse_udp_raw(buf, nbytes, view, frame, store, views, accept)
+    if got >= 0:
+        return got == 1
+    return parse_udp_multicast(view[:nbytes], unpackb, frame, store, views, accept)
+
+
 def _accepted(frame: RxFrame, accept: Sequence[int] | None) -> bool:
     if accept is None or frame.is_error_frame:
         return True
     a = frame.arbitration_id
-    return not frame.is_extended_id and 0 <= a <= STANDARD_ID_MAX and accept[a] >= 0
+    # a foreign sender's float id (python-can accepts 33.0) is no id of ours
+    return type(a) is int and not frame.is_extended_id and 0 <= a <= STANDARD_ID_MAX and accept[a] >= 0
 
 
 # ----------------------------------------------------------------- readers ---
@@ -459,15 +472,9 @@ class UdpMulticastReader:
                 nbytes = -1
                 err: Exception = exc
             else:
-                got = parse_udp_raw(self._dgram, nbytes, dview, frames[n], store[n], views[n], accept)
-                if got >= 0:
-                    if got and (self._fd or not frames[n].is_fd):
-                        n += 1
-                    else:
-                        stats.filtered += 1
-                    continue
                 try:
-                    ok = parse_udp_multicast(dview[:nbytes], unpackb, frames[n], store[n], views[n], accept)
+                    ok = decode_udp(self._dgram, nbytes, dview, unpackb, frames[n], store[n], views[n],
+                                    accept)
                 except ProtocolError as exc:
                     nbytes = -1
                     err = exc

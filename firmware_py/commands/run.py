@@ -22,6 +22,11 @@ SocketCAN: each bus gets its drivers' kernel receive filters, and the kernel's c
 its receive socket dropped (buffer full, ``rx_dropped``) is read once a second for the status
 line and once at exit (never in the step); backends that cannot tell print nothing.
 
+Closing lines: the loop counters (:meth:`LoopStats.one_line`), then the step split into its parts
+(:meth:`StepParts.one_line`, p50/p99/max µs: ``mavlink_poll``, ``send``, ``capture``, ``telemetry``,
+``compute``, ``drain.<bus>``; frames per step ``rx.<bus>`` / ``tx``) — the same figures as
+``agro bench --only io``.
+
 Signals: SIGINT/SIGTERM end the loop; on the way out every driver gets zero torque and
 its axes go idle (``Firmware.shutdown``), then the counters are printed.
 SIGUSR1 = arm (as ``--arm``: waits until IMU and drivers are up), SIGUSR2 = clear a
@@ -251,6 +256,7 @@ def run(args: argparse.Namespace) -> int:
           + (f" (fault {fault_text(fw)})"
              if fw.state is State.FAULT else "") + imu_text(fw), flush=True)
     print(st.one_line(), flush=True)
+    print(f"agro run: {fw.parts.one_line()}", flush=True)
     if drops:
         print(f"agro run: {rx_dropped_text(drops)}: frames lost to full CAN receive buffers", flush=True)
     if fw.sm.arm_pending and fw.arm_blocker():
