@@ -19,8 +19,16 @@ from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.can_rx import (CANFD_MTU, CAN_MTU, FD_MAX_LEN, RxFrame, decode_udp, message_tuple,
-                            parse_socketcan, slot_views)
+from drivers.can_rx import (
+    CAN_MTU,
+    CANFD_MTU,
+    FD_MAX_LEN,
+    RxFrame,
+    decode_udp,
+    message_tuple,
+    parse_socketcan,
+    slot_views,
+)
 from drivers.can_tx import TorqueSender, _udp_data_offset
 from drivers.errors import ProtocolError
 
@@ -91,7 +99,7 @@ def _python_can_udp(datagram: bytes) -> tuple[Any, ...] | None:
         return None
 
 
-def _fast_udp(datagram: bytes, accept: list[int] | None = None) -> tuple[Any, ...] | None | str:
+def _fast_udp(datagram: bytes, accept: list[int] | None = None) -> tuple[Any, ...] | str | None:
     buf = bytearray(4096)
     buf[:len(datagram)] = datagram
     store = bytearray(FD_MAX_LEN)
@@ -152,8 +160,8 @@ def test_udp_decode_of_garbage_is_refused_like_python_can(raw: bytes) -> None:
 
 
 @settings(max_examples=500, deadline=None)
-@given(arb=st.integers(0, 0x7FF), ext=st.booleans(), err=st.booleans(), claimed=st.sets(st.integers(0, 0x7FF)),
-       data=st.binary(max_size=8))
+@given(arb=st.integers(0, 0x7FF), ext=st.booleans(), err=st.booleans(),
+       claimed=st.sets(st.integers(0, 0x7FF)), data=st.binary(max_size=8))
 def test_udp_id_filter_drops_exactly_the_unclaimed_data_frames(arb: int, ext: bool, err: bool,
                                                                claimed: set[int], data: bytes) -> None:
     """The filter standing in for the kernel's: a data frame passes iff it has an 11-bit id that is

@@ -99,7 +99,8 @@ _SCRIPT = textwrap.dedent("""
                       "fast": [j(t) for t in fast_frames], "fast_errors": stats.errors, "errs": errs,
                       "a": [j(t) for t in a.got], "b": [j(t) for t in b.got], "sink_errors": a.errors,
                       "drained": got, "filtered": drain.stats.filtered, "drain_errors": drain.stats.errors,
-                      "recorded": [[t, bus, ident, data.hex(), rx] for t, bus, ident, data, rx in rec.frames]}))
+                      "recorded": [[t, bus, ident, data.hex(), rx]
+                                   for t, bus, ident, data, rx in rec.frames]}))
     for bus in (tx, ref, fast, routed):
         bus.shutdown()
 """)
