@@ -95,8 +95,8 @@ def test_run_on_virtual_buses_prints_counters_and_stops_safely(tmp_path: Path) -
     assert "step p50/p99/max" in p.stdout and "imu age n/a (no sample)" in p.stdout
     # the closing line splits the step into its parts, per bus, as `agro bench --only io` does
     assert re.search(r"^agro run: step parts p50/p99/max us: mavlink_poll [\d.]+/[\d.]+/[\d.]+, send .*"
-                     r"drain\.can0 .*drain\.can1 .*; frames/step p50/max: rx\.can0 \d+/\d+, rx\.can1 \d+/\d+, "
-                     r"tx 8/8$", p.stdout, re.M), p.stdout
+                     r"drain\.can0 .*drain\.can1 .*; frames/step p50/max: rx\.can0 \d+/\d+, "
+                     r"rx\.can1 \d+/\d+, tx 8/8$", p.stdout, re.M), p.stdout
     assert "stopped in state FAULT (fault DRIVER: hub1 (node 0): no heartbeat" in p.stdout
     assert f"agro run: exit {EXIT_FAULT}: stopped in FAULT (DRIVER: hub1 (node 0)" in p.stderr
     (flight,) = (tmp_path / "logs").iterdir()

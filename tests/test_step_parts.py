@@ -46,7 +46,7 @@ def _burn(ns: int) -> None:
 
 
 def test_a_slow_receive_is_reported_as_its_drain(cfg: Config) -> None:
-    fw, _imu, hubs, steer, _clock = make_rig(cfg)
+    fw, _imu, _hubs, steer, _clock = make_rig(cfg)
     inner = steer.poll
 
     def slow_poll(now_ns: int) -> int:
