@@ -34,7 +34,7 @@ from collections.abc import Sequence
 import can
 
 from drivers import can_filters
-from drivers.can_rx import RxFrame
+from drivers.can_wire import RxFrame
 from drivers.can_tx import TorqueSender
 from drivers.canid import CAN_ERR_BUSOFF
 from drivers.errors import ConfigError

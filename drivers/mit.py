@@ -31,7 +31,7 @@ from typing import NamedTuple
 import can
 
 from drivers.can_driver import CanAxesDriver, check_motors
-from drivers.can_rx import RxFrame
+from drivers.can_wire import RxFrame
 from drivers.canid import STANDARD_ID_MAX
 from drivers.errors import ConfigError, ProtocolError
 from drivers.specs import CanConfig, MotorConfig

@@ -29,7 +29,7 @@ import can
 
 from drivers import cansimple as cs
 from drivers.can_driver import CAN_ERR_BUSOFF, MAX_FRAMES_PER_POLL, CanAxesDriver, DriverStats, check_motors
-from drivers.can_rx import RxFrame
+from drivers.can_wire import RxFrame
 from drivers.canid import STANDARD_ID_MAX
 from drivers.errors import ProtocolError
 from drivers.specs import CanConfig, MotorConfig
