@@ -34,8 +34,8 @@ from collections.abc import Sequence
 import can
 
 from drivers import can_filters
-from drivers.can_wire import RxFrame
 from drivers.can_tx import TorqueSender
+from drivers.can_wire import RxFrame
 from drivers.canid import CAN_ERR_BUSOFF
 from drivers.errors import ConfigError
 from drivers.motor import AxisFeedback, MotorDriver
