@@ -40,6 +40,8 @@ from collections.abc import Sequence
 import can
 
 from drivers import can_filters
+from drivers.can_tx import TorqueSender
+from drivers.can_wire import RxFrame
 from drivers.canid import CAN_ERR_BUSOFF
 from drivers.errors import ConfigError
 from drivers.motor import AxisFeedback, MotorDriver
@@ -132,6 +134,12 @@ class CanAxesDriver(MotorDriver):
         self._nonfinite = [False] * n
         self._nonfinite_pos = [0.0] * n
         self._nonfinite_vel = [0.0] * n
+        # True when a drivers.can_rx.RxDrain reads this driver's bus and hands it its frames
+        # (take_frame) before poll: poll then only drives the start-up sequence
+        self.external_rx = False
+        # drivers.can_tx.TorqueSender: the torque frames prebuilt in the backend's wire format
+        # (None: python-can's send)
+        self.fast_tx: TorqueSender | None = None
 
     # ------------------------------------------------------ protocol hooks ---
     @abstractmethod
@@ -139,7 +147,7 @@ class CanAxesDriver(MotorDriver):
         """Send axis i's start-up request (again)."""
 
     @abstractmethod
-    def _handle(self, msg: can.Message, now_ns: int) -> None:
+    def _handle(self, msg: can.Message | RxFrame, now_ns: int) -> None:
         """One received frame; sets ``_confirmed[i]`` when axis i is running."""
 
     @abstractmethod
@@ -153,6 +161,10 @@ class CanAxesDriver(MotorDriver):
     @abstractmethod
     def _find_fault(self, now_ns: int) -> str:
         """'' or the first fault found now."""
+
+    def own_ids(self) -> list[int]:
+        """The 11-bit ids this driver sends (what a udp_multicast socket hears back from itself)."""
+        return []
 
     # ------------------------------------------------------------ start-up ---
     def _note_send_error(self, text: str) -> None:
@@ -177,7 +189,20 @@ class CanAxesDriver(MotorDriver):
         st.receive_errors += 1
         st.last_protocol_error = f"bus {self.bus_name!r}: {what}: {type(exc).__name__}: {exc}"
 
-    def _note_error_frame(self, msg: can.Message) -> None:
+    def note_receive_error(self, what: str, exc: Exception) -> None:
+        """A receive failure found by the bus's drain (:mod:`drivers.can_rx`): counted as garbage."""
+        self._note_receive_error(what, exc)
+
+    def take_frame(self, msg: can.Message | RxFrame, now_ns: int) -> None:
+        """One frame from the bus's drain (:mod:`drivers.can_rx`): as one returned by ``recv`` in
+        :meth:`poll` (counted, decoded; a decode exception is garbage)."""
+        self.stats.frames_rx += 1
+        try:
+            self._handle(msg, now_ns)
+        except Exception as exc:
+            self._note_receive_error(f"frame 0x{msg.arbitration_id:X}", exc)
+
+    def _note_error_frame(self, msg: can.Message | RxFrame) -> None:
         """A received SocketCAN error frame: remember bus-off (a fault until :meth:`start`)."""
         if msg.arbitration_id & CAN_ERR_BUSOFF:
             self._bus_off = True
@@ -260,7 +285,7 @@ class CanAxesDriver(MotorDriver):
         count = 0
         errors = 0
         bus = self.bus
-        while count < MAX_FRAMES_PER_POLL:
+        while count < MAX_FRAMES_PER_POLL and not self.external_rx:
             try:
                 msg = bus.recv(timeout=0)
             except Exception as exc:
@@ -294,6 +319,7 @@ class CanAxesDriver(MotorDriver):
     def send_torques(self, torques_nm: Sequence[float], now_ns: int) -> None:
         """τ_motor = clamp(τ_out·sign/gear, [lo, hi]) (NaN → 0), packed in place, one frame per axis."""
         stopped = self._stopped
+        tx = self.fast_tx
         for i in range(self._n):
             t = torques_nm[i] * self._out_to_motor[i]
             if t != t or stopped:
@@ -305,7 +331,10 @@ class CanAxesDriver(MotorDriver):
             self._pack_torque(i, t)
             self.torque_cmd_nm[i] = t
             try:
-                self.bus.send(self._torque_msgs[i])
+                if tx is None:
+                    self.bus.send(self._torque_msgs[i])
+                else:
+                    tx.send(i, self._torque_bufs[i])
             except (can.CanError, OSError) as exc:
                 self._note_send_error(f"{self.names[i]}: CAN send on bus {self.bus_name!r} failed: "
                                       f"{type(exc).__name__}: {exc}")

@@ -31,6 +31,7 @@ from typing import NamedTuple
 import can
 
 from drivers.can_driver import CanAxesDriver, check_motors
+from drivers.can_wire import RxFrame
 from drivers.canid import STANDARD_ID_MAX
 from drivers.errors import ConfigError, ProtocolError
 from drivers.motor_protocol import FrameDecode, MotorProtocol
@@ -193,7 +194,7 @@ class Reply(NamedTuple):
     error: int              # MitError code, 0 when absent
 
 
-def parse_reply(arb_id: int, data: bytes | bytearray, rng: MitRanges) -> Reply:
+def parse_reply(arb_id: int, data: bytes | bytearray | memoryview, rng: MitRanges) -> Reply:
     """Decode a motor reply; ProtocolError on a wrong length or an unknown error code."""
     n = len(data)
     if not 6 <= n <= 8:
@@ -282,7 +283,7 @@ class MitDriver(CanAxesDriver):
                 return False
         return True
 
-    def _handle(self, msg: can.Message, now_ns: int) -> None:
+    def _handle(self, msg: can.Message | RxFrame, now_ns: int) -> None:
         if msg.is_error_frame:
             self._note_error_frame(msg)
             return
@@ -308,6 +309,10 @@ class MitDriver(CanAxesDriver):
         self.temperature_c[i] = r.temperature_c
         if self._started and not self._stopped:
             self._confirmed[i] = True
+
+    def own_ids(self) -> list[int]:
+        """The motors' command ids (each motor's own id)."""
+        return [torque_command_id(m.node_id) for m in self.motors]
 
     def _pack_torque(self, i: int, torque_nm: float) -> None:
         """Command frame with kp = kd = 0, p = v = 0 and the feed-forward torque."""
