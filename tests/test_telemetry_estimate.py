@@ -72,8 +72,17 @@ def _mismatches_of_law_on(log: FlightLog, cfg: Config, prefix: str) -> int:
     return bad
 
 
-def test_estimate_columns_are_what_the_law_used(kalman_flight: Path, cfg: Config) -> None:
-    log = load_flight(kalman_flight)
+def _no_budget(cfg: Config) -> Config:
+    """The shipped law without its wheel-momentum budget: the budget's input, the measured wheel
+    speeds, is not a telemetry column, so only then does the telemetry alone determine the law."""
+    from dataclasses import replace
+
+    return replace(cfg, control=replace(cfg.control, momentum=replace(cfg.control.momentum, enabled=False)))
+
+
+def test_estimate_columns_are_what_the_law_used(tmp_path: Path, cfg: Config) -> None:
+    cfg = _no_budget(cfg)
+    log = load_flight(_fly(tmp_path, cfg, "paper-realistic"))
     assert log.issues == []
     rows = _airborne(log)
     assert len(rows) > 300
