@@ -308,7 +308,7 @@ class MemoryLink:
     ``datagrams`` (default) makes every write one datagram, as over UDP; False makes the link a byte
     stream, as a serial port (a reader must reassemble frames across chunks).
     ``fw = link.firmware_end()`` goes to :class:`drivers.mavlink_imu.MavlinkImu`,
-    ``sim = link.sim_end()`` to :class:`hil.imu_sim.ImuSimulator`; what one end writes the
+    ``sim = link.sim_end()`` to :class:`hil.robot.imu_sim.ImuSimulator`; what one end writes the
     other reads, chunk by chunk, in order. Deterministic: nothing depends on wall time.
     """
 

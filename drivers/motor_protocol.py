@@ -20,7 +20,7 @@ its driver                 :meth:`make_driver`
 =========================  =====================================================
 
 The simulated peer of a protocol (the HIL's drive simulator) lives above the drivers, in
-:data:`hil.peers.PEERS`, keyed by the same name.
+:data:`hil.robot.peers.PEERS`, keyed by the same name.
 """
 
 from __future__ import annotations

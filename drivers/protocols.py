@@ -13,7 +13,7 @@ mit        drivers.mit            the motor id                 8-byte MIT comman
 =========  =====================  ===========================  ==============================
 
 Adding a protocol = one module (frames + driver + a ``MotorProtocol`` instance) and one line in
-:data:`PROTOCOLS`; its simulated peer registers in :data:`hil.peers.PEERS` under the same name.
+:data:`PROTOCOLS`; its simulated peer registers in :data:`hil.robot.peers.PEERS` under the same name.
 Only this module and the protocols' own modules compare protocol names (import-linter contract
 ``protocol-registry`` in pyproject.toml: nothing but this registry imports the protocol modules'
 frame functions from the firmware or the tools).

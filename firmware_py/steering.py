@@ -18,7 +18,7 @@ body-torque box is imposed (the paper's ±32.1521 N·m), |τx|, |τy| ≤ box::
     k(δ, e) = min(τ_hub / ‖A(δ) (J1 ⊙ e)‖∞,  box / ‖J1 ⊙ e‖∞)
 
 (0 at a singular configuration |sin(δ1 − δ2)| < MIN_SIN_DELTA_DIFF). The offline study that
-turns both angles freely onto the demand (``hil/steering_choice.py``) uses the same metric.
+turns both angles freely onto the demand (``hil/studies/steering_choice.py``) uses the same metric.
 
 In the firmware: yaw-neutral spread reconfiguration (:class:`SpreadReconfig`)
 ----------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 A scenario is one throw of the simulated robot: the initial attitude and rates, the throw
 (release, height, upward speed), which real-robot effects the plant has
-(:class:`hil.robot.RobotFeatures`), IMU imperfections, fault injections, and the outcome the
+(:class:`hil.robot.body.RobotFeatures`), IMU imperfections, fault injections, and the outcome the
 firmware must achieve. Every error names the file, the key, what was expected and the value::
 
     hil/scenarios/paper.toml: expect.outcome: expected one of 'lands_upright', ..., found 'land'
@@ -73,7 +73,7 @@ from typing import Any
 from firmware_py.config import STEERING_CHOICES, STEERING_MODES, Config, read_toml, revalidated
 from firmware_py.errors import ConfigError
 from hil.metrics import SETTLE_THRESHOLDS_DEG
-from hil.robot import RobotFeatures, Throw
+from hil.robot.body import RobotFeatures, Throw
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 OUTCOMES = ("lands_upright", "rides_through", "fault_zero_torque", "never_flies", "never_arms")
@@ -81,7 +81,7 @@ FAULT_KINDS = ("imu_dropout", "imu_nan", "imu_latency", "heartbeat_loss", "drive
                "can_flood", "bus_off", "can_datagram", "encoder_stop", "nan_position", "nan_velocity",
                "imu_garbage")
 _MOTOR_FAULTS = ("heartbeat_loss", "driver_error", "encoder_stop", "nan_position", "nan_velocity")
-MOTOR_FAULT_KINDS = _MOTOR_FAULTS      # faults of one motor (``motor = NAME``), injected by hil.rig
+MOTOR_FAULT_KINDS = _MOTOR_FAULTS      # faults of one motor (``motor = NAME``), injected by hil.runners.rig
 _BUS_FAULTS = ("can_drop", "can_flood", "bus_off", "can_datagram")
 _RATE_FAULTS = ("can_flood", "can_datagram")
 

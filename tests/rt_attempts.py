@@ -13,7 +13,7 @@ Policy (:func:`fly`): at most :data:`ATTEMPTS` served flights per test.
 - :data:`ATTEMPTS` stalled attempts in a row fail the test too ("the machine could not host the
   rig"), each with its cause.
 
-Who stalled is judged by :func:`hil.realtime.attempt_cause` from serve's and agro run's own
+Who stalled is judged by :func:`hil.runners.realtime.attempt_cause` from serve's and agro run's own
 figures (never from the outcome alone).
 """
 
@@ -24,7 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from hil.realtime import attempt_cause
+from hil.runners.realtime import attempt_cause
 
 ATTEMPTS = 4
 

@@ -16,8 +16,8 @@ from drivers.mavlink_link import MemoryLink
 from firmware_py.commands.run import EXIT_FAULT, EXIT_NEVER_ARMED, exit_status, status_line
 from firmware_py.config import Config
 from firmware_py.state_machine import State
-from hil.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
-from hil.lockstep import run_lockstep
+from hil.robot.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
+from hil.runners.lockstep import run_lockstep
 from hil.scenario import load_scenario
 from tests.test_firmware_real import _RIGS, Rig
 

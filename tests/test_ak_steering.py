@@ -40,7 +40,7 @@ def _agro(*args: str) -> subprocess.CompletedProcess[str]:
 
 def _fly(root: Path, cfg: Config, scenario: str, law: str | None = None) -> Path:
     """Fly ``scenario`` in lockstep, recorded; ``law`` defaults to the config's own (control.law)."""
-    from hil.lockstep import run_lockstep
+    from hil.runners.lockstep import run_lockstep
     from hil.scenario import load_scenario
 
     made: list[FlightRecorder] = []
@@ -89,7 +89,7 @@ def test_paper_scenario_flies_with_the_expected_outcome() -> None:
 
 
 def test_an_ak_motor_error_is_a_fault_with_zero_torque() -> None:
-    from hil.lockstep import run_lockstep
+    from hil.runners.lockstep import run_lockstep
     from hil.scenario import load_scenario
 
     cfg = load_config(AK)
@@ -103,8 +103,8 @@ def test_shared_bus_views_each_see_every_frame() -> None:
     """The simulator side of a bus that carries both protocols: every view sees every frame."""
     import can
 
-    from hil.lockstep import unique_channel, virtual_bus
-    from hil.rig import SharedBus
+    from hil.runners.lockstep import unique_channel, virtual_bus
+    from hil.runners.rig import SharedBus
 
     ch = unique_channel("shared")
     fw, sim = virtual_bus(ch), virtual_bus(ch)

@@ -13,9 +13,9 @@ import pytest
 
 from firmware_py.config import Config
 from firmware_py.control import LAW_FACTORIES
-from hil.bench_common import percentiles_us
-from hil.bench_control import flight_states
-from hil.bench_loop import LatencyProbe
+from hil.bench.common import percentiles_us
+from hil.bench.control import flight_states
+from hil.bench.loop import LatencyProbe
 from tests.conftest import REPO
 
 AGRO = [sys.executable, "-m", "firmware_py.cli"]
@@ -122,7 +122,7 @@ def test_latency_probe_pairs_samples_with_the_frames_that_carry_them() -> None:
 
 def test_probed_imu_reports_new_samples_only() -> None:
     from drivers.imu import ImuSample, ImuSource, ImuStats
-    from hil.bench_loop import ProbedImu
+    from hil.bench.loop import ProbedImu
 
     class Scripted(ImuSource):
         def __init__(self) -> None:
@@ -176,7 +176,7 @@ def test_the_command_only_parses_calls_and_prints() -> None:
 
 
 def test_realtime_child_entry_point_refuses_outside_the_namespace() -> None:
-    """``python -m hil.bench_loop --realtime-child S``: outside a private namespace a one-line error."""
-    p = subprocess.run([sys.executable, "-m", "hil.bench_loop", "--realtime-child", "0.1"],
+    """``python -m hil.bench.loop --realtime-child S``: outside a private namespace a one-line error."""
+    p = subprocess.run([sys.executable, "-m", "hil.bench.loop", "--realtime-child", "0.1"],
                        capture_output=True, text=True, cwd=REPO, timeout=60)
     assert p.returncode != 0 and "private network namespace" in p.stderr

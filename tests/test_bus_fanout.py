@@ -155,9 +155,9 @@ def _motor(cfg: Config, name: str, **kw: Any) -> Any:
 def test_odrive_and_mit_driver_on_one_bus_both_start(cfg: Config) -> None:
     """The two real drivers on views of one virtual bus, simulated ODrive + AK on the other end:
     both confirm start-up and get their own feedback; neither sees the other's frames as unknown."""
-    from hil.mit_sim import SimMit
-    from hil.odrive_sim import SimOdrive
-    from hil.rig import SharedBus
+    from hil.robot.mit_sim import SimMit
+    from hil.robot.odrive_sim import SimOdrive
+    from hil.runners.rig import SharedBus
 
     ch = f"fanout_{next(_ch)}"
     fw_bus = can.Bus(interface="virtual", channel=ch)
@@ -243,7 +243,7 @@ def test_mixed_bus_example_flies_in_lockstep_hil_and_reruns_all_eight_motors(tmp
     from drivers.flightlog import FlightRecorder
     from drivers.logreader import load_flight
     from firmware_py.rerun import rerun_flight
-    from hil.lockstep import run_lockstep
+    from hil.runners.lockstep import run_lockstep
     from hil.scenario import load_scenario
 
     cfg = load_config(MIXED)

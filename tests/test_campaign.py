@@ -18,7 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_py.config import Config
-from hil.campaign import (
+from hil.campaigns.campaign import (
     COLUMNS,
     ROWS_FILE,
     CampaignError,
@@ -27,9 +27,9 @@ from hil.campaign import (
     read_rows,
     run_campaign,
 )
-from hil.feasibility import reach_interval_rad, rest_to_rest_time_s, throw_feasibility
-from hil.montecarlo_real import RealThrow, fly_one, sample_real_throws, throw_scenario
-from hil.robot import _axle
+from hil.campaigns.feasibility import reach_interval_rad, rest_to_rest_time_s, throw_feasibility
+from hil.campaigns.realistic import RealThrow, fly_one, sample_real_throws, throw_scenario
+from hil.robot.body import _axle
 
 REPO = Path(__file__).resolve().parent.parent
 AGRO = str(Path(sys.executable).parent / "agro")
@@ -41,7 +41,7 @@ def _no_timing(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 # ------------------------------------------------------------------ rows ---
 def test_a_row_is_the_realistic_monte_carlo_throw(cfg: Config) -> None:
-    """Throw i of a campaign is throw i of hil.montecarlo_real (same draw, same flight, same verdict)."""
+    """Throw i of a campaign is throw i of hil.campaigns.realistic (same draw, same flight, same verdict)."""
     spec = CampaignSpec(throws=3, seed=4)
     t = spec.throw_list()[2]
     assert t == sample_real_throws(3, 4)[2]
@@ -236,7 +236,7 @@ def test_reach_interval_holds_every_admissible_trajectory(x0: float, v0: float, 
 
 def test_momentum_ratio_through_the_plants_own_axles(cfg: Config) -> None:
     """The oracle's per-pair momentum is what the plant's wheel axles need: solve the 4-wheel
-    problem with hil.robot's a_i (least squares, pairs opposite) independently."""
+    problem with hil.robot.body's a_i (least squares, pairs opposite) independently."""
     p = cfg.robot
     d = [math.radians(p.steer_deg[0]), math.radians(p.steer_deg[1])] * 2
     a = np.array([_axle(i, d[i]) for i in range(4)]).T               # 2 × 4, body torque per hub
@@ -278,7 +278,7 @@ def test_a_landed_throw_is_never_marked_infeasible(cfg: Config) -> None:
 
 
 def test_campaign_rows_from_the_csv_round_trip(tmp_path: Path) -> None:
-    from hil.campaign import RowWriter
+    from hil.campaigns.campaign import RowWriter
 
     row: dict[str, Any] = dict.fromkeys(COLUMNS, 1.0)
     row.update(throw=3, seed=7, law="sbs", scenario="paper-realistic", fault_reason="imu: stale, 6 ms",

@@ -17,8 +17,8 @@ from drivers.mit import MitDriver
 from drivers.motor import MotorDriver
 from drivers.odrive import OdriveDriver
 from firmware_py.config import load_config
-from hil.mit_sim import SimMit
-from hil.odrive_sim import SimOdrive
+from hil.robot.mit_sim import SimMit
+from hil.robot.odrive_sim import SimOdrive
 from tests.socketcan_env import Barrier
 
 CFG = load_config()

@@ -15,7 +15,7 @@ from drivers import mit
 from drivers.mit import MitDriver, MitRanges
 from firmware_py.config import load_config
 from firmware_py.errors import ConfigError, ProtocolError
-from hil.mit_sim import SimMit
+from hil.robot.mit_sim import SimMit
 
 AK80 = MitRanges(12.5, 50.0, 18.0)
 CFG = load_config()

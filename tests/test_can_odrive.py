@@ -17,7 +17,7 @@ from drivers import cansimple as cs
 from drivers.odrive import OdriveDriver, float32_floor
 from firmware_py.config import CanConfig, MotorConfig, load_config
 from firmware_py.errors import ConfigError
-from hil.odrive_sim import SimOdrive
+from hil.robot.odrive_sim import SimOdrive
 
 CFG = load_config()
 MS = 1_000_000

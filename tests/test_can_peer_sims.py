@@ -14,9 +14,9 @@ from drivers import cansimple as cs
 from drivers.bus_wrapper import ForwardingBus
 from firmware_py import cli
 from firmware_py.config import Config
-from hil.lockstep import run_lockstep
-from hil.mit_sim import SimMit
-from hil.odrive_sim import ODRIVE_DEFAULT_HEARTBEAT_HZ, SimOdrive
+from hil.robot.mit_sim import SimMit
+from hil.robot.odrive_sim import ODRIVE_DEFAULT_HEARTBEAT_HZ, SimOdrive
+from hil.runners.lockstep import run_lockstep
 from hil.scenario import load_scenario
 
 MS = 1_000_000

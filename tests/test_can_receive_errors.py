@@ -21,7 +21,7 @@ from drivers.bus_wrapper import ForwardingBus
 from drivers.can_driver import MAX_RECV_ERRORS_PER_POLL
 from drivers.odrive import OdriveDriver
 from firmware_py.config import MotorConfig, load_config
-from hil.odrive_sim import SimOdrive
+from hil.robot.odrive_sim import SimOdrive
 
 ROOT = Path(__file__).resolve().parent.parent
 CFG = load_config()
@@ -131,7 +131,7 @@ _NETNS_SCRIPT = textwrap.dedent("""
     from drivers.can_bus import open_bus
     from drivers.odrive import OdriveDriver
     from firmware_py.config import load_config
-    from hil.odrive_sim import SimOdrive
+    from hil.robot.odrive_sim import SimOdrive
     cfg = load_config()
     motors = [m for m in cfg.motors if m.bus == "can0"]
     uri = "udp_multicast:239.74.163.9:43120"

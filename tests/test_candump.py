@@ -24,7 +24,7 @@ from drivers.logreader import parse_candump_line
 from firmware_py.assembly import install_receive_filters, make_driver, motor_groups
 from firmware_py.cli import main as cli_main
 from firmware_py.config import load_config
-from hil.odrive_sim import SimOdrive
+from hil.robot.odrive_sim import SimOdrive
 
 pytestmark = [pytest.mark.socketcan,
               pytest.mark.skipif(shutil.which("candump") is None or shutil.which("canplayer") is None,

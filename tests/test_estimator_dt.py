@@ -123,7 +123,7 @@ def test_shipped_law_with_the_imu_triggered_loop_flies_paper_realistic() -> None
     """[loop] imu_trigger = true in lockstep: the steps follow the samples (1 kHz) and the shipped
     law with its estimator meets the scenario's expected outcome (measured: 1° at 311 ms, as on
     the grid)."""
-    from hil.lockstep import run_lockstep
+    from hil.runners.lockstep import run_lockstep
     from hil.scenario import load_scenario
 
     cfg = replace(CFG, loop=replace(CFG.loop, imu_trigger=True))

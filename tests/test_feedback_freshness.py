@@ -29,10 +29,10 @@ from firmware_py.errors import ConfigError
 from firmware_py.firmware import Firmware
 from firmware_py.limits import N_ACTUATORS, N_HUBS
 from firmware_py.state_machine import FaultCode, State
-from hil.imu_sim import ImuSimConfig, ImuSimulator
-from hil.mit_sim import SimMit
-from hil.odrive_sim import SimOdrive
-from hil.sim_io import SimDriver, SimImu
+from hil.robot.imu_sim import ImuSimConfig, ImuSimulator
+from hil.robot.mit_sim import SimMit
+from hil.robot.odrive_sim import SimOdrive
+from hil.robot.sim_io import SimDriver, SimImu
 from tests.test_firmware_real import P_NS, Rig, _assert_zero_on_the_wire_in_the_fault_cycle
 from tests.test_firmware_real import _close_rigs as _close_rigs
 

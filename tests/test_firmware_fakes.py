@@ -1,8 +1,8 @@
-"""The runtime tests' rig: the simulated IMU and drivers of :mod:`hil.sim_io`, plus their own checks.
+"""The runtime tests' rig: the simulated IMU and drivers of :mod:`hil.robot.sim_io`, plus their own checks.
 
-FakeImu (= :class:`hil.sim_io.SimImu`) delivers a fresh sample (received "now") once per
+FakeImu (= :class:`hil.robot.sim_io.SimImu`) delivers a fresh sample (received "now") once per
 millisecond of the SimClock (its sample clock, the clock's ``next_event``) unless told otherwise;
-FakeDriver (= :class:`hil.sim_io.SimDriver`) records every torque command
+FakeDriver (= :class:`hil.robot.sim_io.SimDriver`) records every torque command
 with its time stamp. Tests script faults by setting attributes between cycles.
 """
 
@@ -16,8 +16,8 @@ from firmware_py.config import Config
 from firmware_py.control import make_law
 from firmware_py.control.base import AttitudeLaw
 from firmware_py.firmware import Firmware
-from hil.sim_io import SimDriver as FakeDriver
-from hil.sim_io import SimImu as FakeImu
+from hil.robot.sim_io import SimDriver as FakeDriver
+from hil.robot.sim_io import SimImu as FakeImu
 
 G = 9.80665
 

@@ -1,6 +1,6 @@
 """The firmware with the real drivers and protocols: build_firmware → OdriveDriver on python-can
-virtual buses against hil.odrive_sim.SimOdrive, MavlinkImu over a MemoryLink against
-hil.imu_sim.ImuSimulator, all in lockstep on a SimClock. Faults are injected in the
+virtual buses against hil.robot.odrive_sim.SimOdrive, MavlinkImu over a MemoryLink against
+hil.robot.imu_sim.ImuSimulator, all in lockstep on a SimClock. Faults are injected in the
 simulators; what the simulated ODrives decode from the wire is checked."""
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ from firmware_py.clock import SimClock
 from firmware_py.config import Config
 from firmware_py.firmware import Firmware
 from firmware_py.state_machine import FaultCode, State
-from hil.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
-from hil.odrive_sim import SimOdrive
+from hil.robot.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
+from hil.robot.odrive_sim import SimOdrive
 
 _IDS = itertools.count()
 _RIGS: list[Rig] = []
@@ -271,7 +271,7 @@ def test_mixed_protocols_odrive_hubs_and_mit_steering(cfg: Config, raw_cfg: dict
     firmware flies on it, and δ comes from the MIT position replies."""
     from drivers.mit import MitDriver
     from firmware_py.config import parse_config
-    from hil.mit_sim import SimMit
+    from hil.robot.mit_sim import SimMit
 
     for m in raw_cfg["motor"]:
         if m["role"] == "steer":

@@ -15,7 +15,7 @@ from firmware_py.config import Config
 from firmware_py.control import make_law
 from firmware_py.control.fixed import FixedAttitudeLaw
 from hil.metrics import settle_ms
-from hil.sim import simulate
+from hil.runners.offline import simulate
 from tests.conftest import REPO
 
 # The docs/design.md §13 bands plus wider ones: PD and PD+FL under the paper's disturbance keep a ~6° steady

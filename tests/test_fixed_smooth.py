@@ -126,7 +126,7 @@ def test_config_arithmetic_fixed_builds_it() -> None:
 
 
 def test_fixed_sim_matches_float_sim() -> None:
-    from hil.sim import simulate
+    from hil.runners.offline import simulate
 
     cfg = replace(CFG, control=replace(CFG.control, arithmetic="fixed"))
     a = simulate(CFG, "sbs", duration_s=0.5).summary(False)

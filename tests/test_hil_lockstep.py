@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 
 from firmware_py.config import Config
-from hil.lockstep import run_lockstep
+from hil.runners.lockstep import run_lockstep
+from hil.runners.offline import simulate
 from hil.scenario import load_scenario
-from hil.sim import simulate
 from tests.raw_samples import raw_samples
 
 REPO = Path(__file__).resolve().parent.parent

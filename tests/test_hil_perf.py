@@ -1,9 +1,9 @@
 """The lockstep HIL's fast paths are the slow code's twins, bit for bit.
 
-- :func:`hil.robot.rk4_period_scalar` against :func:`hil.plant.rk4_period` (``agro sim``'s RK4);
+- :func:`hil.robot.body.rk4_period_scalar` against :func:`hil.robot.plant.rk4_period` (``agro sim``'s RK4);
 - ``SimRobot._deriv_fixed`` (steering dynamics off) against the general ``SimRobot._deriv``
   for every feature combination, and the cached geometry against a fresh computation;
-- :class:`hil.rig.SimPort` against the python-can ``VirtualBus`` nodes it replaces: what a
+- :class:`hil.runners.rig.SimPort` against the python-can ``VirtualBus`` nodes it replaces: what a
   sniffing VirtualBus on the channel receives, and what the firmware's VirtualBus receives.
 """
 
@@ -21,10 +21,10 @@ from hypothesis import strategies as st
 
 from firmware_py.config import Config
 from firmware_py.model import AxisModel
-from hil.lockstep import unique_channel
-from hil.plant import rk4_period
-from hil.rig import SimPort
-from hil.robot import N_STATE, RobotFeatures, SimRobot, Throw, _axle, rk4_period_scalar
+from hil.robot.body import N_STATE, RobotFeatures, SimRobot, Throw, _axle, rk4_period_scalar
+from hil.robot.plant import rk4_period
+from hil.runners.lockstep import unique_channel
+from hil.runners.rig import SimPort
 
 
 def bits(values: tuple[float, ...] | list[float]) -> list[bytes]:
@@ -178,7 +178,7 @@ def test_sim_port_sees_and_sends_what_virtual_bus_nodes_would() -> None:
 def test_lockstep_traffic_is_reproducible_and_complete(cfg: Config) -> None:
     """Two runs with the same seed (frames dropped at random): identical frame logs from the
     SimPort-based sniffer, which hold the firmware's torque frames and the drivers' heartbeats."""
-    from hil.lockstep import run_lockstep
+    from hil.runners.lockstep import run_lockstep
     from hil.scenario import load_scenario
 
     sc = load_scenario("can-drop")

@@ -23,8 +23,8 @@ import cantools
 import pytest
 
 from firmware_py.config import load_config
-from hil import netns
-from hil.lockstep import run_lockstep
+from hil.runners import netns
+from hil.runners.lockstep import run_lockstep
 from hil.scenario import load_scenario
 from tests import rt_attempts
 

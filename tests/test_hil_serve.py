@@ -19,11 +19,11 @@ from drivers import cansimple as cs
 from firmware_py.config import config_to_toml, load_config, load_raw, parse_config
 from firmware_py.errors import ConfigError
 from firmware_py.state_machine import State
-from hil.lockstep import unique_channel
-from hil.realtime import runner_config
+from hil.runners.lockstep import unique_channel
+from hil.runners.realtime import runner_config
+from hil.runners.serve import FirmwareNotSeenError, ServeOptions, Server, infer_states, select_nodes
+from hil.runners.serve_link import served_url
 from hil.scenario import load_scenario
-from hil.serve import FirmwareNotSeenError, ServeOptions, Server, infer_states, select_nodes
-from hil.serve_link import served_url
 
 REPO = Path(__file__).resolve().parent.parent
 AGRO = str(Path(sys.executable).parent / "agro")
@@ -231,7 +231,7 @@ def test_runner_config_moves_the_endpoints_and_applies_the_scenario() -> None:
 
 
 def test_realtime_runner_does_not_import_the_command() -> None:
-    code = ("import sys, hil.realtime, hil.serve; "
+    code = ("import sys, hil.runners.realtime, hil.runners.serve; "
             "assert 'hil.commands.hil' not in sys.modules, 'cycle'")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        check=False, cwd=REPO, env={**os.environ})
@@ -278,7 +278,7 @@ def test_bench_soak_rejects_bad_minutes() -> None:
 
 
 def test_format_soak_names_every_figure() -> None:
-    from hil.soak import format_soak
+    from hil.bench.soak import format_soak
 
     r = {"soak_minutes": 1.5, "wall_s": 94.5, "scenario": "paper-realistic", "throws_flown": 59,
          "throws_planned": 59, "throws_passed": 45, "outcomes": ["failed", "lands_upright"],
@@ -301,7 +301,7 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
 
     from firmware_py import cli
     from firmware_py.commands import run as run_cmd
-    from hil.odrive_sim import SimOdrive
+    from hil.robot.odrive_sim import SimOdrive
 
     path, chans = _virtual_config(tmp_path, _free_udp_port(), heartbeat_timeout_ms=150.0)
     cfg = load_config(path)
@@ -355,7 +355,7 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
 
 # ------------------------------------------------------- AK (MIT) motors served ---
 def _bus_with(tmp_path: Path, bus: str, skip: tuple[str, ...]) -> tuple[Any, Any, Any]:
-    from hil.serve import WireBus
+    from hil.runners.serve import WireBus
 
     path, chans = _virtual_config(tmp_path, _free_udp_port(), base=AK_CONFIG)
     cfg = load_config(path)
@@ -418,7 +418,7 @@ def test_zero_torque_of_an_ak_motor_is_its_zero_command() -> None:
     """The firmware's MIT zero command decodes to −½ LSB: that is no torque (no control start,
     a FAULT is still seen), while an ODrive axis keeps the exact-zero rule."""
     from drivers import mit
-    from hil.serve import zero_torque_nm
+    from hil.runners.serve import zero_torque_nm
 
     cfg = load_config(AK_CONFIG)
     zero = zero_torque_nm(cfg)
@@ -475,7 +475,7 @@ def test_served_result_carries_the_smoothness_keys_with_the_body_torque_limit(tm
     import numpy as np
 
     from hil.metrics import torque_reversals, torque_tv_nm_per_ms
-    from hil.serve import _Throw
+    from hil.runners.serve import _Throw
 
     path, _ = _virtual_config(tmp_path, _free_udp_port())
     cfg = load_config(path)
@@ -518,7 +518,7 @@ def test_runner_stops_the_firmware_at_the_last_throw_only() -> None:
     """The runner's SIGINT to agro run comes at serve's "throw N of N flown" line, not earlier."""
     import io
 
-    from hil.realtime import _read_serve
+    from hil.runners.realtime import _read_serve
 
     class Serve:
         stderr = io.StringIO("agro hil serve: waiting for the firmware\nagro hil serve: throw 1 of 2 flown\n"
@@ -536,8 +536,8 @@ def test_the_end_of_a_throw_computes_nothing_inside_the_loop(tmp_path: Path, mon
     (a result built in the loop took 4-6 ms here, past imu.max_age_ms = 5: the armed firmware
     faulted IMU_STALE after every clean served flight). The states, frames and result come after
     the loop, with the counters as they were at the end of the throw; on_flown runs in the loop."""
-    import hil.serve as serve_mod
-    from hil.serve import _Throw
+    import hil.runners.serve as serve_mod
+    from hil.runners.serve import _Throw
 
     path, _ = _virtual_config(tmp_path, _free_udp_port())
     cfg = load_config(path)

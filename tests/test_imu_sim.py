@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from scipy.spatial.transform import Rotation
 
 from drivers.mavlink_link import MavlinkCodec, MemoryLink
-from hil.imu_sim import (
+from hil.robot.imu_sim import (
     G0_M_S2,
     MSG_ATTITUDE,
     MSG_ATTITUDE_QUATERNION,

@@ -341,7 +341,7 @@ def test_lockstep_with_a_drifting_autopilot_uses_every_sample_once(cfg: Config) 
     attitude sample (none doubled, none skipped), at the sample's arrival; and the run repeats exactly."""
     from drivers.mavlink_imu import MavlinkImu
     from drivers.mavlink_link import MemoryLink
-    from hil.imu_sim import ImuSimConfig, ImuSimulator
+    from hil.robot.imu_sim import ImuSimConfig, ImuSimulator
 
     def run() -> tuple[list[int], list[int]]:
         link = MemoryLink()

@@ -77,7 +77,8 @@ def test_the_repository_keeps_the_layers() -> None:
 @pytest.mark.parametrize(("module", "planted", "contract", "named"), [
     ("drivers/motor.py", "import firmware_py.errors  # noqa", "nothing imports upward", "drivers.motor"),
     ("drivers/can_bus.py", "from hil import plant  # noqa", "nothing imports upward", "drivers.can_bus"),
-    ("firmware_py/limits.py", "import hil.plant  # noqa", "nothing imports upward", "firmware_py.limits"),
+    ("firmware_py/limits.py", "import hil.robot.plant  # noqa", "nothing imports upward",
+     "firmware_py.limits"),
     ("drivers/errors.py", "import drivers.specs  # noqa", "no import cycles", "allowed in drivers"),
     # the protocol registry's boundary: a protocol's module reached around drivers.protocols
     ("firmware_py/assembly.py", "from drivers import mit  # noqa", "through the registry", "drivers.mit"),

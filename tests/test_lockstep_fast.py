@@ -1,6 +1,6 @@
 """The fast lockstep path changes no byte: its parts against the code they replace.
 
-- :class:`hil.lockstep_bus.LockstepBus` delivers the frames python-can's ``virtual`` bus delivers
+- :class:`hil.runners.lockstep_bus.LockstepBus` delivers the frames python-can's ``virtual`` bus delivers
   (every field but the timestamp), snapshots a sender's reused message, applies filters;
 - whole lockstep runs on the lockstep transport and on python-can's virtual bus give the same
   frame log, series and summary;
@@ -19,12 +19,12 @@ import can
 import numpy as np
 import pytest
 
-import hil.lockstep as lockstep
+import hil.runners.lockstep as lockstep
 from firmware_py.config import Config
-from hil.imu_sim import ImuSimConfig, ImuSimulator
-from hil.lockstep import run_lockstep, unique_channel
-from hil.lockstep_bus import LockstepBus, LockstepChannel
-from hil.robot import N_STATE, RobotFeatures, SimRobot, Throw
+from hil.robot.body import N_STATE, RobotFeatures, SimRobot, Throw
+from hil.robot.imu_sim import ImuSimConfig, ImuSimulator
+from hil.runners.lockstep import run_lockstep, unique_channel
+from hil.runners.lockstep_bus import LockstepBus, LockstepChannel
 from hil.scenario import Scenario, load_scenario
 
 SLOTS = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc", "data", "is_fd",

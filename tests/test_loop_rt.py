@@ -17,8 +17,8 @@ from firmware_py.config import Config
 from firmware_py.control import make_law
 from firmware_py.firmware import Firmware
 from firmware_py.state_machine import State
-from hil.loopbench import measure_garbage
-from hil.sim_io import sim_io
+from hil.bench.firmware_loop import measure_garbage
+from hil.robot.sim_io import sim_io
 
 
 class FakeOs:

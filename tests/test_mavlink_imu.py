@@ -32,7 +32,7 @@ from drivers.mavlink_imu import (
 )
 from drivers.mavlink_link import MavlinkCodec, MemoryLink, PymavlinkTransport
 from firmware_py.config import ImuConfig
-from hil.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
+from hil.robot.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
 
 MS = 1_000_000
 KEY = "0123456789abcdef" * 4

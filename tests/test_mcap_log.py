@@ -215,7 +215,7 @@ def test_a_served_record_converts(flight: Path, tmp_path: Path) -> None:
     those convert too. The frames of a lockstep flight are written through serve's own writer."""
     from types import SimpleNamespace
 
-    from hil.serve import Server
+    from hil.runners.serve import Server
 
     logs: dict[str, list[tuple[int, bool, int, bool, bytes]]] = {"can0": [], "can1": []}
     for f in can.LogReader(str(flight / "can.log")):

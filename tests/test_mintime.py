@@ -36,9 +36,9 @@ from firmware_py.control.mintime import (
 from firmware_py.errors import ConfigError
 from firmware_py.model import AxisModel
 from hil.metrics import overshoot_deg
-from hil.mintime_sync import CoordinatedMintimeLaw
-from hil.plant import RigidBodyPlant
-from hil.sim import simulate
+from hil.robot.plant import RigidBodyPlant
+from hil.runners.offline import simulate
+from hil.studies.mintime_sync import CoordinatedMintimeLaw
 
 TAU = 32.1521
 J1_PAPER = (0.98607, 1.3503, 1.448)
@@ -398,7 +398,7 @@ def test_sbs_feedback_is_the_smooth_law_on_the_plan(cfg: Any) -> None:
 def test_sbs_feedback_ideal_throw_settles_within_240_ms_smoothly(cfg: Any) -> None:
     """The goal on the ideal plant (deterministic simulation, not a timing): 1° within 240 ms,
     TV ≤ 1 N·m/ms; sbs alone needs 267 ms."""
-    from hil.sim import simulate
+    from hil.runners.offline import simulate
 
     s = simulate(_sbs_feedback(cfg), "mintime").summary(False)
     assert s["settle_ms"]["1"] is not None and s["settle_ms"]["1"] <= 240.0          # type: ignore[index]

@@ -1,4 +1,5 @@
-"""The vectorized mintime law (hil/mintime_batch.py) against the scalar firmware law, and in Monte Carlo."""
+"""The vectorized mintime law (hil/campaigns/mintime_batch.py) against the scalar firmware law, and in
+Monte Carlo."""
 
 from __future__ import annotations
 
@@ -11,9 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_py.control.mintime import MintimeState, eval_axis, min_time_s, plan_axis
-from hil.mintime_batch import eval_arrays, plan_arrays
-from hil.montecarlo import BATCH_LAWS, Throws, sample_throws, simulate_batch, success_summary
-from hil.sim import simulate
+from hil.campaigns.batch import BATCH_LAWS, Throws, sample_throws, simulate_batch, success_summary
+from hil.campaigns.mintime_batch import eval_arrays, plan_arrays
+from hil.runners.offline import simulate
 
 
 @settings(max_examples=100, deadline=None)

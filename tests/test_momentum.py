@@ -17,7 +17,7 @@ from firmware_py.control.momentum import MomentumBudget, momentum_matrix
 from firmware_py.control.smooth import SmoothBacksteppingLaw
 from firmware_py.errors import ConfigError
 from firmware_py.model import Allocator, AxisModel, clamp_axes
-from hil.robot import RobotFeatures, SimRobot, Throw
+from hil.robot.body import RobotFeatures, SimRobot, Throw
 
 CFG = load_config(None)
 SHIPPED = Path(__file__).resolve().parent.parent / "config" / "agro.toml"
@@ -243,7 +243,7 @@ def test_fixed_point_budget_matches_float_on_flown_states(scenario: str) -> None
     the states, wheel speeds and steering of a lockstep flight: within 0.01 N·m every step, the budget
     clipping the same wheels, nothing saturating."""
     from firmware_py import fixedpoint
-    from hil.lockstep import run_lockstep
+    from hil.runners.lockstep import run_lockstep
     from hil.scenario import load_scenario
 
     sc = load_scenario(scenario, motor_names=tuple(m.name for m in CFG.motors),

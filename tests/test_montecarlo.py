@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from firmware_py.config import Config
-from hil.montecarlo import (
+from hil.campaigns.batch import (
     BATCH_LAWS,
     BatchLaw,
     BatchPlant,
@@ -21,8 +21,8 @@ from hil.montecarlo import (
     success_summary,
     true_model,
 )
-from hil.plant import rk4_period
-from hil.sim import simulate
+from hil.robot.plant import rk4_period
+from hil.runners.offline import simulate
 
 # Hand-picked throws: the paper IC, a tumbling one, mixed signs, a near-envelope corner.
 X0_DEG = np.array([[-22.5, 22.5, 0.0], [10.0, -30.0, 40.0], [44.0, 44.0, -44.0], [-5.0, 3.0, 20.0]])
@@ -57,7 +57,7 @@ def test_batch_matches_scalar_simulate(cfg: Config, law: str) -> None:
 
 
 def test_batch_plant_matches_reference_rk4() -> None:
-    """The in-place BatchPlant step equals hil.plant.rk4_period (written independently)."""
+    """The in-place BatchPlant step equals hil.robot.plant.rk4_period (written independently)."""
     rng = np.random.default_rng(7)
     n = 50
     c = rng.uniform(-0.9, 0.4, (3, n))

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from firmware_py.config import load_config
-from hil.lockstep import run_lockstep
-from hil.montecarlo_real import fly_one, run_realistic, sample_real_throws, throw_scenario
+from hil.campaigns.realistic import fly_one, run_realistic, sample_real_throws, throw_scenario
+from hil.runners.lockstep import run_lockstep
 
 CFG = load_config(None)
 

@@ -23,7 +23,7 @@ from firmware_py.assembly import build_firmware
 from firmware_py.clock import MonotonicClock
 from firmware_py.config import Config
 from firmware_py.state_machine import State
-from hil.lockstep import run_lockstep
+from hil.runners.lockstep import run_lockstep
 from hil.scenario import load_scenario
 from tests.test_firmware_fakes import FakeImu
 

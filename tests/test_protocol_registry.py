@@ -1,4 +1,4 @@
-"""Motor protocols as registered objects (drivers.protocols.PROTOCOLS, hil.peers.PEERS).
+"""Motor protocols as registered objects (drivers.protocols.PROTOCOLS, hil.robot.peers.PEERS).
 
 Each finding of the review gets a test that failed before the registry: protocol names compared
 as strings all over the tree, a failed MIT send labelled with a CANSimple node (id >> 5), the
@@ -28,15 +28,15 @@ from firmware_py.config import PROTOCOLS as CONFIG_CHOICES
 from firmware_py.config import load_config
 from firmware_py.errors import ConfigError
 from firmware_py.replay import FrameDecoder, error_frame_event
-from hil.mit_sim import SimMit
-from hil.peers import PEERS
+from hil.robot.mit_sim import SimMit
+from hil.robot.peers import PEERS
 
 REPO = Path(__file__).resolve().parent.parent
 AK = REPO / "config" / "examples" / "ak-steering.toml"
 NAMES = {"mit", "odrive", "cansimple"}
 # the registry and each protocol's own modules may name protocols; nothing else may compare them
 ALLOWED = {"drivers/protocols.py", "drivers/mit.py", "drivers/odrive.py", "drivers/cansimple.py",
-           "drivers/motor_protocol.py", "hil/peers.py", "firmware_py/config.py"}
+           "drivers/motor_protocol.py", "hil/robot/peers.py", "firmware_py/config.py"}
 _ch = itertools.count()
 
 

@@ -1,6 +1,6 @@
 """Deterministic re-run (`agro replay DIR --rerun`) of lockstep HIL flights recorded with FlightRecorder.
 
-The flights are flown by hil.lockstep.run_lockstep (the firmware as `agro run` wires it,
+The flights are flown by hil.runners.lockstep.run_lockstep (the firmware as `agro run` wires it,
 on the simulated robot) with our recorder. Same software and config → 0 mismatching
 torque frames. A changed gain → mismatches, and the first one must be at the cycle an
 independent computation predicts: the control law, body clamp, allocator and limits
@@ -44,7 +44,7 @@ def f32(x: float) -> float:
 
 
 def fly(root: Path, cfg: Config, scenario: str, controller: str) -> Path:
-    from hil.lockstep import run_lockstep
+    from hil.runners.lockstep import run_lockstep
     from hil.scenario import load_scenario
 
     made: list[FlightRecorder] = []

@@ -1,4 +1,4 @@
-"""The simulated robot (hil/robot.py): paper model, conservation, torque–speed limit, lag, throw."""
+"""The simulated robot (hil/robot/body.py): paper model, conservation, torque–speed limit, lag, throw."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from hypothesis import strategies as st
 
 from firmware_py.config import Config
 from firmware_py.model import AxisModel, body_torque
-from hil.imu_sim import specific_force_body
-from hil.plant import rk4_period
-from hil.robot import G_M_S2, RobotFeatures, SimRobot, Throw, hub_torque_available
+from hil.robot.body import G_M_S2, RobotFeatures, SimRobot, Throw, hub_torque_available
+from hil.robot.imu_sim import specific_force_body
+from hil.robot.plant import rk4_period
 
 X0 = [math.radians(-22.5), math.radians(22.5), 0.0]
 HIGH = Throw(release_s=0.0, height_m=50.0)   # no impact within the tests' horizon

@@ -17,9 +17,9 @@ from firmware_py.config import config_to_toml, load_config, load_raw
 from firmware_py.errors import ConfigError
 from firmware_py.rt import RtReport
 from firmware_py.stats import LoopStats
-from hil.realtime import attempt_cause, firmware_loop, who_stalled
+from hil.runners.realtime import attempt_cause, firmware_loop, who_stalled
+from hil.runners.serve import READY_S, ServeArgumentError, ServeOptions, Server, rig_stall_ns, serve_priority
 from hil.scenario import load_scenario
-from hil.serve import READY_S, ServeArgumentError, ServeOptions, Server, rig_stall_ns, serve_priority
 from tests.test_hil_serve import _free_udp_port, _virtual_config
 
 REPO = Path(__file__).resolve().parent.parent
@@ -210,8 +210,8 @@ def test_serve_says_once_what_real_time_it_runs_without(tmp_path: Path, monkeypa
                                                        capsys: pytest.CaptureFixture[str]) -> None:
     """No permission for SCHED_FIFO / mlockall: one stderr line before the loop, naming both, at the
     priority asked (the config's 70); then serve runs on (here: no firmware → exit 2)."""
-    import hil.procs
-    import hil.rig
+    import hil.runners.procs
+    import hil.runners.rig
     from firmware_py.cli import main
 
     asked: list[int] = []
@@ -221,8 +221,8 @@ def test_serve_says_once_what_real_time_it_runs_without(tmp_path: Path, monkeypa
         return RtReport(problems=[f"SCHED_FIFO {priority}: Operation not permitted",
                                   "mlockall: Cannot allocate memory (errno 12; raise RLIMIT_MEMLOCK)"])
 
-    monkeypatch.setattr(hil.rig, "realtime_setup", refused)
-    monkeypatch.setattr(hil.procs, "_quiet_gc", lambda: None)      # not in the test process
+    monkeypatch.setattr(hil.runners.rig, "realtime_setup", refused)
+    monkeypatch.setattr(hil.runners.procs, "_quiet_gc", lambda: None)      # not in the test process
     path, _ = _virtual_config(tmp_path, _free_udp_port())
     rc = main(["hil", "serve", "--config", str(path), "--wait", "0.05"])
     err = capsys.readouterr().err
@@ -233,20 +233,20 @@ def test_serve_says_once_what_real_time_it_runs_without(tmp_path: Path, monkeypa
 
 
 def test_rig_realtime_does_not_ask_when_the_firmware_does_not(monkeypatch: pytest.MonkeyPatch) -> None:
-    import hil.rig
+    import hil.runners.rig
 
     asked: list[int] = []
-    monkeypatch.setattr(hil.rig, "realtime_setup",
+    monkeypatch.setattr(hil.runners.rig, "realtime_setup",
                         lambda p, cpu_affinity=(), *, lock_memory=True: asked.append(p) or RtReport())
-    rep = hil.rig.rig_realtime(70, 0)
+    rep = hil.runners.rig.rig_realtime(70, 0)
     assert asked == [0] and any("loop.sched_priority = 0" in p for p in rep.problems)
-    assert hil.rig.rig_realtime(0, 80).problems == ["SCHED_FIFO: not asked (priority 0)"]
-    assert hil.rig.rig_realtime(70, 80).problems == [] and asked == [0, 0, 70]
+    assert hil.runners.rig.rig_realtime(0, 80).problems == ["SCHED_FIFO: not asked (priority 0)"]
+    assert hil.runners.rig.rig_realtime(70, 80).problems == [] and asked == [0, 0, 70]
 
 
 # -------------------------------------------------------------- soak causes ---
 def test_soak_names_the_cause_of_every_missed_throw() -> None:
-    from hil.soak import format_soak, throw_cause
+    from hil.bench.soak import format_soak, throw_cause
 
     stalled = {"passed": False, "why": "never AIRBORNE", "rig_stalled": True, "serve_max_send_late_ms": 21.5,
                "serve_max_send_late_at_ms": -40.0, "rig_stall_ms": 4.0, "serve_first_stall_at_ms": -41.0}
@@ -328,7 +328,7 @@ def test_a_stall_after_the_fault_does_not_explain_it(tmp_path: Path, stall_at_ms
                                                      stalled: bool) -> None:
     """The wire shows torque from release, then zero from 200 ms on (a FAULT): serve's first stall
     at 150 ms can explain it (rig stall), one first at 250 ms cannot (the firmware's own)."""
-    from hil.serve import _Throw
+    from hil.runners.serve import _Throw
 
     path, _ = _virtual_config(tmp_path, _free_udp_port())
     cfg = load_config(path)

@@ -12,7 +12,7 @@ from drivers import cansimple as cs
 from firmware_py.config import Config
 from firmware_py.errors import ConfigError
 from firmware_py.state_machine import State
-from hil.lockstep import HilResult, run_lockstep
+from hil.runners.lockstep import HilResult, run_lockstep
 from hil.scenario import SCENARIO_DIR, list_scenarios, load_scenario, parse_scenario
 from tests.raw_samples import raw_samples
 

@@ -23,9 +23,9 @@ import numpy as np
 import pytest
 
 from firmware_py.config import Config
-from hil import netns
 from hil.commands.hil import _override_notes
-from hil.lockstep import run_lockstep
+from hil.runners import netns
+from hil.runners.lockstep import run_lockstep
 from hil.scenario import Scenario, load_scenario
 
 REPO = Path(__file__).resolve().parent.parent

@@ -19,7 +19,7 @@ from scipy.integrate import solve_ivp
 from firmware_py.control import Reference, make_law
 from firmware_py.model import AxisModel, clamp_axes
 from hil.metrics import settle_ms
-from hil.sim import simulate
+from hil.runners.offline import simulate
 
 
 def _rhs(model: AxisModel, u: np.ndarray) -> Any:
@@ -54,7 +54,7 @@ def test_rk4_agrees_with_an_independent_closed_loop_solve_ivp(cfg: Any, controll
 
 def test_constant_torque_single_axis_matches_closed_form(cfg: Any) -> None:
     """No cross rates ⇒ no Coriolis: x(t) = x0 + ½ (u/J1) t² exactly (RK4 is exact for quadratics)."""
-    from hil.plant import RigidBodyPlant
+    from hil.robot.plant import RigidBodyPlant
 
     m = AxisModel.nominal(cfg.robot)
     p = RigidBodyPlant(m, 1e-3, 10)

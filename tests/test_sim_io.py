@@ -11,7 +11,7 @@ import firmware_py
 from drivers.imu import ImuSample, ImuSource
 from drivers.motor import MotorDriver
 from firmware_py.config import Config
-from hil.sim_io import SimDriver, SimImu, sim_io
+from hil.robot.sim_io import SimDriver, SimImu, sim_io
 from tests import test_firmware_fakes
 
 

@@ -14,9 +14,9 @@ from firmware_py.control import Reference, make_law
 from firmware_py.control.backstepping import BacksteppingLaw
 from firmware_py.control.smooth import SmoothBacksteppingLaw, sqrt_command
 from firmware_py.model import AxisModel
-from hil.lockstep import run_lockstep
+from hil.runners.lockstep import run_lockstep
+from hil.runners.offline import simulate
 from hil.scenario import load_scenario
-from hil.sim import simulate
 
 CFG = load_config(None)
 

@@ -64,7 +64,7 @@ def test_smoothness_lines() -> None:
 
 def test_sim_json_has_metrics_matching_series(capsys: pytest.CaptureFixture[str]) -> None:
     from firmware_py.config import load_config
-    from hil.sim import simulate
+    from hil.runners.offline import simulate
 
     assert main(["sim", "--controller", "pd", "--duration", "0.3", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
@@ -108,7 +108,7 @@ def test_lockstep_summary_tv_is_per_millisecond_whatever_the_series_spacing() ->
     control period; TV is the torque change per millisecond of flight either way: the same
     torque history sampled every 1 ms or every 20 µs (each value held) has the same TV."""
     from firmware_py.state_machine import State
-    from hil.lockstep import FlightSeries, HilResult
+    from hil.runners.lockstep import FlightSeries, HilResult
     from hil.scenario import load_scenario
 
     sc = load_scenario("paper")

@@ -131,7 +131,7 @@ def test_status_line_carries_rx_dropped_only_where_known(cfg: Any) -> None:
     from firmware_py.assembly import build_firmware
     from firmware_py.clock import SimClock
     from firmware_py.commands.run import rx_dropped_by_bus
-    from hil.lockstep import unique_channels, virtual_bus
+    from hil.runners.lockstep import unique_channels, virtual_bus
     from tests.test_firmware_fakes import FakeImu
 
     buses = {name: virtual_bus(ch) for name, ch in unique_channels(cfg, "rxdrop").items()}

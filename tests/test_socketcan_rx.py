@@ -142,7 +142,7 @@ def test_prebuilt_torque_frames_arrive_as_python_cans_send(buses: list[can.BusAB
 
 def test_build_firmware_drains_socketcan_buses_directly(buses: list[can.BusABC]) -> None:
     """The config's two buses on vcan0 / vcan1: one socket drain each, prebuilt torque frames."""
-    from hil.sim_io import SimImu
+    from hil.robot.sim_io import SimImu
 
     chans = {b.name: f"vcan{i}" for i, b in enumerate(CFG.can.buses)}
     cfg = replace(CFG, can=replace(CFG.can, buses=tuple(BusConfig(b.name, f"socketcan:{chans[b.name]}",

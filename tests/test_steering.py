@@ -1,4 +1,4 @@
-"""Steering reconfiguration (firmware_py/steering.py, hil/reconfig.py)."""
+"""Steering reconfiguration (firmware_py/steering.py, hil/studies/reconfig.py)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from hypothesis import strategies as st
 
 from firmware_py.model import Allocator, AxisModel, jacobian
 from firmware_py.steering import authority_rad_s2, j1_roll_pitch
-from hil.reconfig import fly
-from hil.steering_choice import SteeringReconfig
+from hil.studies.reconfig import fly
+from hil.studies.steering_choice import SteeringReconfig
 
 HUB = 22.7350
 BOX = 32.1521
@@ -143,7 +143,7 @@ def test_fly_rejects_bad_modes(cfg: Any) -> None:
 def test_coordinated_plan_arrives_on_all_roll_pitch_axes_together(cfg: Any) -> None:
     """From rest both axes end at 2 sqrt(|x0| / (α k)), k = authority along the error axis."""
     from firmware_py.control import Reference
-    from hil.mintime_sync import CoordinatedMintimeLaw
+    from hil.studies.mintime_sync import CoordinatedMintimeLaw
 
     for box in (BOX, math.inf):
         law = CoordinatedMintimeLaw(cfg.control.mintime, cfg.robot, 1e-3, box_nm=box)

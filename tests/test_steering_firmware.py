@@ -1,5 +1,5 @@
 """Steering reconfiguration in the firmware: firmware_py/steering.SpreadReconfig,
-control.steering / control.body_box, scenarios steering-reconfig(-fixed), hil/reconfig_hil.py."""
+control.steering / control.body_box, scenarios steering-reconfig(-fixed), hil/studies/reconfig_hil.py."""
 
 from __future__ import annotations
 
@@ -24,10 +24,10 @@ from firmware_py.steering import (
     split_spread_torque,
     spread_room_rad,
 )
-from hil.lockstep import HilResult, run_lockstep
-from hil.reconfig_hil import case_scenario
-from hil.robot import RobotFeatures, SimRobot, Throw
+from hil.robot.body import RobotFeatures, SimRobot, Throw
+from hil.runners.lockstep import HilResult, run_lockstep
 from hil.scenario import load_scenario
+from hil.studies.reconfig_hil import case_scenario
 
 T = 1e-3
 
@@ -152,7 +152,7 @@ def _fly(r: SimRobot, act: list[float], n: int) -> None:
 
 
 def test_spread_torque_has_no_net_yaw_reaction_in_the_plant(cfg: Config) -> None:
-    """The plant (hil/robot.py, free modules): τσ on the two pairs with opposite signs changes the
+    """The plant (hil/robot/body.py, free modules): τσ on the two pairs with opposite signs changes the
     spread as J_m σ̈ = 2 τσ and leaves the body's yaw rate exactly as τδ alone leaves it."""
     ts, td, n = 0.5, 0.3, 20
     jm = 0.02

@@ -15,8 +15,8 @@ from firmware_py.assembly import build_firmware
 from firmware_py.clock import SimClock
 from firmware_py.config import Config
 from firmware_py.stats import StepParts
-from hil.lockstep import unique_channels, virtual_bus
-from hil.sim_io import SimImu
+from hil.robot.sim_io import SimImu
+from hil.runners.lockstep import unique_channels, virtual_bus
 from tests.test_firmware_fakes import make_rig
 
 

@@ -26,7 +26,7 @@ from tests.raw_samples import raw_samples
 
 
 def _fly(root: Path, cfg: Config, scenario: str) -> Path:
-    from hil.lockstep import run_lockstep
+    from hil.runners.lockstep import run_lockstep
     from hil.scenario import load_scenario
 
     made: list[FlightRecorder] = []

@@ -9,12 +9,12 @@ Sections (``--only`` picks some; the JSON keeps every key, null for a skipped se
   → ``control_step_us[law][arithmetic] = {p50, p99, max, n}`` (timer overhead reported).
 - ``loop``: the 1 kHz firmware loop for 60 s (``--quick``: 2 s) against the real-time HIL —
   firmware, plant + simulated ODrives, IMU simulator as three processes in a private network
-  namespace (:func:`hil.bench_loop.loop_realtime`; needs root) — or, where that cannot run, against the same
-  simulators in-process (:func:`hil.bench_loop.loop_inprocess`); ``loop_setup`` says which. Gives
+  namespace (:func:`hil.bench.loop.loop_realtime`; needs root) — or, where that cannot run, against the same
+  simulators in-process (:func:`hil.bench.loop.loop_inprocess`); ``loop_setup`` says which. Gives
   ``loop_period_error_us_p99``, ``loop_overruns`` and, in the same run, IMU → CAN latency
-  (``imu_to_can_latency_us_p99``, :class:`hil.bench_loop.LatencyProbe`), plus two baselines: the loop with
+  (``imu_to_can_latency_us_p99``, :class:`hil.bench.loop.LatencyProbe`), plus two baselines: the loop with
   fake I/O (firmware + clock) and bare absolute-deadline sleeps (the machine's own stalls).
-- ``io``: the step split into its parts with real sockets (:mod:`hil.bench_io`): the firmware as
+- ``io``: the step split into its parts with real sockets (:mod:`hil.bench.io`): the firmware as
   ``agro run`` builds it (flight recorder on) against the plant + simulated ODrives and the IMU
   simulator as outside processes, on the config's own buses when they are SocketCAN, else on
   udp_multicast in a private network namespace (needs root); ``--io-runs`` runs of ``--io-seconds``
@@ -23,18 +23,18 @@ Sections (``--only`` picks some; the JSON keeps every key, null for a skipped se
   ``compute``: p50/p99/max), ``io_frames_per_step``, ``io_step_us``, ``io_runs`` (every run),
   ``io_generic``, ``io_runs_without_overrun``, ``io_inprocess_step_us`` and
   ``io_step_ratio_p50`` / ``io_step_ratio_p99`` (worst run over the in-process step; goal ≤ 2).
-- ``lockstep``: :func:`hil.lockstep.run_lockstep` speed, simulated s per wall s →
+- ``lockstep``: :func:`hil.runners.lockstep.run_lockstep` speed, simulated s per wall s →
   ``lockstep_realtime_factor`` (paper scenario, bs, median of 3 runs).
-- ``montecarlo``: 10 000 throws × 1 s per law with :mod:`hil.montecarlo` on ``--workers``
+- ``montecarlo``: 10 000 throws × 1 s per law with :mod:`hil.campaigns.batch` on ``--workers``
   processes → ``monte_carlo_10k_s`` (wall time, all laws together), ``monte_carlo_success``
   (per law: fraction with |roll|, |pitch| ≤ 1° at t = 1 s) and a PNG success map.
 
 Distributions are p50/p99/max (nearest rank). Targets are printed next to the
 figures and copied into the JSON under ``targets``; missing one is never an error.
-The command parses, calls and prints; the sections live in ``hil/bench_control.py``,
-``hil/bench_loop.py`` (also the namespace-side half of the loop section, ``python -m
-hil.bench_loop --realtime-child S``, started under ``unshare -n``), ``hil/bench_sim.py``, and
-the report in ``hil/bench_report.py``.
+The command parses, calls and prints; the sections live in ``hil/bench/control.py``,
+``hil/bench/loop.py`` (also the namespace-side half of the loop section, ``python -m
+hil.bench.loop --realtime-child S``, started under ``unshare -n``), ``hil/bench/sim.py``, and
+the report in ``hil/bench/report.py``.
 """
 
 from __future__ import annotations
@@ -48,12 +48,12 @@ from pathlib import Path
 from firmware_py.commands.common import add_config_arg, config_from, print_json
 from firmware_py.config import Config
 from firmware_py.errors import ConfigError
-from hil.bench_common import Json
-from hil.bench_control import bench_control
-from hil.bench_io import IO_RUN_S, IO_RUNS, bench_io
-from hil.bench_loop import bench_loop
-from hil.bench_report import format_report
-from hil.bench_sim import bench_lockstep, bench_montecarlo, bench_montecarlo_realistic
+from hil.bench.common import Json
+from hil.bench.control import bench_control
+from hil.bench.io import IO_RUN_S, IO_RUNS, bench_io
+from hil.bench.loop import bench_loop
+from hil.bench.report import format_report
+from hil.bench.sim import bench_lockstep, bench_montecarlo, bench_montecarlo_realistic
 
 SECTIONS = ("control", "loop", "io", "lockstep", "montecarlo")
 
@@ -117,10 +117,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def run_soak_cli(cfg: Config, args: argparse.Namespace) -> int:
-    """``agro bench --soak MINUTES``: the namespace, then :func:`hil.soak.run_soak`."""
-    from hil.netns import ensure_private_netns
+    """``agro bench --soak MINUTES``: the namespace, then :func:`hil.bench.soak.run_soak`."""
+    from hil.bench.soak import SOAK_SCENARIO, format_soak, run_soak
+    from hil.runners.netns import ensure_private_netns
     from hil.scenario import load_scenario
-    from hil.soak import SOAK_SCENARIO, format_soak, run_soak
 
     if not (0.0 < args.soak <= 24 * 60):
         raise ConfigError(f"--soak: expected minutes in (0, 1440], found {args.soak:g}")

@@ -6,7 +6,7 @@
                   [--bias-rad-s B] [--height-m H] [--vz0-m-s V] [--config FILE]
 
 Rows go to DIR/throws.csv as throws finish, the summary to DIR/summary.json, a plot to
-DIR/campaign.png (:mod:`hil.campaign`, docs/campaigns.md). Exit 0 when the campaign completed,
+DIR/campaign.png (:mod:`hil.campaigns.campaign`, docs/campaigns.md). Exit 0 when the campaign completed,
 2 on bad input, 130 on Ctrl-C (workers stopped, rows kept, ``--resume`` continues).
 """
 
@@ -24,7 +24,7 @@ from typing import Any
 from firmware_py.commands.common import add_config_arg, config_from, print_json
 from firmware_py.control import LAW_FACTORIES
 from firmware_py.errors import ConfigError
-from hil.campaign import PLOT_FILE, CampaignSpec, format_summary, run_campaign
+from hil.campaigns.campaign import PLOT_FILE, CampaignSpec, format_summary, run_campaign
 from hil.scenario import list_scenarios
 
 EXECUTORS = ("local", "ray")
@@ -174,7 +174,7 @@ def _progress(total: int) -> _Bar | None:
 
 def _plot(out: Path) -> None:
     try:
-        from hil.campaign_plot import plot_campaign
+        from hil.plots.campaign import plot_campaign
     except ImportError:
         return
     plot_campaign(out, out / PLOT_FILE)

@@ -7,10 +7,10 @@
                    [--record DIR] [--plot FILE.png] [--sched-priority N]
 
 ``agro hil serve`` is the simulated robot as a real-time service on the config's own CAN buses
-and MAVLink link (:mod:`hil.serve`, docs/hil-serve.md); the real ``agro run`` flies against it.
+and MAVLink link (:mod:`hil.runners.serve`, docs/hil-serve.md); the real ``agro run`` flies against it.
 ``--mode realtime`` is a thin runner over both: inside a private network namespace (udp_multicast on ``lo``)
 it starts ``agro hil serve`` and ``agro run`` as separate processes and reports serve's result
-(:mod:`hil.realtime`); as root ``agro hil`` creates the namespace itself (re-exec under
+(:mod:`hil.runners.realtime`); as root ``agro hil`` creates the namespace itself (re-exec under
 ``unshare -n``), otherwise it refuses. Argument handling and report formatting are here; the
 runner and the service return results.
 """
@@ -179,8 +179,9 @@ def _override_notes(cfg: Config, sc: Any) -> list[str]:
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    """``agro hil serve``: options → :class:`hil.serve.Server` → summary, exit 0/1 (2 via AgroError)."""
-    from hil.serve import ServeInterruptedError, ServeOptions, Server, combined_summary
+    """``agro hil serve``: options → :class:`hil.runners.serve.Server` → summary, exit 0/1 (2 via
+    AgroError)."""
+    from hil.runners.serve import ServeInterruptedError, ServeOptions, Server, combined_summary
 
     cfg = config_from(args)
     sc = load_scenario(args.scenario, motor_names=tuple(m.name for m in cfg.motors),
@@ -231,7 +232,7 @@ def run_serve(args: argparse.Namespace) -> int:
         server.write_record(args.record)
         Path(args.record, "summary.json").write_text(json_text(summary), encoding="utf-8")
     if args.plot and throws:
-        from hil.hil_plots import plot_hil
+        from hil.plots.flight import plot_hil
 
         plot_hil(next((t for t in throws if not t.summary()["passed"]), throws[-1]), args.plot)
     if args.json:
@@ -307,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
         check_record_dir(args.record)
     if args.mode == "realtime":
         return run_realtime_mode(sc, args)
-    from hil.lockstep import run_lockstep
+    from hil.runners.lockstep import run_lockstep
 
     bar: Any = None
     progress = None
@@ -330,7 +331,7 @@ def run(args: argparse.Namespace) -> int:
             bar.close()
     summary = res.summary()
     if args.plot:
-        from hil.hil_plots import plot_hil
+        from hil.plots.flight import plot_hil
 
         plot_hil(res, args.plot)
     if args.json:
@@ -345,9 +346,9 @@ def run(args: argparse.Namespace) -> int:
 
 def run_realtime_mode(sc: Any, args: argparse.Namespace) -> int:
     """``agro hil --mode realtime``: the namespace, then serve + agro run."""
-    from hil.netns import ensure_private_netns
-    from hil.realtime import run_served
-    from hil.serve import ServeArgumentError
+    from hil.runners.netns import ensure_private_netns
+    from hil.runners.realtime import run_served
+    from hil.runners.serve import ServeArgumentError
 
     if args.duration is not None:
         raise ServeArgumentError("--duration: a lockstep option (a served flight lasts the scenario's run)")

@@ -21,7 +21,7 @@ from firmware_py.commands.common import (
 from firmware_py.control import LAW_FACTORIES, make_law
 from firmware_py.errors import ConfigError
 from hil.metrics import smoothness_lines
-from hil.sim import PAPER_X0_DEG, SimResult, simulate
+from hil.runners.offline import PAPER_X0_DEG, SimResult, simulate
 
 
 def _int_arg(text: str) -> int:
@@ -109,11 +109,11 @@ def run(args: argparse.Namespace) -> int:
             summary["settle_ms"] = dict.fromkeys(settle)
     summary = json_safe(summary)
     if args.plot:
-        from hil.plots import plot_sim
+        from hil.plots.paper import plot_sim
 
         plot_sim(res, args.plot, adaptive=law.adaptive)
         if res.plan_x_rad is not None:  # a planning law (mintime): planned vs flown, next to FILE
-            from hil.mintime_plot import plan_plot_path, plot_plan
+            from hil.plots.mintime import plan_plot_path, plot_plan
 
             plot_plan(res, plan_plot_path(args.plot))
     if args.json:

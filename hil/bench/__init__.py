@@ -1,0 +1,1 @@
+"""``agro bench``: benchmark sections (figures for reports, never test assertions)."""

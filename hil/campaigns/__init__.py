@@ -1,0 +1,1 @@
+"""Throws by the thousand: batch Monte Carlo, agro campaign (lockstep), the physics oracle."""

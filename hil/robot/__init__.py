@@ -1,0 +1,1 @@
+"""The simulated robot: rigid-body plant, disturbance, drive and IMU simulators, the wire side (rig)."""

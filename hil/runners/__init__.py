@@ -1,0 +1,1 @@
+"""Runners that fly the unchanged firmware against the simulated robot: lockstep, real time, serve."""
