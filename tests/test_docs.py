@@ -197,9 +197,16 @@ def test_one_exit_code_table_and_it_matches_the_code() -> None:
     assert "docs/operations.md#3-exit-codes" in readme
 
 
-def test_readme_states_no_dated_figures() -> None:
-    """Dated results live in docs/results.md (the README quoted 296 ms while agro sim gave 267)."""
+def test_readme_states_no_figure_results_md_does_not_record() -> None:
+    """Dated results live in docs/results.md (the README quoted 296 ms while agro sim gave 267). The
+    README's one dated table, the law table of a 1 000-throw campaign, links to results.md, and every
+    percentage in it is recorded there."""
     readme = (REPO / "README.md").read_text(encoding="utf-8")
-    assert not re.search(r"\b20\d\d-\d\d-\d\d\b", readme)
+    results = (REPO / "docs" / "results.md").read_text(encoding="utf-8")
     assert not re.search(r"\b\d+ ms \(`agro sim`\)", readme)
     assert "docs/results.md" in readme
+    dated = [ln for ln in readme.splitlines() if re.search(r"\b20\d\d-\d\d-\d\d\b", ln)]
+    assert len(dated) == 1 and "docs/results.md" in dated[0] and "agro campaign --throws 1000" in dated[0]
+    table = readme[readme.index(dated[0]):].split("\n\n")[0]
+    figures = re.findall(r"\b\d+\.\d %", table)
+    assert figures and all(f in results for f in figures), figures
