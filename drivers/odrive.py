@@ -29,6 +29,7 @@ import can
 
 from drivers import cansimple as cs
 from drivers.can_driver import CAN_ERR_BUSOFF, MAX_FRAMES_PER_POLL, CanAxesDriver, DriverStats, check_motors
+from drivers.can_wire import RxFrame
 from drivers.canid import STANDARD_ID_MAX
 from drivers.errors import ProtocolError
 from drivers.motor_protocol import MotorProtocol
@@ -108,7 +109,7 @@ class OdriveDriver(CanAxesDriver):
         return True
 
     # ---------------------------------------------------------------- poll ---
-    def _handle(self, msg: can.Message, now_ns: int) -> None:
+    def _handle(self, msg: can.Message | RxFrame, now_ns: int) -> None:
         if msg.is_error_frame:
             self._note_error_frame(msg)
             return
@@ -149,6 +150,10 @@ class OdriveDriver(CanAxesDriver):
         except ProtocolError as exc:
             self.stats.garbage_frames += 1
             self.stats.last_protocol_error = str(exc)
+
+    def own_ids(self) -> list[int]:
+        """Every host command id to this driver's nodes."""
+        return [cs.arbitration_id(m.node_id, c) for m in self.motors for c in sorted(_HOST_CMDS)]
 
     # ---------------------------------------------------------- hot path ---
     def _pack_torque(self, i: int, torque_nm: float) -> None:

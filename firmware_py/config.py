@@ -317,9 +317,11 @@ class LoopConfig:
                                   default=())]
     spin_us: Annotated[int, integer(0, 100000, "sleep until this long before the deadline, then spin",
                                     default=200)]
-    # a counter (no memory); 1e6 periods is 17 min at 1 kHz, what an emulated machine may need
-    overrun_fault_count: Annotated[int, integer(1, 1_000_000, "this many consecutive missed deadlines "
-                                                "-> FAULT", default=10)]
+    # a counter (no memory); 1e6 periods is 17 min at 1 kHz, what an emulated machine may need;
+    # at least this many consecutive late cycles (and at least 2), lasting longer than
+    # imu.max_age_ms, are an OVERRUN fault (Firmware.count_deadline)
+    overrun_fault_count: Annotated[int, integer(1, 1_000_000, ">= this many (min 2) consecutive late "
+                                                "cycles lasting > imu.max_age_ms -> FAULT", default=2)]
     # preallocated: each record costs ~1 kB in the loop's ring and the flight recorder's
     telemetry_ring: Annotated[int, integer(16, 65536, "preallocated telemetry records between loop and "
                                            "writer thread", default=8192)]
