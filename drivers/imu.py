@@ -73,9 +73,10 @@ class ImuSource(ABC):
     """A source of attitude, body rates and acceleration.
 
     Four calls every source implements (``open``, ``poll``, ``fault_reason``, ``close``), and the
-    optional capabilities below, declared here with the defaults of a plain source (no commands
-    from a ground station, no arming condition of its own, nothing to block on, no detail), so the
-    loop calls them directly. A source that has one overrides it.
+    optional capabilities below, declared here with the defaults of a plain source (no arming
+    condition of its own, nothing to block on, no detail), so the loop calls them directly. A
+    source that has one overrides it. Arm / disarm commands are not the IMU's: a link that carries
+    them implements :class:`drivers.arming.ArmSource` as well (MavlinkImu does).
     """
 
     stats: ImuStats
@@ -104,11 +105,6 @@ class ImuSource(ABC):
         """Block up to ``timeout_ns`` until input may be pending; True when it may. Default: cannot
         block, returns True at once (see :attr:`waits_for_input`)."""
         return True
-
-    def take_arm_request(self) -> int:
-        """A pending arm (+1) / disarm (−1) request from the link, 0 if none; clears it. Polled by
-        every cycle: no allocation. Default: 0."""
-        return 0
 
     @property
     def ready_to_arm(self) -> bool:

@@ -54,6 +54,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 
+from drivers.arming import NO_ARM_COMMANDS, ArmSource
 from drivers.can_rx import IoMeter, RxDrain
 from drivers.imu import ImuSample, ImuSource
 from drivers.motor import AxisFeedback, MotorDriver
@@ -64,16 +65,24 @@ from firmware_py.control.base import AttitudeLaw, Reference
 from firmware_py.errors import ConfigError
 from firmware_py.estimator import AttitudeEstimator
 from firmware_py.feedback import SteeringCheck
-from firmware_py.limits import N_ACTUATORS, N_HUBS, STEERS, Limits, actuator_names, guard_body_rates
+from firmware_py.limits import N_ACTUATORS, N_HUBS, STEERS, Limits, actuator_names
 from firmware_py.loop import GcPolicy, GridLoop, ImuTriggeredLoop, TelemetryPump
-from firmware_py.model import Allocator, AxisModel, clamp_axes
+from firmware_py.model import Allocator, AxisModel
+from firmware_py.stages import (
+    STEER_EPS_RAD,  # noqa: F401  (re-exported: the threshold the cycle documents)
+    AttitudeEstimate,
+    ImuValidity,
+    SteeringEstimate,
+    Verdict,
+    box_body_torque,
+    check_drivers,
+)
 from firmware_py.state_machine import FaultCode, State, StateMachine
 from firmware_py.stats import LoopStats, StepParts
 from firmware_py.steering import SpreadReconfig
 from firmware_py.telemetry import Recorder, TelemetryRing
 
 _INF = float("inf")
-STEER_EPS_RAD = 1e-4      # re-solve model/allocator when a measured δ moved more than this (~0.006°)
 _AIRBORNE = State.AIRBORNE
 _ARMED = State.ARMED
 _FAULT = State.FAULT
@@ -105,6 +114,8 @@ class Firmware:
     ``rate_guard_rad_s``: optional body-rate guard (see :func:`limits.guard_body_rates`).
     ``manage_gc``: ``agro run`` sets it — no cyclic collection while ARMED/AIRBORNE, start-up
     heap frozen (:class:`GcPolicy`, firmware_py/loop.py).
+    ``arm_source``: where arm / disarm commands come from (:class:`drivers.arming.ArmSource`;
+    default: ``imu`` when it is one, as MavlinkImu is, else none).
     ``rx_drains``: the buses read by a :class:`drivers.can_rx.RxDrain` (once per cycle, before the
     drivers' polls); ``io_meter``: the capture-time meter the flight-log taps add to.
 
@@ -120,9 +131,14 @@ class Firmware:
                  law: AttitudeLaw, recorder: Recorder | None = None, *,
                  telemetry_thread: bool | None = None, rate_guard_rad_s: float | None = None,
                  manage_gc: bool = False, stats_capacity: int = 65536,
-                 rx_drains: Sequence[RxDrain] = (), io_meter: IoMeter | None = None) -> None:
+                 rx_drains: Sequence[RxDrain] = (), io_meter: IoMeter | None = None,
+                 arm_source: ArmSource | None = None) -> None:
         self.cfg = cfg
         self.imu = imu
+        # arm / disarm commands (drivers/arming.py); default: the IMU link when it carries them
+        # (MavlinkImu: COMPONENT_ARM_DISARM), else none
+        self.arm_source: ArmSource = (arm_source if arm_source is not None
+                                      else imu if isinstance(imu, ArmSource) else NO_ARM_COMMANDS)
         self.drivers = tuple(drivers)
         self.clock = clock
         self.law = law
@@ -161,12 +177,8 @@ class Firmware:
         self.estimator = (AttitudeEstimator(cfg.control.estimator, cfg.control.period_s,
                                             cfg.imu.max_sample_age_ms * 1e-3)
                           if cfg.control.estimator.kind == "kalman" else None)
-        self._est_updates = -1
-        self._est_prev_ns = -1
-        self._est_tau_nm = [0.0, 0.0, 0.0]
-        # the state the law used this cycle (the estimator's lists or the sample's), for telemetry
-        self._law_x: list[float] = self.sample.attitude_rad
-        self._law_xdot: list[float] = self.sample.rates_rad_s
+        # the state the law uses this cycle (the estimator's lists or the sample's), also for telemetry
+        self.attitude_est = AttitudeEstimate(self.estimator, self.sample)
         self.actuator_nm = [0.0] * N_ACTUATORS
         self.wheel_speed_rad_s = [0.0] * N_HUBS
         self.sat_scale = 1.0
@@ -177,6 +189,11 @@ class Firmware:
                                          p.min_allocation_conditioning)
         self._routes, self._fb = self._map_axes(self.names, self.drivers)
         self._steer_fb = self._fb[STEERS]
+        # the cycle's stages (firmware_py/stages.py): the validity stages write one verdict
+        self.verdict = Verdict()
+        self.imu_validity = ImuValidity(self.max_age_ns, self.max_sample_age_ns)
+        self.steering_est = SteeringEstimate(self._fb, self._steer_fb, self.steer_check, p, self.model,
+                                             self.allocator, self.delta_rad, self.wheel_speed_rad_s)
         # the first feedback value found missing or older than can.feedback_timeout_ms this cycle
         # (_stale_feedback): actuator index (-1 none), position (True) or velocity, its receive time
         self.stale_axis = -1
@@ -419,191 +436,144 @@ class Firmware:
             return self.state
 
     def _step(self, now: int) -> State:
+        """The cycle, stage by stage (firmware_py/stages.py); the timing points of :attr:`parts`
+        are the stage boundaries: ``mavlink_poll`` = the IMU poll, ``compute`` = validity through
+        limits, ``send``, ``drain.<bus>`` = receive, ``telemetry`` = record."""
         s = self.sample
-        imu = self.imu
         sm = self.sm
         pc = time.perf_counter_ns
         meter = self.io_meter
         part = self.parts.part_ns
         c_start = meter.capture_ns
         t_start = pc()
-        imu.poll(now, s)
+        self.imu.poll(now, s)
         t_mav = pc()
         c_mav = meter.capture_ns
         part[0] = t_mav - t_start - (c_mav - c_start)       # mavlink_poll
+        self._take_clear_request(now)
 
+        # ---- validity (IMU, drivers, feedback freshness) → estimate (steering, attitude) → state
+        prev = sm.state
+        active = prev is _ARMED or prev is _AIRBORNE
+        v = self.verdict
+        v.reset()
+        iv = self.imu_validity
+        iv.check(v, s, self.imu.fault_reason(), now, active)
+        self.imu_age_ns = iv.age_ns
+        self.imu_sample_age_ns = iv.sample_age_ns
+        all_ready = check_drivers(v, self.drivers, now, active, self._overrun_burst)
+        stale = self.stale_axis = self._stale_feedback(now)
+        if stale >= 0 and active and not v.fault:
+            v.fault, v.reason = FaultCode.FEEDBACK_STALE, self.stale_text()
+        steer_bad = self.steering_est.update(v, active)
+        est = self.attitude_est
+        est.update(s, now, iv.sample_age_ns, self.model, not v.fault and not v.wait_code)
+        state = self._decide_state(now, prev, all_ready and not steer_bad and stale < 0)
+
+        # ---- law → box → allocation → limits (torque only when AIRBORNE)
+        if state is _AIRBORNE:
+            self._torque(now, est.x, est.xdot)
+        else:
+            self._zero_torque()
+
+        # ---- send → receive → record
+        self._send(now)
+        self._receive(now)
+        t_rec = pc()
+        c_rec = meter.capture_ns
+        self._record(now)
+        t_end = pc()
+        part[3] = t_end - t_rec - (meter.capture_ns - c_rec)    # telemetry
+        part[2] = meter.capture_ns - c_start                     # capture
+        other = part[0] + part[1] + part[2] + part[3]
+        for b in range(self._n_bus):
+            other += part[5 + b]
+        part[4] = t_end - t_start - other                        # compute
+        self.parts.record()
+        self.cycle += 1
+        return self.state
+
+    # ----------------------------------------------------------- stages ---
+    def _take_clear_request(self, now: int) -> None:
+        """clear_fault() from another thread: restart faulted drivers, then the state machine clears
+        in the next clean evaluation."""
         if self._clear_req:
             self._clear_req = False
+            sm = self.sm
             if sm.state is _FAULT:
                 for rt in self._routes:
                     if rt.driver.fault_reason(now):
                         rt.driver.start(now)
                 sm.request_clear()
 
-        # ---- validity: IMU
-        fault = 0
-        reason = ""
-        prev = sm.state
-        active = prev is _ARMED or prev is _AIRBORNE
-        age = s.attitude_age_ns(now)
-        sample_age = s.sample_age_ns(now)
-        self.imu_age_ns = age
-        self.imu_sample_age_ns = sample_age
-        r = imu.fault_reason()
-        if r:
-            fault, reason = FaultCode.IMU_INVALID, r
-        elif (s.updates > 0 or active) and age > self.max_age_ns:
-            fault, reason = FaultCode.IMU_STALE, "imu attitude stale"
-        elif (s.updates > 0 or active) and sample_age > self.max_sample_age_ns:
-            fault, reason = FaultCode.IMU_STALE, "imu sample too old"
-        x, xdot, acc = s.attitude_rad, s.rates_rad_s, s.accel_m_s2
-        if not fault and not (-_INF < x[0] < _INF and -_INF < x[1] < _INF and -_INF < x[2] < _INF
-                              and -_INF < xdot[0] < _INF and -_INF < xdot[1] < _INF
-                              and -_INF < xdot[2] < _INF and -_INF < acc[0] < _INF
-                              and -_INF < acc[1] < _INF and -_INF < acc[2] < _INF):
-            fault, reason = FaultCode.IMU_INVALID, "imu sample not finite"
-        accel_fresh = s.accel_age_ns(now) <= self.max_age_ns
-        if not fault and active and not accel_fresh:
-            fault, reason = FaultCode.ACCEL_STALE, "imu accel stale"
-        # Not armed: an IMU that is not (yet) right is a reason not to arm, shown and cleared by itself
-        # (a slow autopilot at start-up, a stray datagram while IDLE); only while armed it latches.
-        wait_code = 0
-        wait_reason = ""
-        if fault and not active:
-            wait_code, wait_reason = fault, reason
-            fault, reason = 0, ""
-
-        # ---- validity: drivers (feedback from the previous poll)
-        all_ready = True
-        for rt in self._routes:
-            d = rt.driver
-            r = d.fault_reason(now)
-            if r and not fault:
-                fault, reason = FaultCode.DRIVER, r
-            if not d.ready:
-                all_ready = False
-        if not fault and active and not all_ready:
-            fault, reason = FaultCode.DRIVER_NOT_READY, "driver not ready"
-        if not fault and self._overrun_burst:
-            fault, reason = FaultCode.OVERRUN, self.overrun_reason or "overrun burst"
-
-        # ---- validity: feedback freshness (receive time of every value used below)
-        stale = self.stale_axis = self._stale_feedback(now)
-        if stale >= 0 and active and not fault:
-            fault, reason = FaultCode.FEEDBACK_STALE, self.stale_text()
-
-        # ---- estimate: steering angles and wheel speeds from the motor feedback
-        fb = self._fb
-        w = self.wheel_speed_rad_s
-        for i in range(N_HUBS):
-            w[i] = fb[i].vel_rad_s
-        f1, f2, f3, f4 = self._steer_fb
-        # steering angles are checked before they are believed (firmware_py/feedback.py): a failing
-        # check blocks arming, is a fault while ARMED/AIRBORNE, and never reaches the allocator
-        sc = self.steer_check
-        if f1.pos_rx_ns >= 0 and f3.pos_rx_ns >= 0 and f2.pos_rx_ns >= 0 and f4.pos_rx_ns >= 0:
-            d1 = 0.5 * (f1.pos_rad + f3.pos_rad)
-            d2 = 0.5 * (f2.pos_rad + f4.pos_rad)
-            steer_bad = sc.check(f1.pos_rad, f2.pos_rad, f3.pos_rad, f4.pos_rad, d1, d2)
-        else:
-            steer_bad = sc.no_feedback(0 if f1.pos_rx_ns < 0 else 1 if f2.pos_rx_ns < 0 else
-                                       2 if f3.pos_rx_ns < 0 else 3)
-        if steer_bad:
-            d1, d2 = self.delta_rad[0], self.delta_rad[1]
-            if active and not fault:
-                fault, reason = FaultCode.FEEDBACK_INVALID, sc.message(
-                    0.5 * (f1.pos_rad + f3.pos_rad), 0.5 * (f2.pos_rad + f4.pos_rad))
-        if not (-_INF < w[0] < _INF and -_INF < w[1] < _INF and -_INF < w[2] < _INF and -_INF < w[3] < _INF):
-            if not active:
-                if not wait_code:
-                    wait_code, wait_reason = FaultCode.FEEDBACK_INVALID, "motor feedback not finite"
-            elif not fault:
-                fault, reason = FaultCode.FEEDBACK_INVALID, "motor feedback not finite"
-        elif not steer_bad:
-            dl = self.delta_rad
-            if abs(d1 - dl[0]) > STEER_EPS_RAD or abs(d2 - dl[1]) > STEER_EPS_RAD:
-                dl[0] = d1
-                dl[1] = d2
-                self.model.update(self.params, d1, d2)
-                self.allocator.set_steering(d1, d2)
-
-        # ---- estimate: attitude and rates (filter + latency model), input = last cycle's body torque
-        est = self.estimator
-        if est is not None and not fault and not wait_code and s.updates > 0:
-            tau = self._est_tau_nm
-            t_est = self._est_prev_ns   # the actual interval since the last update (IMU-triggered loop)
-            est.update(x, xdot, s.updates != self._est_updates, tau, self.model.j1, self.model.coriolis,
-                       (now - t_est) / 1e9 if t_est >= 0 else None, sample_age / 1e9)
-            self._est_prev_ns = now
-            self._est_updates = s.updates
-            x, xdot = est.x, est.xdot
-        self._law_x = x
-        self._law_xdot = xdot
-
-        # ---- state machine
-        self.fault_now = fault
-        self.wait_code = wait_code
-        self.wait_reason = wait_reason
-        # arm (+1) / disarm (-1) from the IMU link (MAVLink COMPONENT_ARM_DISARM from a GCS)
-        req = imu.take_arm_request()
+    def _decide_state(self, now: int, prev: State, feedback_ok: bool) -> State:
+        """State: the arm/disarm command (:class:`drivers.arming.ArmSource`), the arming condition
+        (drivers ready, feedback usable and fresh, no fault or wait reason, IMU age ≤ imu.max_age_ms,
+        accel fresh, the IMU source's own condition) and |accel| into the state machine."""
+        v = self.verdict
+        self.fault_now = v.fault
+        self.wait_code = v.wait_code
+        self.wait_reason = v.wait_reason
+        sm = self.sm
+        req = self.arm_source.take_arm_request()
         if req > 0:
             sm.request_arm()
         elif req < 0:
             sm.request_disarm()
-        # the IMU source's own arming condition (MAVLink: the autopilot is known and its attitude
-        # rate fits imu.max_age_ms)
-        can_arm = (all_ready and not fault and not wait_code and not steer_bad and stale < 0
-                   and age <= self.max_age_ns
-                   and accel_fresh and imu.ready_to_arm)
-        acc_norm = math.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]) if accel_fresh else 0.0
-        state = sm.update(now, fault, reason, acc_norm, accel_fresh, can_arm)
+        iv = self.imu_validity
+        fresh = iv.accel_fresh
+        can_arm = (feedback_ok and not v.fault and not v.wait_code and iv.age_ns <= self.max_age_ns
+                   and fresh and self.imu.ready_to_arm)
+        acc = self.sample.accel_m_s2
+        acc_norm = math.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]) if fresh else 0.0
+        state = sm.update(now, v.fault, v.reason, acc_norm, fresh, can_arm)
         self.state = state
         if state is not prev:
             self._on_transition(prev, state)
+        return state
 
-        # ---- law → body clamp → allocation → limits (torque only when AIRBORNE)
+    def _torque(self, now: int, x: list[float], xdot: list[float]) -> None:
+        """AIRBORNE: law → box → allocation (hub scale s; without the box it leaves yaw alone) →
+        limits → [reconfig: spread torque on the steering joints, after Limits: it keeps every joint
+        within its limit itself]."""
         body = self.body_nm
         act = self.actuator_nm
-        if state is _AIRBORNE:
-            self.law.step(x, xdot, self.ref, self.model, self.law_state, body)
-            clamp_axes(body, self.body_limit_nm)
-            yl = self.yaw_limit_nm
-            if body[2] > yl:
-                body[2] = yl
-            elif body[2] < -yl:
-                body[2] = -yl
-            if self.rate_guard_rad_s is not None:
-                guard_body_rates(body, xdot, self.rate_guard_rad_s)
-            # no box: the allocator's hub scale s (roll/pitch) leaves the yaw torque alone
-            self.sat_scale = self.allocator.allocate(body, act)
-            et = self._est_tau_nm
-            ss = self.sat_scale
-            et[0] = body[0] * ss
-            et[1] = body[1] * ss
-            et[2] = body[2] * ss
-            self.limit_flags = self.limits.apply(act, w)
-            spread = self.spread
-            if spread is not None:   # after Limits: keeps every joint within its limit itself
-                rf = self.ref.x
-                spread.step(now, rf[0] - x[0], rf[1] - x[1], xdot, self._steer_fb, self.model.j1[0],
-                            self.model.j1[1], act)
-            m = self.max_abs_torque_nm
-            for i in range(N_ACTUATORS):
-                a = act[i] if act[i] >= 0.0 else -act[i]
-                if a > m:
-                    m = a
-            self.max_abs_torque_nm = m
-        else:
-            for i in range(3):
-                body[i] = 0.0
-            for i in range(N_ACTUATORS):
-                act[i] = 0.0
-            self.sat_scale = 1.0
-            self.limit_flags = 0
-            et = self._est_tau_nm
-            et[0] = et[1] = et[2] = 0.0
+        self.law.step(x, xdot, self.ref, self.model, self.law_state, body)
+        box_body_torque(body, self.body_limit_nm, self.yaw_limit_nm, self.rate_guard_rad_s, xdot)
+        ss = self.sat_scale = self.allocator.allocate(body, act)
+        self.attitude_est.applied(body, ss)
+        self.limit_flags = self.limits.apply(act, self.wheel_speed_rad_s)
+        spread = self.spread
+        if spread is not None:
+            rf = self.ref.x
+            spread.step(now, rf[0] - x[0], rf[1] - x[1], xdot, self._steer_fb, self.model.j1[0],
+                        self.model.j1[1], act)
+        m = self.max_abs_torque_nm
+        for i in range(N_ACTUATORS):
+            a = act[i] if act[i] >= 0.0 else -act[i]
+            if a > m:
+                m = a
+        self.max_abs_torque_nm = m
 
-        # ---- send (a failure is a fault; zero torque goes out again this cycle)
+    def _zero_torque(self) -> None:
+        """Not AIRBORNE: zero body and actuator torque (and zero applied torque for the estimator)."""
+        body = self.body_nm
+        act = self.actuator_nm
+        for i in range(3):
+            body[i] = 0.0
+        for i in range(N_ACTUATORS):
+            act[i] = 0.0
+        self.sat_scale = 1.0
+        self.limit_flags = 0
+        et = self.attitude_est.tau_nm
+        et[0] = et[1] = et[2] = 0.0
+
+    def _send(self, now: int) -> None:
+        """Send: each driver its axes' torques (mapped by motor name); a failure is a CAN_SEND fault
+        and zero torque goes out again this cycle."""
+        pc = time.perf_counter_ns
+        meter = self.io_meter
+        act = self.actuator_nm
         t_send = pc()
         c_send = meter.capture_ns
         for rt in self._routes:
@@ -614,9 +584,8 @@ class Firmware:
                 rt.driver.send_torques(buf, now)
             except Exception as exc:
                 self._send_failed(now, exc)
-        t_sent = pc()
-        c_sent = meter.capture_ns
-        part[1] = t_sent - t_send - (c_sent - c_send)       # send
+        self.parts.part_ns[1] = pc() - t_send - (meter.capture_ns - c_send)     # send
+        sm = self.sm
         if sm.state is not _FAULT:
             for rt in self._routes:
                 r = rt.driver.fault_reason(now)
@@ -624,11 +593,15 @@ class Firmware:
                     sm.force_fault(now, FaultCode.CAN_SEND, r)
                     self._zero_all(now)
                     break
-        state = self.state = sm.state
+        self.state = sm.state
 
-        # ---- receive feedback for the next cycle (an exception while receiving is garbage, not a
-        # fault: a dead receive path is found by the drivers' heartbeat timeout): each fast bus is
-        # drained once (drivers.can_rx), then every driver polls (its own bus on the generic path)
+    def _receive(self, now: int) -> None:
+        """Receive feedback for the next cycle: each fast bus drained once (drivers.can_rx), then
+        every driver polls (its own bus on the generic path). An exception while receiving is
+        garbage, not a fault: a dead receive path is found by the drivers' heartbeat timeout."""
+        pc = time.perf_counter_ns
+        meter = self.io_meter
+        part = self.parts.part_ns
         nb = self._n_bus
         count = self.parts.count
         for b in range(nb):
@@ -651,20 +624,6 @@ class Firmware:
                 self.receive_errors += 1
             part[5 + b] += pc() - t_b - (meter.capture_ns - c_b)
         count[nb] = self._tx_per_step
-
-        t_rec = pc()
-        c_rec = meter.capture_ns
-        self._record(now)
-        t_end = pc()
-        part[3] = t_end - t_rec - (meter.capture_ns - c_rec)    # telemetry
-        part[2] = meter.capture_ns - c_start                     # capture
-        other = part[0] + part[1] + part[2] + part[3]
-        for b in range(nb):
-            other += part[5 + b]
-        part[4] = t_end - t_start - other                        # compute
-        self.parts.record()
-        self.cycle += 1
-        return state
 
     # ---------------------------------------------------------- helpers ---
     def _on_transition(self, prev: State, state: State) -> None:
@@ -720,8 +679,9 @@ class Firmware:
             rec.fault_code = self.sm.fault_code
             rec.attitude_rad[:] = s.attitude_rad
             rec.rates_rad_s[:] = s.rates_rad_s
-            rec.est_attitude_rad[:] = self._law_x
-            rec.est_rates_rad_s[:] = self._law_xdot
+            est = self.attitude_est
+            rec.est_attitude_rad[:] = est.x
+            rec.est_rates_rad_s[:] = est.xdot
             rec.body_cmd_nm[:] = self.body_nm
             rec.actuator_nm[:] = self.actuator_nm
             rec.steer_rad[:] = self.delta_rad

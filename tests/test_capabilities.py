@@ -3,6 +3,7 @@ loop calls them directly; the "never" time stamp and the actuator layout have on
 
 from __future__ import annotations
 
+from drivers.arming import ArmSource
 from drivers.imu import ImuSample, ImuSource
 from drivers.mavlink_imu import MavlinkImu
 from drivers.timebase import NEVER_NS, NEVER_THRESHOLD_NS
@@ -16,7 +17,7 @@ from tests.test_firmware_fakes import FakeImu, make_rig
 def test_a_plain_imu_source_has_every_optional_capability_with_its_default() -> None:
     imu = FakeImu()                       # implements only open/poll/fault_reason/close
     assert isinstance(imu, ImuSource)
-    assert imu.take_arm_request() == 0
+    assert not isinstance(imu, ArmSource)  # arm commands are not an IMU capability (drivers/arming.py)
     assert imu.ready_to_arm is True
     assert imu.arm_block_text() == "" and imu.fault_detail() == "" and imu.foreign_text() == ""
     assert imu.take_lock_note() == ""
@@ -41,7 +42,8 @@ def test_clock_defaults_real_and_simulated() -> None:
 
 
 class _GcsImu(FakeImu):
-    """Overrides two capabilities: one disarm request, and an arming condition of its own."""
+    """Overrides two capabilities (an arming condition of its own, the fault-detail latch) and
+    carries arm commands (one arm request: an :class:`ArmSource` too)."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -64,6 +66,7 @@ def test_firmware_calls_the_overridden_capabilities(cfg: Config) -> None:
     fw, _imu, _h, _s, clock = make_rig(cfg)
     imu = _GcsImu()
     fw.imu = imu
+    fw.arm_source = imu                   # this link also carries the GCS's arm commands
     for _ in range(5):                    # an arm request from the link, refused by the source
         fw.step()
         clock.advance(fw.period_ns)
