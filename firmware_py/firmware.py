@@ -1,6 +1,7 @@
 """The firmware: one deterministic control cycle (:meth:`Firmware.step`), wired to IMU, drivers, clock.
 
-One cycle at t = clock.now_ns() (docs/design.md §6)::
+One cycle at t = clock.now_ns() (docs/design.md §6), a short sequence of stages (firmware_py/stages.py
+and the small methods below :meth:`Firmware._step`)::
 
     imu.poll → validity (age ≤ imu.max_age_ms, sample age ≤ imu.max_sample_age_ms, imu.fault_reason,
       finite; not armed: a reason to wait for, never a latched fault)
@@ -9,7 +10,8 @@ One cycle at t = clock.now_ns() (docs/design.md §6)::
         velocities — received at most can.feedback_timeout_ms ago) → estimate (x, ẋ from the IMU;
         δ1 = mean(steer1, steer3), δ2 = mean(steer2, steer4) from the steering joints'
         measured positions; AxisModel/Allocator updated in place only when δ moved by
-        more than STEER_EPS_RAD) → state machine
+        more than STEER_EPS_RAD) → state machine (arm / disarm from the ArmSource,
+        drivers/arming.py)
       → law (AIRBORNE only; zero otherwise) → clamp_axes(±body_torque_limit_nm; off with
         control.body_box = false)
       → Allocator → Limits → [control.steering.mode = "reconfig": + yaw-neutral spread
