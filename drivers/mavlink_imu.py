@@ -89,6 +89,12 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from drivers.imu import ImuSample, ImuSource, ImuStats
 from drivers.mavframe import MAVLINK1_STX, MAVLINK2_HEADER_BYTES, MAVLINK2_OVERHEAD_BYTES, MAVLINK2_STX
+from drivers.mavlink_commands import (
+    arm_ack,
+    arm_command,
+    stream_ack,
+    stream_requests,
+)
 from drivers.mavlink_link import (
     BadFrame,
     MavlinkCodec,
@@ -126,8 +132,6 @@ MSG_TIMESYNC = mavlink2.MAVLINK_MSG_ID_TIMESYNC
 # what the firmware decodes; every other message is skipped by its length (mavparse)
 USED_MESSAGES = frozenset((MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_HIGHRES_IMU, MSG_SCALED_IMU,
                            MSG_COMMAND_LONG, MSG_COMMAND_ACK, MSG_HEARTBEAT, MSG_TIMESYNC))
-CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
-CMD_ARM_DISARM = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
 
 G0_M_S2 = 9.80665
 MG_TO_M_S2 = G0_M_S2 * 1e-3
@@ -393,12 +397,8 @@ class MavlinkImu(ImuSource):
 
     def request_streams(self) -> None:
         """Send one SET_MESSAGE_INTERVAL per configured stream (interval µs = 1e6 / rate)."""
-        mav = self.codec.mav
-        for msg_id, rate_hz in self.streams:
-            interval_us = -1.0 if rate_hz <= 0.0 else 1e6 / rate_hz
-            msg = mav.command_long_encode(self.autopilot_system, self.autopilot_component,
-                                          CMD_SET_MESSAGE_INTERVAL, 0, float(msg_id), interval_us,
-                                          0.0, 0.0, 0.0, 0.0, 0.0)
+        for msg in stream_requests(self.codec.mav, self.autopilot_system, self.autopilot_component,
+                                   self.streams):
             self.transport.write(self.codec.encode(msg))
             self.stats.requests_sent += 1
         self._request_tries += 1
@@ -996,37 +996,29 @@ class MavlinkImu(ImuSource):
         return -1
 
     def _on_command(self, msg: Any) -> int:
-        """COMMAND_LONG from a GCS: only ARM_DISARM is handled (acknowledged, left pending)."""
-        if msg.command != CMD_ARM_DISARM:
+        """COMMAND_LONG from a GCS: only ARM_DISARM is handled (acknowledged, left pending;
+        drivers/mavlink_commands.py)."""
+        req = arm_command(msg, self.system_id, self.component_id)
+        if req == 0:
             return 0
-        if msg.target_system not in (0, self.system_id) or msg.target_component not in (0, self.component_id):
-            return 0
-        p1 = msg.param1
-        if p1 == 1.0:
-            self.arm_request = 1
-        elif p1 == 0.0:
-            self.arm_request = -1
-        else:
-            return 0            # not a valid request; a GCS's mistake is no IMU fault
+        self.arm_request = req
         self.stats.arm_commands += 1
-        h = msg._header
-        ack = self.codec.mav.command_ack_encode(CMD_ARM_DISARM, mavlink2.MAV_RESULT_ACCEPTED, 0, 0,
-                                                h.srcSystem, h.srcComponent)
-        self.transport.write(self.codec.encode(ack))
+        self.transport.write(self.codec.encode(arm_ack(self.codec.mav, msg)))
         return 0
 
     def _on_ack(self, msg: Any) -> int:
         self.stats.acks += 1
-        if msg.command == CMD_SET_MESSAGE_INTERVAL:
-            if msg.result == mavlink2.MAV_RESULT_ACCEPTED:
-                self.stats.stream_acks += 1
-            else:
-                self.stats.stream_nacks += 1
+        a = stream_ack(msg)
+        if a > 0:
+            self.stats.stream_acks += 1
+        elif a < 0:
+            self.stats.stream_nacks += 1
         return 0
 
     # ---- faults -----------------------------------------------------------------------------
     def take_arm_request(self) -> int:
-        """The pending GCS arm (+1) / disarm (−1) request, 0 if none; clears it."""
+        """The pending GCS arm (+1) / disarm (−1) request, 0 if none; clears it
+        (:class:`drivers.arming.ArmSource`)."""
         r = self.arm_request
         self.arm_request = 0
         return r
