@@ -60,6 +60,8 @@ from firmware_py.feedback import conditioning_of_spread
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.toml"
 
 LAW_NAMES = ("pd", "fl", "bs", "abs", "mintime", "sbs")
+MOMENTUM_PRIORITIES = ("tilt", "none")
+MINTIME_FEEDBACKS = ("bs", "sbs")   # [control.mintime] feedback: what tracks the time-optimal plan
 ARITHMETICS = ("float", "fixed")
 _T = TypeVar("_T")
 
@@ -198,6 +200,9 @@ class MintimeConfig:
                                        lo_open=True)] = 0.5
     limit_wheel_speed: Annotated[bool, flag("bang-coast-bang so hub wheels stay below "
                                             "wheel_speed_limit_rad_s", default=False)] = False
+    feedback: Annotated[str, text("what tracks the plan: bs = the gains above (abs if adaptive), sbs = "
+                                  "[control.sbs] (+ momentum budget) on the plan", choices=MINTIME_FEEDBACKS,
+                                  default="bs")] = "bs"
 
 
 STEERING_MODES = ("fixed", "reconfig")
@@ -280,6 +285,28 @@ class SmoothGains:
 
 
 @dataclass(frozen=True)
+class MomentumConfig:
+    """[control.momentum]: the wheel-momentum budget of the sbs law (firmware_py/control/momentum.py).
+
+    The measured hub wheel speeds bound the roll/pitch rate the law asks for so no wheel passes
+    ``wheel_speed_fraction`` of ``robot.wheel_speed_limit_rad_s``; ``priority = "tilt"`` gives roll and
+    pitch the momentum first and caps the yaw rate so the gyroscopic torque of the stored wheel
+    momentum stays below ``yaw_gyro_share`` of ``robot.body_torque_limit_nm``; ``"none"``: no yaw cap.
+    """
+
+    __pydantic_config__ = STRICT
+
+    enabled: Annotated[bool, flag("the measured hub wheel speeds bound the rate the law asks for "
+                                  "(false: sbs as before)", default=True)] = True
+    wheel_speed_fraction: Annotated[float, num(0.0, 1.0, "share of robot.wheel_speed_limit_rad_s the rate "
+                                               "command may use", default=1.0, lo_open=True)] = 1.0
+    priority: Annotated[str, text("tilt: roll/pitch get the momentum first, yaw rate capped; none: no yaw "
+                                  "cap", choices=MOMENTUM_PRIORITIES, default="tilt")] = "tilt"
+    yaw_gyro_share: Annotated[float, num(0.0, 1.0, "share of body_torque_limit_nm yawing may cost roll/pitch "
+                                         "(gyroscopic)", default=0.1, lo_open=True)] = 0.1
+
+
+@dataclass(frozen=True)
 class ControlConfig:
     __pydantic_config__ = STRICT
 
@@ -300,6 +327,8 @@ class ControlConfig:
         default_factory=SmoothGains)
     estimator: Annotated[EstimatorConfig, table("attitude/rate Kalman filter")] = field(
         default_factory=EstimatorConfig)
+    momentum: Annotated[MomentumConfig, table("wheel-momentum budget of the sbs law")] = field(
+        default_factory=MomentumConfig)
 
     @property
     def period_s(self) -> float:
@@ -317,11 +346,11 @@ class LoopConfig:
                                   default=())]
     spin_us: Annotated[int, integer(0, 100000, "sleep until this long before the deadline, then spin",
                                     default=200)]
-    # a counter (no memory); 1e6 periods is 17 min at 1 kHz, what an emulated machine may need;
-    # at least this many consecutive late cycles (and at least 2), lasting longer than
-    # imu.max_age_ms, are an OVERRUN fault (Firmware.count_deadline)
-    overrun_fault_count: Annotated[int, integer(1, 1_000_000, ">= this many (min 2) consecutive late "
-                                                "cycles lasting > imu.max_age_ms -> FAULT", default=2)]
+    # a counter (no memory); 1e6 periods is 17 min at 1 kHz, what an emulated machine may need
+    # at least this many consecutive late cycles (and at least 2), lasting longer than imu.max_age_ms,
+    # are an OVERRUN fault (Firmware.count_deadline); a counter, no memory
+    overrun_fault_count: Annotated[int, integer(1, 1_000_000, ">= this many (min 2) consecutive late cycles "
+                                                "lasting > imu.max_age_ms -> FAULT", default=2)]
     # preallocated: each record costs ~1 kB in the loop's ring and the flight recorder's
     telemetry_ring: Annotated[int, integer(16, 65536, "preallocated telemetry records between loop and "
                                            "writer thread", default=8192)]
@@ -329,6 +358,12 @@ class LoopConfig:
                                       default=False)] = False
     imu_trigger_poll_us: Annotated[int, integer(1, 100000, "IMU poll interval where it cannot block",
                                                 default=20)] = 20
+    # SCHED_FIFO priority of the simulated robot (agro hil serve; the real-time rig's plant and IMU
+    # processes): 0 = don't ask; below sched_priority (the firmware preempts its rig); not asked either
+    # when sched_priority = 0. docs/hil-serve.md.
+    sim_sched_priority: Annotated[int, integer(0, 98, "SCHED_FIFO priority of the simulated robot (agro hil "
+                                               "serve, the real-time rig), below sched_priority; 0 = don't "
+                                               "ask", default=70)] = 70
 
 
 @dataclass(frozen=True)
@@ -407,6 +442,15 @@ def _cross_checks(cfg: Config, source: str) -> None:
         raise _fail(source, "imu.seq_gap_fault", f"at most imu.seq_gap_window = {imu.seq_gap_window} "
                     "(more losses than the window holds can never fault)", imu.seq_gap_fault)
     c = cfg.can
+    lp = cfg.loop
+    if 0 < lp.sched_priority <= lp.sim_sched_priority:
+        raise _fail(source, "loop.sim_sched_priority", "an integer below sched_priority = "
+                    f"{lp.sched_priority} (the simulated robot must not preempt the firmware) or 0",
+                    lp.sim_sched_priority)
+    mt = cfg.control.mintime
+    if mt.feedback == "sbs" and mt.adaptive:
+        raise _fail(source, "control.mintime.adaptive", 'false with feedback = "sbs" (sbs has no adaptive '
+                    "estimate)", True)
     # a timeout must cover at least HEARTBEAT_PERIODS_MIN periods: one late or lost heartbeat is not a fault
     min_ms = HEARTBEAT_PERIODS_MIN * 1e3 / c.heartbeat_rate_hz
     if c.heartbeat_timeout_ms < min_ms:

@@ -463,7 +463,7 @@ class Firmware:
         iv.check(v, s, self.imu.fault_reason(), now, active)
         self.imu_age_ns = iv.age_ns
         self.imu_sample_age_ns = iv.sample_age_ns
-        all_ready = check_drivers(v, self.drivers, now, active, self._overrun_burst)
+        all_ready = check_drivers(v, self.drivers, now, active, self._overrun_burst, self.overrun_reason)
         stale = self.stale_axis = self._stale_feedback(now)
         if stale >= 0 and active and not v.fault:
             v.fault, v.reason = FaultCode.FEEDBACK_STALE, self.stale_text()

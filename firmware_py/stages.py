@@ -98,10 +98,11 @@ class ImuValidity:
 
 
 def check_drivers(v: Verdict, drivers: Sequence[MotorDriver], now: int, active: bool,
-                  overrun_burst: bool) -> bool:
+                  overrun_burst: bool, overrun_reason: str = "") -> bool:
     """Validity of the drivers (feedback from the previous cycle's poll): a driver's fault_reason is
     a DRIVER fault in any state; not ready while armed is DRIVER_NOT_READY; an overrun burst is
-    OVERRUN. Returns whether every driver is ready (an arming condition)."""
+    OVERRUN with ``overrun_reason`` (the slowest part, Firmware.count_deadline) or "overrun burst".
+    Returns whether every driver is ready (an arming condition)."""
     all_ready = True
     for d in drivers:
         r = d.fault_reason(now)
@@ -112,12 +113,13 @@ def check_drivers(v: Verdict, drivers: Sequence[MotorDriver], now: int, active: 
     if active and not all_ready:
         v.fault_if(FaultCode.DRIVER_NOT_READY, "driver not ready")
     if overrun_burst:
-        v.fault_if(FaultCode.OVERRUN, "overrun burst")
+        v.fault_if(FaultCode.OVERRUN, overrun_reason or "overrun burst")
     return all_ready
 
 
 class SteeringEstimate:
-    """Estimate from the motor feedback: wheel speeds ω_i = hub velocity, steering angles
+    """Estimate from the motor feedback: wheel speeds ω_i = hub velocity (also into the AxisModel,
+    for the law's momentum budget), steering angles
     δ1 = mean(steer1, steer3), δ2 = mean(steer2, steer4), believed only when the steering check
     passes (firmware_py/feedback.py); the AxisModel and Allocator are re-solved in place when a
     believed δ moved by more than STEER_EPS_RAD. A failing check blocks arming and is
@@ -143,8 +145,9 @@ class SteeringEstimate:
         steering check failed this cycle (non-zero: its finding)."""
         fb = self.fb
         w = self.wheel_speed_rad_s
+        mw = self.model.wheel_speed_rad_s   # the law's momentum budget reads them there
         for i in range(N_HUBS):
-            w[i] = fb[i].vel_rad_s
+            w[i] = mw[i] = fb[i].vel_rad_s
         f1, f2, f3, f4 = self.steer_fb
         sc = self.steer_check
         if f1.pos_rx_ns >= 0 and f3.pos_rx_ns >= 0 and f2.pos_rx_ns >= 0 and f4.pos_rx_ns >= 0:

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from firmware_py.config import Config, load_config
-from hil.lockstep import run_lockstep
+from hil.runners.lockstep import run_lockstep
 from hil.scenario import load_scenario
 
 REPO = Path(__file__).resolve().parent.parent

@@ -1,4 +1,5 @@
-"""The vectorized mintime law (hil/mintime_batch.py) against the scalar firmware law, and in Monte Carlo."""
+"""The vectorized mintime law (hil/campaigns/mintime_batch.py) against the scalar firmware law, and in
+Monte Carlo."""
 
 from __future__ import annotations
 
@@ -11,9 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_py.control.mintime import MintimeState, eval_axis, min_time_s, plan_axis
-from hil.mintime_batch import eval_arrays, plan_arrays
-from hil.montecarlo import BATCH_LAWS, Throws, sample_throws, simulate_batch, success_summary
-from hil.sim import simulate
+from hil.campaigns.batch import BATCH_LAWS, Throws, sample_throws, simulate_batch, success_summary
+from hil.campaigns.mintime_batch import eval_arrays, plan_arrays
+from hil.runners.offline import simulate
 
 
 @settings(max_examples=100, deadline=None)
@@ -51,6 +52,7 @@ def test_batch_law_flies_like_the_scalar_law(cfg: Any) -> None:
         assert np.max(np.abs(b.u_traj_nm[:, j, :] - r.u_nm)) < 1e-3
 
 
+@pytest.mark.slow    # 5 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_monte_carlo_mintime_beats_backstepping(cfg: Any) -> None:
     """The bench's envelope (±45°, ±3 rad/s, inertia ±20 %), 1500 seeded throws: success at landing
     t = 1 s is at least backstepping's, and strictly higher when the robot lands sooner (0.5 s)."""

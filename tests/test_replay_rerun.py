@@ -1,6 +1,6 @@
 """Deterministic re-run (`agro replay DIR --rerun`) of lockstep HIL flights recorded with FlightRecorder.
 
-The flights are flown by hil.lockstep.run_lockstep (the firmware as `agro run` wires it,
+The flights are flown by hil.runners.lockstep.run_lockstep (the firmware as `agro run` wires it,
 on the simulated robot) with our recorder. Same software and config → 0 mismatching
 torque frames. A changed gain → mismatches, and the first one must be at the cycle an
 independent computation predicts: the control law, body clamp, allocator and limits
@@ -44,7 +44,7 @@ def f32(x: float) -> float:
 
 
 def fly(root: Path, cfg: Config, scenario: str, controller: str) -> Path:
-    from hil.lockstep import run_lockstep
+    from hil.runners.lockstep import run_lockstep
     from hil.scenario import load_scenario
 
     made: list[FlightRecorder] = []
@@ -152,6 +152,7 @@ def test_changed_gain_reports_first_divergent_frame_at_the_right_cycle(paper_fli
     assert fm["recorded"] != fm["rerun"] and fm["t_s"] == pytest.approx(fm["t_ns"] * 1e-9 - res.t0_ns * 1e-9)
 
 
+@pytest.mark.slow    # 3 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_rerun_of_a_bus_off_flight_replays_error_frames_and_failed_sends(
         tmp_path: Path, cfg: Config) -> None:
     flight = fly(tmp_path, cfg, "bus-off", "abs")
@@ -170,6 +171,7 @@ def _agro(*args: str) -> subprocess.CompletedProcess[str]:
                           timeout=300, cwd=REPO)
 
 
+@pytest.mark.slow    # 10 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_cli_rerun_json_and_config_file(paper_flight: Path, tmp_path: Path) -> None:
     r = _agro("replay", str(paper_flight), "--rerun", "--json")
     assert r.returncode == 0, r.stderr

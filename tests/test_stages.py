@@ -130,6 +130,12 @@ def test_driver_validity(drivers: list[_Drv], active: bool, burst: bool, expecte
     assert (v.fault, v.reason) == expected
 
 
+def test_the_overrun_fault_names_the_slowest_part() -> None:
+    v = Verdict()
+    check_drivers(v, [_Drv()], NOW, True, True, "overrun burst: ... slowest part send: 900 us")  # type: ignore[list-item]
+    assert (v.fault, v.reason) == (FaultCode.OVERRUN, "overrun burst: ... slowest part send: 900 us")
+
+
 def test_an_earlier_fault_is_kept_by_the_driver_stage() -> None:
     v = Verdict()
     v.fault_if(FaultCode.IMU_STALE, "imu attitude stale")
@@ -166,7 +172,7 @@ def test_steering_estimate_means_the_joints_and_resolves_the_allocator(
     _feed(fb, [r1 + o, r2 - o, r1 - o, r2 + o], w)
     v = Verdict()
     assert est.update(v, active=True) == 0 and v.fault == 0
-    assert est.wheel_speed_rad_s == w
+    assert est.wheel_speed_rad_s == w and est.model.wheel_speed_rad_s == w
     m1, m2 = 0.5 * ((r1 + o) + (r1 - o)), 0.5 * ((r2 - o) + (r2 + o))
     nominal = [math.radians(a) for a in cfg.robot.steer_deg]
     moved = abs(m1 - nominal[0]) > STEER_EPS_RAD or abs(m2 - nominal[1]) > STEER_EPS_RAD

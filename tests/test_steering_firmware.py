@@ -1,5 +1,5 @@
 """Steering reconfiguration in the firmware: firmware_py/steering.SpreadReconfig,
-control.steering / control.body_box, scenarios steering-reconfig(-fixed), hil/reconfig_hil.py."""
+control.steering / control.body_box, scenarios steering-reconfig(-fixed), hil/studies/reconfig_hil.py."""
 
 from __future__ import annotations
 
@@ -24,10 +24,10 @@ from firmware_py.steering import (
     split_spread_torque,
     spread_room_rad,
 )
-from hil.lockstep import HilResult, run_lockstep
-from hil.reconfig_hil import case_scenario
-from hil.robot import RobotFeatures, SimRobot, Throw
+from hil.robot.body import RobotFeatures, SimRobot, Throw
+from hil.runners.lockstep import HilResult, run_lockstep
 from hil.scenario import load_scenario
+from hil.studies.reconfig_hil import case_scenario
 
 T = 1e-3
 
@@ -152,7 +152,7 @@ def _fly(r: SimRobot, act: list[float], n: int) -> None:
 
 
 def test_spread_torque_has_no_net_yaw_reaction_in_the_plant(cfg: Config) -> None:
-    """The plant (hil/robot.py, free modules): τσ on the two pairs with opposite signs changes the
+    """The plant (hil/robot/body.py, free modules): τσ on the two pairs with opposite signs changes the
     spread as J_m σ̈ = 2 τσ and leaves the body's yaw rate exactly as τδ alone leaves it."""
     ts, td, n = 0.5, 0.3, 20
     jm = 0.02
@@ -231,6 +231,7 @@ def test_reconfig_flight_stays_in_joint_limits_slew_and_torque(cfg: Config) -> N
     np.testing.assert_allclose(0.5 * (joints[:, 1] - joints[:, 0]), cmd[:, 2], atol=1e-9)
 
 
+@pytest.mark.slow    # 8 s (measured 2026-12-23, load 3-5): make test-slow / CI
 def test_reconfig_helps_pure_roll_without_the_box(cfg: Config) -> None:
     """Measured (docs/results.md §3.1): 238 → 215 ms at 1° (−9.7 %); asserted with margin: ≥ 5 % faster."""
     fixed = _flight(cfg, (30.0, 0.0, 0.0), "fixed", False).summary()["settle_ms"]["1"]
@@ -239,6 +240,7 @@ def test_reconfig_helps_pure_roll_without_the_box(cfg: Config) -> None:
     assert recon <= 0.95 * fixed
 
 
+@pytest.mark.slow    # four full HIL flights: ~20 s; make test-slow / CI
 def test_reconfig_does_not_help_with_the_box_or_on_a_combined_error(cfg: Config) -> None:
     """With the paper's per-axis box the spread is never moved (gain < hysteresis: same flight within
     1 %); without it, on the combined error (30°, 10°) it is slower (measured 246 → 257 ms, +4.5 %,

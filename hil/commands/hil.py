@@ -4,13 +4,13 @@
     agro hil --list
     agro hil serve --config FILE [--scenario NAME] [--seed N] [--wait S] [--mavlink URL]
                    [--only-nodes NAMES | --skip-nodes NAMES] [--repeat N] [--watchdog-ms MS] [--json]
-                   [--record DIR] [--plot FILE.png]
+                   [--record DIR] [--plot FILE.png] [--sched-priority N]
 
 ``agro hil serve`` is the simulated robot as a real-time service on the config's own CAN buses
-and MAVLink link (:mod:`hil.serve`, docs/hil-serve.md); the real ``agro run`` flies against it.
+and MAVLink link (:mod:`hil.runners.serve`, docs/hil-serve.md); the real ``agro run`` flies against it.
 ``--mode realtime`` is a thin runner over both: inside a private network namespace (udp_multicast on ``lo``)
 it starts ``agro hil serve`` and ``agro run`` as separate processes and reports serve's result
-(:mod:`hil.realtime`); as root ``agro hil`` creates the namespace itself (re-exec under
+(:mod:`hil.runners.realtime`); as root ``agro hil`` creates the namespace itself (re-exec under
 ``unshare -n``), otherwise it refuses. Argument handling and report formatting are here; the
 runner and the service return results.
 """
@@ -115,6 +115,17 @@ _wait_s = _float_in(0.0, 3600.0, "seconds", lo_open=True)
 _watchdog_ms = _float_in(0.0, 3_600_000.0, "milliseconds", note=" (0 = off)")
 
 
+def _sched_priority(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if not 0 <= v <= 98:
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, 98] (0 = no SCHED_FIFO), "
+                                         f"found {text!r}")
+    return v
+
+
 def register_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("serve", help="the simulated robot as a real-time service for the real agro run",
                        description="Serve the simulated robot on the config's own [[can.bus]] URIs (the "
@@ -140,6 +151,9 @@ def register_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     p.add_argument("--watchdog-ms", type=_watchdog_ms, default=100.0, metavar="MS",
                    help="the simulated ODrives' watchdog (axis.config.watchdog_timeout): in closed loop, "
                         "no Set_Input_Torque for MS → WATCHDOG_TIMER_EXPIRED; 0 = off (default 100)")
+    p.add_argument("--sched-priority", type=_sched_priority, default=None, metavar="N",
+                   help="SCHED_FIFO priority of the simulated robot's loop, 0 = none (default: the config's "
+                        "loop.sim_sched_priority, 70); below the firmware's loop.sched_priority")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object (agro hil --json keys + throws)")
     p.add_argument("--record", metavar="DIR", help="write every CAN frame either side sent (candump -l "
@@ -165,8 +179,9 @@ def _override_notes(cfg: Config, sc: Any) -> list[str]:
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    """``agro hil serve``: options → :class:`hil.serve.Server` → summary, exit 0/1 (2 via AgroError)."""
-    from hil.serve import ServeInterruptedError, ServeOptions, Server, combined_summary
+    """``agro hil serve``: options → :class:`hil.runners.serve.Server` → summary, exit 0/1 (2 via
+    AgroError)."""
+    from hil.runners.serve import ServeInterruptedError, ServeOptions, Server, combined_summary
 
     cfg = config_from(args)
     sc = load_scenario(args.scenario, motor_names=tuple(m.name for m in cfg.motors),
@@ -175,7 +190,8 @@ def run_serve(args: argparse.Namespace) -> int:
         check_record_dir(args.record)          # before flying: a verdict must not be lost to a bad DIR
     opts = ServeOptions(seed=args.seed, wait_s=args.wait, mavlink_url=args.mavlink,
                         only_nodes=args.only_nodes, skip_nodes=args.skip_nodes, repeat=args.repeat,
-                        record=bool(args.record), watchdog_ms=args.watchdog_ms)
+                        record=bool(args.record), watchdog_ms=args.watchdog_ms,
+                        sched_priority=args.sched_priority)
 
     def on_flown(n: int) -> None:       # inside serve's loop: one line, nothing computed
         print(f"agro hil serve: throw {n} of {args.repeat} flown", file=sys.stderr, flush=True)
@@ -184,7 +200,11 @@ def run_serve(args: argparse.Namespace) -> int:
         if not args.json:
             print(format_summary(res.summary()), flush=True)
 
-    server = Server(cfg, sc, opts, on_throw=on_throw, on_flown=on_flown)
+    def on_rt(rep: Any) -> None:         # once, before the loop: say what real time is missing
+        if rep.problems:
+            print(f"agro hil serve: {rep.incomplete_text()}", file=sys.stderr, flush=True)
+
+    server = Server(cfg, sc, opts, on_throw=on_throw, on_flown=on_flown, on_rt=on_rt)
     notes = _override_notes(cfg, sc)
     if notes:
         print(f"agro hil serve: note: scenario {sc.name} assumes the firmware runs with "
@@ -212,7 +232,7 @@ def run_serve(args: argparse.Namespace) -> int:
         server.write_record(args.record)
         Path(args.record, "summary.json").write_text(json_text(summary), encoding="utf-8")
     if args.plot and throws:
-        from hil.hil_plots import plot_hil
+        from hil.plots.flight import plot_hil
 
         plot_hil(next((t for t in throws if not t.summary()["passed"]), throws[-1]), args.plot)
     if args.json:
@@ -288,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
         check_record_dir(args.record)
     if args.mode == "realtime":
         return run_realtime_mode(sc, args)
-    from hil.lockstep import run_lockstep
+    from hil.runners.lockstep import run_lockstep
 
     bar: Any = None
     progress = None
@@ -311,7 +331,7 @@ def run(args: argparse.Namespace) -> int:
             bar.close()
     summary = res.summary()
     if args.plot:
-        from hil.hil_plots import plot_hil
+        from hil.plots.flight import plot_hil
 
         plot_hil(res, args.plot)
     if args.json:
@@ -326,9 +346,9 @@ def run(args: argparse.Namespace) -> int:
 
 def run_realtime_mode(sc: Any, args: argparse.Namespace) -> int:
     """``agro hil --mode realtime``: the namespace, then serve + agro run."""
-    from hil.netns import ensure_private_netns
-    from hil.realtime import run_served
-    from hil.serve import ServeArgumentError
+    from hil.runners.netns import ensure_private_netns
+    from hil.runners.realtime import run_served
+    from hil.runners.serve import ServeArgumentError
 
     if args.duration is not None:
         raise ServeArgumentError("--duration: a lockstep option (a served flight lasts the scenario's run)")
@@ -336,6 +356,9 @@ def run_realtime_mode(sc: Any, args: argparse.Namespace) -> int:
     res = run_served(args.config, sc, controller=args.controller, seed=args.seed,
                      arithmetic=getattr(args, "arithmetic", None), record_dir=args.record, plot=args.plot)
     summary = res.summary
+    rt_missing = (summary.get("serve_rt") or {}).get("problems")
+    if rt_missing:                            # serve said it on its stderr, which the runner keeps
+        print(f"agro hil: the simulated robot ran without: {'; '.join(rt_missing)}", file=sys.stderr)
     if args.json:
         print_json(summary)
     else:
