@@ -6,6 +6,7 @@ python-can would put on the wire. Pure functions here; real sockets in tests/tes
 
 from __future__ import annotations
 
+import math
 import socket
 import struct
 from typing import Any
@@ -16,7 +17,7 @@ import pytest
 from can.interfaces.socketcan import constants as sc_const
 from can.interfaces.socketcan.socketcan import build_can_frame, capture_message
 from can.interfaces.udp_multicast.utils import pack_message, unpack_message
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from drivers.can_rx import (
@@ -94,9 +95,19 @@ def test_socketcan_parser_handles_each_flag() -> None:
 # --------------------------------------------------------------- udp_multicast ---
 def _python_can_udp(datagram: bytes) -> tuple[Any, ...] | None:
     try:
-        return message_tuple(unpack_message(datagram, replace={"timestamp": 1.5}, check=True))
+        return _nan_free(message_tuple(unpack_message(datagram, replace={"timestamp": 1.5}, check=True)))
     except Exception:
         return None
+
+
+def _nan_free(v: Any) -> Any:
+    """``v`` with every NaN replaced by the string 'nan': NaN != NaN, but two decoders that both
+    return NaN for a field agree."""
+    if isinstance(v, float) and math.isnan(v):
+        return "nan"
+    if isinstance(v, tuple | list):
+        return type(v)(_nan_free(x) for x in v)
+    return v
 
 
 def _fast_udp(datagram: bytes, accept: list[int] | None = None) -> tuple[Any, ...] | str | None:
@@ -109,7 +120,7 @@ def _fast_udp(datagram: bytes, accept: list[int] | None = None) -> tuple[Any, ..
                         slot_views(store, 0, FD_MAX_LEN), accept)
     except ProtocolError:
         return None
-    return out.as_tuple() if ok else "dropped"
+    return _nan_free(out.as_tuple()) if ok else "dropped"
 
 
 _messages = st.builds(
@@ -138,6 +149,7 @@ _values = st.one_of(st.none(), st.booleans(), st.integers(-3, 0x1_0000_0000), st
                                                "is_remote_frame", "is_error_frame", "channel", "dlc", "data",
                                                "is_fd", "is_rx", "bitrate_switch", "error_state_indicator",
                                                "check", "bogus"]), _values, max_size=14))
+@example(fields={"arbitration_id": float("nan"), "timestamp": float("nan")})   # NaN == NaN here
 def test_udp_decode_of_foreign_maps_is_python_cans(fields: dict[str, Any]) -> None:
     """Maps another sender could put on the group (wrong types, missing or unknown keys)."""
     datagram = msgpack.packb(fields, use_bin_type=True)
