@@ -5,7 +5,6 @@ with its own exit code when it never armed."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import replace
 
 import pytest
@@ -19,20 +18,12 @@ from firmware_py.state_machine import State
 from hil.robot.imu_sim import ImuFault, ImuFaultKind, ImuSimConfig, ImuSimulator
 from hil.runners.lockstep import run_lockstep
 from hil.scenario import load_scenario
-from tests.test_firmware_real import _RIGS, Rig
+from tests.test_firmware_real import Rig, _close_rigs  # noqa: F401  (the fixture closes the rigs)
 
 MS = 1_000_000
 ATT, RATES, SF = (0.1, -0.1, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, -9.81)
 
 
-@pytest.fixture(autouse=True)
-def _close_rigs() -> Iterator[None]:
-    yield
-    while _RIGS:
-        r = _RIGS.pop()
-        r.fw.shutdown()
-        for sim in r.sims.values():
-            sim.bus.shutdown()
 
 
 def _pair(cfg: Config, sim_cfg: ImuSimConfig, datagrams: bool = True) -> tuple[MavlinkImu, ImuSimulator]:

@@ -35,7 +35,7 @@ from typing import Any
 from firmware_py.commands.common import add_config_arg, config_from, print_json
 from firmware_py.config import Config
 from firmware_py.errors import AgroError
-from hil.bench.common import Json
+from hil.bench.common import Json, run_json_child
 
 IO_RUN_S = 3.0
 IO_RUNS = 10
@@ -174,8 +174,6 @@ def io_child(cfg: Config, duration_s: float, runs: int, generic_runs: int = 1) -
 
 
 def _run_child(cfg_path: str | None, kind: str, duration_s: float, runs: int) -> tuple[Json | None, str]:
-    import json
-    import subprocess
 
     from hil.runners.netns import ENV_MARK, can_create
 
@@ -189,18 +187,7 @@ def _run_child(cfg_path: str | None, kind: str, duration_s: float, runs: int) ->
             return None, why
         env[ENV_MARK] = "1"
         cmd = ["unshare", "-n", "--", *cmd]
-    try:
-        p = subprocess.run(cmd, capture_output=True, text=True, env=env,
-                           timeout=(runs + 1) * (duration_s + 70.0), check=False)
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return None, f"io benchmark child: {exc}"
-    if p.returncode != 0:
-        tail = (p.stderr.strip().splitlines() or [f"exit status {p.returncode}"])[-1]
-        return None, f"io benchmark child failed: {tail}"
-    try:
-        return json.loads(p.stdout), ""
-    except ValueError:
-        return None, "io benchmark child printed no JSON"
+    return run_json_child(cmd, env, (runs + 1) * (duration_s + 70.0), "io benchmark child")
 
 
 def _worst(runs: Sequence[Json], key: str) -> float:

@@ -32,7 +32,7 @@ from firmware_py.clock import Clock
 from firmware_py.commands.common import add_config_arg, config_from, print_json
 from firmware_py.config import Config
 from firmware_py.errors import AgroError
-from hil.bench.common import Json, percentiles_us
+from hil.bench.common import Json, percentiles_us, run_json_child
 
 IMU_TO_CAN_DEFINITION = (
     "sample instant (the IMU simulator's time stamp t_k: it samples and sends at t_k on the shared "
@@ -351,8 +351,6 @@ def loop_realtime_child(cfg: Config, duration_s: float, controller: str = "bs") 
 
 def loop_realtime(cfg_path: str | None, duration_s: float) -> tuple[Json | None, str]:
     """Run :func:`loop_realtime_child` under ``unshare -n`` (root only); (result, '') or (None, why not)."""
-    import json
-    import subprocess
 
     from hil.runners.netns import ENV_MARK, can_create
 
@@ -365,18 +363,7 @@ def loop_realtime(cfg_path: str | None, duration_s: float) -> tuple[Json | None,
            str(duration_s)]
     if cfg_path:
         cmd += ["--config", cfg_path]
-    try:
-        p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=duration_s + 120.0,
-                           check=False)
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return None, f"real-time HIL child: {exc}"
-    if p.returncode != 0:
-        tail = (p.stderr.strip().splitlines() or [f"exit status {p.returncode}"])[-1]
-        return None, f"real-time HIL child failed: {tail}"
-    try:
-        return json.loads(p.stdout), ""
-    except ValueError:
-        return None, "real-time HIL child printed no JSON"
+    return run_json_child(cmd, env, duration_s + 120.0, "real-time HIL child")
 
 
 def loop_clock_only(cfg: Config, duration_s: float) -> Json:
