@@ -27,8 +27,19 @@ REPO = Path(__file__).resolve().parent.parent
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    cfg = load_config(REPO / "config" / "agro.toml")   # the shipped law: a re-run without meta.json flies it
-    return fly(tmp_path_factory.mktemp("flights"), cfg, "paper", cfg.control.law)
+    # the shipped config and law, in a scenario without [firmware] overrides: a re-run without meta.json
+    # (the current config) then flies what flew (paper's "no wheel-speed limit" override would be lost
+    # with meta.json, and the wheel-momentum budget makes that a different flight)
+    cfg = load_config(REPO / "config" / "agro.toml")
+    return fly(tmp_path_factory.mktemp("flights"), cfg, "paper-realistic", cfg.control.law)
+
+
+@pytest.fixture(scope="module")
+def undamaged_lines(recorded: Path) -> int:
+    """Lines of the recorded flight's CSV timeline, undamaged: what a damaged copy must still decode."""
+    rc, out, _err = agro("replay", str(recorded), "--format", "csv")
+    assert rc == 0
+    return len(out.splitlines())
 
 
 @pytest.fixture()
@@ -68,7 +79,8 @@ def test_one_late_can_line_is_dropped_with_file_and_line(copy_of: Callable[[], P
 @pytest.mark.slow    # 17 s, 8 cases (measured 2026-12-23, load 3-5): make test-slow / CI
 @pytest.mark.parametrize("damage", ["missing", "empty", "truncated", "not_json", "latin1", "list",
                                     "wrong_shape", "zero_offset"])
-def test_broken_meta_json_is_a_warning_and_the_rest_decodes(copy_of: Callable[[], Path], damage: str) -> None:
+def test_broken_meta_json_is_a_warning_and_the_rest_decodes(copy_of: Callable[[], Path], damage: str,
+                                                            undamaged_lines: int) -> None:
     d = copy_of()
     meta = d / "meta.json"
     raw = meta.read_bytes()
@@ -93,7 +105,7 @@ def test_broken_meta_json_is_a_warning_and_the_rest_decodes(copy_of: Callable[[]
     rc, out, err = agro("replay", str(d), "--format", "csv")
     assert rc == 0 and "Traceback" not in err
     assert "meta.json" in err or "can.log" in err
-    assert len(out.splitlines()) > 10000           # everything still decoded
+    assert len(out.splitlines()) >= undamaged_lines > 5000       # everything still decoded
     rc, n, err = mismatches(d)
     assert rc in (0, 1) and n < 200, err           # bounded, comparable (with the current config)
 
