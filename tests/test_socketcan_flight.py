@@ -81,6 +81,9 @@ def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
       most of a vCPU (the firmware's sockets lost ~19 000 frames per bus);
     - ``can.heartbeat_timeout_ms`` 50 → 5000: feedback frames arrive in bursts, seconds apart at worst;
     - ``imu.max_age_ms`` 5 → 200: an IMU sample is "old" after a scheduling hiccup, not a fault;
+    - ``imu.max_sample_age_ms`` 40 → 200: the same for the sample's own age (autopilot clock via
+      TIMESYNC): under emulation a sample reached the firmware 96 ms after it was taken, while ARMED
+      and before the release, and faulted "imu sample too old" with the stock 40 ms;
     - ``imu.seq_gap_fault`` 20 → 1000: the IMU's stop is a hole of ``max_age_ms`` in a 200 msg/s
       stream (40 messages at 200 ms); when the autopilot's 1 Hz HEARTBEAT lands in that hole its
       sequence jump is a loss burst over 20, and the firmware reported IMU_INVALID (seq gap) before
@@ -94,6 +97,7 @@ def slow_machine_config(raw: dict[str, Any]) -> dict[str, Any]:
         bus["uri"] = f"socketcan:v{bus['name']}"
     out["can"]["heartbeat_timeout_ms"] = 5000.0
     out["imu"]["max_age_ms"] = 200.0
+    out["imu"]["max_sample_age_ms"] = 200.0
     out["loop"]["overrun_fault_count"] = 100000
     out["loop"]["sched_priority"] = 0
     out["loop"]["cpu_affinity"] = []
@@ -115,7 +119,7 @@ def test_slow_machine_config_keeps_motors_mapped(raw_cfg: dict[str, Any]) -> Non
     assert slow["can"]["heartbeat_timeout_ms"] > raw_cfg["can"]["heartbeat_timeout_ms"]
     assert raw_cfg["can"]["bus"][0]["uri"] == "socketcan:can0"      # the input is not modified
     cfg = parse_config(slow, "slow")                                  # the loosened values validate
-    assert cfg.can.heartbeat_timeout_ms == 5000.0 and cfg.imu.max_age_ms == 200.0
+    assert cfg.can.heartbeat_timeout_ms == 5000.0 and cfg.imu.max_age_ms == 200.0 == cfg.imu.max_sample_age_ms
     assert cfg.control.rate_hz == 100.0 == cfg.imu.attitude_rate_hz == cfg.imu.accel_rate_hz
     assert cfg.can.feedback_rate_hz == 20.0 == cfg.can.heartbeat_rate_hz
     assert cfg.imu.seq_gap_fault == 1000
