@@ -54,6 +54,7 @@ def test_a_row_is_the_realistic_monte_carlo_throw(cfg: Config) -> None:
     assert row["sim_s"] > row["time_to_impact_s"] and row["cpu_s"] > 0
 
 
+@pytest.mark.slow    # 2-10 s (CI rehearsal 2026-12-23): make test-slow / CI runs it
 def test_resume_flies_only_the_missing_throws_and_cuts_a_partial_line(cfg: Config, tmp_path: Path) -> None:
     spec = CampaignSpec(throws=3, seed=1)
     first = run_campaign(cfg, spec, tmp_path)
@@ -77,6 +78,7 @@ def test_resume_flies_only_the_missing_throws_and_cuts_a_partial_line(cfg: Confi
     assert summary["throws_done"] == 4 and summary["success"] == sum(r["success"] for r in again)
 
 
+@pytest.mark.slow    # 2-10 s (CI rehearsal 2026-12-23): make test-slow / CI runs it
 def test_pool_rows_equal_in_process_rows(cfg: Config, tmp_path: Path) -> None:
     spec = CampaignSpec(throws=3, seed=9)
     run_campaign(cfg, spec, tmp_path / "one", workers=1)
@@ -139,6 +141,7 @@ def _alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
+@pytest.mark.slow    # 2-10 s (CI rehearsal 2026-12-23): make test-slow / CI runs it
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_ctrl_c_stops_cleanly_without_orphan_workers(tmp_path: Path, sig: signal.Signals) -> None:
     out = tmp_path / "c"
@@ -262,6 +265,7 @@ def test_oracle_says_infeasible_and_the_firmware_agrees(cfg: Config) -> None:
     assert row["success"] is False
 
 
+@pytest.mark.slow    # 2-10 s (CI rehearsal 2026-12-23): make test-slow / CI runs it
 def test_a_landed_throw_is_never_marked_infeasible(cfg: Config) -> None:
     """Property over campaign rows: every throw the firmware landed is feasible (upright oracle).
     The sample mixes the realistic draw with throws near the wheel-momentum limit."""

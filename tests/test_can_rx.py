@@ -144,6 +144,7 @@ _values = st.one_of(st.none(), st.booleans(), st.integers(-3, 0x1_0000_0000), st
                     st.binary(max_size=10), st.text(max_size=3), st.lists(st.integers(0, 255), max_size=3))
 
 
+@pytest.mark.slow    # 2-10 s (CI rehearsal 2026-12-23): make test-slow / CI runs it
 @settings(max_examples=800, deadline=None)
 @given(fields=st.dictionaries(st.sampled_from(["timestamp", "arbitration_id", "is_extended_id",
                                                "is_remote_frame", "is_error_frame", "channel", "dlc", "data",

@@ -125,6 +125,7 @@ def test_bad_steering_angles_refuse_to_arm_with_a_message(cfg: Config, p: list[f
     assert fw.allocator.delta_rad == pytest.approx(tuple(math.radians(v) for v in cfg.robot.steer_deg))
 
 
+@pytest.mark.slow    # 2-10 s (CI rehearsal 2026-12-23): make test-slow / CI runs it
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(_bad_sets)
 def test_bad_steering_angles_in_flight_fault_to_zero_torque(cfg: Config, p: list[float]) -> None:

@@ -260,6 +260,7 @@ def test_mit_replies_that_stop_fault_one_period_after_the_feedback_deadline(mit_
 _fresh = st.tuples(st.booleans(), st.sampled_from(["fresh", "edge", "stale", "never", "nan", "inf"]))
 
 
+@pytest.mark.slow    # 2-10 s (CI rehearsal 2026-12-23): make test-slow / CI runs it
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(pattern=st.lists(st.lists(_fresh, min_size=N_ACTUATORS, max_size=N_ACTUATORS), min_size=1, max_size=6),
        spread=st.booleans())

@@ -50,6 +50,7 @@ def test_settle_times_match_float(cfg: Config, name: str, disturbance: str) -> N
         assert float(np.max(np.abs(res_fixed.l_hat_rad_s2 - res_float.l_hat_rad_s2))) < 0.01
 
 
+@pytest.mark.slow    # 2-10 s (CI rehearsal 2026-12-23): make test-slow / CI runs it
 def test_cli_arithmetic_flag() -> None:
     def sim(*extra: str) -> dict[str, object]:
         p = subprocess.run([sys.executable, "-m", "firmware_py.cli", "sim", "--controller", "abs",

@@ -10,6 +10,7 @@ import struct
 import time
 from typing import Any
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink import mavutil
@@ -221,6 +222,7 @@ def _shipped_imu() -> ImuConfig:
     return load_config(REPO / "config" / "agro.toml").imu
 
 
+@pytest.mark.slow    # 2-10 s (CI rehearsal 2026-12-23): make test-slow / CI runs it
 @given(_deliveries())
 @settings(max_examples=150, deadline=None)
 def test_loss_equals_sequence_numbers_never_delivered(case: tuple[list[int], int]) -> None:

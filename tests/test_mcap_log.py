@@ -146,6 +146,7 @@ def test_state_channel_follows_the_telemetry(mcap_file: Path) -> None:
     assert states == changes and "AIRBORNE" in states
 
 
+@pytest.mark.slow    # 2-10 s (CI rehearsal 2026-12-23): make test-slow / CI runs it
 def test_mit_frames_are_decoded(tmp_path: Path) -> None:
     """CubeMars AK frames: each MIT command's torque = its 12-bit field scaled to ±t_max (the
     reference packing, computed here from the raw bytes), and the replies have their own channel."""
@@ -170,6 +171,7 @@ def test_mit_frames_are_decoded(tmp_path: Path) -> None:
         assert max(abs(x) for x in expected) > 0.5
 
 
+@pytest.mark.slow    # 2-10 s (CI rehearsal 2026-12-23): make test-slow / CI runs it
 def test_a_foreign_asc_log_converts(flight: Path, tmp_path: Path) -> None:
     """A CAN log another tool wrote (Vector ASC, numeric channels) with --bus-map."""
     asc = tmp_path / "foreign.asc"
@@ -195,6 +197,7 @@ def test_unwritable_output_is_one_line(flight: Path, tmp_path: Path,
     assert rc == 2 and len(err) == 1 and "--mcap" in err[0] and "x.mcap" in err[0], err
 
 
+@pytest.mark.slow    # 2-10 s (CI rehearsal 2026-12-23): make test-slow / CI runs it
 def test_agro_run_log_format_mcap_writes_flight_mcap(tmp_path: Path) -> None:
     cfg_path = virtual_config(tmp_path, f"mcap{os.getpid()}")
     p = subprocess.run([sys.executable, "-m", "firmware_py.cli", "run", "--config", str(cfg_path),
