@@ -573,21 +573,31 @@ class MavlinkImu(ImuSource):
             self.tap(now_ns, raw)
         st = self.stats
         st.unknown += 1
+        lost = self._sequence(src, seq, now_ns)
+        if lost < 0:
+            return
+        st.seq_lost += lost
+        self._window.push(lost, 0, 0, 0)
+
+    def _sequence(self, src: int, seq: int, now_ns: int) -> int:
+        """Messages lost before this autopilot frame (>= 0), or -1 for a duplicate or late frame,
+        which is counted here and dropped by the caller. A late frame had been counted lost when the
+        sequence jumped over it: that loss is taken back, in the stats and in the fault window."""
         slot = self._seq_slot[src]
         if slot < 0:
             slot = self._slot(src)
         lost = self._seq.classify(slot, seq, now_ns)
-        if lost < 0:
-            if lost == DUPLICATE:
-                st.duplicates += 1
-                return
+        if lost >= 0:
+            return lost
+        st = self.stats
+        if lost == DUPLICATE:
+            st.duplicates += 1
+        else:
             st.late += 1
             if lost == LATE:
                 st.seq_lost -= 1
                 self._window.push(-1, 0, 0, 0)
-            return
-        st.seq_lost += lost
-        self._window.push(lost, 0, 0, 0)
+        return -1
 
     def _startup_drain(self) -> None:
         """The first poll after open: take what the link buffered before we listened (a serial port's
@@ -728,18 +738,8 @@ class MavlinkImu(ImuSource):
                     self._count_foreign(src)
                 return 0
         # from the autopilot: sequence tracking (duplicates and late frames are dropped)
-        slot = self._seq_slot[src]
-        if slot < 0:
-            slot = self._slot(src)
-        lost = self._seq.classify(slot, seq, now_ns)
+        lost = self._sequence(src, seq, now_ns)
         if lost < 0:
-            if lost == DUPLICATE:
-                st.duplicates += 1
-                return 0
-            st.late += 1
-            if lost == LATE:
-                st.seq_lost -= 1        # it had been counted lost when the sequence jumped over it
-                win.push(-1, 0, 0, 0)
             return 0
         st.seq_lost += lost
         if mid == MSG_ATTITUDE:
