@@ -27,7 +27,6 @@ import os
 import shutil
 import sys
 import tempfile
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any
@@ -35,7 +34,7 @@ from typing import Any
 from firmware_py.commands.common import add_config_arg, config_from, print_json
 from firmware_py.config import Config
 from firmware_py.errors import AgroError
-from hil.bench.common import Json, run_json_child
+from hil.bench.common import Json, run_json_child, run_rig
 
 IO_RUN_S = 3.0
 IO_RUNS = 10
@@ -129,28 +128,12 @@ def _firmware_main(cfg: Config, controller: str, t_start_ns: int, duration_s: fl
 
 def one_run(cfg: Config, duration_s: float, fast_rx: bool, controller: str = "bs") -> Json:
     """Firmware + plant + IMU processes for ``duration_s`` (inside the namespace for udp_multicast)."""
-    import multiprocessing as mp
-
-    from hil.runners.procs import IMU_PORT, TRUTH_FIELDS, imu_main, plant_main
-    from hil.runners.realtime import run_children
-
     fw_cfg, sc = io_config(cfg, duration_s)
-    ctx = mp.get_context("fork")
-    truth = ctx.Array("d", TRUTH_FIELDS)
-    barrier = ctx.Barrier(3)
-    done = ctx.Event()
-    out: Any = ctx.Queue()
-    t_start = time.monotonic_ns() + 1_000_000_000
     load = os.getloadavg()[0]
-    procs = [
-        ctx.Process(target=plant_main, name="agro-bench-io-plant",
-                    args=(fw_cfg, sc, t_start, duration_s, 0, truth, barrier, done, out)),
-        ctx.Process(target=imu_main, name="agro-bench-io-imu",
-                    args=(fw_cfg, sc, t_start, duration_s, 0, truth, IMU_PORT, barrier, done, out)),
-        ctx.Process(target=_firmware_main, name="agro-bench-io-firmware",
-                    args=(fw_cfg, controller, t_start, duration_s, fast_rx, barrier, done, out)),
-    ]
-    results = run_children(procs, out, duration_s + 61.0, "io benchmark")
+    results = run_rig(fw_cfg, sc, duration_s, _firmware_main,
+                      lambda t0, barrier, done, out: (fw_cfg, controller, t0, duration_s, fast_rx, barrier,
+                                                      done, out),
+                      "agro-bench-io", "io benchmark")
     fw = dict(results["firmware"])
     fw["loadavg_1min"] = round(load, 2)
     fw["plant_late_ticks"] = results["plant"].get("late_ticks")

@@ -32,7 +32,7 @@ from firmware_py.clock import Clock
 from firmware_py.commands.common import add_config_arg, config_from, print_json
 from firmware_py.config import Config
 from firmware_py.errors import AgroError
-from hil.bench.common import Json, percentiles_us, run_json_child
+from hil.bench.common import Json, percentiles_us, run_json_child, run_rig
 
 IMU_TO_CAN_DEFINITION = (
     "sample instant (the IMU simulator's time stamp t_k: it samples and sends at t_k on the shared "
@@ -303,32 +303,17 @@ def loop_realtime_child(cfg: Config, duration_s: float, controller: str = "bs") 
     """Inside the private namespace: plant + ODrives (hil.runners.procs.plant_main), IMU
     (hil.runners.procs.imu_main) and the probed firmware as three processes meeting at a common
     CLOCK_MONOTONIC origin."""
-    import multiprocessing as mp
-
     from hil.runners.netns import in_private_netns, setup_loopback
-    from hil.runners.procs import IMU_PORT, TRUTH_FIELDS, imu_main, plant_main, realtime_config
-    from hil.runners.realtime import run_children
+    from hil.runners.procs import IMU_PORT, realtime_config
 
     if not in_private_netns():
         raise AgroError("the real-time loop benchmark must run inside the private network namespace")
     setup_loopback()
     fw_cfg, sc = long_flight(cfg, duration_s)
     fw_cfg = realtime_config(fw_cfg, IMU_PORT)
-    ctx = mp.get_context("fork")
-    truth = ctx.Array("d", TRUTH_FIELDS)
-    barrier = ctx.Barrier(3)
-    done = ctx.Event()
-    out: Any = ctx.Queue()
-    t_start = time.monotonic_ns() + 1_000_000_000
-    procs = [
-        ctx.Process(target=plant_main, name="agro-bench-plant",
-                    args=(fw_cfg, sc, t_start, duration_s, 0, truth, barrier, done, out)),
-        ctx.Process(target=imu_main, name="agro-bench-imu",
-                    args=(fw_cfg, sc, t_start, duration_s, 0, truth, IMU_PORT, barrier, done, out)),
-        ctx.Process(target=_probed_firmware_main, name="agro-bench-firmware",
-                    args=(fw_cfg, controller, t_start, duration_s, barrier, done, out)),
-    ]
-    results = run_children(procs, out, duration_s + 61.0, "real-time loop benchmark")
+    results = run_rig(fw_cfg, sc, duration_s, _probed_firmware_main,
+                      lambda t0, barrier, done, out: (fw_cfg, controller, t0, duration_s, barrier, done, out),
+                      "agro-bench", "real-time loop benchmark")
     fw = results["firmware"]
     return {
         "loop_setup": "real-time HIL: firmware, plant + simulated ODrives, and IMU simulator as three "
