@@ -30,7 +30,7 @@ from collections.abc import MutableSequence
 
 from firmware_py.config import MomentumConfig, RobotParams
 from firmware_py.control.momentum import RATIO_MAX, REST_FILTER_SHIFT, momentum_matrix
-from firmware_py.fixedpoint import INT32_MAX, INT32_MIN, add_sat, mul_q, sat32, sub_sat, to_q
+from firmware_py.fixedpoint import INT32_MAX, INT32_MIN, sat32, to_q
 from firmware_py.model import AxisModel
 
 WHEEL_Q = 15
@@ -48,6 +48,14 @@ _SH_MZ = M_Q + _RATE_Q - WHEEL_Q            # M · rate → wheel speed
 _SH_MG = M_Q + _ACCEL_Q - WHEEL_RATE_Q      # M · accel → wheel acceleration
 _SH_IZ = MINV_Q + WHEEL_Q - _RATE_Q         # M⁻¹ · z → rate
 _SH_IG = MINV_Q + WHEEL_RATE_Q - _ACCEL_Q   # M⁻¹ · z' → accel
+# the rounding half of each shift of the step
+_H_MZ = 1 << (_SH_MZ - 1)
+_H_MG = 1 << (_SH_MG - 1)
+_H_IZ = 1 << (_SH_IZ - 1)
+_H_IG = 1 << (_SH_IG - 1)
+_H_LAMBDA = 1 << (LAMBDA_Q - 1)
+_H_RATIO = 1 << (RATIO_Q - 1)
+_H_REST = 1 << (REST_FILTER_SHIFT - 1)
 
 
 def _ratio(num: int, den: int) -> int:
@@ -103,36 +111,83 @@ class FixedMomentumBudget:
               sig: MutableSequence[int], dsig: MutableSequence[int]) -> int:
         """As the float ``apply``: M, M⁻¹ in ``mq``, the filtered speeds at rest ``rest`` (Q15,
         REST_UNSET before the first step; advanced here), Ω (Q23), wheel speeds ``w`` (Q15), ẋ_d (Q23),
-        ẍ_d (Q12); σ (Q23) and σ' ė1 (Q12) clipped in place; returns the same flag bits."""
-        m = mq
-        if m[4] == 0 and m[5] == 0:
+        ẍ_d (Q12); σ (Q23) and σ' ė1 (Q12) clipped in place; returns the same flag bits.
+
+        Straight-line integers: each saturating add / sub / mul_q of the equations written out (the
+        same rounding, the same sat32 on the same results: bit-identical to composing the helpers of
+        firmware_py.fixedpoint, without the ~50 calls a step that cost most of its time in CPython).
+        """
+        m0, m1, m2, m3, n00, n01, n10, n11 = mq
+        if n00 == 0 and n01 == 0:
             return 0
+        lo, hi = INT32_MIN, INT32_MAX
         lim = self.lim_q
-        r1 = mul_q(m[0], wx, _SH_MZ) + mul_q(m[1], wy, _SH_MZ)
-        r2 = mul_q(m[2], wx, _SH_MZ) + mul_q(m[3], wy, _SH_MZ)
-        c1a, c1b = sub_sat(w[0], r1), sub_sat(-w[2], r1)
-        c2a, c2b = sub_sat(w[1], r2), sub_sat(-w[3], r2)
+        # r = M Ω (two mul_q each, their sum unsaturated), c = ±ω − r: the wheel speeds at rest
+        v = (m0 * wx + _H_MZ) >> _SH_MZ
+        if not lo <= v <= hi:
+            v = sat32(v)
+        r1 = (m1 * wy + _H_MZ) >> _SH_MZ
+        if not lo <= r1 <= hi:
+            r1 = sat32(r1)
+        r1 += v
+        v = (m2 * wx + _H_MZ) >> _SH_MZ
+        if not lo <= v <= hi:
+            v = sat32(v)
+        r2 = (m3 * wy + _H_MZ) >> _SH_MZ
+        if not lo <= r2 <= hi:
+            r2 = sat32(r2)
+        r2 += v
+        c1a = w[0] - r1
+        if not lo <= c1a <= hi:
+            c1a = sat32(c1a)
+        c1b = -w[2] - r1
+        if not lo <= c1b <= hi:
+            c1b = sat32(c1b)
+        c2a = w[1] - r2
+        if not lo <= c2a <= hi:
+            c2a = sat32(c2a)
+        c2b = -w[3] - r2
+        if not lo <= c2b <= hi:
+            c2b = sat32(c2b)
         if rest[0] == REST_UNSET:
             rest[0], rest[1], rest[2], rest[3] = c1a, c1b, c2a, c2b
         else:   # r += (c − r) · 2⁻ⁿ, rounded (the float filter's REST_FILTER = 2⁻ⁿ)
-            h = 1 << (REST_FILTER_SHIFT - 1)
-            rest[0] += (c1a - rest[0] + h) >> REST_FILTER_SHIFT
-            rest[1] += (c1b - rest[1] + h) >> REST_FILTER_SHIFT
-            rest[2] += (c2a - rest[2] + h) >> REST_FILTER_SHIFT
-            rest[3] += (c2b - rest[3] + h) >> REST_FILTER_SHIFT
-        c1a, c1b, c2a, c2b = rest[0], rest[1], rest[2], rest[3]
+            c1a = rest[0] + ((c1a - rest[0] + _H_REST) >> REST_FILTER_SHIFT)
+            c1b = rest[1] + ((c1b - rest[1] + _H_REST) >> REST_FILTER_SHIFT)
+            c2a = rest[2] + ((c2a - rest[2] + _H_REST) >> REST_FILTER_SHIFT)
+            c2b = rest[3] + ((c2b - rest[3] + _H_REST) >> REST_FILTER_SHIFT)
+            rest[0], rest[1], rest[2], rest[3] = c1a, c1b, c2a, c2b
         lo1, hi1 = -lim - (c1a if c1a < c1b else c1b), lim - (c1a if c1a > c1b else c1b)
         lo2, hi2 = -lim - (c2a if c2a < c2b else c2b), lim - (c2a if c2a > c2b else c2b)
         if lo1 > hi1:
             lo1 = hi1 = (lo1 + hi1) >> 1
         if lo2 > hi2:
             lo2 = hi2 = (lo2 + hi2) >> 1
-        vx, vy = add_sat(rv[0], sig[0]), add_sat(rv[1], sig[1])
-        ax, ay = add_sat(ra[0], dsig[0]), add_sat(ra[1], dsig[1])
-        z1 = sat32((m[0] * vx + m[1] * vy + (1 << (_SH_MZ - 1))) >> _SH_MZ)
-        z2 = sat32((m[2] * vx + m[3] * vy + (1 << (_SH_MZ - 1))) >> _SH_MZ)
-        g1 = sat32((m[0] * ax + m[1] * ay + (1 << (_SH_MG - 1))) >> _SH_MG)
-        g2 = sat32((m[2] * ax + m[3] * ay + (1 << (_SH_MG - 1))) >> _SH_MG)
+        rv0, rv1, ra0, ra1 = rv[0], rv[1], ra[0], ra[1]
+        vx = rv0 + sig[0]
+        if not lo <= vx <= hi:
+            vx = sat32(vx)
+        vy = rv1 + sig[1]
+        if not lo <= vy <= hi:
+            vy = sat32(vy)
+        ax = ra0 + dsig[0]
+        if not lo <= ax <= hi:
+            ax = sat32(ax)
+        ay = ra1 + dsig[1]
+        if not lo <= ay <= hi:
+            ay = sat32(ay)
+        z1 = (m0 * vx + m1 * vy + _H_MZ) >> _SH_MZ
+        if not lo <= z1 <= hi:
+            z1 = sat32(z1)
+        z2 = (m2 * vx + m3 * vy + _H_MZ) >> _SH_MZ
+        if not lo <= z2 <= hi:
+            z2 = sat32(z2)
+        g1 = (m0 * ax + m1 * ay + _H_MG) >> _SH_MG
+        if not lo <= g1 <= hi:
+            g1 = sat32(g1)
+        g2 = (m2 * ax + m3 * ay + _H_MG) >> _SH_MG
+        if not lo <= g2 <= hi:
+            g2 = sat32(g2)
         flags = 0
         out1 = z1 > hi1 or z1 < lo1
         out2 = z2 > hi2 or z2 < lo2
@@ -142,34 +197,93 @@ class FixedMomentumBudget:
             d1, d2 = z1 - b1, z2 - b2
             e1 = (hi1 if z1 > hi1 else lo1) - b1
             e2 = (hi2 if z2 > hi2 else lo2) - b2
-            first1 = out1 and (not out2 or abs(e1) * abs(d2) <= abs(e2) * abs(d1))
-            if first1:
+            if out1 and (not out2 or abs(e1) * abs(d2) <= abs(e2) * abs(d1)):
+                # wheel pair 1 binds first: z1 on its bound, z2 scaled by λ = e1 / d1, z1' = 0
                 lam = _div_round(e1 << LAMBDA_Q, d1)
-                z1, z2 = b1 + e1, add_sat(b2, mul_q(lam, d2, LAMBDA_Q))
-                g2 = mul_q(lam, sub_sat(g2, mul_q(_ratio(d2, d1), g1, RATIO_Q)), LAMBDA_Q)
+                z1 = b1 + e1
+                v = (lam * d2 + _H_LAMBDA) >> LAMBDA_Q
+                if not lo <= v <= hi:
+                    v = sat32(v)
+                z2 = b2 + v
+                if not lo <= z2 <= hi:
+                    z2 = sat32(z2)
+                v = (_ratio(d2, d1) * g1 + _H_RATIO) >> RATIO_Q
+                if not lo <= v <= hi:
+                    v = sat32(v)
+                v = g2 - v
+                if not lo <= v <= hi:
+                    v = sat32(v)
+                g2 = (lam * v + _H_LAMBDA) >> LAMBDA_Q
+                if not lo <= g2 <= hi:
+                    g2 = sat32(g2)
                 g1 = 0
-                flags = 1 | (2 if out2 else 0)
+                flags = 3 if out2 else 1
             else:
+                # wheel pair 2 binds first
                 lam = _div_round(e2 << LAMBDA_Q, d2)
-                z1, z2 = add_sat(b1, mul_q(lam, d1, LAMBDA_Q)), b2 + e2
-                g1 = mul_q(lam, sub_sat(g1, mul_q(_ratio(d1, d2), g2, RATIO_Q)), LAMBDA_Q)
+                v = (lam * d1 + _H_LAMBDA) >> LAMBDA_Q
+                if not lo <= v <= hi:
+                    v = sat32(v)
+                z1 = b1 + v
+                if not lo <= z1 <= hi:
+                    z1 = sat32(z1)
+                z2 = b2 + e2
+                v = (_ratio(d1, d2) * g2 + _H_RATIO) >> RATIO_Q
+                if not lo <= v <= hi:
+                    v = sat32(v)
+                v = g1 - v
+                if not lo <= v <= hi:
+                    v = sat32(v)
+                g1 = (lam * v + _H_LAMBDA) >> LAMBDA_Q
+                if not lo <= g1 <= hi:
+                    g1 = sat32(g1)
                 g2 = 0
-                flags = 2 | (1 if out1 else 0)
-            sig[0] = sub_sat(sat32((m[4] * z1 + m[5] * z2 + (1 << (_SH_IZ - 1))) >> _SH_IZ), rv[0])
-            sig[1] = sub_sat(sat32((m[6] * z1 + m[7] * z2 + (1 << (_SH_IZ - 1))) >> _SH_IZ), rv[1])
-            dsig[0] = sub_sat(sat32((m[4] * g1 + m[5] * g2 + (1 << (_SH_IG - 1))) >> _SH_IG), ra[0])
-            dsig[1] = sub_sat(sat32((m[6] * g1 + m[7] * g2 + (1 << (_SH_IG - 1))) >> _SH_IG), ra[1])
+                flags = 3 if out1 else 2
+            # back to rates: σ = M⁻¹ z − ẋ_d, σ' ė1 = M⁻¹ z' − ẍ_d
+            v = (n00 * z1 + n01 * z2 + _H_IZ) >> _SH_IZ
+            if not lo <= v <= hi:
+                v = sat32(v)
+            v -= rv0
+            sig[0] = v if lo <= v <= hi else sat32(v)
+            v = (n10 * z1 + n11 * z2 + _H_IZ) >> _SH_IZ
+            if not lo <= v <= hi:
+                v = sat32(v)
+            v -= rv1
+            sig[1] = v if lo <= v <= hi else sat32(v)
+            v = (n00 * g1 + n01 * g2 + _H_IG) >> _SH_IG
+            if not lo <= v <= hi:
+                v = sat32(v)
+            v -= ra0
+            dsig[0] = v if lo <= v <= hi else sat32(v)
+            v = (n10 * g1 + n11 * g2 + _H_IG) >> _SH_IG
+            if not lo <= v <= hi:
+                v = sat32(v)
+            v -= ra1
+            dsig[1] = v if lo <= v <= hi else sat32(v)
         if self.yaw_cap:
             ca = (c1a + c1b) >> 1
             cb = (c2a + c2b) >> 1
             r = math.isqrt(ca * ca + cb * cb)           # |c| in Q15
-            if self.cap_k < r * INT32_MAX:              # else the cap is beyond Q23's 256 rad/s: none
-                cap = _div_round(self.cap_k, r)         # Q23
-                v = add_sat(rv[2], sig[2])
+            k = self.cap_k
+            if k < r * INT32_MAX:                       # else the cap is beyond Q23's 256 rad/s: none
+                half = r >> 1                           # cap = k / r rounded (r > 0 here, k ≥ 0)
+                cap = (k + half) // r if k >= 0 else -((-k + half) // r)    # Q23
+                if not lo <= cap <= hi:
+                    cap = sat32(cap)
+                rv2 = rv[2]
+                v = rv2 + sig[2]
+                if not lo <= v <= hi:
+                    v = sat32(v)
                 if v > cap:
-                    sig[2], dsig[2], flags = sub_sat(cap, rv[2]), -ra[2], flags | 4
+                    v = cap - rv2
+                    sig[2] = v if lo <= v <= hi else sat32(v)
+                    dsig[2] = -ra[2]
+                    flags |= 4
                 elif v < -cap:
-                    sig[2], dsig[2], flags = sub_sat(-cap, rv[2]), -ra[2], flags | 4
+                    v = -cap - rv2
+                    sig[2] = v if lo <= v <= hi else sat32(v)
+                    dsig[2] = -ra[2]
+                    flags |= 4
         return flags
 
 
