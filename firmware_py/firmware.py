@@ -687,6 +687,7 @@ class Firmware:
             rec.body_cmd_nm[:] = self.body_nm
             rec.actuator_nm[:] = self.actuator_nm
             rec.steer_rad[:] = self.delta_rad
+            rec.wheel_speed_rad_s[:] = self.model.wheel_speed_rad_s
             rec.sat_scale = self.sat_scale
             rec.limit_flags = self.limit_flags
             rec.overruns = self.stats.overruns

@@ -7,8 +7,9 @@ every record of it, JSON-encoded with a JSON schema per channel, in time order:
 topic                           one message per
 ==============================  ====================================================================
 ``/agro/telemetry``             control cycle: the ``telemetry.csv`` row (state, fault, attitude,
-                                estimate, body command, actuator torques, steering, limit flags,
-                                overruns, IMU age); non-finite numbers are ``null``
+                                estimate, body command, actuator torques, steering, saturation
+                                scale, limit flags, overruns, IMU age, hub wheel speeds);
+                                non-finite numbers are ``null``
 ``/agro/state``                 state change (``from``, ``to``, ``fault``)
 ``/can/{bus}/raw``              CAN frame on that bus: id, dlc, data (hex), direction, flags
 ``/can/{bus}/{motor}/{msg}``    CAN frame that decoded: its signals by the project's DBC (ODrive's

@@ -221,7 +221,7 @@ class RerunResult:
 
 
 _VIEW = (("attitude_rad", 3), ("rates_rad_s", 3), ("est_attitude_rad", 3), ("est_rates_rad_s", 3),
-         ("body_cmd_nm", 3), ("actuator_nm", 8), ("steer_rad", 2))
+         ("body_cmd_nm", 3), ("actuator_nm", 8), ("steer_rad", 2), ("wheel_speed_rad_s", 4))
 
 
 def _row_view(row: dict[str, Any] | None) -> dict[str, Any] | None:

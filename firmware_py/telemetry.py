@@ -26,7 +26,7 @@ class CycleRecord:
 
     __slots__ = ("actuator_nm", "attitude_rad", "body_cmd_nm", "cycle", "est_attitude_rad", "est_rates_rad_s",
                  "fault_code", "imu_age_ns", "limit_flags", "overruns", "rates_rad_s", "sat_scale", "state",
-                 "steer_rad", "t_ns")
+                 "steer_rad", "t_ns", "wheel_speed_rad_s")
 
     def __init__(self) -> None:
         self.t_ns = 0                                 # cycle time (firmware clock)
@@ -40,6 +40,8 @@ class CycleRecord:
         self.body_cmd_nm = [0.0, 0.0, 0.0]            # commanded body torque after the body clamp
         self.actuator_nm = [0.0] * 8                  # [hub1..4, steer1..4] sent to the drivers
         self.steer_rad = [0.0, 0.0]                   # δ1, δ2 used by model and allocator
+        self.wheel_speed_rad_s = [0.0] * 4            # hub1..4 measured, relative to the body: what the
+                                                      # law's momentum budget read (AxisModel), NaN = none
         self.sat_scale = 1.0                          # allocator scale s (< 1: saturated)
         self.limit_flags = 0                          # limits.NONFINITE | WHEEL_SPEED | CLAMPED
         self.overruns = 0                             # missed deadlines so far

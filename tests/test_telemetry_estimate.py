@@ -1,9 +1,11 @@
-"""Telemetry records what the law saw: est_attitude_rad_* / est_rates_rad_s_* next to the raw IMU sample.
+"""Telemetry records what the law saw: est_attitude_rad_* / est_rates_rad_s_* next to the raw IMU sample,
+and wheel_speed_rad_s_* (the momentum budget's input).
 
-A flight recorded with the shipped config (Kalman estimator, sbs) must let the law be recomputed
-from the telemetry alone: the law applied to the recorded *estimate* columns and the recorded
-steering, then the body clamp, gives the recorded body-torque command exactly (the CSV keeps every
-float by repr); applied to the raw sample columns it does not. Without an estimator the two column
+A flight recorded with the shipped config (Kalman estimator, sbs with its momentum budget) must let
+the law be recomputed from the telemetry alone: the law applied to the recorded *estimate* columns,
+the recorded steering and the recorded wheel speeds, then the body clamp, gives the recorded
+body-torque command exactly (the CSV keeps every float by repr); applied to the raw sample columns
+it does not, nor without the wheel speeds. Without an estimator the two column
 groups are the same numbers. A re-run of such a flight still matches frame for frame and its cycle
 records carry the same estimate.
 """
@@ -53,8 +55,9 @@ def _airborne(log: FlightLog) -> list[dict[str, Any]]:
     return [r for r in log.telemetry.rows if r["state"] == "AIRBORNE"]
 
 
-def _mismatches_of_law_on(log: FlightLog, cfg: Config, prefix: str) -> int:
-    """AIRBORNE rows whose body command differs from the law applied to columns ``prefix``attitude…"""
+def _mismatches_of_law_on(log: FlightLog, cfg: Config, prefix: str, wheels: bool = True) -> int:
+    """AIRBORNE rows whose body command differs from the law applied to columns ``prefix``attitude…,
+    the steering and (``wheels``) the wheel speed columns; one law state over the rows, as in flight."""
     p = cfg.robot
     law = make_law(cfg.control.law, cfg)
     st = law.new_state()
@@ -63,6 +66,8 @@ def _mismatches_of_law_on(log: FlightLog, cfg: Config, prefix: str) -> int:
     bad = 0
     for row in _airborne(log):
         model.update(p, row["steer_rad_0"], row["steer_rad_1"])
+        if wheels:
+            model.wheel_speed_rad_s[:] = [row[f"wheel_speed_rad_s_{i}"] for i in range(4)]
         x = [row[f"{prefix}attitude_rad_{i}"] for i in range(3)]
         w = [row[f"{prefix}rates_rad_s_{i}"] for i in range(3)]
         law.step(x, w, Reference(), model, st, body)
@@ -72,24 +77,19 @@ def _mismatches_of_law_on(log: FlightLog, cfg: Config, prefix: str) -> int:
     return bad
 
 
-def _no_budget(cfg: Config) -> Config:
-    """The shipped law without its wheel-momentum budget: the budget's input, the measured wheel
-    speeds, is not a telemetry column, so only then does the telemetry alone determine the law."""
-    from dataclasses import replace
-
-    return replace(cfg, control=replace(cfg.control, momentum=replace(cfg.control.momentum, enabled=False)))
-
-
 def test_estimate_columns_are_what_the_law_used(tmp_path: Path, cfg: Config) -> None:
-    cfg = _no_budget(cfg)
+    assert cfg.control.law == "sbs" and cfg.control.momentum.enabled
     log = load_flight(_fly(tmp_path, cfg, "paper-realistic"))
     assert log.issues == []
     rows = _airborne(log)
     assert len(rows) > 300
     assert all(log.telemetry.has(f"est_{g}_{i}") for g in ("attitude_rad", "rates_rad_s") for i in range(3))
+    assert all(log.telemetry.has(f"wheel_speed_rad_s_{i}") for i in range(4))
     assert _mismatches_of_law_on(log, cfg, "est_") == 0
     # the raw sample (noise, bias, 2 ms old) is not what the law saw
     assert _mismatches_of_law_on(log, cfg, "") > 0.9 * len(rows)
+    # the budget was at work: without the wheel speeds the recomputed law differs
+    assert _mismatches_of_law_on(log, cfg, "est_", wheels=False) > 0.1 * len(rows)
     differ = sum(1 for r in rows if r["est_rates_rad_s_0"] != r["rates_rad_s_0"])
     assert differ == len(rows)
 
@@ -113,3 +113,4 @@ def test_rerun_matches_and_carries_the_estimate(kalman_flight: Path) -> None:
         again = res.rerun_rows[k]
         assert again["est_attitude_rad"] == [rows[k][f"est_attitude_rad_{i}"] for i in range(3)]
         assert again["est_rates_rad_s"] == [rows[k][f"est_rates_rad_s_{i}"] for i in range(3)]
+        assert again["wheel_speed_rad_s"] == [rows[k][f"wheel_speed_rad_s_{i}"] for i in range(4)]
