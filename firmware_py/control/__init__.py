@@ -12,6 +12,7 @@ from firmware_py.config import Config
 from firmware_py.control.backstepping import AdaptiveBacksteppingLaw, BacksteppingLaw
 from firmware_py.control.base import AttitudeLaw, LawState, Reference
 from firmware_py.control.fixed import make_fixed_law
+from firmware_py.control.fixed_mintime import FixedMintimeLaw
 from firmware_py.control.fixed_smooth import FixedSmoothBacksteppingLaw
 from firmware_py.control.mintime import MintimeLaw
 from firmware_py.control.pd import FeedbackLinearizedPDLaw, PDLaw
@@ -43,6 +44,9 @@ def make_law(name: str, cfg: Config) -> AttitudeLaw:
         if name == "sbs":
             return FixedSmoothBacksteppingLaw(cfg.control.sbs, cfg.robot, cfg.control.body_box,
                                               cfg.control.momentum)
+        if name == "mintime":
+            return FixedMintimeLaw(cfg.control.mintime, cfg.robot, cfg.control.period_s, cfg.control.sbs,
+                                   cfg.control.body_box, cfg.control.momentum)
         return make_fixed_law(name, cfg)
     return factory(cfg)
 

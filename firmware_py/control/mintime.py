@@ -57,6 +57,7 @@ from collections.abc import MutableSequence, Sequence
 from firmware_py.config import MintimeConfig, MomentumConfig, RobotParams, SmoothGains
 from firmware_py.control.backstepping import AdaptiveBacksteppingLaw, BacksteppingLaw
 from firmware_py.control.base import AttitudeLaw, LawState, Reference
+from firmware_py.control.momentum import MomentumBudget, momentum_matrix
 from firmware_py.control.smooth import SmoothBacksteppingLaw
 from firmware_py.model import AxisModel
 
@@ -64,6 +65,25 @@ SEGMENTS = 3  # per axis: accelerate, coast (zero length for pure bang-bang), de
 # Share of the wheel-speed limit the plan may use: the firmware's wheel-speed guard
 # (firmware_py/limits.py) tapers hub torque over the last 10 % below the limit.
 WHEEL_SPEED_USABLE = 0.9
+# Share of the momentum budget's wheel-speed bound the plan's rates may use (feedback = "sbs" with the
+# budget): the plan must leave room for the feedback's σ(e1) and for the error of the speeds at rest
+# c = ω − M Ω (the encoders report every 10 ms, M carries the inertia error), or the budget clips the
+# rate the plan asks for, the body leaves the plan and every replan restarts a full-torque arc.
+PLAN_BUDGET_SHARE = 0.9
+# Bisection steps on the roll/pitch rate-cap factor λ (resolution 2⁻⁸ of the unconstrained peak)
+BUDGET_BISECTIONS = 8
+# MintimeLaw.plan_fit: roll/pitch as planned (1), capped (2), held at rest (3); bit 4: yaw held,
+FIT_FREE, FIT_CAPPED, FIT_REST, FIT_YAW_REST = 1, 2, 3, 4
+FIT_KINEMATICS = 8      # roll/pitch held: the plan's ẋ = Ω is off (MintimeLaw.kinematics_off)
+# ... by more than this share of the (scaled) replan rate band: an Euler-rate error e lets the plan and
+# the measured angle part by e·t, the replan band's 4° in 140 ms at 0.5 rad/s (a campaign throw at
+# 37°/34° with 1.2 rad/s of yaw: 5 reversals at 1.0 of the band)
+KINEMATICS_SHARE = 0.5
+# sbs feedback replans at this multiple of replan_deg / replan_rad_s: its σ(e1) takes a larger deviation
+# smoothly (bs's K2 = 1800 does not), and the plan's Euler-kinematics error (its angles integrate
+# the planned rates, the measured Euler angles follow W(φ, θ) Ω) grows by degrees at large tilt, which at
+# 1× replanned every ~30 ms, each replan a torque step (8 reversals on a campaign throw; 2×: ≤ 5)
+SBS_REPLAN_SCALE = 2.0
 
 
 def rest_to_rest_time_s(angle_rad: float, j1_kgm2: float, torque_limit_nm: float) -> float:
@@ -164,7 +184,7 @@ class MintimeState(LawState):
     Everything is plain floats, so :meth:`copy` gives an exact restartable snapshot.
     """
 
-    __slots__ = ("accel", "k", "next_ref", "plan_ref", "planned", "replans", "seg_t", "seg_u",
+    __slots__ = ("accel", "held", "k", "next_ref", "plan_ref", "planned", "replans", "seg_t", "seg_u",
                  "seg_v", "seg_x", "t0_s", "target", "vmax")
 
     def __init__(self) -> None:
@@ -177,6 +197,9 @@ class MintimeState(LawState):
         self.target = [0.0, 0.0, 0.0]
         self.accel = [0.0, 0.0, 0.0]           # planned |ẍ_d| per axis (rad/s²)
         self.vmax = [math.inf, math.inf, math.inf]  # planned rate caps (rad/s), inf = none
+        # axes the budget fit handed to the feedback (planned at rest at the target, FIT_REST /
+        # FIT_YAW_REST): the replan trigger skips them, the sbs law and the budget land them
+        self.held = [False, False, False]
         self.plan_ref = Reference()
         self.next_ref = Reference()  # scratch: the plan one period ahead
         self.k = 0
@@ -199,6 +222,7 @@ class MintimeState(LawState):
         c.target[:] = self.target
         c.accel[:] = self.accel
         c.vmax[:] = self.vmax
+        c.held[:] = self.held
         c.plan_ref.x[:] = self.plan_ref.x
         c.plan_ref.xdot[:] = self.plan_ref.xdot
         c.plan_ref.xddot[:] = self.plan_ref.xddot
@@ -210,6 +234,7 @@ class MintimeState(LawState):
         self.t0_s = 0.0
         self.planned = False
         self.replans = 0
+        self.held[0] = self.held[1] = self.held[2] = False
         self.plan_ref.set_level()
 
     def plan_end_s(self) -> float:
@@ -238,6 +263,17 @@ def plan_axis(st: MintimeState, axis: int, x0: float, v0: float, accel: float, v
     st.seg_x[b + 2] = x2
     st.seg_v[b + 2] = v1
     st.seg_u[b + 2] = -u1
+
+
+def rate_at(st: MintimeState, axis: int, tau_s: float) -> float:
+    """ẋ_d of one axis's plan τ seconds after plan start (rad/s)."""
+    b = axis * SEGMENTS
+    seg_t = st.seg_t
+    if tau_s >= seg_t[b + 2]:
+        return 0.0
+    j = b if tau_s < seg_t[b] else (b + 1 if tau_s < seg_t[b + 1] else b + 2)
+    dt = tau_s - (seg_t[j - 1] if j > b else 0.0)
+    return st.seg_v[j] + st.seg_u[j] * (dt if dt > 0.0 else 0.0)
 
 
 def eval_axis(st: MintimeState, axis: int, tau_s: float, out: Reference) -> None:
@@ -283,14 +319,24 @@ class MintimeLaw(AttitudeLaw):
         self.inv_period = 1.0 / period_s
         self.torque_limit_nm = robot.body_torque_limit_nm
         self.accel_fraction = cfg.accel_fraction
-        self.replan_rad = math.radians(cfg.replan_deg)
-        self.replan_rad_s = cfg.replan_rad_s
         # sbs feedback: axes inside the replan band are planned at rest (0: every axis is planned)
         sbs_fb = cfg.feedback == "sbs"
+        scale = SBS_REPLAN_SCALE if sbs_fb else 1.0
+        self.replan_rad = scale * math.radians(cfg.replan_deg)
+        self.replan_rad_s = scale * cfg.replan_rad_s
         self.settled_rad = self.replan_rad if sbs_fb else 0.0
         self.settled_rad_s = self.replan_rad_s if sbs_fb else 0.0
         self.robot = robot
         self.limit_wheel_speed = cfg.limit_wheel_speed
+        # sbs feedback with the momentum budget: the plan is fitted into the budget (:meth:`fit_budget`)
+        self.budget: MomentumBudget | None = (self.feedback.budget
+                                              if isinstance(self.feedback, SmoothBacksteppingLaw) else None)
+        self.plan_fit = 0   # how the last plan met the budget (FIT_* bits; telemetry, tests)
+        # scratch of one replan (written and read inside replan only)
+        self._e = [0.0, 0.0, 0.0]
+        self._v = [0.0, 0.0, 0.0]
+        self._m = [0.0, 0.0, 0.0, 0.0]
+        self._bounds = [0.0, 0.0, 0.0, 0.0]
 
     def new_state(self) -> MintimeState:
         return MintimeState()
@@ -316,6 +362,7 @@ class MintimeLaw(AttitudeLaw):
             py = peak_rate_rad_s(x[1] - target[1], xdot[1], acc[1])
             vmax[0], vmax[1], vmax[2] = wheel_rate_limits_rad_s(self.robot, model, px, py)
         small, small_v = self.settled_rad, self.settled_rad_s
+        e0, v0 = self._e, self._v
         for i in range(3):
             st.target[i] = target[i]
             e, v = x[i] - target[i], xdot[i]
@@ -323,11 +370,123 @@ class MintimeLaw(AttitudeLaw):
                 # sbs feedback: an axis already inside the replan band needs no bang-bang arc of its
                 # own (a full-torque pulse per replan is what made yaw chatter); the feedback lands it
                 e = v = 0.0
-            plan_axis(st, i, e, v, acc[i], vmax[i])
+            e0[i], v0[i] = e, v
+        b = self.budget
+        self.plan_fit = 0
+        st.held[0] = st.held[1] = st.held[2] = False
+        if b is not None and b.active(model):
+            self.plan_fit = self.fit_budget(b, xdot, model, st)
+        if small > 0.0 and not st.held[0] and self.kinematics_off(x, xdot):
+            e0[0] = e0[1] = v0[0] = v0[1] = 0.0
+            st.held[0] = st.held[1] = True
+            self.plan_fit = (self.plan_fit & FIT_YAW_REST) | FIT_REST | FIT_KINEMATICS
+        for i in range(3):
+            plan_axis(st, i, e0[i], v0[i], acc[i], vmax[i])
         st.t0_s = t_s
         if st.planned:
             st.replans += 1
         st.planned = True
+
+    def fit_budget(self, b: MomentumBudget, xdot: Sequence[float], model: AxisModel, st: MintimeState) -> int:
+        """Fit the plan into the momentum budget (sbs feedback); return the FIT_* bits.
+
+        The budget (:mod:`firmware_py.control.momentum`) allows the roll/pitch rates
+        P = {v : lo_k ≤ (M v)_k ≤ hi_k}, the bounds from the speeds at rest c (the law state's filtered
+        ``wheel_rest``; at the first plan c = ω − M Ω of this sample) at PLAN_BUDGET_SHARE of its wheel
+        speed. Each planned rate ẋ_d(t) is piecewise linear with kinks at the segment ends, so z = M ẋ_d
+        is too and P (convex) holds the whole plan when it holds the rates at the segment ends after the
+        start: the first leg runs from the start (the measured rate; axes inside the band at rest) into P,
+        so no wheel is taken beyond the larger of the bound and its speed at the plan's start. The plan as is (FIT_FREE); else the
+        roll/pitch caps λ · (unconstrained peak rates), bang-coast-bang, with the largest λ ∈ (0, 1)
+        a bisection of BUDGET_BISECTIONS steps finds (FIT_CAPPED); when no λ fits or 0 ∉ P (the wheels
+        cannot stop the body) roll and pitch are planned at rest: the sbs law and the budget land them
+        (FIT_REST, the least tilt). Yaw with the budget's priority "tilt" (yaw gets what is left): held
+        at rest, landed by the sbs law under the budget's yaw cap (FIT_YAW_REST); priority "none": planned.
+        """
+        m, bd, e0, v0 = self._m, self._bounds, self._e, self._v
+        momentum_matrix(self.robot, model, m)
+        rest = st.wheel_rest
+        if rest[0] != rest[0]:      # the budget has not run yet: this sample's speeds at rest
+            w = model.wheel_speed_rad_s
+            r1 = m[0] * xdot[0] + m[1] * xdot[1]
+            r2 = m[2] * xdot[0] + m[3] * xdot[1]
+            c1a, c1b, c2a, c2b = w[0] - r1, -w[2] - r1, w[1] - r2, -w[3] - r2
+        else:
+            c1a, c1b, c2a, c2b = rest[0], rest[1], rest[2], rest[3]
+        lim = PLAN_BUDGET_SHARE * b.speed_rad_s
+        bd[0], bd[1] = -lim - (c1a if c1a < c1b else c1b), lim - (c1a if c1a > c1b else c1b)
+        bd[2], bd[3] = -lim - (c2a if c2a < c2b else c2b), lim - (c2a if c2a > c2b else c2b)
+        acc, vmax = st.accel, st.vmax
+        fit = FIT_FREE
+        if bd[0] > 0.0 or bd[1] < 0.0 or bd[2] > 0.0 or bd[3] < 0.0:
+            fit = FIT_REST
+        elif not self._plan_inside(st, vmax[0], vmax[1]):
+            px = peak_rate_rad_s(e0[0], v0[0], acc[0])
+            py = peak_rate_rad_s(e0[1], v0[1], acc[1])
+            lo, hi = 0.0, 1.0
+            for _ in range(BUDGET_BISECTIONS):
+                lam = 0.5 * (lo + hi)
+                if self._plan_inside(st, lam * px, lam * py):
+                    lo = lam
+                else:
+                    hi = lam
+            if lo > 0.0:
+                vmax[0], vmax[1] = lo * px, lo * py
+                fit = FIT_CAPPED
+            else:
+                fit = FIT_REST
+        if fit == FIT_REST:
+            e0[0] = e0[1] = v0[0] = v0[1] = 0.0
+            st.held[0] = st.held[1] = True
+        if b.yaw_cap:
+            # priority "tilt": yaw gets what is left, so it is not planned. The plan's angles integrate
+            # its rates, while the measured Euler yaw moves at (q sin φ + r cos φ) / cos θ: at 30–40° of
+            # tilt the two part by degrees within tens of ms, and every replan restarted a yaw arc
+            # against the budget's yaw cap (5–14 reversals on 1 throw in 10 of a campaign)
+            e0[2] = v0[2] = 0.0
+            st.held[2] = True
+            fit |= FIT_YAW_REST
+        return fit
+
+    def kinematics_off(self, x: Sequence[float], xdot: Sequence[float]) -> bool:
+        """True when the plan's model ẋ = Ω is off by more than the replan band for roll or pitch.
+
+        The plan integrates the body rates into the Euler angles the law measures, whose rates are
+        φ̇ = p + (q sin φ + r cos φ) tan θ and θ̇ = q cos φ − r sin φ (off: either differs from p, q by
+        KINEMATICS_SHARE of the replan rate band or more): at 40–50° of roll a yaw rate of
+        3 rad/s turns the Euler pitch at r sin φ ≈ 2.3 rad/s while the plan holds it still, so the plan
+        and the measurement part by degrees within tens of ms, the feedback brakes against the plan
+        and each replan restarts an arc (5–7 reversals on 6 of 200 campaign throws). Then roll and pitch
+        are left to the sbs law (sbs feedback only), which needs no such model.
+        """
+        sp, cp = math.sin(x[0]), math.cos(x[0])
+        ct = math.cos(x[1])
+        p, q, r = xdot[0], xdot[1], xdot[2]
+        lim = KINEMATICS_SHARE * self.replan_rad_s
+        if ct < 0.1:            # within 6° of gimbal lock the Euler rates have no bound
+            return True
+        d_roll = (q * sp + r * cp) * math.sin(x[1]) / ct
+        d_pitch = q * (cp - 1.0) - r * sp
+        return not (-lim < d_roll < lim and -lim < d_pitch < lim)
+
+    def _plan_inside(self, st: MintimeState, vx_max: float, vy_max: float) -> bool:
+        """True when the roll/pitch plan with these rate caps keeps M ẋ_d inside the bounds at every
+        segment end (fit_budget); writes the two axes' segments into ``st``."""
+        e0, v0, acc, m, bd = self._e, self._v, st.accel, self._m, self._bounds
+        plan_axis(st, 0, e0[0], v0[0], acc[0], vx_max)
+        plan_axis(st, 1, e0[1], v0[1], acc[1], vy_max)
+        seg_t = st.seg_t
+        for j in range(2 * SEGMENTS):
+            t = seg_t[j]
+            if t <= 0.0:        # a zero-length first arc ends at the start: the measured rate
+                continue
+            vx = rate_at(st, 0, t)
+            vy = rate_at(st, 1, t)
+            z1 = m[0] * vx + m[1] * vy
+            z2 = m[2] * vx + m[3] * vy
+            if z1 < bd[0] or z1 > bd[1] or z2 < bd[2] or z2 > bd[3]:
+                return False
+        return True
 
     def step(self, x: Sequence[float], xdot: Sequence[float], ref: Reference, model: AxisModel,
              st: LawState, out: MutableSequence[float]) -> None:
@@ -344,8 +503,9 @@ class MintimeLaw(AttitudeLaw):
         for i in range(3):
             eval_axis(st, i, tau, p)
         thr, thr_v = self.replan_rad, self.replan_rad_s
+        held = st.held
         for i in range(3):
-            if abs(x[i] - p.x[i]) > thr or abs(xdot[i] - p.xdot[i]) > thr_v:
+            if not held[i] and (abs(x[i] - p.x[i]) > thr or abs(xdot[i] - p.xdot[i]) > thr_v):
                 self.replan(x, xdot, ref.x, model, st, t_s)
                 tau = 0.0
                 for j in range(3):
