@@ -65,9 +65,9 @@ def _wheels_for(model: AxisModel, xdot: list[float], c: list[float]) -> list[flo
 def test_fitted_plan_keeps_every_wheel_inside_the_budget(x: list[float], w: list[float], c1: float,
                                                          c2: float) -> None:
     """Whatever the throw and the wheels' stored momentum, the plan the law makes keeps every wheel at
-    c + M ẋ_d inside PLAN_BUDGET_SHARE of the budget's speed, or no further out than at the plan's start, at every
-    millisecond of the plan (sampled independently of the segment-end check the law uses), or hands
-    roll and pitch to the feedback."""
+    c + M ẋ_d inside PLAN_BUDGET_SHARE of the budget's speed, or no further out than at the plan's
+    start, at every millisecond of the plan (sampled independently of the segment-end check the law
+    uses), or hands roll and pitch to the feedback."""
     law = make_law("mintime", CFG)
     assert isinstance(law, MintimeLaw)
     model = _model()

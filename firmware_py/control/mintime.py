@@ -396,9 +396,9 @@ class MintimeLaw(AttitudeLaw):
         speed. Each planned rate ẋ_d(t) is piecewise linear with kinks at the segment ends, so z = M ẋ_d
         is too and P (convex) holds the whole plan when it holds the rates at the segment ends after the
         start: the first leg runs from the start (the measured rate; axes inside the band at rest) into P,
-        so no wheel is taken beyond the larger of the bound and its speed at the plan's start. The plan as is (FIT_FREE); else the
-        roll/pitch caps λ · (unconstrained peak rates), bang-coast-bang, with the largest λ ∈ (0, 1)
-        a bisection of BUDGET_BISECTIONS steps finds (FIT_CAPPED); when no λ fits or 0 ∉ P (the wheels
+        so no wheel is taken beyond the larger of the bound and its speed at the plan's start. The plan
+        as is (FIT_FREE); else the roll/pitch caps λ · (unconstrained peak rates), bang-coast-bang, with
+        the largest λ ∈ (0, 1) a bisection of BUDGET_BISECTIONS steps finds (FIT_CAPPED); when no λ fits or 0 ∉ P (the wheels
         cannot stop the body) roll and pitch are planned at rest: the sbs law and the budget land them
         (FIT_REST, the least tilt). Yaw with the budget's priority "tilt" (yaw gets what is left): held
         at rest, landed by the sbs law under the budget's yaw cap (FIT_YAW_REST); priority "none": planned.
@@ -461,7 +461,7 @@ class MintimeLaw(AttitudeLaw):
         """
         sp, cp = math.sin(x[0]), math.cos(x[0])
         ct = math.cos(x[1])
-        p, q, r = xdot[0], xdot[1], xdot[2]
+        q, r = xdot[1], xdot[2]
         lim = KINEMATICS_SHARE * self.replan_rad_s
         if ct < 0.1:            # within 6° of gimbal lock the Euler rates have no bound
             return True
