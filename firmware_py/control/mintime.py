@@ -400,8 +400,9 @@ class MintimeLaw(AttitudeLaw):
         as is (FIT_FREE); else the roll/pitch caps λ · (unconstrained peak rates), bang-coast-bang, with
         the largest λ ∈ (0, 1) a bisection of BUDGET_BISECTIONS steps finds (FIT_CAPPED); when no λ
         fits or 0 ∉ P (the wheels cannot stop the body) roll and pitch are planned at rest: the sbs law
-        and the budget land them (FIT_REST, the least tilt). Yaw with the budget's priority "tilt" (yaw gets what is left): held
-        at rest, landed by the sbs law under the budget's yaw cap (FIT_YAW_REST); priority "none": planned.
+        and the budget land them (FIT_REST, the least tilt). Yaw with the budget's priority "tilt" (yaw
+        gets what is left): held at rest, landed by the sbs law under the budget's yaw cap
+        (FIT_YAW_REST); priority "none": planned.
         """
         m, bd, e0, v0 = self._m, self._bounds, self._e, self._v
         momentum_matrix(self.robot, model, m)
