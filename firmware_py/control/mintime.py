@@ -45,6 +45,15 @@ paper's manoeuvre), the ZOH error at the switch and model error; it costs 1/sqrt
 all axes are replanned from the measured state at the current time. The plan starts at the
 first step after :meth:`MintimeLaw.new_state` or :meth:`MintimeState.reset`.
 
+With ``feedback = "sbs"`` and the momentum budget active (wheel speeds measured) the plan is fitted into
+the budget (:meth:`MintimeLaw.fit_budget`: the planned roll/pitch rates stay inside the wheels'
+parallelogram P, bang-coast-bang when they must; roll and pitch are handed to the sbs law when the
+wheels cannot stop the body), yaw is not planned under the budget's priority "tilt", roll and pitch
+are not planned when the plan's ẋ = Ω is off (:meth:`MintimeLaw.kinematics_off`), and the replan band
+is SBS_REPLAN_SCALE times wider; axes handed to sbs ("held") are planned at rest and skipped by the
+trigger. Before this a plan that ignored the budget was clipped by it, left, replanned and clipped
+again: a 27 ↔ 3 N·m square wave (docs/control.md, "mintime + sbs: why it chattered").
+
 The target is ``ref.x`` at rest (``ref.xdot``/``ref.xddot`` of the caller's reference are not
 used: the plan supplies them).
 """
