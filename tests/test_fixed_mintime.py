@@ -238,3 +238,19 @@ def test_fixed_nan_input_gives_nan_torque() -> None:
     u = [0.0] * 3
     law.step([math.nan, 0.0, 0.0], [0.0] * 3, Reference(), _model(), law.new_state(), u)
     assert all(math.isnan(v) for v in u)
+
+
+@pytest.mark.parametrize("throw", [38, 46])
+def test_campaign_throws_that_chattered_fly_smoothly(throw: int) -> None:
+    """Campaign throws (seed 0) where the plan fought the budget (38: 54 replans, 53 reversals, TV 4.2)
+    and the Euler kinematics (46: yaw 12 reversals, TV 1.02) before the fit: lockstep, TV ≤ 1 N·m/ms and
+    ≤ 4 reversals per axis, and they land (|roll|, |pitch| ≤ 1° at impact, as sbs lands them)."""
+    from hil.campaigns.campaign import CampaignSpec, campaign_scenario
+    from hil.runners.lockstep import run_lockstep
+
+    spec = CampaignSpec(throws=throw + 1, law="mintime")
+    t = spec.throw_list()[throw]
+    s = run_lockstep(CFG, campaign_scenario(CFG, spec, t), "mintime", seed=t.seed).summary()
+    assert max(s["torque_tv_nm_per_ms"]) <= 1.0 and max(s["torque_reversals"]) <= 4
+    at = s["impact_attitude_deg"]
+    assert not s.get("fault_reason") and abs(at[0]) <= 1.0 and abs(at[1]) <= 1.0
