@@ -184,7 +184,7 @@ class MavlinkImu(ImuSource):
         self._scan.accepted = 0               # what poll returns if the drain raises
         chunks, dropped, stale = drain_backlog(self.transport.read, self.stream, self.max_sample_age_ms)
         self.backlog_discarded_bytes += dropped
-        if not chunks:
+        if chunks is None:
             return
         self._drained = True
         self.backlog_discarded_samples = stale

@@ -80,11 +80,12 @@ class StreamRequests:
 
 
 def drain_backlog(read: Callable[[], bytes], stream: bool, max_sample_age_ms: float
-                  ) -> tuple[list[bytes], int, int]:
+                  ) -> tuple[list[bytes] | None, int, int]:
     """Everything ``read`` has now: (the chunks left to parse, bytes dropped, ATTITUDE samples
     dropped). Chunks beyond ``STARTUP_DRAIN_BYTES`` are dropped unread; of the rest (joined into
     one on a ``stream`` link) every byte up to the end of the last ATTITUDE more than
-    ``max_sample_age_ms`` older than the newest ATTITUDE is dropped. No chunks: nothing was read."""
+    ``max_sample_age_ms`` older than the newest ATTITUDE is dropped (no empty chunk is left). None
+    instead of the chunks: nothing was read (no backlog drained yet)."""
     got: list[bytes] = []
     total = 0
     dropped = 0
@@ -98,7 +99,7 @@ def drain_backlog(read: Callable[[], bytes], stream: bool, max_sample_age_ms: fl
         got.append(data)
         total += len(data)
     if not got:
-        return [], dropped, 0
+        return None, dropped, 0
     chunks = [b"".join(got)] if stream else got
     times: list[tuple[int, int, int]] = []          # (chunk, end of frame, time_boot_ms)
     for ci, c in enumerate(chunks):
@@ -124,4 +125,6 @@ def drain_backlog(read: Callable[[], bytes], stream: bool, max_sample_age_ms: fl
     keep = chunks[cut_chunk:]
     if cut_pos:
         keep[0] = keep[0][cut_pos:]
+        if not keep[0]:      # the cut ends its chunk: no empty chunk to parse
+            del keep[0]
     return keep, dropped, stale
