@@ -23,12 +23,9 @@ message id; one small object per job, each in its own module, does the rest:
   ATTITUDE at imu.attitude_rate_hz and HIGHRES_IMU at imu.accel_rate_hz, re-sent until acknowledged)
   and :func:`~drivers.mavlink_startup.drain_backlog` (the first poll drops a stale backlog).
 
-A GCS's COMPONENT_ARM_DISARM addressed to us is acknowledged and left in :attr:`arm_request` for
-:meth:`take_arm_request` (drivers/mavlink_commands.py). ``tap(t_ns, raw)`` gets the raw wire bytes
-of every complete frame received (e.g. a .tlog recorder).
-
-Hot path (poll → scan → :meth:`_handle` → route → write): header arithmetic and fastcrc, no
-exceptions, preallocated state; the parts' methods it calls are bound once in ``__init__``.
+A GCS's COMPONENT_ARM_DISARM addressed to us is acknowledged and left for :meth:`take_arm_request`
+(drivers/mavlink_commands.py). ``tap(t_ns, raw)`` gets the wire bytes of every complete frame.
+Hot path: poll → scan → :meth:`_handle` → route → write, with the parts' methods bound in ``__init__``.
 """
 
 from __future__ import annotations
