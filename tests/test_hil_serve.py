@@ -295,7 +295,8 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
                                                              capsys: pytest.CaptureFixture[str]) -> None:
     """A slow RT set-up (mlockall of a large process) must not eat the drives' start-up window:
     with simulated ODrives answering from the start, agro run does not fault on a missing heartbeat.
-    (Window 150 ms here so a loaded machine's scheduling jitter is no fault; the set-up takes 400.)"""
+    (Window 400 ms here so a loaded machine's scheduling jitter is no fault — 150 ms faulted once at
+    load 17 with the drives' thread starved; the set-up takes 1 000.)"""
     import threading
     import time
 
@@ -303,7 +304,7 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
     from firmware_py.commands import run as run_cmd
     from hil.robot.odrive_sim import SimOdrive
 
-    path, chans = _virtual_config(tmp_path, _free_udp_port(), heartbeat_timeout_ms=150.0)
+    path, chans = _virtual_config(tmp_path, _free_udp_port(), heartbeat_timeout_ms=400.0)
     cfg = load_config(path)
 
     class SlowReport:
@@ -319,7 +320,7 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
             return {}
 
     def slow_rt(_loop: Any) -> SlowReport:
-        time.sleep(0.4)                  # more than two heartbeat timeouts
+        time.sleep(1.0)                  # more than two heartbeat timeouts
         return SlowReport()
 
     monkeypatch.setattr(run_cmd, "apply_realtime", slow_rt)
