@@ -3,15 +3,20 @@
 A campaign draws ``throws`` throws from the realistic distribution of :mod:`hil.campaigns.realistic`
 (its ranges are :class:`CampaignSpec` fields), flies each with the unchanged firmware in lockstep
 HIL (:func:`hil.runners.lockstep.run_lockstep`), judges it with the Monte Carlo criterion (|roll|, |pitch|
-≤ 1° at impact, no FAULT) and with the law-independent oracle of :mod:`hil.campaigns.feasibility`, and
-appends one row per throw as it finishes to ``DIR/throws.csv``.
+≤ 1° at impact, no FAULT) and with the law-independent oracle — the relaxation of
+:mod:`hil.campaigns.feasibility` (``feasible = false``: no law can land it) and, unless the spec's
+``plan`` is off, the certificate of :mod:`hil.campaigns.certificate` (``feasible_plan = true``: an
+omniscient planner landed it on the same plant) — and appends one row per throw as it finishes to
+``DIR/throws.csv``.
 
 Storage (docs/campaigns.md): CSV, one line per throw, appended, flushed and ``fsync``'d as each
 throw finishes, so a campaign stopped at any point (Ctrl-C, a killed job, a lost node) keeps every
 row it reported and ``--resume`` flies exactly the missing throw indices. A partial last line (a
 crash in the middle of a write) is cut off on resume. ``DIR/campaign.json`` holds the spec (a
-resume must match it, ``throws`` may grow: throw i is the same draw for any N), ``DIR/summary.json``
-the result. CSV needs no extra dependency and is read by pandas, pyarrow, DuckDB and a spreadsheet.
+resume must match it, ``throws`` may grow: throw i is the same draw for any N; a key it lacks, written
+before the key existed, counts as its default), ``DIR/summary.json`` the result. A CSV written
+before the planner's columns existed is resumed: its header gains the new columns, its old rows
+keep them empty (no verdict). CSV needs no extra dependency and is read by pandas, pyarrow, DuckDB and a spreadsheet.
 
 Throw i is a pure function of (config, spec, i): the row's values (all but ``cpu_s``) do not
 depend on the executor, the worker count or the order of completion.
@@ -32,6 +37,7 @@ from typing import Any
 
 from firmware_py.config import Config
 from firmware_py.errors import AgroError
+from hil.campaigns.certificate import certify_throw
 from hil.campaigns.feasibility import throw_feasibility
 from hil.campaigns.realistic import SUCCESS_DEG, RealThrow, sample_real_throws
 from hil.robot.body import Throw
@@ -55,9 +61,10 @@ COLUMNS = (
     "tv_nm_per_ms", "reversals",
     "feasible", "feasible_rest", "momentum_ratio", "t_min_s", "time_to_impact_s",
     "sim_s", "cpu_s",
+    "feasible_plan", "plan_tilt_deg", "plan_peak_wheel_rad_s", "plan_cpu_s",
 )
-TIMING_COLUMNS = ("cpu_s",)      # differ run to run; everything else is a function of (spec, throw)
-_BOOL = ("success", "wheel_at_limit", "feasible", "feasible_rest")
+TIMING_COLUMNS = ("cpu_s", "plan_cpu_s")   # differ run to run; the rest is a function of (spec, throw)
+_BOOL = ("success", "wheel_at_limit", "feasible", "feasible_rest", "feasible_plan")
 _INT = ("throw", "seed", "reversals")
 _STR = ("law", "scenario", "fault_reason")
 
@@ -81,6 +88,7 @@ class CampaignSpec:
     bias_rad_s: float = 0.003          # IMU rate bias per axis uniform in ±bias_rad_s
     height_m: float = 1.0              # release height and upward speed of the toss
     vz0_m_s: float = 4.1
+    plan: bool = True                  # the planner's certificate per throw (feasible_plan); False: --no-plan
 
     def throw_list(self) -> list[RealThrow]:
         return sample_real_throws(self.throws, self.seed, self.angle_deg, self.rate_rad_s,
@@ -127,6 +135,15 @@ def fly_throw(cfg: Config, spec: CampaignSpec, index: int, t: RealThrow) -> dict
     feas = throw_feasibility(phys, tuple(math.radians(v) for v in t.x0_deg),  # type: ignore[arg-type]
                              t.rates0_rad_s, t.inertia_scale, sc.throw.impact_time_s,
                              math.radians(SUCCESS_DEG))
+    plan: dict[str, Any] = {"feasible_plan": None, "plan_tilt_deg": None, "plan_peak_wheel_rad_s": None,
+                            "plan_cpu_s": None}
+    if spec.plan and not feas.feasible:
+        plan["feasible_plan"] = False          # the relaxation proves it: no control lands it, none flown
+    elif spec.plan:
+        v = certify_throw(cfg.robot, sc.robot, sc.throw, [math.radians(a) for a in t.x0_deg],
+                          t.rates0_rad_s, math.radians(SUCCESS_DEG))
+        plan = {"feasible_plan": v.feasible_plan, "plan_tilt_deg": v.plan_tilt_deg,
+                "plan_peak_wheel_rad_s": v.plan_peak_wheel_rad_s, "plan_cpu_s": v.cpu_s}
     settle = s.get("settle_ms") or {}
     peak_w = float(s.get("peak_wheel_speed_rad_s", 0.0))
     row: dict[str, Any] = {
@@ -147,8 +164,9 @@ def fly_throw(cfg: Config, spec: CampaignSpec, index: int, t: RealThrow) -> dict
         "feasible": feas.feasible, "feasible_rest": feas.feasible_rest,
         "momentum_ratio": feas.momentum_ratio, "t_min_s": feas.t_min_s,
         "time_to_impact_s": feas.time_to_impact_s,
-        "sim_s": res.sim_s, "cpu_s": time.process_time() - cpu0,
+        "sim_s": res.sim_s, "cpu_s": time.process_time() - cpu0 - (plan["plan_cpu_s"] or 0.0),
     }
+    row.update(plan)
     return row
 
 
@@ -206,7 +224,9 @@ class RowWriter:
 
 
 def read_rows(path: Path, *, repair: bool = False) -> list[dict[str, Any]]:
-    """The complete rows of a campaign's CSV. ``repair``: cut a partial last line off the file."""
+    """The complete rows of a campaign's CSV. ``repair``: cut a partial last line off the file, and
+    bring a header of an older version (a prefix of :data:`COLUMNS`) up to date (rows rewritten with
+    the new columns empty)."""
     if not path.exists():
         return []
     data = path.read_bytes()
@@ -219,11 +239,22 @@ def read_rows(path: Path, *, repair: bool = False) -> list[dict[str, Any]]:
     lines = data.decode("utf-8").splitlines()
     if not lines:
         return []
-    header = next(csv.reader([lines[0]]))
-    if tuple(header) != COLUMNS:
+    header = tuple(next(csv.reader([lines[0]])))
+    if header != COLUMNS[:len(header)] or len(header) < COLUMNS.index("cpu_s") + 1:
         raise CampaignError(f"{path}: header: expected the columns {','.join(COLUMNS)}, "
                             f"found {','.join(header)}")
-    return [parse_row(r) for r in csv.DictReader(lines)]
+    rows = [parse_row(r) for r in csv.DictReader(lines)]
+    if header != COLUMNS and repair:
+        tmp = path.with_name(path.name + ".tmp")
+        with tmp.open("w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f, lineterminator="\n")
+            w.writerow(COLUMNS)
+            for r in rows:
+                w.writerow([format_cell(r[k]) for k in COLUMNS])
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    return rows
 
 
 def prepare_dir(out: Path, spec: CampaignSpec, resume: bool) -> list[dict[str, Any]]:
@@ -241,8 +272,9 @@ def prepare_dir(out: Path, spec: CampaignSpec, resume: bool) -> list[dict[str, A
             raise CampaignError(f"--out: {str(out)!r} already holds a campaign ({SPEC_FILE}); "
                                 f"expected --resume or an empty directory")
         mine = spec.resume_key()
+        defaults = asdict(CampaignSpec(throws=1))
         for k, v in mine.items():
-            if old.get(k) != v:
+            if old.get(k, defaults[k]) != v:
                 raise CampaignError(f"--resume: {k} = {v!r} differs from {old.get(k)!r} in {spec_path}")
     elif rows_path.exists() and rows_path.stat().st_size > 0:
         raise CampaignError(f"--out: {rows_path} exists without {SPEC_FILE}; expected a campaign directory")
@@ -259,6 +291,8 @@ def summarize(spec: CampaignSpec, rows: list[dict[str, Any]], *, wall_s: float =
     ok = sum(1 for r in rows if r["success"])
     feas = [r for r in rows if r["feasible"]]
     rest = [r for r in rows if r["feasible_rest"]]
+    judged = [r for r in rows if r.get("feasible_plan") is not None]
+    planned = [r for r in judged if r["feasible_plan"]]
     failed = [r for r in rows if not r["success"]]
     cpu = sum(r["cpu_s"] or 0.0 for r in rows)
     sim = sum(r["sim_s"] or 0.0 for r in rows)
@@ -278,6 +312,13 @@ def summarize(spec: CampaignSpec, rows: list[dict[str, Any]], *, wall_s: float =
         "feasible_rest": len(rest),
         "success_rate_feasible_rest": rate(sum(1 for r in rest if r["success"]), len(rest)),
         "landed_not_restable": sum(1 for r in rows if r["success"] and not r["feasible_rest"]),
+        "plan_verdicts": len(judged),
+        "feasible_plan": len(planned),
+        "success_rate_feasible_plan": rate(sum(1 for r in planned if r["success"]), len(planned)),
+        "landed_not_planned": sum(1 for r in judged if r["success"] and not r["feasible_plan"]),
+        "planned_not_landed": sum(1 for r in planned if not r["success"]),
+        "plan_tilt_deg_p90": _pct([r.get("plan_tilt_deg") for r in judged], 90),
+        "plan_cpu_s": round(sum(r.get("plan_cpu_s") or 0.0 for r in rows), 3),
         "failures": {
             "fault": sum(1 for r in failed if r["fault_reason"]),
             "wheel_at_limit": sum(1 for r in failed if r["wheel_at_limit"]),
@@ -317,6 +358,10 @@ def format_summary(s: dict[str, Any]) -> list[str]:
              f"  failures: {s['failures']['fault']} faulted, {s['failures']['wheel_at_limit']} with a "
              f"wheel at its speed limit, {s['failures']['not_feasible_rest']} not restable before impact; "
              f"impact tilt p50 {s['impact_tilt_deg_p50']} p90 {s['impact_tilt_deg_p90']} deg"]
+    if s.get("plan_verdicts"):
+        lines.append(f"  planner certifies {s['feasible_plan']}/{s['plan_verdicts']}: success over them "
+                     f"{pct(s['success_rate_feasible_plan'])}, {s['planned_not_landed']} certified not landed, "
+                     f"{s['landed_not_planned']} landed not certified; planner {s['plan_cpu_s']:.0f} s CPU")
     if s.get("sim_per_cpu") is not None:
         tail = f"  lockstep {s['sim_per_cpu']:.2f} x real time per core (sim_s / cpu_s)"
         if s.get("wall_s"):

@@ -3,7 +3,7 @@
     agro campaign --throws N [--scenario paper-realistic] [--law L] [--seed S]
                   [--executor local|ray] [--address ADDR] [--workers K] --out DIR [--json] [--resume]
                   [--angle-deg A] [--rate-rad-s W] [--inertia-scale-min S] [--inertia-scale-max S]
-                  [--bias-rad-s B] [--height-m H] [--vz0-m-s V] [--config FILE]
+                  [--bias-rad-s B] [--height-m H] [--vz0-m-s V] [--no-plan] [--config FILE]
 
 Rows go to DIR/throws.csv as throws finish, the summary to DIR/summary.json, a plot to
 DIR/campaign.png (:mod:`hil.campaigns.campaign`, docs/campaigns.md). Exit 0 when the campaign completed,
@@ -95,6 +95,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help=f"release height (default {d.height_m:g} m)")
     p.add_argument("--vz0-m-s", type=_float_in(-10.0, 20.0), default=d.vz0_m_s, metavar="V",
                    help=f"upward speed at release (default {d.vz0_m_s:g} m/s)")
+    p.add_argument("--no-plan", action="store_true",
+                   help="skip the planner's certificate (feasible_plan) per throw: it costs about as much "
+                        "CPU as the lockstep flight (docs/campaigns.md)")
     add_config_arg(p)
     p.set_defaults(func=run)
 
@@ -116,7 +119,8 @@ def run(args: argparse.Namespace) -> int:
     spec = CampaignSpec(throws=args.throws, scenario=args.scenario, law=args.law or cfg.control.law,
                         seed=args.seed, angle_deg=args.angle_deg, rate_rad_s=args.rate_rad_s,
                         inertia_scale_min=args.inertia_scale_min, inertia_scale_max=args.inertia_scale_max,
-                        bias_rad_s=args.bias_rad_s, height_m=args.height_m, vz0_m_s=args.vz0_m_s)
+                        bias_rad_s=args.bias_rad_s, height_m=args.height_m, vz0_m_s=args.vz0_m_s,
+                        plan=not args.no_plan)
     import os
 
     workers = args.workers or (os.cpu_count() or 1)

@@ -1,0 +1,142 @@
+"""The oracle's certificate: an omniscient planner flies the throw on the campaign's own plant.
+
+:mod:`hil.campaigns.feasibility` bounds what physics allows from above (a relaxation: ``feasible
+= false`` proves that no law lands the throw). This module bounds it from below: a planner that
+knows the true state, the true inertia and the time to impact, with no sensor noise and no
+latency, picks the hub and steering torques by the linear program of :mod:`hil.campaigns.plan_lp`
+and flies them as a receding-horizon controller on :class:`hil.robot.body.SimRobot` — the plant
+the campaign's lockstep HIL flies, built from the same scenario features (rigid body, wheel
+momentum, the wheel-speed limit and torque–speed curve, the actuator lag, the true inertia).
+Every ``replan_s`` it re-solves from the plant's true state, the nominal trajectory of the
+linearisation being the previous plan's inputs (three passes on the first solve).
+
+``feasible_plan`` = the flown |roll|, |pitch| at impact are within the band: a control exists, so
+the throw is physically landable. The converse does not hold: a throw the planner does not land
+may still be landable (the LP is a linearisation, its inputs are held per interval, it replans
+only every ``replan_s``). The planner starts at the release (``Throw.release_s``: the robot is
+held before it, and no law acts earlier); the firmware's own control start (its free-fall
+detection, ~33 ms after the release) is part of what the firmware has to beat.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from firmware_py.config import RobotParams
+from firmware_py.model import j1_kgm2
+from hil.campaigns.plan_lp import N_U, Plan, PlanModel, axles, linearise, solve_plan
+from hil.robot.body import RobotFeatures, SimRobot, Throw
+
+REPLAN_S = 0.04             # receding horizon: a new plan from the true state every 40 ms
+MAX_INTERVALS = 12          # plan intervals to impact: the first one replan_s, the rest equal
+FIRST_PASSES = 3            # linearise-and-solve passes of the first plan (from a coasting nominal)
+MIN_PLAN_S = 0.002          # closer to impact the last plan's input is held
+
+
+@dataclass(frozen=True)
+class PlanVerdict:
+    """What the planner's flight showed."""
+
+    feasible_plan: bool          # landed within the band: the throw is certified landable
+    plan_tilt_deg: float         # worst |roll|, |pitch| of the flight at impact
+    plan_peak_wheel_rad_s: float  # largest hub speed relative to the body (at the replans and impact)
+    solves: int                  # linear programs solved
+    lp_failures: int             # of them without a solution (the previous plan's input was held)
+    max_plan_torque_nm: float    # largest |hub torque| any plan asked for
+    max_plan_speed_rad_s: float  # largest predicted |relative hub speed| of any plan
+    cpu_s: float
+
+
+def plan_model(robot: SimRobot) -> PlanModel:
+    """The planner's model of ``robot``: its true inertia, spin inertia and limits at its steering."""
+    d = robot.delta_rad
+    j1 = j1_kgm2(robot.true_p, d[0], d[1])
+    yaw = 0.0 if robot.f.steering_dynamics else 4.0 * robot.p.steer_torque_limit_nm
+    return PlanModel(j1_kgm2=j1, j_spin_kgm2=robot.j_spin, axles=axles(d[0], d[1]),
+                     hub_torque_nm=robot.tau_max_hub, yaw_torque_nm=yaw,
+                     wheel_speed_limit_rad_s=robot.omega_lim if robot.f.speed_limit else 0.0)
+
+
+def _grid(remaining_s: float, replan_s: float, max_intervals: int) -> np.ndarray:
+    h0 = min(replan_s, remaining_s)
+    rest = remaining_s - h0
+    n_rest = min(max_intervals - 1, math.ceil(rest / replan_s - 1e-9)) if rest > 1e-9 else 0
+    return np.array([h0] + [rest / n_rest] * n_rest) if n_rest > 0 else np.array([h0])
+
+
+def _shifted(prev: tuple[float, np.ndarray, np.ndarray] | None, t_s: float, h_s: np.ndarray) -> np.ndarray:
+    """The previous plan's inputs at the start of each new interval (zero without one)."""
+    u = np.zeros((len(h_s), N_U))
+    if prev is None:
+        return u
+    t_prev, h_prev, u_prev = prev
+    edges = t_prev + np.cumsum(h_prev)
+    starts = t_s + np.concatenate(([0.0], np.cumsum(h_s)[:-1]))
+    idx = np.minimum(np.searchsorted(edges, starts + 1e-9, side="right"), len(h_prev) - 1)
+    return u_prev[idx].copy()
+
+
+def certify_throw(p: RobotParams, features: RobotFeatures, throw: Throw, x0_rad: Sequence[float],
+                  rates0_rad_s: Sequence[float], band_rad: float, *, replan_s: float = REPLAN_S,
+                  max_intervals: int = MAX_INTERVALS) -> PlanVerdict:
+    """Fly the throw with the planner (module docstring); ``p`` is the configured robot, ``features``
+    the scenario's (its ``inertia_scale`` is the truth the planner knows)."""
+    cpu0 = time.process_time()
+    robot = SimRobot(p, replace(features), throw, list(x0_rad), list(rates0_rad_s))
+    model = plan_model(robot)
+    speed_rows = model.speed_rows()
+    t_imp = throw.impact_time_s
+    robot.advance(throw.release_s)            # held: no torque before the release
+    t = throw.release_s
+    prev: tuple[float, np.ndarray, np.ndarray] | None = None
+    solves = fails = 0
+    peak_w = max(abs(v) for v in robot.wheel_speed_rad_s())
+    max_tau = max_pred = 0.0
+    cmd = [0.0] * 3
+    while not robot.landed:
+        remaining = t_imp - t
+        dt = min(replan_s, remaining)
+        if remaining > MIN_PLAN_S:
+            h = _grid(remaining, replan_s, max_intervals)
+            dt = float(h[0])
+            s = robot.state
+            # pair spins: hubs j and j+2 turn with opposite torques, w_j = (w_j − w_{j+2}) / 2
+            z0 = [s[0], s[1], s[3], s[4], s[5], 0.5 * (s[6] - s[8]), 0.5 * (s[7] - s[9])]
+            ubar = _shifted(prev, t, h)
+            plan: Plan | None = None
+            for _ in range(FIRST_PASSES if prev is None else 1):
+                lin = linearise(z0, ubar, h, model)
+                got = solve_plan(lin, model)
+                solves += 1
+                if not got.ok:
+                    fails += 1
+                    break
+                plan, ubar = got, got.u
+            if plan is not None:
+                prev = (t, h, plan.u)
+                cmd = [float(v) for v in plan.u[0]]
+                max_tau = max(max_tau, float(np.max(np.abs(plan.u[:, :2]))))
+                max_pred = max(max_pred, float(np.max(np.abs(plan.z @ speed_rows.T))))
+            elif prev is not None:
+                cmd = [float(v) for v in _shifted(prev, t, h)[0]]
+        robot.tau_cmd_nm[0:4] = [cmd[0], cmd[1], -cmd[0], -cmd[1]]
+        robot.tau_cmd_nm[4:8] = [cmd[2] / 4.0] * 4
+        step = dt if dt < remaining - 1e-9 else remaining + 1e-3     # the last step crosses the impact
+        robot.advance(step)
+        t += step
+        peak_w = max(peak_w, max(abs(v) for v in robot.wheel_speed_rad_s()))
+    at = robot.attitude_at_impact_rad
+    assert at is not None
+    tilt = max(abs(at[0]), abs(at[1]))
+    return PlanVerdict(feasible_plan=tilt <= band_rad, plan_tilt_deg=math.degrees(tilt),
+                       plan_peak_wheel_rad_s=peak_w, solves=solves, lp_failures=fails,
+                       max_plan_torque_nm=max_tau, max_plan_speed_rad_s=max_pred,
+                       cpu_s=time.process_time() - cpu0)
+
+
+__all__ = ["MAX_INTERVALS", "REPLAN_S", "PlanVerdict", "certify_throw", "plan_model"]
