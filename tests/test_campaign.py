@@ -21,6 +21,7 @@ from firmware_py.config import Config
 from hil.campaigns.campaign import (
     COLUMNS,
     ROWS_FILE,
+    TIMING_COLUMNS,
     CampaignError,
     CampaignSpec,
     fly_throw,
@@ -36,7 +37,7 @@ AGRO = str(Path(sys.executable).parent / "agro")
 
 
 def _no_timing(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: v for k, v in r.items() if k != "cpu_s"} for r in sorted(rows, key=lambda r: r["throw"])]
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in sorted(rows, key=lambda r: r["throw"])]
 
 
 # ------------------------------------------------------------------ rows ---

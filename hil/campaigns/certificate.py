@@ -3,12 +3,20 @@
 :mod:`hil.campaigns.feasibility` bounds what physics allows from above (a relaxation: ``feasible
 = false`` proves that no law lands the throw). This module bounds it from below: a planner that
 knows the true state, the true inertia and the time to impact, with no sensor noise and no
-latency, picks the hub and steering torques by the linear program of :mod:`hil.campaigns.plan_lp`
+latency, picks the hub torques by the linear program of :mod:`hil.campaigns.plan_lp`
 and flies them as a receding-horizon controller on :class:`hil.robot.body.SimRobot` — the plant
 the campaign's lockstep HIL flies, built from the same scenario features (rigid body, wheel
 momentum, the wheel-speed limit and torque–speed curve, the actuator lag, the true inertia).
 Every ``replan_s`` it re-solves from the plant's true state, the nominal trajectory of the
 linearisation being the previous plan's inputs (three passes on the first solve).
+
+Hub torques only, by default. With steering dynamics off (the campaign's robots, as the paper's
+model) the steering joints' yaw torque acts on the body with nothing reacting to it, an external
+torque: applied while the body is tilted it removes horizontal angular momentum, which the real
+robot's steering (its reaction goes into the wheel modules, which stop at the joint limits) cannot.
+A planner given it (``steering=True``) lands throws that exceed the wheels' momentum — e.g. level,
+4 rad/s of pitch, momentum_ratio 1.09, which the relaxation rules out — so it would certify an
+artefact of the model; the hubs-only certificate is what the robot's physics allows.
 
 ``feasible_plan`` = the flown |roll|, |pitch| at impact are within the band: a control exists, so
 the throw is physically landable. The converse does not hold: a throw the planner does not land
@@ -52,11 +60,12 @@ class PlanVerdict:
     cpu_s: float
 
 
-def plan_model(robot: SimRobot) -> PlanModel:
-    """The planner's model of ``robot``: its true inertia, spin inertia and limits at its steering."""
+def plan_model(robot: SimRobot, steering: bool = False) -> PlanModel:
+    """The planner's model of ``robot``: its true inertia, spin inertia and limits at its steering;
+    ``steering``: the steering joints' yaw torque too (module docstring: off by default)."""
     d = robot.delta_rad
     j1 = j1_kgm2(robot.true_p, d[0], d[1])
-    yaw = 0.0 if robot.f.steering_dynamics else 4.0 * robot.p.steer_torque_limit_nm
+    yaw = 4.0 * robot.p.steer_torque_limit_nm if steering and not robot.f.steering_dynamics else 0.0
     return PlanModel(j1_kgm2=j1, j_spin_kgm2=robot.j_spin, axles=axles(d[0], d[1]),
                      hub_torque_nm=robot.tau_max_hub, yaw_torque_nm=yaw,
                      wheel_speed_limit_rad_s=robot.omega_lim if robot.f.speed_limit else 0.0)
@@ -83,12 +92,14 @@ def _shifted(prev: tuple[float, np.ndarray, np.ndarray] | None, t_s: float, h_s:
 
 def certify_throw(p: RobotParams, features: RobotFeatures, throw: Throw, x0_rad: Sequence[float],
                   rates0_rad_s: Sequence[float], band_rad: float, *, replan_s: float = REPLAN_S,
-                  max_intervals: int = MAX_INTERVALS) -> PlanVerdict:
+                  max_intervals: int = MAX_INTERVALS, steering: bool = False,
+                  trace: list[tuple[PlanModel, Plan]] | None = None) -> PlanVerdict:
     """Fly the throw with the planner (module docstring); ``p`` is the configured robot, ``features``
-    the scenario's (its ``inertia_scale`` is the truth the planner knows)."""
+    the scenario's (its ``inertia_scale`` is the truth the planner knows). ``steering``: plan the
+    steering joints' yaw torque too. ``trace`` collects every plan flown (the tests check their limits)."""
     cpu0 = time.process_time()
     robot = SimRobot(p, replace(features), throw, list(x0_rad), list(rates0_rad_s))
-    model = plan_model(robot)
+    model = plan_model(robot, steering)
     speed_rows = model.speed_rows()
     t_imp = throw.impact_time_s
     robot.advance(throw.release_s)            # held: no torque before the release
@@ -119,6 +130,8 @@ def certify_throw(p: RobotParams, features: RobotFeatures, throw: Throw, x0_rad:
                 plan, ubar = got, got.u
             if plan is not None:
                 prev = (t, h, plan.u)
+                if trace is not None:
+                    trace.append((model, plan))
                 cmd = [float(v) for v in plan.u[0]]
                 max_tau = max(max_tau, float(np.max(np.abs(plan.u[:, :2]))))
                 max_pred = max(max_pred, float(np.max(np.abs(plan.z @ speed_rows.T))))
