@@ -37,7 +37,8 @@ AGRO = str(Path(sys.executable).parent / "agro")
 
 
 def _no_timing(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in sorted(rows, key=lambda r: r["throw"])]
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS}
+            for r in sorted(rows, key=lambda r: r["throw"])]
 
 
 # ------------------------------------------------------------------ rows ---
@@ -288,7 +289,8 @@ def test_campaign_rows_from_the_csv_round_trip(tmp_path: Path) -> None:
     row: dict[str, Any] = dict.fromkeys(COLUMNS, 1.0)
     row.update(throw=3, seed=7, law="sbs", scenario="paper-realistic", fault_reason="imu: stale, 6 ms",
                success=True, wheel_at_limit=False, feasible=True, feasible_rest=False, reversals=2,
-               settle_1deg_ms=None, momentum_ratio=math.inf, roll0_deg=0.1 + 0.2)
+               settle_1deg_ms=None, momentum_ratio=math.inf, roll0_deg=0.1 + 0.2, feasible_plan=False,
+               plan_tilt_deg=None)
     w = RowWriter(tmp_path / ROWS_FILE)
     w.write(row)
     w.close()

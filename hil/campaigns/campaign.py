@@ -16,7 +16,8 @@ crash in the middle of a write) is cut off on resume. ``DIR/campaign.json`` hold
 resume must match it, ``throws`` may grow: throw i is the same draw for any N; a key it lacks, written
 before the key existed, counts as its default), ``DIR/summary.json`` the result. A CSV written
 before the planner's columns existed is resumed: its header gains the new columns, its old rows
-keep them empty (no verdict). CSV needs no extra dependency and is read by pandas, pyarrow, DuckDB and a spreadsheet.
+keep them empty (no verdict). CSV needs no extra dependency and is read by pandas, pyarrow, DuckDB
+and a spreadsheet.
 
 Throw i is a pure function of (config, spec, i): the row's values (all but ``cpu_s``) do not
 depend on the executor, the worker count or the order of completion.
@@ -360,8 +361,9 @@ def format_summary(s: dict[str, Any]) -> list[str]:
              f"impact tilt p50 {s['impact_tilt_deg_p50']} p90 {s['impact_tilt_deg_p90']} deg"]
     if s.get("plan_verdicts"):
         lines.append(f"  planner certifies {s['feasible_plan']}/{s['plan_verdicts']}: success over them "
-                     f"{pct(s['success_rate_feasible_plan'])}, {s['planned_not_landed']} certified not landed, "
-                     f"{s['landed_not_planned']} landed not certified; planner {s['plan_cpu_s']:.0f} s CPU")
+                     f"{pct(s['success_rate_feasible_plan'])}, {s['planned_not_landed']} certified not "
+                     f"landed, {s['landed_not_planned']} landed not certified; "
+                     f"planner {s['plan_cpu_s']:.0f} s CPU")
     if s.get("sim_per_cpu") is not None:
         tail = f"  lockstep {s['sim_per_cpu']:.2f} x real time per core (sim_s / cpu_s)"
         if s.get("wall_s"):

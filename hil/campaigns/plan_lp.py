@@ -214,8 +214,9 @@ def solve_plan(lin: Linearised, m: PlanModel, *, rest: bool = False,
     total = float(np.sum(lin.h_s))
     if early_weight > 0.0 and total > 0.0:
         cost[nu + 1:] = early_weight * lin.h_s[:n - 1] / total
-    bounds = ([(-m.hub_torque_nm, m.hub_torque_nm)] * 2 + [(-m.yaw_torque_nm, m.yaw_torque_nm)]) * n
-    bounds += [(0.0, None)] * n
+    box: list[tuple[float, float | None]] = [(-m.hub_torque_nm, m.hub_torque_nm)] * 2
+    box.append((-m.yaw_torque_nm, m.yaw_torque_nm))
+    bounds = box * n + [(0.0, None)] * n
     # presolve off: on these small dense programs it costs more than it saves (~4 ms vs ~7 ms)
     res = linprog(cost, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs", options={"presolve": False})
     if res.status != 0 or res.x is None:
