@@ -88,7 +88,7 @@ def _throws() -> st.SearchStrategy[RealThrow]:
 def test_planned_torques_and_wheel_speeds_respect_the_limits(cfg: Config, t: RealThrow) -> None:
     """Every plan flown on a realistic throw: |t_j| ≤ τ_hub, |τz| ≤ 4 τ_steer, and on its own predicted hub
     speeds (recomputed here from the predicted states, ω_j = w_j + a_j·Ω) the torque–speed curve holds at
-    every interval's end — motoring |t| ≤ τ_hub (1 − |ω|/ω_lim) — and no wheel is planned past ω_lim."""
+    every interval's end — motoring |t| ≤ τ_hub (1 − |ω|/ω_lim) — and no wheel is driven past ω_lim."""
     spec = CampaignSpec(throws=1)
     sc = campaign_scenario(cfg, spec, t)
     trace: list[tuple[PlanModel, object]] = []
@@ -107,7 +107,8 @@ def test_planned_torques_and_wheel_speeds_respect_the_limits(cfg: Config, t: Rea
         motoring = u[:, :2] * end > 0.0
         cap = tau * (1.0 - np.abs(end) / w_lim)
         assert np.all(~motoring | (np.abs(u[:, :2]) <= cap + tol))
-        assert np.all(np.abs(end) <= np.maximum(w_lim, np.abs(omega[0])) * (1.0 + 1e-6))
+        # past ω_lim a wheel is only ever braked (its speed may still grow with the body's rate share)
+        assert np.all((np.abs(end) <= w_lim * (1.0 + 1e-9)) | (u[:, :2] * end <= tol))
 
 
 @settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -485,6 +485,12 @@ def run_campaign(cfg: Config, spec: CampaignSpec, out: Path, *, executor: str = 
     stops it cleanly: workers are terminated, the summary is written with ``complete: false``,
     and the interrupt propagates.
     """
+    if spec.plan:
+        try:
+            import scipy.optimize  # noqa: F401  (the planner's linprog; checked before any throw flies)
+        except ImportError as exc:
+            raise CampaignError("the planner oracle needs scipy (pip install -e '.[sim]'); "
+                                "expected scipy installed or --no-plan") from exc
     rows = prepare_dir(out, spec, resume)
     done = {r["throw"] for r in rows}
     throws = spec.throw_list()

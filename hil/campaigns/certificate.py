@@ -7,8 +7,11 @@ latency, picks the hub torques by the linear program of :mod:`hil.campaigns.plan
 and flies them as a receding-horizon controller on :class:`hil.robot.body.SimRobot` — the plant
 the campaign's lockstep HIL flies, built from the same scenario features (rigid body, wheel
 momentum, the wheel-speed limit and torque–speed curve, the actuator lag, the true inertia).
-Every ``replan_s`` it re-solves from the plant's true state, the nominal trajectory of the
-linearisation being the previous plan's inputs (three passes on the first solve).
+Every ``replan_s`` it re-solves from the plant's true state, linearising along the previous plan's
+inputs; the first plan starts from a saturated feedback's nominal and from a coasting one (three
+linearise-and-solve passes each), and a replan whose plan, flown on the planner's nonlinear model,
+misses the band also tries the feedback nominal; the plan kept is the one that flown on the model
+ends with the least tilt (:func:`hil.campaigns.plan_lp.feedback_nominal`).
 
 Hub torques only, by default. With steering dynamics off (the campaign's robots, as the paper's
 model) the steering joints' yaw torque acts on the body with nothing reacting to it, an external
@@ -37,12 +40,21 @@ import numpy as np
 
 from firmware_py.config import RobotParams
 from firmware_py.model import j1_kgm2
-from hil.campaigns.plan_lp import N_U, Plan, PlanModel, axles, linearise, solve_plan
+from hil.campaigns.plan_lp import (
+    N_U,
+    Plan,
+    PlanModel,
+    axles,
+    feedback_nominal,
+    linearise,
+    rollout,
+    solve_plan,
+)
 from hil.robot.body import RobotFeatures, SimRobot, Throw
 
 REPLAN_S = 0.04             # receding horizon: a new plan from the true state every 40 ms
 MAX_INTERVALS = 12          # plan intervals to impact: the first one replan_s, the rest equal
-FIRST_PASSES = 3            # linearise-and-solve passes of the first plan (from a coasting nominal)
+FIRST_PASSES = 3            # linearise-and-solve passes of the first plan, from each of two nominals
 MIN_PLAN_S = 0.002          # closer to impact the last plan's input is held
 
 
@@ -90,6 +102,28 @@ def _shifted(prev: tuple[float, np.ndarray, np.ndarray] | None, t_s: float, h_s:
     return u_prev[idx].copy()
 
 
+def _best_plan(z0: Sequence[float], starts: Sequence[np.ndarray], passes: int, h: np.ndarray,
+               model: PlanModel) -> tuple[Plan | None, float, int, int]:
+    """Linearise-and-solve ``passes`` times from each nominal in ``starts``; the plan whose inputs,
+    flown on the (nonlinear) model, end with the least tilt; with that tilt, LPs solved, LPs failed."""
+    best: Plan | None = None
+    best_tilt = math.inf
+    n_lp = n_bad = 0
+    for ubar in starts:
+        for _ in range(passes):
+            got = solve_plan(linearise(z0, ubar, h, model), model)
+            n_lp += 1
+            if not got.ok:
+                n_bad += 1
+                break
+            z_end = rollout(z0, got.u, h, model)[-1]
+            tilt = max(abs(float(z_end[0])), abs(float(z_end[1])))
+            if tilt < best_tilt:
+                best, best_tilt = got, tilt
+            ubar = got.u
+    return best, best_tilt, n_lp, n_bad
+
+
 def certify_throw(p: RobotParams, features: RobotFeatures, throw: Throw, x0_rad: Sequence[float],
                   rates0_rad_s: Sequence[float], band_rad: float, *, replan_s: float = REPLAN_S,
                   max_intervals: int = MAX_INTERVALS, steering: bool = False,
@@ -118,16 +152,18 @@ def certify_throw(p: RobotParams, features: RobotFeatures, throw: Throw, x0_rad:
             s = robot.state
             # pair spins: hubs j and j+2 turn with opposite torques, w_j = (w_j − w_{j+2}) / 2
             z0 = [s[0], s[1], s[3], s[4], s[5], 0.5 * (s[6] - s[8]), 0.5 * (s[7] - s[9])]
-            ubar = _shifted(prev, t, h)
-            plan: Plan | None = None
-            for _ in range(FIRST_PASSES if prev is None else 1):
-                lin = linearise(z0, ubar, h, model)
-                got = solve_plan(lin, model)
-                solves += 1
-                if not got.ok:
-                    fails += 1
-                    break
-                plan, ubar = got, got.u
+            starts = [_shifted(prev, t, h)] if prev is not None else [feedback_nominal(z0, h, model),
+                                                                        np.zeros((len(h), N_U))]
+            passes = 1 if prev is not None else FIRST_PASSES
+            plan, tilt, n_lp, n_bad = _best_plan(z0, starts, passes, h, model)
+            if prev is not None and tilt > band_rad:
+                # the previous plan's inputs no longer lead upright: also try the feedback nominal
+                alt, alt_tilt, m_lp, m_bad = _best_plan(z0, [feedback_nominal(z0, h, model)], 1, h, model)
+                n_lp, n_bad = n_lp + m_lp, n_bad + m_bad
+                if alt is not None and alt_tilt < tilt:
+                    plan = alt
+            solves += n_lp
+            fails += n_bad
             if plan is not None:
                 prev = (t, h, plan.u)
                 if trace is not None:

@@ -28,7 +28,10 @@ angles at T of θ̈ = u / J1, |u| ≤ u_max, with the rate confined by the wheel
 actuators; the gyroscopic and Euler-kinematic coupling are left out; ω_lim' = 1.05 ω_lim covers
 the body's share of the relative wheel speed), so ``feasible = false`` means no law can land the
 throw; a throw the firmware landed is never marked infeasible (tests/test_campaign.py checks it
-over campaign rows). A rest-to-rest failure does not forbid a lucky landing while still turning.
+over campaign rows). That holds without yaw–tilt coupling; beyond the realistic draw (4–6 rad/s at
+large tilts) the planner of :mod:`hil.campaigns.certificate` lands throws marked infeasible, the
+body passing through upright at impact while still turning (docs/campaigns.md). A rest-to-rest
+failure does not forbid a lucky landing while still turning.
 """
 
 from __future__ import annotations

@@ -227,5 +227,52 @@ def solve_plan(lin: Linearised, m: PlanModel, *, rest: bool = False,
     return Plan(True, u, z, float(res.x[nu]), "optimal")
 
 
+def rollout(z0: Sequence[float], u: np.ndarray, h_s: np.ndarray, m: PlanModel, step_s: float = 0.04
+            ) -> np.ndarray:
+    """(N+1, N_Z) states of the (nonlinear) model flown from z0 with the held inputs u."""
+    z = np.empty((len(h_s) + 1, N_Z))
+    z[0] = z0
+    for k, h in enumerate(h_s):
+        n = max(1, math.ceil(float(h) / step_s - 1e-9))
+        z[k + 1] = rk4(z[k][None, :], u[k][None, :], float(h), m, n)[0]
+    return z
+
+
+def feedback_nominal(z0: Sequence[float], h_s: np.ndarray, m: PlanModel, *, step_s: float = 0.005,
+                     k1: float = 8.0, k2: float = 25.0, accel_fraction: float = 0.7) -> np.ndarray:
+    """Inputs per interval (N, N_U) of a saturated feedback flown on the model, a nominal to linearise
+    along that already heads for upright (a coasting one tumbles away at large tilt and yaw rate).
+
+    Per roll/pitch Euler angle e: rate command ė* = −sign(e) min(k1 |e|, sqrt(2 f a_max |e|)),
+    acceleration k2 (ė* − ė), body torque J1 ⊙ that, pair torques A⁻¹ τ scaled into |t_j| ≤ τ_hub;
+    each interval's input is the mean of the feedback's over it."""
+    a_mat = 2.0 * m.axles.T                              # [τx, τy] = A [t1, t2]
+    a_inv = np.linalg.inv(a_mat)
+    j_xy = np.array(m.j1_kgm2[:2])
+    a_max = m.hub_torque_nm * np.abs(a_mat).sum(axis=1) / j_xy
+    z = np.asarray(z0, dtype=float)[None, :].copy()
+    out = np.zeros((len(h_s), N_U))
+    for k, h in enumerate(h_s):
+        n = max(1, round(float(h) / step_s))
+        dt = float(h) / n
+        acc = np.zeros(N_U)
+        for _ in range(n):
+            e = z[0, 0:2]
+            e_dot = deriv(z, np.zeros((1, N_U)), m)[0, 0:2]
+            mag = np.abs(e)
+            rate_cmd = -np.sign(e) * np.minimum(k1 * mag, np.sqrt(2.0 * accel_fraction * a_max * mag))
+            tau = j_xy * k2 * (rate_cmd - e_dot)
+            t = a_inv @ tau
+            peak = float(np.max(np.abs(t)))
+            if peak > m.hub_torque_nm:
+                t *= m.hub_torque_nm / peak
+            u = np.array([t[0], t[1], 0.0])
+            acc += u
+            z = rk4(z, u[None, :], dt, m, 1)
+        out[k] = acc / n
+    return out
+
+
 __all__ = ["EARLY_WEIGHT", "IX_P", "IX_PHI", "IX_Q", "IX_R", "IX_THETA", "IX_W", "N_U", "N_Z", "Linearised",
-           "Plan", "PlanModel", "axles", "deriv", "linearise", "rk4", "solve_plan"]
+           "Plan", "PlanModel", "axles", "deriv", "feedback_nominal", "linearise", "rk4", "rollout",
+           "solve_plan"]
