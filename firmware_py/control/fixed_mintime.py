@@ -41,7 +41,7 @@ from firmware_py.control.fixed_smooth import FixedSmoothBacksteppingLaw, FixedSm
 from firmware_py.control.mintime import SEGMENTS, MintimeLaw, MintimeState
 from firmware_py.control.momentum import MomentumBudget
 from firmware_py.errors import ConfigError
-from firmware_py.fixedpoint import sat32, to_q
+from firmware_py.fixedpoint import INT32_MAX, INT32_MIN, sat32, to_q
 from firmware_py.model import AxisModel
 
 TIME_Q = 16            # plan time in periods, Q15.16
@@ -50,6 +50,15 @@ HALF_T_Q = 32          # ½ T (s), Q32
 _SH_RATE = UT_Q + TIME_Q - RATE_Q                   # (u T) dt → Q23
 _SH_SUM = TIME_Q                                    # (v_j + ẋ_d) dt: Q39 → Q23 (rad/s · periods)
 _SH_ANGLE = RATE_Q + HALF_T_Q - ANGLE_Q             # · ½T → Q28
+_SH_ACCEL = RATE_Q - ACCEL_Q                      # (Δẋ_d / T) Q23 → Q12
+# the rounding half of each shift of the step
+_H_RATE = 1 << (_SH_RATE - 1)
+_H_SUM = 1 << (_SH_SUM - 1)
+_H_ANGLE = 1 << (_SH_ANGLE - 1)
+_H_ACCEL = 1 << (_SH_ACCEL - 1)
+_ANGLE_SCALE = float(1 << ANGLE_Q)
+_RATE_SCALE = float(1 << RATE_Q)
+_AXES = (0, 1, 2)
 _ANGLE_LSB = 2.0 ** -ANGLE_Q
 _RATE_LSB = 2.0 ** -RATE_Q
 _ACCEL_LSB = 2.0 ** -ACCEL_Q
@@ -145,24 +154,6 @@ class FixedMintimeLaw(MintimeLaw):
             st.target_q[i] = to_q(st.target[i], ANGLE_Q)
         st.k0 = k
 
-    def _rate_q(self, st: FixedMintimeState, axis: int, tau_q: int) -> int:
-        """ẋ_d (Q23) of one axis at τ (Q16 periods from plan start); also x_d (Q28) into st.xd_q."""
-        b = axis * SEGMENTS
-        t = st.sq_t
-        if tau_q >= t[b + 2]:
-            st.xd_q[axis] = st.target_q[axis]
-            return 0
-        j = b if tau_q < t[b] else (b + 1 if tau_q < t[b + 1] else b + 2)
-        dt = tau_q - (t[j - 1] if j > b else 0)
-        if dt < 0:
-            dt = 0
-        vj = st.sq_v[j]
-        v = sat32(vj + ((st.sq_u[j] * dt + (1 << (_SH_RATE - 1))) >> _SH_RATE))
-        s = ((vj + v) * dt + (1 << (_SH_SUM - 1))) >> _SH_SUM
-        st.xd_q[axis] = sat32(st.target_q[axis] + st.sq_x[j]
-                              + ((s * self.half_t_q + (1 << (_SH_ANGLE - 1))) >> _SH_ANGLE))
-        return v
-
     def step(self, x: Sequence[float], xdot: Sequence[float], ref: Reference, model: AxisModel,
              st: LawState, out: MutableSequence[float]) -> None:
         if not isinstance(st, FixedMintimeState):
@@ -173,43 +164,97 @@ class FixedMintimeLaw(MintimeLaw):
             out[0] = out[1] = out[2] = math.nan
             return
         k = st.k
-        t_s = k * self.period_s
         st.k += 1
-        if not st.planned or st.target[0] != ref.x[0] or st.target[1] != ref.x[1] \
-                or st.target[2] != ref.x[2]:
-            self.replan(x, xdot, ref.x, model, st, t_s)
+        tg = st.target
+        if not st.planned or tg[0] != ref.x[0] or tg[1] != ref.x[1] or tg[2] != ref.x[2]:
+            self.replan(x, xdot, ref.x, model, st, k * self.period_s)
             self._quantize_plan(st, k)
+        # The plan at τ (x_d, ẋ_d: _plan_at) and ẋ_d at τ + T (below) with the arithmetic written out,
+        # to_q inlined in the trigger as in fixed_smooth.py: a method call per axis and time (six a
+        # step) and the trigger's to_q calls were half of this step's own time in CPython (cProfile);
+        # x_d at τ + T, which the ZOH mean does not use, is not computed.
         tau_q = (k - st.k0) << TIME_Q
-        vd = st.vd_q
-        for i in range(3):
-            vd[i] = self._rate_q(st, i, tau_q)
+        vd, xd = st.vd_q, st.xd_q
+        self._plan_at(st, tau_q)
         thr, thr_v, held = self.thr_q, self.thr_v_q, st.held
-        for i in range(3):
+        lo, hi = INT32_MIN, INT32_MAX
+        for i in _AXES:
             if held[i]:
                 continue
-            dx = to_q(x[i], ANGLE_Q) - st.xd_q[i]
-            dv = to_q(xdot[i], RATE_Q) - vd[i]
+            f = x[i]
+            s = f * _ANGLE_SCALE
+            dx = (round(s) if lo < s < hi else to_q(f, ANGLE_Q)) - xd[i]
+            f = xdot[i]
+            s = f * _RATE_SCALE
+            dv = (round(s) if lo < s < hi else to_q(f, RATE_Q)) - vd[i]
             if dx > thr or -dx > thr or dv > thr_v or -dv > thr_v:
-                self.replan(x, xdot, ref.x, model, st, t_s)
+                self.replan(x, xdot, ref.x, model, st, k * self.period_s)
                 self._quantize_plan(st, k)
                 tau_q = 0
-                for j in range(3):
-                    vd[j] = self._rate_q(st, j, 0)
+                self._plan_at(st, 0)
                 break
         r = self._ref
-        xd = st.xd_q
-        nxt = tau_q + (1 << TIME_Q)
         p = st.plan_ref
-        for i in range(3):
-            x_now = xd[i]
-            v_next = self._rate_q(st, i, nxt)          # overwrites xd_q[i]: x_now kept
-            xd[i] = x_now
-            a = sat32(((v_next - vd[i]) * self.inv_t_int + (1 << (RATE_Q - ACCEL_Q - 1)))
-                      >> (RATE_Q - ACCEL_Q))
-            r.x[i] = p.x[i] = x_now * _ANGLE_LSB
-            r.xdot[i] = p.xdot[i] = vd[i] * _RATE_LSB
-            r.xddot[i] = p.xddot[i] = a * _ACCEL_LSB
+        nxt = tau_q + (1 << TIME_Q)
+        t, sv, su = st.sq_t, st.sq_v, st.sq_u
+        inv_t = self.inv_t_int
+        rx, rv, ra, px, pv, pa = r.x, r.xdot, r.xddot, p.x, p.xdot, p.xddot
+        for i in _AXES:
+            b = i * SEGMENTS
+            v0 = vd[i]
+            if nxt >= t[b + 2]:
+                v = 0
+            else:       # ẋ_d at τ + T, as in _plan_at
+                if nxt < t[b]:
+                    j, dt = b, nxt
+                elif nxt < t[b + 1]:
+                    j, dt = b + 1, nxt - t[b]
+                else:
+                    j, dt = b + 2, nxt - t[b + 1]
+                if dt < 0:
+                    dt = 0
+                v = sv[j] + ((su[j] * dt + _H_RATE) >> _SH_RATE)
+                if not lo <= v <= hi:
+                    v = sat32(v)
+            a = ((v - v0) * inv_t + _H_ACCEL) >> _SH_ACCEL
+            if not lo <= a <= hi:
+                a = sat32(a)
+            rx[i] = px[i] = xd[i] * _ANGLE_LSB
+            rv[i] = pv[i] = v0 * _RATE_LSB
+            ra[i] = pa[i] = a * _ACCEL_LSB
         self.fixed_feedback.step(x, xdot, r, model, st.fb, out)
+
+    def _plan_at(self, st: FixedMintimeState, tau_q: int) -> None:
+        """x_d (Q28) into st.xd_q and ẋ_d (Q23) into st.vd_q of all axes at τ (Q16 periods from the
+        plan start), the module docstring's plan evaluation: segment j holding τ, dt = τ − s_j ≥ 0,
+        ẋ_d = v_j + (u_j T) dt, x_d = x_t + x_j + ½ (v_j + ẋ_d) dt T; past the last segment the target
+        at rest."""
+        t, sv, su, sx, tq = st.sq_t, st.sq_v, st.sq_u, st.sq_x, st.target_q
+        vd, xd = st.vd_q, st.xd_q
+        ht = self.half_t_q
+        lo, hi = INT32_MIN, INT32_MAX
+        for i in _AXES:
+            b = i * SEGMENTS
+            if tau_q >= t[b + 2]:
+                xd[i] = tq[i]
+                vd[i] = 0
+                continue
+            if tau_q < t[b]:
+                j, dt = b, tau_q
+            elif tau_q < t[b + 1]:
+                j, dt = b + 1, tau_q - t[b]
+            else:
+                j, dt = b + 2, tau_q - t[b + 1]
+            if dt < 0:
+                dt = 0
+            vj = sv[j]
+            v = vj + ((su[j] * dt + _H_RATE) >> _SH_RATE)
+            if not lo <= v <= hi:
+                v = sat32(v)
+            vd[i] = v
+            s = ((vj + v) * dt + _H_SUM) >> _SH_SUM
+            v = tq[i] + sx[j] + ((s * ht + _H_ANGLE) >> _SH_ANGLE)
+            xd[i] = v if lo <= v <= hi else sat32(v)
 
 
 __all__ = ["FixedMintimeLaw", "FixedMintimeState"]
