@@ -7,7 +7,7 @@ import math
 from dataclasses import replace
 
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_py.config import Config, load_config
@@ -38,9 +38,12 @@ LIM = CFG.control.momentum.wheel_speed_fraction * P.wheel_speed_limit_rad_s
 
 angle = st.floats(-math.radians(60.0), math.radians(60.0))
 rate = st.floats(-4.0, 4.0)
-# speeds at rest up to 97 % of the limit: exactly at it (0 on the edge of the budget's P) the float and
-# fixed budgets themselves part (momentum.py / fixed_momentum.py: float clips, fixed does not, 34 N·m)
-wheel = st.floats(-0.97 * LIM, 0.97 * LIM)
+# speeds at rest up to 20 % past the limit (a wheel can be at or past its limit in flight: the torque–speed
+# curve, a disturbance), except within 1e-5 W (1.5e-3 rad/s) of |c| = W itself: there the float budget
+# jumps (momentum.py: at c = W + 1e-14 a command that leaves the wheel where it is already "clips" with
+# λ = 0 and loses its feedforward, 50 N·m here; at W − 1e-14 it does not), and a plan from rest at W
+# sits on that jump. tests/test_momentum.py compares the budgets at and past the limit, off the jumps.
+wheel = st.floats(-1.2 * LIM, 1.2 * LIM).filter(lambda c: abs(abs(c) - LIM) > 1e-5 * LIM)
 
 
 def _model(d1_deg: float = 45.0, d2_deg: float = -45.0) -> AxisModel:
@@ -178,7 +181,6 @@ def test_fixed_matches_float_along_a_plan(x: list[float], w: list[float], c: lis
     0.01 N·m on every step, nothing saturating."""
     model = _model(d1, d2)
     wheels = _wheels_for(model, w, c)
-    assume(all(abs(v) <= LIM for v in wheels))
     fl = make_law("mintime", CFG)
     sf = fl.new_state()
     assert isinstance(sf, MintimeState)

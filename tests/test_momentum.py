@@ -8,7 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from firmware_py.config import MomentumConfig, SmoothGains, load_config
@@ -69,32 +69,34 @@ def _wheels_at(model: AxisModel, xdot: list[float], v: list[float]) -> list[floa
 
 
 _rate = st.floats(-4.0, 4.0)
-_wheel = st.floats(-W, W)
+# wheel speeds up to 30 % past the limit, exactly at it drawn on purpose
+_wheel = st.one_of(st.sampled_from([W, -W]), st.floats(-1.3 * W, 1.3 * W))
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=400, deadline=None)
 @given(st.lists(_rate, min_size=3, max_size=3), st.lists(st.floats(-8.0, 8.0), min_size=3, max_size=3),
        st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), _wheel, _wheel, st.floats(20.0, 80.0),
        st.floats(-80.0, -20.0))
 def test_budgeted_command_keeps_every_wheel_inside_its_limit(xdot: list[float], sig: list[float], dp: float,
                                                               dq: float, w1: float, w2: float, d1: float,
                                                               d2: float) -> None:
-    """For any rates, command and wheel speeds with the rest state feasible (0 ∈ P): the command the
-    budget returns keeps all four wheels within W at that rate, is the command itself when that was
-    feasible, and otherwise is the command pulled toward rest (same direction, λ ∈ [0, 1])."""
+    """For any rates, command and wheel speeds, at, inside or past the limit: the command the budget
+    returns keeps all four wheels within W at that rate. With the rest state feasible (0 ∈ P) it is the
+    command itself when that was feasible, and otherwise the command pulled toward rest (same direction,
+    λ ∈ [0, 1])."""
     model = _model(d1, d2, (w1, w2, -w1, -w2))
     m = [0.0] * 4
     momentum_matrix(P, model, m)
-    # wheels at rest from these rates: |c| ≤ W keeps 0 feasible; skip the infeasible draws
     c1 = w1 - (m[0] * xdot[0] + m[1] * xdot[1])
     c2 = w2 - (m[2] * xdot[0] + m[3] * xdot[1])
-    if abs(c1) > W or abs(c2) > W:
-        return
     budget = MomentumBudget(MomentumConfig(priority="none"), P)
     s, d = list(sig), [dp, dq, 0.0]
     flags = budget.apply(xdot, Reference(), model, _fresh(), s, d)
     after = _wheels_at(model, xdot, s)
     assert max(abs(v) for v in after) <= W * (1 + 1e-9) + 1e-9
+    assert s[2] == sig[2]     # priority "none": yaw untouched
+    if abs(c1) > W or abs(c2) > W:      # the wheels at rest past W: pulled to the feasible rate nearest rest
+        return
     before = max(abs(v) for v in _wheels_at(model, xdot, sig))
     if before <= W * (1 - 1e-9):                # (clear of the bound either way: rounding)
         assert flags == 0 and s == sig
@@ -104,7 +106,6 @@ def test_budgeted_command_keeps_every_wheel_inside_its_limit(xdot: list[float], 
         assert all(-1e-9 <= v <= 1 + 1e-9 for v in lam)
         if len(lam) == 2:
             assert lam[0] == pytest.approx(lam[1], rel=1e-6, abs=1e-9)
-    assert s[2] == sig[2]     # priority "none": yaw untouched
 
 
 def test_infeasible_throw_is_pulled_to_the_least_rotation() -> None:
@@ -235,6 +236,65 @@ def test_momentum_shipped_is_the_campaign_winner(tmp_path: Path) -> None:
     path = tmp_path / "agro.toml"
     path.write_text(re.sub(r"\[control\.momentum\][^\[]*", "", SHIPPED.read_text()))
     assert load_config(path).control.momentum == shipped
+
+
+# speeds at rest up to and beyond the limit, exactly at it (±W) drawn on purpose: a wheel can be at or past
+# its limit in flight (the motor's torque–speed curve, a disturbance)
+_rest_speed = st.one_of(st.sampled_from([W, -W]), st.floats(-1.3 * W, 1.3 * W))
+# the float budget's own jumps (below): a state within this of one is left out of the comparison
+EDGE_RAD_S = 2e-3
+EDGE_LAMBDA = 1e-3
+
+
+def _on_a_jump(m: list[float], c: list[float], v: list[float]) -> bool:
+    """True where the float budget itself is discontinuous, so that no rounding of its inputs can agree
+    within 0.01 N·m: (1) a pair whose speed at rest is at or past W (the base point b on that wheel's
+    bound) with the command on that bound — λ jumps from 1 (z inside) to 0 (z a hair outside);
+    (2) both pairs binding at the same λ — the feedforward holds one wheel's z' or the other's.
+    Computed from the geometry of momentum.py's docstring (M, c, the command v), not from either law."""
+    lo = [-W - c[0], -W - c[1]]
+    hi = [W - c[0], W - c[1]]
+    z = [m[0] * v[0] + m[1] * v[1], m[2] * v[0] + m[3] * v[1]]
+    lam = []
+    for k in range(2):
+        if (hi[k] <= EDGE_RAD_S and abs(z[k] - hi[k]) <= EDGE_RAD_S) or \
+                (lo[k] >= -EDGE_RAD_S and abs(z[k] - lo[k]) <= EDGE_RAD_S):
+            return True
+        b = lo[k] if lo[k] > 0.0 else (hi[k] if hi[k] < 0.0 else 0.0)
+        if z[k] > hi[k] or z[k] < lo[k]:
+            lam.append(((hi[k] if z[k] > hi[k] else lo[k]) - b) / (z[k] - b))
+    return len(lam) == 2 and abs(lam[0] - lam[1]) <= EDGE_LAMBDA
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3), st.lists(_rate, min_size=3, max_size=3),
+       _rest_speed, _rest_speed, st.floats(20.0, 70.0), st.floats(-70.0, -20.0))
+def test_fixed_point_budget_matches_float_up_to_and_beyond_the_limit(x: list[float], xdot: list[float],
+                                                                     c1: float, c2: float, d1: float,
+                                                                     d2: float) -> None:
+    """Float and fixed-point sbs with the budget on any state whose wheels at rest are anywhere up to
+    30 % past the limit, exactly at it included: within 0.01 N·m, clipping the same pairs, nothing
+    saturating — away from the float budget's own jumps (:func:`_on_a_jump`)."""
+    from firmware_py import fixedpoint
+    from firmware_py.control.smooth import sqrt_command
+
+    model = _model(d1, d2)
+    m = [0.0] * 4
+    momentum_matrix(P, model, m)
+    r1, r2 = m[0] * xdot[0] + m[1] * xdot[1], m[2] * xdot[0] + m[3] * xdot[1]
+    model.wheel_speed_rad_s[:] = [c1 + r1, c2 + r2, -(c1 + r1), -(c2 + r2)]
+    fl = make_law("sbs", CFG)
+    fx = make_law("sbs", replace(CFG, control=replace(CFG.control, arithmetic="fixed")))
+    assert isinstance(fl, SmoothBacksteppingLaw)
+    v = [sqrt_command(-x[i], fl.accel_torque[i] / model.j1[i], fl.k1)[0] for i in range(2)]
+    assume(not _on_a_jump(m, [c1, c2], v))
+    a, b = [0.0] * 3, [0.0] * 3
+    fixedpoint.SATURATION.reset()
+    fl.step(x, xdot, Reference(), model, fl.new_state(), a)
+    fx.step(x, xdot, Reference(), model, fx.new_state(), b)
+    assert max(abs(a[i] - b[i]) for i in range(3)) <= 0.01
+    assert fl.budget_flags == fx.budget_flags    # type: ignore[attr-defined]
+    assert fixedpoint.SATURATION.count == 0
 
 
 @pytest.mark.parametrize("scenario", ["momentum-limited", "paper-realistic"])

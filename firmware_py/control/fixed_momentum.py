@@ -56,6 +56,11 @@ _H_IG = 1 << (_SH_IG - 1)
 _H_LAMBDA = 1 << (LAMBDA_Q - 1)
 _H_RATIO = 1 << (RATIO_Q - 1)
 _H_REST = 1 << (REST_FILTER_SHIFT - 1)
+# |W − |c|| below this (Q15 LSBs) is "at the limit": c = ω − M Ω carries up to ~2 LSB of rounding (ω
+# to Q15, the two products, Ω's own LSB times |M|), so a speed at rest exactly at W in float can come
+# out 1–2 LSB inside it, where the float budget's λ = (W − c) / (z − b) is already 0 but the fixed one
+# is 2⁻¹⁵ / (z − b): 2 N·m of feedforward at z − b = 0.01 rad/s (tests/test_momentum.py)
+_AT_LIMIT = 4
 
 
 def _ratio(num: int, den: int) -> int:
@@ -159,6 +164,16 @@ class FixedMomentumBudget:
             rest[0], rest[1], rest[2], rest[3] = c1a, c1b, c2a, c2b
         lo1, hi1 = -lim - (c1a if c1a < c1b else c1b), lim - (c1a if c1a > c1b else c1b)
         lo2, hi2 = -lim - (c2a if c2a < c2b else c2b), lim - (c2a if c2a > c2b else c2b)
+        # a wheel at its limit at rest to within the resolution of c: at it (the bound 0, so the base
+        # sits on it and λ = 0, as the float budget does for |c| = W; module docstring)
+        if -_AT_LIMIT <= lo1 <= _AT_LIMIT:
+            lo1 = 0
+        if -_AT_LIMIT <= hi1 <= _AT_LIMIT:
+            hi1 = 0
+        if -_AT_LIMIT <= lo2 <= _AT_LIMIT:
+            lo2 = 0
+        if -_AT_LIMIT <= hi2 <= _AT_LIMIT:
+            hi2 = 0
         if lo1 > hi1:
             lo1 = hi1 = (lo1 + hi1) >> 1
         if lo2 > hi2:
