@@ -68,13 +68,14 @@ _WHEEL_LSB = 2.0 ** -WHEEL_Q
 class FixedMintimeState(MintimeState):
     """The float plan (MintimeState) plus its quantized image and the fixed feedback's state ``fb``."""
 
-    __slots__ = ("fb", "k0", "sq_t", "sq_u", "sq_v", "sq_x", "target_q", "vd_q", "xd_q")
+    __slots__ = ("end_q", "fb", "k0", "sq_t", "sq_u", "sq_v", "sq_x", "target_q", "vd_q", "xd_q")
 
     def __init__(self) -> None:
         super().__init__()
         n = 3 * SEGMENTS
         self.fb = FixedSmoothState()
         self.k0 = 0                    # step index of the plan start
+        self.end_q = 0                 # the plan's end, the last axis's last segment end (Q16 periods)
         self.sq_t = [0] * n            # segment end times from plan start, Q16 periods
         self.sq_x = [0] * n            # segment start angle relative to the target, Q28
         self.sq_v = [0] * n            # segment start rate, Q23
@@ -88,6 +89,7 @@ class FixedMintimeState(MintimeState):
         self._copy_into(c)
         c.fb = self.fb.copy()
         c.k0 = self.k0
+        c.end_q = self.end_q
         c.sq_t[:] = self.sq_t
         c.sq_x[:] = self.sq_x
         c.sq_v[:] = self.sq_v
@@ -99,6 +101,7 @@ class FixedMintimeState(MintimeState):
         super().reset()
         self.fb.reset()
         self.k0 = 0
+        self.end_q = 0
 
 
 class FixedMintimeLaw(MintimeLaw):
@@ -152,6 +155,8 @@ class FixedMintimeLaw(MintimeLaw):
             st.sq_u[j] = round(st.seg_u[j] * ut)
         for i in range(3):
             st.target_q[i] = to_q(st.target[i], ANGLE_Q)
+        t = st.sq_t
+        st.end_q = max(t[SEGMENTS - 1], t[2 * SEGMENTS - 1], t[3 * SEGMENTS - 1])
         st.k0 = k
 
     def step(self, x: Sequence[float], xdot: Sequence[float], ref: Reference, model: AxisModel,
@@ -175,7 +180,12 @@ class FixedMintimeLaw(MintimeLaw):
         # x_d at τ + T, which the ZOH mean does not use, is not computed.
         tau_q = (k - st.k0) << TIME_Q
         vd, xd = st.vd_q, st.xd_q
-        self._plan_at(st, tau_q)
+        if tau_q >= st.end_q:     # every axis past its plan (most of a flight): the target at rest
+            tq = st.target_q
+            xd[0], xd[1], xd[2] = tq[0], tq[1], tq[2]
+            vd[0] = vd[1] = vd[2] = 0
+        else:
+            self._plan_at(st, tau_q)
         thr, thr_v, held = self.thr_q, self.thr_v_q, st.held
         lo, hi = INT32_MIN, INT32_MAX
         for i in _AXES:
@@ -195,10 +205,17 @@ class FixedMintimeLaw(MintimeLaw):
                 break
         r = self._ref
         p = st.plan_ref
+        rx, rv, ra, px, pv, pa = r.x, r.xdot, r.xddot, p.x, p.xdot, p.xddot
+        if tau_q >= st.end_q:     # x_d the target, ẋ_d 0 at τ and τ + T: ẍ_d 0
+            for i in _AXES:
+                rx[i] = px[i] = xd[i] * _ANGLE_LSB
+                rv[i] = pv[i] = 0.0
+                ra[i] = pa[i] = 0.0
+            self.fixed_feedback.step(x, xdot, r, model, st.fb, out)
+            return
         nxt = tau_q + (1 << TIME_Q)
         t, sv, su = st.sq_t, st.sq_v, st.sq_u
         inv_t = self.inv_t_int
-        rx, rv, ra, px, pv, pa = r.x, r.xdot, r.xddot, p.x, p.xdot, p.xddot
         for i in _AXES:
             b = i * SEGMENTS
             v0 = vd[i]
