@@ -59,7 +59,7 @@ _H_REST = 1 << (REST_FILTER_SHIFT - 1)
 # |W − |c|| below this (Q15 LSBs) is "at the limit": c = ω − M Ω carries up to ~2 LSB of rounding (ω
 # to Q15, the two products, Ω's own LSB times |M|), so a speed at rest exactly at W in float can come
 # out 1–2 LSB inside it, where the float budget's λ = (W − c) / (z − b) is already 0 but the fixed one
-# is 2⁻¹⁵ / (z − b): 2 N·m of feedforward at z − b = 0.01 rad/s (tests/test_momentum.py)
+# is 2⁻¹⁵ / (z − b): 1.9 N·m of feedforward at z − b = 0.01 rad/s (tests/test_momentum.py)
 _AT_LIMIT = 4
 
 
