@@ -295,8 +295,7 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
                                                              capsys: pytest.CaptureFixture[str]) -> None:
     """A slow RT set-up (mlockall of a large process) must not eat the drives' start-up window:
     with simulated ODrives answering from the start, agro run does not fault on a missing heartbeat.
-    (Window 400 ms here so a loaded machine's scheduling jitter is no fault — 150 ms faulted once at
-    load 17 with the drives' thread starved; the set-up takes 1 000.)"""
+    (Window 150 ms here so a loaded machine's scheduling jitter is no fault; the set-up takes 400.)"""
     import threading
     import time
 
@@ -304,7 +303,7 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
     from firmware_py.commands import run as run_cmd
     from hil.robot.odrive_sim import SimOdrive
 
-    path, chans = _virtual_config(tmp_path, _free_udp_port(), heartbeat_timeout_ms=400.0)
+    path, chans = _virtual_config(tmp_path, _free_udp_port(), heartbeat_timeout_ms=150.0)
     cfg = load_config(path)
 
     class SlowReport:
@@ -320,7 +319,7 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
             return {}
 
     def slow_rt(_loop: Any) -> SlowReport:
-        time.sleep(1.0)                  # more than two heartbeat timeouts
+        time.sleep(0.4)                  # more than two heartbeat timeouts
         return SlowReport()
 
     monkeypatch.setattr(run_cmd, "apply_realtime", slow_rt)
@@ -349,7 +348,7 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
         stop.set()
         th.join(5.0)
     out = capsys.readouterr().out
-    assert rc == 0
+    assert rc == 0, out
     assert "rt: (slow fake)" in out
     assert "no heartbeat within" not in out, out
 
