@@ -61,6 +61,7 @@ DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "agro.
 
 LAW_NAMES = ("pd", "fl", "bs", "abs", "mintime", "sbs")
 MOMENTUM_PRIORITIES = ("tilt", "none")
+MOMENTUM_HEADINGS = ("zero", "balance")
 MINTIME_FEEDBACKS = ("bs", "sbs")   # [control.mintime] feedback: what tracks the time-optimal plan
 ARITHMETICS = ("float", "fixed")
 _T = TypeVar("_T")
@@ -292,6 +293,9 @@ class MomentumConfig:
     ``wheel_speed_fraction`` of ``robot.wheel_speed_limit_rad_s``; ``priority = "tilt"`` gives roll and
     pitch the momentum first and caps the yaw rate so the gyroscopic torque of the stored wheel
     momentum stays below ``yaw_gyro_share`` of ``robot.body_torque_limit_nm``; ``"none"``: no yaw cap.
+    ``heading = "balance"`` replaces the yaw target 0 by the heading at which the two hub pairs share
+    the body's horizontal angular momentum evenly, once yaw 0 would load a pair beyond
+    ``heading_load_fraction`` of its capacity (:mod:`firmware_py.control.heading`).
     """
 
     __pydantic_config__ = STRICT
@@ -304,6 +308,14 @@ class MomentumConfig:
                                   "cap", choices=MOMENTUM_PRIORITIES, default="tilt")] = "tilt"
     yaw_gyro_share: Annotated[float, num(0.0, 1.0, "share of body_torque_limit_nm yawing may cost roll/pitch "
                                          "(gyroscopic)", default=0.1, lo_open=True)] = 0.1
+    heading: Annotated[str, text("yaw target: zero (level at yaw 0) | balance (the heading at which the "
+                                 "wheel pairs share the body's horizontal momentum)",
+                                 choices=MOMENTUM_HEADINGS, default="zero")] = "zero"
+    heading_load_fraction: Annotated[float, num(0.0, 1.0, "balance: steer the heading only when the momentum "
+                                                "at yaw 0 would load a wheel pair beyond this share of its "
+                                                "capacity", default=0.5)] = 0.5
+    heading_max_deg: Annotated[float, num(0.0, 180.0, "balance: the yaw target stays within ±this of 0 "
+                                          "(deg)", default=180.0)] = 180.0
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ and the small methods below :meth:`Firmware._step`)::
         measured positions; AxisModel/Allocator updated in place only when δ moved by
         more than STEER_EPS_RAD) → state machine (arm / disarm from the ArmSource,
         drivers/arming.py)
+      → [control.momentum.heading = "balance": yaw target, firmware_py/control/heading.py]
       → law (AIRBORNE only; zero otherwise) → clamp_axes(±body_torque_limit_nm; off with
         control.body_box = false)
       → Allocator → Limits → [control.steering.mode = "reconfig": + yaw-neutral spread
@@ -64,6 +65,7 @@ from drivers.timebase import NEVER_NS
 from firmware_py.clock import Clock
 from firmware_py.config import Config
 from firmware_py.control.base import AttitudeLaw, Reference
+from firmware_py.control.heading import BalancedHeading
 from firmware_py.errors import ConfigError
 from firmware_py.estimator import AttitudeEstimator
 from firmware_py.feedback import SteeringCheck
@@ -173,6 +175,11 @@ class Firmware:
         if cfg.control.steering.mode == "reconfig":
             self.spread = SpreadReconfig(p, cfg.control.steering, cfg.control.period_s, self.body_limit_nm,
                                          min(self.limits.torque_limit_nm[STEERS]))
+        # control.momentum.heading = "balance" (sbs with the budget): the yaw target is the heading at
+        # which the hub pairs share the body's momentum (firmware_py/control/heading.py), not 0
+        mc = cfg.control.momentum
+        balance = mc.enabled and mc.heading == "balance" and law.name == "sbs"
+        self.heading: BalancedHeading | None = BalancedHeading(mc, p) if balance else None
         self.body_nm = [0.0, 0.0, 0.0]
         # control.estimator.kind = "kalman": the law sees the filtered, latency-compensated state
         # the filter propagates over the measured sample age, up to imu.max_sample_age_ms (a fault beyond)
@@ -540,6 +547,8 @@ class Firmware:
         within its limit itself]."""
         body = self.body_nm
         act = self.actuator_nm
+        if self.heading is not None:
+            self.heading.update(x, xdot, self.model, self.ref, (getattr(self.law, "budget_flags", 0) & 3) != 0)
         self.law.step(x, xdot, self.ref, self.model, self.law_state, body)
         box_body_torque(body, self.body_limit_nm, self.yaw_limit_nm, self.rate_guard_rad_s, xdot)
         ss = self.sat_scale = self.allocator.allocate(body, act)
@@ -636,6 +645,8 @@ class Firmware:
             self.ref.set_level()
             if self.spread is not None:
                 self.spread.reset()
+            if self.heading is not None:
+                self.heading.reset()
         self.gc_policy.on_state(state)
 
     def _zero_all(self, now: int) -> None:
