@@ -548,7 +548,9 @@ class Firmware:
         body = self.body_nm
         act = self.actuator_nm
         if self.heading is not None:
-            self.heading.update(x, xdot, self.model, self.ref, (getattr(self.law, "budget_flags", 0) & 3) != 0)
+            # the budget's roll/pitch clip bits of the last step (1, 2): the wheels bound the landing
+            binding = (getattr(self.law, "budget_flags", 0) & 3) != 0
+            self.heading.update(x, xdot, self.model, self.ref, binding)
         self.law.step(x, xdot, self.ref, self.model, self.law_state, body)
         box_body_torque(body, self.body_limit_nm, self.yaw_limit_nm, self.rate_guard_rad_s, xdot)
         ss = self.sat_scale = self.allocator.allocate(body, act)
