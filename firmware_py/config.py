@@ -310,7 +310,7 @@ class MomentumConfig:
                                          "(gyroscopic)", default=0.1, lo_open=True)] = 0.1
     heading: Annotated[str, text("yaw target: zero (level at yaw 0) | balance (the heading at which the "
                                  "wheel pairs share the body's horizontal momentum)",
-                                 choices=MOMENTUM_HEADINGS, default="zero")] = "zero"
+                                 choices=MOMENTUM_HEADINGS, default="balance")] = "balance"
     heading_load_fraction: Annotated[float, num(0.0, 1.0, "balance: steer the heading only when the momentum "
                                                 "at yaw 0 would load a wheel pair beyond this share of its "
                                                 "capacity", default=0.5)] = 0.5

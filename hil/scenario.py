@@ -35,7 +35,8 @@ File layout (all keys except ``description`` and ``[expect] outcome`` have defau
               | "never_arms"
               settle_deg ("5"|"2"|"1"|"0.5"), within_ms (settle deadline after release),
               upright_deg (|roll|, |pitch| at impact), detect_ms (fault → FAULT deadline),
-              reason_contains (never_flies: text the fault or arm refusal must contain)
+              reason_contains (never_flies: text the fault or arm refusal must contain),
+              settle_axes ("all": roll, pitch and yaw settle, default; "tilt": roll and pitch only)
     [[fault]] kind = imu_dropout | imu_nan | imu_latency | heartbeat_loss | driver_error |
               can_drop | can_flood | bus_off | can_datagram | encoder_stop | nan_position |
               nan_velocity | imu_garbage; at_ms (after release), duration_ms, motor, bus, probability,
@@ -241,6 +242,9 @@ class Fault:
         return self.duration_ms == 0.0 or t_after_release_ms < self.at_ms + self.duration_ms
 
 
+SETTLE_AXES = ("all", "tilt")      # which attitude errors [expect] settle_deg / within_ms judge
+
+
 @dataclass(frozen=True)
 class Expectation:
     outcome: str
@@ -249,6 +253,7 @@ class Expectation:
     upright_deg: float = 5.0
     detect_ms: float = 60.0
     reason_contains: str = ""
+    settle_axes: str = "all"        # "all": roll, pitch, yaw; "tilt": roll and pitch only
 
     def describe(self) -> str:
         if self.outcome == "fault_zero_torque":
@@ -258,8 +263,9 @@ class Expectation:
         if self.outcome == "never_arms":
             return "never arms, zero torque throughout (no usable autopilot attitude)"
         verb = "rides through, lands" if self.outcome == "rides_through" else "lands"
+        axes = " (roll, pitch)" if self.settle_axes == "tilt" else ""
         return (f"{verb} upright (|roll|,|pitch| <= {self.upright_deg:g} deg at impact), "
-                f"inside {self.settle_deg} deg within {self.within_ms:g} ms")
+                f"inside {self.settle_deg} deg{axes} within {self.within_ms:g} ms")
 
 
 @dataclass(frozen=True)
@@ -386,6 +392,7 @@ def parse_scenario(data: dict[str, object], name: str, source: str = "<scenario>
         upright_deg=e.number("upright_deg", default=5.0, lo=0.0, lo_open=True, hi=90.0),
         detect_ms=e.number("detect_ms", default=60.0, lo=0.0, lo_open=True),
         reason_contains=e.string("reason_contains", default=""),
+        settle_axes=e.string("settle_axes", default="all", choices=SETTLE_AXES),
     )
     e.reject_unknown()
 

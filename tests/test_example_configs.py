@@ -70,7 +70,7 @@ AK_LAYOUT = {"can.bus[can2]", "can.bus[can2].uri", "can.bus[can2].bitrate",
              *(f"motor[steer{i}].{k}" for i in range(1, 5) for k in AK_KEYS)}
 ALLOWED = {"vcan.toml": ENDPOINTS, "bench-hil.toml": ENDPOINTS,
            "ak-steering.toml": AK_LAYOUT, "mixed-bus.toml": AK_LAYOUT,
-           "heading-balance.toml": {"control.momentum.heading"}}
+           "heading-zero.toml": {"control.momentum.heading"}}
 
 
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.name)

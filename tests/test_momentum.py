@@ -231,7 +231,8 @@ def test_momentum_keys_are_checked(tmp_path: Path, text: str, message: str) -> N
 def test_momentum_shipped_is_the_campaign_winner(tmp_path: Path) -> None:
     """config/agro.toml ships the budget as measured in docs/control.md; a config without the table
     gets the same defaults."""
-    shipped = MomentumConfig(enabled=True, wheel_speed_fraction=1.0, priority="tilt", yaw_gyro_share=0.1)
+    shipped = MomentumConfig(enabled=True, wheel_speed_fraction=1.0, priority="tilt", yaw_gyro_share=0.1,
+                             heading="balance")
     assert load_config(None).control.momentum == shipped
     path = tmp_path / "agro.toml"
     path.write_text(re.sub(r"\[control\.momentum\][^\[]*", "", SHIPPED.read_text()))

@@ -164,11 +164,15 @@ class HilResult:
                                            else {"5": None, "2": None, "1": None, "0.5": None})
         release_ns = round(sc.throw.release_s * 1e9)
         ctrl_ms = (self.series.t_ns[k0] - release_ns) / 1e6 if k0 is not None else None
+        # roll and pitch only: what the landing needs (a momentum-limited throw may trade heading)
+        settle_tilt: dict[str, float | None] = (settle_ms(ts, err[:, :2]) if ts.size
+                                                else {"5": None, "2": None, "1": None, "0.5": None})
         out: dict[str, Any] = {
             "controller": self.controller,
             "scenario": sc.name,
             "mode": self.mode,
             "settle_ms": settle,
+            "settle_tilt_ms": settle_tilt,
             "final_error_deg": float(np.max(np.abs(err[-1]))) if err.size else None,
             "impact_attitude_deg": [float(v) for v in np.degrees(at_imp)] if at_imp is not None else None,
             "peak_torque_nm": [float(v) for v in np.max(np.abs(body), axis=0)] if body.size else [0.0] * 3,
@@ -182,7 +186,7 @@ class HilResult:
             lh = np.asarray(self.series.l_hat[k0:k0 + n]) if k0 is not None else np.empty((0, 3))
             after = lh[ts[:n] >= 0.7] if lh.size else lh
             out["disturbance_estimate_error"] = float(np.mean(np.abs(after))) if after.size else None
-        out.update(self.evaluate(settle, ctrl_ms))
+        out.update(self.evaluate(settle_tilt if sc.expect.settle_axes == "tilt" else settle, ctrl_ms))
         out.update({
             "frames_sent": self.frames_sent,
             "frames_received": self.frames_received,
