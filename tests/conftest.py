@@ -1,16 +1,22 @@
-"""Shared fixtures: the repository config and helpers to derive variants of it; the per-file
+"""Shared fixtures: the repository config and helpers to derive variants of it; the SocketCAN
+tests' delivery barrier and bus list (``barrier``, ``buses``: tests/test_socketcan*.py); the per-file
 time table (``--file-durations N``) and the real-time attempts' table at the end of a run."""
 
 from __future__ import annotations
 
 import copy
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pytest
 
 from firmware_py.config import Config, load_config, load_raw
+from tests.socketcan_env import Barrier
+
+if TYPE_CHECKING:
+    import can
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -24,6 +30,23 @@ def cfg() -> Config:
 def raw_cfg() -> dict[str, Any]:
     """A fresh deep copy of the TOML document, safe to mutate."""
     return copy.deepcopy(load_raw(REPO / "config" / "agro.toml"))
+
+
+@pytest.fixture()
+def barrier() -> Iterator[Barrier]:
+    """A :class:`~tests.socketcan_env.Barrier` on vcan0, closed after the test."""
+    b = Barrier()
+    yield b
+    b.close()
+
+
+@pytest.fixture()
+def buses() -> Iterator[list[can.BusABC]]:
+    """A list the test appends the python-can buses it opens to; each is shut down after it."""
+    opened: list[can.BusABC] = []
+    yield opened
+    for b in opened:
+        b.shutdown()
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

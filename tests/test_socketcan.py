@@ -32,21 +32,6 @@ CFG = load_config()
 CAN_ERR_MASK = 0x1FFFFFFF
 
 
-@pytest.fixture()
-def barrier() -> Iterator[Barrier]:
-    b = Barrier()
-    yield b
-    b.close()
-
-
-@pytest.fixture()
-def buses() -> Iterator[list[can.BusABC]]:
-    opened: list[can.BusABC] = []
-    yield opened
-    for b in opened:
-        b.shutdown()
-
-
 def _open(opened: list[can.BusABC], **kw: object) -> can.BusABC:
     b = can.Bus(interface="socketcan", channel="vcan0", **kw)
     opened.append(b)

@@ -34,21 +34,6 @@ Frame = tuple[int, bool, bool, bool, bool, bool, bool, int, bytes]
 _CANFD = struct.Struct("=IBBBB64s")
 
 
-@pytest.fixture()
-def barrier() -> Iterator[Barrier]:
-    b = Barrier()
-    yield b
-    b.close()
-
-
-@pytest.fixture()
-def buses() -> Iterator[list[can.BusABC]]:
-    opened: list[can.BusABC] = []
-    yield opened
-    for b in opened:
-        b.shutdown()
-
-
 def _open(opened: list[can.BusABC]) -> can.BusABC:
     b = can.Bus(interface="socketcan", channel="vcan0", fd=True)
     opened.append(b)
