@@ -385,35 +385,23 @@ class SimRobot:
         for _ in range(n):
             k = d(a0, a1, w0, w1, w2, v0, v1, v2, v3, t0, t1, t2, t3, t4, t5, t6, t7, cmd, par)
             (ka0, ka1, ka2, kw0, kw1, kw2, kv0, kv1, kv2, kv3, kt0, kt1, kt2, kt3, kt4, kt5, kt6, kt7) = k
-            if lag:
-                m = d(a0 + half * ka0, a1 + half * ka1, w0 + half * kw0, w1 + half * kw1, w2 + half * kw2,
-                      v0 + half * kv0, v1 + half * kv1, v2 + half * kv2, v3 + half * kv3,
-                      t0 + half * kt0, t1 + half * kt1, t2 + half * kt2, t3 + half * kt3,
-                      t4 + half * kt4, t5 + half * kt5, t6 + half * kt6, t7 + half * kt7, cmd, par)
-            else:
-                m = d(a0 + half * ka0, a1 + half * ka1, w0 + half * kw0, w1 + half * kw1, w2 + half * kw2,
-                      v0 + half * kv0, v1 + half * kv1, v2 + half * kv2, v3 + half * kv3,
-                      t0, t1, t2, t3, t4, t5, t6, t7, cmd, par)
+            # The lagged torques' stage values t + c·k need no branch: without lag their derivative
+            # is 0.0 and _deriv_fixed_flat ignores them (it takes the commands), so the result is the
+            # same bit for bit as carrying them over.
+            m = d(a0 + half * ka0, a1 + half * ka1, w0 + half * kw0, w1 + half * kw1, w2 + half * kw2,
+                  v0 + half * kv0, v1 + half * kv1, v2 + half * kv2, v3 + half * kv3,
+                  t0 + half * kt0, t1 + half * kt1, t2 + half * kt2, t3 + half * kt3,
+                  t4 + half * kt4, t5 + half * kt5, t6 + half * kt6, t7 + half * kt7, cmd, par)
             (ma0, ma1, ma2, mw0, mw1, mw2, mv0, mv1, mv2, mv3, mt0, mt1, mt2, mt3, mt4, mt5, mt6, mt7) = m
-            if lag:
-                q = d(a0 + half * ma0, a1 + half * ma1, w0 + half * mw0, w1 + half * mw1, w2 + half * mw2,
-                      v0 + half * mv0, v1 + half * mv1, v2 + half * mv2, v3 + half * mv3,
-                      t0 + half * mt0, t1 + half * mt1, t2 + half * mt2, t3 + half * mt3,
-                      t4 + half * mt4, t5 + half * mt5, t6 + half * mt6, t7 + half * mt7, cmd, par)
-            else:
-                q = d(a0 + half * ma0, a1 + half * ma1, w0 + half * mw0, w1 + half * mw1, w2 + half * mw2,
-                      v0 + half * mv0, v1 + half * mv1, v2 + half * mv2, v3 + half * mv3,
-                      t0, t1, t2, t3, t4, t5, t6, t7, cmd, par)
+            q = d(a0 + half * ma0, a1 + half * ma1, w0 + half * mw0, w1 + half * mw1, w2 + half * mw2,
+                  v0 + half * mv0, v1 + half * mv1, v2 + half * mv2, v3 + half * mv3,
+                  t0 + half * mt0, t1 + half * mt1, t2 + half * mt2, t3 + half * mt3,
+                  t4 + half * mt4, t5 + half * mt5, t6 + half * mt6, t7 + half * mt7, cmd, par)
             (qa0, qa1, qa2, qw0, qw1, qw2, qv0, qv1, qv2, qv3, qt0, qt1, qt2, qt3, qt4, qt5, qt6, qt7) = q
-            if lag:
-                r = d(a0 + h * qa0, a1 + h * qa1, w0 + h * qw0, w1 + h * qw1, w2 + h * qw2,
-                      v0 + h * qv0, v1 + h * qv1, v2 + h * qv2, v3 + h * qv3,
-                      t0 + h * qt0, t1 + h * qt1, t2 + h * qt2, t3 + h * qt3,
-                      t4 + h * qt4, t5 + h * qt5, t6 + h * qt6, t7 + h * qt7, cmd, par)
-            else:
-                r = d(a0 + h * qa0, a1 + h * qa1, w0 + h * qw0, w1 + h * qw1, w2 + h * qw2,
-                      v0 + h * qv0, v1 + h * qv1, v2 + h * qv2, v3 + h * qv3,
-                      t0, t1, t2, t3, t4, t5, t6, t7, cmd, par)
+            r = d(a0 + h * qa0, a1 + h * qa1, w0 + h * qw0, w1 + h * qw1, w2 + h * qw2,
+                  v0 + h * qv0, v1 + h * qv1, v2 + h * qv2, v3 + h * qv3,
+                  t0 + h * qt0, t1 + h * qt1, t2 + h * qt2, t3 + h * qt3,
+                  t4 + h * qt4, t5 + h * qt5, t6 + h * qt6, t7 + h * qt7, cmd, par)
             (ra0, ra1, ra2, rw0, rw1, rw2, rv0, rv1, rv2, rv3, rt0, rt1, rt2, rt3, rt4, rt5, rt6, rt7) = r
             a0 = a0 + sixth * (ka0 + 2.0 * ma0 + 2.0 * qa0 + ra0)
             a1 = a1 + sixth * (ka1 + 2.0 * ma1 + 2.0 * qa1 + ra1)
