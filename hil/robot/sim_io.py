@@ -34,16 +34,14 @@ joints at the nominal angles.
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Callable, Sequence
 
-from drivers.cansimple import AxisState
+from drivers.cansimple import F32_PAD, AxisState
 from drivers.imu import ImuSample, ImuSource, ImuStats
 from drivers.motor import AxisFeedback, MotorDriver
 from firmware_py.config import Config
 
 G0_M_S2 = 9.80665
-_F32_PAD = struct.Struct("<f4x")       # Set_Input_Torque: torque float32, 4 bytes unused
 _WOBBLE_RAD_PER_SAMPLE = 2.0 * math.pi / 1000.0
 
 
@@ -180,7 +178,7 @@ class SimDriver(MotorDriver):
         else:
             bufs = self._bufs
             for i in range(len(bufs)):
-                _F32_PAD.pack_into(bufs[i], 0, torques_nm[i])
+                F32_PAD.pack_into(bufs[i], 0, torques_nm[i])   # the real driver's Set_Input_Torque layout
         self.frames += len(self.names)
 
     def fault_reason(self, now_ns: int) -> str:
