@@ -29,7 +29,9 @@ def repo_text_files(root: Path = REPO) -> list[Path]:
     """Every text file of the repository (tracked or about to be), without tool and cache dirs."""
     out = []
     for dirpath, dirnames, filenames in os.walk(root):
-        dirnames[:] = [d for d in dirnames if d not in SKIP_DIRS and not d.endswith(".egg-info")]
+        # .venv-NAME: a second virtualenv beside .venv (.gitignore), e.g. one with other entry points
+        dirnames[:] = [d for d in dirnames if d not in SKIP_DIRS and not d.startswith(".venv-")
+                       and not d.endswith(".egg-info")]
         for name in filenames:
             p = Path(dirpath) / name
             if p.suffix in TEXT_SUFFIXES or name == "Makefile":
