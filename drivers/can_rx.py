@@ -122,21 +122,15 @@ class SocketcanReader:
         while n < limit:
             try:
                 nbytes = recv_into(slots[n], CANFD_MTU, socket.MSG_DONTWAIT)
-            except BlockingIOError:       # the kernel's EAGAIN: the queue is empty
-                break
-            except OSError as exc:        # e.g. ENETDOWN: counted, as the generic path's recv error
-                errors += 1
-                stats.errors += 1
-                on_error("receive", exc)
-                if errors >= MAX_RECV_ERRORS_PER_DRAIN:
-                    break
-                continue
-            try:
                 if nbytes != CAN_MTU and nbytes != CANFD_MTU:
                     raise ProtocolError(f"SocketCAN read of {nbytes} bytes "
                                         f"(expected {CAN_MTU} or {CANFD_MTU})")
                 parse_socketcan(buf, n * CANFD_MTU, nbytes, frames[n], data[n])
-            except ProtocolError as exc:
+            except BlockingIOError:       # the kernel's EAGAIN: the queue is empty
+                break
+            # e.g. ENETDOWN from the read (counted, as the generic path's recv error), or a frame
+            # python-can would refuse; only the read raises OSError, only the decode ProtocolError
+            except (OSError, ProtocolError) as exc:
                 errors += 1
                 stats.errors += 1
                 on_error("receive", exc)
