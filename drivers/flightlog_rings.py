@@ -150,17 +150,25 @@ def pack_cycles(r: CycleRing, a: int, b: int) -> bytes:
     return b"".join(parts)
 
 
+def _count_and_arrays(p: bytes, codes: str) -> tuple[int, list[array[int]], int]:
+    """The count m at the start of a ``pack_*`` payload, then one array of m items per type code in
+    ``codes`` (each ``m · itemsize`` bytes, as ``tobytes`` wrote it), and the offset after them."""
+    (m,) = COUNT.unpack_from(p)
+    o = COUNT.size
+    out: list[array[int]] = []
+    for code in codes:
+        a = array(code)
+        n = a.itemsize * m
+        a.frombytes(p[o:o + n])
+        out.append(a)
+        o += n
+    return m, out, o
+
+
 def unpack_frames(p: bytes) -> tuple[int, array[int], array[int], array[int], bytes, bytes, bytes]:
     """A ``MSG_FRAMES`` payload as (count, t_ns, bus index, id, length, rx, payload bytes), the payload
     of frame i at ``[i * MAX_CAN_DATA, i * MAX_CAN_DATA + length[i])``."""
-    (m,) = COUNT.unpack_from(p)
-    o = COUNT.size
-    ts = array("q", p[o:o + 8 * m])
-    o += 8 * m
-    bus = array("H", p[o:o + 2 * m])
-    o += 2 * m
-    ids = array("I", p[o:o + 4 * m])
-    o += 4 * m
+    m, (ts, bus, ids), o = _count_and_arrays(p, "qHI")
     lens = p[o:o + m]
     o += m
     rxs = p[o:o + m]
@@ -171,12 +179,7 @@ def unpack_frames(p: bytes) -> tuple[int, array[int], array[int], array[int], by
 def unpack_mav(p: bytes) -> tuple[int, array[int], array[int], bytes]:
     """A ``MSG_MAV`` payload as (count, t_ns, length, message bytes), message i at
     ``[i * MAX_MAVLINK_BYTES, i * MAX_MAVLINK_BYTES + length[i])``."""
-    (m,) = COUNT.unpack_from(p)
-    o = COUNT.size
-    ts = array("q", p[o:o + 8 * m])
-    o += 8 * m
-    lens = array("H", p[o:o + 2 * m])
-    o += 2 * m
+    m, (ts, lens), o = _count_and_arrays(p, "qH")
     return m, ts, lens, p[o:]
 
 
