@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import re
 import unicodedata
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -37,6 +38,15 @@ def repo_text_files(root: Path = REPO) -> list[Path]:
             if p.suffix in TEXT_SUFFIXES or name == "Makefile":
                 out.append(p)
     return sorted(out)
+
+
+def repo_texts() -> Iterator[tuple[Path, str]]:
+    """(path, text) of each :func:`repo_text_files` file that is UTF-8 text."""
+    for p in repo_text_files():
+        try:
+            yield p, p.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            continue
 
 
 def forbidden_references(text: str) -> list[str]:
@@ -105,11 +115,7 @@ def test_readme_starts_with_the_two_commands() -> None:
 
 def test_no_references_outside_the_repository() -> None:
     found = []
-    for p in repo_text_files():
-        try:
-            text = p.read_text(encoding="utf-8")
-        except UnicodeDecodeError:
-            continue
+    for p, text in repo_texts():
         found += [f"{p.relative_to(REPO)}: {hit}" for hit in forbidden_references(text)]
     assert not found, "references to notes outside the repository:\n" + "\n".join(found)
 
@@ -120,22 +126,14 @@ def test_design_sections_cited_in_code_exist() -> None:
     have = {int(n) for n in re.findall(r"^## (\d+)\. ", design, flags=re.M)}
     cited = re.compile(r"docs/design\.md §(\d+)")
     bad = []
-    for p in repo_text_files():
-        try:
-            text = p.read_text(encoding="utf-8")
-        except UnicodeDecodeError:
-            continue
+    for p, text in repo_texts():
         bad += [f"{p.relative_to(REPO)}: §{n}" for n in cited.findall(text) if int(n) not in have]
     assert have and not bad, "cited sections missing from docs/design.md:\n" + "\n".join(bad)
 
 
 def test_no_traces_of_how_the_work_was_organised() -> None:
     found = []
-    for p in repo_text_files():
-        try:
-            text = p.read_text(encoding="utf-8")
-        except UnicodeDecodeError:
-            continue
+    for p, text in repo_texts():
         found += [f"{p.relative_to(REPO)}: {m.group(0)}" for pat in ORGANISATION for m in pat.finditer(text)]
     assert not found, "\n".join(found)
 
