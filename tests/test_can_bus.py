@@ -2,11 +2,7 @@
 
 from __future__ import annotations
 
-import shutil
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 
 import can
 import pytest
@@ -19,8 +15,7 @@ from drivers.can_bus import (
     parse_uri,
 )
 from firmware_py.errors import BusError
-
-ROOT = Path(__file__).resolve().parent.parent
+from tests.netns_env import run_in_multicast_netns
 
 
 @pytest.mark.parametrize(("uri", "match"), [
@@ -135,15 +130,7 @@ _NETNS_SCRIPT = textwrap.dedent("""
 """)
 
 
-@pytest.mark.skipif(shutil.which("unshare") is None or shutil.which("ip") is None,
-                    reason="needs unshare and ip")
 def test_udp_multicast_round_trip_inside_private_netns() -> None:
-    setup = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
-    probe = subprocess.run(["unshare", "-n", "sh", "-c", setup], capture_output=True, text=True, check=False)
-    if probe.returncode != 0:
-        pytest.skip(f"cannot create a private network namespace: {probe.stderr.strip()}")
-    cmd = f"{setup} && exec {sys.executable} -c '{_NETNS_SCRIPT}'"
-    proc = subprocess.run(["unshare", "-n", "sh", "-c", cmd], capture_output=True, text=True, check=False,
-                          cwd=ROOT, timeout=60)
+    proc = run_in_multicast_netns(_NETNS_SCRIPT, timeout_s=60)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == ["0x2e", "000020c000000000", "0x67", "None"]

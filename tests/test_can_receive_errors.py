@@ -6,11 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import shutil
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 
 import can
 import msgpack
@@ -22,8 +18,8 @@ from drivers.can_driver import MAX_RECV_ERRORS_PER_POLL
 from drivers.odrive import OdriveDriver
 from firmware_py.config import MotorConfig, load_config
 from hil.robot.odrive_sim import SimOdrive
+from tests.netns_env import run_in_multicast_netns
 
-ROOT = Path(__file__).resolve().parent.parent
 CFG = load_config()
 MS = 1_000_000
 _channel = itertools.count()
@@ -164,18 +160,10 @@ _NETNS_SCRIPT = textwrap.dedent("""
 """)
 
 
-@pytest.mark.skipif(shutil.which("unshare") is None or shutil.which("ip") is None,
-                    reason="needs unshare and ip")
 def test_non_can_datagram_on_a_udp_multicast_bus_is_garbage_inside_private_netns() -> None:
-    setup = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
-    probe = subprocess.run(["unshare", "-n", "sh", "-c", setup], capture_output=True, text=True, check=False)
-    if probe.returncode != 0:
-        pytest.skip(f"cannot create a private network namespace: {probe.stderr.strip()}")
     # a well-formed msgpack map that is not a python-can message, and plain bytes
     script = _NETNS_SCRIPT.replace("SYS_PAYLOAD", repr(msgpack.packb({"hello": 1})))
-    cmd = f"{setup} && exec {sys.executable} -c \"$0\""
-    proc = subprocess.run(["unshare", "-n", "sh", "-c", cmd, script], capture_output=True,
-                          text=True, check=False, cwd=ROOT, timeout=120)
+    proc = run_in_multicast_netns(script, timeout_s=120)
     assert proc.returncode == 0, proc.stderr
     errors, reason, ready, last = proc.stdout.split(" ", 3)
     assert int(errors) == 2, proc.stdout

@@ -6,15 +6,11 @@ echoes and records what it hands on (drivers/can_rx.py)."""
 from __future__ import annotations
 
 import json
-import shutil
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.netns_env import run_in_multicast_netns
 
 _SCRIPT = textwrap.dedent("""
     import json, socket, time
@@ -108,15 +104,7 @@ _SCRIPT = textwrap.dedent("""
 
 @pytest.fixture(scope="module")
 def result() -> dict[str, object]:
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        pytest.skip("needs unshare and ip")
-    setup = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
-    probe = subprocess.run(["unshare", "-n", "sh", "-c", setup], capture_output=True, text=True, check=False)
-    if probe.returncode != 0:
-        pytest.skip(f"cannot create a private network namespace: {probe.stderr.strip()}")
-    cmd = f"{setup} && exec {sys.executable} -c \"$0\""
-    proc = subprocess.run(["unshare", "-n", "sh", "-c", cmd, _SCRIPT], capture_output=True, text=True,
-                          check=False, cwd=ROOT, timeout=120)
+    proc = run_in_multicast_netns(_SCRIPT, timeout_s=120)
     assert proc.returncode == 0, proc.stderr
     out: dict[str, object] = json.loads(proc.stdout.strip().splitlines()[-1])
     return out
