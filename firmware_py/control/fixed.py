@@ -204,6 +204,16 @@ class FixedLawState(LawState):
             self.l_hat_seen[i] = self.l_hat[i]
 
 
+def no_integer_image(x: Sequence[float], xdot: Sequence[float], ref: Reference) -> bool:
+    """The fixed-point laws' input boundary: True when the state or reference holds a NaN (or both
+    +inf and −inf), which has no integer image; the law then answers a NaN torque, which the
+    caller's clamp zeroes. One sum s = Σ x + ẋ + x_d + ẋ_d + ẍ_d, and s ≠ s exactly for NaN."""
+    rx, rv, ra = ref.x, ref.xdot, ref.xddot
+    s = (x[0] + x[1] + x[2] + xdot[0] + xdot[1] + xdot[2] + rx[0] + rx[1] + rx[2]
+         + rv[0] + rv[1] + rv[2] + ra[0] + ra[1] + ra[2])
+    return s != s
+
+
 class FixedAttitudeLaw(AttitudeLaw):
     """The common integer law a = k_e e1 + k_ė ė1 [− c p + ẍ_d] [− L̂], u = J1 a (module docstring)."""
 
@@ -234,13 +244,10 @@ class FixedAttitudeLaw(AttitudeLaw):
         if not isinstance(st, FixedLawState):
             raise TypeError(f"fixed-point law {self.name}: expected a FixedLawState (law.new_state()), "
                             f"found {type(st).__name__}")
-        rx, rv, ra = ref.x, ref.xdot, ref.xddot
-        # Boundary: a NaN anywhere has no integer image -> NaN torque (the caller's clamp zeroes it).
-        chk = (x[0] + x[1] + x[2] + xdot[0] + xdot[1] + xdot[2] + rx[0] + rx[1] + rx[2]
-               + rv[0] + rv[1] + rv[2] + ra[0] + ra[1] + ra[2])
-        if chk != chk:
+        if no_integer_image(x, xdot, ref):
             out[0] = out[1] = out[2] = math.nan
             return
+        rx, rv, ra = ref.x, ref.xdot, ref.xddot
         j1, c = model.j1, model.coriolis
         js, cs = st.j1_seen, st.c_seen
         if (j1[0] != js[0] or j1[1] != js[1] or j1[2] != js[2]

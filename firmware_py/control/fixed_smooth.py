@@ -46,6 +46,7 @@ from firmware_py.control.fixed import (
     TORQUE_LSB_NM,
     FixedLawState,
     QGain,
+    no_integer_image,
 )
 from firmware_py.control.fixed_momentum import REST_UNSET, WHEEL_Q, FixedMomentumBudget
 from firmware_py.control.smooth import MIN_ACCEL_RAD_S2, available_torque_nm
@@ -162,12 +163,10 @@ class FixedSmoothBacksteppingLaw(AttitudeLaw):
         if not isinstance(st, FixedSmoothState):
             raise TypeError(f"fixed-point law sbs: expected a FixedSmoothState (law.new_state()), "
                             f"found {type(st).__name__}")
-        rx, rv, ra = ref.x, ref.xdot, ref.xddot
-        chk = (x[0] + x[1] + x[2] + xdot[0] + xdot[1] + xdot[2] + rx[0] + rx[1] + rx[2]
-               + rv[0] + rv[1] + rv[2] + ra[0] + ra[1] + ra[2])
-        if chk != chk:
+        if no_integer_image(x, xdot, ref):
             out[0] = out[1] = out[2] = math.nan
             return
+        rx, rv, ra = ref.x, ref.xdot, ref.xddot
         j1, c = model.j1, model.coriolis
         js, cs, ds, dm = st.j1_seen, st.c_seen, st.delta_seen, model.delta_rad
         if (j1[0] != js[0] or j1[1] != js[1] or j1[2] != js[2]
