@@ -24,6 +24,7 @@ from firmware_py.control.fixed import (
     FixedLawState,
     envelope_magnitudes,
     l_hat_update_error_bound,
+    no_integer_image,
     torque_error_bound_nm,
 )
 from firmware_py.errors import ConfigError
@@ -281,3 +282,25 @@ def test_gains_that_overflow_the_envelope_are_refused(cfg: Config) -> None:
     with pytest.raises(ConfigError, match=r"rate_product.*max_rate_rad_s = 60"):
         make_law("fl", fixed_cfg(fast))
     make_law("pd", fixed_cfg(fast))  # PD has no rate products: 60 rad/s still fits
+
+
+_FINITE = st.floats(-1e300, 1e300)      # fifteen of them cannot overflow the sum to ±inf
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(_FINITE, st.sampled_from([math.nan, math.inf, -math.inf])), min_size=15,
+                max_size=15), st.sampled_from(("bs", "sbs")))
+def test_the_nan_boundary_of_the_fixed_laws(cfg: Config, vals: list[float], name: str) -> None:
+    """no_integer_image is true exactly for a NaN or both infinities among the 15 inputs (checked
+    element by element here), and then a fixed-point law answers NaN on every axis."""
+    x, w, rx, rv, ra = (vals[i:i + 3] for i in range(0, 15, 3))
+    ref = Reference(rx, rv, ra)
+    expected = any(math.isnan(v) for v in vals) or (math.inf in vals and -math.inf in vals)
+    assert no_integer_image(x, w, ref) is expected
+    if expected:
+        law = make_law(name, dataclasses.replace(cfg, control=dataclasses.replace(cfg.control,
+                                                                                 arithmetic="fixed")))
+        assert isinstance(law, FixedAttitudeLaw) or type(law).__name__.startswith("Fixed"), law
+        u = [1.0, 1.0, 1.0]
+        law.step(x, w, ref, AxisModel.nominal(cfg.robot), law.new_state(), u)
+        assert all(math.isnan(v) for v in u)
