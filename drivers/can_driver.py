@@ -159,8 +159,23 @@ class CanAxesDriver(MotorDriver):
         """The frame that disables axis i (after its zero-torque frame in :meth:`safe_stop`)."""
 
     @abstractmethod
+    def _protocol_fault(self, now_ns: int) -> str:
+        """'' or the protocol's own first fault now (liveness, drive errors, start-up timeout); asked
+        by :meth:`_find_fault` only between start and stop, after the common faults."""
+
     def _find_fault(self, now_ns: int) -> str:
-        """'' or the first fault found now."""
+        """'' or the first fault found now, in the same order for every protocol: a failed send or
+        bus-off (:meth:`_common_fault`, also before start); then, between start and stop, a
+        non-finite feedback (:meth:`_feedback_fault`); then the protocol's (:meth:`_protocol_fault`)."""
+        common = self._common_fault()
+        if common:
+            return common
+        if not self._started or self._stopped:
+            return ""
+        bad = self._feedback_fault()
+        if bad:
+            return bad
+        return self._protocol_fault(now_ns)
 
     def own_ids(self) -> list[int]:
         """The 11-bit ids this driver sends (what a udp_multicast socket hears back from itself)."""

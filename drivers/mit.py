@@ -318,15 +318,7 @@ class MitDriver(CanAxesDriver):
         """Command frame with kp = kd = 0, p = v = 0 and the feed-forward torque."""
         pack_command_into(self._torque_bufs[i], self.ranges[i], 0.0, 0.0, 0.0, 0.0, torque_nm)
 
-    def _find_fault(self, now_ns: int) -> str:
-        common = self._common_fault()
-        if common:
-            return common
-        if not self._started or self._stopped:
-            return ""
-        bad = self._feedback_fault()       # fixed-point replies decode finite; kept for the contract
-        if bad:
-            return bad
+    def _protocol_fault(self, now_ns: int) -> str:
         for i in range(self._n):
             lost = self._liveness_fault(i, now_ns)
             if lost:

@@ -161,15 +161,7 @@ class OdriveDriver(CanAxesDriver):
         cs.F32_PAD.pack_into(self._torque_bufs[i], 0, torque_nm)
 
     # -------------------------------------------------------------- faults ---
-    def _find_fault(self, now_ns: int) -> str:
-        common = self._common_fault()
-        if common:
-            return common
-        if not self._started or self._stopped:
-            return ""
-        bad = self._feedback_fault()
-        if bad:
-            return bad
+    def _protocol_fault(self, now_ns: int) -> str:
         timeout = self._heartbeat_timeout_ns
         for i in range(self._n):
             fb = self.feedback[i]
