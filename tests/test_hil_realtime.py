@@ -12,7 +12,6 @@ at once on a miss with no stall. Every attempt's verdict and cause is printed at
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -27,20 +26,16 @@ from hil.runners import netns
 from hil.runners.lockstep import run_lockstep
 from hil.scenario import load_scenario
 from tests import rt_attempts
+from tests.cli_run import hil_realtime_json
 
 REPO = Path(__file__).resolve().parent.parent
-AGRO = str(Path(sys.executable).parent / "agro")
 
 _can, _why = netns.can_create()
 needs_netns = pytest.mark.skipif(not _can, reason=f"real-time HIL {_why}")
 
 
 def _realtime(*args: str) -> dict[str, Any]:
-    env = {k: v for k, v in os.environ.items() if k != netns.ENV_MARK}
-    p = subprocess.run([AGRO, "hil", "--mode", "realtime", "--json", *args], capture_output=True, text=True,
-                       cwd=REPO, timeout=240, env=env, check=False)
-    assert p.returncode in (0, 1), p.stderr
-    s: dict[str, Any] = json.loads(p.stdout.strip().splitlines()[-1])
+    s = hil_realtime_json(*args)
     assert s["mode"] == "realtime"
     assert s["firmware"]["exit_code"] is not None, s["firmware"]       # the real agro run ran and ended
     f = s["frames"]

@@ -11,13 +11,7 @@ settings into the runner's config) the flight follows lockstep to the millisecon
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 from dataclasses import replace
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -27,9 +21,8 @@ from hil.commands.hil import _override_notes
 from hil.runners import netns
 from hil.runners.lockstep import run_lockstep
 from hil.scenario import Scenario, load_scenario
+from tests.cli_run import hil_realtime_json
 
-REPO = Path(__file__).resolve().parent.parent
-AGRO = str(Path(sys.executable).parent / "agro")
 ATTEMPTS = 4
 _can, _why = netns.can_create()
 
@@ -64,15 +57,6 @@ def test_a_reaction_delay_alone_moves_the_bs_flight_by_milliseconds(cfg: Config)
     assert abs(late["settle_ms"]["5"] - base["settle_ms"]["5"]) < 8.0
 
 
-def _served(*args: str) -> dict[str, Any]:
-    env = {k: v for k, v in os.environ.items() if k != netns.ENV_MARK}
-    p = subprocess.run([AGRO, "hil", "--mode", "realtime", "--json", *args], capture_output=True, text=True,
-                       cwd=REPO, timeout=240, env=env, check=False)
-    assert p.returncode in (0, 1), p.stderr
-    out: dict[str, Any] = json.loads(p.stdout.strip().splitlines()[-1])
-    return out
-
-
 @pytest.mark.realtime
 @pytest.mark.skipif(not _can, reason=f"real-time HIL {_why}")
 def test_served_bs_paper_follows_the_lockstep_trajectory(cfg: Config) -> None:
@@ -80,7 +64,7 @@ def test_served_bs_paper_follows_the_lockstep_trajectory(cfg: Config) -> None:
     ref = np.asarray(ls.trajectory_deg())
     whys = []
     for _ in range(ATTEMPTS):
-        s = _served("--scenario", "paper", "--controller", "bs")
+        s = hil_realtime_json("--scenario", "paper", "--controller", "bs")
         got = np.asarray(s["trajectory_deg"])
         n = min(len(got), len(ref))
         assert n > 80 and got[0][0] == 0.0
