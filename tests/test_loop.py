@@ -161,15 +161,21 @@ def test_overrun_burst_faults_with_zero_frames_in_the_same_cycle(cfg: Config) ->
     assert fw.state is State.IDLE
 
 
-def test_a_single_late_cycle_is_no_fault_however_long(cfg: Config) -> None:
-    """One step far longer than imu.max_age_ms (a stall) is a late cycle, not an OVERRUN: the next
-    step is on time again and the estimator integrates the real dt."""
+def _airborne_rig(cfg: Config) -> tuple[Firmware, FakeDriver, SimClock]:
+    """The fake rig armed and launched, one cycle each: (firmware, hub driver, clock)."""
     fw, _imu, hubs, _steer, clock = make_rig(cfg)
-    period = fw.period_ns
     fw.arm()
     fw.run(max_cycles=1)
     fw.launch()
     fw.run(max_cycles=1)
+    return fw, hubs, clock
+
+
+def test_a_single_late_cycle_is_no_fault_however_long(cfg: Config) -> None:
+    """One step far longer than imu.max_age_ms (a stall) is a late cycle, not an OVERRUN: the next
+    step is on time again and the estimator integrates the real dt."""
+    fw, hubs, clock = _airborne_rig(cfg)
+    period = fw.period_ns
     once = {"left": 1}
     stall = 3 * round(cfg.imu.max_age_ms * 1e6) // period * period
 
@@ -190,12 +196,8 @@ def test_overrun_fault_names_the_part_that_took_the_time(cfg: Config) -> None:
     names ``send``."""
     import time
 
-    fw, _imu, hubs, _steer, clock = make_rig(cfg)
+    fw, hubs, clock = _airborne_rig(cfg)
     period = fw.period_ns
-    fw.arm()
-    fw.run(max_cycles=1)
-    fw.launch()
-    fw.run(max_cycles=1)
 
     def on_send(now_ns: int) -> None:
         t_end = time.perf_counter_ns() + 2_000_000      # 2 ms of real time inside send
