@@ -27,6 +27,7 @@ from drivers.mit import MitDriver
 from drivers.odrive import OdriveDriver
 from drivers.protocols import rx_filters
 from firmware_py.config import Config, ConfigError, load_config, load_raw, parse_config
+from tests.bus_helpers import drain
 
 REPO = Path(__file__).resolve().parent.parent
 MIXED = REPO / "config" / "examples" / "mixed-bus.toml"
@@ -70,12 +71,6 @@ def _msg(arb: int, data: bytes = bytes(8), **kw: Any) -> can.Message:
     return can.Message(arbitration_id=arb, is_extended_id=kw.pop("is_extended_id", False), data=data, **kw)
 
 
-def _drain(bus: can.BusABC) -> list[can.Message]:
-    out = []
-    while (m := bus.recv(timeout=0)) is not None:
-        out.append(m)
-    return out
-
 
 def test_filters_of_each_protocol_claim_exactly_its_ids() -> None:
     assert filter_ids(cs.rx_filters([2])) == list(range(64, 96))        # node 2: 2 << 5 | cmd
@@ -98,8 +93,8 @@ def test_each_view_gets_only_its_frames_error_frames_reach_all_unclaimed_go_to_t
     ext = _msg(0x1234567, is_extended_id=True)
     err = can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, is_extended_id=True, data=bytes(8))
     real.rx[:] = [hb, reply, unknown, enc, echo, err, ext]
-    assert _drain(ak) == [reply, echo, err]
-    assert _drain(od) == [hb, unknown, enc, err, ext]
+    assert drain(ak) == [reply, echo, err]
+    assert drain(od) == [hb, unknown, enc, err, ext]
     assert fan.stats.unclaimed == 2 and fan.stats.frames == 7 and fan.stats.overflow == 0
     od.send(hb)
     assert real.sent == [hb]
@@ -113,7 +108,7 @@ def test_the_real_bus_is_drained_once_per_cycle() -> None:
     for cycle in range(5):
         real.rx[:] = [_msg(cs.arbitration_id(2, cs.Cmd.HEARTBEAT)), _msg(0, bytes(8))]
         before = real.recv_calls
-        got = [len(_drain(v)) for v in views]
+        got = [len(drain(v)) for v in views]
         assert got == [1, 1], cycle
         assert real.recv_calls - before == 3, cycle
     assert fan.stats.drains == 5
@@ -131,7 +126,7 @@ def test_a_receive_error_reaches_the_reader_and_the_drain_goes_on() -> None:
         od.recv(timeout=0)
     assert od.recv(timeout=0) is b          # the drain continued
     assert od.recv(timeout=0) is None
-    assert _drain(ak) == [a]
+    assert drain(ak) == [a]
 
 
 def test_two_views_may_not_claim_one_id() -> None:

@@ -18,6 +18,7 @@ from drivers.odrive import OdriveDriver, float32_floor
 from firmware_py.config import CanConfig, MotorConfig, load_config
 from firmware_py.errors import ConfigError
 from hil.robot.odrive_sim import SimOdrive
+from tests.bus_helpers import drain
 
 CFG = load_config()
 MS = 1_000_000
@@ -345,24 +346,18 @@ def _sim_rig(rate_hz: float = 100.0) -> tuple[SimOdrive, can.BusABC, can.BusABC]
     return SimOdrive(sim_bus, [3, 7], heartbeat_rate_hz=rate_hz, encoder_rate_hz=2 * rate_hz), host, sim_bus
 
 
-def _drain(bus: can.BusABC) -> list[can.Message]:
-    out = []
-    while (m := bus.recv(timeout=0)) is not None:
-        out.append(m)
-    return out
-
 
 def test_sim_periodic_frames_follow_the_callers_clock() -> None:
     sim, host, sim_bus = _sim_rig(100.0)
     try:
         for k in range(1000):                    # 1 s in 1 ms steps
             sim.process(k * MS)
-        frames = _drain(host)
+        frames = drain(host)
         for node in (3, 7):
             assert sum(m.arbitration_id == (node << 5 | 1) for m in frames) == 100
             assert sum(m.arbitration_id == (node << 5 | 9) for m in frames) == 200
         sim.process(5000 * MS)                   # a long gap: one frame each, not a burst
-        assert len(_drain(host)) == 4
+        assert len(drain(host)) == 4
         hb = next(m for m in frames if m.arbitration_id == (3 << 5 | 1))
         assert cs.parse_heartbeat(hb.arbitration_id, hb.data) == cs.Heartbeat(0, 1, 0, True)
     finally:
@@ -379,7 +374,7 @@ def test_sim_refuses_closed_loop_with_error_and_answers_get_error() -> None:
         sim.process(0)
         assert sim.axes[0].axis_state == cs.AxisState.IDLE
         assert sim.axes[0].procedure_result == cs.ProcedureResult.DISARMED
-        reply = next(m for m in _drain(host) if m.arbitration_id == (3 << 5 | 3))
+        reply = next(m for m in drain(host) if m.arbitration_id == (3 << 5 | 3))
         assert cs.parse_get_error(reply.arbitration_id, reply.data) == (0x200, 0)   # was idle: no disarm
         host.send(can.Message(arbitration_id=3 << 5 | 0x18, is_extended_id=False, data=b"\x00"))
         host.send(can.Message(arbitration_id=3 << 5 | 7, is_extended_id=False, data=cs.encode_axis_state(8)))

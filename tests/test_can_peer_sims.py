@@ -18,6 +18,7 @@ from hil.robot.mit_sim import SimMit
 from hil.robot.odrive_sim import ODRIVE_DEFAULT_HEARTBEAT_HZ, SimOdrive
 from hil.runners.lockstep import run_lockstep
 from hil.scenario import load_scenario
+from tests.bus_helpers import drain
 
 MS = 1_000_000
 _ch = itertools.count()
@@ -28,12 +29,6 @@ def _pair() -> tuple[can.BusABC, can.BusABC]:
     return can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
 
 
-def _drain(bus: can.BusABC) -> list[can.Message]:
-    out = []
-    while (m := bus.recv(timeout=0)) is not None:
-        out.append(m)
-    return out
-
 
 def test_factory_heartbeat_is_10_hz() -> None:
     a, b = _pair()
@@ -41,7 +36,7 @@ def test_factory_heartbeat_is_10_hz() -> None:
         sim = SimOdrive(a, [0], heartbeat_rate_hz=ODRIVE_DEFAULT_HEARTBEAT_HZ)
         for t in range(1000):                                  # one second
             sim.process(t * MS)
-        hb = [m for m in _drain(b) if m.arbitration_id & cs.CMD_MASK == cs.Cmd.HEARTBEAT]
+        hb = [m for m in drain(b) if m.arbitration_id & cs.CMD_MASK == cs.Cmd.HEARTBEAT]
         assert ODRIVE_DEFAULT_HEARTBEAT_HZ == 10.0 and len(hb) == 10
     finally:
         a.shutdown()
@@ -56,13 +51,13 @@ def test_encoder_without_absolute_position_reports_0_at_power_up_then_relative()
         sim.set_feedback(1, 0.125, 0.0)
         sim.process(0)
         est = {m.arbitration_id >> 5: cs.parse_encoder_estimates(m.arbitration_id, m.data)[0]
-               for m in _drain(b) if m.arbitration_id & cs.CMD_MASK == cs.Cmd.GET_ENCODER_ESTIMATES}
+               for m in drain(b) if m.arbitration_id & cs.CMD_MASK == cs.Cmd.GET_ENCODER_ESTIMATES}
         assert est == {4: 0.0, 5: 0.125}
         sim.set_feedback(0, 0.150, 0.0)
         sim.set_feedback(1, 0.150, 0.0)
         sim.process(20 * MS)
         est = {m.arbitration_id >> 5: cs.parse_encoder_estimates(m.arbitration_id, m.data)[0]
-               for m in _drain(b) if m.arbitration_id & cs.CMD_MASK == cs.Cmd.GET_ENCODER_ESTIMATES}
+               for m in drain(b) if m.arbitration_id & cs.CMD_MASK == cs.Cmd.GET_ENCODER_ESTIMATES}
         assert est[4] == pytest.approx(0.025) and est[5] == pytest.approx(0.150)
     finally:
         a.shutdown()

@@ -25,6 +25,7 @@ from hil.robot.body import N_STATE, RobotFeatures, SimRobot, Throw, _axle, rk4_p
 from hil.robot.plant import rk4_period
 from hil.runners.lockstep import unique_channel
 from hil.runners.rig import SimPort
+from tests.bus_helpers import drain
 
 
 def bits(values: tuple[float, ...] | list[float]) -> list[bytes]:
@@ -127,12 +128,6 @@ def test_steering_dynamics_geometry_follows_delta(cfg: Config) -> None:
 def frames(msgs: list[can.Message]) -> list[tuple[int, bytes, bool, bool]]:
     return [(m.arbitration_id, bytes(m.data), m.is_extended_id, m.is_remote_frame) for m in msgs]
 
-
-def drain(bus: can.BusABC) -> list[can.Message]:
-    out = []
-    while (m := bus.recv(timeout=0)) is not None:
-        out.append(m)
-    return out
 
 
 def test_sim_port_sees_and_sends_what_virtual_bus_nodes_would() -> None:

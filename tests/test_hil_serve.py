@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import re
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -24,17 +23,11 @@ from hil.runners.realtime import runner_config
 from hil.runners.serve import FirmwareNotSeenError, ServeOptions, Server, infer_states, select_nodes
 from hil.runners.serve_link import served_url
 from hil.scenario import load_scenario
+from tests.bus_helpers import free_udp_port
 
 REPO = Path(__file__).resolve().parent.parent
 AGRO = str(Path(sys.executable).parent / "agro")
 
-
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = int(s.getsockname()[1])
-    s.close()
-    return port
 
 
 AK_CONFIG = REPO / "config" / "examples" / "ak-steering.toml"
@@ -109,7 +102,7 @@ def test_infer_states_control_start_fault_and_landing() -> None:
 # --------------------------------------------------- the firmware never appeared ---
 def test_wait_names_the_missing_parts(tmp_path: Path) -> None:
     """CAN start-up frames on can0 for all but one node, nothing on can1, no MAVLink at all."""
-    port = _free_udp_port()
+    port = free_udp_port()
     path, chans = _virtual_config(tmp_path, port)
     cfg = load_config(path)
     sc = load_scenario("paper")
@@ -135,7 +128,7 @@ def test_wait_names_the_missing_parts(tmp_path: Path) -> None:
 
 
 def test_serve_cli_exit_2_when_no_firmware(tmp_path: Path) -> None:
-    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    path, _ = _virtual_config(tmp_path, free_udp_port())
     p = subprocess.run([AGRO, "hil", "serve", "--config", str(path), "--wait", "0.3", "--json"],
                        capture_output=True, text=True, timeout=60, check=False, cwd=REPO)
     assert p.returncode == 2, p.stderr
@@ -155,7 +148,7 @@ def test_serve_cli_exit_2_when_no_firmware(tmp_path: Path) -> None:
     (["--scenario", "bus-off"], "cannot be served"),
 ])
 def test_serve_cli_bad_arguments_one_line(tmp_path: Path, args: list[str], needle: str) -> None:
-    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    path, _ = _virtual_config(tmp_path, free_udp_port())
     p = subprocess.run([AGRO, "hil", "serve", "--config", str(path), "--wait", "0.2", *args],
                        capture_output=True, text=True, timeout=60, check=False, cwd=REPO)
     assert p.returncode == 2
@@ -174,7 +167,7 @@ def test_serve_watchdog_ms_reaches_the_simulated_drives(tmp_path: Path, monkeypa
     (WATCHDOG_TIMER_EXPIRED, IDLE) after exactly --watchdog-ms of the drive's clock, never with 0."""
     from firmware_py.cli import main
 
-    path, chans = _virtual_config(tmp_path, _free_udp_port())
+    path, chans = _virtual_config(tmp_path, free_udp_port())
     seen: dict[str, Any] = {}
 
     def probe(self: Server) -> list[Any]:          # instead of the real-time loop, with the buses open
@@ -206,7 +199,7 @@ def test_serve_watchdog_ms_reaches_the_simulated_drives(tmp_path: Path, monkeypa
 
 @pytest.mark.parametrize("value", ["-1", "abc", "nan", "1e9"])
 def test_serve_watchdog_ms_bad_value_one_line(tmp_path: Path, value: str) -> None:
-    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    path, _ = _virtual_config(tmp_path, free_udp_port())
     p = subprocess.run([AGRO, "hil", "serve", "--config", str(path), "--wait", "0.2", "--watchdog-ms", value],
                        capture_output=True, text=True, timeout=60, check=False, cwd=REPO)
     assert p.returncode == 2
@@ -254,7 +247,7 @@ def test_serve_ctrl_c_stops_cleanly(tmp_path: Path) -> None:
     import signal
     import time
 
-    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    path, _ = _virtual_config(tmp_path, free_udp_port())
     p = subprocess.Popen([AGRO, "hil", "serve", "--config", str(path), "--wait", "60", "--json"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
     assert p.stderr is not None
@@ -303,7 +296,7 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
     from firmware_py.commands import run as run_cmd
     from hil.robot.odrive_sim import SimOdrive
 
-    path, chans = _virtual_config(tmp_path, _free_udp_port(), heartbeat_timeout_ms=150.0)
+    path, chans = _virtual_config(tmp_path, free_udp_port(), heartbeat_timeout_ms=150.0)
     cfg = load_config(path)
 
     class SlowReport:
@@ -357,7 +350,7 @@ def test_agro_run_starts_its_drivers_after_the_realtime_setup(tmp_path: Path, mo
 def _bus_with(tmp_path: Path, bus: str, skip: tuple[str, ...]) -> tuple[Any, Any, Any]:
     from hil.runners.serve import WireBus
 
-    path, chans = _virtual_config(tmp_path, _free_udp_port(), base=AK_CONFIG)
+    path, chans = _virtual_config(tmp_path, free_udp_port(), base=AK_CONFIG)
     cfg = load_config(path)
     raw_end = can.Bus(interface="virtual", channel=chans[bus], receive_own_messages=False)
     fw = can.Bus(interface="virtual", channel=chans[bus], receive_own_messages=False)
@@ -442,7 +435,7 @@ def test_wait_names_an_ak_motor_never_put_in_motor_mode(tmp_path: Path) -> None:
     the simulated motors answered the firmware's enter-motor-mode frames."""
     from drivers import mit
 
-    path, chans = _virtual_config(tmp_path, _free_udp_port(), base=AK_CONFIG)
+    path, chans = _virtual_config(tmp_path, free_udp_port(), base=AK_CONFIG)
     cfg = load_config(path)
     server = Server(cfg, load_scenario("paper"), ServeOptions(wait_s=0.05, realtime=False))
     fw = {b: can.Bus(interface="virtual", channel=chans[b], receive_own_messages=False)
@@ -477,7 +470,7 @@ def test_served_result_carries_the_smoothness_keys_with_the_body_torque_limit(tm
     from hil.metrics import torque_reversals, torque_tv_nm_per_ms
     from hil.runners.serve import _Throw
 
-    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    path, _ = _virtual_config(tmp_path, free_udp_port())
     cfg = load_config(path)
     sc = load_scenario("paper")
     server = Server(cfg, sc, ServeOptions(realtime=False))
@@ -539,7 +532,7 @@ def test_the_end_of_a_throw_computes_nothing_inside_the_loop(tmp_path: Path, mon
     import hil.runners.serve as serve_mod
     from hil.runners.serve import _Throw
 
-    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    path, _ = _virtual_config(tmp_path, free_udp_port())
     cfg = load_config(path)
     sc = load_scenario("paper")
     flown: list[int] = []

@@ -24,6 +24,7 @@ from drivers.imu import ImuSample
 from drivers.mavlink_imu import MavlinkImu
 from drivers.mavlink_link import MavlinkCodec, MemoryLink, PymavlinkTransport, wire_spec
 from firmware_py.config import Config
+from tests.bus_helpers import free_udp_port
 
 ATT = mavlink2.MAVLink_attitude_message
 HRI = mavlink2.MAVLink_highres_imu_message
@@ -156,14 +157,9 @@ def test_fast_decode_is_off_with_signing(cfg: Config) -> None:
 
 
 # ----------------------------------------------------------- blocking wait ---
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
 
 def test_wait_readable_reports_a_pending_datagram(cfg: Config) -> None:
-    port = _free_port()
+    port = free_udp_port()
     imu = MavlinkImu(replace(cfg.imu, url=f"udpin:127.0.0.1:{port}"))
     imu.open()
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

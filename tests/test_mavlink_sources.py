@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import socket
 import struct
 import time
 from typing import Any
@@ -21,6 +20,7 @@ from drivers.mavlink_imu import FAULT_SEQ_GAP, MavlinkImu
 from drivers.mavlink_link import MavlinkCodec, MemoryLink, PymavlinkTransport
 from drivers.mavlink_seq import DUPLICATE, LATE, SeqTracker
 from firmware_py.config import Config, ImuConfig, load_config
+from tests.bus_helpers import free_udp_port
 from tests.conftest import REPO
 
 MS = 1_000_000
@@ -106,15 +106,10 @@ def test_arm_only_from_the_autopilot_or_configured_systems(cfg: Config) -> None:
     assert imu2.take_arm_request() == 1 and imu2.stats.arm_commands == 1
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
 
 def test_plain_pymavlink_autopilot_and_a_mirrored_second_system_over_udp(cfg: Config) -> None:
     """Peers written with pymavlink's own mavutil connection and encoder (no hil/ code)."""
-    port = _free_udp_port()
+    port = free_udp_port()
     fw_t = PymavlinkTransport(f"udpin:127.0.0.1:{port}", source_system=cfg.imu.source_system)
     imu = MavlinkImu(dataclasses.replace(cfg.imu, autopilot_system=0, autopilot_component=0), fw_t)
     imu.open()

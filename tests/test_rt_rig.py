@@ -20,7 +20,8 @@ from firmware_py.stats import LoopStats
 from hil.runners.realtime import attempt_cause, firmware_loop, who_stalled
 from hil.runners.serve import READY_S, ServeArgumentError, ServeOptions, Server, rig_stall_ns, serve_priority
 from hil.scenario import load_scenario
-from tests.test_hil_serve import _free_udp_port, _virtual_config
+from tests.bus_helpers import free_udp_port
+from tests.test_hil_serve import _virtual_config
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -52,7 +53,7 @@ class StallClock:
 def _serve_with_stall(tmp_path: Path, stall_ms: float) -> dict[str, Any]:
     """One served paper throw, in-process, no firmware (it is taken as seen at once): the robot
     falls untouched; serve stalls ``stall_ms`` 100 ms into the throw clock."""
-    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    path, _ = _virtual_config(tmp_path, free_udp_port())
     cfg = load_config(path)
     server = Server(cfg, load_scenario("paper"), ServeOptions(wait_s=1.0, realtime=False))
     origin_ns = round(READY_S * 1e9)              # seen at the first tick: throw clock 0 = serve 150 ms
@@ -195,7 +196,7 @@ def test_sched_priority_flag_overrides_the_key_and_stays_below_the_firmware() ->
 def test_serve_cli_refuses_a_priority_above_the_firmware_in_one_line(tmp_path: Path) -> None:
     from tests.cli_run import agro
 
-    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    path, _ = _virtual_config(tmp_path, free_udp_port())
     rc, _out, err = agro("hil", "serve", "--config", str(path), "--wait", "0.2", "--sched-priority", "85")
     assert rc == 2 and "Traceback" not in err
     assert err.strip().splitlines()[-1].endswith("--sched-priority: expected an integer in [0, 98] and below "
@@ -223,7 +224,7 @@ def test_serve_says_once_what_real_time_it_runs_without(tmp_path: Path, monkeypa
 
     monkeypatch.setattr(hil.runners.rig, "realtime_setup", refused)
     monkeypatch.setattr(hil.runners.procs, "_quiet_gc", lambda: None)      # not in the test process
-    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    path, _ = _virtual_config(tmp_path, free_udp_port())
     rc = main(["hil", "serve", "--config", str(path), "--wait", "0.05"])
     err = capsys.readouterr().err
     assert rc == 2 and asked == [70]
@@ -330,7 +331,7 @@ def test_a_stall_after_the_fault_does_not_explain_it(tmp_path: Path, stall_at_ms
     at 150 ms can explain it (rig stall), one first at 250 ms cannot (the firmware's own)."""
     from hil.runners.serve import _Throw
 
-    path, _ = _virtual_config(tmp_path, _free_udp_port())
+    path, _ = _virtual_config(tmp_path, free_udp_port())
     cfg = load_config(path)
     sc = load_scenario("paper")
     server = Server(cfg, sc, ServeOptions(realtime=False))

@@ -29,7 +29,6 @@ import os
 import queue
 import re
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -45,6 +44,7 @@ from drivers import cansimple as cs
 from drivers.logreader import parse_candump_line
 from firmware_py.commands.run import rx_dropped_text, status_line
 from firmware_py.config import config_to_toml, load_raw, parse_config
+from tests.bus_helpers import free_udp_port
 
 REPO = Path(__file__).resolve().parent.parent
 AGRO = str(Path(sys.executable).parent / "agro")
@@ -164,11 +164,6 @@ def _other_cpu() -> Callable[[], None] | None:
     return lambda: os.sched_setaffinity(0, others)
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
 
 class _Lines:
     """A subprocess's text stream read by a thread, so the pipe never fills."""
@@ -238,7 +233,7 @@ def _sentinel(tag: int) -> None:
 @pytest.fixture()
 def flight_config(tmp_path: Path) -> Path:
     raw = slow_machine_config(load_raw(REPO / "config" / "agro.toml"))
-    raw["imu"]["url"] = f"udpin:127.0.0.1:{_free_udp_port()}"
+    raw["imu"]["url"] = f"udpin:127.0.0.1:{free_udp_port()}"
     path = tmp_path / "slow-vcan.toml"
     path.write_text(config_to_toml(raw), encoding="utf-8")
     return path
