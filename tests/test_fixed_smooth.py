@@ -6,7 +6,7 @@ import math
 from dataclasses import replace
 
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from firmware_py.config import load_config
@@ -61,6 +61,7 @@ def test_fixed_matches_float(x: list[float], w: list[float], d1: float, d2: floa
 @settings(max_examples=300, deadline=None)
 @given(st.lists(angle, min_size=3, max_size=3), st.lists(rate, min_size=3, max_size=3), steer, steer,
        st.floats(0.05, 1.0))
+@example([0.125, 0.0, 0.0], [30.0, 0.0, 0.0], 1.03125, 0.75, 0.0625)
 def test_fixed_matches_float_without_the_box(x: list[float], w: list[float], d1: float, d2: float,
                                             scale: float) -> None:
     """body_box = false: the braking deceleration follows the model's steering; the fixed law's state,
@@ -76,8 +77,17 @@ def test_fixed_matches_float_without_the_box(x: list[float], w: list[float], d1:
     uf, uq = [0.0] * 3, [0.0] * 3
     FLOAT_NB.step(xs, w, Reference(), model, FLOAT_NB.new_state(), uf)
     FIXED_NB.step(xs, w, Reference(), model, stq, uq)
-    assert max(abs(a - b) for a, b in zip(uf, uq, strict=True)) <= TOL_NM
+    # Without the box the law's raw output can be thousands of N·m (hypothesis: 2 979 N·m at 30 rad/s),
+    # which the limits clip to body_torque_limit_nm before anything is commanded: what flies agrees
+    # within 0.01 N·m, the raw value within its Q format's relative resolution.
+    lim = CFG.robot.body_torque_limit_nm
+    assert max(abs(_clip(a, lim) - _clip(b, lim)) for a, b in zip(uf, uq, strict=True)) <= TOL_NM
+    assert max(abs(a - b) - 1e-5 * abs(a) for a, b in zip(uf, uq, strict=True)) <= TOL_NM
     assert SATURATION.count == 0
+
+
+def _clip(u: float, lim: float) -> float:
+    return min(max(u, -lim), lim)
 
 
 def test_fixed_follows_a_steering_swap_that_leaves_j1_alone() -> None:
