@@ -6,8 +6,10 @@ HIL (:func:`hil.runners.lockstep.run_lockstep`), judges it with the Monte Carlo 
 ≤ 1° at impact, no FAULT) and with the law-independent oracle — the relaxation of
 :mod:`hil.campaigns.feasibility` (``feasible = false``: no law can land it) and, unless the spec's
 ``plan`` is off, the certificate of :mod:`hil.campaigns.certificate` (``feasible_plan = true``: an
-omniscient planner landed it on the same plant) — and appends one row per throw as it finishes to
-``DIR/throws.csv``.
+omniscient planner landed it on the same plant) and its T-agnostic restriction
+(``feasible_plan_rest = true``: the planner brought roll and pitch to level and at rest before
+impact and held them, a landing that does not depend on when the impact comes) — and appends
+one row per throw as it finishes to ``DIR/throws.csv``.
 
 Storage (docs/campaigns.md): CSV, one line per throw, appended, flushed and ``fsync``'d as each
 throw finishes, so a campaign stopped at any point (Ctrl-C, a killed job, a lost node) keeps every
@@ -38,7 +40,7 @@ from typing import Any
 
 from firmware_py.config import Config
 from firmware_py.errors import AgroError
-from hil.campaigns.certificate import certify_throw
+from hil.campaigns.certificate import REST_RATE_RAD_S, certify_throw
 from hil.campaigns.feasibility import throw_feasibility
 from hil.campaigns.realistic import SUCCESS_DEG, RealThrow, sample_real_throws
 from hil.robot.body import Throw
@@ -63,9 +65,12 @@ COLUMNS = (
     "feasible", "feasible_rest", "momentum_ratio", "t_min_s", "time_to_impact_s",
     "sim_s", "cpu_s",
     "feasible_plan", "plan_tilt_deg", "plan_peak_wheel_rad_s", "plan_cpu_s",
+    "feasible_plan_rest", "plan_rest_tilt_deg", "plan_rest_rate_rad_s", "plan_rest_cpu_s",
 )
-TIMING_COLUMNS = ("cpu_s", "plan_cpu_s")   # differ run to run; the rest is a function of (spec, throw)
-_BOOL = ("success", "wheel_at_limit", "feasible", "feasible_rest", "feasible_plan")
+REST_COLUMNS = ("feasible_plan_rest", "plan_rest_tilt_deg", "plan_rest_rate_rad_s", "plan_rest_cpu_s")
+# differ run to run; the rest is a function of (spec, throw)
+TIMING_COLUMNS = ("cpu_s", "plan_cpu_s", "plan_rest_cpu_s")
+_BOOL = ("success", "wheel_at_limit", "feasible", "feasible_rest", "feasible_plan", "feasible_plan_rest")
 _INT = ("throw", "seed", "reversals")
 _STR = ("law", "scenario", "fault_reason")
 
@@ -89,7 +94,7 @@ class CampaignSpec:
     bias_rad_s: float = 0.003          # IMU rate bias per axis uniform in ±bias_rad_s
     height_m: float = 1.0              # release height and upward speed of the toss
     vz0_m_s: float = 4.1
-    plan: bool = True                  # the planner's certificate per throw (feasible_plan); False: --no-plan
+    plan: bool = True                  # the planner's certificates (feasible_plan, _rest); False: --no-plan
 
     def throw_list(self) -> list[RealThrow]:
         return sample_real_throws(self.throws, self.seed, self.angle_deg, self.rate_rad_s,
@@ -122,6 +127,20 @@ def campaign_scenario(cfg: Config, spec: CampaignSpec, t: RealThrow) -> Scenario
                    imu=replace(base.imu, bias_rate_rad_s=t.bias_rad_s), faults=(), duration_s=0.0)
 
 
+def rest_certificate(cfg: Config, spec: CampaignSpec, t: RealThrow, relaxed_feasible: bool) -> dict[str, Any]:
+    """The :data:`REST_COLUMNS` of throw ``t``: the planner's rest certificate
+    (:func:`hil.campaigns.certificate.certify_throw` with ``rest_rate_rad_s``). A throw the relaxation
+    rules out is not flown (it cannot be landed, so not at rest either)."""
+    if not relaxed_feasible:
+        return {"feasible_plan_rest": False, "plan_rest_tilt_deg": None, "plan_rest_rate_rad_s": None,
+                "plan_rest_cpu_s": None}
+    sc = campaign_scenario(cfg, spec, t)
+    v = certify_throw(cfg.robot, sc.robot, sc.throw, [math.radians(a) for a in t.x0_deg], t.rates0_rad_s,
+                      math.radians(SUCCESS_DEG), rest_rate_rad_s=REST_RATE_RAD_S)
+    return {"feasible_plan_rest": v.feasible_plan, "plan_rest_tilt_deg": v.plan_tilt_deg,
+            "plan_rest_rate_rad_s": v.plan_rate_rad_s, "plan_rest_cpu_s": v.cpu_s}
+
+
 def fly_throw(cfg: Config, spec: CampaignSpec, index: int, t: RealThrow) -> dict[str, Any]:
     """Fly throw ``index`` (drawn as ``t``) and return its row (keys :data:`COLUMNS`)."""
     cpu0 = time.process_time()
@@ -145,6 +164,8 @@ def fly_throw(cfg: Config, spec: CampaignSpec, index: int, t: RealThrow) -> dict
                           t.rates0_rad_s, math.radians(SUCCESS_DEG))
         plan = {"feasible_plan": v.feasible_plan, "plan_tilt_deg": v.plan_tilt_deg,
                 "plan_peak_wheel_rad_s": v.plan_peak_wheel_rad_s, "plan_cpu_s": v.cpu_s}
+    rest = (rest_certificate(cfg, spec, t, feas.feasible) if spec.plan
+            else dict.fromkeys(REST_COLUMNS))
     settle = s.get("settle_ms") or {}
     peak_w = float(s.get("peak_wheel_speed_rad_s", 0.0))
     row: dict[str, Any] = {
@@ -165,9 +186,11 @@ def fly_throw(cfg: Config, spec: CampaignSpec, index: int, t: RealThrow) -> dict
         "feasible": feas.feasible, "feasible_rest": feas.feasible_rest,
         "momentum_ratio": feas.momentum_ratio, "t_min_s": feas.t_min_s,
         "time_to_impact_s": feas.time_to_impact_s,
-        "sim_s": res.sim_s, "cpu_s": time.process_time() - cpu0 - (plan["plan_cpu_s"] or 0.0),
+        "sim_s": res.sim_s,
+        "cpu_s": time.process_time() - cpu0 - (plan["plan_cpu_s"] or 0.0) - (rest["plan_rest_cpu_s"] or 0.0),
     }
     row.update(plan)
+    row.update(rest)
     return row
 
 
@@ -294,6 +317,8 @@ def summarize(spec: CampaignSpec, rows: list[dict[str, Any]], *, wall_s: float =
     rest = [r for r in rows if r["feasible_rest"]]
     judged = [r for r in rows if r.get("feasible_plan") is not None]
     planned = [r for r in judged if r["feasible_plan"]]
+    judged_rest = [r for r in rows if r.get("feasible_plan_rest") is not None]
+    rested = [r for r in judged_rest if r["feasible_plan_rest"]]
     failed = [r for r in rows if not r["success"]]
     cpu = sum(r["cpu_s"] or 0.0 for r in rows)
     sim = sum(r["sim_s"] or 0.0 for r in rows)
@@ -320,6 +345,11 @@ def summarize(spec: CampaignSpec, rows: list[dict[str, Any]], *, wall_s: float =
         "planned_not_landed": sum(1 for r in planned if not r["success"]),
         "plan_tilt_deg_p90": _pct([r.get("plan_tilt_deg") for r in judged], 90),
         "plan_cpu_s": round(sum(r.get("plan_cpu_s") or 0.0 for r in rows), 3),
+        "plan_rest_verdicts": len(judged_rest),
+        "feasible_plan_rest": len(rested),
+        "success_rate_feasible_plan_rest": rate(sum(1 for r in rested if r["success"]), len(rested)),
+        "rested_not_landed": sum(1 for r in rested if not r["success"]),
+        "plan_rest_cpu_s": round(sum(r.get("plan_rest_cpu_s") or 0.0 for r in rows), 3),
         "failures": {
             "fault": sum(1 for r in failed if r["fault_reason"]),
             "wheel_at_limit": sum(1 for r in failed if r["wheel_at_limit"]),
@@ -364,6 +394,11 @@ def format_summary(s: dict[str, Any]) -> list[str]:
                      f"{pct(s['success_rate_feasible_plan'])}, {s['planned_not_landed']} certified not "
                      f"landed, {s['landed_not_planned']} landed not certified; "
                      f"planner {s['plan_cpu_s']:.0f} s CPU")
+    if s.get("plan_rest_verdicts"):
+        lines.append(f"  planner certifies at rest (T-agnostic) {s['feasible_plan_rest']}/"
+                     f"{s['plan_rest_verdicts']}: success over them "
+                     f"{pct(s['success_rate_feasible_plan_rest'])}, {s['rested_not_landed']} not landed; "
+                     f"rest planner {s['plan_rest_cpu_s']:.0f} s CPU")
     if s.get("sim_per_cpu") is not None:
         tail = f"  lockstep {s['sim_per_cpu']:.2f} x real time per core (sim_s / cpu_s)"
         if s.get("wall_s"):
@@ -531,5 +566,5 @@ def run_campaign(cfg: Config, spec: CampaignSpec, out: Path, *, executor: str = 
     return summary
 
 
-__all__ = ["COLUMNS", "CampaignError", "CampaignSpec", "RowWriter", "fly_throw", "format_summary",
-           "prepare_dir", "read_rows", "run_campaign", "summarize"]
+__all__ = ["COLUMNS", "REST_COLUMNS", "CampaignError", "CampaignSpec", "RowWriter", "fly_throw",
+           "format_summary", "prepare_dir", "read_rows", "rest_certificate", "run_campaign", "summarize"]

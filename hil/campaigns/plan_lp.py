@@ -26,7 +26,13 @@ linear program (:func:`solve_plan`) then asks for inputs with
 
 minimising the worst |φ_N|, |θ_N| at impact plus ε Σ_k (h_k/T) max(|φ_k|, |θ_k|), which prefers
 the plans that reach the band early and stay there. With ``rest`` the terminal rates count in
-the worst value too (a rest-to-rest target: the tests' one-axis minimum time).
+the worst value too, scaled by ``rate_weight_s`` (a rest-to-rest target: the tests' one-axis
+minimum time), and with ``hold_from`` = k_r < N at every node k_r..N (level and at rest from t_{k_r}
+on, held to impact: the certificate's T-agnostic ``rest`` mode)::
+
+    s ≥ max_{k ≥ k_r} max(|φ_k|, |θ_k|, w |p_k|, w |q_k|),   w = rate_weight_s
+
+so s ≤ band means the angles within the band and the rates within band / w over [t_{k_r}, T].
 """
 
 from __future__ import annotations
@@ -157,11 +163,13 @@ class Plan:
 
 def solve_plan(lin: Linearised, m: PlanModel, *, rest: bool = False,
                early_weight: float = EARLY_WEIGHT, angle_idx: Sequence[int] = (IX_PHI, IX_THETA),
-               rate_idx: Sequence[int] = (IX_P, IX_Q)) -> Plan:
+               rate_idx: Sequence[int] = (IX_P, IX_Q), rate_weight_s: float = 1.0,
+               hold_from: int | None = None) -> Plan:
     """The linear program of the module docstring (scipy.optimize.linprog, HiGHS).
 
     Variables x = [u (N·N_U), s, e_1..e_{N−1}]; minimise s + ε Σ_k (h_{k−1}/T) e_k with
-    s ≥ ±(angle at N), e_k ≥ ±(angle at k), the input box and the torque–speed curve."""
+    s ≥ ±(angle at N), e_k ≥ ±(angle at k), the input box and the torque–speed curve; with
+    ``rest`` also s ≥ ±w (rate at k) and s ≥ ±(angle at k) for k ≥ ``hold_from`` (default N)."""
     from scipy.optimize import linprog  # type: ignore[import-untyped, unused-ignore]
 
     n = len(lin.h_s)
@@ -183,16 +191,23 @@ def solve_plan(lin: Linearised, m: PlanModel, *, rest: bool = False,
         sel[j, ix] = 1.0
     if rest:
         for j, ix in enumerate(rate_idx):
-            sel[len(angle_idx) + j, ix] = 1.0
-    for k in range(1, n + 1):
-        const, coeff = affine(k, sel if k == n else sel[:len(angle_idx)])
-        col = nu if k == n else nu + k
+            sel[len(angle_idx) + j, ix] = rate_weight_s
+    k_hold = n if hold_from is None or not rest else max(1, min(n, hold_from))
+
+    def bound_rows(k: int, c: np.ndarray, col: int) -> None:
+        const, coeff = affine(k, c)
         for sign in (1.0, -1.0):
             block = np.zeros((coeff.shape[0], nv))
             block[:, :nu] = sign * coeff
             block[:, col] = -1.0
             rows.append(block)
             rhs.append(-sign * const)
+
+    for k in range(1, n + 1):
+        if k < n:
+            bound_rows(k, sel[:len(angle_idx)], nu + k)
+        if k >= k_hold:
+            bound_rows(k, sel, nu)
     # torque–speed curve at the end of each interval, per pair: ±(t_j + g ω_j) ≤ τ_hub
     if m.wheel_speed_limit_rad_s > 0.0:
         g = m.hub_torque_nm / m.wheel_speed_limit_rad_s
