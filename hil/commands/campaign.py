@@ -96,8 +96,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--vz0-m-s", type=_float_in(-10.0, 20.0), default=d.vz0_m_s, metavar="V",
                    help=f"upward speed at release (default {d.vz0_m_s:g} m/s)")
     p.add_argument("--no-plan", action="store_true",
-                   help="skip the planner's certificate (feasible_plan) per throw: it costs about twice "
-                        "the CPU of the lockstep flight (docs/campaigns.md)")
+                   help="skip the planner's certificates (feasible_plan, feasible_plan_rest) per throw: "
+                        "together they cost about four times the CPU of the lockstep flight "
+                        "(docs/campaigns.md)")
     add_config_arg(p)
     p.set_defaults(func=run)
 
