@@ -6,13 +6,24 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from firmware_py.config import Config
 from firmware_py.model import j1_kgm2, jacobian
-from hil.campaigns.campaign import CampaignSpec, campaign_scenario, rest_certificate
+from hil.campaigns.campaign import (
+    COLUMNS,
+    ROWS_FILE,
+    CampaignSpec,
+    campaign_scenario,
+    format_cell,
+    format_summary,
+    read_rows,
+    rest_certificate,
+    summarize,
+)
 from hil.campaigns.certificate import REST_HOLD_S, REST_RATE_RAD_S, certify_throw
 from hil.campaigns.feasibility import rest_to_rest_time_s
 from hil.campaigns.realistic import RealThrow
@@ -109,3 +120,27 @@ def test_one_axis_rest_certificate_matches_the_bang_bang_time(cfg: Config) -> No
         v = certify_throw(p, feats, sc.throw, [x0, 0.0, 0.0], [v0, 0.0, 0.0], BAND_RAD,
                           rest_rate_rad_s=REST_RATE_RAD_S)
         assert v.feasible_plan is certified, (share, v0, v)
+
+
+def test_a_csv_written_before_the_rest_columns_resumes_and_counts(tmp_path: Path) -> None:
+    """A throws.csv whose header ends at plan_cpu_s (the planner's format before the rest certificate):
+    read with repair, the header gains the rest columns, the row keeps them empty; summarize counts
+    the rest verdicts only where there is one, and the firmware's success over the rest-certified."""
+    old = COLUMNS[:COLUMNS.index("plan_cpu_s") + 1]
+    base = dict.fromkeys(COLUMNS, None)
+    base.update(throw=0, seed=0, law="sbs", scenario="paper-realistic", success=True, feasible=True,
+                feasible_rest=True, fault_reason="", wheel_at_limit=False, cpu_s=1.0, sim_s=1.0,
+                impact_tilt_deg=0.5, feasible_plan=True, plan_cpu_s=0.5)
+    path = tmp_path / ROWS_FILE
+    path.write_text(",".join(old) + "\n" + ",".join(format_cell(base[k]) for k in old) + "\n")
+    rows = read_rows(path, repair=True)
+    assert path.read_text().splitlines()[0] == ",".join(COLUMNS)
+    assert rows[0]["feasible_plan_rest"] is None and rows[0]["feasible_plan"] is True
+    combos = [(True, True), (True, False), (False, True), (None, True)]
+    more = [dict(base, throw=i + 1, feasible_plan_rest=fr, success=ok, plan_rest_cpu_s=0.25)
+            for i, (fr, ok) in enumerate(combos)]
+    s = summarize(CampaignSpec(throws=5), rows + more)
+    assert s["plan_rest_verdicts"] == 3 and s["feasible_plan_rest"] == 2
+    assert s["success_rate_feasible_plan_rest"] == 0.5 and s["rested_not_landed"] == 1
+    assert s["plan_rest_cpu_s"] == 1.0
+    assert any("at rest" in line for line in format_summary(s))
