@@ -349,6 +349,8 @@ def summarize(spec: CampaignSpec, rows: list[dict[str, Any]], *, wall_s: float =
         "feasible_plan_rest": len(rested),
         "success_rate_feasible_plan_rest": rate(sum(1 for r in rested if r["success"]), len(rested)),
         "rested_not_landed": sum(1 for r in rested if not r["success"]),
+        # the rest flight is a landing too: throws it lands that the landing planner missed
+        "rested_not_planned": sum(1 for r in rested if r.get("feasible_plan") is False),
         "plan_rest_cpu_s": round(sum(r.get("plan_rest_cpu_s") or 0.0 for r in rows), 3),
         "failures": {
             "fault": sum(1 for r in failed if r["fault_reason"]),
