@@ -290,7 +290,7 @@ def test_campaign_rows_from_the_csv_round_trip(tmp_path: Path) -> None:
     row.update(throw=3, seed=7, law="sbs", scenario="paper-realistic", fault_reason="imu: stale, 6 ms",
                success=True, wheel_at_limit=False, feasible=True, feasible_rest=False, reversals=2,
                settle_1deg_ms=None, momentum_ratio=math.inf, roll0_deg=0.1 + 0.2, feasible_plan=False,
-               plan_tilt_deg=None)
+               plan_tilt_deg=None, feasible_plan_rest=True, plan_rest_rate_rad_s=None)
     w = RowWriter(tmp_path / ROWS_FILE)
     w.write(row)
     w.close()
