@@ -146,7 +146,7 @@ def test_a_csv_written_before_the_rest_columns_resumes_and_counts(tmp_path: Path
     assert s["plan_rest_verdicts"] == 3 and s["feasible_plan_rest"] == 2
     assert s["success_rate_feasible_plan_rest"] == 0.5 and s["rested_not_landed"] == 1
     assert s["rested_not_planned"] == 0
-    s2 = summarize(CampaignSpec(throws=5), rows + [dict(more[0], feasible_plan=False)] + more[1:])
+    s2 = summarize(CampaignSpec(throws=5), [*rows, dict(more[0], feasible_plan=False), *more[1:]])
     assert s2["rested_not_planned"] == 1 and s2["feasible_plan_rest"] == 2
     assert s["plan_rest_cpu_s"] == 1.0
     assert any("at rest" in line for line in format_summary(s))
