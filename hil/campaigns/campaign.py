@@ -32,7 +32,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
 from pathlib import Path
@@ -450,12 +450,19 @@ def run_local(cfg: Config, spec: CampaignSpec, tasks: list[Task], workers: int) 
         for i, t in tasks:
             yield fly_throw(cfg, spec, i, t)
         return
+    yield from fork_pool_map(_worker_fly, tasks, workers, _worker_init, (cfg, spec))
+
+
+def fork_pool_map(fn: Callable[[Any], dict[str, Any]], tasks: Sequence[Any], workers: int,
+                  init: Callable[..., None], initargs: tuple[Any, ...]) -> Iterator[dict[str, Any]]:
+    """``fn(task)`` over a fork pool of ``workers`` processes (each set up by ``init(*initargs)``),
+    results as they finish; closing the generator (or Ctrl-C in the consumer) terminates and joins
+    the pool."""
     import multiprocessing
 
-    ctx = multiprocessing.get_context("fork")
-    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(cfg, spec))
+    pool = multiprocessing.get_context("fork").Pool(workers, initializer=init, initargs=initargs)
     try:
-        yield from pool.imap_unordered(_worker_fly, tasks, chunksize=1)
+        yield from pool.imap_unordered(fn, tasks, chunksize=1)
         pool.close()
     finally:
         pool.terminate()

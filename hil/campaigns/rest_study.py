@@ -29,6 +29,7 @@ from hil.campaigns.campaign import (
     CampaignError,
     CampaignSpec,
     _die_with_parent,
+    fork_pool_map,
     format_cell,
     read_rows,
     rest_certificate,
@@ -59,15 +60,7 @@ def _run(cfg: Config, spec: CampaignSpec, tasks: list[tuple[int, RealThrow, bool
         _W["cfg"], _W["spec"] = cfg, spec
         yield from (_one(t) for t in tasks)
         return
-    import multiprocessing
-
-    pool = multiprocessing.get_context("fork").Pool(workers, initializer=_init, initargs=(cfg, spec))
-    try:
-        yield from pool.imap_unordered(_one, tasks, chunksize=1)
-        pool.close()
-    finally:
-        pool.terminate()
-        pool.join()
+    yield from fork_pool_map(_one, tasks, workers, _init, (cfg, spec))
 
 
 def read_verdicts(path: Path) -> dict[int, dict[str, Any]]:
