@@ -147,8 +147,11 @@ def _alive(pid: int) -> bool:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_ctrl_c_stops_cleanly_without_orphan_workers(tmp_path: Path, sig: signal.Signals) -> None:
     out = tmp_path / "c"
+    # SIGINT back to its default in the child: a shell's background job starts with it ignored, and
+    # Python then installs no KeyboardInterrupt handler (the campaign would never see the signal)
     p = subprocess.Popen([AGRO, "campaign", "--throws", "200", "--workers", "2", "--out", str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120
         workers: set[int] = set()

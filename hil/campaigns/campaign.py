@@ -569,6 +569,10 @@ def run_campaign(cfg: Config, spec: CampaignSpec, out: Path, *, executor: str = 
                  "loadavg_start": load0, "loadavg_end": [round(v, 2) for v in os.getloadavg()],
                  "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M:%S %z"),
                  "interrupted": interrupted}
+        if interrupted:
+            # the file is the record: an interrupt between a row's write and its append must not
+            # leave the summary one row short of the CSV
+            rows = read_rows(out / ROWS_FILE, repair=True)
         summary = summarize(spec, sorted(rows, key=lambda r: r["throw"]), wall_s=wall,
                             complete=not interrupted, extra=extra)
         (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
