@@ -54,6 +54,7 @@ def _doc(name: str) -> dict[str, Any]:
     (lambda d: d.update(fault=[{"kind": "meteor", "at_ms": 10.0}]), "fault[0].kind: expected one of"),
     (lambda d: d["expect"].update(outcome="fault_zero_torque"),
      "expect.outcome: expected a [[fault]] to detect"),
+    (lambda d: d["expect"].update(settle_axes="yaw"), "expect.settle_axes: expected one of 'all', 'tilt'"),
 ])
 def test_scenario_errors_name_key_limit_value(cfg: Config, edit: Any, message: str) -> None:
     d = _doc("paper-realistic")
@@ -62,6 +63,21 @@ def test_scenario_errors_name_key_limit_value(cfg: Config, edit: Any, message: s
         parse_scenario(d, "x", "x.toml", **_names(cfg))
     assert message in str(ei.value)
     assert str(ei.value).startswith("x.toml: ")
+
+
+def test_settle_axes_tilt_judges_roll_and_pitch_only(cfg: Config) -> None:
+    """momentum-limited judges settle on roll and pitch: the balanced heading parks its yaw and brings
+    it back after the tilt has settled, so the three-axis settle comes later than the tilt settle;
+    the verdict uses the tilt one (within_ms) and passes."""
+    sc = load_scenario("momentum-limited", **_names(cfg))
+    assert sc.expect.settle_axes == "tilt"
+    s = run_lockstep(cfg, sc, cfg.control.law).summary()
+    for key, v in s["settle_tilt_ms"].items():
+        if v is not None and s["settle_ms"][key] is not None:
+            assert v <= s["settle_ms"][key]
+    tilt, every = s["settle_tilt_ms"][sc.expect.settle_deg], s["settle_ms"][sc.expect.settle_deg]
+    assert tilt is not None and (every is None or every > tilt)
+    assert s["passed"], s["why"]
 
 
 def test_unknown_scenario_lists_the_known_ones() -> None:
