@@ -222,12 +222,8 @@ class FixedMintimeLaw(MintimeLaw):
             if nxt >= t[b + 2]:
                 v = 0
             else:       # ẋ_d at τ + T, as in _plan_at
-                if nxt < t[b]:
-                    j, dt = b, nxt
-                elif nxt < t[b + 1]:
-                    j, dt = b + 1, nxt - t[b]
-                else:
-                    j, dt = b + 2, nxt - t[b + 1]
+                j = _segment(t, b, nxt)
+                dt = nxt - t[j - 1] if j > b else nxt
                 if dt < 0:
                     dt = 0
                 v = sv[j] + ((su[j] * dt + _H_RATE) >> _SH_RATE)
@@ -256,12 +252,8 @@ class FixedMintimeLaw(MintimeLaw):
                 xd[i] = tq[i]
                 vd[i] = 0
                 continue
-            if tau_q < t[b]:
-                j, dt = b, tau_q
-            elif tau_q < t[b + 1]:
-                j, dt = b + 1, tau_q - t[b]
-            else:
-                j, dt = b + 2, tau_q - t[b + 1]
+            j = _segment(t, b, tau_q)
+            dt = tau_q - t[j - 1] if j > b else tau_q
             if dt < 0:
                 dt = 0
             vj = sv[j]
@@ -272,6 +264,14 @@ class FixedMintimeLaw(MintimeLaw):
             s = ((vj + v) * dt + _H_SUM) >> _SH_SUM
             v = tq[i] + sx[j] + ((s * ht + _H_ANGLE) >> _SH_ANGLE)
             xd[i] = v if lo <= v <= hi else sat32(v)
+
+
+def _segment(t: list[int], b: int, tau_q: int) -> int:
+    """Index of the plan segment of the axis whose three end times start at ``t[b]`` that holds τ
+    (the caller has checked τ < t[b + 2]); an int, so the step allocates nothing."""
+    if tau_q < t[b]:
+        return b
+    return b + 1 if tau_q < t[b + 1] else b + 2
 
 
 __all__ = ["FixedMintimeLaw", "FixedMintimeState"]
